@@ -1,0 +1,48 @@
+# atomlib — the two commands: `make repro` (regenerate every figure) and `make test`.
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+KERNEL := atomlib
+STAMP := $(VENV)/.installed
+
+.PHONY: test test-fast repro repro-ci lock bench kernel clean-venv
+
+# The environment: created from the exact lock when missing (or when the lock changed), atomlib installed into it.
+$(STAMP): environment.lock pyproject.toml
+	@test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check -r environment.lock
+	$(BIN)/python -m pip install --quiet --disable-pip-version-check --no-deps -e .
+	@touch $(STAMP)
+
+# papermill runs notebooks with an explicitly named kernel; register it inside the venv.
+kernel: $(STAMP)
+	@$(BIN)/python -m ipykernel install --sys-prefix --name $(KERNEL) --display-name "atomlib (.venv)" >/dev/null
+
+test: $(STAMP) kernel
+	$(BIN)/python -m pytest -q
+
+test-fast: $(STAMP) kernel
+	$(BIN)/python -m pytest -q -m "not slow"
+
+repro: $(STAMP) kernel
+	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc repro
+
+# The reduced pipeline that CI runs: the same stages with base.budget=ci (DVC records the changed parameter,
+# so a later full `make repro` re-runs what the small run produced). Needs a git commit (a clone has one).
+repro-ci: $(STAMP) kernel
+	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --set-param base.budget=ci
+
+lock:
+	$(BIN)/python -m pip install --quiet pip-tools
+	$(BIN)/pip-compile --quiet --strip-extras --no-emit-find-links --no-emit-index-url \
+	  --extra pipeline --extra planning --extra test --extra dev -o environment.lock pyproject.toml
+	@# The CPU wheel on the build machine carries a local version (+cpu); the lock names the plain release so it
+	@# installs everywhere (pip picks the local CPU wheel where it is on disk).
+	sed -i -E 's/^torch==([0-9.]+)\+cpu/torch==\1/' environment.lock
+
+bench: $(STAMP)
+	$(BIN)/python benchmarks/bench_sim.py
+
+clean-venv:
+	rm -rf $(VENV)

@@ -1,0 +1,5 @@
+import sys
+
+from atomlib.cli import main
+
+sys.exit(main())

@@ -1,0 +1,329 @@
+"""AtomManipulationEnv: the paper's goal-conditioned atom-manipulation task as a gymnasium environment."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from atomlib.drivers.base import GroundTruth, Microscope, ScanRegion
+from atomlib.lattice import A_AG111_NM
+from atomlib.sim.presets import SpeciesPreset, get_species
+from atomlib.vision import VisionError, locate_adatom
+
+__all__ = ["AtomManipulationEnv", "reward_eq1", "ENV_ID"]
+
+ENV_ID = "atomlib/AtomManipulation-v0"
+OBS_BOUND_NM = 15.0
+
+
+def reward_eq1(prev_error_nm, error_nm, a_nm: float = A_AG111_NM):
+    """The paper's Eq. 1: −(ε_{t+1} − ε_t)/a + (+1 if ε_{t+1} < a/√3 else −1). Works on arrays."""
+    prev = np.asarray(prev_error_nm, dtype=float)
+    err = np.asarray(error_nm, dtype=float)
+    r = -(err - prev) / a_nm + np.where(err < a_nm / math.sqrt(3), 1.0, -1.0)
+    return r if r.ndim else float(r)
+
+
+def _prev_from_info(info: Any, n: int) -> np.ndarray:
+    """The previous achieved goals for a batch, from one info dict or a sequence of them."""
+    if isinstance(info, dict):
+        prev = np.asarray(info["prev_achieved_goal"], dtype=float)
+    else:
+        prev = np.asarray([i["prev_achieved_goal"] for i in info], dtype=float)
+    return prev.reshape(n, 2) if n else prev.reshape(0, 2)
+
+
+class AtomManipulationEnv(gym.Env):
+    """Move one adatom to a target with lateral STM manipulation (Chen et al., the paper's Fig. 1a).
+
+    The env drives any :class:`~atomlib.drivers.base.Microscope` backend (the calibrated simulator by default).
+    It sees the surface only through scans: after every manipulation it scans and locates the adatom with
+    :mod:`atomlib.vision`. Ground truth from a simulated backend goes into ``info`` for evaluation only.
+
+    ## Observation space (``Dict``, all nm, relative to the adatom's position at reset)
+
+    | key | shape | meaning |
+    | --- | --- | --- |
+    | ``observation`` | (2,) | adatom position seen in the last scan |
+    | ``achieved_goal`` | (2,) | the same (the goal is a position) |
+    | ``desired_goal`` | (2,) | target position |
+
+    Bounds ±15 nm.
+
+    ## Action space (``Box(-1, 1, (6,))``, normalised; physical values in ``info``)
+
+    | index | meaning | physical range |
+    | --- | --- | --- |
+    | 0, 1 | tip start x, y relative to the observed adatom | ±0.4 nm |
+    | 2, 3 | tip end x, y relative to the observed adatom | ±2 nm |
+    | 4 | bias | the species preset's range (Ag: 5–15 mV), linear |
+    | 5 | conductance | the preset's range (Ag: 3–6 µA/V), linear |
+
+    Actions outside [−1, 1] (or non-finite) raise ``ValueError``: clipping would hide a policy bug.
+
+    ## Reward (the paper's Eq. 1)
+
+    r = −(ε_{t+1} − ε_t)/a + (+1 if ε_{t+1} < a/√3 else −1), ε = |adatom − target| in nm, a = 0.288 nm.
+    ``compute_reward(achieved_goal, desired_goal, info)`` works on batches; it needs
+    ``info["prev_achieved_goal"]`` (each step's info carries it) for the shaping term.
+
+    ## Episode end
+
+    ``terminated`` when ε < a/√3 (success); ``truncated`` after ``max_steps`` manipulations (N = 5) or when
+    the adatom cannot be found in the scan any more (``info["adatom_lost"]``).
+
+    ## Start state
+
+    At reset the env scans a frame centred on the adatom's last known position, locates it and draws a target
+    at a distance uniform in [a, 2 nm) in a uniformly random direction.
+
+    ## Arguments
+
+    backend : a Microscope, or ``None`` for a new :class:`~atomlib.sim.microscope.SimulatedMicroscope`
+        (``species``/``tip``/``sim_seed`` go to it).
+    species : species/regime preset key (``ag``, ``co_close``, ``co_highbias``) or a SpeciesPreset: the action
+        ranges come from it.
+    tip : simulator tip (``tip1``, ``tip2``, ``tip3``, ``random``), only when ``backend`` is None.
+    max_steps : N, manipulations per episode.
+    min_target_nm, max_target_nm : target distance range, nm.
+    scan_size_nm, scan_pixels : the scan frame (the paper's: 7 nm, 128 px).
+    initial_frame_nm : centre of the first scan (where the adatom is), nm; later frames follow the adatom.
+    fast : skip rendering and vision and observe the true position plus Gaussian noise (``fast_noise_nm``);
+        only for sweeps on a backend that knows the truth. Off by default.
+
+    ## Version history
+
+    v0: the paper's task (Eq. 1 reward, 6-D action, N = 5).
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(
+        self,
+        backend: Microscope | None = None,
+        *,
+        species: str | SpeciesPreset = "ag",
+        tip: str = "tip1",
+        sim_seed: int | None = None,
+        max_steps: int = 5,
+        min_target_nm: float | None = None,
+        max_target_nm: float = 2.0,
+        start_range_nm: float = 0.4,
+        end_range_nm: float = 2.0,
+        scan_size_nm: float = 7.0,
+        scan_pixels: int = 128,
+        scan_bias_mV: float | None = None,
+        initial_frame_nm=(0.0, 0.0),
+        fast: bool = False,
+        fast_noise_nm: float = 0.01,
+    ) -> None:
+        super().__init__()
+        self.species = get_species(species)
+        if backend is None:
+            from atomlib.sim.microscope import SimulatedMicroscope
+
+            backend = SimulatedMicroscope(species=self.species, tip=tip, seed=sim_seed)
+            self._owns_backend = True
+        else:
+            self._owns_backend = False
+        if not isinstance(backend, Microscope):
+            raise TypeError(f"backend must implement the Microscope protocol (scan, lateral_manipulation, close), got {type(backend).__name__}")
+        self.backend = backend
+        self.a_nm = self.species.a_nm
+        if int(max_steps) != max_steps or max_steps < 1:
+            raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
+        self.max_steps = int(max_steps)
+        self.min_target_nm = self.a_nm if min_target_nm is None else float(min_target_nm)
+        self.max_target_nm = float(max_target_nm)
+        if not (0 < self.min_target_nm < self.max_target_nm):
+            raise ValueError(f"need 0 < min_target_nm < max_target_nm, got {self.min_target_nm}, {self.max_target_nm}")
+        for name, v in (("start_range_nm", start_range_nm), ("end_range_nm", end_range_nm), ("scan_size_nm", scan_size_nm)):
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be > 0, got {v!r}")
+        self.start_range_nm = float(start_range_nm)
+        self.end_range_nm = float(end_range_nm)
+        self.scan_size_nm = float(scan_size_nm)
+        self.scan_pixels = int(scan_pixels)
+        self.scan_bias_mV = self.species.scan_bias_mV if scan_bias_mV is None else float(scan_bias_mV)
+        self.initial_frame_nm = np.asarray(initial_frame_nm, dtype=float).reshape(2)
+        self.fast = bool(fast)
+        self.fast_noise_nm = float(fast_noise_nm)
+        if self.fast and not isinstance(backend, GroundTruth):
+            raise ValueError("fast=True needs a backend that knows the truth (the simulator)")
+        self.threshold_nm = self.a_nm / math.sqrt(3)
+        b = OBS_BOUND_NM
+        box = spaces.Box(-b, b, shape=(2,), dtype=np.float64)
+        self.observation_space = spaces.Dict({"observation": box, "achieved_goal": box, "desired_goal": box})
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(6,), dtype=np.float32)
+        self._origin = None
+        self._atom = None
+        self._target = None
+        self._frame_center = None
+        self._steps = 0
+
+    # -- helpers ------------------------------------------------------------------------------------------
+    def action_to_physical(self, action) -> dict[str, Any]:
+        """Map a normalised action to tip start/end (relative to the adatom, nm), bias (mV), conductance (µA/V)."""
+        a = np.asarray(action, dtype=float)
+        if a.shape != (6,):
+            raise ValueError(f"action must have shape (6,), got {a.shape}")
+        if not np.all(np.isfinite(a)) or np.any(np.abs(a) > 1.0 + 1e-6):
+            raise ValueError(f"action {np.round(a, 4).tolist()} is outside the allowed range [-1, 1]^6")
+        a = np.clip(a, -1.0, 1.0)
+        (vlo, vhi), (glo, ghi) = self.species.bias_mV, self.species.conductance_uA_per_V
+        return {
+            "start_rel_nm": a[0:2] * self.start_range_nm,
+            "end_rel_nm": a[2:4] * self.end_range_nm,
+            "bias_mV": float(vlo + (a[4] + 1) / 2 * (vhi - vlo)),
+            "conductance_uA_per_V": float(glo + (a[5] + 1) / 2 * (ghi - glo)),
+        }
+
+    def physical_to_action(self, start_rel_nm, end_rel_nm, bias_mV: float, conductance_uA_per_V: float) -> np.ndarray:
+        """Inverse of :meth:`action_to_physical` (for reference policies); raises if outside the ranges."""
+        (vlo, vhi), (glo, ghi) = self.species.bias_mV, self.species.conductance_uA_per_V
+        a = np.concatenate([
+            np.asarray(start_rel_nm, float) / self.start_range_nm,
+            np.asarray(end_rel_nm, float) / self.end_range_nm,
+            [2 * (bias_mV - vlo) / (vhi - vlo) - 1, 2 * (conductance_uA_per_V - glo) / (ghi - glo) - 1],
+        ])
+        if np.any(np.abs(a) > 1 + 1e-9):
+            raise ValueError(f"physical action maps to {np.round(a, 3).tolist()}, outside [-1, 1]")
+        return a.astype(np.float32)
+
+    def _observe(self, near_nm: np.ndarray, extra_centers: list[np.ndarray]) -> tuple[np.ndarray | None, int]:
+        """Locate the adatom nearest to ``near_nm``: scan the frame, else re-scan centred on the other guesses."""
+        if self.fast:
+            truth = self.backend.true_adatom_positions_nm()
+            if len(truth) == 0:
+                return None, 0
+            i = int(np.argmin(np.linalg.norm(truth - near_nm, axis=1)))
+            return truth[i] + self.np_random.normal(0, self.fast_noise_nm, 2), 0
+        n_scans = 0
+        for center in [self._frame_center, *extra_centers]:
+            region = ScanRegion(tuple(center), self.scan_size_nm, self.scan_pixels)
+            scan = self.backend.scan(region, self.scan_bias_mV)
+            n_scans += 1
+            try:
+                pos = locate_adatom(scan, near_nm, max_distance_nm=self.scan_size_nm)
+            except VisionError:
+                continue
+            if region.contains(pos, margin_nm=0.8):
+                return pos, n_scans
+            self._frame_center = pos.copy()  # adatom near the edge: re-centre and look again
+        return None, n_scans
+
+    def _rel(self, p: np.ndarray) -> np.ndarray:
+        return np.clip(p - self._origin, -OBS_BOUND_NM, OBS_BOUND_NM)
+
+    def _obs(self) -> dict[str, np.ndarray]:
+        ach = self._rel(self._atom)
+        return {"observation": ach.copy(), "achieved_goal": ach.copy(), "desired_goal": self._rel(self._target)}
+
+    def _truth_info(self) -> dict[str, Any]:
+        if not isinstance(self.backend, GroundTruth):
+            return {}
+        truth = self.backend.true_adatom_positions_nm()
+        if len(truth) == 0:
+            return {"true_adatom_nm": None}
+        ref = self._atom if self._atom is not None else self._frame_center
+        t = truth[int(np.argmin(np.linalg.norm(truth - ref, axis=1)))]
+        info = {"true_adatom_nm": t, "true_error_nm": float(np.linalg.norm(t - self._target))}
+        nearest = getattr(self.backend, "true_nearest_site_nm", None)
+        if nearest is not None:
+            info["true_on_nearest_site"] = bool(np.linalg.norm(nearest(self._target) - t) < 1e-6)
+        return info
+
+    # -- gymnasium API ----------------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        """Scan, locate the adatom, draw a new target. ``options``: ``target_rel_nm`` fixes the target."""
+        super().reset(seed=seed)
+        if seed is not None and self._owns_backend and hasattr(self.backend, "seed"):
+            self.backend.seed(int(self.np_random.integers(2**63)))
+        if self._atom is None:
+            self._frame_center = self.initial_frame_nm.copy()
+        else:
+            self._frame_center = self._atom.copy()
+        near = self._frame_center.copy()
+        atom, n_scans = self._observe(near, [])
+        if atom is None:
+            raise RuntimeError(
+                f"no adatom found in the {self.scan_size_nm} nm frame at {self._frame_center.tolist()} nm; "
+                "deposit one or move the frame"
+            )
+        self._atom = atom
+        self._frame_center = atom.copy()
+        self._origin = atom.copy()
+        opts = options or {}
+        if "target_rel_nm" in opts:
+            rel = np.asarray(opts["target_rel_nm"], dtype=float)
+            if rel.shape != (2,) or not np.all(np.isfinite(rel)) or np.linalg.norm(rel) > OBS_BOUND_NM:
+                raise ValueError(f"options['target_rel_nm'] must be a finite (x, y) within {OBS_BOUND_NM} nm, got {rel!r}")
+        else:
+            d = self.np_random.uniform(self.min_target_nm, self.max_target_nm)
+            th = self.np_random.uniform(0, 2 * math.pi)
+            rel = d * np.array([math.cos(th), math.sin(th)])
+        self._target = self._origin + rel
+        self._steps = 0
+        self._error = float(np.linalg.norm(self._atom - self._target))
+        info = {"error_nm": self._error, "scans": n_scans, "target_nm": self._target.copy(),
+                "adatom_nm": self._atom.copy(), **self._truth_info()}
+        return self._obs(), info
+
+    def step(self, action):
+        if self._target is None:
+            raise RuntimeError("call reset() before step()")
+        phys = self.action_to_physical(action)
+        start = self._atom + phys["start_rel_nm"]
+        end = self._atom + phys["end_rel_nm"]
+        prev_achieved = self._rel(self._atom)
+        manip = self.backend.lateral_manipulation(start, end, phys["bias_mV"], phys["conductance_uA_per_V"])
+        self._steps += 1
+        atom, n_scans = self._observe(self._atom, [end])
+        lost = atom is None
+        if not lost:
+            self._atom = atom
+        prev_error = self._error
+        self._error = float(np.linalg.norm(self._atom - self._target))
+        obs = self._obs()
+        info = {
+            "prev_achieved_goal": prev_achieved,
+            "error_nm": self._error,
+            "is_success": bool(self._error < self.threshold_nm and not lost),
+            "adatom_lost": lost,
+            "scans": n_scans,
+            "scanned": n_scans > 0,
+            "tip_start_nm": start, "tip_end_nm": end,
+            "bias_mV": phys["bias_mV"], "conductance_uA_per_V": phys["conductance_uA_per_V"],
+            "target_nm": self._target.copy(), "adatom_nm": self._atom.copy(),
+            "current_A": manip.current_A,
+            "manipulation_metadata": {k: v for k, v in manip.metadata.items() if k in ("n_hops", "events", "tip")},
+            **self._truth_info(),
+        }
+        reward = -2.0 if lost else float(reward_eq1(prev_error, self._error, self.a_nm))
+        terminated = bool(info["is_success"])
+        truncated = bool(not terminated and (self._steps >= self.max_steps or lost))
+        return obs, reward, terminated, truncated, info
+
+    def compute_reward(self, achieved_goal, desired_goal, info):
+        """Eq. 1 for a batch (or one) of goals; ``info`` holds ``prev_achieved_goal`` (dict or list of dicts)."""
+        ach = np.asarray(achieved_goal, dtype=float)
+        des = np.asarray(desired_goal, dtype=float)
+        single = ach.ndim == 1
+        ach2, des2 = ach.reshape(-1, 2), des.reshape(-1, 2)
+        prev = _prev_from_info(info, len(ach2))
+        err = np.linalg.norm(ach2 - des2, axis=1)
+        prev_err = np.linalg.norm(prev - des2, axis=1)
+        r = reward_eq1(prev_err, err, self.a_nm)
+        return float(r[0]) if single else np.asarray(r, dtype=np.float64)
+
+    def close(self) -> None:
+        if self._owns_backend:
+            self.backend.close()
+        super().close()
+
+    def __getstate__(self):
+        return self.__dict__.copy()

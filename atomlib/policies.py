@@ -1,0 +1,234 @@
+"""Reference policies (the paper's baseline, a tuned fixed-parameter policy, random) and their evaluation.
+
+A policy is a callable ``policy(obs) -> action`` on the env's Dict observation returning the normalised 6-D
+action. ``tune_fixed_policy`` searches bias, conductance and tip overshoot on the simulator for one tip: the
+best any fixed parameters can do, which the learning agent is held against.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import sys
+from dataclasses import asdict, dataclass
+from typing import Any, Callable
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from atomlib.env import AtomManipulationEnv
+
+__all__ = ["FixedPolicy", "baseline_policy", "RandomPolicy", "evaluate_policy", "tune_fixed_policy", "fit_overshoot",
+           "fit_tip_geometry"]
+
+Policy = Callable[[dict[str, np.ndarray]], np.ndarray]
+
+
+@dataclass(frozen=True)
+class FixedPolicy:
+    """Fixed manipulation parameters: tip from the adatom to ``scale``·target + ``overshoot_nm`` along it.
+
+    The paper's baseline is ``FixedPolicy(bias_mV=10, conductance_uA_per_V=6, scale=1, overshoot_nm=0.1)``.
+    """
+
+    bias_mV: float = 10.0
+    """Manipulation bias, mV."""
+    conductance_uA_per_V: float = 6.0
+    """Manipulation conductance, µA/V."""
+    scale: float = 1.0
+    """Tip end = scale × (target − adatom) + overshoot."""
+    overshoot_nm: float = 0.1
+    """Extra tip travel beyond the (scaled) target, along the target direction, nm."""
+
+    def tip_end_rel_nm(self, target_rel_nm: np.ndarray) -> np.ndarray:
+        """Tip end relative to the adatom for a target relative to the adatom, nm."""
+        d = float(np.linalg.norm(target_rel_nm))
+        u = target_rel_nm / d if d > 1e-12 else np.zeros(2)
+        return self.scale * target_rel_nm + self.overshoot_nm * u
+
+    def action(self, env: AtomManipulationEnv, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """The normalised action for ``env`` (components clipped to the action box)."""
+        v = np.asarray(obs["desired_goal"], float) - np.asarray(obs["achieved_goal"], float)
+        end = np.clip(self.tip_end_rel_nm(v), -env.end_range_nm, env.end_range_nm)
+        (vlo, vhi), (glo, ghi) = env.species.bias_mV, env.species.conductance_uA_per_V
+        bias = float(np.clip(self.bias_mV, vlo, vhi))
+        cond = float(np.clip(self.conductance_uA_per_V, glo, ghi))
+        return env.physical_to_action(np.zeros(2), end, bias, cond)
+
+
+def baseline_policy() -> FixedPolicy:
+    """The paper's baseline: 10 mV, 6 µA/V, tip from the adatom to the target extended by 0.1 nm."""
+    return FixedPolicy(10.0, 6.0, 1.0, 0.1)
+
+
+class RandomPolicy:
+    """Uniformly random actions from a seeded generator."""
+
+    def __init__(self, seed: int | None = None) -> None:
+        self.rng = np.random.default_rng(seed)
+
+    def action(self, env: AtomManipulationEnv, obs) -> np.ndarray:
+        return self.rng.uniform(-1, 1, size=6).astype(np.float32)
+
+
+def evaluate_policy(
+    policy: Any,
+    env: AtomManipulationEnv,
+    episodes: int,
+    seed: int | None = 0,
+    *,
+    progress: bool = True,
+    record: bool = False,
+) -> dict[str, Any]:
+    """Run ``episodes`` episodes and summarise them.
+
+    ``policy`` has ``.action(env, obs)`` (reference policies) or is a callable ``obs -> action``.
+    Returns ``success_rate``, ``mean_error_nm`` (observed, successful episodes), ``mean_steps``,
+    ``nearest_site_rate`` (truth: fraction of successes on the site nearest the target), ``true_mean_error_nm``
+    and ``episodes``; with ``record=True`` also ``records`` (one dict per manipulation).
+    """
+    if int(episodes) != episodes or episodes < 1:
+        raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    act = policy.action if hasattr(policy, "action") else (lambda _env, o: policy(o))
+    succ, errs, steps, nearest, true_errs = [], [], [], [], []
+    records: list[dict[str, Any]] = []
+    bar = tqdm(range(int(episodes)), desc="evaluate", file=sys.stderr, disable=not progress or episodes < 50,
+               mininterval=1.0)
+    for ep in bar:
+        obs, info = env.reset(seed=seed if ep == 0 else None)
+        for t in range(env.max_steps):
+            a = act(env, obs)
+            obs, r, term, trunc, info = env.step(a)
+            if record:
+                records.append({"episode": ep, "step": t, "action": np.asarray(a, float),
+                                "target_rel_nm": obs["desired_goal"] - (info["prev_achieved_goal"]),
+                                "reward": r, "error_nm": info["error_nm"], "success": info["is_success"]})
+            if term or trunc:
+                break
+        ok = bool(info.get("is_success", False))
+        succ.append(ok)
+        steps.append(t + 1)
+        if ok:
+            errs.append(info["error_nm"])
+            if "true_on_nearest_site" in info:
+                nearest.append(info["true_on_nearest_site"])
+            if "true_error_nm" in info:
+                true_errs.append(info["true_error_nm"])
+    out = {
+        "episodes": int(episodes),
+        "success_rate": float(np.mean(succ)),
+        "success_stderr": float(np.sqrt(np.mean(succ) * (1 - np.mean(succ)) / episodes)),
+        "mean_error_nm": float(np.mean(errs)) if errs else None,
+        "mean_steps": float(np.mean(steps)),
+        "nearest_site_rate": float(np.mean(nearest)) if nearest else None,
+        "true_mean_error_nm": float(np.mean(true_errs)) if true_errs else None,
+    }
+    if record:
+        out["records"] = records
+    return out
+
+
+def fit_overshoot(policy: FixedPolicy, env: AtomManipulationEnv, n: int = 1000, seed: int = 0) -> dict[str, float]:
+    """Fit |tip end| = slope·|target| + intercept over random targets (the paper's Fig. S5 fit)."""
+    rng = np.random.default_rng(seed)
+    d = rng.uniform(env.min_target_nm, env.max_target_nm, n)
+    th = rng.uniform(0, 2 * math.pi, n)
+    targets = d[:, None] * np.stack([np.cos(th), np.sin(th)], 1)
+    ends = np.array([np.linalg.norm(np.clip(policy.tip_end_rel_nm(t), -env.end_range_nm, env.end_range_nm)) for t in targets])
+    keep = d < env.end_range_nm - 0.2  # away from the action box's clipping
+    slope, intercept = np.polyfit(d[keep], ends[keep], 1)
+    return {"slope": float(slope), "intercept_nm": float(intercept)}
+
+
+def fit_tip_geometry(
+    env: AtomManipulationEnv, bias_mV: float, conductance_uA_per_V: float, n: int = 400, seed: int = 0
+) -> dict[str, float]:
+    """Measure the piezo scale k and the adatom lag ℓ from observed manipulations.
+
+    Drags the adatom (tip start on it) by a random 0.5–1.8 nm in a random direction ``n`` times and fits the
+    observed displacement along the path, d = travel/k − ℓ, on the manipulations where the adatom followed the
+    tip to its end (|d − travel| < 0.3 nm; broken hop chains are left out). The best fixed tip end is then
+    k·(target + ℓ·û).
+    """
+    rng = np.random.default_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    travel, disp = [], []
+    for _ in range(int(n)):
+        d = rng.uniform(0.5, 1.8)
+        th = rng.uniform(0, 2 * math.pi)
+        u = np.array([math.cos(th), math.sin(th)])
+        before = np.asarray(obs["achieved_goal"], float)
+        a = env.physical_to_action(np.zeros(2), d * u, bias_mV, conductance_uA_per_V)
+        obs, _, term, trunc, info = env.step(a)
+        moved = float((np.asarray(obs["achieved_goal"]) - before) @ u)
+        if abs(moved - d) < 0.3:
+            travel.append(d)
+            disp.append(moved)
+        if term or trunc:
+            obs, _ = env.reset()
+    if len(travel) < 20:
+        raise RuntimeError(f"only {len(travel)} of {n} manipulations moved the adatom with the tip; cannot fit")
+    slope, intercept = np.polyfit(travel, disp, 1)
+    return {"piezo_scale": float(1 / slope), "lag_nm": float(-intercept), "n_used": len(travel)}
+
+
+def tune_fixed_policy(
+    make_env: Callable[[], AtomManipulationEnv],
+    *,
+    episodes: int = 300,
+    seed: int = 0,
+    bias_grid: tuple[float, ...] | None = None,
+    conductance_grid: tuple[float, ...] | None = None,
+    overshoot_steps_nm: tuple[float, ...] = (0.0,),
+    progress: bool = True,
+) -> tuple[FixedPolicy, dict[str, Any]]:
+    """Search fixed parameters on the simulator for one tip.
+
+    1. bias × conductance grid (the preset's range, 3 × 3 by default) with the paper's geometry;
+    2. tip geometry: fit the piezo scale k and adatom lag ℓ from observed manipulations at the best bias and
+       conductance (:func:`fit_tip_geometry`), giving tip end = k·target + k·ℓ along the target;
+    3. optionally, a check of overshoots around k·ℓ (``overshoot_steps_nm``; by default only k·ℓ itself: on
+       the simulator the differences of ±0.02 nm are below the episode noise).
+
+    Each candidate runs ``episodes`` episodes on a fresh env from ``make_env`` with the same seed (common random
+    numbers). Score: success rate − 0.5·mean error (nm) − 0.02·mean steps, i.e. success first, then precision
+    and fewer manipulations. Returns the best policy and the search record.
+    """
+    probe = make_env()
+    (vlo, vhi), (glo, ghi) = probe.species.bias_mV, probe.species.conductance_uA_per_V
+    probe.close()
+    bias_grid = bias_grid or tuple(float(v) for v in np.linspace(vlo, vhi, 3))
+    conductance_grid = conductance_grid or tuple(float(g) for g in np.linspace(glo, ghi, 3))
+    table: list[dict[str, Any]] = []
+
+    def score(p: FixedPolicy) -> float:
+        env = make_env()
+        res = evaluate_policy(p, env, episodes, seed, progress=False)
+        env.close()
+        s = res["success_rate"] - 0.5 * (res["mean_error_nm"] or 1.0) - 0.02 * res["mean_steps"]
+        table.append({**asdict(p), **{k: res[k] for k in ("success_rate", "mean_error_nm", "mean_steps")}, "score": s})
+        return s
+
+    cands = [FixedPolicy(v, g, 1.0, 0.1) for v, g in itertools.product(bias_grid, conductance_grid)]
+    bar = tqdm(total=len(cands) + 1 + len(overshoot_steps_nm), desc="tune", file=sys.stderr, disable=not progress)
+    best = None
+    for p in cands:
+        s = score(p)
+        bar.update()
+        if best is None or s > best[0]:
+            best = (s, p)
+    v, g = best[1].bias_mV, best[1].conductance_uA_per_V
+    env = make_env()
+    geom = fit_tip_geometry(env, v, g, seed=seed)
+    env.close()
+    bar.update()
+    k, lag = geom["piezo_scale"], geom["lag_nm"]
+    best = None
+    for step in overshoot_steps_nm:
+        p = FixedPolicy(v, g, round(k, 4), round(max(k * lag + step, 0.0), 4))
+        s = score(p)
+        bar.update()
+        if best is None or s > best[0]:
+            best = (s, p)
+    bar.close()
+    return best[1], {"table": table, "geometry_fit": geom, "best": asdict(best[1])}

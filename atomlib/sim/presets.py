@@ -1,0 +1,206 @@
+"""Tip conditions and species/regime presets of the simulated microscope (SIMULATOR.md).
+
+A :class:`TipCondition` sets how a tip pulls adatoms (G₅₀, lag, piezo scale, direction dependence, landing
+spread) and how it images (blur, contrast, noise). ``tip1``/``tip2``/``tip3`` are calibrated so that the
+paper's baseline parameters reproduce its Fig. 2d,e success rates (92 / 100 / 68 %).
+A :class:`SpeciesPreset` holds the action ranges and the SafetyLimits of an adatom/surface/regime.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from atomlib.drivers.base import SafetyLimits
+from atomlib.lattice import A_AG111_NM
+from atomlib.sim.scan import ImagingParams
+
+__all__ = ["TipCondition", "TIP_PRESETS", "get_tip", "random_tip", "SpeciesPreset", "SPECIES_PRESETS", "get_species"]
+
+
+def _positive(owner: str, name: str, value: float) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+        raise ValueError(f"{owner}.{name} must be a finite number > 0, got {value!r}")
+
+
+def _in_range(owner: str, name: str, value: float, lo: float, hi: float) -> None:
+    if not (isinstance(value, (int, float)) and math.isfinite(value) and lo <= value <= hi):
+        raise ValueError(f"{owner}.{name} must be in [{lo}, {hi}], got {value!r}")
+
+
+@dataclass(frozen=True)
+class TipCondition:
+    """One tip apex condition of the simulated microscope."""
+
+    name: str = "custom"
+    """Label of the condition (``tip1``, ``tip2``, ``tip3`` or a random draw)."""
+    g50_uA_per_V: float = 2.0
+    """Conductance at which a hop along the easy direction succeeds with probability 1/2 (at V_ref), µA/V."""
+    lag_nm: float = 0.08
+    """How far the adatom lags behind the tip end when released, nm."""
+    piezo_scale: float = 1.02
+    """Effective piezo scale k: the tip really travels 1/k of the commanded vector."""
+    a_dir: float = 0.4
+    """Penalty of the drive along the hard ⟨11-2⟩ direction (0 = isotropic)."""
+    dir_axis_offset_rad: float = 0.0
+    """Offset of the hard/easy axes from the lattice's close-packed rows, rad (0 for a symmetric apex)."""
+    landing_sigma_nm: float = 0.05
+    """Spread of the landing point around the aim point, nm."""
+    w_hcp: float = 0.8
+    """Relative landing weight of hcp sites (fcc = 1)."""
+    side_jump: float = 0.01
+    """Chance per hop of a jump to a side site (easy direction; 3× along the hard one)."""
+    imaging: ImagingParams = field(default_factory=ImagingParams)
+    """How this tip images adatoms."""
+
+    def __post_init__(self) -> None:
+        o = "TipCondition"
+        _positive(o, "g50_uA_per_V", self.g50_uA_per_V)
+        _in_range(o, "lag_nm", self.lag_nm, 0.0, 0.5)
+        _in_range(o, "piezo_scale", self.piezo_scale, 0.8, 1.25)
+        _in_range(o, "a_dir", self.a_dir, 0.0, 3.0)
+        _in_range(o, "dir_axis_offset_rad", self.dir_axis_offset_rad, -math.pi, math.pi)
+        _positive(o, "landing_sigma_nm", self.landing_sigma_nm)
+        _in_range(o, "w_hcp", self.w_hcp, 0.0, 10.0)
+        _in_range(o, "side_jump", self.side_jump, 0.0, 0.3)
+
+
+TIP_PRESETS: dict[str, TipCondition] = {
+    # G50 and A_dir calibrated against the paper's baseline success (Fig. 2d,e: 92 / 100 / 68 %) with
+    # `python -m atomlib evaluate --policy baseline` (tests/test_calibration.py holds it).
+    "tip1": TipCondition(
+        name="tip1", g50_uA_per_V=3.2, lag_nm=0.08, piezo_scale=1.02, a_dir=0.5,
+        imaging=ImagingParams(bump_height_nm=0.10, fwhm_nm=0.8, noise_nm=0.002),
+    ),
+    "tip2": TipCondition(
+        name="tip2", g50_uA_per_V=1.0, lag_nm=0.07, piezo_scale=1.01, a_dir=0.3,
+        imaging=ImagingParams(bump_height_nm=0.11, fwhm_nm=0.7, noise_nm=0.0015),
+    ),
+    "tip3": TipCondition(
+        name="tip3", g50_uA_per_V=4.35, lag_nm=0.10, piezo_scale=1.03, a_dir=0.3,
+        imaging=ImagingParams(bump_height_nm=0.08, fwhm_nm=1.0, noise_nm=0.003),
+    ),
+}
+
+
+def get_tip(name: str | TipCondition) -> TipCondition:
+    """A tip preset by name (``tip1``, ``tip2``, ``tip3``); a TipCondition passes through."""
+    if isinstance(name, TipCondition):
+        return name
+    try:
+        return TIP_PRESETS[name]
+    except KeyError:
+        raise ValueError(f"unknown tip {name!r}; allowed: {sorted(TIP_PRESETS)} (or 'random' where a draw is meant)") from None
+
+
+def random_tip(rng: np.random.Generator, name: str = "random") -> TipCondition:
+    """Draw a tip condition from the prior of SIMULATOR.md.
+
+    G₅₀ log-uniform in 0.7–8 µA/V, lag 0.05–0.11 nm, piezo scale 1.00–1.04, A_dir 0–0.8, imaging FWHM
+    0.65–1.1 nm, height 0.07–0.12 nm, noise 1–3 pm.
+    """
+    return TipCondition(
+        name=name,
+        g50_uA_per_V=float(math.exp(rng.uniform(math.log(0.7), math.log(8.0)))),
+        lag_nm=float(rng.uniform(0.05, 0.11)),
+        piezo_scale=float(rng.uniform(1.00, 1.04)),
+        a_dir=float(rng.uniform(0.0, 0.8)),
+        dir_axis_offset_rad=float(rng.normal(0.0, 0.05)),
+        landing_sigma_nm=float(rng.uniform(0.04, 0.07)),
+        w_hcp=float(rng.uniform(0.6, 1.0)),
+        side_jump=float(rng.uniform(0.0, 0.03)),
+        imaging=ImagingParams(
+            bump_height_nm=float(rng.uniform(0.07, 0.12)),
+            fwhm_nm=float(rng.uniform(0.65, 1.1)),
+            noise_nm=float(rng.uniform(0.001, 0.003)),
+        ),
+    )
+
+
+def perturb_tip(tip: TipCondition, rng: np.random.Generator, scale: float = 0.05) -> TipCondition:
+    """A minor spontaneous tip change: a small jitter of the imaging contrast (the pulling stays the same, so
+    long runs on one preset keep its calibration; major changes are explicit ``set_tip`` calls or crashes)."""
+    img = tip.imaging
+    return replace(
+        tip,
+        imaging=replace(img, bump_height_nm=float(np.clip(img.bump_height_nm * math.exp(rng.normal(0, scale)), 0.02, 0.5))),
+    )
+
+
+@dataclass(frozen=True)
+class SpeciesPreset:
+    """An adatom/surface/regime combination: physics model, action ranges, safety limits."""
+
+    key: str
+    """Short name used in configs (``ag``, ``co_close``, ``co_highbias``)."""
+    label: str
+    """Human-readable name."""
+    a_nm: float
+    """Surface lattice constant, nm."""
+    bias_mV: tuple[float, float]
+    """Manipulation bias range of the action, mV."""
+    conductance_uA_per_V: tuple[float, float]
+    """Manipulation conductance range of the action, µA/V."""
+    drive: str
+    """``pulling`` (tip-adatom force, Bartels/Meyer/Rieder) or ``electron`` (inelastic-electron hopping)."""
+    v_ref_mV: float
+    """Reference bias of the drive formula, mV."""
+    gamma_bias: float
+    """Weight γ of ln(V/V_ref) in the pulling drive."""
+    v_threshold_mV: float = 2200.0
+    """Electron-driven regime: bias above which the hopping rate rises steeply, mV."""
+    v_width_mV: float = 150.0
+    """Electron-driven regime: width of that rise, mV."""
+    g50_scale: float = 1.0
+    """Multiplies the tip's G₅₀ (species-specific binding)."""
+    scan_bias_mV: float = 500.0
+    """Imaging bias, mV (the paper's scans: 500 mV)."""
+    limits: SafetyLimits = field(default_factory=SafetyLimits)
+    """What any command for this species may do."""
+
+    def __post_init__(self) -> None:
+        o = f"SpeciesPreset({self.key})"
+        for name in ("bias_mV", "conductance_uA_per_V"):
+            lo, hi = getattr(self, name)
+            if not (0 < lo < hi):
+                raise ValueError(f"{o}.{name} must be 0 < low < high, got {(lo, hi)}")
+            lim = getattr(self.limits, name)
+            if lo < lim[0] or hi > lim[1]:
+                raise ValueError(f"{o}.{name}={(lo, hi)} lies outside its SafetyLimits {lim}")
+        if self.drive not in ("pulling", "electron"):
+            raise ValueError(f"{o}.drive must be 'pulling' or 'electron', got {self.drive!r}")
+
+
+SPECIES_PRESETS: dict[str, SpeciesPreset] = {
+    "ag": SpeciesPreset(
+        key="ag", label="Ag on Ag(111)", a_nm=A_AG111_NM, bias_mV=(5.0, 15.0), conductance_uA_per_V=(3.0, 6.0),
+        drive="pulling", v_ref_mV=10.0, gamma_bias=0.6,
+        limits=SafetyLimits(bias_mV=(1.0, 20.0), conductance_uA_per_V=(0.5, 10.0), max_current_A=200e-9,
+                            max_travel_nm=4.0),
+    ),
+    "co_close": SpeciesPreset(
+        key="co_close", label="Co on Ag(111), close proximity", a_nm=A_AG111_NM, bias_mV=(5.0, 15.0),
+        conductance_uA_per_V=(3.0, 6.0), drive="pulling", v_ref_mV=10.0, gamma_bias=0.5, g50_scale=1.2,
+        limits=SafetyLimits(bias_mV=(1.0, 20.0), conductance_uA_per_V=(0.5, 10.0), max_current_A=200e-9,
+                            max_travel_nm=4.0),
+    ),
+    "co_highbias": SpeciesPreset(
+        key="co_highbias", label="Co on Ag(111), high bias", a_nm=A_AG111_NM, bias_mV=(1500.0, 3000.0),
+        conductance_uA_per_V=(0.008, 0.024), drive="electron", v_ref_mV=2200.0, gamma_bias=0.0,
+        limits=SafetyLimits(bias_mV=(1.0, 3500.0), conductance_uA_per_V=(0.002, 10.0), max_current_A=200e-9,
+                            max_travel_nm=4.0, damage_bias_mV=500.0, damage_conductance_uA_per_V=0.1,
+                            scan_bias_mV=(10.0, 3500.0)),
+    ),
+}
+
+
+def get_species(key: str | SpeciesPreset) -> SpeciesPreset:
+    """A species/regime preset by key; a SpeciesPreset passes through."""
+    if isinstance(key, SpeciesPreset):
+        return key
+    try:
+        return SPECIES_PRESETS[key]
+    except KeyError:
+        raise ValueError(f"unknown species {key!r}; allowed: {sorted(SPECIES_PRESETS)}") from None
