@@ -241,8 +241,10 @@ class AtomManipulationEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Scan, locate the adatom, draw a new target. ``options``: ``target_rel_nm`` fixes the target."""
         super().reset(seed=seed)
-        if seed is not None and self._owns_backend and hasattr(self.backend, "seed"):
-            self.backend.seed(int(self.np_random.integers(2**63)))
+        if seed is not None and self._owns_backend:
+            # The env built this simulator: a seeded reset restarts it, so the same seed gives the same episode.
+            self.backend.restart(int(self.np_random.integers(2**63)))
+            self._atom = None
         if self._atom is None:
             self._frame_center = self.initial_frame_nm.copy()
         else:

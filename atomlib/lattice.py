@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Literal
 
 import numpy as np
@@ -110,13 +111,17 @@ class Lattice:
             raise ValueError(f"Lattice.offset_nm must be a finite (x, y) pair, got {self.offset_nm!r}")
         object.__setattr__(self, "offset_nm", off)
 
-    @property
+    @cached_property
     def vectors_nm(self) -> np.ndarray:
         """The two primitive vectors (rows), 60° apart, nm."""
         p = self.orientation_rad
         return self.a_nm * np.array([[math.cos(p), math.sin(p)], [math.cos(p + math.pi / 3), math.sin(p + math.pi / 3)]])
 
-    @property
+    @cached_property
+    def _inverse(self) -> np.ndarray:
+        return np.linalg.inv(self.vectors_nm.T)
+
+    @cached_property
     def hcp_shift_nm(self) -> np.ndarray:
         """Vector from an fcc site to its hcp neighbour (a/√3 long), nm."""
         return self.vectors_nm.sum(axis=0) / 3
@@ -127,8 +132,7 @@ class Lattice:
         return (self.orientation_rad + np.arange(3) * math.pi / 3) % math.pi
 
     def _to_frac(self, points_nm: np.ndarray) -> np.ndarray:
-        inv = np.linalg.inv(self.vectors_nm.T)
-        return (np.asarray(points_nm, dtype=float) - np.asarray(self.offset_nm)) @ inv.T
+        return (np.asarray(points_nm, dtype=float) - np.asarray(self.offset_nm)) @ self._inverse.T
 
     def sites_near(self, center_nm, radius_nm: float, kinds: SiteKinds = "fcc+hcp") -> tuple[np.ndarray, np.ndarray]:
         """All sites within ``radius_nm`` of ``center_nm``: positions (m, 2) nm and kind codes (FCC/HCP/TOP)."""

@@ -188,6 +188,9 @@ class SafetyLimits:
                 "SafetyLimits ranges are magnitudes: bias_mV and scan_bias_mV must be >= 0 and "
                 f"conductance_uA_per_V > 0, got {self.bias_mV}, {self.scan_bias_mV}, {self.conductance_uA_per_V}"
             )
+        fc = tuple(self.frame_center_nm)
+        if len(fc) != 2 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in fc):
+            raise SafetyError(f"SafetyLimits.frame_center_nm must be a finite (x, y) pair in nm, got {self.frame_center_nm!r}")
         for name in ("max_current_A", "max_travel_nm", "frame_half_width_nm", "max_scan_size_nm",
                      "damage_bias_mV", "damage_conductance_uA_per_V"):
             v = getattr(self, name)

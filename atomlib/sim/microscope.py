@@ -80,6 +80,7 @@ class SimulatedMicroscope:
         self._closed = False
         self._positions = np.zeros((0, 2))
         self.place_adatoms(np.zeros((1, 2)) if adatoms_nm is None else adatoms_nm)
+        self._initial = (self.tip, self._positions.copy())
 
     # -- frames -------------------------------------------------------------------------------------------
     @property
@@ -94,6 +95,21 @@ class SimulatedMicroscope:
     def seed(self, seed: int | None) -> None:
         """Re-seed the microscope's random generator (the env does this on ``reset(seed=...)``)."""
         self.rng = np.random.default_rng(seed)
+
+    def restart(self, seed: int | None) -> None:
+        """Back to the state after construction (same sample, lattice, drift, first tip and adatoms), re-seeded.
+
+        The env calls this on ``reset(seed=...)`` of a simulator it owns, so the same seed gives the same episode.
+        A closed microscope stays closed.
+        """
+        self._check_open()
+        self.rng = np.random.default_rng(seed)
+        self.tip, positions = self._initial
+        self._positions = positions.copy()
+        self.time_s = 0.0
+        self.tip_history = [(0.0, self.tip.name)]
+        self.n_manipulations = 0
+        self.n_scans = 0
 
     def set_tip(self, tip: str | TipCondition) -> None:
         """Change the tip condition mid-experiment (the paper's tip changes)."""
@@ -182,8 +198,9 @@ class SimulatedMicroscope:
                 self.tip = perturb_tip(self.tip, self.rng)
         else:
             # Without hazards a pick-up is undone: the adatom stays where the chain left it.
-            if out.picked_up:
+            if out.picked_up and out.moved_index is not None:
                 out.events.append("picked_up_ignored")
+                out.positions_nm[out.moved_index] = out.chain_end_nm
             self._positions = out.positions_nm
         self.time_s += duration + 1.0
         self.n_manipulations += 1

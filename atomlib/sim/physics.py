@@ -48,6 +48,8 @@ def _sigmoid(x):
 
 def direction_hardness(theta_rad, lattice: Lattice, tip: TipCondition):
     """h(θ) = [1 − cos 6(θ − φ₀)]/2: 0 along the close-packed rows, 1 along ⟨11-2⟩."""
+    if isinstance(theta_rad, float):
+        return 0.5 * (1.0 - math.cos(6.0 * (theta_rad - lattice.orientation_rad - tip.dir_axis_offset_rad)))
     return 0.5 * (1.0 - np.cos(6.0 * (np.asarray(theta_rad) - lattice.orientation_rad - tip.dir_axis_offset_rad)))
 
 
@@ -91,16 +93,78 @@ class ManipulationOutcome:
     tip_crash: bool = False
     tip_change: bool = False
     events: list[str] = field(default_factory=list)
+    chain_end_nm: np.ndarray | None = None
+    """Where the hop chain and landing left the captured adatom, before any pick-up moved it, nm."""
 
 
-def _neighbours(site: np.ndarray, kind: int, shift: np.ndarray, rot: np.ndarray) -> tuple[np.ndarray, int]:
-    """The three honeycomb neighbours of a site (fcc → hcp at +shift rotated by 0/120/240°, hcp → fcc at −)."""
-    sign = 1.0 if kind == FCC else -1.0
-    vecs = sign * (rot @ shift)  # (3, 2)
-    return site + vecs, (HCP if kind == FCC else FCC)
+class _Geometry:
+    """Per-lattice constants of the hop chain, as plain floats (the chain runs in pure Python for speed)."""
+
+    def __init__(self, lattice: Lattice, landing_radius_nm: float) -> None:
+        (ax, ay), (bx, by) = lattice.vectors_nm
+        self.v1, self.v2 = (ax, ay), (bx, by)
+        det = ax * by - ay * bx
+        self.inv = (by / det, -bx / det, -ay / det, ax / det)  # rows of the inverse of [v1 v2] (columns)
+        self.origin = lattice.offset_nm
+        sx, sy = lattice.hcp_shift_nm
+        self.nbrs = [(sx * math.cos(t) - sy * math.sin(t), sx * math.sin(t) + sy * math.cos(t))
+                     for t in (0.0, 2 * math.pi / 3, 4 * math.pi / 3)]
+        # Offsets of all fcc and hcp sites within reach of any point of the fcc cell nearest to a point.
+        reach = landing_radius_nm + lattice.a_nm
+        n = int(math.ceil(reach / lattice.a_nm)) + 1
+        offs, kinds = [], []
+        for i in range(-n, n + 1):
+            for j in range(-n, n + 1):
+                for k, (hx, hy) in ((FCC, (0.0, 0.0)), (HCP, (sx, sy))):
+                    x, y = i * ax + j * bx + hx, i * ay + j * by + hy
+                    if math.hypot(x, y) <= reach:
+                        offs.append((x, y))
+                        kinds.append(k)
+        self.site_offsets = np.array(offs)
+        self.site_kinds = np.array(kinds)
+
+    def snap(self, x: float, y: float) -> tuple[float, float, int]:
+        """The fcc or hcp site nearest to (x, y) and its kind (pure Python; 13 candidates)."""
+        dx, dy = x - self.origin[0], y - self.origin[1]
+        u = self.inv[0] * dx + self.inv[1] * dy
+        v = self.inv[2] * dx + self.inv[3] * dy
+        i0, j0 = math.floor(u), math.floor(v)
+        best = (math.inf, 0.0, 0.0, FCC)
+        (ax, ay), (bx, by) = self.v1, self.v2
+        for fu, fv, kind in ([(i0 + di, j0 + dj, FCC) for di in (0, 1) for dj in (0, 1)]
+                             + [(i0 + di + 1 / 3, j0 + dj + 1 / 3, HCP) for di in (-1, 0, 1) for dj in (-1, 0, 1)]):
+            px = self.origin[0] + fu * ax + fv * bx
+            py = self.origin[1] + fu * ay + fv * by
+            d = (px - x) ** 2 + (py - y) ** 2
+            if d < best[0]:
+                best = (d, px, py, kind)
+        return best[1], best[2], best[3]
+
+    def nearest_fcc(self, x: float, y: float) -> tuple[float, float]:
+        """An fcc site near (x, y) (rounding in lattice coordinates; within one lattice constant)."""
+        dx, dy = x - self.origin[0], y - self.origin[1]
+        i = round(self.inv[0] * dx + self.inv[1] * dy)
+        j = round(self.inv[2] * dx + self.inv[3] * dy)
+        return (self.origin[0] + i * self.v1[0] + j * self.v2[0], self.origin[1] + i * self.v1[1] + j * self.v2[1])
 
 
-_ROT120 = np.array([[[math.cos(t), -math.sin(t)], [math.sin(t), math.cos(t)]] for t in (0.0, 2 * math.pi / 3, 4 * math.pi / 3)])
+_GEOMETRY_CACHE: dict[tuple, _Geometry] = {}
+
+
+def _geometry(lattice: Lattice, constants: PhysicsConstants) -> _Geometry:
+    key = (lattice.a_nm, lattice.orientation_rad, lattice.offset_nm, constants.landing_radius_nm)
+    g = _GEOMETRY_CACHE.get(key)
+    if g is None:
+        if len(_GEOMETRY_CACHE) > 64:
+            _GEOMETRY_CACHE.clear()
+        g = _GEOMETRY_CACHE[key] = _Geometry(lattice, constants.landing_radius_nm)
+    return g
+
+
+def _logistic(x: float) -> float:
+    if x < -700:
+        return 0.0
+    return 1.0 / (1.0 + math.exp(-x))
 
 
 def simulate_manipulation(
@@ -117,17 +181,18 @@ def simulate_manipulation(
 ) -> ManipulationOutcome:
     """Simulate one lateral manipulation (surface frame); returns the new positions and what happened."""
     pos = np.array(positions_nm, dtype=float).reshape(-1, 2)
-    s = np.asarray(start_nm, dtype=float)
-    cmd = np.asarray(end_nm, dtype=float) - s
-    travel = cmd / tip.piezo_scale  # the piezo really moves 1/k of the commanded vector
-    e = s + travel
-    length = float(np.hypot(*travel))
+    sx, sy = float(start_nm[0]), float(start_nm[1])
+    k = tip.piezo_scale
+    # the piezo really moves 1/k of the commanded vector
+    tx, ty = (float(end_nm[0]) - sx) / k, (float(end_nm[1]) - sy) / k
+    ex, ey = sx + tx, sy + ty
+    length = math.hypot(tx, ty)
     out = ManipulationOutcome(positions_nm=pos.copy(), moved_index=None, hop_fractions=np.zeros(0))
     g = float(conductance_uA_per_V)
     current_A = abs(bias_mV) * 1e-3 * g * 1e-6
 
     # Hazards first: they do not depend on the adatom.
-    if rng.random() < float(_sigmoid((g - constants.crash_conductance_uA_per_V) / constants.crash_width_uA_per_V)):
+    if rng.random() < _logistic((g - constants.crash_conductance_uA_per_V) / constants.crash_width_uA_per_V):
         out.tip_crash = True
         out.events.append("tip_crash")
     if rng.random() < min(1.0, constants.tip_change_rate * current_A / 60e-9):
@@ -136,60 +201,62 @@ def simulate_manipulation(
     if length < 1e-9 or len(pos) == 0:
         return out
 
-    u = travel / length
+    ux, uy = tx / length, ty / length
     # Capture: the first adatom met along the path that the tip grabs.
-    rel = pos - s
-    t = np.clip(rel @ u, 0.0, length)
-    d_min = np.linalg.norm(rel - t[:, None] * u, axis=1)
-    p_cap = _sigmoid((constants.capture_radius_nm - d_min) / constants.capture_width_nm)
+    rel = pos - (sx, sy)
+    t = np.clip(rel[:, 0] * ux + rel[:, 1] * uy, 0.0, length)
+    d_min = np.hypot(rel[:, 0] - t * ux, rel[:, 1] - t * uy)
     captured = None
     for i in np.argsort(t, kind="stable"):
-        if p_cap[i] > 1e-6 and rng.random() < p_cap[i]:
+        p_cap = _logistic((constants.capture_radius_nm - d_min[i]) / constants.capture_width_nm)
+        if p_cap > 1e-6 and rng.random() < p_cap:
             captured = int(i)
             break
     if captured is None:
         return out
     out.moved_index = captured
-    others = np.delete(np.arange(len(pos)), captured)
+    others = [tuple(pos[j]) for j in range(len(pos)) if j != captured]
+    other_idx = [j for j in range(len(pos)) if j != captured]
 
-    theta = math.atan2(u[1], u[0])
+    geo = _geometry(lattice, constants)
+    theta = math.atan2(uy, ux)
     h = float(direction_hardness(theta, lattice, tip))
     p_f = float(hop_probability(bias_mV, g, theta, tip, species, lattice, constants))
     p_side = tip.side_jump * (1.0 + 2.0 * h)
-    aim = e - tip.lag_nm * u
-    site, kinds = lattice.nearest_site(pos[captured])
-    kind = int(kinds)
-    shift = lattice.hcp_shift_nm
-    a = lattice.a_nm
+    ax_, ay_ = ex - tip.lag_nm * ux, ey - tip.lag_nm * uy  # aim point: the adatom lags the tip end
+    cx, cy, kind = geo.snap(float(pos[captured, 0]), float(pos[captured, 1]))
+    a_dimer = lattice.a_nm - 1e-6
     fracs: list[float] = []
     max_hops = int(4 * length / 0.125) + 10
+    lag = tip.lag_nm
 
-    def blocked(p: np.ndarray) -> int | None:
-        if len(others) == 0:
-            return None
-        dist = np.linalg.norm(pos[others] - p, axis=1)
-        j = int(np.argmin(dist))
-        return int(others[j]) if dist[j] < a - 1e-6 else None
+    def blocked(x: float, y: float) -> int | None:
+        for j, (ox, oy) in zip(other_idx, others):
+            if math.hypot(ox - x, oy - y) < a_dimer:
+                return j
+        return None
 
-    def frac_of(p: np.ndarray) -> float:
-        return float(np.clip(((p - s) @ u + tip.lag_nm) / length, 0.0, 1.0))
+    def frac_of(x: float, y: float) -> float:
+        return min(1.0, max(0.0, ((x - sx) * ux + (y - sy) * uy + lag) / length))
 
     while len(fracs) < max_hops:
-        nbrs, nkind = _neighbours(site, kind, shift, _ROT120)
-        dist = np.linalg.norm(nbrs - aim, axis=1)
-        best = int(np.argmin(dist))
-        if dist[best] >= np.linalg.norm(site - aim) - 1e-9:
+        sign = 1.0 if kind == FCC else -1.0
+        cands = [(cx + sign * vx, cy + sign * vy) for vx, vy in geo.nbrs]
+        dist = [math.hypot(px - ax_, py - ay_) for px, py in cands]
+        best = min(range(3), key=dist.__getitem__)
+        if dist[best] >= math.hypot(cx - ax_, cy - ay_) - 1e-9:
             break  # reached the aim point's neighbourhood: landing below
         if rng.random() >= p_f:
             out.chain_broken = True
             out.events.append("chain_broken")
             break
         if rng.random() < p_side:
-            best = int(rng.choice([k for k in range(3) if k != best]))
+            best = [b for b in range(3) if b != best][int(rng.random() * 2)]
             out.events.append("side_jump")
-        site, kind = nbrs[best], nkind
-        fracs.append(frac_of(site))
-        j = blocked(site)
+        cx, cy = cands[best]
+        kind = HCP if kind == FCC else FCC
+        fracs.append(frac_of(cx, cy))
+        j = blocked(cx, cy)
         if j is not None:
             out.dimer_with = j
             out.events.append("dimer")
@@ -197,26 +264,33 @@ def simulate_manipulation(
 
     if not out.chain_broken and out.dimer_with is None:
         # Landing: the adatom settles on a site near the aim point, fcc preferred.
-        cand, ckind = lattice.sites_near(aim, constants.landing_radius_nm)
-        if len(cand):
-            w = np.exp(-np.sum((cand - aim) ** 2, axis=1) / (2 * tip.landing_sigma_nm**2))
-            w = w * np.where(ckind == FCC, 1.0, tip.w_hcp)
-            if w.sum() > 0:
-                k = int(rng.choice(len(cand), p=w / w.sum()))
-                if np.linalg.norm(cand[k] - site) > 1e-6:
-                    site, kind = cand[k], int(ckind[k])
+        bx, by = geo.nearest_fcc(ax_, ay_)
+        cand = geo.site_offsets + (bx, by)
+        d2 = (cand[:, 0] - ax_) ** 2 + (cand[:, 1] - ay_) ** 2
+        near = d2 <= constants.landing_radius_nm**2
+        if near.any():
+            w = np.exp(-d2[near] / (2 * tip.landing_sigma_nm**2)) * np.where(geo.site_kinds[near] == FCC, 1.0, tip.w_hcp)
+            total = float(w.sum())
+            if total > 0:
+                pick = int(np.searchsorted(np.cumsum(w), rng.random() * total, side="right"))
+                pick = min(pick, len(w) - 1)
+                nx, ny = cand[near][pick]
+                if math.hypot(nx - cx, ny - cy) > 1e-6:
+                    cx, cy, kind = float(nx), float(ny), int(geo.site_kinds[near][pick])
                     fracs.append(1.0)
-                    j = blocked(site)
+                    j = blocked(cx, cy)
                     if j is not None:
                         out.dimer_with = j
                         out.events.append("dimer")
 
+    out.chain_end_nm = np.array([cx, cy])
     # Pick-up: the adatom jumps to the tip and is released somewhere near the tip's end.
     if rng.random() < constants.pickup_rate * (g / 6.0) ** 4:
         out.picked_up = True
         out.events.append("picked_up")
-        site, _ = lattice.nearest_site(e + rng.normal(0.0, 0.3, size=2))
-    pos[captured] = site
+        jx, jy = rng.normal(0.0, 0.3, size=2)
+        cx, cy, kind = geo.snap(ex + jx, ey + jy)
+    pos[captured] = (cx, cy)
     out.positions_nm = pos
     out.n_hops = len(fracs)
     out.hop_fractions = np.asarray(fracs, dtype=float)

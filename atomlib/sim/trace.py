@@ -68,7 +68,7 @@ def synth_current_trace(
     rel = 1.0 + wander + rng.normal(0.0, noise, size=n)
     hops = np.asarray(hop_fractions, dtype=float).ravel()
     if hops.size:
-        centers = np.clip(hops * (n - 1), 0, n - 1)
+        centers = np.round(np.clip(hops * (n - 1), 0, n - 1))
         heights = rng.uniform(*params.spike_rel, size=hops.size)
         decays = rng.uniform(*params.spike_decay_samples, size=hops.size)
         # Only a window around each spike matters; do it with one small (hops × window) array.
@@ -76,7 +76,9 @@ def synth_current_trace(
         offs = np.arange(-w // 4, w)
         idx = np.round(centers).astype(int)[:, None] + offs[None]
         dt = idx - centers[:, None]
-        rise = 1.0 / (1.0 + np.exp(-dt / (params.spike_rise_samples / 4)))
+        # Gaussian rise that reaches the full height at the hop sample, then an exponential decay: the peak is
+        # the nominal height (SIMULATOR.md: +20…80 % of I₀).
+        rise = np.exp(-0.5 * (np.minimum(dt, 0.0) / (params.spike_rise_samples / 2)) ** 2)
         shape = heights[:, None] * rise * np.exp(-np.clip(dt, 0, None) / decays[:, None])
         shape -= params.sag_rel * np.exp(-((dt + 2 * params.spike_rise_samples) ** 2) / 4.0)
         ok = (idx >= 0) & (idx < n)

@@ -1,0 +1,193 @@
+"""AtomManipulationEnv: the gymnasium contract, the reward, determinism, bad input."""
+
+import math
+import pickle
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import atomlib  # noqa: F401  (registers the env)
+from atomlib.env import AtomManipulationEnv, reward_eq1
+from atomlib.lattice import A_AG111_NM
+
+
+A = A_AG111_NM
+THR = A / math.sqrt(3)
+
+
+def test_reward_eq1_matches_the_paper():
+    # success: +1 plus the shaping term −Δε/a
+    assert reward_eq1(0.5, 0.1) == pytest.approx(1 + 0.4 / A)
+    # failure that moved closer: −1 + a positive shaping term
+    assert reward_eq1(1.0, 0.5) == pytest.approx(-1 + 0.5 / A)
+    # the threshold itself is a failure (ε ≥ a/√3 → −1)
+    assert reward_eq1(THR, THR) == pytest.approx(-1.0)
+    r = reward_eq1(np.array([1.0, 1.0]), np.array([0.1, 0.9]))
+    assert r.shape == (2,) and r[0] > 0 > r[1]
+
+
+def test_registered_and_make_works():
+    env = gym.make("atomlib/AtomManipulation-v0", tip="tip2", sim_seed=0)
+    obs, info = env.reset(seed=0)
+    assert set(obs) == {"observation", "achieved_goal", "desired_goal"}
+    assert env.observation_space.contains(obs)
+    d = np.linalg.norm(obs["desired_goal"] - obs["achieved_goal"])
+    assert A <= d < 2.0 + 1e-9
+    env.close()
+
+
+def test_gymnasium_check_env_passes():
+    from gymnasium.utils.env_checker import check_env
+
+    check_env(AtomManipulationEnv(tip="tip1", sim_seed=1), skip_render_check=True)
+
+
+def test_sb3_check_env_passes():
+    sb3 = pytest.importorskip("stable_baselines3.common.env_checker")
+    sb3.check_env(AtomManipulationEnv(tip="tip1", sim_seed=2), warn=True)
+
+
+def _rollout(seed: int, n_episodes: int = 3):
+    env = AtomManipulationEnv(tip="tip3", sim_seed=seed)
+    rng = np.random.default_rng(123)
+    out = []
+    obs, _ = env.reset(seed=seed)
+    for _ in range(n_episodes):
+        for _ in range(env.max_steps):
+            obs, r, term, trunc, info = env.step(rng.uniform(-1, 1, 6).astype(np.float32))
+            out.append((obs["achieved_goal"].copy(), obs["desired_goal"].copy(), r, info["true_adatom_nm"].copy()))
+            if term or trunc:
+                break
+        obs, _ = env.reset()
+    return out
+
+
+def test_same_seed_same_episodes_and_different_seed_differs():
+    a, b, c = _rollout(7), _rollout(7), _rollout(8)
+    assert len(a) == len(b)
+    for x, y in zip(a, b):
+        np.testing.assert_array_equal(x[0], y[0])
+        np.testing.assert_array_equal(x[1], y[1])
+        assert x[2] == y[2]
+        np.testing.assert_array_equal(x[3], y[3])
+    assert any(not np.array_equal(x[1], y[1]) for x, y in zip(a, c))
+
+
+def test_reset_seed_reproduces_on_same_instance():
+    env = AtomManipulationEnv(tip="tip1", sim_seed=3)
+    o1, _ = env.reset(seed=11)
+    env.step(env.action_space.sample())
+    env2 = AtomManipulationEnv(tip="tip1", sim_seed=3)
+    o2, _ = env2.reset(seed=11)
+    np.testing.assert_array_equal(o1["desired_goal"], o2["desired_goal"])
+
+
+def test_compute_reward_batched_equals_step_reward():
+    env = AtomManipulationEnv(tip="tip2", sim_seed=4)
+    obs, _ = env.reset(seed=4)
+    achieved, desired, infos, rewards = [], [], [], []
+    for _ in range(20):
+        a = env.action_space.sample()
+        obs, r, term, trunc, info = env.step(a)
+        achieved.append(obs["achieved_goal"])
+        desired.append(obs["desired_goal"])
+        infos.append(info)
+        rewards.append(r)
+        if term or trunc:
+            obs, _ = env.reset()
+    batch = env.compute_reward(np.array(achieved), np.array(desired), infos)
+    np.testing.assert_allclose(batch, rewards)
+    # dict-of-arrays info (our own HER buffer's form) gives the same
+    info_dict = {"prev_achieved_goal": np.array([i["prev_achieved_goal"] for i in infos])}
+    np.testing.assert_allclose(env.compute_reward(np.array(achieved), np.array(desired), info_dict), rewards)
+    # single transition
+    assert env.compute_reward(achieved[0], desired[0], infos[0]) == pytest.approx(rewards[0])
+
+
+def test_success_terminates_and_step_limit_truncates():
+    env = AtomManipulationEnv(tip="tip2", sim_seed=5)
+    obs, _ = env.reset(seed=5, options={"target_rel_nm": [1.0, 0.0]})
+    # a useless action far from the adatom: tip path never touches it, so it cannot succeed
+    a = np.array([1, 1, 1, 1, -1, -1], dtype=np.float32)
+    for t in range(5):
+        obs, r, term, trunc, info = env.step(a)
+        assert not term
+        assert trunc == (t == 4)
+        assert r < 0
+    assert info["error_nm"] == pytest.approx(1.0, abs=0.05)
+
+
+def test_baseline_action_succeeds_on_good_tip():
+    from atomlib.policies import baseline_policy
+
+    env = AtomManipulationEnv(tip="tip2", sim_seed=6)
+    obs, _ = env.reset(seed=6, options={"target_rel_nm": [0.9, 0.4]})
+    obs, r, term, trunc, info = env.step(baseline_policy().action(env, obs))
+    assert term and info["is_success"] and r > 0
+    assert info["true_error_nm"] < THR
+    assert abs(info["error_nm"] - info["true_error_nm"]) < 0.03  # vision, not truth, drives the env
+
+
+@pytest.mark.parametrize("bad", [np.full(6, 1.5), np.array([0, 0, 0, 0, 0, np.nan]), np.zeros(5)])
+def test_bad_actions_raise_naming_the_range(bad):
+    env = AtomManipulationEnv(tip="tip1", sim_seed=0)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"\[-1, 1\]|shape"):
+        env.step(bad)
+
+
+def test_action_mapping_uses_the_species_ranges():
+    env = AtomManipulationEnv(tip="tip1", sim_seed=0)
+    lo = env.action_to_physical(-np.ones(6))
+    hi = env.action_to_physical(np.ones(6))
+    assert (lo["bias_mV"], hi["bias_mV"]) == (5.0, 15.0)
+    assert (lo["conductance_uA_per_V"], hi["conductance_uA_per_V"]) == (3.0, 6.0)
+    np.testing.assert_allclose(hi["start_rel_nm"], [0.4, 0.4])
+    np.testing.assert_allclose(hi["end_rel_nm"], [2.0, 2.0])
+    a = env.physical_to_action([0.1, -0.2], [1.0, 0.5], 12.0, 4.5)
+    back = env.action_to_physical(a)
+    assert back["bias_mV"] == pytest.approx(12.0) and back["conductance_uA_per_V"] == pytest.approx(4.5)
+    co = AtomManipulationEnv(species="co_highbias", tip="tip1", sim_seed=0)
+    assert co.action_to_physical(np.ones(6))["bias_mV"] == 3000.0
+
+
+def test_unknown_names_raise():
+    with pytest.raises(ValueError, match="unknown tip 'tip9'"):
+        AtomManipulationEnv(tip="tip9")
+    with pytest.raises(ValueError, match="unknown species"):
+        AtomManipulationEnv(species="Au")
+    with pytest.raises(TypeError, match="Microscope protocol"):
+        AtomManipulationEnv(backend=object())
+
+
+def test_env_pickles_and_continues_identically():
+    env = AtomManipulationEnv(tip="tip1", sim_seed=9)
+    env.reset(seed=9)
+    clone = pickle.loads(pickle.dumps(env))
+    a = np.array([0, 0, 0.4, 0.2, 0.5, 0.5], dtype=np.float32)
+    o1 = env.step(a)[0]
+    o2 = clone.step(a)[0]
+    np.testing.assert_array_equal(o1["achieved_goal"], o2["achieved_goal"])
+
+
+def test_fast_mode_needs_truth_and_is_close_to_vision():
+    from atomlib.drivers.base import SafetyLimits
+
+    class NoTruth:
+        limits = SafetyLimits()
+
+        def scan(self, region, bias_mV):
+            raise AssertionError
+
+        def lateral_manipulation(self, *a):
+            raise AssertionError
+
+        def close(self):
+            pass
+
+    with pytest.raises(ValueError, match="fast=True"):
+        AtomManipulationEnv(backend=NoTruth(), fast=True)
+    env = AtomManipulationEnv(tip="tip1", sim_seed=1, fast=True)
+    obs, info = env.reset(seed=1)
+    assert np.linalg.norm(info["adatom_nm"] - info["true_adatom_nm"]) < 0.06

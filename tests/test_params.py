@@ -1,0 +1,61 @@
+"""params.yaml validation and the notebooks' parameter cells."""
+
+import json
+from pathlib import Path
+
+import pytest
+import yaml
+
+from atomlib.params import ParamsError, load, scaled, validate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_repository_params_are_valid():
+    load(ROOT / "params.yaml")
+
+
+@pytest.mark.parametrize(
+    "mutate,match",
+    [
+        (lambda p: p["baseline"].update(episodes="many"), "baseline.episodes must be an integer"),
+        (lambda p: p["baseline"].update(epsiodes=3), "unknown key baseline.epsiodes"),
+        (lambda p: p["base"].update(budget="huge"), "base.budget='huge' is not one of"),
+        (lambda p: p["baseline"].update(seeds=0), r"baseline.seeds=0 is outside \[1, 100\]"),
+        (lambda p: p.update(trian={}), "unknown section 'trian'"),
+        (lambda p: p["baseline"].pop("tips"), "lacks keys \\['tips'\\]"),
+    ],
+)
+def test_malformed_params_name_the_key(mutate, match):
+    p = yaml.safe_load((ROOT / "params.yaml").read_text())
+    mutate(p)
+    with pytest.raises(ParamsError, match=match):
+        validate(p)
+
+
+def test_invalid_yaml_is_reported(tmp_path):
+    f = tmp_path / "params.yaml"
+    f.write_text("base: [unclosed\n")
+    with pytest.raises(ParamsError, match="not valid YAML"):
+        load(f)
+
+
+def test_budget_scaling():
+    assert scaled(2000, "full", 0.05) == 2000
+    assert scaled(2000, "ci", 0.05) == 100
+    assert scaled(10, "ci", 0.05, minimum=20) == 20
+    with pytest.raises(ParamsError):
+        scaled(10, "tiny", 0.05)
+
+
+def test_each_notebook_parameters_cell_matches_its_params_section():
+    params = yaml.safe_load((ROOT / "params.yaml").read_text())
+    dvc = yaml.safe_load((ROOT / "dvc.yaml").read_text())
+    for stage in dvc["stages"]:
+        nb_path = next((ROOT / "notebooks").glob(f"*_{stage}.ipynb"))
+        nb = json.loads(nb_path.read_text())
+        cell = next(c for c in nb["cells"] if "parameters" in c.get("metadata", {}).get("tags", []))
+        names = {line.split("=")[0].strip() for line in "".join(cell["source"]).splitlines() if "=" in line}
+        base = {"seed", "budget", "ci_scale"}
+        assert names == set(params[stage]) | base, (stage, names)
+        assert all(not c.get("outputs") for c in nb["cells"] if c["cell_type"] == "code"), f"{nb_path} has outputs"

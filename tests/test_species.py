@@ -1,0 +1,44 @@
+"""Species/regime presets: Ag/Ag(111) and Co/Ag(111) in the close-proximity and high-bias regimes."""
+
+import numpy as np
+import pytest
+
+from atomlib.env import AtomManipulationEnv
+from atomlib.policies import FixedPolicy, evaluate_policy
+from atomlib.sim.presets import SPECIES_PRESETS, get_species
+
+
+def test_presets_exist_with_their_action_ranges():
+    assert set(SPECIES_PRESETS) == {"ag", "co_close", "co_highbias"}
+    assert get_species("ag").bias_mV == (5.0, 15.0) and get_species("ag").conductance_uA_per_V == (3.0, 6.0)
+    hb = get_species("co_highbias")
+    assert hb.bias_mV == (1500.0, 3000.0)
+    assert hb.conductance_uA_per_V == pytest.approx((0.008, 0.024))  # 8–24 nA/V
+    assert hb.drive == "electron"
+
+
+def test_high_bias_regime_moves_atoms_only_above_threshold():
+    low = FixedPolicy(bias_mV=1600.0, conductance_uA_per_V=0.016, scale=1.02, overshoot_nm=0.08)
+    high = FixedPolicy(bias_mV=3000.0, conductance_uA_per_V=0.016, scale=1.02, overshoot_nm=0.08)
+    r_low = evaluate_policy(low, AtomManipulationEnv(species="co_highbias", tip="tip2", sim_seed=0, fast=True), 40, 0,
+                            progress=False)
+    r_high = evaluate_policy(high, AtomManipulationEnv(species="co_highbias", tip="tip2", sim_seed=0, fast=True), 40, 0,
+                             progress=False)
+    assert r_high["success_rate"] > r_low["success_rate"] + 0.5, (r_low, r_high)
+
+
+def test_co_close_proximity_runs_with_ag_ranges():
+    env = AtomManipulationEnv(species="co_close", tip="tip2", sim_seed=0)
+    res = evaluate_policy(FixedPolicy(15.0, 6.0, 1.02, 0.08), env, 20, 0, progress=False)
+    assert res["success_rate"] > 0.8
+
+
+def test_high_bias_with_high_conductance_is_refused_by_safety():
+    from atomlib.drivers.base import SafetyError
+    from atomlib.sim.microscope import SimulatedMicroscope
+
+    m = SimulatedMicroscope(species="co_highbias", tip="tip1", seed=0)
+    before = m.true_adatom_positions_nm().copy()
+    with pytest.raises(SafetyError, match="damages tip and sample|exceeds max_current"):
+        m.lateral_manipulation([0, 0], [1, 0], 2500.0, 6.0)
+    np.testing.assert_array_equal(before, m.true_adatom_positions_nm())
