@@ -47,6 +47,78 @@ def fig_baseline_success(results: pd.DataFrame) -> plt.Figure:
     return fig
 
 
+def fig1b_adsorption_sites(lattice=None, target_nm=(0.05, 0.03), extent_nm: float = 0.75) -> plt.Figure:
+    """Fig. 1b: fcc and hcp hollow sites of Ag(111), a target, and the a/√3 precision limit around it."""
+    from atomlib.lattice import FCC, HCP, TOP, Lattice
+
+    lat = lattice or Lattice()
+    fig, ax = plt.subplots(figsize=(4.2, 4.0), constrained_layout=True)
+    for kinds, code, style in (("top", TOP, dict(s=260, c="0.85", label="top (surface atom)")),
+                               ("fcc", FCC, dict(s=40, c="tab:blue", label="fcc hollow")),
+                               ("hcp", HCP, dict(s=40, c="tab:red", marker="^", label="hcp hollow"))):
+        pos, _ = lat.sites_near((0.0, 0.0), extent_nm * 1.5, kinds)
+        ax.scatter(pos[:, 0], pos[:, 1], zorder=2 if code != TOP else 1, **style)
+    t = np.asarray(target_nm, float)
+    r = lat.a_nm / np.sqrt(3)
+    ax.add_patch(plt.Circle(t, r, fill=False, ls="--", color="k", label=f"a/√3 = {r:.3f} nm"))
+    ax.scatter(*t, marker="x", c="k", s=60, zorder=3, label="target")
+    site, _ = lat.nearest_site(t)
+    ax.plot([t[0], site[0]], [t[1], site[1]], "k-", lw=1)
+    ax.set_xlim(-extent_nm, extent_nm)
+    ax.set_ylim(-extent_nm, extent_nm)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (nm)")
+    ax.set_ylabel("y (nm)")
+    ax.legend(fontsize=7, loc="upper right", framealpha=0.9)
+    ax.set_title("Ag(111) adsorption sites")
+    return fig
+
+
+def fig1c_scan(scan, positions_nm=None) -> plt.Figure:
+    """Fig. 1c: an STM topograph (forward image) with the adatom positions found by vision."""
+    from atomlib.vision import remove_background
+
+    img = remove_background(scan.forward_nm)
+    x0, y0 = scan.region.origin_nm
+    ext = [x0, x0 + scan.region.size_nm, y0, y0 + scan.region.size_nm]
+    fig, ax = plt.subplots(figsize=(4.2, 3.6), constrained_layout=True)
+    im = ax.imshow(1000 * img, origin="lower", extent=ext, cmap="afmhot")
+    fig.colorbar(im, ax=ax, label="apparent height (pm)")
+    if positions_nm is not None and len(positions_nm):
+        p = np.asarray(positions_nm)
+        ax.scatter(p[:, 0], p[:, 1], marker="+", c="c", s=80)
+    ax.set_xlabel("x (nm)")
+    ax.set_ylabel("y (nm)")
+    ax.set_title(f"scan {scan.region.size_nm:g} nm, {scan.region.pixels} px, {scan.bias_mV:g} mV")
+    return fig
+
+
+def fig2c_error_histogram(errors_nm, a_nm: float | None = None) -> plt.Figure:
+    """Fig. 2c: error histogram (e.g. of the best 100 consecutive episodes) with P(nearest | ε) for fcc-only and
+    fcc+hcp, and the two integrated probabilities in the legend."""
+    from atomlib.lattice import A_AG111_NM, integrated_p_nearest, p_nearest_given_error
+
+    a = a_nm or A_AG111_NM
+    e = np.asarray(errors_nm, dtype=float)
+    if e.size == 0:
+        raise ValueError("fig2c_error_histogram needs at least one error value")
+    eps = np.linspace(0, a / np.sqrt(3) * 1.05, 400)
+    fig, ax = plt.subplots(figsize=(4.6, 3.4), constrained_layout=True)
+    ax.hist(e, bins=np.linspace(0, a / np.sqrt(3) * 1.05, 22), density=True, color="0.7", label=f"errors (n={e.size}, mean {e.mean():.3f} nm)")
+    ax2 = ax.twinx()
+    for kinds, c in (("fcc", "tab:blue"), ("fcc+hcp", "tab:red")):
+        ax2.plot(eps, p_nearest_given_error(eps, kinds, a), c=c,
+                 label=f"P(nearest | ε), {kinds}: {100 * integrated_p_nearest(e, kinds, a):.0f} %")
+    ax.set_xlabel("error ε (nm)")
+    ax.set_ylabel("density (1/nm)")
+    ax2.set_ylabel("P(nearest | ε)")
+    ax2.set_ylim(0, 1.05)
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, fontsize=7, loc="upper left")
+    return fig
+
+
 def save_figure(fig: plt.Figure, stem: str) -> list[str]:
     """Save ``fig`` as ``stem.png`` and ``stem.pdf`` (atomically: temp file, then rename); returns the paths."""
     import os
