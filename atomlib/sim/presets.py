@@ -15,7 +15,7 @@ import numpy as np
 
 from atomlib.drivers.base import SafetyLimits
 from atomlib.lattice import A_AG111_NM
-from atomlib.sim.scan import ImagingParams
+from atomlib.sim.scan import IMAGING_PRESETS, ImagingParams
 
 __all__ = ["TipCondition", "TIP_PRESETS", "get_tip", "random_tip", "SpeciesPreset", "SPECIES_PRESETS", "get_species"]
 
@@ -72,15 +72,15 @@ TIP_PRESETS: dict[str, TipCondition] = {
     # `python -m atomlib evaluate --policy baseline` (tests/test_calibration.py holds it).
     "tip1": TipCondition(
         name="tip1", g50_uA_per_V=3.2, lag_nm=0.08, piezo_scale=1.02, a_dir=0.5,
-        imaging=ImagingParams(bump_height_nm=0.10, fwhm_nm=0.8, noise_nm=0.002),
+        imaging=IMAGING_PRESETS["tip1"],
     ),
     "tip2": TipCondition(
         name="tip2", g50_uA_per_V=1.0, lag_nm=0.07, piezo_scale=1.01, a_dir=0.3,
-        imaging=ImagingParams(bump_height_nm=0.11, fwhm_nm=0.7, noise_nm=0.0015),
+        imaging=IMAGING_PRESETS["tip2"],
     ),
     "tip3": TipCondition(
         name="tip3", g50_uA_per_V=4.35, lag_nm=0.10, piezo_scale=1.03, a_dir=0.3,
-        imaging=ImagingParams(bump_height_nm=0.08, fwhm_nm=1.0, noise_nm=0.003),
+        imaging=IMAGING_PRESETS["tip3"],
     ),
 }
 
