@@ -3,7 +3,7 @@
 stages:
   baseline:
     cmd: >-
-      python -m atomlib.params params.yaml &&
+      python -m atomlib.params params.yaml && mkdir -p reports figures metrics &&
       papermill -k atomlib --progress-bar notebooks/04_baseline.ipynb reports/04_baseline.ipynb
       -p seed ${base.seed} -p budget ${base.budget} -p ci_scale ${base.ci_scale}
       -p tips ${baseline.tips} -p episodes ${baseline.episodes} -p seeds ${baseline.seeds}
