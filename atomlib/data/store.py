@@ -1,0 +1,230 @@
+"""The episode log on disk: append-only, crash-safe, one Parquet row file and one trace file per episode.
+
+Layout of a log folder::
+
+    rows/ep-00000042.parquet    the episode's rows (schema: atomlib.data.schema), the file that commits it
+    traces/ep-00000042.npz      its current traces, compressed, one array per step (key "s<step>"), float32 A
+    superseded/<k>/...          episodes moved aside by :meth:`EpisodeLog.supersede` (kept, never read by default)
+
+Every file is written to a temporary name in the same folder, flushed (and fsync'ed when ``durable``) and then
+renamed over its final name with ``os.replace``, which is atomic: a reader or a crash sees the whole file or none
+of it. The trace file is written first, the row file last, so an episode is in the log exactly when its row file
+exists, and a process killed at any moment loses at most the episode in flight.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+import re
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.dataset as pads
+import pyarrow.parquet as pq
+
+from atomlib.data.schema import column_names, episode_log_schema, validate_rows
+
+__all__ = ["EpisodeLog", "read_episode_log", "atomic_write_bytes"]
+
+_ROW_RE = re.compile(r"^ep-(\d{8})\.parquet$")
+
+
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:  # pragma: no cover - platforms without directory fds
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # pragma: no cover
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes, durable: bool = True) -> None:
+    """Write ``data`` to ``path`` atomically: temporary file in the same folder, flush, fsync, ``os.replace``."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "wb") as f:
+        f.write(data)
+        f.flush()
+        if durable:
+            os.fsync(f.fileno())
+    os.replace(tmp, path)
+    if durable:
+        _fsync_dir(path.parent)
+
+
+class EpisodeLog:
+    """An episode log folder (created if missing).
+
+    Parameters
+    ----------
+    root : the folder.
+    durable : fsync each file and its folder before and after the rename, so that a power cut (not only a killed
+        process) loses at most the episode in flight. Costs a few ms per episode on most disks.
+    """
+
+    def __init__(self, root: str | os.PathLike, *, durable: bool = True) -> None:
+        self.root = Path(root)
+        self.durable = bool(durable)
+        self.rows_dir = self.root / "rows"
+        self.traces_dir = self.root / "traces"
+        self.rows_dir.mkdir(parents=True, exist_ok=True)
+        self.traces_dir.mkdir(parents=True, exist_ok=True)
+        # Temporary files of a killed writer are incomplete by construction: remove them.
+        for d in (self.rows_dir, self.traces_dir):
+            for p in d.glob(".*.tmp-*"):
+                p.unlink(missing_ok=True)
+        self._episodes = set(self._scan_episodes())
+
+    @staticmethod
+    def _name(episode: int) -> str:
+        return f"ep-{int(episode):08d}"
+
+    def _scan_episodes(self) -> list[int]:
+        out = []
+        for p in self.rows_dir.iterdir():
+            m = _ROW_RE.match(p.name)
+            if m:
+                out.append(int(m.group(1)))
+        return sorted(out)
+
+    # -- writing ----------------------------------------------------------------------------------------
+    def append_episode(self, rows: Sequence[Mapping[str, Any]], traces: Sequence[np.ndarray | None] | None = None) -> None:
+        """Append one episode: its rows (one per manipulation, all with the same ``episode``) and their traces.
+
+        ``traces[i]`` is the current trace of ``rows[i]`` (A), or None. Raises ``ValueError`` if the rows are not
+        one episode, do not fit the schema, or the episode is already in the log (the log is append-only).
+        """
+        if not rows:
+            raise ValueError("an episode needs at least one row")
+        eps = {int(r["episode"]) for r in rows}
+        if len(eps) != 1:
+            raise ValueError(f"rows of one episode expected, got episodes {sorted(eps)}")
+        episode = eps.pop()
+        if episode in self._episodes:
+            raise ValueError(f"episode {episode} is already in the log at {self.rows_dir}; the log is append-only")
+        traces = list(traces) if traces is not None else [None] * len(rows)
+        if len(traces) != len(rows):
+            raise ValueError(f"{len(rows)} rows but {len(traces)} traces")
+        rows = [dict(r) for r in rows]
+        arrays: dict[str, np.ndarray] = {}
+        for r, tr in zip(rows, traces):
+            if tr is None:
+                r["trace_samples"] = 0
+                continue
+            a = np.asarray(tr, dtype=np.float32).reshape(-1)
+            arrays[f"s{int(r['step'])}"] = a
+            r["trace_samples"] = len(a)
+        table = validate_rows(rows)
+        name = self._name(episode)
+        if arrays:
+            buf = io.BytesIO()
+            np.savez_compressed(buf, **arrays)
+            atomic_write_bytes(self.traces_dir / f"{name}.npz", buf.getvalue(), self.durable)
+        sink = pa.BufferOutputStream()
+        pq.write_table(table, sink, compression="zstd")
+        # The row file last: it is what makes the episode part of the log.
+        atomic_write_bytes(self.rows_dir / f"{name}.parquet", sink.getvalue().to_pybytes(), self.durable)
+        self._episodes.add(episode)
+
+    def supersede(self, from_episode: int) -> list[int]:
+        """Move episodes ≥ ``from_episode`` (rows and traces) to ``superseded/<k>/`` and return their numbers.
+
+        A resumed run continues from its last checkpoint and repeats the episodes after it; their first record is
+        kept aside (nothing is deleted) so that the log holds every episode exactly once.
+        """
+        moved = sorted(e for e in self._episodes if e >= from_episode)
+        if not moved:
+            return []
+        base = self.root / "superseded"
+        base.mkdir(exist_ok=True)
+        k = 0
+        while (base / str(k)).exists():
+            k += 1
+        dest = base / str(k)
+        (dest / "rows").mkdir(parents=True)
+        (dest / "traces").mkdir()
+        for e in moved:
+            name = self._name(e)
+            tr = self.traces_dir / f"{name}.npz"
+            # Rows first: once the row file is gone the episode is out of the log, whatever happens next.
+            os.replace(self.rows_dir / f"{name}.parquet", dest / "rows" / f"{name}.parquet")
+            if tr.exists():
+                os.replace(tr, dest / "traces" / f"{name}.npz")
+            self._episodes.discard(e)
+        if self.durable:
+            _fsync_dir(self.rows_dir)
+        return moved
+
+    # -- reading ----------------------------------------------------------------------------------------
+    def episodes(self) -> list[int]:
+        """The episode numbers in the log, sorted."""
+        return sorted(self._episodes)
+
+    def __len__(self) -> int:
+        return len(self._episodes)
+
+    def read(self, columns: Iterable[str] | None = None) -> pd.DataFrame:
+        """All rows as a DataFrame sorted by (episode, step), in schema column order."""
+        return read_episode_log(self.root, columns=columns)
+
+    def traces(self, episode: int) -> dict[int, np.ndarray]:
+        """The current traces of one episode, {step: trace in A}; empty when the episode stored none."""
+        if int(episode) not in self._episodes:
+            raise KeyError(f"episode {episode} is not in the log at {self.root}")
+        p = self.traces_dir / f"{self._name(episode)}.npz"
+        if not p.exists():
+            return {}
+        with np.load(p) as z:
+            return {int(k[1:]): z[k] for k in z.files}
+
+    def trace(self, episode: int, step: int) -> np.ndarray:
+        """The current trace of one manipulation, A; ``KeyError`` when there is none."""
+        tr = self.traces(episode)
+        if int(step) not in tr:
+            raise KeyError(f"no current trace for episode {episode} step {step}")
+        return tr[int(step)]
+
+
+def read_episode_log(root: str | os.PathLike, columns: Iterable[str] | None = None) -> pd.DataFrame:
+    """Read an episode log folder into a DataFrame sorted by (episode, step).
+
+    Raises ``FileNotFoundError`` when ``root`` holds no log, ``ValueError`` when a row file does not match the
+    schema (the message names the file).
+    """
+    rows_dir = Path(root) / "rows"
+    if not rows_dir.is_dir():
+        raise FileNotFoundError(f"no episode log at {root} (expected a 'rows' folder)")
+    files = sorted(str(p) for p in rows_dir.iterdir() if _ROW_RE.match(p.name))
+    schema = episode_log_schema()
+    cols = list(columns) if columns is not None else column_names()
+    unknown = sorted(set(cols) - set(column_names()))
+    if unknown:
+        raise ValueError(f"unknown episode-log columns {unknown}")
+    if not files:
+        return schema.empty_table().select(cols).to_pandas()
+    try:
+        table = pads.dataset(files, schema=schema, format="parquet").to_table(columns=cols)
+    except (pa.ArrowInvalid, pa.ArrowTypeError, OSError) as exc:
+        bad = _first_bad_file(files, schema)
+        raise ValueError(f"episode log at {root}: {bad or 'a row file'} is unreadable or off-schema: {exc}") from None
+    df = table.to_pandas()
+    return df.sort_values(["episode", "step"], kind="stable").reset_index(drop=True) if {"episode", "step"} <= set(cols) else df
+
+
+def _first_bad_file(files: list[str], schema: pa.Schema) -> str | None:
+    for f in files:
+        try:
+            if not pq.read_schema(f).equals(schema, check_metadata=False):
+                return f
+        except Exception:  # noqa: BLE001 - any failure to read marks the file
+            return f
+    return None
+
