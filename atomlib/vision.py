@@ -285,6 +285,10 @@ def _fit_log_quadratic(
     dx0 = -(hyy * gxv - hxy * gyv) / det
     dy0 = -(hxx * gyv - hxy * gxv) / det
     log_h = coef[0] + 0.5 * (gxv * dx0 + gyv * dy0)
+    # A nearly flat selection gives a tiny curvature and a centre (and height) far off: not a bump.
+    span = float(max(np.ptp(u), np.ptp(v), 1e-12))
+    if not (math.isfinite(log_h) and log_h < 2.0 and abs(dx0) <= span and abs(dy0) <= span):
+        return None
     sigma = math.sqrt(-2.0 / (hxx + hyy))  # H = −I/σ² for an isotropic bump
     return x_ref + dx0, y_ref + dy0, math.exp(log_h), sigma
 

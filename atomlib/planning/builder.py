@@ -1,0 +1,1372 @@
+"""The assembly loop: scan, locate, place the design, assign, plan, move one segment, re-scan, repeat.
+
+:class:`Builder` drives any :class:`~atomlib.drivers.base.Microscope`. It sees the sample only through scans
+(:func:`atomlib.vision.locate_adatoms`) and never asks a simulator for the truth while building; the truth is read
+once at the end, for the report, when the backend offers it (:class:`~atomlib.drivers.base.GroundTruth`).
+
+One iteration:
+
+1. the sites already filled (an adatom within the site tolerance) are done; every other adatom is free;
+2. the free adatoms are assigned to the open sites (:func:`~atomlib.planning.assign.assign`, cost in
+   manipulations), and spare adatoms inside the structure's keep-clear zone get a parking cost;
+3. the first move that can be planned (spare adatoms in the way first, then sites from the structure's centre
+   outwards) is planned with the exact any-angle planner around every other adatom (safety radius), and its
+   first segment (≤ ``max_segment_nm``) is handed to the policy as a one-step goal;
+4. one lateral manipulation, one local scan around it (updating the adatoms and the drift estimate), one row
+   in the episode log; then back to 1. A failed or surprising move needs no special case: the next iteration
+   re-plans from what the scan shows.
+
+Positions are kept in the *surface* frame (the instrument frame at the survey, corrected for the drift that
+the builder measures from adatoms that did not move and, once the registry is known, from the lattice itself).
+Everything a restart needs is written after every manipulation (:class:`~atomlib.data.store.EpisodeLog` for the
+manipulations, ``build_state.json`` for the plan), so a crashed build resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pickle
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Self
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from atomlib.drivers.base import GroundTruth, Microscope, SafetyError, ScanRegion
+from atomlib.lattice import A_AG111_NM, Lattice
+from atomlib.planning.assign import align_design, align_on_lattice, assign
+from atomlib.planning.designs import Design, DesignError, get_design
+from atomlib.planning.paths import plan_path, segment_clearance_nm, split_path
+from atomlib.planning.registry import (
+    RegistryEstimate,
+    compare_lattices,
+    estimate_registry,
+    orientation_from_displacements,
+)
+from atomlib.vision import VisionError, locate_adatoms
+
+__all__ = [
+    "BuildConfig",
+    "BuildError",
+    "BuildResult",
+    "Builder",
+    "SimulatedCrash",
+    "add_build_parser",
+    "make_policy",
+    "policy_reach",
+    "run_build",
+]
+
+_SQRT3 = math.sqrt(3.0)
+
+
+class BuildError(DesignError):
+    """A build cannot start (raised before anything moves)."""
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """How the builder plans and moves. Lengths in nm."""
+
+    max_segment_nm: float = 2.0
+    """Longest single move handed to the policy (the agent's training range), nm."""
+    safety_radius_nm: float = 0.6
+    """Planned paths keep this far from other adatoms: a (dimer) + a/√3 (side jump) + zig-zag and vision, nm."""
+    clearance_nm: float = 0.55
+    """Each straight move keeps at least this far from other adatoms (chords may cut the planned path's corners), nm."""
+    planner: str = "exact"
+    """``exact`` (any-angle shortest path among discs, default) or ``rrt`` (the paper's)."""
+    cost: str = "manipulations"
+    """Assignment cost: ``manipulations`` (⌈d/max_segment⌉ + distance tie-break) or ``distance`` (the paper's)."""
+    registry: str = "lattice"
+    """``lattice``: estimate the lattice and place the design commensurately (every site an adsorption site);
+    ``snap``: place the design freely and snap each site to its nearest adsorption site; ``none``: no registry
+    (the paper's: sites anywhere, success within a/√3)."""
+    align: bool = True
+    """Search the design's placement (translation, and the lattice's 60° rotations) to minimise manipulations;
+    False: keep the nominal placement (the paper's)."""
+    search_nm: float = 2.5
+    """Placement search range around the nominal centre, ± nm."""
+    keep_clear_nm: float = 1.0
+    """Spare adatoms closer than this to a design site are moved out of the structure, nm."""
+    max_manipulations: int | None = None
+    """Budget; default 3 × the number of sites. The build stops (partial) when it is spent."""
+    pixel_nm: float = 7.0 / 128
+    """Scan pixel pitch, nm (the paper's 7 nm / 128 px)."""
+    max_pixels: int = 1024
+    """Largest scan frame in pixels; larger areas are tiled."""
+    local_scan_nm: float = 8.0
+    """Edge of the scan taken after each manipulation (centred on the move), nm."""
+    survey_margin_nm: float = 2.7
+    """The survey covers the design's box enlarged by this, nm (deposit box + 2 nm, plus the edge margin)."""
+    edge_margin_nm: float = 0.7
+    """Detections closer than this to a frame edge are ignored (bumps cut by the edge fit badly), nm."""
+    scan_bias_mV: float | None = None
+    """Imaging bias, mV; default the microscope species' (500 mV)."""
+    rrt_seed: int = 0
+    """Seed of the RRT planner (each planning call derives its own stream from it)."""
+    max_stuck: int = 3
+    """Give up (partial build) after this many consecutive iterations without a plannable move."""
+    max_attempts_per_site: int = 8
+    """Final moves onto one site before the builder leaves it as it is (e.g. a site that no adsorption site lies
+    within the tolerance of, without a registry) instead of spending the budget on it."""
+
+    def __post_init__(self) -> None:
+        for name in ("max_segment_nm", "safety_radius_nm", "clearance_nm", "search_nm", "keep_clear_nm", "pixel_nm",
+                     "local_scan_nm", "survey_margin_nm"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"BuildConfig.{name} must be a finite number > 0, got {v!r}")
+        if self.clearance_nm > self.safety_radius_nm:
+            raise ValueError(f"BuildConfig.clearance_nm ({self.clearance_nm}) must not exceed safety_radius_nm "
+                             f"({self.safety_radius_nm})")
+        if self.planner not in ("exact", "rrt"):
+            raise ValueError(f"BuildConfig.planner must be 'exact' or 'rrt', got {self.planner!r}")
+        if self.cost not in ("manipulations", "distance"):
+            raise ValueError(f"BuildConfig.cost must be 'manipulations' or 'distance', got {self.cost!r}")
+        if self.registry not in ("lattice", "snap", "none"):
+            raise ValueError(f"BuildConfig.registry must be 'lattice', 'snap' or 'none', got {self.registry!r}")
+        if self.max_manipulations is not None and int(self.max_manipulations) < 1:
+            raise ValueError(f"BuildConfig.max_manipulations must be >= 1, got {self.max_manipulations!r}")
+
+
+# -- policies --------------------------------------------------------------------------------------------------
+
+
+def make_policy(spec: Any, tip: str | None = None, seed: int = 0) -> Any:
+    """A policy from a spec: ``baseline``, ``tuned`` (tuned fixed parameters for ``tip`` on the simulator), a
+    trained agent's checkpoint folder or file, or an object with ``.action(env, obs)`` / a callable ``obs → action``.
+    """
+    from atomlib.policies import baseline_policy
+
+    if not isinstance(spec, (str, os.PathLike)):
+        if hasattr(spec, "action") or callable(spec):
+            return spec
+        raise TypeError(f"policy must be 'baseline', 'tuned', a checkpoint path, or have .action(env, obs); got {spec!r}")
+    if spec == "baseline":
+        return baseline_policy()
+    if spec == "tuned":
+        from atomlib.env import AtomManipulationEnv
+        from atomlib.policies import tune_fixed_policy
+
+        def make():
+            return AtomManipulationEnv(tip=tip or "tip1", sim_seed=seed + 10_000, fast=True)
+
+        pol, _ = tune_fixed_policy(make, episodes=200, seed=seed + 10_000, progress=False)
+        return pol
+    path = Path(spec)
+    if not path.exists():
+        raise BuildError(f"policy {spec!r} is neither 'baseline', 'tuned' nor an existing checkpoint path")
+    from atomlib.agent import load_agent
+
+    agent, _ = load_agent(path)
+    return agent.policy(deterministic=True)
+
+
+def policy_reach(policy: Any, end_range_nm: float = 2.0) -> Callable[[np.ndarray], np.ndarray]:
+    """Longest target the policy can reach per direction before its tip end hits the action box, nm.
+
+    The env's tip end is limited per axis (± ``end_range_nm``); a fixed policy needs scale·d + overshoot there.
+    Other policies (an agent) are assumed to need up to 1.04·d + 0.1 nm (the simulator's tip prior).
+    """
+    scale = float(getattr(policy, "scale", 1.04))
+    over = float(getattr(policy, "overshoot_nm", 0.1))
+
+    def reach(u: np.ndarray) -> np.ndarray:
+        u = np.asarray(u, dtype=float).reshape(-1, 2)
+        box = end_range_nm / np.maximum(np.abs(u).max(axis=1), 1e-12)
+        return (box - over) / scale
+
+    return reach
+
+
+class _PolicyDriver:
+    """Calls a policy in the env's convention: Dict observation relative to the adatom, normalised 6-D action."""
+
+    def __init__(self, policy: Any, microscope: Microscope) -> None:
+        from atomlib.env import AtomManipulationEnv
+
+        species = getattr(microscope, "species", "ag")
+        self.env = AtomManipulationEnv(microscope, species=species)
+        self.policy = policy
+
+    def physical(self, target_rel_nm: np.ndarray) -> tuple[dict[str, Any], np.ndarray]:
+        zero = np.zeros(2)
+        obs = {"observation": zero.copy(), "achieved_goal": zero.copy(), "desired_goal": np.asarray(target_rel_nm, float)}
+        if hasattr(self.policy, "action"):
+            a = self.policy.action(self.env, obs)
+        else:
+            a = self.policy(obs)
+        a = np.asarray(a, dtype=float)
+        return self.env.action_to_physical(a), a
+
+
+# -- unresolved pairs ------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BlobReference:
+    """Apparent height and width of a single adatom in this microscope's scans (from isolated adatoms)."""
+
+    height_nm: float
+    sigma_nm: float
+
+
+def _window(img: np.ndarray, xs: np.ndarray, ys: np.ndarray, c: np.ndarray, r: float):
+    c0, c1 = np.searchsorted(xs, [c[0] - r, c[0] + r])
+    r0, r1 = np.searchsorted(ys, [c[1] - r, c[1] + r])
+    return img[r0:r1, c0:c1], xs[c0:c1], ys[r0:r1]
+
+
+def _gauss(gx: np.ndarray, gy: np.ndarray, x: float, y: float, h: float, s: float) -> np.ndarray:
+    return h * np.exp(-((gy[:, None] - y) ** 2 + (gx[None, :] - x) ** 2) / (2 * s * s))
+
+
+def _fit_gaussians(w: np.ndarray, gx: np.ndarray, gy: np.ndarray, init: np.ndarray, sigma: float | None,
+                   bounds_h=(0.0, 1.0)) -> tuple[np.ndarray, float]:
+    """Least-squares fit of k isotropic Gaussians to a window (analytic Jacobian, few evaluations).
+
+    ``init`` is (k, 3): x, y, h (nm) per bump; ``sigma`` fixed when given, else fitted (one common σ, init 0.35 nm).
+    Returns the fitted (k, 3) (plus σ appended as a last row when fitted) and the residual sum of squares.
+    """
+    k = len(init)
+    free_sigma = sigma is None
+    x0 = np.concatenate([init.ravel(), [0.35] if free_sigma else []])
+    X, Y = np.meshgrid(gx, gy)
+    X, Y = X.ravel(), Y.ravel()
+    z = w.ravel()
+
+    def parts(t):
+        s = t[-1] if free_sigma else sigma
+        th = t[: 3 * k].reshape(k, 3)
+        dx = X[None] - th[:, :1]
+        dy = Y[None] - th[:, 1:2]
+        e = np.exp(-(dx * dx + dy * dy) / (2 * s * s))
+        return s, th, dx, dy, e
+
+    def res(t):
+        _s, th, _dx, _dy, e = parts(t)
+        return (th[:, 2:3] * e).sum(axis=0) - z
+
+    def jac(t):
+        s, th, dx, dy, e = parts(t)
+        he = th[:, 2:3] * e
+        cols = [he * dx / s**2, he * dy / s**2, e]
+        J = np.stack(cols, axis=1).reshape(3 * k, -1).T
+        if free_sigma:
+            J = np.concatenate([J, (he * (dx * dx + dy * dy) / s**3).sum(axis=0)[:, None]], axis=1)
+        return J
+
+    lo = np.tile([-np.inf, -np.inf, bounds_h[0]], k)
+    hi = np.tile([np.inf, np.inf, bounds_h[1]], k)
+    if free_sigma:
+        lo, hi = np.append(lo, 0.1), np.append(hi, 1.0)
+    # Levenberg–Marquardt on the normal equations (≤ 7 unknowns), parameters clipped to their bounds.
+    t = np.clip(x0, lo, hi)
+    r = res(t)
+    ssr = float(r @ r)
+    lam = 1e-3
+    for _ in range(40):
+        J = jac(t)
+        A = J.T @ J
+        g = J.T @ r
+        try:
+            step = np.linalg.solve(A + lam * np.diag(np.diag(A) + 1e-12), -g)
+        except np.linalg.LinAlgError:
+            break
+        t_new = np.clip(t + step, lo, hi)
+        r_new = res(t_new)
+        ssr_new = float(r_new @ r_new)
+        if ssr_new < ssr:
+            done = ssr - ssr_new < 1e-10 * max(ssr, 1e-30)
+            t, r, ssr, lam = t_new, r_new, ssr_new, lam / 3
+            if done:
+                break
+        else:
+            lam *= 4
+            if lam > 1e8:
+                break
+
+    class _F:
+        x = t
+        fun = r
+
+    f = _F()
+    out = f.x[: 3 * k].reshape(k, 3)
+    if free_sigma:
+        out = np.concatenate([out, [[f.x[-1], 0.0, 0.0]]])
+    return out, float(np.sum(f.fun ** 2))
+
+
+def _levelled(scan) -> np.ndarray:
+    from atomlib.vision import remove_background
+
+    return 0.5 * (remove_background(scan.forward_nm) + remove_background(scan.backward_nm))
+
+
+def blob_reference(scan, positions_nm: np.ndarray) -> BlobReference | None:
+    """Height and width of single adatoms: the median single-Gaussian fit over isolated detections (none
+    within 2 nm), which are single adatoms in all but rare cases. None with fewer than 3 isolated ones."""
+    p = np.asarray(positions_nm, dtype=float).reshape(-1, 2)
+    if len(p) < 3:
+        return None
+    d = np.linalg.norm(p[:, None] - p[None], axis=2)
+    d[np.diag_indices(len(p))] = np.inf
+    iso = np.flatnonzero(d.min(axis=1) > 2.0)[:12]
+    if len(iso) < 3:
+        return None
+    img = _levelled(scan)
+    xs, ys = scan.region.pixel_centers_nm()
+    hs, ss = [], []
+    for i in iso:
+        w, gx, gy = _window(img, xs, ys, p[i], 0.9)
+        if w.size < 50:
+            continue
+        fit, _ = _fit_gaussians(w, gx, gy, np.array([[p[i][0], p[i][1], float(w.max())]]), None)
+        hs.append(fit[0, 2])
+        ss.append(fit[1, 0])
+    if len(hs) < 3:
+        return None
+    return BlobReference(float(np.median(hs)), float(np.median(ss)))
+
+
+def _render(gx: np.ndarray, gy: np.ndarray, atoms: np.ndarray, heights: np.ndarray, sigma: float) -> np.ndarray:
+    """Sum of isotropic Gaussians on the grid (gy rows × gx columns), each evaluated within 4 σ only."""
+    out = np.zeros((len(gy), len(gx)))
+    reach = 4 * sigma
+    for (x, y), h in zip(atoms, heights):
+        c0, c1 = np.searchsorted(gx, [x - reach, x + reach])
+        r0, r1 = np.searchsorted(gy, [y - reach, y + reach])
+        if c0 < c1 and r0 < r1:
+            out[r0:r1, c0:c1] += _gauss(gx[c0:c1], gy[r0:r1], x, y, h, sigma)
+    return out
+
+
+def resolve_pairs(scan, positions_nm: np.ndarray, ref: BlobReference, *, threshold: float = 0.3,
+                  max_added: int = 40, edge_nm: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Complete a scan's adatom list from the image residual: split unresolved pairs, find missed adatoms.
+
+    Two adatoms closer than about the bump width (0.7–1 nm, tip dependent) image as one bump and vision reports
+    one adatom at their midpoint (or none); a path planned past that point can hit the hidden partner. Here the
+    image is modelled as single-adatom bumps (height and width from :func:`blob_reference`) at the detections;
+    wherever the residual (image − model) rises above ``threshold`` × the bump height, an adatom is added there
+    and the adatoms within 1 nm of it are refitted jointly (positions and heights, the width fixed), until no
+    such residual is left. Fitted pairs closer than 0.3 nm (a dimer, one bump of twice the height) are returned
+    as clusters.
+
+    Returns
+    -------
+    atoms_nm : ``(k, 2)`` adatom positions (instrument frame), nm.
+    clusters_nm : ``(c, 2)`` positions of bumps that hold more than one adatom but could not be split, nm.
+    """
+    p = np.asarray(positions_nm, dtype=float).reshape(-1, 2)
+    img = _levelled(scan)
+    xs, ys = scan.region.pixel_centers_nm()
+    s0, h0 = ref.sigma_nm, ref.height_nm
+    atoms = [q for q in p]
+    heights = [h0] * len(atoms)
+    resid = img - _render(xs, ys, np.asarray(atoms).reshape(-1, 2), np.asarray(heights), s0)
+    e = math.ceil(edge_nm / scan.region.pixel_nm)
+    interior = np.zeros_like(resid, dtype=bool)
+    interior[e:-e or None, e:-e or None] = True
+    def refit(group: list[int], extra: np.ndarray | None) -> None:
+        """Jointly refit the adatoms ``group`` (and a new one at ``extra``) against the image, others fixed."""
+        arr = np.asarray(atoms).reshape(-1, 2)
+        init = [[*arr[i], heights[i]] for i in group]
+        if extra is not None:
+            init.append([extra[0], extra[1], h0])
+        init = np.asarray(init)
+        lo = init[:, :2].min(axis=0) - 2.5 * s0
+        hi = init[:, :2].max(axis=0) + 2.5 * s0
+        c0, c1 = np.searchsorted(xs, [lo[0], hi[0]])
+        r0, r1 = np.searchsorted(ys, [lo[1], hi[1]])
+        gx, gy = xs[c0:c1], ys[r0:r1]
+        rest = [i for i in range(len(arr)) if i not in group]
+        w = img[r0:r1, c0:c1] - _render(gx, gy, arr[rest].reshape(-1, 2), np.asarray(heights)[rest], s0)
+        # Heights bounded near a single adatom's: a bump that needs more is more than one adatom, and the
+        # residual then calls for another one.
+        init[:, 2] = np.clip(init[:, 2], 0.5 * h0, 1.25 * h0)
+        fit, _ = _fit_gaussians(w, gx, gy, init, s0, bounds_h=(0.5 * h0, 1.25 * h0))
+        for k, i in enumerate(group):
+            atoms[i] = fit[k, :2]
+            heights[i] = fit[k, 2]
+        if extra is not None:
+            atoms.append(fit[-1, :2])
+            heights.append(fit[-1, 2])
+        # Refresh the residual where the group's bumps changed.
+        arr = np.asarray(atoms).reshape(-1, 2)
+        lo2 = np.minimum(lo, fit[:, :2].min(axis=0)) - 2.0 * s0
+        hi2 = np.maximum(hi, fit[:, :2].max(axis=0)) + 2.0 * s0
+        c0, c1 = np.searchsorted(xs, [lo2[0], hi2[0]])
+        r0, r1 = np.searchsorted(ys, [lo2[1], hi2[1]])
+        resid[r0:r1, c0:c1] = img[r0:r1, c0:c1] - _render(xs[c0:c1], ys[r0:r1], arr, np.asarray(heights), s0)
+
+    def add_from_residual(budget: int) -> None:
+        for _ in range(budget):
+            masked = np.where(interior, resid, -np.inf)
+            r, c = np.unravel_index(int(np.argmax(masked)), masked.shape)
+            if masked[r, c] <= threshold * h0:
+                return
+            new = np.array([xs[c], ys[r]])
+            arr = np.asarray(atoms).reshape(-1, 2)
+            group = [i for i in range(len(arr)) if np.linalg.norm(arr[i] - new) < 1.0]
+            refit(group, new)
+
+    touched = len(atoms)
+    add_from_residual(int(max_added))
+    if len(atoms) > touched:
+        # Polish: refit every close group (adatoms within 1.2 nm of each other, chained) that holds an addition.
+        arr = np.asarray(atoms).reshape(-1, 2)
+        dd = np.linalg.norm(arr[:, None] - arr[None], axis=2)
+        seen = np.zeros(len(arr), dtype=bool)
+        for i in range(touched, len(arr)):
+            if seen[i]:
+                continue
+            comp, stack = [], [i]
+            while stack:
+                j = stack.pop()
+                if seen[j]:
+                    continue
+                seen[j] = True
+                comp.append(j)
+                stack.extend(np.flatnonzero((dd[j] < 1.2) & ~seen).tolist())
+            if len(comp) > 1:
+                refit(sorted(comp), None)
+        add_from_residual(max(1, int(max_added) // 4))
+    arr = np.asarray(atoms).reshape(-1, 2)
+    h = np.asarray(heights)
+    keep = h >= 0.4 * h0  # a fitted bump much fainter than an adatom is noise or an edge artefact
+    arr, h = arr[keep], h[keep]
+    # Fitted centres closer than 0.3 nm: a dimer or cluster, not two movable adatoms.
+    out, clusters, used = [], [], np.zeros(len(arr), dtype=bool)
+    for i in range(len(arr)):
+        if used[i]:
+            continue
+        close = np.flatnonzero((np.linalg.norm(arr - arr[i], axis=1) < 0.3) & ~used)
+        used[close] = True
+        if len(close) > 1 or h[i] > 1.6 * h0:
+            clusters.append(arr[close].mean(axis=0))
+        else:
+            out.append(arr[i])
+    return np.asarray(out).reshape(-1, 2), np.asarray(clusters).reshape(-1, 2)
+
+
+# -- the builder --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class BuildResult:
+    """What a build did: the JSON summary plus the data the figures need (``fig3c_build``, ``fig_s9_units``)."""
+
+    summary: dict[str, Any]
+    """The JSON summary (see :meth:`Builder.summary`)."""
+    before_scans: list = field(default_factory=list)
+    """Survey scans before the first manipulation (empty after a resume)."""
+    after_scans: list = field(default_factory=list)
+    """Survey scans after the build."""
+    moves: list[dict[str, Any]] = field(default_factory=list)
+    """One record per manipulation (surface frame, nm)."""
+    sites_nm: np.ndarray | None = None
+    """Design sites in the surface frame (the instrument frame at the first survey), nm."""
+    drift_nm: np.ndarray | None = None
+    """Drift at the end: instrument = surface + drift, nm."""
+    design: Design | None = None
+    """The design built."""
+
+
+class _PlanningClock:
+    """Adds up planning time two ways: CPU time of this thread (what planning costs, whatever else the machine
+    runs) and wall-clock time."""
+
+    def __init__(self, cpu_s: float = 0.0, wall_s: float = 0.0) -> None:
+        self.cpu_s, self.wall_s = cpu_s, wall_s
+
+    def __enter__(self) -> Self:
+        self._c, self._w = time.thread_time(), time.perf_counter()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.cpu_s += time.thread_time() - self._c
+        self.wall_s += time.perf_counter() - self._w
+
+
+def _write_json_atomic(path: Path, obj: Any) -> None:
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    with open(tmp, "w") as f:
+        json.dump(obj, f, default=_jsonable, indent=1)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _jsonable(o: Any):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+class Builder:
+    """Build a design out of the adatoms on a microscope's sample.
+
+    Parameters
+    ----------
+    microscope : any Microscope backend.
+    design : a :class:`~atomlib.planning.designs.Design` or a design name.
+    policy : ``baseline``, ``tuned``, a checkpoint path, or a policy object (see :func:`make_policy`).
+    config : :class:`BuildConfig`.
+    center_nm : where the design's bounding-box centre goes nominally (instrument frame), nm.
+    out_dir : folder for the episode log (``log/``) and the plan (``build_state.json``); None: nothing is
+        written (tests, dry runs).
+    resume : continue the build recorded in ``out_dir``.
+    progress : tqdm progress bar on stderr.
+    checkpoint_fn : called after every manipulation with the number done (the CLI pickles the simulator here,
+        standing in for the physical sample that survives a crash).
+    """
+
+    def __init__(self, microscope: Microscope, design: Design | str, policy: Any = "baseline",
+                 config: BuildConfig = BuildConfig(), *, center_nm=(0.0, 0.0), out_dir: str | os.PathLike | None = None,
+                 resume: bool = False, progress: bool = True, checkpoint_fn: Callable[[int], None] | None = None,
+                 tip: str | None = None, seed: int = 0) -> None:
+        if not isinstance(microscope, Microscope):
+            raise TypeError(f"microscope must implement the Microscope protocol, got {type(microscope).__name__}")
+        self.mic = microscope
+        self.design = get_design(design)
+        self.cfg = config
+        self.policy = make_policy(policy, tip, seed)
+        self.driver = _PolicyDriver(self.policy, microscope)
+        self.reach = policy_reach(self.policy, self.driver.env.end_range_nm)
+        self.center = np.asarray(center_nm, dtype=float).reshape(2)
+        self.a_nm = float(getattr(getattr(microscope, "species", None), "a_nm", A_AG111_NM))
+        self.scan_bias = config.scan_bias_mV if config.scan_bias_mV is not None else float(
+            getattr(getattr(microscope, "species", None), "scan_bias_mV", 500.0))
+        self.progress = progress
+        self.checkpoint_fn = checkpoint_fn
+        self.out_dir = Path(out_dir) if out_dir is not None else None
+        self.resume = bool(resume)
+        self.log = None
+        if self.out_dir is not None:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            self.log = _open_log(self.out_dir / "log")
+            if not resume and (len(self.log) or (self.out_dir / "build_state.json").exists()):
+                raise BuildError(f"{self.out_dir} already holds a build; pass resume=True (CLI: --resume) to continue it, or use a new folder")
+        # state
+        self.atoms = np.zeros((0, 2))  # surface frame, nm
+        self.clusters = np.zeros((0, 2))  # bumps of more than one adatom (dimers): obstacles only, nm
+        self.blob_ref: BlobReference | None = None
+        self.drift = np.zeros(2)  # instrument = surface + drift, nm
+        self.sites = np.zeros((0, 2))
+        self.ideal_sites = np.zeros((0, 2))
+        self.registry: RegistryEstimate | None = None
+        self.n_manip = 0
+        self.n_scans = 0
+        self.clock = _PlanningClock()
+        self.moves: list[dict[str, Any]] = []
+        self.events: list[str] = []
+        self.before_scans: list = []
+        self.after_scans: list = []
+        self.placement_info: dict[str, Any] = {}
+        self.site_attempts = np.zeros(len(self.design.sites_ijs), dtype=int)
+        self.status = "new"
+        self.error: str | None = None
+        self.error_traceback: str | None = None
+        self._last_atom: np.ndarray | None = None
+        self._last_site: int | None = None
+
+    # -- frames and scans -----------------------------------------------------------------------------
+    def _tiles(self, lo: np.ndarray, hi: np.ndarray) -> list[ScanRegion]:
+        """Square frames whose interiors (frame less the edge margin) cover the box [lo, hi] (instrument frame),
+        each within ``SafetyLimits.max_scan_size_nm`` and ``max_pixels`` at the configured pixel pitch."""
+        m = self.cfg.edge_margin_nm
+        max_size = min(self.mic.limits.max_scan_size_nm, self.cfg.max_pixels * self.cfg.pixel_nm)
+        if max_size <= 2 * m + 0.5:
+            raise BuildError(f"scan frames of at most {max_size:.2f} nm cannot cover anything beyond their "
+                             f"{m} nm edge margins")
+        ext = np.maximum(np.asarray(hi, float) - np.asarray(lo, float), 0.0)
+        n = np.maximum(1, np.ceil(ext / (max_size - 2 * m))).astype(int)
+        size = float(min(max_size, max(float(np.max(ext / n)) + 2 * m, self.cfg.local_scan_nm)))
+        px = math.ceil(size / self.cfg.pixel_nm)
+        step = ext / n
+        return [ScanRegion((float(lo[0] + (i + 0.5) * step[0]), float(lo[1] + (j + 0.5) * step[1])), size, px)
+                for i in range(n[0]) for j in range(n[1])]
+
+    def _scan_positions(self, region: ScanRegion) -> tuple[np.ndarray, np.ndarray, Any]:
+        """Scan a frame; return the adatoms and clusters inside its interior (instrument frame), and the scan."""
+        for attempt in range(3):
+            scan = self.mic.scan(region, self.scan_bias)
+            self.n_scans += 1
+            try:
+                pos = locate_adatoms(scan)
+                break
+            except (OverflowError, FloatingPointError, np.linalg.LinAlgError) as exc:
+                # A numerical failure of vision on one noisy frame: the next frame (new noise) usually passes.
+                self.events.append(f"vision failed on a scan ({type(exc).__name__}: {exc}); scanning again")
+                if attempt == 2:
+                    raise
+        ref = self.blob_ref or blob_reference(scan, pos)
+        if self.blob_ref is None and ref is not None and len(pos) >= 10:
+            self.blob_ref = ref  # from the survey: many isolated adatoms
+        clusters = np.zeros((0, 2))
+        if ref is not None:
+            pos, clusters = resolve_pairs(scan, pos, ref)
+        half = region.size_nm / 2 - self.cfg.edge_margin_nm
+        c = np.asarray(region.center_nm)
+        keep = np.all(np.abs(pos - c) <= half, axis=1) if len(pos) else np.zeros(0, bool)
+        keep_c = np.all(np.abs(clusters - c) <= half, axis=1) if len(clusters) else np.zeros(0, bool)
+        return pos[keep], clusters[keep_c], scan
+
+    def survey(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, list]:
+        """Scan the box [lo, hi] (instrument frame) in tiles; return adatoms, clusters (instrument frame), scans."""
+        found, clus, scans = [], [], []
+        for region in self._tiles(lo, hi):
+            pos, cl, scan = self._scan_positions(region)
+            found.append(pos)
+            clus.append(cl)
+            scans.append(scan)
+        pos = np.concatenate(found) if found else np.zeros((0, 2))
+        cl = np.concatenate(clus) if clus else np.zeros((0, 2))
+        return _dedupe(pos, 0.25), _dedupe(cl, 0.25), scans
+
+    # -- drift and registry ---------------------------------------------------------------------------
+    def _update_from_local(self, pos_instr: np.ndarray, region: ScanRegion, moved_from: np.ndarray | None,
+                           clusters_instr: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Merge a local scan into the adatom list and update the drift estimate.
+
+        The drift correction is the median shift of adatoms seen before and now that were not the one moved;
+        with a registry it is then locked to the lattice (every adatom sits on an adsorption site), which keeps
+        the estimate from wandering over a long build. Returns the detections (surface frame) and which of them
+        matched an adatom that should not have moved.
+        """
+        half = region.size_nm / 2 - self.cfg.edge_margin_nm
+        c_surf = np.asarray(region.center_nm) - self.drift
+        inside_old = np.all(np.abs(self.atoms - c_surf) <= half, axis=1) if len(self.atoms) else np.zeros(0, bool)
+        old_in = self.atoms[inside_old]
+        new = pos_instr - self.drift
+        matched = np.zeros(len(new), dtype=bool)
+        static = old_in
+        if moved_from is not None and len(old_in):
+            static = old_in[np.linalg.norm(old_in - moved_from, axis=1) > 0.05]
+        if len(static) and len(new):
+            for _ in range(2):  # match, correct the drift, match again with the corrected positions
+                d = new[:, None, :] - static[None, :, :]
+                dist = np.linalg.norm(d, axis=2)
+                j = np.argmin(dist, axis=0)
+                ok = dist[j, np.arange(len(static))] < 0.12
+                if ok.sum() < 2:
+                    break
+                shift = np.median(d[j[ok], np.flatnonzero(ok)], axis=0)
+                self.drift = self.drift + shift
+                new = pos_instr - self.drift
+            dist = np.linalg.norm(new[:, None, :] - static[None, :, :], axis=2)
+            matched = dist.min(axis=1) < 0.12
+        if self.registry is not None and len(new) >= 3:
+            site, _ = self.registry.lattice.nearest_site(new)
+            res = new - site
+            small = np.linalg.norm(res, axis=1) < 0.06
+            if small.sum() >= 3:
+                self.drift = self.drift + np.median(res[small], axis=0)
+                new = pos_instr - self.drift
+        if moved_from is not None and len(new) < len(old_in):
+            self.events.append(f"manipulation {self.n_manip - 1}: {len(old_in) - len(new)} adatom(s) fewer in the frame")
+        # (the count may also drop because an adatom near the edge was missed; see the merge below)
+        # An adatom seen before but not now is gone only where the scan is trustworthy: away from the frame's
+        # edges (bumps cut by the edge are fitted badly or missed); nearer the edges it stays until seen elsewhere.
+        trust = region.size_nm / 2 - 1.5
+        keep_old = ~inside_old
+        if len(self.atoms):
+            near_edge = inside_old & ~np.all(np.abs(self.atoms - c_surf) <= trust, axis=1)
+            if near_edge.any() and len(new):
+                seen = np.min(np.linalg.norm(self.atoms[near_edge][:, None] - new[None], axis=2), axis=1) < 0.25
+                idx = np.flatnonzero(near_edge)
+                keep_old[idx[~seen]] = True
+            elif near_edge.any():
+                keep_old |= near_edge
+        self.atoms = _dedupe(np.concatenate([self.atoms[keep_old], new]), 0.25, prefer_last=len(new))
+        if clusters_instr is not None:
+            cin = np.all(np.abs(self.clusters - c_surf) <= half, axis=1) if len(self.clusters) else np.zeros(0, bool)
+            self.clusters = _dedupe(np.concatenate([self.clusters[~cin], clusters_instr - self.drift]), 0.25,
+                                    prefer_last=len(clusters_instr))
+        return new, matched
+
+    def _match_survey(self, pos_instr: np.ndarray, clusters_instr: np.ndarray | None = None) -> None:
+        """After a restart: find the drift that maps the stored adatoms onto a new survey (a vote over pair shifts)."""
+        if len(self.atoms) == 0 or len(pos_instr) == 0:
+            return
+        cand = (pos_instr[:, None, :] - self.atoms[None, :, :]).reshape(-1, 2)
+        cand = cand[np.linalg.norm(cand - self.drift, axis=1) < 5.0]
+        if len(cand) == 0:
+            return
+        best, best_n = self.drift, -1
+        for c in cand[:: max(1, len(cand) // 2000)]:
+            moved = pos_instr - c
+            n = int((np.min(np.linalg.norm(moved[:, None] - self.atoms[None], axis=2), axis=1) < 0.1).sum())
+            if n > best_n:
+                best, best_n = c, n
+        self.drift = np.asarray(best, dtype=float)
+        self.atoms = np.zeros((0, 2))
+        self.clusters = np.zeros((0, 2))
+        self._update_from_local(pos_instr, self._everything(pos_instr), None, clusters_instr)
+
+    def _everything(self, pos_instr: np.ndarray) -> ScanRegion:
+        """A notional frame that holds every given point (to merge a whole survey)."""
+        pts = np.concatenate([pos_instr.reshape(-1, 2), self.atoms + self.drift]) if len(self.atoms) else pos_instr
+        lo, hi = pts.min(axis=0) - 5, pts.max(axis=0) + 5
+        return ScanRegion(tuple((lo + hi) / 2), float(max(hi - lo)) + 2 * self.cfg.edge_margin_nm, 64)
+
+    # -- placement ---------------------------------------------------------------------------------------
+    def _park_cost(self, atoms: np.ndarray, sites: np.ndarray) -> np.ndarray:
+        if len(sites) == 0:
+            return np.zeros(len(atoms))
+        d = np.min(np.linalg.norm(atoms[:, None] - sites[None], axis=2), axis=1)
+        inside = d < self.cfg.keep_clear_nm
+        # One manipulation to leave the zone, plus a tie-break by how far it has to go.
+        return np.where(inside, 1.0 + 1e-3 * (self.cfg.keep_clear_nm - d), 0.0)
+
+    def _site_tolerance(self) -> float:
+        """An adatom this close to its site is on it: half the hollow spacing with a registry (it is on that very
+        site; vision errors are ~0.01 nm), else 90 % of the paper's a/√3 (margin for vision)."""
+        if self.cfg.registry != "none":
+            return self.a_nm / (2 * _SQRT3)
+        return 0.97 * self.a_nm / _SQRT3
+
+    def place(self) -> None:
+        """Choose where the design goes (surface frame) and, with a registry, put its sites on adsorption sites."""
+        cfg = self.cfg
+        nominal = self.design.nominal_positions_nm(self.center)
+        tol = self._site_tolerance()
+        # Clusters (dimers) cannot be moved: no site may lie within their obstacle radius.
+        kw = {"cost": cfg.cost, "max_segment_nm": cfg.max_segment_nm, "tolerance_nm": tol, "park_cost_fn": self._park_cost,
+                  "forbidden_nm": self.clusters, "forbidden_radius_nm": cfg.safety_radius_nm + 0.4}
+        paper = assign(self.atoms, nominal, cost="distance", max_segment_nm=cfg.max_segment_nm, tolerance_nm=tol)
+        info: dict[str, Any] = {"paper_assignment_moves_lower_bound": paper.moves_lower_bound}
+        if cfg.registry == "lattice" and self.registry is not None:
+            if cfg.align:
+                pl = align_on_lattice(self.atoms, self.design, self.registry.lattice, center_nm=nominal.mean(axis=0),
+                                      search_nm=cfg.search_nm, **kw)
+            else:
+                pl = align_on_lattice(self.atoms, self.design, self.registry.lattice, center_nm=nominal.mean(axis=0),
+                                      search_nm=0.3, **kw)
+            self.sites = pl.sites_nm
+            self.ideal_sites = pl.sites_nm.copy()
+            info.update(pl.info)
+        else:
+            if cfg.align:
+                pl = align_design(self.atoms, nominal, search_nm=cfg.search_nm, center_nm=nominal.mean(axis=0), **kw)
+                ideal = pl.sites_nm
+            else:
+                ideal = nominal
+                pl = None
+            self.ideal_sites = ideal
+            if cfg.registry == "snap" and self.registry is not None:
+                self.sites, _ = self.registry.lattice.nearest_site(ideal)
+            else:
+                self.sites = ideal.copy()
+            if pl is not None:
+                info.update({"rotation_rad": pl.rotation_rad, "translation_nm": pl.translation_nm.tolist()})
+        asg = assign(self.atoms, self.sites, cost=cfg.cost, max_segment_nm=cfg.max_segment_nm, tolerance_nm=tol,
+                     park_cost=self._park_cost(self.atoms, self.sites))
+        info["moves_lower_bound"] = asg.moves_lower_bound
+        info["assignment_distance_nm"] = asg.distance_nm
+        info["parking_lower_bound"] = round(asg.park_cost)
+        self.placement_info = info
+
+    def check_design(self) -> None:
+        """Refuse, before anything is scanned or moved, a design that cannot be built: sites closer than a (a
+        dimer) or than the safety radius (unreachable once a neighbour is placed), or outside the tip's frame."""
+        cfg = self.cfg
+        try:
+            self.design.check()
+        except DesignError as exc:
+            raise BuildError(str(exc)) from None
+        spacing = self.design.min_spacing_nm()
+        if spacing < cfg.safety_radius_nm:
+            raise BuildError(
+                f"design {self.design.name!r}: sites only {spacing:.3f} nm apart, closer than the planner's safety "
+                f"radius {cfg.safety_radius_nm} nm: the second of two such sites could never be reached without "
+                f"risking a dimer (lower BuildConfig.safety_radius_nm, at least a = {self.a_nm} nm, or space the sites)"
+            )
+        lim = self.mic.limits
+        lo, hi = self.design.bounding_box_nm(self.center)
+        for corner in (lo - cfg.search_nm - 1, hi + cfg.search_nm + 1):
+            off = np.abs(corner - np.asarray(lim.frame_center_nm))
+            if np.any(off > lim.frame_half_width_nm):
+                raise BuildError(
+                    f"design {self.design.name!r} placed at {self.center.tolist()} nm reaches {corner.round(2).tolist()} nm, "
+                    f"outside the tip's allowed frame (centre {list(lim.frame_center_nm)} ± {lim.frame_half_width_nm} nm): "
+                    "those sites are unreachable"
+                )
+
+    def check_atoms(self, n_atoms_seen: int) -> None:
+        """Refuse, after the survey and before anything moves, a design with more sites than adatoms."""
+        if self.design.n_sites > n_atoms_seen:
+            raise BuildError(
+                f"design {self.design.name!r} has {self.design.n_sites} sites but the survey found only "
+                f"{n_atoms_seen} adatoms: deposit more or build a smaller design"
+            )
+
+    # -- one iteration ----------------------------------------------------------------------------------
+    def _filled(self) -> tuple[np.ndarray, np.ndarray]:
+        """For each site, the adatom on it (index), −1 (open) or −2 (given up, no adatom near it); and a mask of
+        adatoms that fill a site. A site given up keeps the adatom nearest to it (within 0.35 nm) as it is."""
+        tol = self._site_tolerance()
+        fill = np.full(len(self.sites), -1)
+        on = np.zeros(len(self.atoms), dtype=bool)
+        given_up = self.site_attempts >= self.cfg.max_attempts_per_site
+        if len(self.atoms) == 0:
+            fill[given_up] = -2
+            return fill, on
+        d = np.linalg.norm(self.sites[:, None] - self.atoms[None], axis=2)
+        for s in np.argsort(d.min(axis=1)):
+            a = int(np.argmin(np.where(on, np.inf, d[s])))
+            lim = 0.35 if given_up[s] else tol
+            if d[s, a] <= lim and not on[a]:
+                fill[s] = a
+                on[a] = True
+        fill[(fill == -1) & given_up] = -2
+        return fill, on
+
+    def _obstacles(self, atom_idx: int) -> tuple[np.ndarray, np.ndarray]:
+        """Every other adatom (safety radius) and every cluster (0.3 nm more: its extent is uncertain)."""
+        others = np.delete(self.atoms, atom_idx, axis=0)
+        c = np.concatenate([others, self.clusters]) if len(self.clusters) else others
+        r = np.concatenate([np.full(len(others), self.cfg.safety_radius_nm),
+                            np.full(len(self.clusters), self.cfg.safety_radius_nm + 0.3)])
+        return c, r
+
+    def _plan(self, atom_idx: int, goal: np.ndarray, call: int):
+        c, r = self._obstacles(atom_idx)
+        kw = {}
+        if self.cfg.planner == "rrt":
+            kw["rng"] = np.random.default_rng([self.cfg.rrt_seed, call])
+        return plan_path(self.atoms[atom_idx], goal, c, r, self.cfg.planner, **kw)
+
+    def _park_goal(self, atom_idx: int, call: int):
+        """A nearby spot outside the keep-clear zone and away from other adatoms, with its path (or None)."""
+        x = self.atoms[atom_idx]
+        others, _ = self._obstacles(atom_idx)
+        cands = []
+        for r in (0.6, 0.9, 1.2, 1.5, 1.9, 2.5, 3.2, 4.0):
+            t = np.arange(36) * 2 * math.pi / 36
+            cands.append(x + r * np.stack([np.cos(t), np.sin(t)], 1))
+        c = np.concatenate(cands)
+        ds = np.min(np.linalg.norm(c[:, None] - self.sites[None], axis=2), axis=1)
+        do = np.min(np.linalg.norm(c[:, None] - others[None], axis=2), axis=1) if len(others) else np.full(len(c), np.inf)
+        ok = (ds >= self.cfg.keep_clear_nm + 0.2) & (do >= self.cfg.safety_radius_nm + 0.3)
+        order = np.lexsort((-ds, np.linalg.norm(c - x, axis=1)))
+        tried = 0
+        for k in order:
+            if not ok[k]:
+                continue
+            path = self._plan(atom_idx, c[k], call)
+            tried += 1
+            if path is not None:
+                return c[k], path
+            if tried >= 6:
+                break
+        return None, None
+
+    def step_plan(self) -> dict[str, Any] | None:
+        """Choose the next move: ``{"atom", "goal", "path", "kind", "site"}``, or None when nothing can move."""
+        with self.clock:
+            return self._step_plan()
+
+    def _step_plan(self) -> dict[str, Any] | None:
+        cfg = self.cfg
+        fill, on = self._filled()
+        open_sites = np.flatnonzero(fill == -1)
+        free = np.flatnonzero(~on)
+        call = self.n_manip
+        # Spare adatoms in the structure's keep-clear zone (after assignment) go first: they are in the way.
+        if len(open_sites) > len(free):
+            self.events.append(f"not enough adatoms: {len(open_sites)} open sites, {len(free)} free adatoms")
+            return None
+        pc = self._park_cost(self.atoms[free], self.sites)
+        extra = None
+        if self._last_site is not None and self._last_atom is not None and len(open_sites) and len(free):
+            # The adatom moved last continues to its site unless something else is now clearly better.
+            dist = np.linalg.norm(self.atoms[free] - self._last_atom, axis=1)
+            k = int(np.argmin(dist))
+            if dist[k] < 0.3 and self._last_site in open_sites:
+                extra = np.zeros((len(free), len(open_sites)))
+                extra[k, int(np.flatnonzero(open_sites == self._last_site)[0])] = -0.5
+        if len(open_sites):
+            asg = assign(self.atoms[free], self.sites[open_sites], cost=cfg.cost, max_segment_nm=cfg.max_segment_nm,
+                         tolerance_nm=self._site_tolerance(), park_cost=pc, extra_cost=extra)
+            pairs = [(int(free[a]), int(open_sites[s])) for s, a in enumerate(asg.atom_of_site)]
+            spare = free[asg.spare(len(free))]
+        else:
+            pairs, spare = [], free
+        parking = [int(i) for i in spare if self._park_cost(self.atoms[i:i + 1], self.sites)[0] > 0]
+        centroid = self.sites.mean(axis=0)
+        # Continue the move in progress first, then parking, then sites from the structure's centre outwards.
+        order: list[tuple[str, int, int]] = []
+        for i, s in pairs:
+            if self._last_site == s and self._last_atom is not None and np.linalg.norm(self.atoms[i] - self._last_atom) < 0.3:
+                order.insert(0, ("site", i, s))
+        order += [("park", i, -1) for i in parking]
+        order += sorted((("site", i, s) for i, s in pairs if ("site", i, s) not in order),
+                        key=lambda m: float(np.linalg.norm(self.sites[m[2]] - centroid)))
+        for kind, i, s in order:
+            if kind == "park":
+                goal, path = self._park_goal(i, call)
+            else:
+                goal = self.sites[s]
+                path = self._plan(i, goal, call)
+            if path is not None:
+                return {"atom": i, "goal": goal, "path": path, "kind": kind, "site": s}
+        return None
+
+    def execute(self, move: dict[str, Any]) -> dict[str, Any]:
+        """Do the first segment of a planned move: policy action, manipulation, local scan, log row."""
+        cfg = self.cfg
+        i = move["atom"]
+        x0 = self.atoms[i].copy()
+        others, _ = self._obstacles(i)
+        with self.clock:
+            way = split_path(move["path"].points_nm, cfg.max_segment_nm, others, cfg.clearance_nm, reach_nm=self.reach)
+        target = way[1]
+        final = len(way) == 2
+        atom_instr = x0 + self.drift
+        target_instr = target + self.drift
+        phys, action = self.driver.physical(target_instr - atom_instr)
+        start = atom_instr + phys["start_rel_nm"]
+        end = atom_instr + phys["end_rel_nm"]
+        # The tip must meet our adatom before any other: a tip start off the adatom that passes another one
+        # within capture range (0.22 nm + margin) is moved onto the adatom.
+        if (len(others) and np.linalg.norm(phys["start_rel_nm"]) > 1e-9
+                and segment_clearance_nm(start, atom_instr, others + self.drift).min() < 0.32):
+            start = atom_instr.copy()
+        manip = self.mic.lateral_manipulation(start, end, phys["bias_mV"], phys["conductance_uA_per_V"])
+        self.n_manip += 1
+        rec = {
+            "n": self.n_manip - 1, "kind": move["kind"], "site": int(move["site"]), "final": bool(final),
+            "atom_before_nm": x0.tolist(), "target_nm": target.tolist(),
+            "path_nm": move["path"].points_nm.tolist(), "segments_planned": len(way) - 1,
+            "tip_start_nm": start.tolist(), "tip_end_nm": end.tolist(), "bias_mV": phys["bias_mV"],
+            "conductance_uA_per_V": phys["conductance_uA_per_V"],
+            # simulator truth, for evaluation only (the builder never acts on it)
+            "dimer_true": (manip.metadata or {}).get("dimer_with") is not None,
+        }
+        mid = (atom_instr + target_instr) / 2
+        size = float(min(max(cfg.local_scan_nm, np.linalg.norm(target - x0) + 5.0), self.mic.limits.max_scan_size_nm))
+        region = ScanRegion(tuple(mid), size, math.ceil(size / cfg.pixel_nm))
+        try:
+            pos, clus, _ = self._scan_positions(region)
+        except BaseException:
+            # The manipulation happened: it goes into the log (outcome unknown) before the error goes on.
+            rec.update({"atom_after_nm": [math.nan, math.nan], "error_nm": math.nan, "lost": True,
+                        "drift_nm": self.drift.tolist()})
+            self._log_row(rec, action, manip, atom_instr, target_instr, np.full(2, math.nan))
+            self.moves.append(rec)
+            raise
+        n_before = len(self.atoms)
+        new, matched = self._update_from_local(pos, region, x0, clus)
+        # Where did our adatom go? The detection nearest the target among those that are not another adatom
+        # seen before; if every detection is one, ours did not move (or merged).
+        cand = new[~matched]
+        if len(cand):
+            after = cand[int(np.argmin(np.linalg.norm(cand - target, axis=1)))].copy()
+        elif len(new):
+            after = new[int(np.argmin(np.linalg.norm(new - x0, axis=1)))].copy()
+        else:
+            after = x0.copy()
+        # A broken hop chain leaves the adatom anywhere along the path; lost means nowhere near it.
+        lost = bool(segment_clearance_nm(x0, target, after[None])[0] > 0.5) or not len(new)
+        err = float(np.linalg.norm(after - target))
+        rec.update({"atom_after_nm": after.tolist(), "error_nm": err, "drift_nm": self.drift.tolist(), "lost": lost,
+                    "count_drop": bool(len(self.atoms) < n_before)})
+        self._log_row(rec, action, manip, atom_instr, target_instr, after + self.drift)
+        self.moves.append(rec)
+        self._last_atom = after
+        self._last_site = int(move["site"]) if move["kind"] == "site" else None
+        if move["kind"] == "site" and final:
+            self.site_attempts[int(move["site"])] += 1
+            if self.site_attempts[int(move["site"])] == cfg.max_attempts_per_site:
+                self.events.append(f"site {move['site']}: given up after {cfg.max_attempts_per_site} final moves")
+        if lost:
+            self.events.append(f"manipulation {rec['n']}: adatom not found near its target; re-surveying")
+            self._resurvey()
+        return rec
+
+    def _log_row(self, rec, action, manip, atom_instr, target_instr, after_instr) -> None:
+        if self.log is None:
+            return
+        from atomlib.env import reward_eq1
+
+        md = manip.metadata or {}
+        prev_err = float(np.linalg.norm(atom_instr - target_instr))
+        err = float(np.linalg.norm(after_instr - target_instr))
+        row = {
+            "source": str(md.get("backend", "unknown")), "episode": rec["n"], "step": 0, "tip": str(md.get("tip", "unknown")),
+            "target_x_nm": target_instr[0], "target_y_nm": target_instr[1],
+            "atom_before_x_nm": atom_instr[0], "atom_before_y_nm": atom_instr[1],
+            "atom_after_x_nm": after_instr[0], "atom_after_y_nm": after_instr[1],
+            "tip_start_x_nm": rec["tip_start_nm"][0], "tip_start_y_nm": rec["tip_start_nm"][1],
+            "tip_end_x_nm": rec["tip_end_nm"][0], "tip_end_y_nm": rec["tip_end_nm"][1],
+            "bias_mV": rec["bias_mV"], "conductance_uA_per_V": rec["conductance_uA_per_V"],
+            **{f"action_{k}": float(action[k]) for k in range(6)},
+            "reward": float(reward_eq1(prev_err, err, self.a_nm)) if math.isfinite(err) else math.nan,
+            "success": bool(err < self.a_nm / _SQRT3), "error_nm": err, "terminated": bool(err < self.a_nm / _SQRT3),
+            "truncated": not bool(err < self.a_nm / _SQRT3),
+            "adatom_lost": rec["lost"], "scanned": True, "n_scans": 1, "timestamp_s": time.time(),
+        }
+        tb, ta = md.get("true_before_nm"), md.get("true_after_nm")
+        if tb is not None and ta is not None and len(tb):
+            j = md.get("moved_index")
+            if j is None:
+                j = int(np.argmin(np.linalg.norm(np.asarray(tb) - atom_instr, axis=1)))
+            row.update({"true_atom_before_x_nm": tb[j][0], "true_atom_before_y_nm": tb[j][1],
+                        "true_atom_after_x_nm": ta[j][0], "true_atom_after_y_nm": ta[j][1],
+                        "true_error_nm": float(np.linalg.norm(np.asarray(ta[j]) - target_instr))})
+        if "n_hops" in md:
+            row["true_n_hops"] = int(md["n_hops"])
+        self.log.append_episode([row], [manip.current_A])
+
+    def _resurvey(self) -> None:
+        lo, hi = self._work_box()
+        pos, clus, _ = self.survey(lo + self.drift, hi + self.drift)
+        self._match_survey(pos, clus)
+
+    def _work_box(self) -> tuple[np.ndarray, np.ndarray]:
+        lo, hi = self.design.bounding_box_nm(self.center)
+        m = self.cfg.survey_margin_nm
+        return lo - m, hi + m
+
+    # -- state ---------------------------------------------------------------------------------------------
+    def _state(self) -> dict[str, Any]:
+        return {
+            "version": 1, "design": self.design.name, "center_nm": self.center.tolist(), "config": asdict(self.cfg),
+            "sites_nm": self.sites.tolist(), "ideal_sites_nm": self.ideal_sites.tolist(),
+            "atoms_nm": self.atoms.tolist(), "clusters_nm": self.clusters.tolist(), "drift_nm": self.drift.tolist(),
+            "blob_reference": asdict(self.blob_ref) if self.blob_ref is not None else None,
+            "registry": self.registry.to_dict() if self.registry is not None else None,
+            "manipulations": self.n_manip, "scans": self.n_scans, "planning_s": self.clock.cpu_s,
+            "planning_wall_s": self.clock.wall_s,
+            "placement": self.placement_info, "moves": self.moves, "events": self.events, "status": self.status,
+            "site_attempts": self.site_attempts.tolist(),
+            "error": self.error, "error_traceback": self.error_traceback,
+        }
+
+    def save(self) -> None:
+        """Write the plan and progress (atomically) next to the episode log."""
+        if self.out_dir is not None:
+            _write_json_atomic(self.out_dir / "build_state.json", self._state())
+
+    def _load(self) -> None:
+        st = json.loads((self.out_dir / "build_state.json").read_text())
+        if st.get("design") != self.design.name:
+            raise BuildError(f"{self.out_dir} holds a build of {st.get('design')!r}, not {self.design.name!r}")
+        self.sites = np.asarray(st["sites_nm"], float).reshape(-1, 2)
+        self.ideal_sites = np.asarray(st["ideal_sites_nm"], float).reshape(-1, 2)
+        self.atoms = np.asarray(st["atoms_nm"], float).reshape(-1, 2)
+        self.clusters = np.asarray(st.get("clusters_nm", []), float).reshape(-1, 2)
+        if st.get("blob_reference"):
+            self.blob_ref = BlobReference(**st["blob_reference"])
+        self.drift = np.asarray(st["drift_nm"], float)
+        self.registry = RegistryEstimate.from_dict(st["registry"]) if st.get("registry") else None
+        self.n_scans = int(st["scans"])
+        self.clock = _PlanningClock(float(st["planning_s"]), float(st.get("planning_wall_s", st["planning_s"])))
+        self.placement_info = dict(st["placement"])
+        self.moves = list(st["moves"])
+        self.site_attempts = np.asarray(st.get("site_attempts", np.zeros(len(self.sites))), dtype=int)
+        self.events = list(st["events"])
+        # The log is the record of what the microscope did; the state may lag it by the manipulation in flight.
+        self.n_manip = max(int(st["manipulations"]), len(self.log) if self.log is not None else 0)
+        if self.n_manip > len(self.moves):
+            self.events.append(f"resumed: {self.n_manip - len(self.moves)} manipulation(s) logged after the last saved plan")
+
+    # -- the whole build ------------------------------------------------------------------------------------
+    def run(self) -> BuildResult:
+        """Build the design (or continue it); returns the result. Errors after the first move end the build as
+        ``aborted`` with the log and the plan saved; errors before it raise :class:`BuildError`."""
+        cfg = self.cfg
+        budget = cfg.max_manipulations or 3 * self.design.n_sites
+        t_wall = time.perf_counter()
+        lo, hi = self._work_box()
+        self.check_design()
+        for region in self._tiles(lo, hi):
+            try:
+                self.mic.limits.check_scan(region, self.scan_bias)  # refuse before anything is scanned or moved
+            except SafetyError as exc:
+                raise BuildError(f"the survey of the build area cannot be scanned: {exc}") from None
+        if self.resume and self.out_dir is not None and (self.out_dir / "build_state.json").exists():
+            self._load()
+            pos, clus, scans = self.survey(lo + self.drift, hi + self.drift)
+            self._match_survey(pos, clus)
+            self.events.append(f"resumed after {self.n_manip} manipulations")
+        else:
+            pos, clus, scans = self.survey(lo, hi)
+            self.before_scans = scans
+            self.atoms = pos.copy()
+            self.clusters = clus.copy()
+            self.check_atoms(len(pos))
+            if cfg.registry != "none":
+                with self.clock:
+                    self.registry = estimate_registry(self.atoms, a_nm=self.a_nm)
+            with self.clock:
+                self.place()
+        self.status = "building"
+        self.save()
+        bar = tqdm(total=max(self.placement_info.get("moves_lower_bound", 1) + self.placement_info.get("parking_lower_bound", 0), 1),
+                   initial=min(self.n_manip, 10**9), desc=f"build {self.design.name}", unit="manip", file=sys.stderr,
+                   disable=not self.progress, mininterval=0.5)
+        stuck = 0
+        try:
+            while True:
+                fill, on = self._filled()
+                need_park = any(self._park_cost(self.atoms[~on], self.sites) > 0)
+                if (fill != -1).all() and not need_park:
+                    self.status = "complete" if (fill >= 0).all() else "partial"
+                    break
+                if self.n_manip >= budget:
+                    self.status = "partial"
+                    self.events.append(f"budget of {budget} manipulations spent")
+                    break
+                move = self.step_plan()
+                if move is None:
+                    stuck += 1
+                    if (fill != -1).all():
+                        self.status = "complete" if (fill >= 0).all() else "partial"
+                        self.events.append("spare adatoms left inside the keep-clear zone: no free spot to park them")
+                        break
+                    if stuck >= cfg.max_stuck:
+                        self.status = "partial"
+                        self.events.append("no plannable move left (sites blocked or enclosed)")
+                        break
+                    self._resurvey()
+                    continue
+                stuck = 0
+                self.execute(move)
+                if self.checkpoint_fn is not None:
+                    self.checkpoint_fn(self.n_manip)
+                self.save()
+                bar.total = max(bar.total, bar.n + 1)
+                bar.update(1)
+        except KeyboardInterrupt:
+            self.status = "interrupted"
+            self.save()
+            bar.close()
+            raise
+        except Exception as exc:  # noqa: BLE001 - any failure mid-build ends it as reported, never loses the log
+            import traceback
+
+            self.status = "aborted"
+            self.error = f"{type(exc).__name__}: {exc}"
+            self.events.append(f"aborted: {self.error}")
+            self.error_traceback = traceback.format_exc(limit=-4)
+        bar.close()
+        try:
+            lo2, hi2 = self._work_box()
+            pos, clus, scans = self.survey(lo2 + self.drift, hi2 + self.drift)
+            self.after_scans = scans
+            self._update_from_local(pos, self._everything(pos), None, clus)
+        except (SafetyError, VisionError, RuntimeError, ValueError) as exc:
+            self.events.append(f"final survey failed: {exc}")
+        self.save()
+        summary = self.summary(time.perf_counter() - t_wall)
+        if self.out_dir is not None:
+            _write_json_atomic(self.out_dir / "build_result.json", summary)
+        return BuildResult(summary, self.before_scans, self.after_scans, self.moves, self.sites.copy(), self.drift.copy(),
+                           self.design)
+
+    # -- report ----------------------------------------------------------------------------------------------
+    def summary(self, wall_s: float = math.nan) -> dict[str, Any]:
+        """The JSON summary (observed numbers, and the simulator's truth where the backend knows it)."""
+        tol = self._site_tolerance()
+        fill, _ = self._filled()
+        thr = self.a_nm / _SQRT3
+        out: dict[str, Any] = {
+            "design": self.design.name, "atoms": int(self.design.n_sites), "status": self.status, "error": self.error,
+            "manipulations": int(self.n_manip), "scans": int(self.n_scans), "planning_s": round(self.clock.cpu_s, 4),
+            "planning_wall_s": round(self.clock.wall_s, 4),
+            "wall_s": round(wall_s, 3), "adatoms_seen": len(self.atoms),
+            "observed_filled_fraction": float((fill >= 0).mean()) if len(fill) else 0.0,
+            "site_tolerance_nm": tol, "registry_mode": self.cfg.registry, "planner": self.cfg.planner,
+            "cost": self.cfg.cost, **{k: v for k, v in self.placement_info.items() if not isinstance(v, np.ndarray)},
+            "events": list(self.events),
+        }
+        out["adatom_count_drops"] = int(sum(1 for m in self.moves if m.get("count_drop")))
+        out["moves_final"] = int(sum(1 for m in self.moves if m.get("final")))
+        if self.registry is not None:
+            out["registry"] = {k: v for k, v in self.registry.to_dict().items()}
+        if isinstance(self.mic, GroundTruth) and len(self.sites):
+            truth = self.mic.true_adatom_positions_nm()
+            sites_instr = self.sites + self.drift
+            d = np.linalg.norm(sites_instr[:, None] - truth[None], axis=2)
+            # Each site's adatom: one-to-one (Hungarian) so that one adatom cannot count for two sites.
+            from scipy.optimize import linear_sum_assignment
+
+            r, c = linear_sum_assignment(d)
+            err = d[r, c]
+            near = getattr(self.mic, "true_nearest_site_nm", None)
+            on_site = []
+            if near is not None:
+                for s_i, t_j in zip(r, c):
+                    on_site.append(bool(np.linalg.norm(near(sites_instr[s_i]) - truth[t_j]) < 0.01))
+            ideal_err = np.linalg.norm(self.ideal_sites[r] + self.drift - truth[c], axis=1)
+            pair = np.linalg.norm(truth[:, None] - truth[None], axis=2)
+            pair[np.diag_indices(len(truth))] = np.inf
+            out.update({
+                "placed_fraction": float((err < thr).mean()),
+                "all_within_a_over_sqrt3": bool((err < thr).all()),
+                "mean_site_error_nm": float(err.mean()),
+                "max_site_error_nm": float(err.max()),
+                "mean_ideal_site_error_nm": float(ideal_err.mean()),
+                "on_design_site_fraction": float(np.mean(on_site)) if on_site else None,
+                "dimers_formed": int(sum(1 for m in self.moves if m.get("dimer_true"))),
+                "true_pairs_closer_than_a": int((pair < self.a_nm - 1e-6).sum() // 2),
+                "drift_error_nm": float(np.linalg.norm(self.drift - getattr(self.mic, "drift_offset_nm", self.drift))),
+            })
+            lat = getattr(self.mic, "lattice", None)
+            if lat is not None and self.registry is not None:
+                # The estimate lives in the surface frame (the instrument frame at the survey); the truth moved
+                # with the drift since: compare at the survey time.
+                t_lat = Lattice(lat.a_nm, lat.orientation_rad, tuple(np.asarray(lat.offset_nm)))
+                est = Lattice(self.registry.a_nm, self.registry.orientation_rad,
+                              tuple(np.asarray(self.registry.offset_nm) + self.drift - getattr(self.mic, "drift_offset_nm", 0.0)))
+                cmp = compare_lattices(est, t_lat, self.sites + self.drift - getattr(self.mic, "drift_offset_nm", 0.0))
+                out["registry_vs_truth"] = cmp
+                out["true_orientation_rad"] = float(lat.orientation_rad)
+        disp = np.array([np.subtract(m["atom_after_nm"], m["atom_before_nm"]) for m in self.moves]) if self.moves else None
+        if disp is not None and len(disp) >= 10:
+            try:
+                o, _score, n = orientation_from_displacements(disp, self.a_nm)
+                out["displacement_orientation_rad"] = o
+                out["displacement_orientation_n"] = n
+                lat = getattr(self.mic, "lattice", None)
+                if lat is not None:
+                    dd = (o - lat.orientation_rad) % (math.pi / 3)
+                    out["displacement_orientation_error_mrad"] = 1e3 * (dd - math.pi / 3 if dd > math.pi / 6 else dd)
+            except ValueError:
+                pass
+        return out
+
+
+def _dedupe(pos: np.ndarray, min_nm: float, prefer_last: int = 0) -> np.ndarray:
+    """Drop points closer than ``min_nm`` to an earlier kept one; the last ``prefer_last`` points (a new scan) are
+    considered first, so they win over the old positions they replace."""
+    n = len(pos)
+    if n < 2:
+        return pos
+    order = np.r_[np.arange(n - prefer_last, n), np.arange(n - prefer_last)]
+    close = np.linalg.norm(pos[:, None] - pos[None], axis=2) < min_nm
+    keep = np.zeros(n, dtype=bool)
+    for i in order:
+        if not (close[i] & keep).any():
+            keep[i] = True
+    return pos[keep]
+
+
+def _open_log(path: Path):
+    """The episode log (:class:`atomlib.data.store.EpisodeLog`: append-only, crash-safe Parquet)."""
+    from atomlib.data.store import EpisodeLog
+
+    return EpisodeLog(path)
+
+
+# -- the command ---------------------------------------------------------------------------------------------
+
+
+def run_build(design: str | Design = "kagome42", policy: Any = "baseline", tip: str = "tip1", seed: int = 0, *,
+              out_dir: str | os.PathLike | None = None, resume: bool = False, n_atoms: int | None = None,
+              config: BuildConfig | None = None, progress: bool = True, deposit_margin_nm: float = 2.0,
+              return_result: bool = False, crash_after: int | None = None) -> dict[str, Any] | BuildResult:
+    """Build a design on the simulated microscope from randomly deposited adatoms; the CLI's ``build`` command.
+
+    ``n_atoms`` adatoms (default 1.5 × the design's sites) are deposited uniformly over the design's bounding box
+    enlarged by ``deposit_margin_nm`` on each side (``SimulatedMicroscope.deposit_random``), then the design is
+    built with ``policy`` (``baseline``, ``tuned``, a checkpoint path or a policy object) on tip ``tip``.
+    With ``out_dir`` the episode log, the plan and a pickle of the simulator (standing in for the physical
+    sample, which survives a crash) are written after every manipulation; ``resume=True`` continues from them.
+    ``crash_after`` raises a RuntimeError after that many manipulations, to test resuming.
+
+    Returns the JSON summary (or the :class:`BuildResult` with ``return_result``).
+    """
+    from atomlib.sim.microscope import SimulatedMicroscope
+
+    d = get_design(design)
+    cfg = config or BuildConfig()
+    out = Path(out_dir) if out_dir is not None else None
+    sim_path = out / "microscope.pkl" if out is not None else None
+    if resume:
+        if sim_path is None or not sim_path.exists():
+            raise BuildError(f"nothing to resume in {out_dir!r}: no microscope.pkl")
+        with open(sim_path, "rb") as f:
+            payload = pickle.load(f)
+        mic, done = payload["microscope"], int(payload["manipulations"])
+        log = _open_log(out / "log")
+        if len(log) > done:
+            # The sample's pickle lags the log by the manipulation in flight: that row never happened for it.
+            log.supersede(done)
+            st_path = out / "build_state.json"
+            st = json.loads(st_path.read_text())
+            st["manipulations"] = min(int(st["manipulations"]), done)
+            st["moves"] = st["moves"][:done]
+            _write_json_atomic(st_path, st)
+    else:
+        mic = SimulatedMicroscope(tip=tip, seed=seed)
+        n = int(n_atoms) if n_atoms is not None else math.ceil(1.5 * d.n_sites)
+        lo, hi = d.bounding_box_nm()
+        mic.deposit_random(n, lo - deposit_margin_nm, hi + deposit_margin_nm)
+
+    def checkpoint(k: int) -> None:
+        if sim_path is not None:
+            tmp = sim_path.with_name(f".{sim_path.name}.tmp-{os.getpid()}")
+            with open(tmp, "wb") as f:
+                pickle.dump({"microscope": mic, "manipulations": k}, f)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, sim_path)
+        if crash_after is not None and k >= crash_after:
+            raise SimulatedCrash(f"injected crash after {k} manipulations")
+
+    if out is not None and not resume:
+        out.mkdir(parents=True, exist_ok=True)
+    b = Builder(mic, d, policy, cfg, out_dir=out, resume=resume, progress=progress, checkpoint_fn=checkpoint,
+                tip=tip, seed=seed)
+    if out is not None and not resume:
+        checkpoint(0)
+    res = b.run()
+    res.summary.update({"policy": policy if isinstance(policy, str) else type(policy).__name__, "tip": tip,
+                        "seed": seed, "adatoms_deposited": int(n_atoms if n_atoms is not None else math.ceil(1.5 * d.n_sites))})
+    return res if return_result else res.summary
+
+
+class SimulatedCrash(BaseException):
+    """Raised by ``run_build(crash_after=...)`` to stand for a crash mid-build (not caught like an error)."""
+
+
+def add_build_parser(subparsers) -> Any:
+    """Register ``build`` on the CLI's subparsers; the handler returns the JSON summary."""
+    from atomlib.sim.presets import TIP_PRESETS
+
+    p = subparsers.add_parser("build", help="build a design from randomly deposited adatoms on the simulator; prints JSON")
+    p.add_argument("--design", default="kagome42", help="design name (kagome42, kagome_unit, line10, ring12, honeycomb, lieb)")
+    p.add_argument("--policy", default="baseline", help="baseline, tuned, or a trained agent's checkpoint folder")
+    p.add_argument("--tip", default="tip1", choices=sorted(TIP_PRESETS) + ["random"], help="simulated tip condition")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="folder for the episode log and the plan (resumable)")
+    p.add_argument("--resume", action="store_true", help="continue the build in --out")
+    p.add_argument("--n-atoms", type=int, default=None, help="adatoms to deposit (default 1.5 × the design)")
+    p.add_argument("--registry", default="lattice", choices=["lattice", "snap", "none"])
+    p.add_argument("--planner", default="exact", choices=["exact", "rrt"])
+    p.add_argument("--cost", default="manipulations", choices=["manipulations", "distance"])
+    p.add_argument("--no-align", action="store_true", help="keep the nominal placement (the paper's)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    def handler(args) -> dict[str, Any]:
+        cfg = BuildConfig(registry=args.registry, planner=args.planner, cost=args.cost, align=not args.no_align)
+        return run_build(args.design, args.policy, args.tip, args.seed, out_dir=args.out, resume=args.resume,
+                         n_atoms=args.n_atoms, config=cfg, progress=not args.quiet)
+
+    p.set_defaults(func=handler)
+    return p
