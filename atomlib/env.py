@@ -42,7 +42,8 @@ class AtomManipulationEnv(gym.Env):
 
     The env drives any :class:`~atomlib.drivers.base.Microscope` backend (the calibrated simulator by default).
     It sees the surface only through scans: after every manipulation it scans and locates the adatom with
-    :mod:`atomlib.vision`. Ground truth from a simulated backend goes into ``info`` for evaluation only.
+    :mod:`atomlib.vision` (or, given a ``scan_policy``, only when the policy asks; see "Scans" below). Ground
+    truth from a simulated backend goes into ``info`` for evaluation only.
 
     ## Observation space (``Dict``, all nm, relative to the adatom's position at reset)
 
@@ -76,6 +77,18 @@ class AtomManipulationEnv(gym.Env):
     ``terminated`` when ε < a/√3 (success); ``truncated`` after ``max_steps`` manipulations (N = 5) or when
     the adatom cannot be found in the scan any more (``info["adatom_lost"]``).
 
+    ## Scans
+
+    Without a ``scan_policy`` the env scans after every manipulation. With one (an
+    :class:`~atomlib.classifier.ScanPolicy`, the paper's rule) it asks the policy after each manipulation,
+    passing the recorded current trace and ``episode_end=True`` on the N-th step; when the policy says no
+    scan, the adatom is taken to be where it was (observation unchanged, reward −1 + 0, never a success:
+    success is only declared from a scan). ``info`` then carries ``scanned``, ``classifier_prob``,
+    ``scan_reason`` and ``formula_moved``. With the policy's ``learn``, every scan that follows a scanned
+    state labels the trace (moved if the observed displacement > 0.1 nm) for the classifier's continued
+    training. With its ``reuse_end_scan``, an unseeded reset right after an episode that ended with a scan
+    takes the adatom position from that scan instead of scanning again.
+
     ## Start state
 
     At reset the env scans a frame centred on the adatom's last known position, locates it and draws a target
@@ -94,10 +107,13 @@ class AtomManipulationEnv(gym.Env):
     initial_frame_nm : centre of the first scan (where the adatom is), nm; later frames follow the adatom.
     fast : skip rendering and vision and observe the true position plus Gaussian noise (``fast_noise_nm``);
         only for sweeps on a backend that knows the truth. Off by default.
+    scan_policy : when to scan after a manipulation (:class:`~atomlib.classifier.ScanPolicy`); None (default):
+        after every one.
 
     ## Version history
 
-    v0: the paper's task (Eq. 1 reward, 6-D action, N = 5).
+    v0: the paper's task (Eq. 1 reward, 6-D action, N = 5); the optional ``scan_policy`` leaves the default
+    (scan after every manipulation) as it was.
     """
 
     metadata = {"render_modes": []}
@@ -120,6 +136,7 @@ class AtomManipulationEnv(gym.Env):
         initial_frame_nm=(0.0, 0.0),
         fast: bool = False,
         fast_noise_nm: float = 0.01,
+        scan_policy: Any | None = None,
     ) -> None:
         super().__init__()
         self.species = get_species(species)
@@ -164,6 +181,11 @@ class AtomManipulationEnv(gym.Env):
         self._target = None
         self._frame_center = None
         self._steps = 0
+        if scan_policy is not None and not callable(getattr(scan_policy, "decide", None)):
+            raise TypeError(f"scan_policy needs a decide(current_A, episode_end=...) method, got {type(scan_policy).__name__}")
+        self.scan_policy = scan_policy
+        self._fresh = False  # the current observation comes from a scan after the last manipulation (or reset)
+        self._end_scanned = False  # the last episode ended with a scan that found the adatom
 
     # -- helpers ------------------------------------------------------------------------------------------
     def action_to_physical(self, action) -> dict[str, Any]:
@@ -241,16 +263,28 @@ class AtomManipulationEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Scan, locate the adatom, draw a new target. ``options``: ``target_rel_nm`` fixes the target."""
         super().reset(seed=seed)
+        reuse = bool(self.scan_policy is not None and getattr(self.scan_policy, "reuse_end_scan", False)
+                     and self._end_scanned and self._atom is not None)
+        self._end_scanned = False
         if seed is not None and self._owns_backend:
             # The env built this simulator: a seeded reset restarts it, so the same seed gives the same episode.
             self.backend.restart(int(self.np_random.integers(2**63)))
             self._atom = None
+            reuse = False
+        if seed is not None and callable(getattr(self.scan_policy, "reseed", None)):
+            # Same seed, same random verification scans; derived from the seed itself, so the env's own
+            # stream (targets, restarts) is consumed exactly as without a scan policy.
+            self.scan_policy.reseed(np.random.SeedSequence([int(seed), 0x5CA9]))
         if self._atom is None:
             self._frame_center = self.initial_frame_nm.copy()
         else:
             self._frame_center = self._atom.copy()
         near = self._frame_center.copy()
-        atom, n_scans = self._observe(near, [])
+        if reuse:
+            # Nothing happened since the episode-end scan: its adatom position is as good as a new scan's.
+            atom, n_scans = self._atom.copy(), 0
+        else:
+            atom, n_scans = self._observe(near, [])
         if atom is None:
             raise RuntimeError(
                 f"no adatom found in the {self.scan_size_nm} nm frame at {self._frame_center.tolist()} nm; "
@@ -273,6 +307,9 @@ class AtomManipulationEnv(gym.Env):
         self._error = float(np.linalg.norm(self._atom - self._target))
         info = {"error_nm": self._error, "scans": n_scans, "target_nm": self._target.copy(),
                 "adatom_nm": self._atom.copy(), **self._truth_info()}
+        if self.scan_policy is not None:
+            info["reused_end_scan"] = reuse
+        self._fresh = True
         return self._obs(), info
 
     def step(self, action):
@@ -284,20 +321,36 @@ class AtomManipulationEnv(gym.Env):
         prev_achieved = self._rel(self._atom)
         manip = self.backend.lateral_manipulation(start, end, phys["bias_mV"], phys["conductance_uA_per_V"])
         self._steps += 1
-        atom, n_scans = self._observe(self._atom, [end])
-        lost = atom is None
-        if not lost:
-            self._atom = atom
-        prev_error = self._error
+        decision = None
+        if self.scan_policy is None:
+            do_scan = True
+        else:
+            # The N-th step ends the episode whatever the trace says: scan, so the outcome is measured.
+            decision = self.scan_policy.decide(manip.current_A, episode_end=self._steps >= self.max_steps)
+            do_scan = bool(decision.scan)
+        before = self._atom.copy()
+        if do_scan:
+            atom, n_scans = self._observe(self._atom, [end])
+            lost = atom is None
+            if not lost:
+                self._atom = atom
+                if decision is not None and self._fresh and getattr(self.scan_policy, "learn", False):
+                    # A label only when the position before came from a scan too: after a skipped scan the
+                    # displacement may belong to an earlier manipulation.
+                    thr = getattr(self.scan_policy, "moved_threshold_nm", 0.1)
+                    self.scan_policy.record(manip.current_A, bool(np.linalg.norm(atom - before) > thr))
+        else:
+            atom, n_scans, lost = before, 0, False  # the paper's rule: the state is taken as unchanged
         self._error = float(np.linalg.norm(self._atom - self._target))
         obs = self._obs()
         info = {
             "prev_achieved_goal": prev_achieved,
             "error_nm": self._error,
-            "is_success": bool(self._error < self.threshold_nm and not lost),
+            "is_success": bool(do_scan and self._error < self.threshold_nm and not lost),
             "adatom_lost": lost,
             "scans": n_scans,
-            "scanned": n_scans > 0,
+            # fast mode observes without rendering a frame: "scanned" is then the decision to observe
+            "scanned": n_scans > 0 if decision is None else do_scan,
             "tip_start_nm": start, "tip_end_nm": end,
             "bias_mV": phys["bias_mV"], "conductance_uA_per_V": phys["conductance_uA_per_V"],
             "target_nm": self._target.copy(), "adatom_nm": self._atom.copy(),
@@ -305,9 +358,18 @@ class AtomManipulationEnv(gym.Env):
             "manipulation_metadata": {k: v for k, v in manip.metadata.items() if k in ("n_hops", "events", "tip")},
             **self._truth_info(),
         }
-        reward = -2.0 if lost else float(reward_eq1(prev_error, self._error, self.a_nm))
+        if decision is not None:
+            # NaN, not None, where there is no CNN verdict: the episode log's float column (data/schema.py)
+            info["classifier_prob"] = math.nan if decision.probability is None else float(decision.probability)
+            info["scan_reason"] = decision.reason
+            info["formula_moved"] = decision.formula_moved
+        # Through compute_reward on the observed (relative) goals, so a replayed transition gets the very same
+        # float (SB3's check_env compares them exactly; absolute and relative coordinates differ by rounding).
+        reward = -2.0 if lost else float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
         terminated = bool(info["is_success"])
         truncated = bool(not terminated and (self._steps >= self.max_steps or lost))
+        self._fresh = do_scan and not lost
+        self._end_scanned = bool((terminated or truncated) and do_scan and not lost)
         return obs, reward, terminated, truncated, info
 
     def compute_reward(self, achieved_goal, desired_goal, info):

@@ -1,0 +1,970 @@
+"""Did the adatom move? The current-trace classifier and the scan decision (the paper's Methods).
+
+STM scans are the slowest part of an experiment. The paper skips the scan after a manipulation when the
+tunnelling current recorded during it says the adatom probably stayed put. Three pieces, as in the paper:
+
+* :class:`MovementClassifier` — the 1-D CNN: the trace is standardised and repeated/truncated to 2048 samples;
+  two convolutions (kernel 64, stride 2), each followed by max-pooling (kernel 4, stride 2) and dropout 0.1;
+  a fully connected layer with a sigmoid; Adam, learning rate 10⁻³, minibatch 64. Pretrained on ~10 000
+  labelled traces of an earlier experiment (simulated here by :func:`simulate_labelled_traces`, or the
+  published traces through :func:`dataset_from_arrays`), then trained on with new traces during RL
+  (:meth:`MovementClassifier.update`).
+* :class:`EmpiricalFormula` — movement when max dI/dτ ≥ c·σ(I), c in 2–5.
+* :class:`ScanPolicy` — scan when the CNN says moved, when the formula says moved, at random with probability
+  p (20–40 % in the paper), and when the episode ends; otherwise the state is taken as unchanged.
+  :class:`~atomlib.env.AtomManipulationEnv` takes one as ``scan_policy=``.
+
+Departures from the paper, each on purpose:
+
+* Traces longer than 2048 samples (tip paths over ~2 nm) are cut into overlapping 2048-sample windows that
+  cover the whole trace and the prediction is the largest window probability ("windows", the default);
+  plain truncation (``long_traces="truncate"``, the paper) loses the hops at the end of the path. Training
+  uses the same max over windows (a multiple-instance loss), so training and inference agree.
+* The network outputs a logit; the sigmoid is applied in :meth:`MovementClassifier.predict_proba` and inside
+  the loss (``BCEWithLogitsLoss``), which is the same model and numerically safer.
+* The formula's derivative is the central difference (``numpy.gradient``). The one-sided difference doubles
+  the noise variance of dI/dτ, and with 1–3 % white noise it then fires on most traces without any hop at
+  c = 4 (measured in ``benchmarks/measure_classifier.py``).
+* The paper's published code used stride 4 and one channel; the channel count here is a parameter
+  (:class:`ClassifierConfig`), and inference always runs in eval mode (dropout off).
+
+Bad input (empty or too short traces, NaN/inf, integer or complex dtype, wrong shape, a flat trace) raises
+:class:`TraceError` in the classifier and the formula; :class:`ScanPolicy` turns it into the documented
+decision "scan" (``reason="invalid_trace"``): when the trace cannot be read, look.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from scipy.special import expit
+from torch import nn
+
+__all__ = [
+    "INPUT_SAMPLES",
+    "MIN_TRACE_SAMPLES",
+    "MOVED_THRESHOLD_NM",
+    "ClassifierConfig",
+    "EmpiricalFormula",
+    "MovementCNN",
+    "MovementClassifier",
+    "ScanDecision",
+    "ScanPolicy",
+    "TraceDataset",
+    "TraceError",
+    "classification_metrics",
+    "dataset_from_arrays",
+    "labels_from_positions",
+    "pretrain_classifier",
+    "simulate_labelled_traces",
+    "standardise_trace",
+    "trace_windows",
+    "validate_trace",
+]
+
+INPUT_SAMPLES = 2048
+"""The CNN's input length (the paper's), samples."""
+MIN_TRACE_SAMPLES = 32
+"""Shortest trace accepted, samples. Repeating fewer samples to 2048 makes a periodic signal the CNN has never
+seen; every simulated trace has ≥ 64 samples (0.064 nm of tip travel) and a real one has hundreds."""
+MOVED_THRESHOLD_NM = 0.1
+"""An adatom displaced by more than this between the scans before and after a manipulation moved, nm
+(below the 0.166 nm of one hop, above the 0.01–0.02 nm error of vision)."""
+
+_FORMAT = "atomlib.classifier"
+_FORMAT_VERSION = 1
+
+
+class TraceError(ValueError):
+    """A current trace the classifier cannot judge (empty, too short, not finite, wrong dtype or shape, flat)."""
+
+
+def validate_trace(trace: Any, *, min_samples: int = MIN_TRACE_SAMPLES) -> np.ndarray:
+    """Check one current trace and return it as a float64 1-D array (A).
+
+    Parameters
+    ----------
+    trace : 1-D array of floating-point current samples, A.
+    min_samples : fewest samples allowed.
+
+    Raises
+    ------
+    TraceError
+        Not a 1-D floating-point array, fewer than ``min_samples`` samples, any NaN or inf, or no variation at
+        all (a flat trace carries no information and cannot be standardised).
+    """
+    if isinstance(trace, torch.Tensor):
+        trace = trace.detach().cpu().numpy()
+    try:
+        arr = np.asarray(trace)
+    except (ValueError, TypeError) as exc:  # ragged nested lists and the like
+        raise TraceError(f"current trace must be a 1-D float array (A); could not read {type(trace).__name__}: {exc}") from None
+    if arr.dtype.kind != "f":
+        raise TraceError(
+            f"current trace must have a floating-point dtype (current in A), got dtype {arr.dtype}; "
+            "convert ADC counts to amperes first"
+        )
+    if arr.ndim != 1:
+        raise TraceError(f"current trace must be 1-D (samples,), got shape {arr.shape}")
+    if arr.size < min_samples:
+        raise TraceError(f"current trace has {arr.size} samples; at least {min_samples} are needed")
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        raise TraceError(
+            f"current trace has {int(bad.sum())} non-finite samples (NaN or inf), first at index {int(np.argmax(bad))}"
+        )
+    x = arr.astype(np.float64, copy=False)
+    # relative test: a constant trace has a rounding-level std of ~1e-16 of its mean, never a real noise floor
+    if not float(np.std(x)) > 1e-9 * abs(float(np.mean(x))):
+        raise TraceError(f"current trace is flat (every sample {x[0]!r} A): nothing to classify")
+    return x
+
+
+def standardise_trace(trace: Any, *, min_samples: int = MIN_TRACE_SAMPLES) -> np.ndarray:
+    """Zero mean, unit standard deviation (float32), spikes pointing up.
+
+    A trace recorded at negative bias has negative current; it is sign-flipped first so that a hop's spike is
+    a rise in |I| for either polarity.
+    """
+    x = validate_trace(trace, min_samples=min_samples)
+    if x.mean() < 0:
+        x = -x
+    return ((x - x.mean()) / x.std()).astype(np.float32)
+
+
+def trace_windows(z: np.ndarray, length: int = INPUT_SAMPLES, long_traces: str = "windows") -> np.ndarray:
+    """Fit a standardised trace to the CNN input: (n_windows, length) float32.
+
+    Shorter traces are repeated (numpy.resize) to ``length``, as in the paper. Longer ones are truncated to
+    the first ``length`` samples (``"truncate"``, the paper) or cut into ceil(n/length) evenly spaced,
+    overlapping windows that cover every sample (``"windows"``).
+    """
+    n = len(z)
+    if n <= length:
+        return np.resize(z, length)[None, :].astype(np.float32, copy=False)
+    if long_traces == "truncate":
+        return z[None, :length].astype(np.float32, copy=False)
+    if long_traces != "windows":
+        raise ValueError(f"long_traces must be 'windows' or 'truncate', got {long_traces!r}")
+    k = math.ceil(n / length)
+    starts = np.round(np.linspace(0, n - length, k)).astype(int)
+    return np.stack([z[s:s + length] for s in starts]).astype(np.float32, copy=False)
+
+
+def _as_trace_list(traces: Any) -> tuple[list[Any], bool]:
+    """One trace (1-D) or a batch (sequence of 1-D traces, or a 2-D array of rows) → (list, was_single)."""
+    if isinstance(traces, torch.Tensor):
+        traces = traces.detach().cpu().numpy()
+    if isinstance(traces, np.ndarray):
+        if traces.ndim == 1:
+            return [traces], True
+        if traces.ndim == 2:
+            return list(traces), False
+        raise TraceError(f"traces must be one 1-D trace or a batch (sequence or 2-D array), got shape {traces.shape}")
+    if isinstance(traces, (list, tuple)):
+        if len(traces) == 0:
+            raise TraceError("empty batch of traces (and an empty trace is not a trace either)")
+        if all(np.isscalar(t) for t in traces):
+            return [np.asarray(traces)], True  # a plain list of numbers: one trace
+        return list(traces), False
+    raise TraceError(f"traces must be a numpy array or a sequence of arrays, got {type(traces).__name__}")
+
+
+# -- the CNN --------------------------------------------------------------------------------------------------
+def _feature_samples(c: ClassifierConfig) -> int:
+    n = c.input_samples
+    for _ in range(2):
+        n = (n - c.kernel) // c.stride + 1
+        n = (n - c.pool_kernel) // c.pool_stride + 1
+    return n
+
+
+@dataclass(frozen=True)
+class ClassifierConfig:
+    """Architecture and training of the current-trace CNN (defaults: the paper's Methods)."""
+
+    input_samples: int = INPUT_SAMPLES
+    """Length every trace is repeated/truncated to, samples."""
+    channels: int = 8
+    """Feature maps of each convolution (the paper's published code used 1)."""
+    kernel: int = 64
+    """Convolution kernel size, samples."""
+    stride: int = 2
+    """Convolution stride, samples."""
+    pool_kernel: int = 4
+    """Max-pooling kernel, samples."""
+    pool_stride: int = 2
+    """Max-pooling stride, samples."""
+    dropout: float = 0.1
+    """Dropout probability after each pooling layer (training only)."""
+    learning_rate: float = 1e-3
+    """Adam learning rate of pretraining (the paper's)."""
+    update_learning_rate: float = 1e-4
+    """Adam learning rate of continued training. A converged network fine-tuned at 1e-3 on an RL run's skewed
+    labelled traces loses ~2 points of held-out TPR; 1e-4 keeps it (measured with the saved pretraining)."""
+    batch_size: int = 64
+    """Minibatch size, traces."""
+    epochs: int = 8
+    """Passes over the pretraining set."""
+    update_epochs: int = 2
+    """Passes over the new traces (plus as many remembered ones) in one :meth:`MovementClassifier.update`."""
+    memory_size: int = 1024
+    """Traces kept (a reservoir sample of everything trained on, saved with the weights) to mix into continued
+    training, so that it does not forget the pretraining."""
+    replay_ratio: int = 3
+    """Remembered traces mixed into an :meth:`MovementClassifier.update` per new trace."""
+    threshold: float = 0.5
+    """P(moved) at or above which :meth:`MovementClassifier.predict` says moved."""
+    long_traces: str = "windows"
+    """Traces longer than ``input_samples``: ``windows`` (max over covering windows) or ``truncate`` (paper)."""
+
+    def __post_init__(self) -> None:
+        for name in ("input_samples", "channels", "kernel", "stride", "pool_kernel", "pool_stride", "batch_size",
+                     "epochs", "update_epochs", "memory_size", "replay_ratio"):
+            v = getattr(self, name)
+            zero_ok = name in ("epochs", "update_epochs", "memory_size", "replay_ratio")
+            if not (isinstance(v, (int, np.integer)) and v >= (0 if zero_ok else 1)):
+                raise ValueError(f"ClassifierConfig.{name} must be a positive integer, got {v!r}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"ClassifierConfig.dropout must be in [0, 1), got {self.dropout!r}")
+        for name in ("learning_rate", "update_learning_rate"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"ClassifierConfig.{name} must be > 0, got {v!r}")
+        if not 0.0 < self.threshold < 1.0:
+            raise ValueError(f"ClassifierConfig.threshold must be in (0, 1), got {self.threshold!r}")
+        if self.long_traces not in ("windows", "truncate"):
+            raise ValueError(f"ClassifierConfig.long_traces must be 'windows' or 'truncate', got {self.long_traces!r}")
+        if _feature_samples(self) < 1:
+            raise ValueError(f"ClassifierConfig: input_samples={self.input_samples} is too short for the layers")
+
+
+class MovementCNN(nn.Module):
+    """conv(k 64, s 2) → ReLU → maxpool(4, 2) → dropout → conv → ReLU → maxpool → dropout → linear → logit.
+
+    Input (batch, samples) or (batch, 1, samples) of standardised current; output (batch,) logits of P(moved).
+    The paper does not name the activation; ReLU is the common choice.
+    """
+
+    def __init__(self, config: ClassifierConfig | None = None) -> None:
+        super().__init__()
+        c = config if config is not None else ClassifierConfig()
+        self.features = nn.Sequential(
+            nn.Conv1d(1, c.channels, c.kernel, stride=c.stride),
+            nn.ReLU(),
+            nn.MaxPool1d(c.pool_kernel, stride=c.pool_stride),
+            nn.Dropout(c.dropout),
+            nn.Conv1d(c.channels, c.channels, c.kernel, stride=c.stride),
+            nn.ReLU(),
+            nn.MaxPool1d(c.pool_kernel, stride=c.pool_stride),
+            nn.Dropout(c.dropout),
+        )
+        self.head = nn.Linear(c.channels * self.feature_samples(c), 1)
+
+    @staticmethod
+    def feature_samples(c: ClassifierConfig) -> int:
+        """Length of each feature map after the two conv + pool stages, samples (107 for the paper's)."""
+        return _feature_samples(c)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if x.dim() == 2:
+            x = x.unsqueeze(1)
+        return self.head(self.features(x).flatten(1)).squeeze(1)
+
+
+def classification_metrics(predicted: Any, labels: Any) -> dict[str, Any]:
+    """Accuracy, true-positive rate (moved, caught) and true-negative rate (stayed, let pass).
+
+    Rates of a class that is absent are None.
+    """
+    p = np.asarray(predicted, dtype=bool).ravel()
+    y = np.asarray(labels, dtype=bool).ravel()
+    if p.shape != y.shape:
+        raise ValueError(f"predicted has {p.size} entries, labels {y.size}")
+    n_pos, n_neg = int(y.sum()), int((~y).sum())
+    return {
+        "n": int(y.size), "n_moved": n_pos, "n_stayed": n_neg,
+        "accuracy": float(np.mean(p == y)) if y.size else None,
+        "tpr": float(np.mean(p[y])) if n_pos else None,
+        "tnr": float(np.mean(~p[~y])) if n_neg else None,
+    }
+
+
+def _torch_seed(rng: np.random.Generator) -> int:
+    return int(rng.integers(2**62))
+
+
+class MovementClassifier:
+    """The paper's current-trace CNN with its preprocessing, training, continued training and checkpoints.
+
+    Parameters
+    ----------
+    config : architecture and training hyper-parameters (the paper's by default; ``channels`` is free).
+    seed : seed of the classifier's own random streams (weights, shuffling, dropout, memory); the global
+        torch and numpy generators are neither used nor disturbed. Same seed and data → same weights.
+
+    Examples
+    --------
+    >>> clf, report = pretrain_classifier(n_traces=10_000, seed=0)      # doctest: +SKIP
+    >>> clf.predict_proba(manipulation.current_A)                        # doctest: +SKIP
+    0.998
+    """
+
+    def __init__(self, config: ClassifierConfig | None = None, *, seed: int | None = 0) -> None:
+        self.config = config if config is not None else ClassifierConfig()
+        self._rng = np.random.default_rng(seed)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(_torch_seed(self._rng))
+            self.model = MovementCNN(self.config)
+        self.model.eval()
+        self.optimizer = torch.optim.Adam(self.model.parameters(), lr=self.config.learning_rate)
+        self.n_trained = 0
+        """Traces seen in training so far (with repeats over epochs)."""
+        self.n_updates = 0
+        """Calls of :meth:`update` so far."""
+        self._mem_x: list[np.ndarray] = []  # remembered traces (windows), for continued training
+        self._mem_y: list[bool] = []
+        self._mem_seen = 0
+
+    # -- preprocessing ------------------------------------------------------------------------------------
+    def prepare(self, traces: Any) -> tuple[list[np.ndarray], bool]:
+        """Standardise and window each trace: a list of (n_windows, input_samples) float32 arrays."""
+        items, single = _as_trace_list(traces)
+        out = []
+        for i, t in enumerate(items):
+            try:
+                z = standardise_trace(t)
+            except TraceError as exc:
+                raise TraceError(f"trace {i}: {exc}" if not single else str(exc)) from None
+            out.append(trace_windows(z, self.config.input_samples, self.config.long_traces))
+        return out, single
+
+    # -- inference ----------------------------------------------------------------------------------------
+    def _logits(self, windows: list[np.ndarray], chunk: int = 512) -> np.ndarray:
+        """Per-trace logit: the largest window logit."""
+        flat = np.concatenate(windows)
+        owner = np.repeat(np.arange(len(windows)), [len(w) for w in windows])
+        self.model.eval()  # dropout off, whatever state training left it in
+        with torch.inference_mode():
+            out = np.concatenate([
+                self.model(torch.from_numpy(flat[i:i + chunk])).numpy() for i in range(0, len(flat), chunk)
+            ])
+        best = np.full(len(windows), -np.inf)
+        np.maximum.at(best, owner, out)
+        return best
+
+    def predict_proba(self, traces: Any) -> float | np.ndarray:
+        """P(the adatom moved) for one trace (a float) or a batch (an array).
+
+        Parameters
+        ----------
+        traces : one 1-D current trace (A), or a sequence of them (any lengths ≥ 32), or a 2-D array of rows.
+
+        Raises
+        ------
+        TraceError
+            On any trace that :func:`validate_trace` refuses (the message names it).
+        """
+        windows, single = self.prepare(traces)
+        p = expit(self._logits(windows))  # no overflow warning for very confident logits
+        return float(p[0]) if single else p
+
+    def predict(self, traces: Any) -> bool | np.ndarray:
+        """Whether the adatom moved: P(moved) ≥ ``config.threshold``."""
+        p = self.predict_proba(traces)
+        return bool(p >= self.config.threshold) if isinstance(p, float) else p >= self.config.threshold
+
+    def evaluate(self, traces: Any, labels: Any) -> dict[str, Any]:
+        """:func:`classification_metrics` of :meth:`predict` against ``labels`` (True = moved)."""
+        return classification_metrics(self.predict(traces), labels)
+
+    # -- training -----------------------------------------------------------------------------------------
+    def _train(self, windows: list[np.ndarray], labels: np.ndarray, epochs: int, lr: float) -> list[float]:
+        """Minibatch Adam on the multiple-instance loss (BCE of each trace's max window logit)."""
+        c = self.config
+        for g in self.optimizer.param_groups:
+            g["lr"] = lr
+        y_all = np.asarray(labels, dtype=np.float32)
+        n = len(windows)
+        frac = float(y_all.mean()) if n else 0.5
+        # Class-balanced weights: a set with few stays (a good tip) must not teach "always moved".
+        w_pos = 0.5 / frac if 0 < frac < 1 else 1.0
+        w_neg = 0.5 / (1 - frac) if 0 < frac < 1 else 1.0
+        w_pos, w_neg = min(w_pos, 10.0), min(w_neg, 10.0)
+        lengths = np.array([len(w) for w in windows])
+        losses = []
+        self.model.train()
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(_torch_seed(self._rng))  # dropout masks from the classifier's own stream
+            for _ in range(int(epochs)):
+                order = self._rng.permutation(n)
+                tot = 0.0
+                for s in range(0, n, c.batch_size):
+                    idx = order[s:s + c.batch_size]
+                    k = lengths[idx]
+                    x = torch.from_numpy(np.concatenate([windows[i] for i in idx]))
+                    owner = torch.from_numpy(np.repeat(np.arange(len(idx)), k))
+                    logit_w = self.model(x)
+                    if int(k.max()) == 1:
+                        logit = logit_w
+                    else:
+                        logit = torch.full((len(idx),), -torch.inf).scatter_reduce(0, owner, logit_w, "amax")
+                    y = torch.from_numpy(y_all[idx])
+                    weight = torch.where(y > 0.5, torch.tensor(w_pos), torch.tensor(w_neg))
+                    loss = nn.functional.binary_cross_entropy_with_logits(logit, y, weight=weight)
+                    self.optimizer.zero_grad(set_to_none=True)
+                    loss.backward()
+                    self.optimizer.step()
+                    tot += float(loss.detach()) * len(idx)
+                    self.n_trained += len(idx)
+                losses.append(tot / max(n, 1))
+        self.model.eval()
+        return losses
+
+    def _remember(self, windows: list[np.ndarray], labels: np.ndarray) -> None:
+        """Reservoir sampling into the memory used by :meth:`update`."""
+        m = self.config.memory_size
+        for w, y in zip(windows, labels):
+            self._mem_seen += 1
+            if len(self._mem_x) < m:
+                self._mem_x.append(w)
+                self._mem_y.append(bool(y))
+            else:
+                j = int(self._rng.integers(self._mem_seen))
+                if j < m:
+                    self._mem_x[j], self._mem_y[j] = w, bool(y)
+
+    @staticmethod
+    def _check_labels(labels: Any, n: int) -> np.ndarray:
+        y = np.asarray(labels)
+        if y.shape != (n,):
+            raise ValueError(f"need one label per trace: {n} traces, labels of shape {y.shape}")
+        if y.dtype.kind == "b":
+            return y.astype(bool)
+        if y.dtype.kind in "iuf" and np.all(np.isin(y, (0, 1))):
+            return y.astype(bool)
+        raise ValueError(f"labels must be booleans or 0/1 (1 = moved), got values {np.unique(y)[:5]!r}")
+
+    def fit(self, traces: Any, labels: Any | None = None, *, epochs: int | None = None) -> dict[str, Any]:
+        """Pretrain on labelled traces (a :class:`TraceDataset`, or traces and labels).
+
+        Returns ``{"loss_per_epoch": [...], "n_traces": n}``. The traces also seed the memory of
+        :meth:`update`.
+        """
+        if isinstance(traces, TraceDataset):
+            traces, labels = traces.traces, traces.labels
+        if labels is None:
+            raise ValueError("fit needs labels (or a TraceDataset)")
+        windows, single = self.prepare(traces)
+        if single:
+            windows = windows[:1]
+        y = self._check_labels(labels, len(windows))
+        losses = self._train(windows, y, self.config.epochs if epochs is None else epochs, self.config.learning_rate)
+        self._remember(windows, y)
+        return {"loss_per_epoch": losses, "n_traces": len(windows)}
+
+    def update(self, traces: Any, labels: Any, *, epochs: int | None = None) -> dict[str, Any]:
+        """Continued training on new labelled traces (during RL: the traces whose scan gave a label).
+
+        The new traces are mixed with ``replay_ratio`` times as many remembered ones (pretraining and earlier
+        updates): the labelled traces of an RL run are skewed (a good agent moves the adatom almost every
+        time, with long hop chains), and fine-tuning on them alone erodes what the classifier knows about
+        short moves (measured in ``benchmarks/measure_scan_policy_training.py``). Returns the loss per epoch.
+        """
+        windows, single = self.prepare(traces)
+        y = self._check_labels(labels if not single else np.atleast_1d(labels), len(windows))
+        k = min(len(self._mem_x), self.config.replay_ratio * len(windows))
+        if k:
+            pick = self._rng.choice(len(self._mem_x), size=k, replace=False)
+            mix_w = windows + [self._mem_x[i] for i in pick]
+            mix_y = np.concatenate([y, np.array([self._mem_y[i] for i in pick])])
+        else:
+            mix_w, mix_y = windows, y
+        losses = self._train(mix_w, mix_y, self.config.update_epochs if epochs is None else epochs,
+                             self.config.update_learning_rate)
+        self._remember(windows, y)
+        self.n_updates += 1
+        return {"loss_per_epoch": losses, "n_new": len(windows), "n_replayed": k}
+
+    # -- checkpoints --------------------------------------------------------------------------------------
+    def save(self, path: str | os.PathLike, *, include_memory: bool = True) -> Path:
+        """Write config, weights, optimizer state and (by default) the replay memory to ``path``.
+
+        A torch file without pickled code, written to a temp file and renamed. The memory (float16, ~4 MB for
+        1024 traces) lets a loaded classifier continue training without forgetting its pretraining.
+        """
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp")
+        blob: dict[str, Any] = {"format": _FORMAT, "version": _FORMAT_VERSION, "config": asdict(self.config),
+                                "state_dict": self.model.state_dict(), "n_trained": self.n_trained,
+                                "n_updates": self.n_updates,
+                                # Adam's moments: continued training after a load takes the same steps it
+                                # would have taken in the same process
+                                "optimizer": self.optimizer.state_dict()}
+        if include_memory and self._mem_x:
+            blob["memory"] = {
+                "windows": torch.from_numpy(np.concatenate(self._mem_x).astype(np.float16)),
+                "counts": torch.tensor([len(w) for w in self._mem_x]),
+                "labels": torch.tensor(self._mem_y),
+                "seen": self._mem_seen,
+            }
+        torch.save(blob, tmp)
+        os.replace(tmp, path)
+        return path
+
+    @staticmethod
+    def _read(path: str | os.PathLike) -> dict[str, Any]:
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no classifier file at {path}")
+        try:
+            blob = torch.load(path, map_location="cpu", weights_only=True)  # never unpickle code
+        except Exception as exc:  # noqa: BLE001 - any failure to read (zip, pickle, EOF) means the same to the user
+            raise ValueError(f"{path} is not a readable classifier file: {exc}") from None
+        if not isinstance(blob, dict) or blob.get("format") != _FORMAT:
+            raise ValueError(
+                f"{path} is not an atomlib classifier file (no format tag {_FORMAT!r}); a bare state dict, such as "
+                "the paper's published atom_move_detector checkpoints (stride 4, one channel), has a different "
+                "architecture and cannot be loaded"
+            )
+        if blob.get("version") != _FORMAT_VERSION:
+            raise ValueError(f"{path} has classifier file version {blob.get('version')!r}; this atomlib reads {_FORMAT_VERSION}")
+        return blob
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, *, seed: int | None = 0) -> MovementClassifier:
+        """A classifier with the config and weights stored at ``path``."""
+        blob = cls._read(path)
+        known = {f.name for f in fields(ClassifierConfig)}
+        unknown = set(blob["config"]) - known
+        if unknown:
+            raise ValueError(f"{path}: unknown config fields {sorted(unknown)}")
+        clf = cls(ClassifierConfig(**blob["config"]), seed=seed)
+        clf._load_state(blob, path)
+        return clf
+
+    def load_weights(self, path: str | os.PathLike) -> None:
+        """Load weights saved from a classifier with the same architecture; a mismatch raises naming it."""
+        blob = self._read(path)
+        arch = ("input_samples", "channels", "kernel", "stride", "pool_kernel", "pool_stride")
+        diff = {k: (blob["config"].get(k), getattr(self.config, k)) for k in arch
+                if blob["config"].get(k) != getattr(self.config, k)}
+        if diff:
+            desc = ", ".join(f"{k}: file {a!r} vs this {b!r}" for k, (a, b) in diff.items())
+            raise ValueError(f"{path} holds a classifier of another architecture ({desc})")
+        self._load_state(blob, path)
+
+    def _load_state(self, blob: dict[str, Any], path: Any) -> None:
+        try:
+            self.model.load_state_dict(blob["state_dict"])
+        except RuntimeError as exc:
+            raise ValueError(f"{path}: weights do not fit the architecture: {exc}") from None
+        self.model.eval()
+        self.n_trained = int(blob.get("n_trained", 0))
+        self.n_updates = int(blob.get("n_updates", 0))
+        if blob.get("optimizer") is not None:
+            try:
+                self.optimizer.load_state_dict(blob["optimizer"])
+            except (ValueError, KeyError, RuntimeError) as exc:
+                raise ValueError(f"{path}: optimizer state does not fit: {exc}") from None
+        mem = blob.get("memory")
+        if mem is not None:
+            w = mem["windows"].float().numpy()
+            splits = np.cumsum(mem["counts"].numpy())[:-1]
+            self._mem_x = [a.copy() for a in np.split(w, splits)]
+            self._mem_y = [bool(v) for v in mem["labels"].numpy()]
+            self._mem_seen = int(mem["seen"])
+
+    def __repr__(self) -> str:
+        return f"MovementClassifier(channels={self.config.channels}, trained on {self.n_trained} traces)"
+
+
+# -- the empirical formula ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class EmpiricalFormula:
+    """The paper's empirical rule: the adatom moved when max dI/dτ ≥ c·σ(I).
+
+    dI/dτ is the central difference per sample (``numpy.gradient``), σ(I) the standard deviation of the whole
+    trace. With the simulated traces it catches many traces with a few hops and few with long hop chains (a
+    long chain's spikes raise σ(I) themselves), and almost never fires without a hop at c ≥ 4; measured
+    numbers in ``benchmarks/measure_classifier.py``.
+    """
+
+    c: float = 4.0
+    """Threshold in units of the trace's standard deviation; the paper's range is 2–5."""
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.c, (int, float)) and 2.0 <= self.c <= 5.0):
+            raise ValueError(f"EmpiricalFormula.c must be in [2, 5] (the paper's range), got {self.c!r}")
+
+    def score(self, trace: Any) -> float:
+        """max dI/dτ / σ(I), dimensionless (sign-flipped for negative currents like the CNN's input)."""
+        x = validate_trace(trace)
+        if x.mean() < 0:
+            x = -x
+        return float(np.gradient(x).max() / x.std())
+
+    def predict(self, trace: Any) -> bool:
+        """Whether the formula says the adatom moved."""
+        return self.score(trace) >= self.c
+
+    __call__ = predict
+
+
+# -- the scan policy ------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class ScanDecision:
+    """Whether to scan after one manipulation, and why."""
+
+    scan: bool
+    """Take a scan (else the state is taken as unchanged)."""
+    reason: str
+    """First rule that asked for the scan: ``episode_end``, ``invalid_trace``, ``cnn``, ``formula``, ``random``;
+    ``none`` when no scan is taken."""
+    probability: float | None
+    """The CNN's P(moved), or None (no CNN, or the trace could not be read)."""
+    cnn_moved: bool | None
+    """The CNN's verdict (P ≥ threshold), or None."""
+    formula_moved: bool | None
+    """The empirical formula's verdict, or None (no formula, or unreadable trace)."""
+    random_scan: bool
+    """The random verification draw came up (whatever the other rules said)."""
+
+
+class ScanPolicy:
+    """The paper's rule for when to scan after a manipulation.
+
+    Scan when the CNN says moved, when the empirical formula says moved, at random with probability
+    ``random_scan_prob``, and when the episode ends (the env passes ``episode_end=True`` on its last step, so
+    success is only ever declared from a scan). Otherwise no scan: the adatom is taken to be where it was.
+
+    Parameters
+    ----------
+    classifier : a :class:`MovementClassifier` (anything with ``predict_proba(trace) -> float`` works), or
+        None for no CNN.
+    formula : an :class:`EmpiricalFormula`, or None for no formula.
+    random_scan_prob : p of the random verification scans; the paper used 0.2–0.4. They catch the moves both
+        detectors miss and give the continued training unbiased "stayed" labels.
+    cnn_threshold : P(moved) at or above which the CNN says moved.
+    seed : seed of the policy's own generator for the random scans (one draw per decision, whatever the
+        outcome, so the stream does not depend on the classifier). A seeded env reset re-seeds it from the
+        env's seed (:meth:`reseed`), so the same env seed gives the same scans.
+    learn : continue training the classifier on the traces whose scans gave a label (``record``).
+    update_every : labelled traces collected before each :meth:`MovementClassifier.update`.
+    reuse_end_scan : let the env take the episode-end scan as the next reset's scan when nothing happened in
+        between (saves one scan per episode; only safe when nothing but the env touches the sample).
+    moved_threshold_nm : displacement between two scans above which a trace is labelled moved, nm.
+    """
+
+    def __init__(
+        self,
+        classifier: Any | None = None,
+        *,
+        formula: EmpiricalFormula | None = EmpiricalFormula(),
+        random_scan_prob: float = 0.2,
+        cnn_threshold: float = 0.5,
+        seed: int | None = None,
+        learn: bool = False,
+        update_every: int = 64,
+        reuse_end_scan: bool = False,
+        moved_threshold_nm: float = MOVED_THRESHOLD_NM,
+    ) -> None:
+        if classifier is not None and not callable(getattr(classifier, "predict_proba", None)):
+            raise TypeError(f"classifier needs a predict_proba(trace) method, got {type(classifier).__name__}")
+        if formula is not None and not callable(getattr(formula, "predict", None)):
+            raise TypeError(f"formula needs a predict(trace) method, got {type(formula).__name__}")
+        if not (isinstance(random_scan_prob, (int, float)) and 0.0 <= random_scan_prob <= 1.0):
+            raise ValueError(f"random_scan_prob must be in [0, 1] (the paper: 0.2–0.4), got {random_scan_prob!r}")
+        if not 0.0 < cnn_threshold < 1.0:
+            raise ValueError(f"cnn_threshold must be in (0, 1), got {cnn_threshold!r}")
+        if int(update_every) != update_every or update_every < 1:
+            raise ValueError(f"update_every must be a positive integer, got {update_every!r}")
+        if learn and not callable(getattr(classifier, "update", None)):
+            raise ValueError("learn=True needs a classifier with an update(traces, labels) method")
+        if not (math.isfinite(moved_threshold_nm) and moved_threshold_nm > 0):
+            raise ValueError(f"moved_threshold_nm must be > 0, got {moved_threshold_nm!r}")
+        self.classifier = classifier
+        self.formula = formula
+        self.random_scan_prob = float(random_scan_prob)
+        self.cnn_threshold = float(cnn_threshold)
+        self.rng = np.random.default_rng(seed)
+        self.learn = bool(learn)
+        self.update_every = int(update_every)
+        self.reuse_end_scan = bool(reuse_end_scan)
+        self.moved_threshold_nm = float(moved_threshold_nm)
+        self.counts: dict[str, int] = {"decisions": 0, "scans": 0, "episode_end": 0, "invalid_trace": 0, "cnn": 0,
+                                       "formula": 0, "random": 0, "updates": 0, "labelled": 0}
+        self._buf_x: list[np.ndarray] = []
+        self._buf_y: list[bool] = []
+
+    def reseed(self, seed: Any) -> None:
+        """Restart the random-scan generator (the env calls this on ``reset(seed=...)``)."""
+        self.rng = np.random.default_rng(seed)
+
+    def decide(self, current_A: Any, *, episode_end: bool = False) -> ScanDecision:
+        """Decide whether to scan after a manipulation that recorded ``current_A`` (A)."""
+        random_scan = bool(self.rng.random() < self.random_scan_prob)
+        prob = cnn = form = None
+        invalid = False
+        try:
+            if self.classifier is not None:
+                prob = float(self.classifier.predict_proba(current_A))
+                cnn = prob >= self.cnn_threshold
+            if self.formula is not None:
+                form = bool(self.formula.predict(current_A))
+        except TraceError:
+            invalid, prob, cnn, form = True, None, None, None
+        if episode_end:
+            reason = "episode_end"
+        elif invalid:
+            reason = "invalid_trace"  # cannot read the trace: look instead of guessing "unchanged"
+        elif cnn:
+            reason = "cnn"
+        elif form:
+            reason = "formula"
+        elif random_scan:
+            reason = "random"
+        else:
+            reason = "none"
+        scan = reason != "none"
+        self.counts["decisions"] += 1
+        if scan:
+            self.counts["scans"] += 1
+            self.counts[reason] += 1
+        return ScanDecision(scan, reason, prob, cnn, form, random_scan)
+
+    def record(self, current_A: Any, moved: bool) -> dict[str, Any] | None:
+        """Keep a trace whose scans gave a label; with ``learn``, update the classifier every ``update_every``.
+
+        Returns the update's report when one ran, else None. Unreadable traces are skipped.
+        """
+        if not self.learn:
+            return None
+        try:
+            x = validate_trace(current_A)
+        except TraceError:
+            return None
+        self._buf_x.append(x.copy())
+        self._buf_y.append(bool(moved))
+        self.counts["labelled"] += 1
+        if len(self._buf_x) < self.update_every:
+            return None
+        xs, ys = self._buf_x, np.array(self._buf_y)
+        self._buf_x, self._buf_y = [], []
+        self.counts["updates"] += 1
+        return self.classifier.update(xs, ys)
+
+    def __repr__(self) -> str:
+        return (f"ScanPolicy(classifier={self.classifier!r}, formula={self.formula!r}, "
+                f"random_scan_prob={self.random_scan_prob}, learn={self.learn})")
+
+
+# -- labelled traces ------------------------------------------------------------------------------------------
+@dataclass
+class TraceDataset:
+    """Labelled current traces: one entry per manipulation."""
+
+    traces: list[np.ndarray]
+    """Current traces, A (variable length)."""
+    labels: np.ndarray
+    """True where the adatom moved (displacement > 0.1 nm between the scans/true positions before and after)."""
+    distances_nm: np.ndarray | None = None
+    """Displacement of the adatom, nm (NaN where unknown)."""
+    tips: np.ndarray | None = None
+    """Tip condition of each manipulation (names)."""
+    n_hops: np.ndarray | None = None
+    """Hops in the simulator's chain (simulated data only)."""
+    meta: dict[str, Any] = field(default_factory=dict)
+    """Where the data came from."""
+
+    def __post_init__(self) -> None:
+        self.labels = np.asarray(self.labels, dtype=bool)
+        n = len(self.traces)
+        for name in ("labels", "distances_nm", "tips", "n_hops"):
+            v = getattr(self, name)
+            if v is not None and len(v) != n:
+                raise ValueError(f"TraceDataset.{name} has {len(v)} entries for {n} traces")
+
+    def __len__(self) -> int:
+        return len(self.traces)
+
+    def subset(self, index: Any) -> TraceDataset:
+        """The entries at ``index`` (a boolean mask or integer indices)."""
+        idx = np.arange(len(self))[np.asarray(index)]
+        pick = lambda v: None if v is None else np.asarray(v)[idx]
+        return TraceDataset([self.traces[i] for i in idx], self.labels[idx], pick(self.distances_nm),
+                            pick(self.tips), pick(self.n_hops), dict(self.meta))
+
+    def split(self, test_fraction: float, seed: int = 0) -> tuple[TraceDataset, TraceDataset]:
+        """A random (train, test) split."""
+        if not 0 < test_fraction < 1:
+            raise ValueError(f"test_fraction must be in (0, 1), got {test_fraction!r}")
+        order = np.random.default_rng(seed).permutation(len(self))
+        k = round(test_fraction * len(self))
+        return self.subset(np.sort(order[k:])), self.subset(np.sort(order[:k]))
+
+    @staticmethod
+    def concat(parts: Sequence[TraceDataset]) -> TraceDataset:
+        """Join several datasets."""
+        def cat(name):
+            vals = [getattr(p, name) for p in parts]
+            return None if any(v is None for v in vals) else np.concatenate(vals)
+        return TraceDataset([t for p in parts for t in p.traces], np.concatenate([p.labels for p in parts]),
+                            cat("distances_nm"), cat("tips"), cat("n_hops"), {"parts": [p.meta for p in parts]})
+
+
+def labels_from_positions(before_nm: Any, after_nm: Any, threshold_nm: float = MOVED_THRESHOLD_NM) -> np.ndarray:
+    """Moved labels from adatom positions before and after each manipulation ((n, 2) nm each, from scans)."""
+    b = np.asarray(before_nm, dtype=float).reshape(-1, 2)
+    a = np.asarray(after_nm, dtype=float).reshape(-1, 2)
+    if a.shape != b.shape:
+        raise ValueError(f"before_nm {b.shape} and after_nm {a.shape} differ")
+    return np.linalg.norm(a - b, axis=1) > threshold_nm
+
+
+def dataset_from_arrays(
+    traces: Sequence[Any],
+    labels: Any | None = None,
+    *,
+    distances_nm: Any | None = None,
+    tips: Any | None = None,
+    moved_threshold_nm: float = MOVED_THRESHOLD_NM,
+    source: str = "arrays",
+) -> TraceDataset:
+    """Labelled traces from plain arrays, e.g. the published dataset's ``transitions.info.current_series``.
+
+    Give ``labels`` (True/1 = moved) or ``distances_nm`` (the displacement between the scans before and
+    after; moved when > ``moved_threshold_nm``). Each trace is checked (:func:`validate_trace`); a bad one
+    raises naming its index. Only transitions whose before/after positions both came from scans carry a valid
+    label (the paper skipped scans too); leave the others out.
+    """
+    tr = list(traces)
+    for i, t in enumerate(tr):
+        try:
+            tr[i] = validate_trace(t)
+        except TraceError as exc:
+            raise TraceError(f"trace {i}: {exc}") from None
+    d = None if distances_nm is None else np.asarray(distances_nm, dtype=float).ravel()
+    if labels is None:
+        if d is None:
+            raise ValueError("give labels or distances_nm")
+        if d.shape != (len(tr),) or not np.all(np.isfinite(d)):
+            raise ValueError(f"distances_nm must be {len(tr)} finite values, got shape {d.shape}")
+        y = d > moved_threshold_nm
+    else:
+        y = MovementClassifier._check_labels(labels, len(tr))
+    return TraceDataset(tr, y, d, None if tips is None else np.asarray(tips), None, {"source": source})
+
+
+def simulate_labelled_traces(
+    n: int,
+    *,
+    tips: Sequence[Any] = ("tip1", "tip2", "tip3"),
+    seed: int = 0,
+    species: str = "ag",
+    random_action_fraction: float = 0.5,
+    moved_threshold_nm: float = MOVED_THRESHOLD_NM,
+) -> TraceDataset:
+    """Labelled traces of a simulated "earlier experiment": ``n`` manipulations spread evenly over ``tips``.
+
+    Half the manipulations (``random_action_fraction``) are uniformly random actions in the env's ranges (tip
+    start within ±0.4 nm of the adatom, end within ±2 nm, bias and conductance over the species' ranges), like
+    an untrained agent's; the rest aim at a random target 0.288–2 nm away with a random overshoot, like a
+    trained one's. Labels come from the true positions before and after (moved if > 0.1 nm), which is what
+    scans give to within vision's 0.01–0.02 nm. Hazards are on, so the rare tip changes and their current
+    steps appear too.
+
+    Parameters
+    ----------
+    n : number of traces.
+    tips : tip preset names or :class:`~atomlib.sim.presets.TipCondition` objects.
+    seed : seed of everything (the microscopes and the actions).
+    """
+    from atomlib.sim.microscope import SimulatedMicroscope
+    from atomlib.sim.presets import get_species
+
+    if int(n) != n or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    if not tips:
+        raise ValueError("tips must name at least one tip condition")
+    if not 0.0 <= random_action_fraction <= 1.0:
+        raise ValueError(f"random_action_fraction must be in [0, 1], got {random_action_fraction!r}")
+    sp = get_species(species)
+    (vlo, vhi), (glo, ghi) = sp.bias_mV, sp.conductance_uA_per_V
+    ss = np.random.SeedSequence(seed)
+    counts = np.full(len(tips), n // len(tips))
+    counts[: n % len(tips)] += 1
+    traces, labels, dists, names, hops = [], [], [], [], []
+    for tip, k, child in zip(tips, counts, ss.spawn(len(tips))):
+        s_mic, s_act = child.spawn(2)
+        mic = SimulatedMicroscope(species=sp, tip=tip, seed=int(s_mic.generate_state(1)[0]))
+        rng = np.random.default_rng(s_act)
+        for _ in range(int(k)):
+            p = mic.true_adatom_positions_nm()[0]
+            if np.linalg.norm(p) > 3.0:  # keep the adatom near the origin, as an experiment re-centres
+                mic.place_adatoms([[0.0, 0.0]])
+                p = mic.true_adatom_positions_nm()[0]
+            if rng.random() < random_action_fraction:
+                start = p + rng.uniform(-0.4, 0.4, 2)
+                end = p + rng.uniform(-2.0, 2.0, 2)
+            else:
+                d = rng.uniform(sp.a_nm, 2.0)
+                th = rng.uniform(0, 2 * math.pi)
+                u = np.array([math.cos(th), math.sin(th)])
+                start = p + rng.normal(0.0, 0.05, 2)
+                end = p + (1.02 * d + rng.uniform(0.0, 0.15)) * u
+            if np.linalg.norm(end - start) < 1e-3:
+                end = start + np.array([0.05, 0.0])
+            m = mic.lateral_manipulation(start, end, float(rng.uniform(vlo, vhi)), float(rng.uniform(glo, ghi)))
+            md = m.metadata
+            before, after = md["true_before_nm"], md["true_after_nm"]
+            if len(after) == 0:  # adatom gone (cannot happen without a pick-up that keeps it)
+                mic.place_adatoms([[0.0, 0.0]])
+                continue
+            dist = float(np.max(np.linalg.norm(after - before, axis=1)))
+            traces.append(m.current_A)
+            labels.append(dist > moved_threshold_nm)
+            dists.append(dist)
+            names.append(tip if isinstance(tip, str) else tip.name)
+            hops.append(int(md["n_hops"]))
+    return TraceDataset(traces, np.array(labels), np.array(dists), np.array(names), np.array(hops),
+                        {"source": "simulated", "seed": seed, "species": sp.key,
+                         "tips": [t if isinstance(t, str) else t.name for t in tips]})
+
+
+def pretrain_classifier(
+    dataset: TraceDataset | None = None,
+    *,
+    n_traces: int = 10_000,
+    tips: Sequence[Any] = ("tip1", "tip2", "tip3"),
+    config: ClassifierConfig | None = None,
+    seed: int = 0,
+    test_fraction: float = 0.1,
+) -> tuple[MovementClassifier, dict[str, Any]]:
+    """Pretrain the CNN on an earlier experiment's traces: ``dataset`` (e.g. the published ones) or, by
+    default, ``n_traces`` simulated by :func:`simulate_labelled_traces` over ``tips``.
+
+    Holds out ``test_fraction`` of the traces and returns the classifier with a report: training losses and
+    the held-out accuracy/TPR/TNR, overall and per tip condition.
+    """
+    if dataset is None:
+        dataset = simulate_labelled_traces(n_traces, tips=tips, seed=seed)
+    train, test = dataset.split(test_fraction, seed=seed)
+    clf = MovementClassifier(config, seed=seed)
+    hist = clf.fit(train)
+    pred = clf.predict(test.traces)
+    report: dict[str, Any] = {"train": hist, "test": classification_metrics(pred, test.labels), "per_tip": {},
+                              "source": dataset.meta.get("source")}
+    if test.tips is not None:
+        for t in np.unique(test.tips):
+            m = test.tips == t
+            report["per_tip"][str(t)] = classification_metrics(pred[m], test.labels[m])
+    return clf, report
