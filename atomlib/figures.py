@@ -297,3 +297,61 @@ def fig_s9_units(before_scans, after_scans, sites_nm, units, moves=None, drift_n
     for ax in axes[-1]:
         ax.set_xlabel("x (nm)")
     return fig
+
+
+def fig3a_displacement_kde(displacements_nm, orientation_rad: float | None = None, a_nm: float | None = None,
+                           window_nm: float = 0.6, bandwidth_nm: float = 0.02, min_move_nm: float = 0.05
+                           ) -> plt.Figure:
+    """Fig. 3a: density of manipulation-induced adatom displacements near the origin, with two line cuts.
+
+    Single hops land at a/√3 from the origin in six directions (fcc ↔ hcp), so the density shows six peaks whose
+    angle gives the surface lattice orientation. ``orientation_rad`` (a close-packed row, e.g. from
+    :func:`atomlib.planning.registry.orientation_from_displacements`) draws the expected peak directions and sets
+    the cuts: one through a pair of peaks (⟨11-2⟩) and one along the row (⟨1-10⟩), between them.
+    """
+    from scipy.stats import gaussian_kde
+
+    from atomlib.lattice import A_AG111_NM
+
+    a = a_nm or A_AG111_NM
+    d = np.asarray(displacements_nm, dtype=float).reshape(-1, 2)
+    # Manipulations that did not move the adatom (|d| < min_move_nm) would swamp the origin: movements only.
+    d = d[np.all(np.isfinite(d), axis=1) & np.all(np.abs(d) <= window_nm * 1.2, axis=1)
+          & (np.linalg.norm(d, axis=1) >= min_move_nm)]
+    if len(d) < 5:
+        raise ValueError(f"fig3a_displacement_kde needs at least 5 displacements within ±{window_nm} nm, got {len(d)}")
+    # Duplicates (e.g. 'did not move' at exactly 0) make the covariance singular: jitter below the bandwidth.
+    jitter = np.random.default_rng(0).normal(0, 1e-4, d.shape)
+    kde = gaussian_kde((d + jitter).T, bw_method=bandwidth_nm / max(float(np.std(d)), 1e-6))
+    g = np.linspace(-window_nm, window_nm, 161)
+    xx, yy = np.meshgrid(g, g)
+    z = kde(np.vstack([xx.ravel(), yy.ravel()])).reshape(xx.shape)
+    fig, (ax, axc) = plt.subplots(1, 2, figsize=(8.2, 3.6), constrained_layout=True,
+                                  gridspec_kw={"width_ratios": [1.1, 1]})
+    im = ax.imshow(z, origin="lower", extent=[-window_nm, window_nm, -window_nm, window_nm], cmap="viridis")
+    fig.colorbar(im, ax=ax, label="density (1/nm²)")
+    ax.add_patch(plt.Circle((0, 0), a / np.sqrt(3), fill=False, ls=":", color="w", label="a/√3"))
+    r = np.linspace(-window_nm, window_nm, 241)
+    cuts = []
+    if orientation_rad is not None:
+        for k in range(6):
+            ang = orientation_rad + np.pi / 6 + k * np.pi / 3
+            ax.plot([0, 1.3 * a / np.sqrt(3) * np.cos(ang)], [0, 1.3 * a / np.sqrt(3) * np.sin(ang)], "w-", lw=0.6)
+        cuts = [(orientation_rad + np.pi / 6, "through peaks ⟨11-2⟩", "tab:red"), (orientation_rad, "along row ⟨1-10⟩", "tab:blue")]
+        title = f"orientation {np.degrees(orientation_rad) % 60:.1f}° (mod 60°)"
+    else:
+        cuts = [(0.0, "x", "tab:red"), (np.pi / 2, "y", "tab:blue")]
+        title = "displacement density"
+    for ang, label, c in cuts:
+        ax.plot(r * np.cos(ang), r * np.sin(ang), "--", c=c, lw=1)
+        axc.plot(r, kde(np.vstack([r * np.cos(ang), r * np.sin(ang)])), c=c, label=label)
+    for s in (-1, 1):
+        axc.axvline(s * a / np.sqrt(3), c="0.5", ls=":", lw=1)
+    ax.set_xlabel("Δx (nm)")
+    ax.set_ylabel("Δy (nm)")
+    ax.set_title(title, fontsize=9)
+    axc.set_xlabel("distance along cut (nm)")
+    axc.set_ylabel("density (1/nm²)")
+    axc.legend(fontsize=7)
+    axc.set_title(f"line cuts (n = {len(d)})", fontsize=9)
+    return fig

@@ -35,3 +35,22 @@ def test_save_figure_writes_png_and_pdf(tmp_path):
     paths = figures.save_figure(figures.fig1b_adsorption_sites(), str(tmp_path / "f"))
     assert [p.endswith(ext) for p, ext in zip(paths, ("png", "pdf"))] == [True, True]
     assert not list(tmp_path.glob(".*tmp"))
+
+
+def test_fig3a_shows_six_peaks_at_a_over_sqrt3():
+    from atomlib.lattice import A_AG111_NM, Lattice
+
+    lat = Lattice(orientation_rad=0.2)
+    shift = lat.hcp_shift_nm
+    rng = np.random.default_rng(0)
+    rot = [np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]]) for t in np.arange(6) * np.pi / 3]
+    d = np.array([rot[k] @ shift for k in rng.integers(0, 6, 300)]) + rng.normal(0, 0.005, (300, 2))
+    d = np.vstack([d, np.zeros((500, 2))])  # non-moves are left out of the density
+    fig = figures.fig3a_displacement_kde(d, orientation_rad=0.2)
+    cut = fig.axes[1].lines[0]  # the cut through the peaks (axes: density, cuts, colour bar)
+    x, y = cut.get_xdata(), cut.get_ydata()
+    peak = abs(x[np.argmax(y)])
+    assert peak == pytest.approx(A_AG111_NM / np.sqrt(3), abs=0.01)
+    assert y[np.argmin(abs(x))] < 0.05 * y.max()
+    with pytest.raises(ValueError, match="at least 5"):
+        figures.fig3a_displacement_kde(np.zeros((10, 2)))
