@@ -1,4 +1,4 @@
-"""Command line: ``python -m atomlib {evaluate,tune}``; JSON on stdout, progress on stderr."""
+"""Command line: ``python -m atomlib {evaluate,train}``; JSON on stdout, progress on stderr."""
 
 from __future__ import annotations
 
@@ -23,6 +23,16 @@ def _positive_int(text: str) -> int:
     if v < 1:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
     return v
+
+
+def _int_list(text: str) -> tuple[int, ...]:
+    try:
+        out = tuple(int(x) for x in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, got {text!r}") from None
+    if not out or min(out) < 1:
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, got {text!r}")
+    return out
 
 
 def _make_env_factory(args: argparse.Namespace):
@@ -60,8 +70,15 @@ def cmd_evaluate(args: argparse.Namespace) -> dict[str, Any]:
         extra["geometry_fit"] = search["geometry_fit"]
     elif args.policy == "random":
         policy = RandomPolicy(args.seed)
+    elif _is_checkpoint(args.policy):
+        from atomlib.agent.train import load_agent
+
+        agent, run = load_agent(args.policy)
+        policy = agent.policy(deterministic=True)
+        extra["checkpoint_episodes"] = run["episodes_done"]
     else:
-        raise SystemExit(f"error: --policy {args.policy!r} is not one of baseline, tuned, random")
+        raise SystemExit(f"error: --policy {args.policy!r} is not one of baseline, tuned, random, "
+                         "or a training run folder / checkpoint file")
     env = _make_env_factory(args)()
     res = evaluate_policy(policy, env, args.episodes, args.seed, progress=not args.quiet)
     if args.policy == "tuned":
@@ -73,11 +90,54 @@ def cmd_evaluate(args: argparse.Namespace) -> dict[str, Any]:
     return res
 
 
+def _is_checkpoint(text: str) -> bool:
+    from pathlib import Path
+
+    p = Path(text)
+    return p.is_dir() or p.is_file()
+
+
+def cmd_train(args: argparse.Namespace) -> dict[str, Any]:
+    import torch
+
+    from atomlib.agent.sac import SACConfig
+    from atomlib.agent.train import Trainer, parse_tip_schedule
+    from atomlib.env import AtomManipulationEnv
+
+    # One thread: reproducible arithmetic (the same seed gives the same run) and polite on a shared machine.
+    torch.set_num_threads(1)
+    schedule = parse_tip_schedule(args.tip_schedule, allowed=TIP_CHOICES)
+    tip = schedule[0][1] if schedule and schedule[0][0] == 0 else args.tip
+    overrides: dict[str, Any] = {}
+    if args.no_her:
+        overrides["her"] = False
+    if args.no_ere:
+        overrides["ere"] = False
+    if args.updates_per_step is not None:
+        overrides["updates_per_step"] = args.updates_per_step
+    if args.checkpoint_every is not None:
+        overrides["checkpoint_every"] = args.checkpoint_every
+    if args.hidden_sizes is not None:
+        overrides["hidden_sizes"] = args.hidden_sizes
+    preset = "paper" if args.paper else args.config
+    config = SACConfig.paper(**overrides) if preset == "paper" else SACConfig.recommended(**overrides)
+    env = AtomManipulationEnv(species=args.species, tip=tip, sim_seed=args.seed, fast=args.fast)
+    trainer = Trainer(env, config, seed=args.seed, out_dir=args.out, resume=args.resume, tip_schedule=schedule,
+                      run_info={"tip": tip}, durable=not args.no_fsync)
+    out = trainer.run(args.episodes, progress=not args.quiet)
+    env.close()
+    out.update({"seed": args.seed, "species": args.species, "fast": args.fast, "config": preset,
+                "her": config.her, "ere": config.ere,
+                "updates_per_step": config.updates_per_step, "tip_schedule": [list(x) for x in schedule]})
+    return out
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m atomlib", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
     ev = sub.add_parser("evaluate", help="evaluate a policy on the simulated microscope; prints JSON")
-    ev.add_argument("--policy", required=True, help="baseline, tuned or random")
+    ev.add_argument("--policy", required=True,
+                    help="baseline, tuned, random, or a training run folder / checkpoint file (deterministic action)")
     ev.add_argument("--tip", default="tip1", choices=TIP_CHOICES, help="simulated tip condition")
     ev.add_argument("--species", default="ag", choices=sorted(SPECIES_PRESETS), help="species/regime preset")
     ev.add_argument("--episodes", type=_positive_int, default=1000)
@@ -86,6 +146,30 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--tune-episodes", type=_positive_int, default=300, help="episodes per candidate of the tuned search")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.set_defaults(func=cmd_evaluate)
+
+    tr = sub.add_parser("train", help="train the SAC + HER + ERE agent on the simulated microscope; prints JSON")
+    tr.add_argument("--tip", default="tip1", choices=TIP_CHOICES, help="simulated tip condition")
+    tr.add_argument("--species", default="ag", choices=sorted(SPECIES_PRESETS), help="species/regime preset")
+    tr.add_argument("--episodes", type=_positive_int, required=True, help="episodes in total (a resume counts earlier ones)")
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--out", required=True, help="run folder: run.json, checkpoint.pt, log/")
+    tr.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    tr.add_argument("--tip-schedule", default=None, metavar="EP:TIP,...",
+                    help="switch the simulated tip before these episodes, e.g. '0:tip1,800:tip2,1400:tip3'")
+    tr.add_argument("--fast", action="store_true", help="skip scan rendering and vision (true position + noise)")
+    tr.add_argument("--no-her", action="store_true", help="ablation: no hindsight experience replay")
+    tr.add_argument("--no-ere", action="store_true", help="ablation: uniform replay instead of ERE")
+    tr.add_argument("--config", choices=["recommended", "paper"], default="recommended",
+                    help="hyper-parameters: atomlib's (default; see atomlib.agent.sac.RECOMMENDED) or the paper's")
+    tr.add_argument("--paper", action="store_true", help="same as --config paper")
+    tr.add_argument("--updates-per-step", type=_positive_int, default=None, help="SAC updates per manipulation")
+    tr.add_argument("--hidden-sizes", type=_int_list, default=None, metavar="N,N",
+                    help="hidden layer widths of actor and critics (default: the paper's 256,256)")
+    tr.add_argument("--checkpoint-every", type=_positive_int, default=None, help="episodes between checkpoints")
+    tr.add_argument("--no-fsync", action="store_true", help="skip fsync of log files and checkpoints (faster, "
+                    "still safe against a killed process, not against a power cut)")
+    tr.add_argument("--quiet", action="store_true", help="no progress bar")
+    tr.set_defaults(func=cmd_train)
     return p
 
 

@@ -1,0 +1,16 @@
+"""The learning agent: soft actor-critic with Hindsight Experience Replay and Emphasizing Recent Experience.
+
+``sac`` holds the configuration and the networks, ``replay`` the buffer with HER and ERE, ``train`` the loop,
+checkpoints and resume, ``checkpoint`` the file format.
+"""
+
+from atomlib.agent.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from atomlib.agent.replay import Batch, ReplayBuffer, ere_window_sizes, her_future_offsets, recent_indices
+from atomlib.agent.sac import SACAgent, SACConfig
+from atomlib.agent.train import Trainer, episodes_to_threshold, load_agent, parse_tip_schedule, rolling_metrics, train
+
+__all__ = [
+    "SACConfig", "SACAgent", "ReplayBuffer", "Batch", "ere_window_sizes", "her_future_offsets", "recent_indices",
+    "Trainer", "train", "load_agent", "parse_tip_schedule", "rolling_metrics", "episodes_to_threshold",
+    "CheckpointError", "load_checkpoint", "save_checkpoint",
+]

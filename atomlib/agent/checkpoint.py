@@ -1,0 +1,80 @@
+"""Checkpoint files: one torch-loadable dict, written atomically, read with clear errors.
+
+A checkpoint holds everything :class:`~atomlib.agent.train.Trainer` needs to continue a run exactly: the
+networks, optimisers and log α, the replay buffer, every random state (the agent's numpy and torch generators,
+torch's global generator, the env's ``np_random`` and, for a picklable backend such as the simulator, the whole
+simulated microscope), the episode counter and the per-episode history.
+
+The container is read with ``torch.load(weights_only=True)`` (tensors, numbers, strings, bytes, lists, dicts),
+so a damaged or foreign file cannot run code while it is being opened. The simulator's state inside it is a
+pickle, unpickled only after the container checked out; load checkpoints you (or your lab) wrote.
+"""
+
+from __future__ import annotations
+
+import io
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from atomlib.data.store import atomic_write_bytes
+
+__all__ = ["CheckpointError", "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "save_checkpoint", "load_checkpoint",
+           "checkpoint_path", "arrays_to_tensors", "tensors_to_arrays"]
+
+CHECKPOINT_FORMAT = "atomlib.sac-checkpoint"
+CHECKPOINT_VERSION = 1
+CHECKPOINT_NAME = "checkpoint.pt"
+
+
+class CheckpointError(ValueError):
+    """A checkpoint is missing, damaged, of another format or version, or does not match the run."""
+
+
+def checkpoint_path(path: str | os.PathLike) -> Path:
+    """The checkpoint file for ``path``: the file itself, or ``<dir>/checkpoint.pt`` for a run folder."""
+    p = Path(path)
+    return p / CHECKPOINT_NAME if p.is_dir() or p.suffix == "" else p
+
+
+def arrays_to_tensors(d: dict[str, Any]) -> dict[str, Any]:
+    """numpy arrays → tensors (shallow), so that ``weights_only`` loading accepts them."""
+    return {k: torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v for k, v in d.items()}
+
+
+def tensors_to_arrays(d: dict[str, Any]) -> dict[str, Any]:
+    """Inverse of :func:`arrays_to_tensors`."""
+    return {k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in d.items()}
+
+
+def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any], durable: bool = True) -> Path:
+    """Write ``payload`` (plus format and version) to ``path`` atomically; returns the file written."""
+    p = checkpoint_path(path)
+    buf = io.BytesIO()
+    torch.save({"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, **payload}, buf)
+    atomic_write_bytes(p, buf.getvalue(), durable)
+    return p
+
+
+def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """Read a checkpoint file (or a run folder's ``checkpoint.pt``); ``CheckpointError`` says what is wrong."""
+    p = checkpoint_path(path)
+    if not p.exists():
+        raise CheckpointError(f"no checkpoint at {p}")
+    try:
+        data = p.read_bytes()
+        ck = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - any failure to parse means the file is unusable
+        raise CheckpointError(f"checkpoint {p} is corrupt or not an atomlib checkpoint "
+                              f"({type(exc).__name__}: {str(exc)[:200]})") from None
+    if not isinstance(ck, dict) or ck.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{p} is not an atomlib SAC checkpoint (format {ck.get('format') if isinstance(ck, dict) else type(ck).__name__!r})")
+    if ck.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"checkpoint {p} has version {ck.get('version')!r}; this atomlib reads version {CHECKPOINT_VERSION}")
+    for key in ("config", "agent", "episodes_done"):
+        if key not in ck:
+            raise CheckpointError(f"checkpoint {p} lacks '{key}'")
+    return ck

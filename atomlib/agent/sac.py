@@ -1,0 +1,535 @@
+"""Soft actor-critic (Haarnoja et al. 2018) with the paper's Table 1, readable top to bottom.
+
+The one configuration of the agent is :class:`SACConfig` (SAC, HER, ERE and the training loop's settings, each
+default written once). :class:`SACAgent` holds the networks, the optimisers, log α and the agent's random
+generators; :meth:`SACAgent.update` is one gradient step on a minibatch from
+:class:`~atomlib.agent.replay.ReplayBuffer`.
+
+The agent's input is the paper's 4-D state (adatom x, y and target x, y, nm relative to the episode's start)
+divided by 2 nm, as the paper's code did, so that the inputs are of order one.
+
+Speed (a method developer runs thousands of episodes): the twin critics are one batched module (one matmul per
+layer for both), the target networks are updated with fused ``torch._foreach_lerp_``, and action selection runs
+the actor in numpy on a weight snapshot refreshed after each round of updates (a 1-row torch forward costs more
+in dispatch than in arithmetic).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from dataclasses import asdict, dataclass, field, fields, replace
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+__all__ = ["SACConfig", "SACAgent", "Actor", "TwinQ"]
+
+LOG2 = math.log(2.0)
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """Every hyper-parameter of the agent and its training loop.
+
+    The field defaults are the paper's configuration (Table 1, the Methods' HER and ERE, SAC's reference values
+    where the paper is silent): ``SACConfig()`` is the paper's agent. :meth:`recommended` is atomlib's improved
+    configuration, :data:`RECOMMENDED` lists its changes and why.
+    """
+
+    learning_rate: float = 3e-4
+    """Adam learning rate of actor, critics and α (Table 1)."""
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    """Hidden layer widths of actor and critics, ReLU between them (Table 1: 2 × 256)."""
+    batch_size: int = 64
+    """Transitions sampled per update, before HER adds its relabelled ones (Table 1)."""
+    buffer_size: int = 1_000_000
+    """Replay buffer capacity, transitions (Table 1)."""
+    gamma: float = 0.9
+    """Discount γ (Table 1)."""
+    tau: float = 0.005
+    """Target smoothing coefficient τ (Table 1)."""
+    auto_entropy: bool = True
+    """Tune the entropy coefficient α automatically (SAC v2); False keeps α = ``init_alpha``."""
+    init_alpha: float = 1.0
+    """Initial entropy coefficient α (SAC's reference implementation)."""
+    target_entropy: float | None = None
+    """Entropy target of the automatic tuning, nats; None means −(action dimensions) (SAC's heuristic)."""
+    log_std_bounds: tuple[float, float] = (-20.0, 2.0)
+    """Clamp of the actor's log standard deviation (SAC's reference implementation)."""
+    her: bool = True
+    """Hindsight Experience Replay, 'future' strategy (Methods)."""
+    her_goals: int = 3
+    """Most relabelled goals per sampled transition, each added to the minibatch (Methods: up to three)."""
+    ere: bool = True
+    """Emphasizing Recent Experience sampling (Methods); False samples uniformly from the whole buffer."""
+    ere_eta: float = 0.994
+    """ERE's η in c_k = max(N·η^(k·1000/K), c_min) (Methods)."""
+    ere_c_min: int = 500
+    """ERE's c_min, the smallest window, transitions (Methods)."""
+    updates_per_step: int = 1
+    """Rounds of the paper's K = (episode length) updates after each episode (Methods: one round)."""
+    learning_starts: int = 0
+    """Transitions stored before the first update (0: update from the first episode on, as the paper)."""
+    obs_scale_nm: float = 2.0
+    """The network input is the state in nm divided by this (the paper's code: 2 nm)."""
+    acting_polyak: float = 0.0
+    """Act with a Polyak average of the actor, updated by this fraction after every update (0: act with the actor
+    itself). Averaging removes the step-to-step jitter of the actor's mean that Adam's steps leave at the scale of
+    the manipulation precision; learning is unchanged (the critic's targets use the actor itself)."""
+    state_features: str = "paper"
+    """Network input: ``paper`` = (observation, desired goal), the paper's 4-D state; ``relative`` = desired goal −
+    observation (the task is translation invariant); ``both`` = the paper's state and the relative vector."""
+    checkpoint_every: int = 50
+    """Write a checkpoint every this many episodes (and at the end of a run)."""
+
+    def __post_init__(self) -> None:
+        def bad(name: str, allowed: str) -> ValueError:
+            return ValueError(f"SACConfig.{name} must be {allowed}, got {getattr(self, name)!r}")
+
+        def finite(v: Any) -> bool:
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+        def pos_int(v: Any) -> bool:
+            return isinstance(v, (int, np.integer)) and not isinstance(v, bool) and v >= 1
+
+        if not (finite(self.learning_rate) and self.learning_rate > 0):
+            raise bad("learning_rate", "a finite number > 0")
+        hs = tuple(self.hidden_sizes)
+        if len(hs) < 1 or not all(pos_int(h) for h in hs):
+            raise bad("hidden_sizes", "a non-empty sequence of positive integers")
+        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in hs))
+        for name in ("batch_size", "buffer_size", "ere_c_min", "updates_per_step", "checkpoint_every"):
+            if not pos_int(getattr(self, name)):
+                raise bad(name, "a positive integer")
+        if not (isinstance(self.her_goals, (int, np.integer)) and not isinstance(self.her_goals, bool) and self.her_goals >= 0):
+            raise bad("her_goals", "an integer >= 0")
+        if not (isinstance(self.learning_starts, (int, np.integer)) and self.learning_starts >= 0):
+            raise bad("learning_starts", "an integer >= 0")
+        if not (finite(self.gamma) and 0.0 <= self.gamma < 1.0):
+            raise bad("gamma", "in [0, 1)")
+        if not (finite(self.tau) and 0.0 < self.tau <= 1.0):
+            raise bad("tau", "in (0, 1]")
+        if not (finite(self.init_alpha) and self.init_alpha > 0):
+            raise bad("init_alpha", "a finite number > 0")
+        if self.target_entropy is not None and not finite(self.target_entropy):
+            raise bad("target_entropy", "None or a finite number")
+        lo, hi = self.log_std_bounds
+        if not (finite(lo) and finite(hi) and lo < hi):
+            raise bad("log_std_bounds", "(low, high) with low < high, both finite")
+        object.__setattr__(self, "log_std_bounds", (float(lo), float(hi)))
+        if not (finite(self.ere_eta) and 0.0 < self.ere_eta <= 1.0):
+            raise bad("ere_eta", "in (0, 1]")
+        if self.ere_c_min > self.buffer_size:
+            raise ValueError(
+                f"SACConfig.ere_c_min must be <= buffer_size ({self.buffer_size}), got {self.ere_c_min!r}"
+            )
+        if self.batch_size > self.buffer_size:
+            raise ValueError(f"SACConfig.batch_size must be <= buffer_size ({self.buffer_size}), got {self.batch_size!r}")
+        if not (finite(self.obs_scale_nm) and self.obs_scale_nm > 0):
+            raise bad("obs_scale_nm", "a finite number > 0 (nm)")
+        if not (finite(self.acting_polyak) and 0.0 <= self.acting_polyak <= 1.0):
+            raise bad("acting_polyak", "in [0, 1]")
+        if self.state_features not in ("paper", "relative", "both"):
+            raise bad("state_features", "'paper', 'relative' or 'both'")
+        for name in ("her", "ere", "auto_entropy"):
+            if not isinstance(getattr(self, name), (bool, np.bool_)):
+                raise bad(name, "True or False")
+
+    @classmethod
+    def paper(cls, **overrides: Any) -> "SACConfig":
+        """The paper's exact configuration (Table 1 and Methods), with ``overrides`` applied."""
+        return replace(cls(), **overrides)
+
+    @classmethod
+    def recommended(cls, **overrides: Any) -> "SACConfig":
+        """atomlib's configuration: the paper's with the changes in :data:`RECOMMENDED`, then ``overrides``."""
+        return replace(cls(), **{**RECOMMENDED, **overrides})
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-JSON form (tuples as lists)."""
+        return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "SACConfig":
+        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError`` naming them."""
+        names = {f.name for f in fields(cls)}
+        unknown = sorted(set(d) - names)
+        if unknown:
+            raise ValueError(f"unknown SACConfig fields {unknown}; allowed: {sorted(names)}")
+        kw = dict(d)
+        for k in ("hidden_sizes", "log_std_bounds"):
+            if k in kw:
+                kw[k] = tuple(kw[k])
+        return cls(**kw)
+
+
+RECOMMENDED: dict[str, Any] = {
+    # The task is translation invariant: feeding target − adatom lets every later manipulation of an episode use
+    # what the first ones taught (the paper's absolute 4-D state learns each offset separately). Largest gain.
+    "state_features": "relative",
+    # One relabelled goal per transition instead of three: HER relabels a drag whose hop chain broke early as a
+    # success for where the atom stopped, which hides the value of high bias and conductance (tip3 needs both at
+    # their maximum); 1 keeps HER's precision and halves that bias.
+    "her_goals": 1,
+    # Four rounds of updates per episode and a faster Adam step: the critic resolves the landing position to
+    # ~0.03 nm within a few hundred episodes (one round at 3e-4 needs thousands).
+    "updates_per_step": 4,
+    "learning_rate": 1e-3,
+    # Start with little entropy bonus (α = 1 keeps the first ~200 episodes random) and aim lower: the optimum has
+    # bias and conductance at their upper bounds (saturated tanh) and the tip end to ±0.02 nm, an entropy far below
+    # SAC's −dim(A) = −6.
+    "init_alpha": 0.1,
+    "target_entropy": -18.0,
+    # ERE sends most of the extra updates to the newest c_min transitions; with a stationary tip that costs
+    # precision (measured in benchmarks/bench_agent.py); adaptation after tip changes is fast without it.
+    "ere": False,
+}
+"""What :meth:`SACConfig.recommended` changes relative to the paper, and why (measured on the simulator)."""
+
+
+# -- networks -------------------------------------------------------------------------------------------------
+def _uniform_(t: torch.Tensor, bound: float, gen: torch.Generator) -> None:
+    with torch.no_grad():
+        t.uniform_(-bound, bound, generator=gen)
+
+
+class _EnsembleLinear(nn.Module):
+    """E independent linear layers applied as one batched matmul: x (E, B, in) → (E, B, out)."""
+
+    def __init__(self, n: int, d_in: int, d_out: int, gen: torch.Generator) -> None:
+        super().__init__()
+        self.weight = nn.Parameter(torch.empty(n, d_in, d_out))
+        self.bias = nn.Parameter(torch.empty(n, 1, d_out))
+        # nn.Linear's default initialisation (U(±1/√fan_in) for weight and bias), drawn from the agent's generator.
+        _uniform_(self.weight, 1.0 / math.sqrt(d_in), gen)
+        _uniform_(self.bias, 1.0 / math.sqrt(d_in), gen)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class _MLP(nn.Module):
+    """E parallel MLPs with ReLU between the layers."""
+
+    def __init__(self, n: int, sizes: list[int], gen: torch.Generator) -> None:
+        super().__init__()
+        self.layers = nn.ModuleList(_EnsembleLinear(n, a, b, gen) for a, b in zip(sizes[:-1], sizes[1:]))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        for i, layer in enumerate(self.layers):
+            x = layer(x)
+            if i < len(self.layers) - 1:
+                x = torch.relu(x)
+        return x
+
+
+def _mlp_forward(layers, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """Forward through ensemble linear layers with ReLU between; returns the output and each layer's input."""
+    acts = []
+    for i, layer in enumerate(layers):
+        acts.append(x)
+        x = torch.baddbmm(layer.bias, x, layer.weight)
+        if i < len(layers) - 1:
+            x = torch.relu_(x)
+    return x, acts
+
+
+def _mlp_backward(layers, acts: list[torch.Tensor], g: torch.Tensor, *, param_grads: bool = True,
+                  input_grad: bool = False) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor | None]:
+    """Backpropagate dL/d(output) ``g`` (E, R, out) through :func:`_mlp_forward`'s layers.
+
+    Returns [(dL/dW, dL/db)] per layer (empty unless ``param_grads``) and dL/d(input) (None unless
+    ``input_grad``).
+    """
+    grads: list[tuple[torch.Tensor, torch.Tensor]] = []
+    for i in range(len(layers) - 1, -1, -1):
+        a = acts[i]
+        if param_grads:
+            grads.append((torch.bmm(a.transpose(1, 2), g), g.sum(1, keepdim=True)))
+        if i > 0:
+            # ReLU's backward: pass the gradient where the layer's output a was > 0 (one fused kernel).
+            g = torch.ops.aten.threshold_backward(torch.bmm(g, layers[i].weight.transpose(1, 2)), a, 0.0)
+        elif input_grad:
+            return grads[::-1], torch.bmm(g, layers[i].weight.transpose(1, 2))
+    return grads[::-1], None
+
+
+class TwinQ(nn.Module):
+    """The two soft Q-functions (clipped double-Q), evaluated together. Returns (2, B)."""
+
+    def __init__(self, state_dim: int, action_dim: int, hidden: tuple[int, ...], gen: torch.Generator) -> None:
+        super().__init__()
+        self.net = _MLP(2, [state_dim + action_dim, *hidden, 1], gen)
+
+    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        x = torch.cat([state, action], dim=-1)
+        return self.net(x.unsqueeze(0).expand(2, -1, -1)).squeeze(-1)
+
+
+class Actor(nn.Module):
+    """Squashed Gaussian policy: a = tanh(u), u ~ N(μ(s), σ(s)²), in [−1, 1]^action_dim."""
+
+    def __init__(self, state_dim: int, action_dim: int, hidden: tuple[int, ...], log_std_bounds: tuple[float, float],
+                 gen: torch.Generator) -> None:
+        super().__init__()
+        self.net = _MLP(1, [state_dim, *hidden, 2 * action_dim], gen)
+        self.action_dim = action_dim
+        self.log_std_min, self.log_std_max = log_std_bounds
+
+    def forward(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        out = self.net(state.unsqueeze(0)).squeeze(0)
+        mean, log_std = out.split(self.action_dim, dim=-1)
+        return mean, log_std.clamp(self.log_std_min, self.log_std_max)
+
+    def sample(self, state: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+        """A reparameterised sample and its log-probability (tanh change of variables), (B, A) and (B,)."""
+        mean, log_std = self(state)
+        std = log_std.exp()
+        eps = torch.randn(mean.shape, generator=gen, dtype=mean.dtype)
+        u = mean + std * eps
+        # log N(u; μ, σ) − Σ log(1 − tanh²u), the latter as 2(log 2 − u − softplus(−2u)) for stability
+        # (the form used by SAC's and Stable-Baselines3's implementations).
+        logp = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        logp = logp - (2.0 * (LOG2 - u - nn.functional.softplus(-2.0 * u))).sum(-1)
+        return torch.tanh(u), logp
+
+
+# -- the agent ----------------------------------------------------------------------------------------------
+@dataclass
+class _NumpyActor:
+    """The actor's weights as float32 numpy arrays, for cheap one-row forward passes."""
+
+    weights: list[np.ndarray] = field(default_factory=list)
+    biases: list[np.ndarray] = field(default_factory=list)
+
+
+class SACAgent:
+    """SAC networks, optimisers, α and random generators.
+
+    Parameters
+    ----------
+    config : the hyper-parameters.
+    obs_dim, goal_dim, action_dim : widths of the env's ``observation``, goals and action (2, 2, 6 here).
+    seed : seeds the network initialisation, the action noise and the replay sampling.
+    """
+
+    def __init__(self, config: SACConfig, obs_dim: int = 2, goal_dim: int = 2, action_dim: int = 6,
+                 seed: int | None = 0) -> None:
+        if not isinstance(config, SACConfig):
+            raise TypeError(f"config must be a SACConfig, got {type(config).__name__}")
+        self.config = config
+        self.obs_dim, self.goal_dim, self.action_dim = int(obs_dim), int(goal_dim), int(action_dim)
+        if config.state_features != "paper" and self.obs_dim != self.goal_dim:
+            raise ValueError(f"state_features={config.state_features!r} needs observation and goal of the same width, "
+                             f"got {self.obs_dim} and {self.goal_dim}")
+        self.state_dim = {"paper": self.obs_dim + self.goal_dim, "relative": self.goal_dim,
+                          "both": self.obs_dim + 2 * self.goal_dim}[config.state_features]
+        seq = np.random.SeedSequence(seed)
+        torch_seed, np_seed = seq.generate_state(2, dtype=np.uint64)
+        self.torch_gen = torch.Generator().manual_seed(int(torch_seed))
+        self.rng = np.random.default_rng(np.random.SeedSequence(int(np_seed)))
+        c = config
+        self.actor = Actor(self.state_dim, self.action_dim, c.hidden_sizes, c.log_std_bounds, self.torch_gen)
+        self.critic = TwinQ(self.state_dim, self.action_dim, c.hidden_sizes, self.torch_gen)
+        self.critic_target = TwinQ(self.state_dim, self.action_dim, c.hidden_sizes, self.torch_gen)
+        self.critic_target.load_state_dict(self.critic.state_dict())
+        self.critic_target.requires_grad_(False)
+        # The acting policy: the actor itself, or its Polyak average (acting_polyak > 0).
+        self.actor_avg = copy.deepcopy(self.actor) if c.acting_polyak > 0 else None
+        self.log_alpha = torch.tensor(math.log(c.init_alpha))
+        self.target_entropy = float(-self.action_dim if c.target_entropy is None else c.target_entropy)
+        # fused=True: one kernel per optimiser step instead of a dozen per tensor (same arithmetic as Adam).
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.learning_rate, fused=True)
+        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=c.learning_rate, fused=True)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=c.learning_rate, fused=True)
+        self._critic_params = list(self.critic.parameters())
+        self._actor_params = list(self.actor.parameters())
+        self._avg_params = list(self.actor_avg.parameters()) if self.actor_avg is not None else []
+        for p in (*self.actor.parameters(), *self.critic.parameters()):
+            p.requires_grad_(False)  # gradients are written by hand (see update)
+        self._target_params = list(self.critic_target.parameters())
+        self.n_updates = 0
+        self._np_actor = _NumpyActor()
+        self._stale = True
+
+    # -- acting ----------------------------------------------------------------------------------------
+    def state(self, observation: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
+        """The network input (``state_features``) / obs_scale_nm, float32, (..., state_dim)."""
+        o, g = np.asarray(observation, np.float32), np.asarray(desired_goal, np.float32)
+        f = self.config.state_features
+        parts = [o, g] if f == "paper" else [g - o] if f == "relative" else [o, g, g - o]
+        return np.concatenate(parts, axis=-1) / np.float32(self.config.obs_scale_nm)
+
+    def refresh_policy(self) -> None:
+        """Copy the actor's weights into the numpy snapshot that :meth:`act` uses (done lazily after updates)."""
+        layers = (self.actor_avg if self.actor_avg is not None else self.actor).net.layers
+        self._np_actor = _NumpyActor(
+            [layer.weight.detach()[0].numpy().copy() for layer in layers],
+            [layer.bias.detach()[0, 0].numpy().copy() for layer in layers],
+        )
+        self._stale = False
+
+    def act(self, observation: np.ndarray, desired_goal: np.ndarray, deterministic: bool = False) -> np.ndarray:
+        """The normalised action for one state, float32 in [−1, 1]^action_dim (tanh of the mean if deterministic)."""
+        if self._stale:  # updated since the last snapshot (a round of updates refreshes it once)
+            self.refresh_policy()
+        x = self.state(observation, desired_goal)
+        net = self._np_actor
+        for i, (w, b) in enumerate(zip(net.weights, net.biases)):
+            x = x @ w + b
+            if i < len(net.weights) - 1:
+                np.maximum(x, 0.0, out=x)
+        mean, log_std = x[: self.action_dim], x[self.action_dim:]
+        if deterministic:
+            return np.tanh(mean).astype(np.float32)
+        lo, hi = self.config.log_std_bounds
+        std = np.exp(np.clip(log_std, lo, hi))
+        u = mean + std * self.rng.standard_normal(self.action_dim).astype(np.float32)
+        return np.tanh(u).astype(np.float32)
+
+    def policy(self, deterministic: bool = True):
+        """A callable ``obs dict -> action`` for :func:`atomlib.policies.evaluate_policy`."""
+
+        def pi(obs: dict[str, np.ndarray]) -> np.ndarray:
+            return self.act(obs["observation"], obs["desired_goal"], deterministic=deterministic)
+
+        return pi
+
+    @property
+    def alpha(self) -> float:
+        """The entropy coefficient α now."""
+        return float(self.log_alpha.detach().exp())
+
+    # -- learning --------------------------------------------------------------------------------------
+    def update(self, batch) -> dict[str, float]:
+        """One SAC gradient step on a :class:`~atomlib.agent.replay.Batch`: critics, actor, α, then targets.
+
+        The losses are SAC's (Haarnoja et al. 2018, v2 with automatic entropy):
+
+        * critics: Σ_h mean (Q_h(s, a) − y)², y = r + γ(1 − done)(min_h Q̄_h(s', a') − α log π(a'|s')), a' ~ π(s');
+        * actor: mean(α log π(ã|s) − min_h Q_h(s, ã)), ã ~ π(s) reparameterised;
+        * α: −mean(log α · (log π(ã|s) + H̄)).
+
+        All three are computed from the same (pre-update) parameters and then applied together, as in SAC's
+        reference implementation (softlearning); SB3 and CleanRL step the critic before the actor's loss. The gradients are written
+        out by hand (the networks are plain ReLU MLPs) instead of going through autograd: the same arithmetic with
+        a fraction of the per-operation overhead, which dominates at these sizes on a CPU.
+        ``tests/test_agent_sac.py`` checks them against autograd.
+        """
+        c = self.config
+        B = len(batch.reward)
+        s = torch.from_numpy(self.state(batch.observation, batch.desired_goal))
+        s2 = torch.from_numpy(self.state(batch.next_observation, batch.desired_goal))
+        a = torch.from_numpy(np.ascontiguousarray(batch.action, np.float32))
+        r = torch.from_numpy(np.ascontiguousarray(batch.reward, np.float32))
+        done = torch.from_numpy(np.ascontiguousarray(batch.terminated, np.float32))
+        with torch.no_grad():
+            alpha = self.log_alpha.exp()
+            # 1. the policy at s (rows :B, for the actor loss) and at s' (rows B:, for the target), one pass
+            pol = self._policy_forward(torch.cat([s, s2]))
+            a_pi, a2 = pol["action"][:B], pol["action"][B:]
+            logp, logp2 = pol["logp"][:B], pol["logp"][B:]
+            # 2. the target
+            q_t, _ = _mlp_forward(self.critic_target.net.layers, torch.cat([s2, a2], 1).expand(2, -1, -1))
+            y = r + c.gamma * (1.0 - done) * (q_t.squeeze(-1).min(0).values - alpha * logp2)
+            # 3. both critics at (s, a) for the critic loss, and at (s, ã) for the actor loss
+            q_sa, acts = _mlp_forward(self.critic.net.layers, torch.cat([s, a], 1).expand(2, -1, -1))
+            q_pi, acts_pi = _mlp_forward(self.critic.net.layers, torch.cat([s, a_pi], 1).expand(2, -1, -1))
+            q, q_pi = q_sa.squeeze(-1), q_pi.squeeze(-1)
+            critic_loss = (q - y).pow(2).mean(1).sum()
+            min_q_pi, which = q_pi.min(0)
+            actor_loss = (alpha * logp - min_q_pi).mean()
+            critic_grads, _ = _mlp_backward(self.critic.net.layers, acts, ((2.0 / B) * (q - y)).unsqueeze(-1))
+            # the actor loss reaches ã through the smaller head only; only dL/dã is wanted here
+            g_min = (-(1.0 / B) * (which == torch.arange(2).unsqueeze(1)).to(q.dtype)).unsqueeze(-1)
+            _, g_x = _mlp_backward(self.critic.net.layers, acts_pi, g_min, param_grads=False, input_grad=True)
+            g_a_pi = g_x[:, :, self.state_dim:].sum(0)  # dL_actor/dã
+            # 4. back through the squashed Gaussian (reparameterisation; see Actor.sample for the density)
+            tanh_u, std, eps, in_bounds = pol["action"][:B], pol["std"][:B], pol["eps"][:B], pol["in_bounds"][:B]
+            g_u = g_a_pi * (1.0 - tanh_u.pow(2)) + (alpha / B) * 2.0 * tanh_u  # d log|1 − tanh²u|⁻¹/du = 2 tanh u
+            g_log_std = (g_u * std * eps - alpha / B) * in_bounds  # zero where the clamp is active
+            g_out = torch.cat([g_u, g_log_std], 1).unsqueeze(0)
+            # rows :B of the (1, 2B, ·) caches are contiguous: the actor loss is on s, not s'
+            actor_acts = [t[:, :B] for t in pol["acts"]]
+            actor_grads, _ = _mlp_backward(self.actor.net.layers, actor_acts, g_out)
+        self._apply(self.critic_opt, self.critic.net.layers, critic_grads)
+        self._apply(self.actor_opt, self.actor.net.layers, actor_grads)
+        if c.auto_entropy:
+            self.log_alpha.grad = -(logp.mean() + self.target_entropy).reshape(())
+            self.alpha_opt.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(self._target_params, self._critic_params, c.tau)
+            if self._avg_params:
+                torch._foreach_lerp_(self._avg_params, self._actor_params, c.acting_polyak)
+        self.n_updates += 1
+        self._stale = True
+        return {"critic_loss": float(critic_loss), "actor_loss": float(actor_loss), "alpha": self.alpha,
+                "entropy": float(-logp.mean())}
+
+    def _policy_forward(self, state: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Actor forward with what the hand-written backward needs: a reparameterised sample, its log π, caches."""
+        out, acts = _mlp_forward(self.actor.net.layers, state.unsqueeze(0))
+        mean, raw_log_std = out[0].split(self.action_dim, dim=-1)
+        lo, hi = self.config.log_std_bounds
+        log_std = raw_log_std.clamp(lo, hi)
+        std = log_std.exp()
+        eps = torch.randn(mean.shape, generator=self.torch_gen, dtype=mean.dtype)
+        u = mean + std * eps
+        logp = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        logp = logp - (2.0 * (LOG2 - u - nn.functional.softplus(-2.0 * u))).sum(-1)
+        return {"action": torch.tanh(u), "logp": logp, "std": std, "eps": eps, "acts": acts,
+                "in_bounds": ((raw_log_std >= lo) & (raw_log_std <= hi)).to(mean.dtype)}
+
+    @staticmethod
+    def _apply(opt: torch.optim.Optimizer, layers, grads: list[tuple[torch.Tensor, torch.Tensor]]) -> None:
+        for layer, (g_w, g_b) in zip(layers, grads):
+            layer.weight.grad = g_w
+            layer.bias.grad = g_b
+        opt.step()
+
+    # -- persistence ------------------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """A snapshot of networks, optimisers, log α, update count and random generators (torch-loadable)."""
+        return {
+            "dims": [self.obs_dim, self.goal_dim, self.action_dim],
+            "actor": copy.deepcopy(self.actor.state_dict()),
+            "critic": copy.deepcopy(self.critic.state_dict()),
+            "critic_target": copy.deepcopy(self.critic_target.state_dict()),
+            "actor_avg": copy.deepcopy(self.actor_avg.state_dict()) if self.actor_avg is not None else None,
+            "log_alpha": self.log_alpha.detach().clone(),
+            # Deep copies: an optimiser's state_dict shares its moment tensors, and loading shares them again, so
+            # without the copy two agents would update the same Adam state.
+            "actor_opt": copy.deepcopy(self.actor_opt.state_dict()),
+            "critic_opt": copy.deepcopy(self.critic_opt.state_dict()),
+            "alpha_opt": copy.deepcopy(self.alpha_opt.state_dict()),
+            "n_updates": self.n_updates,
+            "torch_gen": self.torch_gen.get_state(),
+            "np_rng": self.rng.bit_generator.state,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`; raises ``ValueError`` when the saved networks do not fit this agent."""
+        dims = [int(d) for d in state["dims"]]
+        if dims != [self.obs_dim, self.goal_dim, self.action_dim]:
+            raise ValueError(f"checkpoint is for (obs, goal, action) dims {dims}, this agent has "
+                             f"{[self.obs_dim, self.goal_dim, self.action_dim]}")
+        try:
+            self.actor.load_state_dict(state["actor"])
+            self.critic.load_state_dict(state["critic"])
+            self.critic_target.load_state_dict(state["critic_target"])
+            if self.actor_avg is not None:
+                self.actor_avg.load_state_dict(state["actor_avg"])
+        except RuntimeError as exc:
+            raise ValueError(f"checkpoint networks do not match this agent's configuration: {exc}") from None
+        with torch.no_grad():
+            self.log_alpha.copy_(state["log_alpha"])
+        self.actor_opt.load_state_dict(state["actor_opt"])
+        self.critic_opt.load_state_dict(state["critic_opt"])
+        self.alpha_opt.load_state_dict(state["alpha_opt"])
+        self.n_updates = int(state["n_updates"])
+        self.torch_gen.set_state(state["torch_gen"])
+        self.rng.bit_generator.state = state["np_rng"]
+        self.refresh_policy()

@@ -1,0 +1,526 @@
+"""The training loop: episodes on any backend, SAC updates at the end of each episode, the episode log,
+checkpoints, resume, and tip schedules.
+
+One episode (the paper's Methods):
+
+1. at a scheduled episode, switch the simulated tip (``backend.set_tip``) without touching the agent;
+2. reset the env, act with the stochastic policy until success, N manipulations, or a lost adatom;
+3. write the episode to the log (append-only, atomic: a killed process loses at most this episode);
+4. store the episode in the replay buffer and run ``updates_per_step`` rounds of K = (episode length) SAC
+   updates, the k-th of each round on a minibatch from the ERE window c_k, with HER relabellings added;
+5. every ``checkpoint_every`` episodes (and at the end), write the checkpoint atomically.
+
+``Trainer(..., out_dir=D, resume=True)`` continues from ``D/checkpoint.pt``: the episodes logged after it are
+moved aside (``log/superseded/``) and run again; on the simulator they come out exactly as in an uninterrupted
+run, since every random state and the simulator itself are in the checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pickle
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable, Sequence
+
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from atomlib.agent.checkpoint import (CheckpointError, arrays_to_tensors, checkpoint_path, load_checkpoint,
+                                      save_checkpoint, tensors_to_arrays)
+from atomlib.agent.replay import ReplayBuffer, ere_window_sizes
+from atomlib.agent.sac import SACAgent, SACConfig
+from atomlib.data.store import EpisodeLog, atomic_write_bytes
+
+__all__ = ["Trainer", "train", "parse_tip_schedule", "rolling_metrics", "episodes_to_threshold", "load_agent",
+           "RUN_FILE"]
+
+RUN_FILE = "run.json"
+LOG_DIR = "log"
+ROLLING_WINDOW = 100
+
+
+# -- pure helpers ---------------------------------------------------------------------------------------------
+def parse_tip_schedule(text: str | Sequence[tuple[int, str]] | None, allowed: Sequence[str] | None = None) -> list[tuple[int, str]]:
+    """Parse ``"0:tip1,800:tip2,1400:tip3"`` into [(0, 'tip1'), (800, 'tip2'), (1400, 'tip3')].
+
+    Episodes are ≥ 0 and strictly increasing; with ``allowed``, every tip must be one of them.
+    """
+    if text is None or text == "":
+        return []
+    if isinstance(text, str):
+        items = []
+        for part in text.split(","):
+            ep, sep, tip = part.strip().partition(":")
+            if not sep or not tip.strip():
+                raise ValueError(f"tip schedule entry {part.strip()!r} is not EPISODE:TIP (e.g. '800:tip2')")
+            try:
+                items.append((int(ep), tip.strip()))
+            except ValueError:
+                raise ValueError(f"tip schedule entry {part.strip()!r}: episode {ep!r} is not an integer") from None
+    else:
+        items = [(int(e), str(t)) for e, t in text]
+    eps = [e for e, _ in items]
+    if any(e < 0 for e in eps):
+        raise ValueError(f"tip schedule episodes must be >= 0, got {eps}")
+    if any(b <= a for a, b in zip(eps, eps[1:])):
+        raise ValueError(f"tip schedule episodes must be strictly increasing, got {eps}")
+    if allowed is not None:
+        bad = [t for _, t in items if t not in allowed]
+        if bad:
+            raise ValueError(f"unknown tips {bad} in the tip schedule; allowed: {sorted(allowed)}")
+    return items
+
+
+def rolling_metrics(success: Sequence[bool], error_nm: Sequence[float], window: int = ROLLING_WINDOW) -> tuple[np.ndarray, np.ndarray]:
+    """Rolling success rate and rolling mean error of the successful episodes, over the last ``window`` episodes.
+
+    Entry i covers episodes max(0, i − window + 1) … i. The error is NaN where the window has no success.
+    """
+    s = np.asarray(success, dtype=float)
+    e = np.where(s > 0, np.asarray(error_nm, dtype=float), 0.0)
+    cs, ce = np.concatenate([[0.0], np.cumsum(s)]), np.concatenate([[0.0], np.cumsum(e)])
+    i = np.arange(1, len(s) + 1)
+    lo = np.maximum(i - window, 0)
+    n_ok = cs[i] - cs[lo]
+    rate = n_ok / (i - lo)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        err = np.where(n_ok > 0, (ce[i] - ce[lo]) / n_ok, np.nan)
+    return rate, err
+
+
+def episodes_to_threshold(
+    success: Sequence[bool],
+    error_nm: Sequence[float],
+    ref_success: float,
+    ref_error_nm: float,
+    *,
+    success_tol: float = 0.02,
+    error_tol_nm: float = 0.005,
+    window: int = ROLLING_WINDOW,
+    start: int = 0,
+) -> int | None:
+    """Episodes after ``start`` until the rolling-``window`` success is within ``success_tol`` of ``ref_success``
+    and its mean error within ``error_tol_nm`` of ``ref_error_nm`` (windows lie wholly after ``start``).
+
+    Returns n such that the window ending at episode ``start + n − 1`` first meets both, or None if none does.
+    """
+    s = np.asarray(success, dtype=bool)[start:]
+    e = np.asarray(error_nm, dtype=float)[start:]
+    if len(s) < window:
+        return None
+    rate, err = rolling_metrics(s, e, window)
+    ok = (rate >= ref_success - success_tol - 1e-12) & (err <= ref_error_nm + error_tol_nm)
+    ok[: window - 1] = False
+    hit = np.flatnonzero(ok)
+    return int(hit[0] + 1) if len(hit) else None
+
+
+# -- the trainer --------------------------------------------------------------------------------------------
+@dataclass
+class EpisodeResult:
+    """What one training episode did."""
+
+    episode: int
+    steps: int
+    success: bool
+    error_nm: float
+    episode_return: float
+    tip: str
+    updates: int
+
+
+def _diff(a: Any, b: Any, prefix: str = "") -> list[tuple[str, Any, Any]]:
+    """(key, a value, b value) for every leaf where two JSON-like dicts differ; keys dotted."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff(a.get(k), b.get(k), f"{prefix}{k}.")
+        return out
+    return [] if a == b else [(prefix[:-1], a, b)]
+
+
+def _tip_name(backend: Any) -> str:
+    tip = getattr(backend, "tip", None)
+    return str(getattr(tip, "name", "unknown")) if tip is not None else "unknown"
+
+
+def _xy(v: Any) -> tuple[float, float]:
+    if v is None:
+        return math.nan, math.nan
+    a = np.asarray(v, dtype=float).reshape(2)
+    return float(a[0]), float(a[1])
+
+
+class Trainer:
+    """SAC + HER + ERE training on an :class:`~atomlib.env.AtomManipulationEnv` (or any env of its contract).
+
+    Parameters
+    ----------
+    env : the environment (any backend; tip schedules need a backend with ``set_tip``, the simulator's).
+    config : the hyper-parameters.
+    seed : seeds the agent and the env's first reset.
+    out_dir : run folder (``run.json``, ``checkpoint.pt``, ``log/``); None keeps nothing on disk.
+    resume : continue from ``out_dir/checkpoint.pt`` (a fresh start if there is none yet).
+    tip_schedule : [(episode, tip), ...] or ``"0:tip1,800:tip2"``; the tip is switched before that episode.
+    run_info : extra run parameters (e.g. the CLI's tip, species, fast) stored in ``run.json`` and required to
+        match on resume.
+    durable : fsync log files and checkpoints (see :class:`~atomlib.data.store.EpisodeLog`).
+    torch_threads : ``torch.set_num_threads`` value (1: deterministic and polite on a shared machine); None
+        leaves it.
+    """
+
+    def __init__(
+        self,
+        env,
+        config: SACConfig | None = None,
+        *,
+        seed: int = 0,
+        out_dir: str | os.PathLike | None = None,
+        resume: bool = False,
+        tip_schedule: str | Sequence[tuple[int, str]] | None = None,
+        run_info: dict[str, Any] | None = None,
+        durable: bool = True,
+        torch_threads: int | None = 1,
+    ) -> None:
+        self.config = config if config is not None else SACConfig()
+        if not isinstance(self.config, SACConfig):
+            raise TypeError(f"config must be a SACConfig, got {type(self.config).__name__}")
+        if torch_threads is not None:
+            torch.set_num_threads(int(torch_threads))
+        self.env = env
+        self.base = env.unwrapped
+        self.seed = int(seed)
+        self.tip_schedule = parse_tip_schedule(tip_schedule)
+        self.backend = getattr(self.base, "backend", None)
+        if self.tip_schedule and not callable(getattr(self.backend, "set_tip", None)):
+            raise ValueError("a tip schedule needs a backend that can change its tip (set_tip), i.e. the simulator")
+        obs_space = env.observation_space
+        self.obs_dim = int(np.prod(obs_space["observation"].shape))
+        self.goal_dim = int(np.prod(obs_space["desired_goal"].shape))
+        self.action_dim = int(np.prod(env.action_space.shape))
+        self.agent = SACAgent(self.config, self.obs_dim, self.goal_dim, self.action_dim, seed=self.seed)
+        self.buffer = ReplayBuffer(self.config.buffer_size, self.obs_dim, self.goal_dim, self.action_dim)
+        self.reward_fn = self.base.compute_reward
+        self.terminal_fn = self._make_terminal_fn()
+        self.episode = 0
+        self.history: dict[str, list] = {"success": [], "error_nm": [], "steps": [], "return": [], "tip": []}
+        self.durable = bool(durable)
+        self.out_dir = Path(out_dir) if out_dir is not None else None
+        self.run_info = {
+            "seed": self.seed,
+            "config": self.config.to_dict(),
+            "tip_schedule": [list(x) for x in self.tip_schedule],
+            "env": self._env_description(),
+            **(run_info or {}),
+        }
+        self.log: EpisodeLog | None = None
+        self.resumed_from: int | None = None
+        if self.out_dir is not None:
+            self._open_run_dir(resume)
+
+    # -- setup --------------------------------------------------------------------------------------------
+    def _make_terminal_fn(self) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+        f = getattr(self.base, "compute_terminated", None)
+        if callable(f):
+            return lambda ach, des: np.asarray(f(ach, des, {}), dtype=bool)
+        thr = float(self.base.threshold_nm)
+        # The env's success test (error < a/√3), applied to relabelled goals.
+        return lambda ach, des: np.linalg.norm(np.asarray(ach, float) - np.asarray(des, float), axis=-1) < thr
+
+    def _env_description(self) -> dict[str, Any]:
+        b = self.base
+        return {"class": type(b).__name__, "species": getattr(getattr(b, "species", None), "key", None),
+                "max_steps": getattr(b, "max_steps", None), "fast": getattr(b, "fast", None),
+                "obs_dim": self.obs_dim, "goal_dim": self.goal_dim, "action_dim": self.action_dim}
+
+    def _open_run_dir(self, resume: bool) -> None:
+        d = self.out_dir
+        d.mkdir(parents=True, exist_ok=True)
+        ck = checkpoint_path(d)
+        run_file = d / RUN_FILE
+        has_log = (d / LOG_DIR / "rows").is_dir() and any((d / LOG_DIR / "rows").glob("ep-*.parquet"))
+        if not resume and (ck.exists() or has_log or run_file.exists()):
+            raise ValueError(f"{d} already holds a training run; pass resume=True (--resume) or choose another folder")
+        if run_file.exists():
+            try:
+                saved = json.loads(run_file.read_text())
+            except (OSError, json.JSONDecodeError) as exc:
+                raise CheckpointError(f"{run_file} is unreadable: {exc}") from None
+            self._check_run_matches(saved, str(run_file))
+        else:
+            atomic_write_bytes(run_file, (json.dumps(self.run_info, indent=1) + "\n").encode(), self.durable)
+        self.log = EpisodeLog(d / LOG_DIR, durable=self.durable)
+        if resume and ck.exists():
+            self.load(ck)
+        # Episodes logged after the checkpoint are run again: keep their first record aside, not in the log.
+        moved = self.log.supersede(self.episode)
+        if moved:
+            print(f"resume: episodes {moved[0]}–{moved[-1]} were logged after the last checkpoint (episode "
+                  f"{self.episode}); moved to {self.log.root / 'superseded'} and run again", file=sys.stderr)
+
+    def _check_run_matches(self, saved: dict[str, Any], where: str) -> None:
+        now = json.loads(json.dumps(self.run_info))
+        diff = _diff(saved, now)
+        if diff:
+            detail = "; ".join(f"{k}: saved {a!r}, now {b!r}" for k, a, b in diff)
+            raise CheckpointError(f"the run in {where} does not match this one ({detail}); "
+                                  "pass the same options as the original run")
+
+    # -- one episode --------------------------------------------------------------------------------------
+    def _apply_schedule(self, episode: int) -> None:
+        for ep, tip in self.tip_schedule:
+            if ep == episode:
+                self.backend.set_tip(tip)
+
+    def run_episode(self) -> EpisodeResult:
+        """Run one episode, log it, learn from it, checkpoint if due."""
+        e = self.episode
+        if e > 0:
+            self._apply_schedule(e)
+        obs, info = self.env.reset(seed=self.seed if e == 0 else None)
+        if e == 0:
+            # Episode 0's entry applies after the seeded reset, which restarts a simulator the env owns.
+            self._apply_schedule(0)
+        T_max = int(getattr(self.base, "max_steps", 1000))
+        O, A, D, ACT, R, O2, A2, TERM = ([] for _ in range(8))
+        rows, traces = [], []
+        before_obs = info.get("adatom_nm")
+        before_true = info.get("true_adatom_nm")
+        tip = _tip_name(self.backend)
+        source = "sim" if hasattr(self.backend, "true_adatom_positions_nm") else type(self.backend).__name__.lower()
+        ret = 0.0
+        for t in range(T_max):
+            a = self.agent.act(obs["observation"], obs["desired_goal"])
+            nobs, r, term, trunc, info = self.env.step(a)
+            O.append(obs["observation"]), A.append(obs["achieved_goal"]), D.append(obs["desired_goal"])
+            ACT.append(a), R.append(r), O2.append(nobs["observation"]), A2.append(nobs["achieved_goal"])
+            TERM.append(float(term))
+            ret += float(r)
+            if self.log is not None:
+                rows.append(self._row(e, t, tip, source, a, r, term, trunc, info, before_obs, before_true))
+                traces.append(info.get("current_A"))
+            before_obs, before_true = info.get("adatom_nm"), info.get("true_adatom_nm")
+            obs = nobs
+            if term or trunc:
+                break
+        steps = t + 1
+        success = bool(info.get("is_success", False))
+        if self.log is not None:
+            self.log.append_episode(rows, traces)
+        self.buffer.add_episode(O, A, D, ACT, R, O2, A2, TERM)
+        n_upd = self._learn(steps)
+        self.history["success"].append(success)
+        self.history["error_nm"].append(float(info.get("error_nm", math.nan)))
+        self.history["steps"].append(steps)
+        self.history["return"].append(ret)
+        self.history["tip"].append(tip)
+        self.episode += 1
+        if self.out_dir is not None and self.episode % self.config.checkpoint_every == 0:
+            self.save()
+        return EpisodeResult(e, steps, success, self.history["error_nm"][-1], ret, tip, n_upd)
+
+    def _row(self, e, t, tip, source, a, r, term, trunc, info, before_obs, before_true) -> dict[str, Any]:
+        tx, ty = _xy(info.get("target_nm"))
+        bx, by = _xy(before_obs)
+        ax, ay = _xy(info.get("adatom_nm"))
+        tbx, tby = _xy(before_true)
+        tax, tay = _xy(info.get("true_adatom_nm"))
+        sx, sy = _xy(info.get("tip_start_nm"))
+        ex, ey = _xy(info.get("tip_end_nm"))
+        meta = info.get("manipulation_metadata") or {}
+        row = {
+            "source": source, "episode": e, "step": t, "tip": tip,
+            "target_x_nm": tx, "target_y_nm": ty, "atom_before_x_nm": bx, "atom_before_y_nm": by,
+            "atom_after_x_nm": ax, "atom_after_y_nm": ay,
+            "true_atom_before_x_nm": tbx, "true_atom_before_y_nm": tby,
+            "true_atom_after_x_nm": tax, "true_atom_after_y_nm": tay,
+            "tip_start_x_nm": sx, "tip_start_y_nm": sy, "tip_end_x_nm": ex, "tip_end_y_nm": ey,
+            "bias_mV": info.get("bias_mV", math.nan), "conductance_uA_per_V": info.get("conductance_uA_per_V", math.nan),
+            "reward": float(r), "success": bool(info.get("is_success", False)),
+            "error_nm": info.get("error_nm", math.nan), "true_error_nm": info.get("true_error_nm", math.nan),
+            "terminated": bool(term), "truncated": bool(trunc), "adatom_lost": bool(info.get("adatom_lost", False)),
+            "scanned": bool(info.get("scanned", True)), "n_scans": int(info.get("scans", -1)),
+            "classifier_prob": info.get("classifier_prob", math.nan),
+            "true_n_hops": int(meta.get("n_hops", -1)), "timestamp_s": time.time(),
+        }
+        row.update({f"action_{i}": float(v) for i, v in enumerate(np.asarray(a, float))})
+        return row
+
+    def _learn(self, episode_length: int) -> int:
+        """K = updates_per_step × episode length SAC updates after an episode, each from an ERE window.
+
+        The paper's ERE schedule has K = T windows c_k = max(N·η^(k·1000/T), c_min), k = 0 … T − 1, for an episode
+        of T manipulations. With ``updates_per_step`` m > 1 the agent runs m rounds of exactly those T windows, so
+        that the emphasis on recent experience stays the paper's: stretching the exponent over m·T updates instead
+        would send most updates to the newest c_min transitions and overfit them (measured: worse precision).
+        """
+        c = self.config
+        n = len(self.buffer)
+        if n == 0 or n < c.learning_starts:
+            return 0
+        m = c.updates_per_step
+        if c.ere:
+            windows = np.tile(ere_window_sizes(n, episode_length, c.ere_eta, c.ere_c_min), m)
+        else:
+            windows = np.full(m * episode_length, n)
+        her_goals = c.her_goals if c.her else 0
+        for w in windows:
+            batch = self.buffer.sample(c.batch_size, self.agent.rng, window=int(w), her_goals=her_goals,
+                                       reward_fn=self.reward_fn, terminal_fn=self.terminal_fn)
+            self.agent.update(batch)
+        return len(windows)
+
+    # -- running ------------------------------------------------------------------------------------------
+    def run(self, episodes: int, *, progress: bool = True, callback: Callable[[EpisodeResult], Any] | None = None) -> dict[str, Any]:
+        """Train until ``episodes`` episodes in total are done (counting those before a resume); returns the summary."""
+        if int(episodes) != episodes or episodes < 1:
+            raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+        t0 = time.perf_counter()
+        start = self.episode
+        bar = tqdm(total=int(episodes), initial=start, desc="train", file=sys.stderr, disable=not progress,
+                   mininterval=1.0, dynamic_ncols=True)
+        try:
+            while self.episode < episodes:
+                res = self.run_episode()
+                bar.update()
+                if progress and self.episode % 20 == 0:
+                    s = self.summary()
+                    bar.set_postfix(success=f"{s['rolling100_success']:.2f}",
+                                    err=f"{s['rolling100_mean_error_nm'] or float('nan'):.3f}", tip=res.tip, refresh=False)
+                if callback is not None:
+                    callback(res)
+        finally:
+            bar.close()
+        if self.out_dir is not None and self.episode % self.config.checkpoint_every != 0:
+            self.save()
+        out = self.summary()
+        out["episodes_this_run"] = self.episode - start
+        out["wall_s"] = round(time.perf_counter() - t0, 3)
+        return out
+
+    def summary(self) -> dict[str, Any]:
+        """Episodes so far, final rolling-100 success and mean error (nm), updates, α, the run folder."""
+        h = self.history
+        rate, err = rolling_metrics(h["success"], h["error_nm"]) if h["success"] else (np.array([math.nan]), np.array([math.nan]))
+        e = float(err[-1])
+        return {
+            "episodes": self.episode,
+            "rolling100_success": float(rate[-1]),
+            "rolling100_mean_error_nm": None if math.isnan(e) else e,
+            "updates": self.agent.n_updates,
+            "transitions": len(self.buffer),
+            "alpha": self.agent.alpha,
+            "tip": h["tip"][-1] if h["tip"] else _tip_name(self.backend),
+            "resumed_from": self.resumed_from,
+            "out": str(self.out_dir) if self.out_dir is not None else None,
+        }
+
+    # -- checkpoints --------------------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue exactly (see :mod:`atomlib.agent.checkpoint`)."""
+        try:
+            env_blob = pickle.dumps(self.base, protocol=pickle.HIGHEST_PROTOCOL)
+        except Exception:  # noqa: BLE001 - a hardware backend holds sockets/handles: keep only its env's RNG
+            env_blob = None
+        return {
+            "config": self.config.to_dict(),
+            "run": json.loads(json.dumps(self.run_info)),
+            "episodes_done": self.episode,
+            "agent": self.agent.state_dict(),
+            "replay": arrays_to_tensors(self.buffer.state_dict()),
+            "history": {k: list(v) for k, v in self.history.items()},
+            "env_pickle": env_blob,
+            "env_np_random": self.base.np_random.bit_generator.state,
+            "torch_global_rng": torch.get_rng_state(),
+        }
+
+    def save(self, path: str | os.PathLike | None = None) -> Path:
+        """Write the checkpoint (default: ``out_dir/checkpoint.pt``) atomically."""
+        if path is None:
+            if self.out_dir is None:
+                raise ValueError("no out_dir: pass a checkpoint path")
+            path = self.out_dir
+        return save_checkpoint(path, self.state_dict(), self.durable)
+
+    def load(self, path: str | os.PathLike) -> None:
+        """Continue from a checkpoint written by :meth:`save`; ``CheckpointError`` if it does not fit this run."""
+        ck = load_checkpoint(path)
+        where = str(checkpoint_path(path))
+        try:
+            saved_cfg = SACConfig.from_dict(ck["config"])
+        except (TypeError, ValueError) as exc:
+            raise CheckpointError(f"checkpoint {where} holds an invalid config: {exc}") from None
+        if saved_cfg != self.config:
+            detail = "; ".join(f"{k}: saved {a!r}, now {b!r}" for k, a, b in _diff(ck["config"], self.config.to_dict()))
+            raise CheckpointError(f"checkpoint {where} was trained with another config ({detail}); "
+                                  "pass the same options as the original run")
+        if "run" in ck:
+            self._check_run_matches(ck["run"], where)
+        try:
+            self.agent.load_state_dict(ck["agent"])
+            self.buffer.load_state_dict(tensors_to_arrays(ck["replay"]))
+        except (KeyError, ValueError, RuntimeError) as exc:
+            raise CheckpointError(f"checkpoint {where} does not fit this agent: {exc}") from None
+        if ck.get("env_pickle") is not None:
+            try:
+                restored = pickle.loads(ck["env_pickle"])
+            except Exception as exc:  # noqa: BLE001
+                raise CheckpointError(f"checkpoint {where}: the saved env state is unreadable ({exc})") from None
+            if type(restored) is not type(self.base):
+                raise CheckpointError(f"checkpoint {where} holds a {type(restored).__name__} env, this run has "
+                                      f"{type(self.base).__name__}")
+            # Restore in place: callers (and wrappers) keep their reference to this env object.
+            self.base.__dict__.update(restored.__dict__)
+            self.backend = getattr(self.base, "backend", None)
+        else:
+            self.base.np_random.bit_generator.state = ck["env_np_random"]
+        torch.set_rng_state(ck["torch_global_rng"])
+        self.history = {k: list(v) for k, v in ck["history"].items()}
+        self.episode = int(ck["episodes_done"])
+        self.resumed_from = self.episode
+
+
+def train(
+    env,
+    config: SACConfig | None = None,
+    *,
+    episodes: int,
+    seed: int = 0,
+    out_dir: str | os.PathLike | None = None,
+    resume: bool = False,
+    tip_schedule: str | Sequence[tuple[int, str]] | None = None,
+    progress: bool = True,
+    run_info: dict[str, Any] | None = None,
+    durable: bool = True,
+) -> dict[str, Any]:
+    """Train a SAC + HER + ERE agent for ``episodes`` episodes in total and return the summary dict.
+
+    See :class:`Trainer` for the arguments; the summary holds ``episodes``, ``rolling100_success``,
+    ``rolling100_mean_error_nm``, ``wall_s``, ``updates``, ``alpha`` and ``out``.
+    """
+    tr = Trainer(env, config, seed=seed, out_dir=out_dir, resume=resume, tip_schedule=tip_schedule,
+                 run_info=run_info, durable=durable)
+    return tr.run(episodes, progress=progress)
+
+
+def load_agent(path: str | os.PathLike) -> tuple[SACAgent, dict[str, Any]]:
+    """The agent of a checkpoint (file or run folder) and the checkpoint's run parameters.
+
+    Raises ``CheckpointError`` when the file is missing, damaged or does not hold a fitting agent.
+    """
+    ck = load_checkpoint(path)
+    where = str(checkpoint_path(path))
+    try:
+        cfg = SACConfig.from_dict(ck["config"])
+        dims = [int(d) for d in ck["agent"]["dims"]]
+        agent = SACAgent(cfg, *dims, seed=0)
+        agent.load_state_dict(ck["agent"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"checkpoint {where} does not hold a usable agent: {exc}") from None
+    return agent, {"episodes_done": int(ck["episodes_done"]), **ck.get("run", {})}

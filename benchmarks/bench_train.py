@@ -1,0 +1,196 @@
+"""atomlib's SAC + HER + ERE against Stable-Baselines3's SAC with its HerReplayBuffer, printed as JSON.
+
+Same env (AtomManipulationEnv, fast mode), same episode budget, same seeds, same network sizes and SAC
+hyper-parameters (lr, batch 64, buffer, γ, τ, automatic entropy with the same initial α and target), the same
+number of gradient updates per manipulation, done at the end of each episode. Reported per agent: wall time per
+1000 episodes and episodes until the rolling-100 training success is within 2 points of the ``tuned`` policy's
+with mean error within 0.005 nm; then their ratios. Runs are interleaved (atomlib seed 0, SB3 seed 0, atomlib
+seed 1, ...) and pinned to one core with one thread, so both see the same machine load.
+
+SB3 needs the step infos to relabel rewards (``copy_info_dict=True``); a thin wrapper hands it only the two
+keys ``compute_reward`` and the success count read (``prev_achieved_goal``, ``is_success``, ``error_nm``), so
+SB3 does not deep-copy the current traces of every sampled transition — in SB3's favour.
+
+SB3 is a benchmark dependency only; atomlib never imports it.
+
+    python benchmarks/bench_train.py [--episodes 1000] [--seeds 0,1,2] [--tip tip1] [--set FIELD=JSON ...]
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from typing import Any  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+
+def _sb3_env(tip: str, seed: int):
+    import gymnasium as gym
+
+    from atomlib.env import AtomManipulationEnv
+
+    class SlimInfo(gym.Wrapper):
+        """Pass SB3 only the info keys it reads (see the module docstring)."""
+
+        def step(self, action):
+            obs, r, term, trunc, info = self.env.step(action)
+            keep = {k: info[k] for k in ("prev_achieved_goal", "is_success", "error_nm")}
+            return obs, r, term, trunc, keep
+
+        def compute_reward(self, achieved_goal, desired_goal, info):
+            return self.env.unwrapped.compute_reward(achieved_goal, desired_goal, info)
+
+    return SlimInfo(AtomManipulationEnv(tip=tip, sim_seed=seed, fast=True))
+
+
+def run_sb3(tip: str, seed: int, episodes: int, cfg) -> dict[str, Any]:
+    import torch
+    from stable_baselines3 import SAC, HerReplayBuffer
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    torch.set_num_threads(1)
+    ups = cfg.updates_per_step
+
+    class SACPerStep(SAC):
+        """SB3 SAC doing ``ups`` gradient steps per collected env step (gradient_steps=-1 gives one)."""
+
+        def train(self, gradient_steps: int, batch_size: int = 64) -> None:
+            super().train(gradient_steps * ups, batch_size)
+
+    class Episodes(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.success: list[bool] = []
+            self.error_nm: list[float] = []
+            self.steps: list[int] = []
+            self._t = 0
+
+        def _on_step(self) -> bool:
+            self._t += 1
+            for done, info in zip(self.locals["dones"], self.locals["infos"]):
+                if done:
+                    self.success.append(bool(info["is_success"]))
+                    self.error_nm.append(float(info["error_nm"]))
+                    self.steps.append(self._t)
+                    self._t = 0
+            return len(self.success) < episodes
+
+    env = _sb3_env(tip, seed)
+    env.reset(seed=seed)
+    model = SACPerStep(
+        "MultiInputPolicy", env, learning_rate=cfg.learning_rate, buffer_size=cfg.buffer_size,
+        batch_size=cfg.batch_size, gamma=cfg.gamma, tau=cfg.tau, ent_coef=f"auto_{cfg.init_alpha}",
+        target_entropy=cfg.target_entropy if cfg.target_entropy is not None else "auto",
+        train_freq=(1, "episode"), gradient_steps=-1, learning_starts=0,
+        replay_buffer_class=HerReplayBuffer,
+        replay_buffer_kwargs=dict(n_sampled_goal=cfg.her_goals, goal_selection_strategy="future", copy_info_dict=True),
+        policy_kwargs=dict(net_arch=list(cfg.hidden_sizes)), seed=seed, verbose=0, device="cpu",
+    )
+    cb = Episodes()
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=10**9, callback=cb)
+    wall = time.perf_counter() - t0
+    return {"success": cb.success, "error_nm": cb.error_nm, "steps": cb.steps, "wall_s": wall,
+            "updates": int(model._n_updates)}
+
+
+def run_atomlib(tip: str, seed: int, episodes: int, cfg, out_dir: str | None = None) -> dict[str, Any]:
+    import torch
+
+    from atomlib.agent import Trainer
+    from atomlib.env import AtomManipulationEnv
+
+    torch.set_num_threads(1)
+    env = AtomManipulationEnv(tip=tip, sim_seed=seed, fast=True)
+    tr = Trainer(env, cfg, seed=seed, out_dir=out_dir)
+    t0 = time.perf_counter()
+    tr.run(episodes, progress=False)
+    wall = time.perf_counter() - t0
+    h = tr.history
+    return {"success": h["success"], "error_nm": h["error_nm"], "steps": h["steps"], "wall_s": wall,
+            "updates": tr.agent.n_updates}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--tip", default="tip1")
+    ap.add_argument("--episodes", type=int, default=1000)
+    ap.add_argument("--seeds", default="0,1,2")
+    ap.add_argument("--preset", choices=["recommended", "paper"], default="recommended", help="base SACConfig")
+    ap.add_argument("--set", action="append", default=[], metavar="FIELD=JSON", help="override a SACConfig field")
+    ap.add_argument("--with-log", action="store_true", help="also time atomlib with its episode log and checkpoints")
+    ap.add_argument("--jsonl", default=None, help="append one JSON line per finished run")
+    args = ap.parse_args()
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+
+    sys.path.insert(0, os.path.dirname(__file__))
+    from bench_agent import tuned_reference
+
+    from atomlib.agent import SACConfig, episodes_to_threshold
+    from atomlib.agent.train import rolling_metrics
+
+    overrides = {k: json.loads(v) for k, _, v in (s.partition("=") for s in args.set)}
+    cfg = SACConfig.paper(**overrides) if args.preset == "paper" else SACConfig.recommended(**overrides)
+    ref = tuned_reference(args.tip)
+    seeds = [int(s) for s in args.seeds.split(",")]
+    rows: dict[str, list[dict[str, Any]]] = {"atomlib": [], "sb3": []}
+    for seed in seeds:
+        for name, fn in (("atomlib", run_atomlib), ("sb3", run_sb3)):
+            r = fn(args.tip, seed, args.episodes, cfg)
+            n = len(r["success"])
+            ett = episodes_to_threshold(r["success"], r["error_nm"], ref["success_rate"], ref["mean_error_nm"])
+            rate, err = rolling_metrics(r["success"], r["error_nm"])
+            row = {"agent": name, "seed": seed, "episodes": n, "wall_s": round(r["wall_s"], 2),
+                   "wall_s_per_1000_episodes": round(r["wall_s"] / n * 1000, 2), "updates": r["updates"],
+                   "ms_per_update": round(r["wall_s"] / max(r["updates"], 1) * 1000, 3),
+                   "manipulations": int(np.sum(r["steps"])), "episodes_to_threshold": ett,
+                   "final_rolling100_success": float(rate[-1]), "final_rolling100_mean_error_nm": float(err[-1]),
+                   "rolling100_success_every_100": [round(float(x), 3) for x in rate[99::100]]}
+            rows[name].append(row)
+            print(json.dumps(row), file=sys.stderr, flush=True)
+            if args.jsonl:
+                with open(args.jsonl, "a") as f:
+                    f.write(json.dumps({**row, "overrides": overrides, "tip": args.tip}) + "\n")
+    with_log = None
+    if args.with_log:
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as d:
+            r = run_atomlib(args.tip, seeds[0], args.episodes, cfg, out_dir=os.path.join(d, "run"))
+        with_log = {"seed": seeds[0], "wall_s_per_1000_episodes": round(r["wall_s"] / len(r["success"]) * 1000, 2)}
+
+    def agg(name: str) -> dict[str, Any]:
+        w = [r["wall_s_per_1000_episodes"] for r in rows[name]]
+        e = [r["episodes_to_threshold"] for r in rows[name]]
+        reached = [x for x in e if x is not None]
+        return {"wall_s_per_1000_episodes_mean": round(float(np.mean(w)), 2), "wall_s_per_1000_episodes": w,
+                "ms_per_update_mean": round(float(np.mean([r["ms_per_update"] for r in rows[name]])), 3),
+                "episodes_to_threshold": e, "seeds_reached": len(reached),
+                # a seed that never reached the threshold counts as the whole budget (a lower bound on its cost)
+                "episodes_to_threshold_mean_censored": float(np.mean([x if x is not None else args.episodes for x in e]))}
+
+    a, s = agg("atomlib"), agg("sb3")
+    print(json.dumps({
+        "benchmark": "atomlib SAC+HER+ERE vs SB3 SAC+HerReplayBuffer", "tip": args.tip, "episodes": args.episodes,
+        "seeds": seeds, "preset": args.preset, "config": cfg.to_dict(), "tuned": ref, "atomlib": a, "sb3": s,
+        "speedup_wall_time": round(s["wall_s_per_1000_episodes_mean"] / a["wall_s_per_1000_episodes_mean"], 3),
+        "speedup_per_update": round(s["ms_per_update_mean"] / a["ms_per_update_mean"], 3),
+        "data_efficiency_ratio_sb3_over_atomlib": round(
+            s["episodes_to_threshold_mean_censored"] / a["episodes_to_threshold_mean_censored"], 3),
+        "atomlib_with_log_and_checkpoints": with_log,
+        "runs": rows, "python": platform.python_version(), "machine": platform.machine(),
+    }))
+
+
+if __name__ == "__main__":
+    main()

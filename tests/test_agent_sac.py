@@ -1,0 +1,214 @@
+"""SAC configuration, networks and update (atomlib.agent.sac)."""
+
+import math
+from dataclasses import fields
+
+import numpy as np
+import pytest
+import torch
+
+from atomlib.agent.replay import Batch
+from atomlib.agent.sac import SACAgent, SACConfig
+
+
+def test_defaults_are_the_papers_table_1():
+    c = SACConfig()
+    assert (c.learning_rate, c.hidden_sizes, c.batch_size, c.buffer_size, c.gamma, c.tau) == (
+        3e-4, (256, 256), 64, 1_000_000, 0.9, 0.005)
+    assert c.auto_entropy and c.her and c.her_goals == 3 and c.ere and c.ere_eta == 0.994 and c.ere_c_min == 500
+    assert c.obs_scale_nm == 2.0
+    p = SACConfig.paper()
+    assert p == c and p.updates_per_step == 1  # K = episode length
+    assert SACConfig.paper(her=False).her is False
+
+
+def test_recommended_changes_only_what_it_lists():
+    from atomlib.agent.sac import RECOMMENDED
+
+    r = SACConfig.recommended()
+    changed = {k for k in SACConfig().to_dict() if getattr(r, k) != getattr(SACConfig(), k)}
+    assert changed == set(RECOMMENDED)
+    assert SACConfig.recommended(ere=True).ere is True
+    with pytest.raises(ValueError, match="learning_rate"):
+        SACConfig.recommended(learning_rate=-1.0)
+
+
+def test_every_field_has_a_docstring():
+    import inspect
+
+    src = inspect.getsource(SACConfig)
+    for f in fields(SACConfig):
+        head, _, rest = src.partition(f"    {f.name}:")
+        assert rest, f.name
+        assert '"""' in rest.split("\n")[1], f"{f.name} lacks a docstring"
+
+
+@pytest.mark.parametrize("field, value", [
+    ("learning_rate", -1e-3), ("learning_rate", float("nan")), ("ere_eta", 0.0), ("ere_eta", 1.5),
+    ("ere_c_min", 2_000_000), ("gamma", 1.0), ("tau", 0.0), ("hidden_sizes", ()), ("hidden_sizes", (256, 0)),
+    ("batch_size", 0), ("her_goals", -1), ("updates_per_step", 0), ("obs_scale_nm", 0.0), ("init_alpha", 0.0),
+    ("log_std_bounds", (2.0, -20.0)), ("checkpoint_every", 0), ("buffer_size", 0), ("her", "yes"),
+])
+def test_invalid_config_fails_at_construction_naming_the_field(field, value):
+    with pytest.raises(ValueError, match=f"SACConfig.{field}"):
+        SACConfig(**{field: value})
+
+
+def test_c_min_larger_than_buffer_is_refused():
+    with pytest.raises(ValueError, match="ere_c_min.*buffer_size"):
+        SACConfig(buffer_size=100, ere_c_min=500)
+
+
+def test_config_dict_round_trip():
+    c = SACConfig(hidden_sizes=(32, 16), her=False, target_entropy=-3.0)
+    assert SACConfig.from_dict(c.to_dict()) == c
+    with pytest.raises(ValueError, match="bogus"):
+        SACConfig.from_dict({**c.to_dict(), "bogus": 1})
+
+
+def _agent(seed=0, **kw):
+    return SACAgent(SACConfig(**{"hidden_sizes": (32, 32), **kw}), seed=seed)
+
+
+def _batch(n=64, seed=0):
+    rng = np.random.default_rng(seed)
+    f = lambda *s: rng.normal(size=s).astype(np.float32)  # noqa: E731
+    return Batch(f(n, 2), f(n, 2), rng.uniform(-1, 1, (n, 6)).astype(np.float32), f(n), f(n, 2),
+                 (rng.random(n) < 0.2).astype(np.float32), n)
+
+
+def test_actions_are_in_the_box_and_deterministic_is_tanh_of_the_mean():
+    ag = _agent()
+    obs, goal = np.array([0.1, -0.2]), np.array([1.0, 0.5])
+    for _ in range(50):
+        a = ag.act(obs, goal)
+        assert a.shape == (6,) and a.dtype == np.float32 and np.all(np.abs(a) <= 1)
+    det = ag.act(obs, goal, deterministic=True)
+    with torch.no_grad():
+        mean, _ = ag.actor(torch.from_numpy(ag.state(obs[None], goal[None])))
+    np.testing.assert_allclose(det, np.tanh(mean.numpy()[0]), atol=1e-6)  # the numpy snapshot = the torch actor
+    assert np.array_equal(det, ag.act(obs, goal, deterministic=True))
+
+
+def test_input_is_normalised_by_2_nm():
+    ag = _agent()
+    np.testing.assert_allclose(ag.state(np.array([2.0, -1.0]), np.array([4.0, 0.0])), [1.0, -0.5, 2.0, 0.0])
+    rel = _agent(state_features="relative")
+    np.testing.assert_allclose(rel.state(np.array([2.0, -1.0]), np.array([4.0, 0.0])), [1.0, 0.5])
+    both = _agent(state_features="both")
+    assert both.state_dim == 6 and both.act(np.zeros(2), np.ones(2)).shape == (6,)
+    with pytest.raises(ValueError, match="state_features"):
+        SACConfig(state_features="absolute")
+
+
+def test_same_seed_same_agent_different_seed_different_agent():
+    a, b, c = _agent(1), _agent(1), _agent(2)
+    x = (np.zeros(2), np.ones(2))
+    assert np.array_equal(a.act(*x), b.act(*x))
+    assert not np.array_equal(a.act(*x, deterministic=True), c.act(*x, deterministic=True))
+
+
+def test_log_prob_matches_the_tanh_gaussian_density():
+    ag = _agent()
+    s = torch.from_numpy(ag.state(np.random.default_rng(0).normal(size=(16, 2)), np.ones((16, 2))).astype(np.float32))
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        a, logp = ag.actor.sample(s, g)
+        mean, log_std = ag.actor(s)
+    base = torch.distributions.Normal(mean.double(), log_std.exp().double())
+    u = torch.atanh(a.double().clamp(-1 + 1e-7, 1 - 1e-7))
+    ref = (base.log_prob(u) - torch.log1p(-torch.tanh(u) ** 2)).sum(-1)
+    ok = a.abs().max(-1).values < 0.999  # away from saturation, where atanh is ill-conditioned
+    np.testing.assert_allclose(logp[ok].double().numpy(), ref[ok].numpy(), atol=2e-3)
+
+
+def test_update_fits_the_critic_and_moves_targets_by_tau():
+    ag = _agent(learning_rate=1e-3)
+    b = _batch()
+    tgt0 = [p.detach().clone() for p in ag.critic_target.parameters()]
+    losses = [ag.update(b)["critic_loss"] for _ in range(200)]
+    assert losses[-1] < 0.5 * losses[0]
+    moved = sum(float((p - q).abs().sum()) for p, q in zip(ag.critic_target.parameters(), tgt0))
+    assert moved > 0 and ag.n_updates == 200
+
+
+def test_alpha_tracks_the_entropy_target():
+    ag = _agent(init_alpha=1.0)
+    b = _batch()
+    for _ in range(30):
+        out = ag.update(b)
+    # a fresh policy's entropy is far above −6 nats: α must have come down
+    assert out["entropy"] > ag.target_entropy and ag.alpha < 1.0
+    fixed = _agent(auto_entropy=False, init_alpha=0.3)
+    for _ in range(5):
+        fixed.update(b)
+    assert math.isclose(fixed.alpha, 0.3, rel_tol=1e-6)
+
+
+def test_state_dict_round_trip_continues_identically():
+    a = _agent(seed=3)
+    for _ in range(5):
+        a.update(_batch())
+    b = _agent(seed=99)
+    b.load_state_dict(a.state_dict())
+    x = (np.array([0.3, 0.1]), np.array([-1.0, 1.2]))
+    assert np.array_equal(a.act(*x), b.act(*x))
+    ra, rb = a.update(_batch(seed=5)), b.update(_batch(seed=5))
+    assert ra == rb
+    assert a.alpha == b.alpha
+
+
+def test_loading_a_mismatched_agent_fails_clearly():
+    big = SACAgent(SACConfig(hidden_sizes=(64, 64)), seed=0)
+    small = _agent()
+    with pytest.raises(ValueError, match="do not match"):
+        small.load_state_dict(big.state_dict())
+    other = SACAgent(SACConfig(hidden_sizes=(32, 32)), obs_dim=3, seed=0)
+    with pytest.raises(ValueError, match="dims"):
+        small.load_state_dict(other.state_dict())
+    with pytest.raises(TypeError):
+        SACAgent({"learning_rate": 1e-3})
+
+
+@pytest.mark.parametrize("features", ["paper", "relative"])
+def test_hand_written_gradients_match_autograd(features):
+    import copy
+
+    ag = _agent(seed=7, hidden_sizes=(24, 16), state_features=features)
+    for _ in range(3):
+        ag.update(_batch(seed=1))  # away from the initialisation
+    b = _batch(n=40, seed=2)
+    gen_state = ag.torch_gen.get_state()
+    actor, critic, target = (copy.deepcopy(m) for m in (ag.actor, ag.critic, ag.critic_target))
+    for m in (actor, critic):
+        m.requires_grad_(True)
+    alpha = float(ag.log_alpha.exp())
+    got = {}
+
+    def capture(opt, layers, grads):
+        got[id(opt)] = [g.clone() for pair in grads for g in pair]
+
+    ag._apply = capture
+    ag.update(b)
+    # the same losses through autograd, with the same noise draws
+    B = len(b.reward)
+    s = torch.from_numpy(ag.state(b.observation, b.desired_goal))
+    s2 = torch.from_numpy(ag.state(b.next_observation, b.desired_goal))
+    a = torch.from_numpy(b.action)
+    g = torch.Generator().set_state(gen_state)
+    mean, log_std = actor(torch.cat([s, s2]))
+    eps = torch.randn(mean.shape, generator=g)
+    u = mean + log_std.exp() * eps
+    act = torch.tanh(u)
+    logp = torch.distributions.Normal(mean, log_std.exp()).log_prob(u).sum(-1) - torch.log1p(-act.pow(2) + 1e-12).sum(-1)
+    with torch.no_grad():
+        y = torch.from_numpy(b.reward) + 0.9 * (1 - torch.from_numpy(b.terminated)) * (
+            target(s2, act[B:]).min(0).values - alpha * logp[B:])
+    critic_loss = (critic(s, a) - y).pow(2).mean(1).sum()
+    actor_loss = (alpha * logp[:B] - critic(s, act[:B]).min(0).values).mean()
+    ref_c = torch.autograd.grad(critic_loss, list(critic.parameters()))
+    ref_a = torch.autograd.grad(actor_loss, list(actor.parameters()))
+    for mine, ref in ((got[id(ag.critic_opt)], ref_c), (got[id(ag.actor_opt)], ref_a)):
+        assert len(mine) == len(ref)
+        for m, r in zip(mine, ref):
+            np.testing.assert_allclose(m.numpy(), r.numpy(), rtol=2e-3, atol=2e-5)

@@ -1,0 +1,178 @@
+"""The training loop: learning on a toy env, the episode log, checkpoints, exact resume, tip schedules."""
+
+import json
+
+import numpy as np
+import pytest
+
+from atomlib.agent import CheckpointError, SACConfig, Trainer, episodes_to_threshold, load_agent, parse_tip_schedule
+from atomlib.agent.toy import PointReachEnv
+from atomlib.agent.train import rolling_metrics
+from atomlib.data import read_episode_log
+from atomlib.env import AtomManipulationEnv
+
+SMALL = dict(hidden_sizes=(32, 32), checkpoint_every=5)
+
+
+# -- pure helpers -------------------------------------------------------------------------------------------
+def test_parse_tip_schedule():
+    assert parse_tip_schedule("0:tip1,800:tip2, 1400:tip3") == [(0, "tip1"), (800, "tip2"), (1400, "tip3")]
+    assert parse_tip_schedule(None) == [] and parse_tip_schedule("") == []
+    for bad, msg in (("800-tip2", "EPISODE:TIP"), ("x:tip1", "not an integer"), ("5:tip1,3:tip2", "increasing"),
+                     ("-1:tip1", ">= 0")):
+        with pytest.raises(ValueError, match=msg):
+            parse_tip_schedule(bad)
+    with pytest.raises(ValueError, match="tip9"):
+        parse_tip_schedule("0:tip9", allowed=["tip1", "tip2"])
+
+
+def test_rolling_metrics_and_threshold():
+    s = np.array([0] * 50 + [1] * 150, bool)
+    e = np.where(s, 0.08, 1.0)
+    rate, err = rolling_metrics(s, e, window=100)
+    assert rate[49] == 0 and np.isnan(err[49]) and rate[-1] == 1.0 and err[-1] == pytest.approx(0.08)
+    assert rate[99] == 0.5
+    # first full window with ≥ 98 % success ends at episode 50 + 98 − 1 … i.e. after 148 episodes
+    assert episodes_to_threshold(s, e, 1.0, 0.08) == 148
+    assert episodes_to_threshold(s, e, 1.0, 0.07) is None  # error too large
+    assert episodes_to_threshold(s[:90], e[:90], 0.0, 1.0) is None  # shorter than one window
+    assert episodes_to_threshold(s, e, 1.0, 0.08, start=60) == 100  # windows wholly after the change
+
+
+# -- learning ---------------------------------------------------------------------------------------------
+def test_agent_learns_the_toy_task():
+    env = PointReachEnv()
+    tr = Trainer(env, SACConfig(hidden_sizes=(64, 64), updates_per_step=2, init_alpha=0.1), seed=0)
+    tr.run(200, progress=False)
+    rate, _ = rolling_metrics(tr.history["success"], tr.history["error_nm"], 50)
+    assert rate[49] < 0.5 and rate[-1] >= 0.8
+
+
+def test_ablations_run_and_change_what_is_sampled():
+    env = PointReachEnv()
+    for kw in ({"her": False}, {"ere": False}):
+        tr = Trainer(env, SACConfig(hidden_sizes=(16, 16), **kw), seed=0)
+        tr.run(5, progress=False)
+        assert tr.agent.n_updates == sum(tr.history["steps"])
+
+
+# -- the run folder ---------------------------------------------------------------------------------------
+def _env(seed=0):
+    return AtomManipulationEnv(tip="tip1", sim_seed=seed, fast=True)
+
+
+def test_log_has_one_row_per_manipulation(tmp_path):
+    tr = Trainer(_env(), SACConfig(**SMALL), seed=0, out_dir=tmp_path / "run", durable=False)
+    out = tr.run(6, progress=False)
+    df = read_episode_log(tmp_path / "run" / "log")
+    assert len(df) == sum(tr.history["steps"]) and sorted(df["episode"].unique()) == list(range(6))
+    assert df.groupby("episode")["step"].max().add(1).tolist() == tr.history["steps"]
+    last = df.groupby("episode").tail(1)
+    assert last["success"].tolist() == tr.history["success"]
+    assert (df["tip"] == "tip1").all() and (df["source"] == "sim").all()
+    assert df["classifier_prob"].isna().all() and (df["trace_samples"] > 0).all()
+    assert df["true_atom_after_x_nm"].notna().all() and df["bias_mV"].between(5, 15).all()
+    # "before" of a step is "after" of the previous one
+    same = df["episode"].values[1:] == df["episode"].values[:-1]
+    np.testing.assert_array_equal(df["atom_before_x_nm"].values[1:][same], df["atom_after_x_nm"].values[:-1][same])
+    assert out["episodes"] == 6 and (tmp_path / "run" / "checkpoint.pt").exists()
+    assert json.loads((tmp_path / "run" / "run.json").read_text())["seed"] == 0
+
+
+def test_a_second_run_into_the_same_folder_is_refused(tmp_path):
+    Trainer(_env(), SACConfig(**SMALL), out_dir=tmp_path, durable=False).run(2, progress=False)
+    with pytest.raises(ValueError, match="already holds"):
+        Trainer(_env(), SACConfig(**SMALL), out_dir=tmp_path, durable=False)
+
+
+def test_resume_repeats_the_uninterrupted_run_exactly(tmp_path):
+    full = Trainer(_env(), SACConfig(**SMALL), seed=4, out_dir=tmp_path / "a", durable=False)
+    full.run(12, progress=False)
+    part = Trainer(_env(), SACConfig(**SMALL), seed=4, out_dir=tmp_path / "b", durable=False)
+    part.run(7, progress=False)  # checkpoints at 5 and at the end (7)
+    # throw away the end-of-run checkpoint: continue from episode 5 as after a crash at 7
+    import shutil
+
+    shutil.copy(tmp_path / "a" / "checkpoint.pt", tmp_path / "a_ck12.pt")
+    ck5 = Trainer(_env(), SACConfig(**SMALL), seed=4, out_dir=tmp_path / "c", durable=False)
+    ck5.run(5, progress=False)
+    shutil.copy(tmp_path / "c" / "checkpoint.pt", tmp_path / "b" / "checkpoint.pt")
+    resumed = Trainer(_env(), SACConfig(**SMALL), seed=4, out_dir=tmp_path / "b", resume=True, durable=False)
+    assert resumed.episode == 5
+    resumed.run(12, progress=False)
+    assert resumed.history == full.history
+    cols = [c for c in read_episode_log(tmp_path / "a" / "log").columns if c != "timestamp_s"]
+    a = read_episode_log(tmp_path / "a" / "log")[cols]
+    b = read_episode_log(tmp_path / "b" / "log")[cols]
+    assert b["episode"].value_counts().max() == 1 or b.groupby(["episode", "step"]).size().max() == 1
+    assert a.equals(b)
+    superseded = read_episode_log(tmp_path / "b" / "log" / "superseded" / "0")
+    assert sorted(superseded["episode"].unique()) == [5, 6]  # the first record of the repeated episodes is kept
+    for p, q in zip(full.agent.actor.parameters(), resumed.agent.actor.parameters()):
+        assert (p == q).all()
+
+
+def test_tip_schedule_switches_the_tip_without_resetting_the_agent(tmp_path):
+    tr = Trainer(_env(), SACConfig(**SMALL), seed=0, tip_schedule="0:tip2,3:tip3", out_dir=tmp_path, durable=False)
+    tr.run(3, progress=False)
+    n_updates = tr.agent.n_updates
+    tr.run(5, progress=False)
+    assert tr.history["tip"] == ["tip2"] * 3 + ["tip3"] * 2
+    assert tr.agent.n_updates > n_updates and len(tr.buffer) == sum(tr.history["steps"])
+    df = read_episode_log(tmp_path / "log")
+    assert df.groupby("episode")["tip"].first().tolist() == tr.history["tip"]
+    with pytest.raises(ValueError, match="set_tip"):
+        Trainer(PointReachEnv(), SACConfig(**SMALL), tip_schedule="2:tip2")
+
+
+def test_resume_keeps_the_tip_schedule_state(tmp_path):
+    full = Trainer(_env(), SACConfig(**SMALL), seed=1, tip_schedule="0:tip1,7:tip3")
+    full.run(10, progress=False)
+    part = Trainer(_env(), SACConfig(**SMALL), seed=1, tip_schedule="0:tip1,7:tip3", out_dir=tmp_path, durable=False)
+    part.run(5, progress=False)
+    again = Trainer(_env(), SACConfig(**SMALL), seed=1, tip_schedule="0:tip1,7:tip3", out_dir=tmp_path, resume=True,
+                    durable=False)
+    again.run(10, progress=False)
+    assert again.history == full.history and again.history["tip"][-1] == "tip3"
+
+
+# -- bad checkpoints ------------------------------------------------------------------------------------------
+def test_corrupt_or_mismatched_checkpoints_fail_clearly(tmp_path):
+    Trainer(_env(), SACConfig(**SMALL), out_dir=tmp_path / "r", durable=False).run(5, progress=False)
+    with pytest.raises(CheckpointError, match="config.hidden_sizes: saved \\[32, 32\\], now \\[16, 16\\]"):
+        Trainer(_env(), SACConfig(hidden_sizes=(16, 16), checkpoint_every=5), out_dir=tmp_path / "r", resume=True)
+    with pytest.raises(CheckpointError, match="seed"):
+        Trainer(_env(), SACConfig(**SMALL), seed=9, out_dir=tmp_path / "r", resume=True)
+    ck = tmp_path / "r" / "checkpoint.pt"
+    data = ck.read_bytes()
+    ck.write_bytes(data[: len(data) // 2])  # truncated, as by a full disk
+    with pytest.raises(CheckpointError, match="corrupt"):
+        Trainer(_env(), SACConfig(**SMALL), out_dir=tmp_path / "r", resume=True)
+    with pytest.raises(CheckpointError, match="corrupt"):
+        load_agent(ck)
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        load_agent(tmp_path / "nowhere.pt")
+    import torch
+
+    torch.save({"format": "something-else"}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="not an atomlib"):
+        load_agent(tmp_path / "other.pt")
+
+
+def test_load_agent_gives_the_trained_policy(tmp_path):
+    tr = Trainer(_env(), SACConfig(**SMALL), out_dir=tmp_path, durable=False)
+    tr.run(5, progress=False)
+    agent, run = load_agent(tmp_path)
+    assert run["episodes_done"] == 5
+    x = (np.array([0.1, 0.2]), np.array([1.0, -0.5]))
+    assert np.array_equal(agent.act(*x, deterministic=True), tr.agent.act(*x, deterministic=True))
+
+
+def test_same_seed_same_run_different_seed_different_run():
+    runs = []
+    for seed in (3, 3, 4):
+        tr = Trainer(_env(seed), SACConfig(**SMALL), seed=seed)
+        tr.run(4, progress=False)
+        runs.append((tr.history, [p.detach().clone() for p in tr.agent.actor.parameters()]))
+    assert runs[0][0] == runs[1][0] and all((p == q).all() for p, q in zip(runs[0][1], runs[1][1]))
+    assert runs[0][0] != runs[2][0]
