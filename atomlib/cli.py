@@ -38,10 +38,31 @@ def _int_list(text: str) -> tuple[int, ...]:
 def _make_env_factory(args: argparse.Namespace):
     from atomlib.env import AtomManipulationEnv
 
-    def make():
-        return AtomManipulationEnv(species=args.species, tip=args.tip, sim_seed=args.seed, fast=args.fast)
+    backend = getattr(args, "backend", "sim")
+    if backend == "sim":
+        def make():
+            return AtomManipulationEnv(species=args.species, tip=args.tip, sim_seed=args.seed, fast=args.fast)
 
-    return make
+        return make
+    from atomlib.drivers.factory import open_backend
+
+    if args.fast:
+        raise ValueError(f"--fast needs the simulator's truth; it cannot be used with --backend {backend}")
+    kw: dict[str, Any] = {"species": args.species}
+    if backend in ("createc", "nanonis"):
+        kw["dry_run"] = args.dry_run
+    if backend in ("nanonis", "nanonis-emulator"):
+        if args.host is not None:
+            kw["host"] = args.host
+        if args.port is not None:
+            kw["port"] = args.port
+    if backend.endswith("-emulator") or args.dry_run:
+        kw.update(tip=args.tip, seed=args.seed)
+
+    def make_backend():
+        return AtomManipulationEnv(backend=open_backend(backend, **kw), species=args.species)
+
+    return make_backend
 
 
 def _tuned(args: argparse.Namespace):
@@ -145,6 +166,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--fast", action="store_true", help="skip scan rendering and vision (true position + noise)")
     ev.add_argument("--tune-episodes", type=_positive_int, default=300, help="episodes per candidate of the tuned search")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
+    ev.add_argument("--backend", default="sim",
+                    choices=["sim", "createc", "nanonis", "createc-emulator", "nanonis-emulator"],
+                    help="microscope backend (default: the simulator)")
+    ev.add_argument("--host", default=None, help="Nanonis TCP host")
+    ev.add_argument("--port", type=int, default=None, help="Nanonis TCP port (the software's setting; often 6501)")
+    ev.add_argument("--dry-run", action="store_true", help="hardware backends: log every command, send none")
     ev.set_defaults(func=cmd_evaluate)
 
     tr = sub.add_parser("train", help="train the SAC + HER + ERE agent on the simulated microscope; prints JSON")
@@ -170,6 +197,10 @@ def build_parser() -> argparse.ArgumentParser:
                     "still safe against a killed process, not against a power cut)")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=cmd_train)
+
+    from atomlib.planning.builder import add_build_parser
+
+    add_build_parser(sub)
     return p
 
 
@@ -185,7 +216,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         out = args.func(args)
-    except (ValueError, RuntimeError) as exc:
+    except (ValueError, RuntimeError, TypeError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     json.dump(out, sys.stdout, default=_jsonable, indent=None)

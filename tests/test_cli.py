@@ -48,3 +48,28 @@ def test_module_entry_point_runs():
                         "--episodes", "5", "--quiet", "--fast"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert json.loads(r.stdout)["episodes"] == 5
+
+
+@pytest.mark.parametrize("backend", ["nanonis-emulator", "createc-emulator"])
+def test_evaluate_through_a_driver_and_its_emulator(backend, capsys):
+    assert main(["evaluate", "--policy", "baseline", "--tip", "tip2", "--episodes", "5", "--seed", "2",
+                 "--backend", backend, "--quiet"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["episodes"] == 5 and out["success_rate"] >= 0.6
+
+
+def test_backend_errors_are_clear(capsys):
+    assert main(["evaluate", "--policy", "baseline", "--backend", "nanonis", "--episodes", "2", "--quiet"]) == 2
+    assert "host" in capsys.readouterr().err
+    assert main(["evaluate", "--policy", "baseline", "--backend", "nanonis-emulator", "--fast", "--episodes", "2"]) == 2
+    assert "--fast" in capsys.readouterr().err
+
+
+def test_build_subcommand_prints_the_build_summary(tmp_path, capsys):
+    assert main(["build", "--design", "kagome_unit", "--policy", "baseline", "--tip", "tip2", "--seed", "3",
+                 "--out", str(tmp_path / "b")]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for key in ("atoms", "manipulations", "scans", "dimers_formed", "placed_fraction", "mean_site_error_nm",
+                "on_design_site_fraction", "planning_s"):
+        assert key in out
+    assert out["dimers_formed"] == 0 and out["atoms"] == 8
