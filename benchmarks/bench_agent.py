@@ -15,14 +15,14 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import platform  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from typing import Any  # noqa: E402
+import argparse
+import json
+import platform
+import sys
+import time
+from typing import Any
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 
 def tuned_reference(tip: str, episodes: int = 1000, seed: int = 0) -> dict[str, Any]:
@@ -70,9 +70,10 @@ def main() -> None:
     ap.add_argument("--pre-tip", default="tip2")
     ap.add_argument("--pre-episodes", type=int, default=600)
     ap.add_argument("--jsonl", default=None, help="append one JSON line per finished run")
+    ap.add_argument("--cpu", type=int, default=None, help="pin to this core (default: the lowest allowed one)")
     args = ap.parse_args()
     if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0)) if args.cpu is None else args.cpu})
 
     from atomlib.agent import episodes_to_threshold
     from atomlib.agent.train import rolling_metrics

@@ -23,14 +23,14 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import platform  # noqa: E402
-import sys  # noqa: E402
-import time  # noqa: E402
-from typing import Any  # noqa: E402
+import argparse
+import json
+import platform
+import sys
+import time
+from typing import Any
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 
 def _sb3_env(tip: str, seed: int):
@@ -92,8 +92,9 @@ def run_sb3(tip: str, seed: int, episodes: int, cfg) -> dict[str, Any]:
         target_entropy=cfg.target_entropy if cfg.target_entropy is not None else "auto",
         train_freq=(1, "episode"), gradient_steps=-1, learning_starts=0,
         replay_buffer_class=HerReplayBuffer,
-        replay_buffer_kwargs=dict(n_sampled_goal=cfg.her_goals, goal_selection_strategy="future", copy_info_dict=True),
-        policy_kwargs=dict(net_arch=list(cfg.hidden_sizes)), seed=seed, verbose=0, device="cpu",
+        replay_buffer_kwargs={"n_sampled_goal": cfg.her_goals, "goal_selection_strategy": "future",
+                              "copy_info_dict": True},
+        policy_kwargs={"net_arch": list(cfg.hidden_sizes)}, seed=seed, verbose=0, device="cpu",
     )
     cb = Episodes()
     t0 = time.perf_counter()
@@ -129,9 +130,10 @@ def main() -> None:
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=JSON", help="override a SACConfig field")
     ap.add_argument("--with-log", action="store_true", help="also time atomlib with its episode log and checkpoints")
     ap.add_argument("--jsonl", default=None, help="append one JSON line per finished run")
+    ap.add_argument("--cpu", type=int, default=None, help="pin to this core (default: the lowest allowed one)")
     args = ap.parse_args()
     if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0)) if args.cpu is None else args.cpu})
 
     sys.path.insert(0, os.path.dirname(__file__))
     from bench_agent import tuned_reference

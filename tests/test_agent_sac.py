@@ -10,6 +10,9 @@ import torch
 from atomlib.agent.replay import Batch
 from atomlib.agent.sac import SACAgent, SACConfig
 
+# One thread, as the trainer uses: tiny matmuls on several threads only spin (and the results are reproducible).
+torch.set_num_threads(1)
+
 
 def test_defaults_are_the_papers_table_1():
     c = SACConfig()
@@ -38,7 +41,7 @@ def test_every_field_has_a_docstring():
 
     src = inspect.getsource(SACConfig)
     for f in fields(SACConfig):
-        head, _, rest = src.partition(f"    {f.name}:")
+        _, _, rest = src.partition(f"    {f.name}:")
         assert rest, f.name
         assert '"""' in rest.split("\n")[1], f"{f.name} lacks a docstring"
 
@@ -72,7 +75,7 @@ def _agent(seed=0, **kw):
 
 def _batch(n=64, seed=0):
     rng = np.random.default_rng(seed)
-    f = lambda *s: rng.normal(size=s).astype(np.float32)  # noqa: E731
+    f = lambda *s: rng.normal(size=s).astype(np.float32)
     return Batch(f(n, 2), f(n, 2), rng.uniform(-1, 1, (n, 6)).astype(np.float32), f(n), f(n, 2),
                  (rng.random(n) < 0.2).astype(np.float32), n)
 
@@ -170,11 +173,11 @@ def test_loading_a_mismatched_agent_fails_clearly():
         SACAgent({"learning_rate": 1e-3})
 
 
-@pytest.mark.parametrize("features", ["paper", "relative"])
-def test_hand_written_gradients_match_autograd(features):
+@pytest.mark.parametrize("features, mean_reg", [("paper", 0.0), ("relative", 0.0), ("relative", 0.05)])
+def test_hand_written_gradients_match_autograd(features, mean_reg):
     import copy
 
-    ag = _agent(seed=7, hidden_sizes=(24, 16), state_features=features)
+    ag = _agent(seed=7, hidden_sizes=(24, 16), state_features=features, mean_reg=mean_reg)
     for _ in range(3):
         ag.update(_batch(seed=1))  # away from the initialisation
     b = _batch(n=40, seed=2)
@@ -183,12 +186,12 @@ def test_hand_written_gradients_match_autograd(features):
     for m in (actor, critic):
         m.requires_grad_(True)
     alpha = float(ag.log_alpha.exp())
-    got = {}
+    got = []
 
-    def capture(opt, layers, grads):
-        got[id(opt)] = [g.clone() for pair in grads for g in pair]
+    def capture(layers, grads):
+        got.append([g.clone() for pair in grads for g in pair])
 
-    ag._apply = capture
+    ag._set_grads = capture
     ag.update(b)
     # the same losses through autograd, with the same noise draws
     B = len(b.reward)
@@ -206,9 +209,10 @@ def test_hand_written_gradients_match_autograd(features):
             target(s2, act[B:]).min(0).values - alpha * logp[B:])
     critic_loss = (critic(s, a) - y).pow(2).mean(1).sum()
     actor_loss = (alpha * logp[:B] - critic(s, act[:B]).min(0).values).mean()
+    actor_loss = actor_loss + mean_reg * mean[:B].pow(2).sum(-1).mean()
     ref_c = torch.autograd.grad(critic_loss, list(critic.parameters()))
     ref_a = torch.autograd.grad(actor_loss, list(actor.parameters()))
-    for mine, ref in ((got[id(ag.critic_opt)], ref_c), (got[id(ag.actor_opt)], ref_a)):
+    for mine, ref in ((got[0], ref_c), (got[1], ref_a)):  # critic, then actor
         assert len(mine) == len(ref)
         for m, r in zip(mine, ref):
             np.testing.assert_allclose(m.numpy(), r.numpy(), rtol=2e-3, atol=2e-5)

@@ -62,7 +62,7 @@ def test_her_future_gives_up_to_k_distinct_future_steps():
 
 def test_her_future_covers_every_future_step():
     rng = np.random.default_rng(2)
-    rows, off = her_future_offsets(np.zeros(4000, int), np.full(4000, 5), 3, rng)
+    _, off = her_future_offsets(np.zeros(4000, int), np.full(4000, 5), 3, rng)
     freq = np.bincount(off, minlength=5) / len(off)
     np.testing.assert_allclose(freq, 0.2, atol=0.02)
 
@@ -82,8 +82,8 @@ def _episode(T, base=0.0):
     nach = np.stack([x[1:], np.zeros(T)], 1)
     des = np.tile([[1.0, 1.0]], (T, 1))
     act = np.full((T, 6), 0.5)
-    return dict(observation=ach, achieved_goal=ach, desired_goal=des, action=act, reward=np.full(T, -1.0),
-                next_observation=nach, next_achieved_goal=nach, terminated=np.zeros(T))
+    return {"observation": ach, "achieved_goal": ach, "desired_goal": des, "action": act, "reward": np.full(T, -1.0),
+            "next_observation": nach, "next_achieved_goal": nach, "terminated": np.zeros(T)}
 
 
 def test_sample_adds_relabelled_transitions_with_env_rewards():

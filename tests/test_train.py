@@ -5,13 +5,20 @@ import json
 import numpy as np
 import pytest
 
-from atomlib.agent import CheckpointError, SACConfig, Trainer, episodes_to_threshold, load_agent, parse_tip_schedule
+from atomlib.agent import (
+    CheckpointError,
+    SACConfig,
+    Trainer,
+    episodes_to_threshold,
+    load_agent,
+    parse_tip_schedule,
+)
 from atomlib.agent.toy import PointReachEnv
 from atomlib.agent.train import rolling_metrics
 from atomlib.data import read_episode_log
 from atomlib.env import AtomManipulationEnv
 
-SMALL = dict(hidden_sizes=(32, 32), checkpoint_every=5)
+SMALL = {"hidden_sizes": (32, 32), "checkpoint_every": 5}
 
 
 # -- pure helpers -------------------------------------------------------------------------------------------

@@ -7,10 +7,30 @@ checkpoints and resume, ``checkpoint`` the file format.
 from atomlib.agent.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from atomlib.agent.replay import Batch, ReplayBuffer, ere_window_sizes, her_future_offsets, recent_indices
 from atomlib.agent.sac import SACAgent, SACConfig
-from atomlib.agent.train import Trainer, episodes_to_threshold, load_agent, parse_tip_schedule, rolling_metrics, train
+from atomlib.agent.train import (
+    Trainer,
+    episodes_to_threshold,
+    load_agent,
+    parse_tip_schedule,
+    rolling_metrics,
+    train,
+)
 
 __all__ = [
-    "SACConfig", "SACAgent", "ReplayBuffer", "Batch", "ere_window_sizes", "her_future_offsets", "recent_indices",
-    "Trainer", "train", "load_agent", "parse_tip_schedule", "rolling_metrics", "episodes_to_threshold",
-    "CheckpointError", "load_checkpoint", "save_checkpoint",
+    "Batch",
+    "CheckpointError",
+    "ReplayBuffer",
+    "SACAgent",
+    "SACConfig",
+    "Trainer",
+    "episodes_to_threshold",
+    "ere_window_sizes",
+    "her_future_offsets",
+    "load_agent",
+    "load_checkpoint",
+    "parse_tip_schedule",
+    "recent_indices",
+    "rolling_metrics",
+    "save_checkpoint",
+    "train",
 ]

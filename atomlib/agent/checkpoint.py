@@ -22,8 +22,16 @@ import torch
 
 from atomlib.data.store import atomic_write_bytes
 
-__all__ = ["CheckpointError", "CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "save_checkpoint", "load_checkpoint",
-           "checkpoint_path", "arrays_to_tensors", "tensors_to_arrays"]
+__all__ = [
+    "CHECKPOINT_FORMAT",
+    "CHECKPOINT_VERSION",
+    "CheckpointError",
+    "arrays_to_tensors",
+    "checkpoint_path",
+    "load_checkpoint",
+    "save_checkpoint",
+    "tensors_to_arrays",
+]
 
 CHECKPOINT_FORMAT = "atomlib.sac-checkpoint"
 CHECKPOINT_VERSION = 1

@@ -19,12 +19,13 @@ episode it overwrites its *first* steps first, so the surviving steps' futures a
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
-__all__ = ["ReplayBuffer", "Batch", "ere_window_sizes", "her_future_offsets", "recent_indices"]
+__all__ = ["Batch", "ReplayBuffer", "ere_window_sizes", "her_future_offsets", "recent_indices"]
 
 RewardFn = Callable[[np.ndarray, np.ndarray, dict[str, Any]], np.ndarray]
 TerminalFn = Callable[[np.ndarray, np.ndarray], np.ndarray]

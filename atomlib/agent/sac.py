@@ -8,15 +8,17 @@ generators; :meth:`SACAgent.update` is one gradient step on a minibatch from
 The agent's input is the paper's 4-D state (adatom x, y and target x, y, nm relative to the episode's start)
 divided by 2 nm, as the paper's code did, so that the inputs are of order one.
 
-Speed (a method developer runs thousands of episodes): the twin critics are one batched module (one matmul per
-layer for both), the target networks are updated with fused ``torch._foreach_lerp_``, and action selection runs
-the actor in numpy on a weight snapshot refreshed after each round of updates (a 1-row torch forward costs more
-in dispatch than in arithmetic).
+Speed (a method developer runs thousands of episodes, on a CPU): the twin critics are one batched module (one
+matmul per layer for both), the gradients of these small ReLU MLPs are written out by hand (checked against
+autograd in the tests) instead of recording an autograd graph per update, Adam is the fused kernel, the target
+networks move with one ``torch._foreach_lerp_``, and action selection runs the actor in numpy on a weight snapshot
+(a 1-row torch forward costs more in dispatch than in arithmetic).
 """
 
 from __future__ import annotations
 
 import copy
+import itertools
 import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
@@ -25,7 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["SACConfig", "SACAgent", "Actor", "TwinQ"]
+__all__ = ["Actor", "SACAgent", "SACConfig", "TwinQ"]
 
 LOG2 = math.log(2.0)
 
@@ -75,6 +77,10 @@ class SACConfig:
     """Transitions stored before the first update (0: update from the first episode on, as the paper)."""
     obs_scale_nm: float = 2.0
     """The network input is the state in nm divided by this (the paper's code: 2 nm)."""
+    mean_reg: float = 0.0
+    """Weight of an L2 penalty on the actor's pre-tanh mean, mean over the batch of Σ μ² (SAC v1's reference code
+    used 1e-3 on mean and log-std): keeps a mean that no loss pushes (an action that does not matter under the
+    current tip) from drifting deep into tanh's saturation, where its gradient vanishes after a tip change."""
     acting_polyak: float = 0.0
     """Act with a Polyak average of the actor, updated by this fraction after every update (0: act with the actor
     itself). Averaging removes the step-to-step jitter of the actor's mean that Adam's steps leave at the scale of
@@ -130,6 +136,8 @@ class SACConfig:
             raise ValueError(f"SACConfig.batch_size must be <= buffer_size ({self.buffer_size}), got {self.batch_size!r}")
         if not (finite(self.obs_scale_nm) and self.obs_scale_nm > 0):
             raise bad("obs_scale_nm", "a finite number > 0 (nm)")
+        if not (finite(self.mean_reg) and self.mean_reg >= 0):
+            raise bad("mean_reg", "a finite number >= 0")
         if not (finite(self.acting_polyak) and 0.0 <= self.acting_polyak <= 1.0):
             raise bad("acting_polyak", "in [0, 1]")
         if self.state_features not in ("paper", "relative", "both"):
@@ -139,12 +147,12 @@ class SACConfig:
                 raise bad(name, "True or False")
 
     @classmethod
-    def paper(cls, **overrides: Any) -> "SACConfig":
+    def paper(cls, **overrides: Any) -> SACConfig:
         """The paper's exact configuration (Table 1 and Methods), with ``overrides`` applied."""
         return replace(cls(), **overrides)
 
     @classmethod
-    def recommended(cls, **overrides: Any) -> "SACConfig":
+    def recommended(cls, **overrides: Any) -> SACConfig:
         """atomlib's configuration: the paper's with the changes in :data:`RECOMMENDED`, then ``overrides``."""
         return replace(cls(), **{**RECOMMENDED, **overrides})
 
@@ -153,7 +161,7 @@ class SACConfig:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "SACConfig":
+    def from_dict(cls, d: dict[str, Any]) -> SACConfig:
         """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError`` naming them."""
         names = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - names)
@@ -216,7 +224,7 @@ class _MLP(nn.Module):
 
     def __init__(self, n: int, sizes: list[int], gen: torch.Generator) -> None:
         super().__init__()
-        self.layers = nn.ModuleList(_EnsembleLinear(n, a, b, gen) for a, b in zip(sizes[:-1], sizes[1:]))
+        self.layers = nn.ModuleList(_EnsembleLinear(n, a, b, gen) for a, b in itertools.pairwise(sizes))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         for i, layer in enumerate(self.layers):
@@ -342,9 +350,11 @@ class SACAgent:
         self.log_alpha = torch.tensor(math.log(c.init_alpha))
         self.target_entropy = float(-self.action_dim if c.target_entropy is None else c.target_entropy)
         # fused=True: one kernel per optimiser step instead of a dozen per tensor (same arithmetic as Adam).
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=c.learning_rate, fused=True)
-        self.critic_opt = torch.optim.Adam(self.critic.parameters(), lr=c.learning_rate, fused=True)
-        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=c.learning_rate, fused=True)
+        # One Adam for actor, critics and log α: Adam is elementwise, so this is exactly three Adams with the same
+        # hyper-parameters, in one fused kernel call per update instead of three optimiser steps.
+        self.optimizer = torch.optim.Adam(
+            [{"params": list(self.actor.parameters())}, {"params": list(self.critic.parameters())},
+             {"params": [self.log_alpha]}], lr=c.learning_rate, fused=True)
         self._critic_params = list(self.critic.parameters())
         self._actor_params = list(self.actor.parameters())
         self._avg_params = list(self.actor_avg.parameters()) if self.actor_avg is not None else []
@@ -451,15 +461,16 @@ class SACAgent:
             tanh_u, std, eps, in_bounds = pol["action"][:B], pol["std"][:B], pol["eps"][:B], pol["in_bounds"][:B]
             g_u = g_a_pi * (1.0 - tanh_u.pow(2)) + (alpha / B) * 2.0 * tanh_u  # d log|1 − tanh²u|⁻¹/du = 2 tanh u
             g_log_std = (g_u * std * eps - alpha / B) * in_bounds  # zero where the clamp is active
-            g_out = torch.cat([g_u, g_log_std], 1).unsqueeze(0)
+            g_mean = g_u + (2.0 * c.mean_reg / B) * pol["mean"][:B] if c.mean_reg > 0 else g_u
+            g_out = torch.cat([g_mean, g_log_std], 1).unsqueeze(0)
             # rows :B of the (1, 2B, ·) caches are contiguous: the actor loss is on s, not s'
             actor_acts = [t[:, :B] for t in pol["acts"]]
             actor_grads, _ = _mlp_backward(self.actor.net.layers, actor_acts, g_out)
-        self._apply(self.critic_opt, self.critic.net.layers, critic_grads)
-        self._apply(self.actor_opt, self.actor.net.layers, actor_grads)
-        if c.auto_entropy:
-            self.log_alpha.grad = -(logp.mean() + self.target_entropy).reshape(())
-            self.alpha_opt.step()
+        self._set_grads(self.critic.net.layers, critic_grads)
+        self._set_grads(self.actor.net.layers, actor_grads)
+        # log α's gradient (None without automatic entropy: Adam then leaves it alone)
+        self.log_alpha.grad = -(logp.mean() + self.target_entropy).reshape(()) if c.auto_entropy else None
+        self.optimizer.step()
         with torch.no_grad():
             torch._foreach_lerp_(self._target_params, self._critic_params, c.tau)
             if self._avg_params:
@@ -480,15 +491,14 @@ class SACAgent:
         u = mean + std * eps
         logp = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
         logp = logp - (2.0 * (LOG2 - u - nn.functional.softplus(-2.0 * u))).sum(-1)
-        return {"action": torch.tanh(u), "logp": logp, "std": std, "eps": eps, "acts": acts,
+        return {"action": torch.tanh(u), "logp": logp, "mean": mean, "std": std, "eps": eps, "acts": acts,
                 "in_bounds": ((raw_log_std >= lo) & (raw_log_std <= hi)).to(mean.dtype)}
 
     @staticmethod
-    def _apply(opt: torch.optim.Optimizer, layers, grads: list[tuple[torch.Tensor, torch.Tensor]]) -> None:
-        for layer, (g_w, g_b) in zip(layers, grads):
+    def _set_grads(layers, grads: list[tuple[torch.Tensor, torch.Tensor]]) -> None:
+        for layer, (g_w, g_b) in zip(layers, grads, strict=True):
             layer.weight.grad = g_w
             layer.bias.grad = g_b
-        opt.step()
 
     # -- persistence ------------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
@@ -500,11 +510,9 @@ class SACAgent:
             "critic_target": copy.deepcopy(self.critic_target.state_dict()),
             "actor_avg": copy.deepcopy(self.actor_avg.state_dict()) if self.actor_avg is not None else None,
             "log_alpha": self.log_alpha.detach().clone(),
-            # Deep copies: an optimiser's state_dict shares its moment tensors, and loading shares them again, so
+            # A deep copy: an optimiser's state_dict shares its moment tensors, and loading shares them again, so
             # without the copy two agents would update the same Adam state.
-            "actor_opt": copy.deepcopy(self.actor_opt.state_dict()),
-            "critic_opt": copy.deepcopy(self.critic_opt.state_dict()),
-            "alpha_opt": copy.deepcopy(self.alpha_opt.state_dict()),
+            "optimizer": copy.deepcopy(self.optimizer.state_dict()),
             "n_updates": self.n_updates,
             "torch_gen": self.torch_gen.get_state(),
             "np_rng": self.rng.bit_generator.state,
@@ -526,9 +534,10 @@ class SACAgent:
             raise ValueError(f"checkpoint networks do not match this agent's configuration: {exc}") from None
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
-        self.actor_opt.load_state_dict(state["actor_opt"])
-        self.critic_opt.load_state_dict(state["critic_opt"])
-        self.alpha_opt.load_state_dict(state["alpha_opt"])
+        try:
+            self.optimizer.load_state_dict(state["optimizer"])
+        except (KeyError, ValueError) as exc:
+            raise ValueError(f"checkpoint optimiser state does not match this agent: {exc}") from None
         self.n_updates = int(state["n_updates"])
         self.torch_gen.set_state(state["torch_gen"])
         self.rng.bit_generator.state = state["np_rng"]

@@ -27,7 +27,7 @@ class PointReachEnv(gym.Env):
     max_steps : manipulations per episode.
     """
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": []}  # noqa: RUF012 - gymnasium's convention
 
     def __init__(self, threshold_nm: float = 0.3, noise_nm: float = 0.01, max_steps: int = 5) -> None:
         super().__init__()

@@ -17,28 +17,43 @@ run, since every random state and the simulator itself are in the checkpoint.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import os
 import pickle
 import sys
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any
 
 import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from atomlib.agent.checkpoint import (CheckpointError, arrays_to_tensors, checkpoint_path, load_checkpoint,
-                                      save_checkpoint, tensors_to_arrays)
+from atomlib.agent.checkpoint import (
+    CheckpointError,
+    arrays_to_tensors,
+    checkpoint_path,
+    load_checkpoint,
+    save_checkpoint,
+    tensors_to_arrays,
+)
 from atomlib.agent.replay import ReplayBuffer, ere_window_sizes
 from atomlib.agent.sac import SACAgent, SACConfig
 from atomlib.data.store import EpisodeLog, atomic_write_bytes
 
-__all__ = ["Trainer", "train", "parse_tip_schedule", "rolling_metrics", "episodes_to_threshold", "load_agent",
-           "RUN_FILE"]
+__all__ = [
+    "RUN_FILE",
+    "Trainer",
+    "episodes_to_threshold",
+    "load_agent",
+    "parse_tip_schedule",
+    "rolling_metrics",
+    "train",
+]
 
 RUN_FILE = "run.json"
 LOG_DIR = "log"
@@ -68,7 +83,7 @@ def parse_tip_schedule(text: str | Sequence[tuple[int, str]] | None, allowed: Se
     eps = [e for e, _ in items]
     if any(e < 0 for e in eps):
         raise ValueError(f"tip schedule episodes must be >= 0, got {eps}")
-    if any(b <= a for a, b in zip(eps, eps[1:])):
+    if any(b <= a for a, b in itertools.pairwise(eps)):
         raise ValueError(f"tip schedule episodes must be strictly increasing, got {eps}")
     if allowed is not None:
         bad = [t for _, t in items if t not in allowed]
@@ -163,7 +178,7 @@ class Trainer:
     Parameters
     ----------
     env : the environment (any backend; tip schedules need a backend with ``set_tip``, the simulator's).
-    config : the hyper-parameters.
+    config : the hyper-parameters; None means :meth:`SACConfig.recommended` (``SACConfig()`` is the paper's).
     seed : seeds the agent and the env's first reset.
     out_dir : run folder (``run.json``, ``checkpoint.pt``, ``log/``); None keeps nothing on disk.
     resume : continue from ``out_dir/checkpoint.pt`` (a fresh start if there is none yet).
@@ -188,7 +203,7 @@ class Trainer:
         durable: bool = True,
         torch_threads: int | None = 1,
     ) -> None:
-        self.config = config if config is not None else SACConfig()
+        self.config = config if config is not None else SACConfig.recommended()
         if not isinstance(self.config, SACConfig):
             raise TypeError(f"config must be a SACConfig, got {type(self.config).__name__}")
         if torch_threads is not None:

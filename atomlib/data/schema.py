@@ -14,12 +14,13 @@ The current trace of each manipulation is stored beside the rows (see :mod:`atom
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from typing import Any, Iterable, Mapping
+from typing import Any
 
 import pyarrow as pa
 
-__all__ = ["Column", "COLUMNS", "SCHEMA_VERSION", "episode_log_schema", "column_names", "make_row", "validate_rows"]
+__all__ = ["COLUMNS", "SCHEMA_VERSION", "Column", "column_names", "episode_log_schema", "make_row", "validate_rows"]
 
 SCHEMA_VERSION = 1
 

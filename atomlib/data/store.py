@@ -17,8 +17,9 @@ from __future__ import annotations
 import io
 import os
 import re
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -28,7 +29,7 @@ import pyarrow.parquet as pq
 
 from atomlib.data.schema import column_names, episode_log_schema, validate_rows
 
-__all__ = ["EpisodeLog", "read_episode_log", "atomic_write_bytes"]
+__all__ = ["EpisodeLog", "atomic_write_bytes", "read_episode_log"]
 
 _ROW_RE = re.compile(r"^ep-(\d{8})\.parquet$")
 
