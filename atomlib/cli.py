@@ -126,8 +126,10 @@ def cmd_train(args: argparse.Namespace) -> dict[str, Any]:
     from atomlib.agent.train import Trainer, parse_tip_schedule
     from atomlib.env import AtomManipulationEnv
 
-    # One thread: reproducible arithmetic (the same seed gives the same run) and polite on a shared machine.
+    # One thread and deterministic kernels: the same seed gives the same run, and a resumed run repeats the
+    # uninterrupted one exactly (and one core is polite on a shared machine).
     torch.set_num_threads(1)
+    torch.use_deterministic_algorithms(True)
     schedule = parse_tip_schedule(args.tip_schedule, allowed=TIP_CHOICES)
     tip = schedule[0][1] if schedule and schedule[0][0] == 0 else args.tip
     overrides: dict[str, Any] = {}

@@ -60,7 +60,8 @@ def main() -> None:
     ap.add_argument("--tips", default="tip1,tip3")
     ap.add_argument("--seeds", default="0,1,2,3,4")
     ap.add_argument("--episodes", type=int, default=1000, help="training episodes (after the change with --adapt)")
-    ap.add_argument("--success-tol", type=float, default=0.02)
+    ap.add_argument("--success-tol", type=float, default=None,
+                    help="allowed shortfall of the success rate (default 0.02; 0.03 with --adapt, the issue's bars)")
     ap.add_argument("--error-tol-nm", type=float, default=0.005)
     ap.add_argument("--no-her", action="store_true")
     ap.add_argument("--no-ere", action="store_true")
@@ -87,6 +88,8 @@ def main() -> None:
         k, _, v = item.partition("=")
         overrides[k] = json.loads(v)
     overrides["preset"] = args.preset
+    if args.success_tol is None:
+        args.success_tol = 0.03 if args.adapt else 0.02
     tips = args.tips.split(",")
     seeds = [int(s) for s in args.seeds.split(",")]
     refs = {t: tuned_reference(t) for t in tips}

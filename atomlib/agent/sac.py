@@ -1,12 +1,14 @@
 """Soft actor-critic (Haarnoja et al. 2018) with the paper's Table 1, readable top to bottom.
 
 The one configuration of the agent is :class:`SACConfig` (SAC, HER, ERE and the training loop's settings, each
-default written once). :class:`SACAgent` holds the networks, the optimisers, log α and the agent's random
+default written once: the paper's); :meth:`SACConfig.recommended` applies atomlib's measured improvements
+(:data:`RECOMMENDED`). :class:`SACAgent` holds the networks, the Adam optimiser, log α and the agent's random
 generators; :meth:`SACAgent.update` is one gradient step on a minibatch from
 :class:`~atomlib.agent.replay.ReplayBuffer`.
 
-The agent's input is the paper's 4-D state (adatom x, y and target x, y, nm relative to the episode's start)
-divided by 2 nm, as the paper's code did, so that the inputs are of order one.
+The agent's input is, by default, the paper's 4-D state (adatom x, y and target x, y, nm relative to the
+episode's start); ``state_features="relative"`` uses target − adatom instead. Either is divided by 2 nm, as the
+paper's code did, so that the inputs are of order one.
 
 Speed (a method developer runs thousands of episodes, on a CPU): the twin critics are one batched module (one
 matmul per layer for both), the gradients of these small ReLU MLPs are written out by hand (checked against
