@@ -1,13 +1,48 @@
 # One section per pipeline stage (same name as the stage and its notebook) plus `base`.
-# `base.budget: ci` shrinks every stage to a smoke-size run (CI: `dvc exp run -S base.budget=ci`).
+# `base.budget: ci` shrinks every stage to a smoke-size run (CI: `dvc exp run -S base.budget=ci`); the episode
+# and trace counts below are the full (paper-scale) run, multiplied by `base.ci_scale` under the CI budget.
 base:
   seed: 0
   backend: sim
   budget: full
   ci_scale: 0.05
 
+ingest:
+  # The paper's published dataset (training_data/NNNNN.npy): used when this folder holds it, else the simulator.
+  published_path: data/raw
+  n_traces: 10000          # simulated "earlier experiment" traces for pretraining the classifier
+  tips: tip1,tip2,tip3
+
+classifier:
+  epochs: 8
+  test_fraction: 0.1
+  channels: 8
+
+train:
+  # Continued training through the paper's tip changes (Fig. 2a,b): episode:tip at which each tip starts.
+  tip_schedule: "0:tip1,1000:tip2,1600:tip3"
+  episodes: 2400
+  scan_policy: classifier  # classifier: the paper's scan rule; always: scan after every manipulation
+  random_scan_prob: 0.2
+
 baseline:
   tips: tip1,tip2,tip3
   episodes: 2000
   seeds: 2
   tune_episodes: 300
+  rl_episodes: 1000        # evaluation episodes of each continued-RL agent (Fig. 2d,e)
+
+sites:
+  window_nm: 0.6
+  bandwidth_nm: 0.02
+
+kagome:
+  design: kagome42
+  agent_tip: tip3          # the agent saved at the end of this tip's stretch builds, on this tip
+  seeds: 1
+
+supplement:
+  co_episodes: 1000        # Co/Ag(111), each regime (Fig. S1, S2)
+  alt_episodes: 1000       # agent trained with the alternative reward (Fig. S10)
+  alt_weight: 1.0
+  alt_tip: tip1

@@ -20,13 +20,70 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "budget": (str, ("full", "ci")),
         "ci_scale": (float, 1e-4, 1.0),
     },
+    "ingest": {
+        "published_path": (str, None),
+        "n_traces": (int, 20, 10**7),
+        "tips": (str, "tips"),
+    },
+    "classifier": {
+        "epochs": (int, 1, 1000),
+        "test_fraction": (float, 0.01, 0.9),
+        "channels": (int, 1, 256),
+    },
+    "train": {
+        "tip_schedule": (str, "schedule"),
+        "episodes": (int, 1, 10**7),
+        "scan_policy": (str, ("classifier", "always")),
+        "random_scan_prob": (float, 0.0, 1.0),
+    },
     "baseline": {
-        "tips": (str, None),
+        "tips": (str, "tips"),
         "episodes": (int, 1, 10**7),
         "seeds": (int, 1, 100),
         "tune_episodes": (int, 10, 10**6),
+        "rl_episodes": (int, 1, 10**7),
+    },
+    "sites": {
+        "window_nm": (float, 0.2, 5.0),
+        "bandwidth_nm": (float, 0.001, 0.5),
+    },
+    "kagome": {
+        "design": (str, ("kagome42", "kagome_unit", "honeycomb", "lieb", "line", "ring")),
+        "agent_tip": (str, "tip"),
+        "seeds": (int, 1, 100),
+    },
+    "supplement": {
+        "co_episodes": (int, 1, 10**7),
+        "alt_episodes": (int, 1, 10**7),
+        "alt_weight": (float, 0.0, 100.0),
+        "alt_tip": (str, "tip"),
     },
 }
+
+_TIPS = ("tip1", "tip2", "tip3")
+
+
+def _check_text(name: str, value: str, kind: Any) -> None:
+    """String values with a structure: a tip, a comma-separated tip list, a tip schedule ``EP:TIP,...``."""
+    if kind is None:
+        return
+    if kind == "tip":
+        if value not in _TIPS:
+            raise ParamsError(f"params.yaml: {name}={value!r} is not one of {list(_TIPS)}")
+    elif kind == "tips":
+        items = [t.strip() for t in value.split(",") if t.strip()]
+        bad = [t for t in items if t not in _TIPS]
+        if not items or bad:
+            raise ParamsError(f"params.yaml: {name}={value!r} must list tips from {list(_TIPS)}, comma-separated")
+    elif kind == "schedule":
+        from atomlib.agent.train import parse_tip_schedule
+
+        try:
+            parse_tip_schedule(value, allowed=_TIPS)
+        except ValueError as exc:
+            raise ParamsError(f"params.yaml: {name}={value!r} is not a tip schedule 'EP:TIP,...': {exc}") from None
+    elif value not in kind:
+        raise ParamsError(f"params.yaml: {name}={value!r} is not one of {list(kind)}")
 
 
 class ParamsError(ValueError):
@@ -55,8 +112,7 @@ def validate(params: dict[str, Any]) -> dict[str, Any]:
             if typ is str:
                 if not isinstance(value, str):
                     raise ParamsError(f"params.yaml: {name} must be a string, got {value!r}")
-                if spec[1] is not None and value not in spec[1]:
-                    raise ParamsError(f"params.yaml: {name}={value!r} is not one of {list(spec[1])}")
+                _check_text(name, value, spec[1])
             elif len(spec) == 3:
                 lo, hi = spec[1], spec[2]
                 if (lo is not None and value < lo) or (hi is not None and value > hi):

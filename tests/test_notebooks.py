@@ -1,16 +1,36 @@
-"""Each pipeline notebook runs under papermill with tiny parameters (the kernel `make` registers)."""
+"""Each pipeline notebook runs under papermill with tiny parameters (the kernel `make` registers), in the
+pipeline's order (later notebooks read what earlier ones wrote), in a scratch folder."""
 
 import json
 import shutil
 from pathlib import Path
 
 import pytest
+import yaml
 
 ROOT = Path(__file__).resolve().parents[1]
 pm = pytest.importorskip("papermill")
 
+# Tiny runs: the CI budget with a scale that leaves every count at its minimum.
+TINY_BASE = {"budget": "ci", "ci_scale": 0.001}
 TINY = {
-    "04_baseline": {"tips": "tip2", "episodes": 20, "seeds": 1, "tune_episodes": 20, "budget": "full"},
+    "01_ingest": {"n_traces": 60},
+    "02_classifier": {"epochs": 1},
+    "03_train": {"episodes": 30, "tip_schedule": "0:tip1,10:tip2,20:tip3"},
+    "04_baseline": {"tips": "tip2", "seeds": 1, "episodes": 20, "tune_episodes": 20, "rl_episodes": 20},
+    "05_sites": {},
+    "06_kagome": {"seeds": 1, "agent_tip": "tip2"},
+    "07_supplement": {"co_episodes": 20, "alt_episodes": 20},
+}
+EXPECT = {
+    "01_ingest": (["fig1b_sites", "fig1c_scan"], "ingest.json"),
+    "02_classifier": (["figS3_current_traces"], "classifier.json"),
+    "03_train": (["fig2ab_training", "fig2c_errors", "figS4_site_probability", "figS5_agent_actions",
+                  "figS6_bias_conductance", "figS7_tip_changes", "figS8_actions_by_tip"], "train.json"),
+    "04_baseline": (["fig2de_baseline_vs_rl", "fig2f_baseline_tip_path"], "baseline.json"),
+    "05_sites": (["fig3a_displacements"], "sites.json"),
+    "06_kagome": (["fig3c_kagome", "figS9_units"], "kagome.json"),
+    "07_supplement": (["figS1_co_close", "figS2_co_highbias", "figS10_alternative_reward"], "supplement.json"),
 }
 
 
@@ -21,15 +41,35 @@ def _kernel() -> str:
     return "atomlib" if "atomlib" in names else "python3"
 
 
+def test_tiny_parameters_cover_every_stage():
+    dvc = yaml.safe_load((ROOT / "dvc.yaml").read_text())
+    stems = {p.stem for p in (ROOT / "notebooks").glob("0*_*.ipynb")}
+    assert set(TINY) == stems == set(EXPECT)
+    assert {s.split("_", 1)[1] for s in stems} == set(dvc["stages"])
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("name", sorted(TINY))
-def test_notebook_runs_with_tiny_parameters(name, tmp_path, monkeypatch):
-    src = ROOT / "notebooks" / f"{name}.ipynb"
-    shutil.copy(src, tmp_path / src.name)
+def test_pipeline_notebooks_run_in_order_with_tiny_parameters(tmp_path, monkeypatch):
+    for d in ("reports", "figures", "metrics", "plots", "data"):
+        (tmp_path / d).mkdir()
     monkeypatch.chdir(tmp_path)
-    pm.execute_notebook(src.name, f"out_{src.name}", parameters=TINY[name], kernel_name=_kernel(), progress_bar=False,
-                        cwd=str(tmp_path))
-    metrics = json.loads((tmp_path / "metrics" / "baseline.json").read_text())
-    assert set(metrics["baseline_success"]) == {"tip2"}
-    assert (tmp_path / "figures" / "fig2d_baseline.png").stat().st_size > 1000
-    assert (tmp_path / "figures" / "fig2d_baseline.pdf").stat().st_size > 1000
+    for name in sorted(TINY):
+        src = ROOT / "notebooks" / f"{name}.ipynb"
+        shutil.copy(src, tmp_path / src.name)
+        pm.execute_notebook(src.name, f"reports/{src.name}", parameters={**TINY_BASE, **TINY[name]},
+                            kernel_name=_kernel(), progress_bar=False, cwd=str(tmp_path))
+        stems, metrics = EXPECT[name]
+        for stem in stems:
+            for ext in ("png", "pdf"):
+                f = tmp_path / "figures" / f"{stem}.{ext}"
+                assert f.exists() and f.stat().st_size > 1000, f"{name} did not write {f.name}"
+        json.loads((tmp_path / "metrics" / metrics).read_text())
+    # What the reviewer reads: the simulator was the source, and the metrics hold the issue's numbers.
+    assert json.loads((tmp_path / "metrics" / "ingest.json").read_text())["source"] == "simulator"
+    base = json.loads((tmp_path / "metrics" / "baseline.json").read_text())
+    assert set(base["baseline_success"]) == {"tip2"} and set(base["rl_success"]) == {"tip2"}
+    train = json.loads((tmp_path / "metrics" / "train.json").read_text())
+    assert 0.0 <= train["best100_success"] <= 1.0 and [s["tip"] for s in train["stretches"]] == ["tip1", "tip2", "tip3"]
+    assert json.loads((tmp_path / "metrics" / "kagome.json").read_text())["manipulations"] >= 1
+    curve = (tmp_path / "plots" / "train_curve.csv").read_text().splitlines()
+    assert curve[0].startswith("episode,") and len(curve) == 31
