@@ -17,9 +17,9 @@ import json
 import math
 import os
 import shutil
-from pathlib import Path
 from collections.abc import Sequence
 from itertools import pairwise
+from pathlib import Path
 from typing import Any
 
 import numpy as np

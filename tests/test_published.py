@@ -126,3 +126,17 @@ def test_pickle_protocol_numpy_scalars_are_allowed(tmp_path):
     data = load_episode_file(tmp_path / "00004.npy")
     assert float(data["transitions"]["reward"][0]) == pytest.approx(0.5)
     assert pickle.HIGHEST_PROTOCOL >= 3
+
+
+def test_ingest_stage_uses_the_published_data_when_present(published, tmp_path):
+    """The pipeline's ingest converts the published folder, labels its traces from the scanned positions and
+    reports the files it could not read; the simulator is not used."""
+    from atomlib.pipeline import ingest, load_trace_dataset
+
+    out = ingest(tmp_path / "ingest", published_path=str(published), n_traces=10_000, progress=False)
+    assert out["source"] == "published"
+    assert out["episodes"] == 3 and out["rows"] == 1 + 2 + 1
+    assert sorted(os.path.basename(p) for p, _ in out["problems"]) == ["00007.npy", "00009.npy"]
+    ds = load_trace_dataset(tmp_path / "ingest" / "traces.npz")
+    assert len(ds) == out["n_traces"] == 4 and ds.meta["source"] == "published"
+    assert EpisodeLog(tmp_path / "ingest" / "episodes").episodes() == [0, 1, 3]
