@@ -105,9 +105,7 @@ stages:
     - plots/train_curve.csv:
         cache: false
         x: episode
-        y:
-        - rolling_success
-        - rolling_error_nm
+        y: rolling_success
         title: 'training: rolling mean over 100 episodes'
   baseline:
     cmd: python -m atomlib.params params.yaml && mkdir -p reports figures metrics plots data && papermill -k atomlib --progress-bar

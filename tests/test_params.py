@@ -59,3 +59,16 @@ def test_each_notebook_parameters_cell_matches_its_params_section():
         base = {"seed", "budget", "ci_scale"}
         assert names == set(params[stage]) | base, (stage, names)
         assert all(not c.get("outputs") for c in nb["cells"] if c["cell_type"] == "code"), f"{nb_path} has outputs"
+
+
+def test_dvc_yaml_is_valid_and_lists_the_design_stages():
+    """dvc itself parses dvc.yaml (schema and ${params} interpolation) and finds the pipeline's stages."""
+    import shutil
+    import subprocess
+    import sys
+
+    dvc = shutil.which("dvc", path=str(Path(sys.executable).parent)) or shutil.which("dvc")
+    assert dvc is not None, "dvc (in environment.lock) is not installed"
+    out = subprocess.run([dvc, "stage", "list", "--names-only"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["ingest", "classifier", "train", "baseline", "sites", "kagome", "supplement"]
