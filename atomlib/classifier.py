@@ -12,7 +12,9 @@ tunnelling current recorded during it says the adatom probably stayed put. Three
 * :class:`EmpiricalFormula` — movement when max dI/dτ ≥ c·σ(I), c in 2–5.
 * :class:`ScanPolicy` — scan when the CNN says moved, when the formula says moved, at random with probability
   p (20–40 % in the paper), and when the episode ends; otherwise the state is taken as unchanged.
-  :class:`~atomlib.env.AtomManipulationEnv` takes one as ``scan_policy=``.
+  :class:`~atomlib.env.AtomManipulationEnv` takes one as ``scan_policy=``. With a landing predictor
+  (:mod:`atomlib.landing`, ``ScanPolicy(predictor=...)``) a detected move is not scanned either when the
+  predicted site is confident (issue 4; a departure from the paper, which scanned after every detected move).
 
 Departures from the paper, each on purpose:
 
@@ -637,6 +639,16 @@ class ScanDecision:
     """The empirical formula's verdict, or None (no formula, or unreadable trace)."""
     random_scan: bool
     """The random verification draw came up (whatever the other rules said)."""
+    predicted_nm: np.ndarray | None = None
+    """With a landing predictor and no scan: where the adatom is predicted to be (the env observes this), nm;
+    None when the state is taken as unchanged or a scan is taken."""
+    p_success: float | None = None
+    """The predictor's P(success) for this manipulation, or None."""
+    predicted_success: bool = False
+    """No scan, and the prediction is confident the adatom is within the success threshold: the env ends the
+    episode as a success (only with ``ScanPolicy(confirm_success=False)``)."""
+    hops: Any = None
+    """The hop spikes found (:class:`~atomlib.landing.HopTrace`), or None (no predictor / unreadable trace)."""
 
 
 class ScanPolicy:
@@ -662,6 +674,21 @@ class ScanPolicy:
     reuse_end_scan : let the env take the episode-end scan as the next reset's scan when nothing happened in
         between (saves one scan per episode; only safe when nothing but the env touches the sample).
     moved_threshold_nm : displacement between two scans above which a trace is labelled moved, nm.
+    predictor : a :class:`~atomlib.landing.LandingPredictor`, or None (the paper's rule). With one, a move
+        (CNN, formula or hop spikes) is not scanned when the predictor is ``ready`` and confident: P(success)
+        ≥ ``confidence`` (a predicted success: the env ends the episode; with ``confirm_success`` a scan
+        confirms it instead, reason ``confirm``) or ≤ 1 − ``confidence`` (the env observes the predicted site).
+        Otherwise it scans (reason ``uncertain``). The random scans and the episode-end scan stay, except that
+        a confident predicted success on the last step needs no scan. The env feeds every scanned position and
+        every scan-to-scan outcome back (:meth:`observe_position`, :meth:`record_outcome`), so the predictor
+        learns the tip's lag, scale and landing spread and the lattice registry online.
+    confidence : see ``predictor``.
+    confirm_success : scan to confirm a predicted success instead of declaring it.
+    min_site_prob : a prediction that does not end the episode is used only when its most probable site has at
+        least this probability (the next manipulation starts from it), else a scan (``uncertain``).
+
+    With a predictor, a manipulation that shows no move while the adatom's position is a prediction (not a
+    scan) is scanned (reason ``lost_track``): the tip was aimed at the predicted site and did not catch it.
     """
 
     def __init__(
@@ -676,6 +703,10 @@ class ScanPolicy:
         update_every: int = 64,
         reuse_end_scan: bool = False,
         moved_threshold_nm: float = MOVED_THRESHOLD_NM,
+        predictor: Any | None = None,
+        confidence: float = 0.99,
+        confirm_success: bool = False,
+        min_site_prob: float = 0.7,
     ) -> None:
         if classifier is not None and not callable(getattr(classifier, "predict_proba", None)):
             raise TypeError(f"classifier needs a predict_proba(trace) method, got {type(classifier).__name__}")
@@ -700,8 +731,20 @@ class ScanPolicy:
         self.update_every = int(update_every)
         self.reuse_end_scan = bool(reuse_end_scan)
         self.moved_threshold_nm = float(moved_threshold_nm)
+        if predictor is not None and not callable(getattr(predictor, "predict", None)):
+            raise TypeError(f"predictor needs a predict(hops, start, end, target, threshold) method, got {type(predictor).__name__}")
+        if not 0.5 < confidence < 1.0:
+            raise ValueError(f"confidence must be in (0.5, 1), got {confidence!r}")
+        self.predictor = predictor
+        self.confidence = float(confidence)
+        self.confirm_success = bool(confirm_success)
+        if not 0.0 <= min_site_prob <= 1.0:
+            raise ValueError(f"min_site_prob must be in [0, 1], got {min_site_prob!r}")
+        self.min_site_prob = float(min_site_prob)
+        self._on_prediction = False  # the env's adatom position comes from a prediction, not a scan
         self.counts: dict[str, int] = {"decisions": 0, "scans": 0, "episode_end": 0, "invalid_trace": 0, "cnn": 0,
-                                       "formula": 0, "random": 0, "updates": 0, "labelled": 0}
+                                       "formula": 0, "random": 0, "updates": 0, "labelled": 0, "uncertain": 0,
+                                       "confirm": 0, "predicted": 0, "predicted_success": 0, "lost_track": 0}
         self._buf_x: list[np.ndarray] = []
         self._buf_y: list[bool] = []
 
@@ -709,10 +752,20 @@ class ScanPolicy:
         """Restart the random-scan generator (the env calls this on ``reset(seed=...)``)."""
         self.rng = np.random.default_rng(seed)
 
-    def decide(self, current_A: Any, *, episode_end: bool = False) -> ScanDecision:
-        """Decide whether to scan after a manipulation that recorded ``current_A`` (A)."""
+    @property
+    def predicts(self) -> bool:
+        """Whether :meth:`decide` wants the manipulation's tip path and target (a landing predictor is set)."""
+        return self.predictor is not None
+
+    def decide(self, current_A: Any, *, episode_end: bool = False, start_nm: Any = None, end_nm: Any = None,
+               target_nm: Any = None, threshold_nm: float | None = None) -> ScanDecision:
+        """Decide whether to scan after a manipulation that recorded ``current_A`` (A).
+
+        ``start_nm``/``end_nm`` (the commanded tip path), ``target_nm`` and ``threshold_nm`` (the success radius)
+        are used only with a ``predictor``; without them it cannot predict and scans after every move.
+        """
         random_scan = bool(self.rng.random() < self.random_scan_prob)
-        prob = cnn = form = None
+        prob = cnn = form = hops = None
         invalid = False
         try:
             if self.classifier is not None:
@@ -720,26 +773,73 @@ class ScanPolicy:
                 cnn = prob >= self.cnn_threshold
             if self.formula is not None:
                 form = bool(self.formula.predict(current_A))
+            if self.predictor is not None:
+                from atomlib.landing import detect_hops
+
+                hops = detect_hops(current_A)
         except TraceError:
-            invalid, prob, cnn, form = True, None, None, None
-        if episode_end:
+            invalid, prob, cnn, form, hops = True, None, None, None, None
+        moved = bool(cnn or form)
+        pred = None
+        if hops is not None and hops.indices.size:
+            moved = True  # a hop spike is a move even where CNN and formula missed it
+            if start_nm is not None and end_nm is not None and getattr(self.predictor, "ready", True):
+                pred = self.predictor.predict(hops, start_nm, end_nm, target_nm, threshold_nm)
+        p_succ = None if pred is None else pred.p_success
+        success = p_succ is not None and p_succ >= self.confidence
+        # a prediction that does not end the episode must also be sure of the site the next move starts from
+        confident = success or (p_succ is not None and p_succ <= 1.0 - self.confidence
+                                and (pred.p_site or 0.0) >= self.min_site_prob)
+        if episode_end and not (success and not self.confirm_success):
             reason = "episode_end"
         elif invalid:
             reason = "invalid_trace"  # cannot read the trace: look instead of guessing "unchanged"
+        elif self.predictor is not None and moved:
+            if random_scan:
+                reason = "random"  # first: the verification scans must not depend on the prediction
+            elif not confident:
+                reason = "uncertain"
+            elif success:
+                reason = "confirm" if self.confirm_success else "predicted_success"
+            else:
+                reason = "predicted"
         elif cnn:
             reason = "cnn"
         elif form:
             reason = "formula"
         elif random_scan:
             reason = "random"
+        elif self.predictor is not None and self._on_prediction:
+            reason = "lost_track"  # aimed at a predicted site and nothing moved: the prediction may be wrong
         else:
             reason = "none"
-        scan = reason != "none"
+        scan = reason not in ("none", "predicted", "predicted_success")
         self.counts["decisions"] += 1
         if scan:
             self.counts["scans"] += 1
             self.counts[reason] += 1
-        return ScanDecision(scan, reason, prob, cnn, form, random_scan)
+        elif reason != "none":
+            self.counts[reason] += 1
+        use = pred is not None and not scan and reason != "none"
+        if scan:
+            self._on_prediction = False
+        elif use:
+            self._on_prediction = True
+        return ScanDecision(scan, reason, prob, cnn, form, random_scan,
+                            predicted_nm=pred.position_nm.copy() if use else None, p_success=p_succ,
+                            predicted_success=bool(use and reason == "predicted_success"), hops=hops)
+
+    def observe_position(self, position_nm: Any) -> None:
+        """An adatom position found in a scan (the env calls this after every scan); feeds the predictor."""
+        self._on_prediction = False
+        if self.predictor is not None:
+            self.predictor.observe_position(position_nm)
+
+    def record_outcome(self, decision: ScanDecision, start_nm: Any, end_nm: Any, before_nm: Any,
+                       after_nm: Any) -> None:
+        """A scanned outcome of a manipulation that started from a scanned position; teaches the predictor."""
+        if self.predictor is not None and decision.hops is not None:
+            self.predictor.record(decision.hops, start_nm, end_nm, before_nm, after_nm)
 
     def record(self, current_A: Any, moved: bool) -> dict[str, Any] | None:
         """Keep a trace whose scans gave a label; with ``learn``, update the classifier every ``update_every``.
@@ -968,3 +1068,16 @@ def pretrain_classifier(
             m = test.tips == t
             report["per_tip"][str(t)] = classification_metrics(pred[m], test.labels[m])
     return clf, report
+
+
+def load_or_pretrain(path: str | os.PathLike | None, *, n_traces: int = 10_000, seed: int = 0
+                     ) -> tuple[MovementClassifier, dict[str, Any]]:
+    """The classifier saved at ``path`` if there is one, else a fresh :func:`pretrain_classifier` run on
+    ``n_traces`` simulated traces (saved to ``path`` when given). Returns it with a note of which happened
+    (``{"loaded": path}`` or the pretraining's ``n_traces`` and held-out metrics)."""
+    if path and Path(path).is_file():
+        return MovementClassifier.load(path), {"loaded": str(path)}
+    clf, rep = pretrain_classifier(n_traces=n_traces, seed=seed)
+    if path:
+        clf.save(path)
+    return clf, {"n_traces": int(n_traces), "held_out": rep["test"]}

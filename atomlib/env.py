@@ -83,11 +83,20 @@ class AtomManipulationEnv(gym.Env):
     :class:`~atomlib.classifier.ScanPolicy`, the paper's rule) it asks the policy after each manipulation,
     passing the recorded current trace and ``episode_end=True`` on the N-th step; when the policy says no
     scan, the adatom is taken to be where it was (observation unchanged, reward −1 + 0, never a success:
-    success is only declared from a scan). ``info`` then carries ``scanned``, ``classifier_prob``,
+    success is only declared from a scan), unless the policy predicts its new site (below). ``info`` then carries ``scanned``, ``classifier_prob``,
     ``scan_reason`` and ``formula_moved``. With the policy's ``learn``, every scan that follows a scanned
     state labels the trace (moved if the observed displacement > 0.1 nm) for the classifier's continued
     training. With its ``reuse_end_scan``, an unseeded reset right after an episode that ended with a scan
     takes the adatom position from that scan instead of scanning again.
+
+    A policy with a landing predictor (``scan_policy.predicts``, :mod:`atomlib.landing`) also gets the
+    commanded tip path, the target and the success threshold, and may answer "no scan, the adatom is at this
+    site": the env then observes the predicted site (``info["predicted"]`` True, ``info["predicted_nm"]``, and
+    the predictor's ``info["p_success"]``, None where it gave none) and, when the policy declares a predicted
+    success within the threshold, ends the episode as a success without a scan. Every adatom position found in a
+    scan (reset included) goes to ``scan_policy.observe_position`` and every scan-to-scan outcome to
+    ``scan_policy.record_outcome``, so the predictor learns online. ``info["true_*"]`` keeps the simulator's
+    truth, which is what evaluations of a predicted success must use.
 
     ## Start state
 
@@ -113,7 +122,8 @@ class AtomManipulationEnv(gym.Env):
     ## Version history
 
     v0: the paper's task (Eq. 1 reward, 6-D action, N = 5); the optional ``scan_policy`` leaves the default
-    (scan after every manipulation) as it was.
+    (scan after every manipulation) as it was; a scan policy with a landing predictor (issue 4) may replace a
+    scan by a predicted site and declare a predicted success.
     """
 
     metadata = {"render_modes": []}
@@ -285,6 +295,8 @@ class AtomManipulationEnv(gym.Env):
             atom, n_scans = self._atom.copy(), 0
         else:
             atom, n_scans = self._observe(near, [])
+            if atom is not None and callable(getattr(self.scan_policy, "observe_position", None)):
+                self.scan_policy.observe_position(atom)
         if atom is None:
             raise RuntimeError(
                 f"no adatom found in the {self.scan_size_nm} nm frame at {self._frame_center.tolist()} nm; "
@@ -326,27 +338,41 @@ class AtomManipulationEnv(gym.Env):
             do_scan = True
         else:
             # The N-th step ends the episode whatever the trace says: scan, so the outcome is measured.
-            decision = self.scan_policy.decide(manip.current_A, episode_end=self._steps >= self.max_steps)
+            ctx = {}
+            if getattr(self.scan_policy, "predicts", False):
+                # a landing predictor needs the commanded tip path and the target
+                ctx = {"start_nm": start, "end_nm": end, "target_nm": self._target, "threshold_nm": self.threshold_nm}
+            decision = self.scan_policy.decide(manip.current_A, episode_end=self._steps >= self.max_steps, **ctx)
             do_scan = bool(decision.scan)
         before = self._atom.copy()
+        predicted = False
         if do_scan:
             atom, n_scans = self._observe(self._atom, [end])
             lost = atom is None
             if not lost:
                 self._atom = atom
+                if decision is not None and callable(getattr(self.scan_policy, "observe_position", None)):
+                    self.scan_policy.observe_position(atom)
+                    if self._fresh:
+                        self.scan_policy.record_outcome(decision, start, end, before, atom)
                 if decision is not None and self._fresh and getattr(self.scan_policy, "learn", False):
                     # A label only when the position before came from a scan too: after a skipped scan the
                     # displacement may belong to an earlier manipulation.
                     thr = getattr(self.scan_policy, "moved_threshold_nm", 0.1)
                     self.scan_policy.record(manip.current_A, bool(np.linalg.norm(atom - before) > thr))
+        elif getattr(decision, "predicted_nm", None) is not None:
+            # the policy predicted where the move left the adatom: observe the prediction
+            self._atom = np.asarray(decision.predicted_nm, dtype=float).copy()
+            atom, n_scans, lost, predicted = self._atom, 0, False, True
         else:
             atom, n_scans, lost = before, 0, False  # the paper's rule: the state is taken as unchanged
         self._error = float(np.linalg.norm(self._atom - self._target))
         obs = self._obs()
+        declared = bool(predicted and getattr(decision, "predicted_success", False) and self._error < self.threshold_nm)
         info = {
             "prev_achieved_goal": prev_achieved,
             "error_nm": self._error,
-            "is_success": bool(do_scan and self._error < self.threshold_nm and not lost),
+            "is_success": bool((do_scan and self._error < self.threshold_nm and not lost) or declared),
             "adatom_lost": lost,
             "scans": n_scans,
             # fast mode observes without rendering a frame: "scanned" is then the decision to observe
@@ -363,6 +389,11 @@ class AtomManipulationEnv(gym.Env):
             info["classifier_prob"] = math.nan if decision.probability is None else float(decision.probability)
             info["scan_reason"] = decision.reason
             info["formula_moved"] = decision.formula_moved
+            # the observation is the landing predictor's site, not a scan (is_success then rests on it)
+            info["predicted"] = predicted
+            info["predicted_nm"] = self._atom.copy() if predicted else None
+            p = getattr(decision, "p_success", None)
+            info["p_success"] = None if p is None else float(p)
         # Through compute_reward on the observed (relative) goals, so a replayed transition gets the very same
         # float (SB3's check_env compares them exactly; absolute and relative coordinates differ by rounding).
         reward = -2.0 if lost else float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))

@@ -18,6 +18,10 @@ The second part (``continuous``) runs unseeded episodes back to back like ``eval
 ``reuse_end_scan=True``: the episode-end scan then serves as the next reset's, which is where a policy that
 succeeds in one manipulation can still save scans.
 
+The paper's rule cannot go much below one scan per manipulation for a good policy (nearly every manipulation
+moves the adatom); ``benchmarks/measure_scans_predicted.py`` measures the landing predictor that skips those
+scans too (issue 4).
+
     python benchmarks/measure_scan_policy.py [--episodes 500] [--p 0.2] [--weights PATH] [--policies tuned,random]
 """
 
@@ -32,7 +36,6 @@ import argparse
 import json
 import math
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -125,19 +128,13 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
-    from atomlib.classifier import EmpiricalFormula, MovementClassifier, ScanPolicy, pretrain_classifier
+    from atomlib.classifier import EmpiricalFormula, ScanPolicy, load_or_pretrain
     from atomlib.env import AtomManipulationEnv
     from atomlib.policies import RandomPolicy, baseline_policy, tune_fixed_policy
 
     t0 = time.perf_counter()
-    if args.weights and Path(args.weights).is_file():
-        clf = MovementClassifier.load(args.weights)
-        pre = {"loaded": args.weights}
-    else:
-        clf, rep = pretrain_classifier(n_traces=args.n_train, seed=0)
-        pre = {"n_traces": args.n_train, "held_out": rep["test"], "seconds": round(time.perf_counter() - t0, 1)}
-        if args.weights:
-            clf.save(args.weights)
+    clf, pre = load_or_pretrain(args.weights, n_traces=args.n_train)
+    pre["seconds"] = round(time.perf_counter() - t0, 1)
 
     def make_scan_policy(seed: int, **kw) -> ScanPolicy:
         return ScanPolicy(clf, formula=EmpiricalFormula(args.c), random_scan_prob=args.p, seed=seed, **kw)

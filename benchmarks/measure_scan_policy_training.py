@@ -20,7 +20,6 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse
 import json
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -90,16 +89,11 @@ def main() -> None:
     torch.set_num_threads(1)
     from atomlib.agent.sac import SACConfig
     from atomlib.agent.train import Trainer
-    from atomlib.classifier import EmpiricalFormula, MovementClassifier, ScanPolicy, pretrain_classifier
+    from atomlib.classifier import EmpiricalFormula, ScanPolicy, load_or_pretrain
     from atomlib.env import AtomManipulationEnv
 
     t0 = time.perf_counter()
-    if args.weights and Path(args.weights).is_file():
-        clf = MovementClassifier.load(args.weights)
-    else:
-        clf, _ = pretrain_classifier(n_traces=10_000, seed=0)
-        if args.weights:
-            clf.save(args.weights)
+    clf, _ = load_or_pretrain(args.weights)
     from atomlib.classifier import simulate_labelled_traces
 
     # the classifier on fresh traces of this tip before and after its continued training during RL

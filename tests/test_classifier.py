@@ -379,3 +379,23 @@ def test_checkpoint_keeps_memory_and_optimizer_for_continued_training(trained, t
     lean = clf.save(tmp_path / "lean.pt", include_memory=False)
     assert lean.stat().st_size < path.stat().st_size
     assert MovementClassifier.load(lean)._mem_x == []
+
+
+def test_load_or_pretrain_saves_then_loads(tmp_path, monkeypatch):
+    from atomlib import classifier as C
+
+    calls = []
+    real = C.pretrain_classifier
+
+    def counting(**kw):
+        calls.append(kw)
+        return real(**kw)
+
+    monkeypatch.setattr(C, "pretrain_classifier", counting)
+    path = tmp_path / "clf.pt"
+    clf, note = C.load_or_pretrain(path, n_traces=40, seed=0)
+    assert note["n_traces"] == 40 and path.is_file() and len(calls) == 1
+    again, note2 = C.load_or_pretrain(path)
+    assert note2 == {"loaded": str(path)} and len(calls) == 1
+    tr = C.simulate_labelled_traces(3, seed=5).traces
+    assert [clf.predict_proba(t) for t in tr] == pytest.approx([again.predict_proba(t) for t in tr])
