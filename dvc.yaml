@@ -199,7 +199,7 @@ stages:
       -p alt_tip ${supplement.alt_tip}
     deps:
     - notebooks/07_supplement.ipynb
-    - data/train
+    - atomlib/pipeline.py
     - atomlib/agent
     - atomlib/rewards.py
     - atomlib/analysis.py

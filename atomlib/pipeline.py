@@ -34,6 +34,7 @@ __all__ = [
     "save_trace_dataset",
     "scaled_schedule",
     "tip_change_scans",
+    "train_many",
     "traces_from_log",
     "train_continued",
 ]
@@ -274,6 +275,45 @@ def evaluate_agent(agent_path: str | os.PathLike, tip: str, episodes: int, seed:
     res = evaluate_policy(agent.policy(deterministic=True), env, episodes, seed, progress=progress)
     env.close()
     return res
+
+
+def _train_one(spec: dict[str, Any]) -> dict[str, Any]:
+    """One training run of :func:`train_many` (module level so that a worker process can run it)."""
+    from atomlib.agent import SACConfig, Trainer
+    from atomlib.env import AtomManipulationEnv
+    from atomlib.rewards import DirectionalRewardEnv
+
+    spec = dict(spec)
+    out, episodes, seed = spec.pop("out"), int(spec.pop("episodes")), int(spec.pop("seed", 0))
+    weight = spec.pop("directional_weight", None)
+    kw = {"sim_seed": seed, "fast": True, **spec}
+    env = DirectionalRewardEnv(weight=weight, **kw) if weight is not None else AtomManipulationEnv(**kw)
+    trainer = Trainer(env, SACConfig.recommended(), seed=seed, out_dir=_fresh_dir(out), durable=False)
+    summary = trainer.run(episodes, progress=False)
+    env.close()
+    return summary
+
+
+def train_many(specs: Sequence[dict[str, Any]], workers: int | None = None, progress: bool = True) -> list[dict[str, Any]]:
+    """Independent training runs side by side, one CPU core each (default: as many workers as cores, at most the
+    number of runs). Each spec: ``out`` (run folder, emptied first), ``episodes``, ``seed``, optional
+    ``directional_weight`` (train with :class:`~atomlib.rewards.DirectionalRewardEnv`), the rest env keywords
+    (``species``, ``tip``, ...; fast mode). Returns the runs' summaries in order; same seeds, same results,
+    whatever the number of workers."""
+    import multiprocessing
+    import sys
+    from concurrent.futures import ProcessPoolExecutor
+
+    from tqdm.auto import tqdm
+
+    specs = [dict(s) for s in specs]
+    n = workers or min(len(specs), os.cpu_count() or 1)
+    if n <= 1:
+        return [_train_one(s) for s in tqdm(specs, desc="runs", file=sys.stderr, disable=not progress)]
+    # spawn, not fork: a fresh interpreter per worker (no copied torch or kernel threads).
+    with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = [pool.submit(_train_one, s) for s in specs]
+        return [f.result() for f in tqdm(futures, desc="runs", file=sys.stderr, disable=not progress)]
 
 
 # -- Fig. S7 --------------------------------------------------------------------------------------------------

@@ -149,3 +149,16 @@ def test_stage_params_are_checked(section, key, value, match):
     p[section][key] = value
     with pytest.raises(ParamsError, match=match):
         validate(p)
+
+
+def test_train_many_runs_side_by_side_with_the_same_results(tmp_path):
+    specs = [{"tip": "tip1", "episodes": 3, "seed": 0, "out": str(tmp_path / "a")},
+             {"tip": "tip1", "episodes": 3, "seed": 0, "out": str(tmp_path / "b"), "directional_weight": 1.0}]
+    par = pipeline.train_many(specs, workers=2, progress=False)
+    ser = pipeline.train_many([{**s, "out": s["out"] + "_serial"} for s in specs], workers=1, progress=False)
+    strip = lambda d: {k: v for k, v in d.items() if k not in ("out", "wall_s")}
+    assert [strip(s) for s in par] == [strip(s) for s in ser]
+    assert all(s["episodes"] == 3 for s in par)
+    from atomlib.data import read_episode_log
+    ra, rb = (read_episode_log(tmp_path / x / "log")["reward"].to_numpy() for x in ("a", "b"))
+    assert not np.array_equal(ra, rb)  # the directional term changed the rewards
