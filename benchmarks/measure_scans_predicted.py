@@ -52,7 +52,7 @@ def run_arm(act, tip: str, episodes: int, seed: int, scan_policy=None, fast: boo
         obs, info = env.reset(seed=seed + ep)
         frames += info["scans"]
         for _ in range(env.max_steps):
-            obs, _r, term, trunc, info = env.step(act(env, obs))
+            obs, _reward, term, trunc, info = env.step(act(env, obs))
             n_manip += 1
             frames += info["scans"]
             # fast mode without a scan policy observes after every step but reports scanned=False (no frame)
