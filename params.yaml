@@ -38,7 +38,7 @@ sites:
 
 kagome:
   design: kagome42
-  agent_tip: tip3          # the agent saved at the end of this tip's stretch builds, on this tip
+  agent_tip: tip2          # the agent saved at the end of this tip's stretch builds, on this tip
   seeds: 1
 
 supplement:
