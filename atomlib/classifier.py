@@ -682,7 +682,9 @@ class ScanPolicy:
         a confident predicted success on the last step needs no scan. The env feeds every scanned position and
         every scan-to-scan outcome back (:meth:`observe_position`, :meth:`record_outcome`), so the predictor
         learns the tip's lag, scale and landing spread and the lattice registry online.
-    confidence : see ``predictor``.
+    confidence : see ``predictor``. 0.97 (measured with ``benchmarks/measure_scans_predicted.py``, 5 seeds × 500
+        episodes per arm): a trained agent on tip1 0.53 scans per manipulation at −0.04 ± 0.48 points of true
+        success, the tuned policy 0.40 at −0.5 ± 0.2; 0.99 scanned 0.60 for the agent.
     confirm_success : scan to confirm a predicted success instead of declaring it.
     min_site_prob : a prediction that does not end the episode is used only when its most probable site has at
         least this probability (the next manipulation starts from it), else a scan (``uncertain``).
@@ -704,7 +706,7 @@ class ScanPolicy:
         reuse_end_scan: bool = False,
         moved_threshold_nm: float = MOVED_THRESHOLD_NM,
         predictor: Any | None = None,
-        confidence: float = 0.99,
+        confidence: float = 0.97,
         confirm_success: bool = False,
         min_site_prob: float = 0.7,
     ) -> None:

@@ -17,7 +17,7 @@ from the truth), ``wrong_success`` (declared success, truly not) and the scan re
 difference of true success.
 
     python benchmarks/measure_scans_predicted.py [--episodes 500] [--tips tip1,tip3] [--seeds 300] [--p 0.2]
-        [--policy tuned|agent:PATH] [--confirm] [--fast] [--confidence 0.99] [--min-site-prob 0.7]
+        [--policy tuned|agent:PATH] [--confirm] [--fast] [--confidence 0.97] [--min-site-prob 0.7]
 """
 
 from __future__ import annotations
@@ -89,7 +89,7 @@ def main() -> None:
     ap.add_argument("--tips", default="tip1,tip3")
     ap.add_argument("--seeds", default="300", help="comma-separated base seeds")
     ap.add_argument("--p", type=float, default=0.2, help="random verification scan probability")
-    ap.add_argument("--confidence", type=float, default=0.99)
+    ap.add_argument("--confidence", type=float, default=0.97)
     ap.add_argument("--min-site-prob", type=float, default=0.7, help="ScanPolicy.min_site_prob")
     ap.add_argument("--confirm", action="store_true", help="confirm every predicted success by a scan")
     ap.add_argument("--policy", default="tuned", help="tuned or agent:PATH")
