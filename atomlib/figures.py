@@ -402,7 +402,10 @@ def _rolling_panels(episodes: pd.DataFrame, panels, window: int, tip_changes=Non
     for ax, (col, label) in zip(axes, panels):
         mean, std = analysis.rolling_stats(e[col].astype(float).to_numpy(), window)
         ax.plot(x, mean, lw=1.2, color="C0", label=f"rolling mean ({window} episodes)")
-        ax.fill_between(x, mean - std, mean + std, color="C0", alpha=0.25, lw=0, label="± std")
+        lo, hi = mean - std, mean + std
+        if col == "success":  # a rate: the band stops at its bounds
+            lo, hi = np.clip(lo, 0.0, 1.0), np.clip(hi, 0.0, 1.0)
+        ax.fill_between(x, lo, hi, color="C0", alpha=0.25, lw=0, label="± std")
         ax.set_ylabel(label)
         if col == "error_nm":
             ax.axhline(success_threshold_nm(), color="k", ls=":", lw=0.8, label="a/√3")
