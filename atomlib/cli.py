@@ -201,10 +201,38 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(func=cmd_train)
 
+    ing = sub.add_parser("ingest", help="labelled current traces (and the episode log) from the published dataset "
+                         "or the simulator, as the pipeline's ingest stage; prints JSON")
+    ing.add_argument("--out", required=True, help="output folder (emptied first): traces.npz, ingest.json, episodes/")
+    ing.add_argument("--published", default=None, metavar="PATH",
+                     help="folder holding the paper's training_data/NNNNN.npy; without it (or when it holds none) "
+                          "the simulator stands in")
+    ing.add_argument("--n-traces", type=_positive_int, default=10_000, help="simulated traces (simulator source)")
+    ing.add_argument("--tips", default="tip1,tip2,tip3", help="comma-separated tip conditions (simulator source)")
+    ing.add_argument("--seed", type=int, default=0)
+    ing.add_argument("--quiet", action="store_true", help="no progress bar")
+    ing.set_defaults(func=cmd_ingest)
+
     from atomlib.planning.builder import add_build_parser
 
     add_build_parser(sub)
     return p
+
+
+def cmd_ingest(args: argparse.Namespace) -> dict[str, Any]:
+    from atomlib.pipeline import ingest
+
+    tips = [t.strip() for t in args.tips.split(",") if t.strip()]
+    bad = [t for t in tips if t not in TIP_PRESETS]
+    if not tips or bad:
+        raise ValueError(f"--tips {args.tips!r}: each must be one of {sorted(TIP_PRESETS)}")
+    if args.published is not None:
+        from pathlib import Path
+
+        if not Path(args.published).is_dir():
+            raise ValueError(f"--published {args.published!r} is not a folder")
+    return ingest(args.out, published_path=args.published, n_traces=args.n_traces, tips=tips, seed=args.seed,
+                  progress=not args.quiet)
 
 
 def _jsonable(o: Any):

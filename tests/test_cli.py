@@ -73,3 +73,16 @@ def test_build_subcommand_prints_the_build_summary(tmp_path, capsys):
                 "on_design_site_fraction", "planning_s"):
         assert key in out
     assert out["dimers_formed"] == 0 and out["atoms"] == 8
+
+
+def test_ingest_command_prints_its_source(tmp_path, capsys):
+    from atomlib.cli import main
+
+    assert main(["ingest", "--out", str(tmp_path / "ing"), "--n-traces", "20", "--tips", "tip2", "--quiet"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["source"] == "simulator" and out["n_traces"] == 20 and out["traces_per_tip"] == {"tip2": 20}
+    assert (tmp_path / "ing" / "traces.npz").is_file()
+    assert main(["ingest", "--out", str(tmp_path / "x"), "--tips", "tip9"]) == 2
+    assert "--tips 'tip9'" in capsys.readouterr().err
+    assert main(["ingest", "--out", str(tmp_path / "x"), "--published", str(tmp_path / "nope")]) == 2
+    assert "is not a folder" in capsys.readouterr().err
