@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 import time
@@ -143,6 +144,18 @@ def cmd_train(args: argparse.Namespace) -> dict[str, Any]:
         overrides["checkpoint_every"] = args.checkpoint_every
     if args.hidden_sizes is not None:
         overrides["hidden_sizes"] = args.hidden_sizes
+    for item in args.set or []:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--set {item!r}: expected FIELD=VALUE (a SACConfig field, VALUE in JSON), e.g. reexplore_drop=0.3")
+        try:
+            overrides[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            raise ValueError(f"--set {item!r}: VALUE must be JSON (numbers, true/false, \"text\", [lists])") from None
+    names = {f.name for f in dataclasses.fields(SACConfig)}
+    unknown = sorted(set(overrides) - names)
+    if unknown:
+        raise ValueError(f"--set: unknown SACConfig fields {unknown}; allowed: {sorted(names)}")
     preset = "paper" if args.paper else args.config
     config = SACConfig.paper(**overrides) if preset == "paper" else SACConfig.recommended(**overrides)
     env = AtomManipulationEnv(species=args.species, tip=tip, sim_seed=args.seed, fast=args.fast)
@@ -195,6 +208,8 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--updates-per-step", type=_positive_int, default=None, help="SAC updates per manipulation")
     tr.add_argument("--hidden-sizes", type=_int_list, default=None, metavar="N,N",
                     help="hidden layer widths of actor and critics (default: the paper's 256,256)")
+    tr.add_argument("--set", action="append", metavar="FIELD=JSON",
+                    help="any SACConfig field, e.g. --set reexplore_drop=0.3 --set ere=true (repeatable)")
     tr.add_argument("--checkpoint-every", type=_positive_int, default=None, help="episodes between checkpoints")
     tr.add_argument("--no-fsync", action="store_true", help="skip fsync of log files and checkpoints (faster, "
                     "still safe against a killed process, not against a power cut)")

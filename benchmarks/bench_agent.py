@@ -2,10 +2,14 @@
 is within ``--success-tol`` of the ``tuned`` fixed policy's and its mean error within ``--error-tol-nm``.
 
 One training run at a time, one thread (the machine is shared). Each finished run is also appended as one JSON
-line to ``--jsonl`` so that a long sweep can be watched and is not lost if interrupted.
+line to ``--jsonl`` so that a long sweep can be watched and is not lost if interrupted. After training, the
+deterministic policy (tanh of the mean, no exploration noise) is evaluated for ``--eval-episodes`` episodes on a
+fresh simulator of the final tip (``deterministic_eval``): the training curve's error includes the exploration
+noise, the tuned policy's does not.
 
     python benchmarks/bench_agent.py --tips tip1,tip3 --seeds 0,1,2,3,4 --episodes 1000 [--no-her] [--no-ere]
-    python benchmarks/bench_agent.py --adapt --tips tip3 --pre-tip tip2 --pre-episodes 600 --episodes 400
+    python benchmarks/bench_agent.py --adapt --tips tip3 --pre-tip tip2 --pre-episodes 500 --episodes 300
+    python benchmarks/bench_agent.py --adapt ... --set reexplore_drop=0.3 --set reexplore_forget=true
 """
 
 from __future__ import annotations
@@ -36,7 +40,8 @@ def tuned_reference(tip: str, episodes: int = 1000, seed: int = 0) -> dict[str, 
     return {"success_rate": out["success_rate"], "mean_error_nm": out["mean_error_nm"], "params": out["tuned_params"]}
 
 
-def run_one(tip: str, seed: int, episodes: int, overrides: dict[str, Any], schedule: str | None = None) -> dict[str, Any]:
+def run_one(tip: str, seed: int, episodes: int, overrides: dict[str, Any], schedule: str | None = None,
+            eval_episodes: int = 0) -> dict[str, Any]:
     import torch
 
     from atomlib.agent import SACConfig, Trainer
@@ -51,8 +56,20 @@ def run_one(tip: str, seed: int, episodes: int, overrides: dict[str, Any], sched
     tr.run(episodes, progress=False)
     wall = time.perf_counter() - t0
     h = tr.history
-    return {"success": h["success"], "error_nm": h["error_nm"], "steps": h["steps"], "tip": h["tip"], "wall_s": wall,
-            "updates": tr.agent.n_updates, "alpha": tr.agent.alpha, "config": cfg.to_dict()}
+    out = {"success": h["success"], "error_nm": h["error_nm"], "steps": h["steps"], "tip": h["tip"], "wall_s": wall,
+           "updates": tr.agent.n_updates, "alpha": tr.agent.alpha, "config": cfg.to_dict(),
+           "reexplorations": list(tr.reexplorations)}
+    if eval_episodes:
+        # The learnt policy without its exploration noise (tanh of the mean), on a fresh simulator of the final tip:
+        # the training rolling error includes the stochastic policy's spread, the tuned policy's does not.
+        from atomlib.policies import evaluate_policy
+
+        ev_env = AtomManipulationEnv(tip=h["tip"][-1], sim_seed=10_000 + seed, fast=True)
+        ev = evaluate_policy(tr.agent.policy(deterministic=True), ev_env, eval_episodes, seed=10_000 + seed,
+                             progress=False)
+        out["deterministic_eval"] = {"episodes": eval_episodes, "success_rate": ev["success_rate"],
+                                     "mean_error_nm": ev["mean_error_nm"], "mean_steps": ev["mean_steps"]}
+    return out
 
 
 def main() -> None:
@@ -70,6 +87,10 @@ def main() -> None:
     ap.add_argument("--adapt", action="store_true", help="train on --pre-tip first, then switch to each tip")
     ap.add_argument("--pre-tip", default="tip2")
     ap.add_argument("--pre-episodes", type=int, default=600)
+    ap.add_argument("--eval-episodes", type=int, default=200,
+                    help="after training, evaluate the deterministic policy for this many episodes (0: skip)")
+    ap.add_argument("--watch-drop", type=float, default=0.3, help="report where this reexplore_drop would fire")
+    ap.add_argument("--watch-window", type=int, default=50, help="... with this reexplore_window")
     ap.add_argument("--jsonl", default=None, help="append one JSON line per finished run")
     ap.add_argument("--cpu", type=int, default=None, help="pin to this core (default: the lowest allowed one)")
     args = ap.parse_args()
@@ -77,7 +98,7 @@ def main() -> None:
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0)) if args.cpu is None else args.cpu})
 
     from atomlib.agent import episodes_to_threshold
-    from atomlib.agent.train import rolling_metrics
+    from atomlib.agent.train import performance_dropped, rolling_metrics
 
     overrides: dict[str, Any] = {}
     if args.no_her:
@@ -100,10 +121,11 @@ def main() -> None:
         for seed in seeds:
             if args.adapt:
                 sched = f"0:{args.pre_tip},{args.pre_episodes}:{tip}"
-                r = run_one(args.pre_tip, seed, args.pre_episodes + args.episodes, dict(overrides), sched)
+                r = run_one(args.pre_tip, seed, args.pre_episodes + args.episodes, dict(overrides), sched,
+                            args.eval_episodes)
                 start = args.pre_episodes
             else:
-                r = run_one(tip, seed, args.episodes, dict(overrides))
+                r = run_one(tip, seed, args.episodes, dict(overrides), eval_episodes=args.eval_episodes)
                 start = 0
             ett = episodes_to_threshold(r["success"], r["error_nm"], ref["success_rate"], ref["mean_error_nm"],
                                         success_tol=args.success_tol, error_tol_nm=args.error_tol_nm, start=start)
@@ -117,12 +139,22 @@ def main() -> None:
                    "rolling100_error_every_100": [round(float(x), 4) for x in err[99::100]],
                    "mean_steps_first_100": float(np.mean(r["steps"][start:start + 100])),
                    "mean_steps_last_100": float(np.mean(r["steps"][-100:])),
-                   "wall_s": round(r["wall_s"], 1), "updates": r["updates"], "alpha": r["alpha"]}
+                   "wall_s": round(r["wall_s"], 1), "updates": r["updates"], "alpha": r["alpha"],
+                   "reexplorations": r["reexplorations"], "deterministic_eval": r.get("deterministic_eval")}
             if args.adapt:
                 row["schedule"] = f"0:{args.pre_tip},{args.pre_episodes}:{tip}"
                 pre_rate, _ = rolling_metrics(r["success"][:start], r["error_nm"][:start])
                 row["pre_change_rolling100_success"] = float(pre_rate[-1])
                 row["first_100_after_change_success"] = float(np.mean(r["success"][start:start + 100]))
+            # Where a re-exploration with reexplore_drop = --watch-drop would first have started (runs are identical
+            # up to that episode, so this tells from a run without it whether it would have fired)
+            row["would_reexplore_at"] = next((e for e in range(1, len(r["success"]) + 1) if performance_dropped(
+                r["success"][:e], args.watch_window, args.watch_drop)), None)
+            ev = row["deterministic_eval"]
+            if ev is not None and ev["mean_error_nm"] is not None:
+                # the same bars as the training curve's, on the learnt policy without its exploration noise
+                ev["meets_threshold"] = bool(ev["success_rate"] >= ref["success_rate"] - args.success_tol - 1e-12
+                                             and ev["mean_error_nm"] <= ref["mean_error_nm"] + args.error_tol_nm)
             per_seed.append(row)
             if args.jsonl:
                 with open(args.jsonl, "a") as f:

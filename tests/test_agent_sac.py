@@ -51,6 +51,9 @@ def test_every_field_has_a_docstring():
     ("ere_c_min", 2_000_000), ("gamma", 1.0), ("tau", 0.0), ("hidden_sizes", ()), ("hidden_sizes", (256, 0)),
     ("batch_size", 0), ("her_goals", -1), ("updates_per_step", 0), ("obs_scale_nm", 0.0), ("init_alpha", 0.0),
     ("log_std_bounds", (2.0, -20.0)), ("checkpoint_every", 0), ("buffer_size", 0), ("her", "yes"),
+    ("reexplore_drop", -0.1), ("reexplore_drop", 1.5), ("reexplore_window", 0), ("reexplore_episodes", 0),
+    ("reexplore_target_entropy", float("nan")), ("reexplore_ere", "yes"),
+    ("reexplore_reset_actor", 1), ("reexplore_forget", "no"), ("reexplore_updates_per_step", 0),
 ])
 def test_invalid_config_fails_at_construction_naming_the_field(field, value):
     with pytest.raises(ValueError, match=f"SACConfig.{field}"):
@@ -216,3 +219,45 @@ def test_hand_written_gradients_match_autograd(features, mean_reg):
         assert len(mine) == len(ref)
         for m, r in zip(mine, ref):
             np.testing.assert_allclose(m.numpy(), r.numpy(), rtol=2e-3, atol=2e-5)
+
+
+def test_reexplore_raises_the_entropy_target_and_alpha_then_restores_the_target():
+    c = SACConfig(hidden_sizes=(8,), init_alpha=0.1, target_entropy=-18.0, reexplore_target_entropy=-6.0)
+    ag = SACAgent(c, seed=0)
+    with torch.no_grad():
+        ag.log_alpha.fill_(math.log(0.005))  # tuned down, as after a long stationary run
+    ag.reexplore(True)
+    assert ag.target_entropy == -6.0 and ag.alpha == pytest.approx(0.1)
+    st = ag.state_dict()
+    ag2 = SACAgent(c, seed=1)
+    ag2.load_state_dict(st)
+    assert ag2.target_entropy == -6.0  # a resumed run keeps re-exploring
+    ag.reexplore(False)
+    assert ag.target_entropy == -18.0 and ag.alpha == pytest.approx(0.1)  # α is left to its loss
+    with torch.no_grad():
+        ag.log_alpha.fill_(math.log(0.5))
+    ag.reexplore(True)
+    assert ag.alpha == pytest.approx(0.5)  # never lowered
+
+
+def test_reset_actor_reinitialises_the_actor_and_its_adam_moments_only():
+    c = SACConfig(hidden_sizes=(16,), reexplore_reset_actor=True)
+    ag = SACAgent(c, seed=0)
+    rng = np.random.default_rng(0)
+    n = 32
+    batch = Batch(rng.normal(size=(n, 2)).astype(np.float32), rng.normal(size=(n, 2)).astype(np.float32),
+                  rng.uniform(-1, 1, (n, 6)).astype(np.float32), rng.normal(size=n).astype(np.float32),
+                  rng.normal(size=(n, 2)).astype(np.float32), np.zeros(n, np.float32), n)
+    for _ in range(3):
+        ag.update(batch)
+    actor_before = [p.clone() for p in ag.actor.parameters()]
+    critic_before = [p.clone() for p in ag.critic.parameters()]
+    a_before = ag.act(np.zeros(2), np.ones(2), deterministic=True)
+    ag.reexplore(True)
+    assert all(not torch.equal(p, q) for p, q in zip(ag.actor.parameters(), actor_before))
+    assert all(torch.equal(p, q) for p, q in zip(ag.critic.parameters(), critic_before))
+    assert all(p not in ag.optimizer.state for p in ag.actor.parameters())
+    assert all(p in ag.optimizer.state for p in ag.critic.parameters())
+    assert not np.allclose(ag.act(np.zeros(2), np.ones(2), deterministic=True), a_before)  # the snapshot follows
+    ag.update(batch)  # Adam starts the actor's moments afresh
+    assert all(p in ag.optimizer.state for p in ag.actor.parameters())

@@ -14,7 +14,7 @@ from atomlib.agent import (
     parse_tip_schedule,
 )
 from atomlib.agent.toy import PointReachEnv
-from atomlib.agent.train import rolling_metrics
+from atomlib.agent.train import performance_dropped, rolling_metrics
 from atomlib.data import read_episode_log
 from atomlib.env import AtomManipulationEnv
 
@@ -44,6 +44,82 @@ def test_rolling_metrics_and_threshold():
     assert episodes_to_threshold(s, e, 1.0, 0.07) is None  # error too large
     assert episodes_to_threshold(s[:90], e[:90], 0.0, 1.0) is None  # shorter than one window
     assert episodes_to_threshold(s, e, 1.0, 0.08, start=60) == 100  # windows wholly after the change
+
+
+def test_performance_dropped():
+    good = [True] * 60
+    assert not performance_dropped(good, 50, 0.3)
+    assert not performance_dropped(good + [False] * 10, 50, 0.3)  # 0.8 vs best 1.0: within 0.3
+    assert performance_dropped(good + [False] * 16, 50, 0.3)  # 0.68 < 1.0 − 0.3
+    assert not performance_dropped(good + [False] * 16, 50, 0.0)  # 0 disables
+    assert not performance_dropped([False] * 40, 50, 0.3)  # less than two windows
+    # only windows from `since` on count: after a re-exploration started at 60, the old best is forgotten
+    assert not performance_dropped(good + [False] * 100, 50, 0.3, since=60)
+    assert performance_dropped(good + [False] * 100 + good + [False] * 16, 50, 0.3, since=60)
+
+
+def test_a_success_drop_starts_and_ends_a_reexploration(tmp_path):
+    cfg = SACConfig(hidden_sizes=(8,), init_alpha=0.1, target_entropy=-18.0, ere=False, ere_c_min=2, reexplore_drop=0.3,
+                    reexplore_window=10, reexplore_episodes=5, reexplore_target_entropy=-6.0, reexplore_ere=True,
+                    checkpoint_every=1000)
+    tr = Trainer(PointReachEnv(), cfg, seed=0, out_dir=tmp_path / "run")
+    tr.run(3, progress=False)  # fills the buffer; too few episodes for a drop
+    assert not tr.reexploring
+    windows = []
+    sample = tr.buffer.sample
+    tr.buffer.sample = lambda *a, window, **kw: windows.append(window) or sample(*a, window=window, **kw)
+    tr._learn(20)
+    assert set(windows) == {len(tr.buffer)}  # ere=False: the whole buffer
+    tr.history["success"] = [True] * 20 + [False] * 3
+    tr.episode = 23
+    tr._watch_performance()
+    assert not tr.reexploring and tr.agent.target_entropy == -18.0
+    tr.history["success"].append(False)
+    tr.episode = 24
+    tr._watch_performance()  # rolling-10 = 0.6 < 1.0 − 0.3
+    assert tr.reexploring and tr.reexplorations == [24] and tr.agent.target_entropy == cfg.reexplore_target_entropy
+    # while re-exploring the updates use ERE's windows (ere=False otherwise): fewer distinct old transitions
+    windows.clear()
+    tr._learn(20)
+    assert max(windows) == len(tr.buffer) and min(windows) == cfg.ere_c_min  # ERE: from all down to c_min
+    for tr.episode in range(25, 29):
+        tr._watch_performance()
+        assert tr.reexploring
+    tr.save()
+    tr2 = Trainer(PointReachEnv(), cfg, seed=0, out_dir=tmp_path / "run", resume=True)
+    assert tr2.reexploring and tr2.reexplorations == [24] and tr2.agent.target_entropy == cfg.reexplore_target_entropy
+    tr.episode = 29
+    tr.history["error_nm"] = [0.1] * len(tr.history["success"])
+    tr._watch_performance()  # 5 episodes on: back to the usual target
+    assert not tr.reexploring and tr.agent.target_entropy == -18.0 and tr.summary()["reexplorations"] == [24]
+
+
+def test_forgetting_samples_only_what_came_after_the_watched_window():
+    cfg = SACConfig(hidden_sizes=(8,), ere=False, reexplore_drop=0.3, reexplore_window=2, reexplore_forget=True)
+    tr = Trainer(PointReachEnv(), cfg, seed=0)
+    tr.run(6, progress=False)
+    windows = []
+    sample = tr.buffer.sample
+    tr.buffer.sample = lambda *a, window, **kw: windows.append(window) or sample(*a, window=window, **kw)
+    tr.reexplorations = [5]  # the window watched for it began at episode 3
+    tr._learn(4)
+    assert set(windows) == {sum(tr.history["steps"][3:]) + 4} and max(windows) < len(tr.buffer)
+
+
+def test_reexploration_can_run_more_update_rounds():
+    cfg = SACConfig(hidden_sizes=(8,), updates_per_step=2, reexplore_drop=0.3, reexplore_updates_per_step=5)
+    tr = Trainer(PointReachEnv(), cfg, seed=0)
+    tr.run(2, progress=False)
+    assert tr._learn(3) == 6
+    tr.reexploring = True
+    assert tr._learn(3) == 15
+
+
+def test_reexploration_is_off_by_default_and_never_triggers_when_off():
+    tr = Trainer(PointReachEnv(), SACConfig(hidden_sizes=(8,)), seed=0)
+    tr.history["success"] = [True] * 100 + [False] * 100
+    tr._watch_performance()
+    assert not tr.reexploring and tr.reexplorations == []
 
 
 # -- learning ---------------------------------------------------------------------------------------------

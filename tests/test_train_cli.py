@@ -104,3 +104,20 @@ def test_sigkill_mid_episode_loses_nothing_and_resume_repeats_the_run(tmp_path):
     assert s["rolling100_mean_error_nm"] == sc["rolling100_mean_error_nm"]
     superseded = list(Path(killed / "log" / "superseded").rglob("ep-*.parquet"))
     assert len(superseded) == len(logged) - s["resumed_from"]
+
+
+def test_train_set_overrides_any_config_field_and_names_bad_ones(tmp_path, capsys):
+    from atomlib.cli import main
+
+    out = tmp_path / "run"
+    assert main(["train", "--episodes", "2", "--fast", "--quiet", "--out", str(out), "--hidden-sizes", "8",
+                 "--set", "reexplore_drop=0.3", "--set", "ere=true"]) == 0
+    cfg = json.loads((out / "run.json").read_text())["config"]
+    assert cfg["reexplore_drop"] == 0.3 and cfg["ere"] is True
+    capsys.readouterr()
+    assert main(["train", "--episodes", "2", "--out", str(tmp_path / "b"), "--set", "lernrate=1"]) == 2
+    assert "unknown SACConfig fields ['lernrate']" in capsys.readouterr().err
+    assert main(["train", "--episodes", "2", "--out", str(tmp_path / "c"), "--set", "reexplore_drop=-1"]) == 2
+    assert "reexplore_drop" in capsys.readouterr().err
+    assert main(["train", "--episodes", "2", "--out", str(tmp_path / "d"), "--set", "ere"]) == 2
+    assert "FIELD=VALUE" in capsys.readouterr().err

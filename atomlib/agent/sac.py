@@ -90,6 +90,32 @@ class SACConfig:
     state_features: str = "paper"
     """Network input: ``paper`` = (observation, desired goal), the paper's 4-D state; ``relative`` = desired goal −
     observation (the task is translation invariant); ``both`` = the paper's state and the relative vector."""
+    reexplore_drop: float = 0.0
+    """Re-explore when the success rate of the last ``reexplore_window`` episodes falls more than this below the
+    best such rate since the last re-exploration (0 disables; see :func:`atomlib.agent.train.performance_dropped`).
+    A reaction to a performance drop read from the success alone (a tip change is the case it is meant for): an
+    entropy bonus tuned down to a near-deterministic policy leaves the action components that did not matter
+    under the old tip wherever they drifted, and little moves them again. A re-exploration raises α to at least
+    ``init_alpha`` and applies the other ``reexplore_*`` settings."""
+    reexplore_window: int = 50
+    """Episodes of the rolling success that :attr:`reexplore_drop` watches."""
+    reexplore_episodes: int = 150
+    """How long a re-exploration lasts, episodes (``reexplore_target_entropy``, ``reexplore_ere`` and
+    ``reexplore_updates_per_step`` hold that long; the actor reset and the forgetting are one-off/permanent)."""
+    reexplore_target_entropy: float | None = None
+    """Entropy target while re-exploring, nats; None keeps ``target_entropy``."""
+    reexplore_ere: bool = False
+    """Sample with ERE's recent-experience windows while re-exploring (the paper's reason for ERE: the transitions
+    of the old tip, which no longer hold, fade from the minibatches), even where ``ere`` is False."""
+    reexplore_updates_per_step: int | None = None
+    """``updates_per_step`` while re-exploring (None: unchanged); failing episodes are short, so more rounds let
+    the critic catch up with the new conditions sooner."""
+    reexplore_reset_actor: bool = False
+    """At a re-exploration, re-initialise the actor (and its Adam moments); the critics keep what they know. A
+    policy whose unneeded action components sit in tanh's saturation gets no gradient to leave it."""
+    reexplore_forget: bool = False
+    """From a re-exploration on, sample only the transitions stored since the watched window began (those of the
+    old conditions contradict the new ones: the state does not say which tip made them)."""
     checkpoint_every: int = 50
     """Write a checkpoint every this many episodes (and at the end of a run)."""
 
@@ -109,7 +135,8 @@ class SACConfig:
         if len(hs) < 1 or not all(pos_int(h) for h in hs):
             raise bad("hidden_sizes", "a non-empty sequence of positive integers")
         object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in hs))
-        for name in ("batch_size", "buffer_size", "ere_c_min", "updates_per_step", "checkpoint_every"):
+        for name in ("batch_size", "buffer_size", "ere_c_min", "updates_per_step", "checkpoint_every",
+                     "reexplore_window", "reexplore_episodes"):
             if not pos_int(getattr(self, name)):
                 raise bad(name, "a positive integer")
         if not (isinstance(self.her_goals, (int, np.integer)) and not isinstance(self.her_goals, bool) and self.her_goals >= 0):
@@ -142,9 +169,15 @@ class SACConfig:
             raise bad("mean_reg", "a finite number >= 0")
         if not (finite(self.acting_polyak) and 0.0 <= self.acting_polyak <= 1.0):
             raise bad("acting_polyak", "in [0, 1]")
+        if not (finite(self.reexplore_drop) and 0.0 <= self.reexplore_drop <= 1.0):
+            raise bad("reexplore_drop", "in [0, 1] (0 disables)")
+        if self.reexplore_updates_per_step is not None and not pos_int(self.reexplore_updates_per_step):
+            raise bad("reexplore_updates_per_step", "None or a positive integer")
+        if self.reexplore_target_entropy is not None and not finite(self.reexplore_target_entropy):
+            raise bad("reexplore_target_entropy", "None or a finite number (nats)")
         if self.state_features not in ("paper", "relative", "both"):
             raise bad("state_features", "'paper', 'relative' or 'both'")
-        for name in ("her", "ere", "auto_entropy"):
+        for name in ("her", "ere", "auto_entropy", "reexplore_ere", "reexplore_reset_actor", "reexplore_forget"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise bad(name, "True or False")
 
@@ -194,7 +227,8 @@ RECOMMENDED: dict[str, Any] = {
     "init_alpha": 0.1,
     "target_entropy": -18.0,
     # ERE sends most of the extra updates to the newest c_min transitions; with a stationary tip that costs
-    # precision (measured in benchmarks/bench_agent.py); adaptation after tip changes is fast without it.
+    # precision (measured in benchmarks/bench_agent.py: 2/5 seeds instead of 5/5 and 4/5 reach the tuned policy's
+    # success and error), and it did not speed up adaptation after a tip2 → tip3 change either.
     "ere": False,
 }
 """What :meth:`SACConfig.recommended` changes relative to the paper, and why (measured on the simulator)."""
@@ -410,6 +444,31 @@ class SACAgent:
 
         return pi
 
+    def reexplore(self, active: bool) -> None:
+        """Start (``active``) or end a re-exploration: the entropy target becomes ``reexplore_target_entropy`` and
+        α at least ``init_alpha``; ending it restores ``target_entropy`` (α is then tuned down by the usual loss)."""
+        c = self.config
+        base = float(-self.action_dim if c.target_entropy is None else c.target_entropy)
+        raised = base if c.reexplore_target_entropy is None else float(c.reexplore_target_entropy)
+        self.target_entropy = raised if active else base
+        if active:
+            with torch.no_grad():
+                self.log_alpha.clamp_(min=math.log(c.init_alpha))
+            if c.reexplore_reset_actor:
+                self.reset_actor()
+
+    def reset_actor(self) -> None:
+        """Re-initialise the actor (as at construction, from the agent's generator) and forget its Adam moments."""
+        fresh = Actor(self.state_dim, self.action_dim, self.config.hidden_sizes, self.config.log_std_bounds,
+                      self.torch_gen)
+        with torch.no_grad():
+            for p, q in zip(self._actor_params, fresh.parameters(), strict=True):
+                p.copy_(q)
+                self.optimizer.state.pop(p, None)  # Adam re-initialises missing state lazily (step 0)
+            for p, q in zip(self._avg_params, fresh.parameters()):
+                p.copy_(q)
+        self._stale = True
+
     @property
     def alpha(self) -> float:
         """The entropy coefficient α now."""
@@ -512,6 +571,7 @@ class SACAgent:
             "critic_target": copy.deepcopy(self.critic_target.state_dict()),
             "actor_avg": copy.deepcopy(self.actor_avg.state_dict()) if self.actor_avg is not None else None,
             "log_alpha": self.log_alpha.detach().clone(),
+            "target_entropy": self.target_entropy,
             # A deep copy: an optimiser's state_dict shares its moment tensors, and loading shares them again, so
             # without the copy two agents would update the same Adam state.
             "optimizer": copy.deepcopy(self.optimizer.state_dict()),
@@ -541,6 +601,8 @@ class SACAgent:
         except (KeyError, ValueError) as exc:
             raise ValueError(f"checkpoint optimiser state does not match this agent: {exc}") from None
         self.n_updates = int(state["n_updates"])
+        if "target_entropy" in state:  # absent in checkpoints written before re-exploration existed
+            self.target_entropy = float(state["target_entropy"])
         self.torch_gen.set_state(state["torch_gen"])
         self.rng.bit_generator.state = state["np_rng"]
         self.refresh_policy()

@@ -8,7 +8,10 @@ One episode (the paper's Methods):
 3. write the episode to the log (append-only, atomic: a killed process loses at most this episode);
 4. store the episode in the replay buffer and run ``updates_per_step`` rounds of K = (episode length) SAC
    updates, the k-th of each round on a minibatch from the ERE window c_k, with HER relabellings added;
-5. every ``checkpoint_every`` episodes (and at the end), write the checkpoint atomically.
+5. with ``SACConfig.reexplore_drop`` > 0, watch the rolling success: when it drops (:func:`performance_dropped`),
+   re-explore for ``reexplore_episodes`` episodes (α raised, optionally a higher entropy target, ERE, more update
+   rounds, a fresh actor, and sampling only what came after the drop began);
+6. every ``checkpoint_every`` episodes (and at the end), write the checkpoint atomically.
 
 ``Trainer(..., out_dir=D, resume=True)`` continues from ``D/checkpoint.pt``: the episodes logged after it are
 moved aside (``log/superseded/``) and run again; on the simulator they come out exactly as in an uninterrupted
@@ -51,6 +54,7 @@ __all__ = [
     "episodes_to_threshold",
     "load_agent",
     "parse_tip_schedule",
+    "performance_dropped",
     "rolling_metrics",
     "train",
 ]
@@ -134,6 +138,21 @@ def episodes_to_threshold(
     ok[: window - 1] = False
     hit = np.flatnonzero(ok)
     return int(hit[0] + 1) if len(hit) else None
+
+
+def performance_dropped(success: Sequence[bool], window: int, drop: float, since: int = 0) -> bool:
+    """Whether the success rate of the last ``window`` episodes is more than ``drop`` below the best rate of any
+    ``window`` consecutive episodes from episode ``since`` on (False until two such windows exist).
+
+    The trigger of the trainer's re-exploration (``SACConfig.reexplore_drop``): it reads the success alone, so it
+    reacts to anything that makes a learnt policy fail (a tip change is the case it is meant for).
+    """
+    s = np.asarray(success, dtype=float)[since:]
+    if drop <= 0 or len(s) < window + 1:
+        return False
+    c = np.concatenate([[0.0], np.cumsum(s)])
+    rates = (c[window:] - c[:-window]) / window
+    return bool(rates[-1] < rates.max() - drop - 1e-12)
 
 
 # -- the trainer --------------------------------------------------------------------------------------------
@@ -234,6 +253,9 @@ class Trainer:
             "env": self._env_description(),
             **(run_info or {}),
         }
+        # Re-exploration (SACConfig.reexplore_drop): the episodes at which one started, and whether one is on.
+        self.reexplorations: list[int] = []
+        self.reexploring = False
         self.log: EpisodeLog | None = None
         self.resumed_from: int | None = None
         if self.out_dir is not None:
@@ -336,6 +358,7 @@ class Trainer:
         self.history["return"].append(ret)
         self.history["tip"].append(tip)
         self.episode += 1
+        self._watch_performance()
         if self.out_dir is not None and self.episode % self.config.checkpoint_every == 0:
             self.save()
         return EpisodeResult(e, steps, success, self.history["error_nm"][-1], ret, tip, n_upd)
@@ -367,6 +390,23 @@ class Trainer:
         row.update({f"action_{i}": float(v) for i, v in enumerate(np.asarray(a, float))})
         return row
 
+    def _watch_performance(self) -> None:
+        """Start a re-exploration when the rolling success drops (``reexplore_drop``), end it when it has run
+        ``reexplore_episodes`` episodes. Applies from the next episode's updates on."""
+        c = self.config
+        if c.reexplore_drop <= 0:
+            return
+        if self.reexploring:
+            if self.episode - self.reexplorations[-1] >= c.reexplore_episodes:
+                self.reexploring = False
+                self.agent.reexplore(False)
+            return
+        since = self.reexplorations[-1] if self.reexplorations else 0
+        if performance_dropped(self.history["success"], c.reexplore_window, c.reexplore_drop, since):
+            self.reexplorations.append(self.episode)
+            self.reexploring = True
+            self.agent.reexplore(True)
+
     def _learn(self, episode_length: int) -> int:
         """K = updates_per_step × episode length SAC updates after an episode, each from an ERE window.
 
@@ -379,8 +419,14 @@ class Trainer:
         n = len(self.buffer)
         if n == 0 or n < c.learning_starts:
             return 0
+        if c.reexplore_forget and self.reexplorations:
+            # only what was stored since the watched window of the last re-exploration began
+            first = max(self.reexplorations[-1] - c.reexplore_window, 0)
+            n = min(n, int(sum(self.history["steps"][first:])) + episode_length)
         m = c.updates_per_step
-        if c.ere:
+        if self.reexploring and c.reexplore_updates_per_step is not None:
+            m = c.reexplore_updates_per_step
+        if c.ere or (self.reexploring and c.reexplore_ere):
             windows = np.tile(ere_window_sizes(n, episode_length, c.ere_eta, c.ere_c_min), m)
         else:
             windows = np.full(m * episode_length, n)
@@ -431,6 +477,7 @@ class Trainer:
             "updates": self.agent.n_updates,
             "transitions": len(self.buffer),
             "alpha": self.agent.alpha,
+            "reexplorations": list(self.reexplorations),
             "tip": h["tip"][-1] if h["tip"] else _tip_name(self.backend),
             "resumed_from": self.resumed_from,
             "out": str(self.out_dir) if self.out_dir is not None else None,
@@ -450,6 +497,7 @@ class Trainer:
             "agent": self.agent.state_dict(),
             "replay": arrays_to_tensors(self.buffer.state_dict()),
             "history": {k: list(v) for k, v in self.history.items()},
+            "reexplore": {"starts": list(self.reexplorations), "active": self.reexploring},
             "env_pickle": env_blob,
             "env_np_random": self.base.np_random.bit_generator.state,
             "torch_global_rng": torch.get_rng_state(),
@@ -498,6 +546,8 @@ class Trainer:
         torch.set_rng_state(ck["torch_global_rng"])
         self.history = {k: list(v) for k, v in ck["history"].items()}
         self.episode = int(ck["episodes_done"])
+        rx = ck.get("reexplore", {"starts": [], "active": False})
+        self.reexplorations, self.reexploring = [int(e) for e in rx["starts"]], bool(rx["active"])
         self.resumed_from = self.episode
 
 
