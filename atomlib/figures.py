@@ -117,20 +117,27 @@ def fig1c_scan(scan, positions_nm=None) -> plt.Figure:
 
 def fig2c_error_histogram(errors_nm, a_nm: float | None = None) -> plt.Figure:
     """Fig. 2c: error histogram (e.g. of the best 100 consecutive episodes) with P(nearest | ε) for fcc-only and
-    fcc+hcp, and the two integrated probabilities in the legend."""
+    fcc+hcp, and the two integrated probabilities in the legend.
+
+    No errors (a short run without a successful episode) draws the two curves alone and says so; non-finite
+    errors raise ``ValueError``."""
     from atomlib.lattice import A_AG111_NM, integrated_p_nearest, p_nearest_given_error
 
     a = a_nm or A_AG111_NM
-    e = np.asarray(errors_nm, dtype=float)
-    if e.size == 0:
-        raise ValueError("fig2c_error_histogram needs at least one error value")
+    e = np.asarray(errors_nm, dtype=float).ravel()
+    if not np.all(np.isfinite(e)):
+        raise ValueError(f"fig2c_error_histogram: {int(np.sum(~np.isfinite(e)))} errors are not finite")
     eps = np.linspace(0, a / np.sqrt(3) * 1.05, 400)
     fig, ax = plt.subplots(figsize=(4.6, 3.4), constrained_layout=True)
-    ax.hist(e, bins=np.linspace(0, a / np.sqrt(3) * 1.05, 22), density=True, color="0.7", label=f"errors (n={e.size}, mean {e.mean():.3f} nm)")
+    if e.size:
+        ax.hist(e, bins=np.linspace(0, a / np.sqrt(3) * 1.05, 22), density=True, color="0.7",
+                label=f"errors (n={e.size}, mean {e.mean():.3f} nm)")
+    else:
+        ax.set_title("no successful episode to histogram", fontsize=9)
     ax2 = ax.twinx()
     for kinds, c in (("fcc", "tab:blue"), ("fcc+hcp", "tab:red")):
-        ax2.plot(eps, p_nearest_given_error(eps, kinds, a), c=c,
-                 label=f"P(nearest | ε), {kinds}: {100 * integrated_p_nearest(e, kinds, a):.0f} %")
+        p = f"{100 * integrated_p_nearest(e, kinds, a):.0f} %" if e.size else "n/a"
+        ax2.plot(eps, p_nearest_given_error(eps, kinds, a), c=c, label=f"P(nearest | ε), {kinds}: {p}")
     ax.set_xlabel("error ε (nm)")
     ax.set_ylabel("density (1/nm)")
     ax2.set_ylabel("P(nearest | ε)")

@@ -24,8 +24,11 @@ def test_fig2c_reports_integrated_probabilities():
     fig = figures.fig2c_error_histogram(e)
     texts = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
     assert any("fcc: 100 %" in t for t in texts) and any("fcc+hcp: 100 %" in t for t in texts)
-    with pytest.raises(ValueError):
-        figures.fig2c_error_histogram([])
+    empty = figures.fig2c_error_histogram([])
+    assert "no successful episode" in empty.axes[0].get_title()
+    assert any("n/a" in t.get_text() for t in empty.axes[0].get_legend().get_texts())
+    with pytest.raises(ValueError, match="not finite"):
+        figures.fig2c_error_histogram([0.05, np.nan])
 
 
 def test_fig_baseline_success_needs_columns():
