@@ -158,7 +158,8 @@ def save_figure(fig: plt.Figure, stem: str) -> list[str]:
         path = Path(f"{stem}.{ext}")
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_name(f".{path.name}.tmp")
-        fig.savefig(tmp, format=ext, dpi=150)
+        # tight bounding box: titles and colourbars of equal-aspect panels are never clipped
+        fig.savefig(tmp, format=ext, dpi=150, bbox_inches="tight", pad_inches=0.05)
         os.replace(tmp, path)
         out.append(str(path))
     plt.close(fig)
