@@ -54,6 +54,7 @@ def test_every_field_has_a_docstring():
     ("reexplore_drop", -0.1), ("reexplore_drop", 1.5), ("reexplore_window", 0), ("reexplore_episodes", 0),
     ("reexplore_target_entropy", float("nan")), ("reexplore_ere", "yes"),
     ("reexplore_reset_actor", 1), ("reexplore_forget", "no"), ("reexplore_updates_per_step", 0),
+    ("action_frame", "tip"), ("end_residual_nm", 0.0), ("end_range_nm", float("inf")), ("frame_margin", -0.1),
 ])
 def test_invalid_config_fails_at_construction_naming_the_field(field, value):
     with pytest.raises(ValueError, match=f"SACConfig.{field}"):
@@ -176,11 +177,15 @@ def test_loading_a_mismatched_agent_fails_clearly():
         SACAgent({"learning_rate": 1e-3})
 
 
-@pytest.mark.parametrize("features, mean_reg", [("paper", 0.0), ("relative", 0.0), ("relative", 0.05)])
-def test_hand_written_gradients_match_autograd(features, mean_reg):
+@pytest.mark.parametrize("features, mean_reg, frame", [("paper", 0.0, "env"), ("relative", 0.0, "env"),
+                                                       ("relative", 0.05, "env"), ("relative", 0.0, "target"),
+                                                       ("relative", 0.0, "aligned")])
+def test_hand_written_gradients_match_autograd(features, mean_reg, frame):
     import copy
 
-    ag = _agent(seed=7, hidden_sizes=(24, 16), state_features=features, mean_reg=mean_reg)
+    margin = 0.1 if frame == "aligned" else 0.0
+    ag = _agent(seed=7, hidden_sizes=(24, 16), state_features=features, mean_reg=mean_reg, action_frame=frame,
+                frame_margin=margin)
     for _ in range(3):
         ag.update(_batch(seed=1))  # away from the initialisation
     b = _batch(n=40, seed=2)
@@ -200,13 +205,34 @@ def test_hand_written_gradients_match_autograd(features, mean_reg):
     B = len(b.reward)
     s = torch.from_numpy(ag.state(b.observation, b.desired_goal))
     s2 = torch.from_numpy(ag.state(b.next_observation, b.desired_goal))
-    a = torch.from_numpy(b.action)
     g = torch.Generator().set_state(gen_state)
     mean, log_std = actor(torch.cat([s, s2]))
     eps = torch.randn(mean.shape, generator=g)
     u = mean + log_std.exp() * eps
-    act = torch.tanh(u)
-    logp = torch.distributions.Normal(mean, log_std.exp()).log_prob(u).sum(-1) - torch.log1p(-act.pow(2) + 1e-12).sum(-1)
+    squashed = torch.tanh(u)
+    logp = (torch.distributions.Normal(mean, log_std.exp()).log_prob(u).sum(-1)
+            - torch.log1p(-squashed.pow(2) + 1e-12).sum(-1))
+    act, a = squashed, torch.from_numpy(b.action)
+    if frame != "env":
+        # an independent reference: explicit 2x2 matrices per row, env = clamp(off + M t), critic sees M^-1 (env - off)
+        def mats(o, gl):
+            d = torch.from_numpy(gl - o)
+            n = d.norm(dim=1, keepdim=True)
+            u = d / n if frame == "aligned" else torch.tensor([[1.0, 0.0]]).expand(len(d), 2)
+            R = torch.stack([torch.stack([u[:, 0], -u[:, 1]], 1), torch.stack([u[:, 1], u[:, 0]], 1)], 1)
+            M = torch.zeros(len(d), 6, 6)
+            M[:, 0:2, 0:2], M[:, 2:4, 2:4] = (1 + margin) * R, 0.25 * R
+            M[:, 4, 4] = M[:, 5, 5] = 1 + margin
+            off = torch.zeros(len(d), 6)
+            off[:, 2:4] = d / 2.0
+            return M, off
+        M1, off1 = mats(b.observation, b.desired_goal)
+        M2, off2 = mats(b.next_observation, b.desired_goal)
+        M, off = torch.cat([M1, M2]), torch.cat([off1, off2])
+        raw = off + (M @ squashed.unsqueeze(-1)).squeeze(-1)
+        assert (raw.abs() > 1).any()  # the clipped rows' gradient is checked too
+        act = torch.linalg.solve(M, (raw.clamp(-1, 1) - off).unsqueeze(-1)).squeeze(-1)
+        a = torch.linalg.solve(M1, (a - off1).unsqueeze(-1)).squeeze(-1)
     with torch.no_grad():
         y = torch.from_numpy(b.reward) + 0.9 * (1 - torch.from_numpy(b.terminated)) * (
             target(s2, act[B:]).min(0).values - alpha * logp[B:])
@@ -261,3 +287,53 @@ def test_reset_actor_reinitialises_the_actor_and_its_adam_moments_only():
     assert not np.allclose(ag.act(np.zeros(2), np.ones(2), deterministic=True), a_before)  # the snapshot follows
     ag.update(batch)  # Adam starts the actor's moments afresh
     assert all(p in ag.optimizer.state for p in ag.actor.parameters())
+
+
+def test_target_frame_puts_the_tip_end_on_the_target_plus_a_bounded_offset():
+    ag = _agent(action_frame="target", end_residual_nm=0.5)
+    obs, goal = np.array([0.1, -0.2]), np.array([1.0, 0.5])
+    for _ in range(50):
+        a = ag.act(obs, goal)
+        assert np.all(np.abs(a) <= 1)
+        end_nm = a[2:4] * 2.0  # env: ±1 = ±2 nm relative to the adatom
+        assert np.all(np.abs(end_nm - (goal - obs)) <= 0.5 + 1e-5)
+    det = ag.act(obs, goal, deterministic=True)
+    with torch.no_grad():
+        mean, _ = ag.actor(torch.from_numpy(ag.state(obs[None], goal[None])))
+    t = np.tanh(mean.numpy()[0])
+    np.testing.assert_allclose(det[[0, 1, 4, 5]], t[[0, 1, 4, 5]], atol=1e-6)
+    np.testing.assert_allclose(det[2:4], (goal - obs) / 2.0 + 0.25 * t[2:4], atol=1e-6)
+    # a target beyond the box: the action is clipped, never outside [-1, 1]
+    far = ag.act(obs, np.array([2.5, -2.5]), deterministic=True)
+    assert far[2] == 1.0 and far[3] == -1.0
+
+
+def test_target_frame_refuses_an_env_with_another_tip_end_range():
+    from atomlib.agent import Trainer
+    from atomlib.env import AtomManipulationEnv
+
+    env = AtomManipulationEnv(tip="tip1", sim_seed=0, fast=True, end_range_nm=3.0)
+    with pytest.raises(ValueError, match="end_range_nm"):
+        Trainer(env, SACConfig(hidden_sizes=(8,), action_frame="target"), seed=0)
+    Trainer(env, SACConfig(hidden_sizes=(8,), action_frame="target", end_range_nm=3.0), seed=0)
+
+
+def test_aligned_frame_turns_start_and_end_offset_with_the_target_direction():
+    ag = _agent(action_frame="aligned", end_residual_nm=0.5)
+    obs = np.array([0.1, -0.2])
+    for ang in (0.3, 1.9, -2.4):
+        u = np.array([np.cos(ang), np.sin(ang)])
+        goal = obs + 1.2 * u
+        a = ag.act(obs, goal, deterministic=True)
+        with torch.no_grad():
+            m, _ = ag.actor(torch.from_numpy(ag.state(obs[None], goal[None])))
+        t = np.tanh(m.numpy()[0])
+        R = np.array([[u[0], -u[1]], [u[1], u[0]]])
+        np.testing.assert_allclose(a[0:2], np.clip(R @ t[0:2], -1, 1), atol=1e-6)
+        np.testing.assert_allclose(a[2:4], (goal - obs) / 2.0 + 0.25 * (R @ t[2:4]), atol=1e-6)
+        np.testing.assert_allclose(a[4:], t[4:], atol=1e-6)
+    # the critic's view of an env action inverts the frame exactly (unclipped)
+    off, rot = ag.frame(obs[None], goal[None])
+    tt = np.array([[0.2, -0.3, 0.5, -0.7, 0.1, 0.9]], np.float32)
+    env, _ = ag._apply_frame(tt, off, rot)
+    np.testing.assert_allclose(ag._unapply_frame(env, off, rot), tt, atol=1e-6)

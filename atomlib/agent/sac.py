@@ -110,12 +110,39 @@ class SACConfig:
     reexplore_updates_per_step: int | None = None
     """``updates_per_step`` while re-exploring (None: unchanged); failing episodes are short, so more rounds let
     the critic catch up with the new conditions sooner."""
+    reexplore_her_goals: int | None = None
+    """``her_goals`` while re-exploring (None: unchanged; 0: no relabelling). A relabelled goal is where the adatom
+    really stopped, so it counts as a success whatever bias and conductance did: after a tip change that needs
+    other values, those transitions tell the critic they do not matter."""
     reexplore_reset_actor: bool = False
     """At a re-exploration, re-initialise the actor (and its Adam moments); the critics keep what they know. A
     policy whose unneeded action components sit in tanh's saturation gets no gradient to leave it."""
+    reexplore_reset_critic: bool = False
+    """At a re-exploration, re-initialise the critics and their targets (and their Adam moments) too: with
+    ``reexplore_forget`` the agent then learns the new conditions from scratch, from the new transitions only;
+    a critic that learnt the old tip's values unlearns them more slowly than a fresh one learns the new ones."""
     reexplore_forget: bool = False
     """From a re-exploration on, sample only the transitions stored since the watched window began (those of the
     old conditions contradict the new ones: the state does not say which tip made them)."""
+    action_frame: str = "env"
+    """Coordinates of the actor's tanh outputs (and of the critic's action input). ``env``: the env's normalised
+    action itself (the paper). ``target``: the same, except the tip end (action 2, 3), which becomes an offset from
+    the target within ±``end_residual_nm``: the tip end of a lateral manipulation lies near the target, so the
+    actor learns the small correction (lag, piezo scale) instead of the whole ±2 nm map, and explores where
+    manipulations can succeed. ``aligned``: as ``target``, with tip start and tip-end offset along and across the
+    adatom → target direction, so the correction is the same for every direction (the task's rotation symmetry,
+    broken only by the lattice, which the state still shows). Env action = clip(frame offset + frame map · tanh u),
+    a per-state affine map; the replay buffer stores the env's action, and the critic sees it mapped back into
+    the frame of the (possibly relabelled) goal, so HER needs no change. The entropy is the actor's own."""
+    end_residual_nm: float = 0.5
+    """Half-range of the tip end's offset from the target, nm, with ``action_frame="target"``."""
+    frame_margin: float = 0.0
+    """With ``action_frame`` ``target`` or ``aligned``: the actor's range for the tip start, bias and conductance
+    is the env's widened by this fraction and then clipped to the box, so that the policy can sit exactly on a
+    limit (a tanh mean never reaches ±1; tip3 needs bias and conductance at their maxima)."""
+    end_range_nm: float = 2.0
+    """The env's tip-end range (``AtomManipulationEnv.end_range_nm``: action ±1 = ±this many nm), with
+    ``action_frame="target"``; the trainer refuses an env whose range differs."""
     checkpoint_every: int = 50
     """Write a checkpoint every this many episodes (and at the end of a run)."""
 
@@ -171,13 +198,25 @@ class SACConfig:
             raise bad("acting_polyak", "in [0, 1]")
         if not (finite(self.reexplore_drop) and 0.0 <= self.reexplore_drop <= 1.0):
             raise bad("reexplore_drop", "in [0, 1] (0 disables)")
+        if self.reexplore_her_goals is not None and not (
+                isinstance(self.reexplore_her_goals, (int, np.integer)) and not isinstance(self.reexplore_her_goals, bool)
+                and self.reexplore_her_goals >= 0):
+            raise bad("reexplore_her_goals", "None or an integer >= 0")
         if self.reexplore_updates_per_step is not None and not pos_int(self.reexplore_updates_per_step):
             raise bad("reexplore_updates_per_step", "None or a positive integer")
         if self.reexplore_target_entropy is not None and not finite(self.reexplore_target_entropy):
             raise bad("reexplore_target_entropy", "None or a finite number (nats)")
+        if self.action_frame not in ("env", "target", "aligned"):
+            raise bad("action_frame", "'env', 'target' or 'aligned'")
+        if not (finite(self.frame_margin) and 0.0 <= self.frame_margin <= 1.0):
+            raise bad("frame_margin", "in [0, 1]")
+        for name in ("end_residual_nm", "end_range_nm"):
+            if not (finite(getattr(self, name)) and getattr(self, name) > 0):
+                raise bad(name, "a finite number > 0 (nm)")
         if self.state_features not in ("paper", "relative", "both"):
             raise bad("state_features", "'paper', 'relative' or 'both'")
-        for name in ("her", "ere", "auto_entropy", "reexplore_ere", "reexplore_reset_actor", "reexplore_forget"):
+        for name in ("her", "ere", "auto_entropy", "reexplore_ere", "reexplore_reset_actor", "reexplore_reset_critic",
+                     "reexplore_forget"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise bad(name, "True or False")
 
@@ -397,6 +436,14 @@ class SACAgent:
         for p in (*self.actor.parameters(), *self.critic.parameters()):
             p.requires_grad_(False)  # gradients are written by hand (see update)
         self._target_params = list(self.critic_target.parameters())
+        if c.action_frame != "env" and self.action_dim < 4:
+            raise ValueError(f"action_frame={c.action_frame!r} needs the tip end at action indices 2, 3, got action_dim "
+                             f"{self.action_dim}")
+        # the frame's per-component scale (see frame()): 1, except the tip-end offset's end_residual / end_range
+        self._frame_scale = np.ones(self.action_dim, np.float32)
+        if c.action_frame != "env":
+            self._frame_scale[:] = 1.0 + c.frame_margin
+            self._frame_scale[2:4] = c.end_residual_nm / c.end_range_nm
         self.n_updates = 0
         self._np_actor = _NumpyActor()
         self._stale = True
@@ -408,6 +455,60 @@ class SACAgent:
         f = self.config.state_features
         parts = [o, g] if f == "paper" else [g - o] if f == "relative" else [o, g, g - o]
         return np.concatenate(parts, axis=-1) / np.float32(self.config.obs_scale_nm)
+
+    def frame(self, observation: np.ndarray, desired_goal: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """The per-state affine map of ``action_frame`` (None for ``env``): env action = clip(offset + M t).
+
+        Returns (offset (..., action_dim), rotation (..., 2) = the unit vector (c, s) of R = [[c, −s], [s, c]]).
+        M is block-diagonal: k·R for the tip start (0, 1), (end_residual / end_range)·R for the tip-end offset
+        (2, 3), k for the rest (k = 1 + ``frame_margin``); R is the identity for ``target`` and turns (along, across) the adatom → target direction
+        into (x, y) for ``aligned``. The offset puts the tip end on the target and everything else mid-range.
+        """
+        if self.config.action_frame == "env":
+            return None
+        o, g = np.asarray(observation, np.float32), np.asarray(desired_goal, np.float32)
+        d = g - o
+        off = np.zeros((*d.shape[:-1], self.action_dim), np.float32)
+        off[..., 2:4] = d / np.float32(self.config.end_range_nm)
+        rot = np.zeros(d.shape, np.float32)
+        rot[..., 0] = 1.0
+        if self.config.action_frame == "aligned":
+            n = np.linalg.norm(d, axis=-1, keepdims=True)
+            ok = n[..., 0] > 1e-6  # a goal on the adatom has no direction: keep x, y
+            rot[ok] = d[ok] / n[ok]
+        return off, rot
+
+    @staticmethod
+    def _rotate(v, rot, inverse: bool = False):
+        """R v (or Rᵀ v) for 2-vectors v (..., 2) and R given by its first column ``rot`` (..., 2); numpy or torch."""
+        c, s_ = rot[..., 0:1], rot[..., 1:2]
+        if inverse:
+            s_ = -s_
+        x, y = v[..., 0:1], v[..., 1:2]
+        parts = (c * x - s_ * y, s_ * x + c * y)
+        return np.concatenate(parts, -1) if isinstance(v, np.ndarray) else torch.cat(parts, -1)
+
+    def _apply_frame(self, t, off, rot):
+        """Env action clip(offset + M t) and the pre-clip value, for frame coordinates t (numpy or torch)."""
+        k = self._frame_scale if isinstance(t, np.ndarray) else torch.from_numpy(self._frame_scale)
+        m = t * k
+        parts = [self._rotate(m[..., 0:2], rot), self._rotate(m[..., 2:4], rot), m[..., 4:]]
+        raw = off + (np.concatenate(parts, -1) if isinstance(t, np.ndarray) else torch.cat(parts, -1))
+        return (np.clip(raw, -1.0, 1.0) if isinstance(t, np.ndarray) else raw.clamp(-1.0, 1.0)), raw
+
+    def _unapply_frame(self, a, off, rot):
+        """Frame coordinates M⁻¹(a − offset) of env actions a (numpy or torch): what the critic sees."""
+        k = self._frame_scale if isinstance(a, np.ndarray) else torch.from_numpy(self._frame_scale)
+        v = a - off
+        parts = [self._rotate(v[..., 0:2], rot, inverse=True), self._rotate(v[..., 2:4], rot, inverse=True), v[..., 4:]]
+        return (np.concatenate(parts, -1) if isinstance(a, np.ndarray) else torch.cat(parts, -1)) / k
+
+    def to_env_action(self, squashed: np.ndarray, observation: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
+        """The env action for the actor's tanh output in state (observation, goal): float32 in [−1, 1]."""
+        fr = self.frame(observation, desired_goal)
+        if fr is None:
+            return np.asarray(squashed, np.float32)
+        return self._apply_frame(np.asarray(squashed, np.float32), *fr)[0].astype(np.float32)
 
     def refresh_policy(self) -> None:
         """Copy the actor's weights into the numpy snapshot that :meth:`act` uses (done lazily after updates)."""
@@ -430,11 +531,11 @@ class SACAgent:
                 np.maximum(x, 0.0, out=x)
         mean, log_std = x[: self.action_dim], x[self.action_dim:]
         if deterministic:
-            return np.tanh(mean).astype(np.float32)
+            return self.to_env_action(np.tanh(mean), observation, desired_goal)
         lo, hi = self.config.log_std_bounds
         std = np.exp(np.clip(log_std, lo, hi))
         u = mean + std * self.rng.standard_normal(self.action_dim).astype(np.float32)
-        return np.tanh(u).astype(np.float32)
+        return self.to_env_action(np.tanh(u), observation, desired_goal)
 
     def policy(self, deterministic: bool = True):
         """A callable ``obs dict -> action`` for :func:`atomlib.policies.evaluate_policy`."""
@@ -456,6 +557,8 @@ class SACAgent:
                 self.log_alpha.clamp_(min=math.log(c.init_alpha))
             if c.reexplore_reset_actor:
                 self.reset_actor()
+            if c.reexplore_reset_critic:
+                self.reset_critic()
 
     def reset_actor(self) -> None:
         """Re-initialise the actor (as at construction, from the agent's generator) and forget its Adam moments."""
@@ -468,6 +571,16 @@ class SACAgent:
             for p, q in zip(self._avg_params, fresh.parameters()):
                 p.copy_(q)
         self._stale = True
+
+    def reset_critic(self) -> None:
+        """Re-initialise both critics (as at construction, from the agent's generator), copy them into the targets
+        and forget the critics' Adam moments."""
+        fresh = TwinQ(self.state_dim, self.action_dim, self.config.hidden_sizes, self.torch_gen)
+        with torch.no_grad():
+            for p, t, q in zip(self._critic_params, self._target_params, fresh.parameters(), strict=True):
+                p.copy_(q)
+                t.copy_(q)
+                self.optimizer.state.pop(p, None)
 
     @property
     def alpha(self) -> float:
@@ -502,6 +615,17 @@ class SACAgent:
             # 1. the policy at s (rows :B, for the actor loss) and at s' (rows B:, for the target), one pass
             pol = self._policy_forward(torch.cat([s, s2]))
             a_pi, a2 = pol["action"][:B], pol["action"][B:]
+            if c.action_frame != "env":
+                # The critic sees actions in the frame (SACConfig.action_frame): the stored env actions mapped back,
+                # and the policy's as the env would execute them (clipped to the box), mapped back.
+                off, rot = (torch.from_numpy(np.concatenate(z)) for z in zip(
+                    self.frame(batch.observation, batch.desired_goal),
+                    self.frame(batch.next_observation, batch.desired_goal)))
+                a = self._unapply_frame(a, off[:B], rot[:B])
+                a_env, raw = self._apply_frame(pol["action"], off, rot)
+                a_crit = self._unapply_frame(a_env, off, rot)
+                a_pi, a2 = a_crit[:B], a_crit[B:]
+                mask, rot_b = (raw[:B].abs() <= 1.0).to(raw.dtype), rot[:B]
             logp, logp2 = pol["logp"][:B], pol["logp"][B:]
             # 2. the target
             q_t, _ = _mlp_forward(self.critic_target.net.layers, torch.cat([s2, a2], 1).expand(2, -1, -1))
@@ -518,6 +642,13 @@ class SACAgent:
             g_min = (-(1.0 / B) * (which == torch.arange(2).unsqueeze(1)).to(q.dtype)).unsqueeze(-1)
             _, g_x = _mlp_backward(self.critic.net.layers, acts_pi, g_min, param_grads=False, input_grad=True)
             g_a_pi = g_x[:, :, self.state_dim:].sum(0)  # dL_actor/dã
+            if c.action_frame != "env":
+                # back through crit = M⁻¹(clip(off + M t) − off): dL/dt = Mᵀ(mask ⊙ M⁻ᵀ g); M's 2×2 blocks are k·R
+                k = torch.from_numpy(self._frame_scale)
+                g = g_a_pi / k
+                g = torch.cat([self._rotate(g[:, 0:2], rot_b), self._rotate(g[:, 2:4], rot_b), g[:, 4:]], 1) * mask
+                g_a_pi = torch.cat([self._rotate(g[:, 0:2], rot_b, inverse=True),
+                                    self._rotate(g[:, 2:4], rot_b, inverse=True), g[:, 4:]], 1) * k
             # 4. back through the squashed Gaussian (reparameterisation; see Actor.sample for the density)
             tanh_u, std, eps, in_bounds = pol["action"][:B], pol["std"][:B], pol["eps"][:B], pol["in_bounds"][:B]
             g_u = g_a_pi * (1.0 - tanh_u.pow(2)) + (alpha / B) * 2.0 * tanh_u  # d log|1 − tanh²u|⁻¹/du = 2 tanh u

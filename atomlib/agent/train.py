@@ -238,6 +238,11 @@ class Trainer:
         self.obs_dim = int(np.prod(obs_space["observation"].shape))
         self.goal_dim = int(np.prod(obs_space["desired_goal"].shape))
         self.action_dim = int(np.prod(env.action_space.shape))
+        if self.config.action_frame != "env":
+            env_range = getattr(self.base, "end_range_nm", None)
+            if env_range is None or not math.isclose(float(env_range), self.config.end_range_nm):
+                raise ValueError(f"SACConfig.end_range_nm is {self.config.end_range_nm} nm but the env's tip-end range "
+                                 f"(end_range_nm) is {env_range!r}: action_frame={self.config.action_frame!r} needs them equal")
         self.agent = SACAgent(self.config, self.obs_dim, self.goal_dim, self.action_dim, seed=self.seed)
         self.buffer = ReplayBuffer(self.config.buffer_size, self.obs_dim, self.goal_dim, self.action_dim)
         self.reward_fn = self.base.compute_reward
@@ -431,6 +436,8 @@ class Trainer:
         else:
             windows = np.full(m * episode_length, n)
         her_goals = c.her_goals if c.her else 0
+        if self.reexploring and c.reexplore_her_goals is not None:
+            her_goals = c.reexplore_her_goals if c.her else 0
         for w in windows:
             batch = self.buffer.sample(c.batch_size, self.agent.rng, window=int(w), her_goals=her_goals,
                                        reward_fn=self.reward_fn, terminal_fn=self.terminal_fn)
