@@ -13,6 +13,12 @@ SB3 does not deep-copy the current traces of every sampled transition — in SB3
 
 SB3 is a benchmark dependency only; atomlib never imports it.
 
+What SB3's SAC does not have, and so does not get: atomlib's action frame (``action_frame``, the actor's tip end
+as an offset from the target along/across its direction), one α per action component (SB3 gets one α with the
+sum of the components' targets) and the re-exploration after a drop in success (never fires on a fixed tip).
+The comparison is therefore of the two agents as a user gets them, at the same budget, network sizes and SAC
+hyper-parameters.
+
     python benchmarks/bench_train.py [--episodes 1000] [--seeds 0,1,2] [--tip tip1] [--set FIELD=JSON ...]
 """
 
@@ -89,7 +95,9 @@ def run_sb3(tip: str, seed: int, episodes: int, cfg) -> dict[str, Any]:
     model = SACPerStep(
         "MultiInputPolicy", env, learning_rate=cfg.learning_rate, buffer_size=cfg.buffer_size,
         batch_size=cfg.batch_size, gamma=cfg.gamma, tau=cfg.tau, ent_coef=f"auto_{cfg.init_alpha}",
-        target_entropy=cfg.target_entropy if cfg.target_entropy is not None else "auto",
+        # SB3 tunes one α for the total entropy: with per-component targets, it gets their sum
+        target_entropy=(sum(cfg.target_entropy_per_dim) if cfg.target_entropy_per_dim is not None
+                        else cfg.target_entropy if cfg.target_entropy is not None else "auto"),
         train_freq=(1, "episode"), gradient_steps=-1, learning_starts=0,
         replay_buffer_class=HerReplayBuffer,
         replay_buffer_kwargs={"n_sampled_goal": cfg.her_goals, "goal_selection_strategy": "future",

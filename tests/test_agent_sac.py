@@ -55,6 +55,7 @@ def test_every_field_has_a_docstring():
     ("reexplore_target_entropy", float("nan")), ("reexplore_ere", "yes"),
     ("reexplore_reset_actor", 1), ("reexplore_forget", "no"), ("reexplore_updates_per_step", 0),
     ("action_frame", "tip"), ("end_residual_nm", 0.0), ("end_range_nm", float("inf")), ("frame_margin", -0.1),
+    ("smooth_reg", -1.0), ("smooth_sigma_nm", 0.0),
 ])
 def test_invalid_config_fails_at_construction_naming_the_field(field, value):
     with pytest.raises(ValueError, match=f"SACConfig.{field}"):
@@ -177,15 +178,21 @@ def test_loading_a_mismatched_agent_fails_clearly():
         SACAgent({"learning_rate": 1e-3})
 
 
-@pytest.mark.parametrize("features, mean_reg, frame", [("paper", 0.0, "env"), ("relative", 0.0, "env"),
-                                                       ("relative", 0.05, "env"), ("relative", 0.0, "target"),
-                                                       ("relative", 0.0, "aligned")])
-def test_hand_written_gradients_match_autograd(features, mean_reg, frame):
+@pytest.mark.parametrize("features, mean_reg, frame, per_dim", [
+    ("paper", 0.0, "env", False), ("relative", 0.0, "env", False), ("relative", 0.05, "env", False),
+    ("relative", 0.0, "target", False), ("relative", 0.0, "aligned", False), ("relative", 0.0, "aligned", True),
+    ("relative", 0.0, "aligned", "smooth")])
+def test_hand_written_gradients_match_autograd(features, mean_reg, frame, per_dim):
+    smooth = 0.7 if per_dim == "smooth" else 0.0
+    per_dim = bool(per_dim)
     import copy
 
     margin = 0.1 if frame == "aligned" else 0.0
+    te = (-3.0, -2.0, -4.0, -1.0, -0.5, -0.7) if per_dim else None
     ag = _agent(seed=7, hidden_sizes=(24, 16), state_features=features, mean_reg=mean_reg, action_frame=frame,
-                frame_margin=margin)
+                frame_margin=margin, target_entropy_per_dim=te, smooth_reg=smooth)
+    if per_dim:  # distinct coefficients per component, so that a mix-up would show
+        ag.log_alpha = torch.log(torch.tensor([0.3, 0.1, 0.05, 0.2, 0.6, 0.02]))
     for _ in range(3):
         ag.update(_batch(seed=1))  # away from the initialisation
     b = _batch(n=40, seed=2)
@@ -193,7 +200,7 @@ def test_hand_written_gradients_match_autograd(features, mean_reg, frame):
     actor, critic, target = (copy.deepcopy(m) for m in (ag.actor, ag.critic, ag.critic_target))
     for m in (actor, critic):
         m.requires_grad_(True)
-    alpha = float(ag.log_alpha.exp())
+    alpha = ag.log_alpha.exp().clone()
     got = []
 
     def capture(layers, grads):
@@ -208,10 +215,11 @@ def test_hand_written_gradients_match_autograd(features, mean_reg, frame):
     g = torch.Generator().set_state(gen_state)
     mean, log_std = actor(torch.cat([s, s2]))
     eps = torch.randn(mean.shape, generator=g)
+    s_near = s + 0.05 * torch.randn(s.shape, generator=g)  # smooth_sigma_nm 0.1 / obs_scale_nm 2
     u = mean + log_std.exp() * eps
     squashed = torch.tanh(u)
-    logp = (torch.distributions.Normal(mean, log_std.exp()).log_prob(u).sum(-1)
-            - torch.log1p(-squashed.pow(2) + 1e-12).sum(-1))
+    logp_dim = torch.distributions.Normal(mean, log_std.exp()).log_prob(u) - torch.log1p(-squashed.pow(2) + 1e-12)
+    logp = (logp_dim * alpha).sum(-1) if per_dim else alpha * logp_dim.sum(-1)  # the entropy bonus α log π
     act, a = squashed, torch.from_numpy(b.action)
     if frame != "env":
         # an independent reference: explicit 2x2 matrices per row, env = clamp(off + M t), critic sees M^-1 (env - off)
@@ -235,10 +243,12 @@ def test_hand_written_gradients_match_autograd(features, mean_reg, frame):
         a = torch.linalg.solve(M1, (a - off1).unsqueeze(-1)).squeeze(-1)
     with torch.no_grad():
         y = torch.from_numpy(b.reward) + 0.9 * (1 - torch.from_numpy(b.terminated)) * (
-            target(s2, act[B:]).min(0).values - alpha * logp[B:])
+            target(s2, act[B:]).min(0).values - logp[B:])
     critic_loss = (critic(s, a) - y).pow(2).mean(1).sum()
-    actor_loss = (alpha * logp[:B] - critic(s, act[:B]).min(0).values).mean()
+    actor_loss = (logp[:B] - critic(s, act[:B]).min(0).values).mean()
     actor_loss = actor_loss + mean_reg * mean[:B].pow(2).sum(-1).mean()
+    if smooth:
+        actor_loss = actor_loss + smooth * (mean[:B] - actor(s_near)[0]).pow(2).sum(-1).mean()
     ref_c = torch.autograd.grad(critic_loss, list(critic.parameters()))
     ref_a = torch.autograd.grad(actor_loss, list(actor.parameters()))
     for mine, ref in ((got[0], ref_c), (got[1], ref_a)):  # critic, then actor

@@ -61,6 +61,11 @@ class SACConfig:
     """Initial entropy coefficient α (SAC's reference implementation)."""
     target_entropy: float | None = None
     """Entropy target of the automatic tuning, nats; None means −(action dimensions) (SAC's heuristic)."""
+    target_entropy_per_dim: tuple[float, ...] | None = None
+    """One entropy coefficient α per action component, each tuned to its own target (nats, one per component;
+    overrides ``target_entropy``); None: one α for the policy's total entropy (SAC). With one α, a component that
+    does not matter under the current tip (bias and conductance under tip2) gets no exploration once α is small,
+    so after a tip change the critic has no data on it; its own target keeps it explored."""
     log_std_bounds: tuple[float, float] = (-20.0, 2.0)
     """Clamp of the actor's log standard deviation (SAC's reference implementation)."""
     her: bool = True
@@ -83,6 +88,14 @@ class SACConfig:
     """Weight of an L2 penalty on the actor's pre-tanh mean, mean over the batch of Σ μ² (SAC v1's reference code
     used 1e-3 on mean and log-std): keeps a mean that no loss pushes (an action that does not matter under the
     current tip) from drifting deep into tanh's saturation, where its gradient vanishes after a tip change."""
+    smooth_reg: float = 0.0
+    """Weight of a spatial smoothness penalty on the actor (CAPS, Mysore et al. 2021): mean over the batch of
+    Σ (μ(s) − μ(s̃))², s̃ = s + N(0, ``smooth_sigma_nm``²) in the network's input units, μ the pre-tanh mean.
+    The critic's noise otherwise leaves the actor's tip end a bumpy function of the target (±0.05 nm from one
+    direction to the next), which costs precision at the scale of the lattice."""
+    smooth_sigma_nm: float = 0.1
+    """Spread of the neighbouring states s̃ of ``smooth_reg``, nm of the network input before its division by
+    ``obs_scale_nm``."""
     acting_polyak: float = 0.0
     """Act with a Polyak average of the actor, updated by this fraction after every update (0: act with the actor
     itself). Averaging removes the step-to-step jitter of the actor's mean that Adam's steps leave at the scale of
@@ -178,6 +191,14 @@ class SACConfig:
             raise bad("init_alpha", "a finite number > 0")
         if self.target_entropy is not None and not finite(self.target_entropy):
             raise bad("target_entropy", "None or a finite number")
+        if self.target_entropy_per_dim is not None:
+            te = tuple(self.target_entropy_per_dim)
+            if not te or not all(finite(v) for v in te):
+                raise bad("target_entropy_per_dim", "None or a non-empty sequence of finite numbers (nats)")
+            object.__setattr__(self, "target_entropy_per_dim", tuple(float(v) for v in te))
+            if self.reexplore_target_entropy is not None:
+                raise ValueError("SACConfig.reexplore_target_entropy is for the one-α agent; with "
+                                 "target_entropy_per_dim it must be None")
         lo, hi = self.log_std_bounds
         if not (finite(lo) and finite(hi) and lo < hi):
             raise bad("log_std_bounds", "(low, high) with low < high, both finite")
@@ -194,6 +215,10 @@ class SACConfig:
             raise bad("obs_scale_nm", "a finite number > 0 (nm)")
         if not (finite(self.mean_reg) and self.mean_reg >= 0):
             raise bad("mean_reg", "a finite number >= 0")
+        if not (finite(self.smooth_reg) and self.smooth_reg >= 0):
+            raise bad("smooth_reg", "a finite number >= 0")
+        if not (finite(self.smooth_sigma_nm) and self.smooth_sigma_nm > 0):
+            raise bad("smooth_sigma_nm", "a finite number > 0 (nm)")
         if not (finite(self.acting_polyak) and 0.0 <= self.acting_polyak <= 1.0):
             raise bad("acting_polyak", "in [0, 1]")
         if not (finite(self.reexplore_drop) and 0.0 <= self.reexplore_drop <= 1.0):
@@ -242,33 +267,48 @@ class SACConfig:
         if unknown:
             raise ValueError(f"unknown SACConfig fields {unknown}; allowed: {sorted(names)}")
         kw = dict(d)
-        for k in ("hidden_sizes", "log_std_bounds"):
-            if k in kw:
+        for k in ("hidden_sizes", "log_std_bounds", "target_entropy_per_dim"):
+            if kw.get(k) is not None:
                 kw[k] = tuple(kw[k])
         return cls(**kw)
 
 
 RECOMMENDED: dict[str, Any] = {
     # The task is translation invariant: feeding target − adatom lets every later manipulation of an episode use
-    # what the first ones taught (the paper's absolute 4-D state learns each offset separately). Largest gain.
+    # what the first ones taught (the paper's absolute 4-D state learns each offset separately).
     "state_features": "relative",
+    # ... and nearly rotation invariant: the actor gives the tip end as an offset from the target, tip start and
+    # offset along/across the target direction, so the correction (lag, piezo scale) is one number for every
+    # direction and exploration stays where manipulations can succeed. Largest gain (benchmarks/bench_agent.py,
+    # 5 seeds: episodes to the tuned policy's success and error 139-232 on tip1, was 397-800).
+    "action_frame": "aligned",
+    # The actor's range for start, bias and conductance is twice the box, clipped: it can sit exactly on a limit
+    # (tip3 needs bias and conductance at their maxima; a tanh mean never reaches ±1) and still keep entropy.
+    "frame_margin": 1.0,
+    # One α per action component: bias and conductance keep −0.7 nats each (half their widened range, i.e. the
+    # whole box, while they do not matter; all of it inside the clipped maximum when they do), the geometry −3.
+    # With one α, a component that does not matter under the current tip stops being explored, and after a
+    # tip2 → tip3 change the critic had no data on it (adaptation within 300 episodes: 0/5 seeds, now 4/5).
+    "target_entropy_per_dim": (-3.0, -3.0, -3.0, -3.0, -0.7, -0.7),
+    # Notice a tip change from the success alone and learn from the new transitions only (the old tip's ones
+    # contradict them: the state does not say which tip made them); α is raised for the re-exploration.
+    "reexplore_drop": 0.3,
+    "reexplore_forget": True,
     # One relabelled goal per transition instead of three: HER relabels a drag whose hop chain broke early as a
-    # success for where the atom stopped, which hides the value of high bias and conductance (tip3 needs both at
-    # their maximum); 1 keeps HER's precision and halves that bias.
+    # success for where the atom stopped, which hides the value of high bias and conductance.
     "her_goals": 1,
     # Four rounds of updates per episode and a faster Adam step: the critic resolves the landing position to
     # ~0.03 nm within a few hundred episodes (one round at 3e-4 needs thousands).
     "updates_per_step": 4,
     "learning_rate": 1e-3,
-    # Start with little entropy bonus (α = 1 keeps the first ~200 episodes random) and aim lower: the optimum has
-    # bias and conductance at their upper bounds (saturated tanh) and the tip end to ±0.02 nm, an entropy far below
-    # SAC's −dim(A) = −6.
+    # Start with little entropy bonus (α = 1 keeps the first ~200 episodes random).
     "init_alpha": 0.1,
-    "target_entropy": -18.0,
     # ERE sends most of the extra updates to the newest c_min transitions; with a stationary tip that costs
-    # precision (measured in benchmarks/bench_agent.py: 2/5 seeds instead of 5/5 and 4/5 reach the tuned policy's
-    # success and error), and it did not speed up adaptation after a tip2 → tip3 change either.
+    # precision (measured: 2/5 seeds instead of 5/5 and 4/5 reach the tuned policy's success and error).
     "ere": False,
+    # 2 × 64 instead of Table 1's 2 × 256: the same data efficiency and precision (5 seeds each) in a quarter of
+    # the wall time (15-20 s per 1000 episodes on one core).
+    "hidden_sizes": (64, 64),
 }
 """What :meth:`SACConfig.recommended` changes relative to the paper, and why (measured on the simulator)."""
 
@@ -422,8 +462,15 @@ class SACAgent:
         self.critic_target.requires_grad_(False)
         # The acting policy: the actor itself, or its Polyak average (acting_polyak > 0).
         self.actor_avg = copy.deepcopy(self.actor) if c.acting_polyak > 0 else None
-        self.log_alpha = torch.tensor(math.log(c.init_alpha))
-        self.target_entropy = float(-self.action_dim if c.target_entropy is None else c.target_entropy)
+        self.per_dim_alpha = c.target_entropy_per_dim is not None
+        if self.per_dim_alpha and len(c.target_entropy_per_dim) != self.action_dim:
+            raise ValueError(f"SACConfig.target_entropy_per_dim has {len(c.target_entropy_per_dim)} entries, the action "
+                             f"has {self.action_dim} components")
+        if self.per_dim_alpha:
+            self.log_alpha = torch.full((self.action_dim,), math.log(c.init_alpha))
+        else:
+            self.log_alpha = torch.tensor(math.log(c.init_alpha))
+        self.target_entropy = self._base_target_entropy()
         # fused=True: one kernel per optimiser step instead of a dozen per tensor (same arithmetic as Adam).
         # One Adam for actor, critics and log α: Adam is elementwise, so this is exactly three Adams with the same
         # hyper-parameters, in one fused kernel call per update instead of three optimiser steps.
@@ -545,11 +592,17 @@ class SACAgent:
 
         return pi
 
+    def _base_target_entropy(self):
+        c = self.config
+        if c.target_entropy_per_dim is not None:
+            return torch.tensor(c.target_entropy_per_dim, dtype=torch.float32)
+        return float(-self.action_dim if c.target_entropy is None else c.target_entropy)
+
     def reexplore(self, active: bool) -> None:
         """Start (``active``) or end a re-exploration: the entropy target becomes ``reexplore_target_entropy`` and
         α at least ``init_alpha``; ending it restores ``target_entropy`` (α is then tuned down by the usual loss)."""
         c = self.config
-        base = float(-self.action_dim if c.target_entropy is None else c.target_entropy)
+        base = self._base_target_entropy()
         raised = base if c.reexplore_target_entropy is None else float(c.reexplore_target_entropy)
         self.target_entropy = raised if active else base
         if active:
@@ -584,8 +637,13 @@ class SACAgent:
 
     @property
     def alpha(self) -> float:
-        """The entropy coefficient α now."""
-        return float(self.log_alpha.detach().exp())
+        """The entropy coefficient α now (with ``target_entropy_per_dim``: the mean of the components' α)."""
+        return float(self.log_alpha.detach().exp().mean())
+
+    @property
+    def alphas(self) -> list[float]:
+        """Every entropy coefficient (one, or one per action component)."""
+        return [float(v) for v in self.log_alpha.detach().exp().reshape(-1)]
 
     # -- learning --------------------------------------------------------------------------------------
     def update(self, batch) -> dict[str, float]:
@@ -615,6 +673,10 @@ class SACAgent:
             # 1. the policy at s (rows :B, for the actor loss) and at s' (rows B:, for the target), one pass
             pol = self._policy_forward(torch.cat([s, s2]))
             a_pi, a2 = pol["action"][:B], pol["action"][B:]
+            if c.smooth_reg > 0:  # neighbouring states for the smoothness penalty (drawn after the policy's noise)
+                s_near = s + (c.smooth_sigma_nm / c.obs_scale_nm) * torch.randn(s.shape, generator=self.torch_gen)
+                out_near, acts_near = _mlp_forward(self.actor.net.layers, s_near.unsqueeze(0))
+                mean_diff = pol["mean"][:B] - out_near[0, :, :self.action_dim]
             if c.action_frame != "env":
                 # The critic sees actions in the frame (SACConfig.action_frame): the stored env actions mapped back,
                 # and the policy's as the env would execute them (clipped to the box), mapped back.
@@ -627,16 +689,19 @@ class SACAgent:
                 a_pi, a2 = a_crit[:B], a_crit[B:]
                 mask, rot_b = (raw[:B].abs() <= 1.0).to(raw.dtype), rot[:B]
             logp, logp2 = pol["logp"][:B], pol["logp"][B:]
+            # the entropy bonus α log π: one α for the sum, or one per component (target_entropy_per_dim)
+            bonus = (pol["logp_dim"] * alpha).sum(-1) if self.per_dim_alpha else alpha * pol["logp"]
+            bonus, bonus2 = bonus[:B], bonus[B:]
             # 2. the target
             q_t, _ = _mlp_forward(self.critic_target.net.layers, torch.cat([s2, a2], 1).expand(2, -1, -1))
-            y = r + c.gamma * (1.0 - done) * (q_t.squeeze(-1).min(0).values - alpha * logp2)
+            y = r + c.gamma * (1.0 - done) * (q_t.squeeze(-1).min(0).values - bonus2)
             # 3. both critics at (s, a) for the critic loss, and at (s, ã) for the actor loss
             q_sa, acts = _mlp_forward(self.critic.net.layers, torch.cat([s, a], 1).expand(2, -1, -1))
             q_pi, acts_pi = _mlp_forward(self.critic.net.layers, torch.cat([s, a_pi], 1).expand(2, -1, -1))
             q, q_pi = q_sa.squeeze(-1), q_pi.squeeze(-1)
             critic_loss = (q - y).pow(2).mean(1).sum()
             min_q_pi, which = q_pi.min(0)
-            actor_loss = (alpha * logp - min_q_pi).mean()
+            actor_loss = (bonus - min_q_pi).mean()
             critic_grads, _ = _mlp_backward(self.critic.net.layers, acts, ((2.0 / B) * (q - y)).unsqueeze(-1))
             # the actor loss reaches ã through the smaller head only; only dL/dã is wanted here
             g_min = (-(1.0 / B) * (which == torch.arange(2).unsqueeze(1)).to(q.dtype)).unsqueeze(-1)
@@ -654,14 +719,25 @@ class SACAgent:
             g_u = g_a_pi * (1.0 - tanh_u.pow(2)) + (alpha / B) * 2.0 * tanh_u  # d log|1 − tanh²u|⁻¹/du = 2 tanh u
             g_log_std = (g_u * std * eps - alpha / B) * in_bounds  # zero where the clamp is active
             g_mean = g_u + (2.0 * c.mean_reg / B) * pol["mean"][:B] if c.mean_reg > 0 else g_u
+            if c.smooth_reg > 0:
+                g_mean = g_mean + (2.0 * c.smooth_reg / B) * mean_diff
             g_out = torch.cat([g_mean, g_log_std], 1).unsqueeze(0)
             # rows :B of the (1, 2B, ·) caches are contiguous: the actor loss is on s, not s'
             actor_acts = [t[:, :B] for t in pol["acts"]]
             actor_grads, _ = _mlp_backward(self.actor.net.layers, actor_acts, g_out)
+            if c.smooth_reg > 0:  # the penalty's other end, at s̃ (the mean only)
+                g_near = torch.cat([(-2.0 * c.smooth_reg / B) * mean_diff, torch.zeros_like(mean_diff)], 1)
+                near_grads, _ = _mlp_backward(self.actor.net.layers, acts_near, g_near.unsqueeze(0))
+                actor_grads = [(gw + nw, gb + nb) for (gw, gb), (nw, nb) in zip(actor_grads, near_grads, strict=True)]
         self._set_grads(self.critic.net.layers, critic_grads)
         self._set_grads(self.actor.net.layers, actor_grads)
         # log α's gradient (None without automatic entropy: Adam then leaves it alone)
-        self.log_alpha.grad = -(logp.mean() + self.target_entropy).reshape(()) if c.auto_entropy else None
+        if not c.auto_entropy:
+            self.log_alpha.grad = None
+        elif self.per_dim_alpha:
+            self.log_alpha.grad = -(pol["logp_dim"][:B].mean(0) + self.target_entropy)
+        else:
+            self.log_alpha.grad = -(logp.mean() + self.target_entropy).reshape(())
         self.optimizer.step()
         with torch.no_grad():
             torch._foreach_lerp_(self._target_params, self._critic_params, c.tau)
@@ -681,9 +757,9 @@ class SACAgent:
         std = log_std.exp()
         eps = torch.randn(mean.shape, generator=self.torch_gen, dtype=mean.dtype)
         u = mean + std * eps
-        logp = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-        logp = logp - (2.0 * (LOG2 - u - nn.functional.softplus(-2.0 * u))).sum(-1)
-        return {"action": torch.tanh(u), "logp": logp, "mean": mean, "std": std, "eps": eps, "acts": acts,
+        logp_dim = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
+                    - 2.0 * (LOG2 - u - nn.functional.softplus(-2.0 * u)))
+        return {"action": torch.tanh(u), "logp": logp_dim.sum(-1), "logp_dim": logp_dim, "mean": mean, "std": std, "eps": eps, "acts": acts,
                 "in_bounds": ((raw_log_std >= lo) & (raw_log_std <= hi)).to(mean.dtype)}
 
     @staticmethod
@@ -702,7 +778,8 @@ class SACAgent:
             "critic_target": copy.deepcopy(self.critic_target.state_dict()),
             "actor_avg": copy.deepcopy(self.actor_avg.state_dict()) if self.actor_avg is not None else None,
             "log_alpha": self.log_alpha.detach().clone(),
-            "target_entropy": self.target_entropy,
+            "target_entropy": (self.target_entropy.clone() if isinstance(self.target_entropy, torch.Tensor)
+                               else self.target_entropy),
             # A deep copy: an optimiser's state_dict shares its moment tensors, and loading shares them again, so
             # without the copy two agents would update the same Adam state.
             "optimizer": copy.deepcopy(self.optimizer.state_dict()),
@@ -725,6 +802,9 @@ class SACAgent:
                 self.actor_avg.load_state_dict(state["actor_avg"])
         except RuntimeError as exc:
             raise ValueError(f"checkpoint networks do not match this agent's configuration: {exc}") from None
+        if tuple(state["log_alpha"].shape) != tuple(self.log_alpha.shape):
+            raise ValueError(f"checkpoint has {state['log_alpha'].numel()} entropy coefficient(s), this agent "
+                             f"{self.log_alpha.numel()} (target_entropy_per_dim differs)")
         with torch.no_grad():
             self.log_alpha.copy_(state["log_alpha"])
         try:
@@ -733,7 +813,8 @@ class SACAgent:
             raise ValueError(f"checkpoint optimiser state does not match this agent: {exc}") from None
         self.n_updates = int(state["n_updates"])
         if "target_entropy" in state:  # absent in checkpoints written before re-exploration existed
-            self.target_entropy = float(state["target_entropy"])
+            te = state["target_entropy"]
+            self.target_entropy = te.clone() if isinstance(te, torch.Tensor) else float(te)
         self.torch_gen.set_state(state["torch_gen"])
         self.rng.bit_generator.state = state["np_rng"]
         self.refresh_policy()
