@@ -55,7 +55,7 @@ def test_every_field_has_a_docstring():
     ("reexplore_target_entropy", float("nan")), ("reexplore_ere", "yes"),
     ("reexplore_reset_actor", 1), ("reexplore_forget", "no"), ("reexplore_updates_per_step", 0),
     ("action_frame", "tip"), ("end_residual_nm", 0.0), ("end_range_nm", float("inf")), ("frame_margin", -0.1),
-    ("smooth_reg", -1.0), ("smooth_sigma_nm", 0.0),
+    ("smooth_reg", -1.0), ("smooth_sigma_nm", 0.0), ("actor_input", "goal"),
 ])
 def test_invalid_config_fails_at_construction_naming_the_field(field, value):
     with pytest.raises(ValueError, match=f"SACConfig.{field}"):
@@ -181,16 +181,17 @@ def test_loading_a_mismatched_agent_fails_clearly():
 @pytest.mark.parametrize("features, mean_reg, frame, per_dim", [
     ("paper", 0.0, "env", False), ("relative", 0.0, "env", False), ("relative", 0.05, "env", False),
     ("relative", 0.0, "target", False), ("relative", 0.0, "aligned", False), ("relative", 0.0, "aligned", True),
-    ("relative", 0.0, "aligned", "smooth")])
+    ("relative", 0.0, "aligned", "smooth"), ("relative", 0.0, "aligned", "distance")])
 def test_hand_written_gradients_match_autograd(features, mean_reg, frame, per_dim):
-    smooth = 0.7 if per_dim == "smooth" else 0.0
+    smooth = 0.7 if per_dim in ("smooth", "distance") else 0.0
+    actor_input = "distance" if per_dim == "distance" else "state"
     per_dim = bool(per_dim)
     import copy
 
     margin = 0.1 if frame == "aligned" else 0.0
     te = (-3.0, -2.0, -4.0, -1.0, -0.5, -0.7) if per_dim else None
     ag = _agent(seed=7, hidden_sizes=(24, 16), state_features=features, mean_reg=mean_reg, action_frame=frame,
-                frame_margin=margin, target_entropy_per_dim=te, smooth_reg=smooth)
+                frame_margin=margin, target_entropy_per_dim=te, smooth_reg=smooth, actor_input=actor_input)
     if per_dim:  # distinct coefficients per component, so that a mix-up would show
         ag.log_alpha = torch.log(torch.tensor([0.3, 0.1, 0.05, 0.2, 0.6, 0.02]))
     for _ in range(3):
@@ -213,9 +214,15 @@ def test_hand_written_gradients_match_autograd(features, mean_reg, frame, per_di
     s = torch.from_numpy(ag.state(b.observation, b.desired_goal))
     s2 = torch.from_numpy(ag.state(b.next_observation, b.desired_goal))
     g = torch.Generator().set_state(gen_state)
-    mean, log_std = actor(torch.cat([s, s2]))
+    if actor_input == "state":
+        x, x2 = s, s2
+    else:  # the actor sees |target - adatom| / 2 nm only
+        x = torch.from_numpy(np.linalg.norm(b.desired_goal - b.observation, axis=1, keepdims=True) / 2.0)
+        x2 = torch.from_numpy(np.linalg.norm(b.desired_goal - b.next_observation, axis=1, keepdims=True) / 2.0)
+        assert x.shape == (B, 1) and ag.actor_dim == 1
+    mean, log_std = actor(torch.cat([x, x2]))
     eps = torch.randn(mean.shape, generator=g)
-    s_near = s + 0.05 * torch.randn(s.shape, generator=g)  # smooth_sigma_nm 0.1 / obs_scale_nm 2
+    s_near = x + 0.05 * torch.randn(x.shape, generator=g)  # smooth_sigma_nm 0.1 / obs_scale_nm 2
     u = mean + log_std.exp() * eps
     squashed = torch.tanh(u)
     logp_dim = torch.distributions.Normal(mean, log_std.exp()).log_prob(u) - torch.log1p(-squashed.pow(2) + 1e-12)

@@ -103,6 +103,12 @@ class SACConfig:
     state_features: str = "paper"
     """Network input: ``paper`` = (observation, desired goal), the paper's 4-D state; ``relative`` = desired goal −
     observation (the task is translation invariant); ``both`` = the paper's state and the relative vector."""
+    actor_input: str = "state"
+    """What the actor sees: ``state`` (the critic's input, ``state_features``) or ``distance`` (only |target −
+    adatom| / ``obs_scale_nm``): with ``action_frame="aligned"``, a policy that is the same for every target
+    direction (the critic still sees the direction). The lattice breaks the rotation symmetry only weakly (the
+    tuned fixed policy ignores it), and an actor that cannot tell directions apart cannot make its tip end a bumpy
+    function of them either."""
     reexplore_drop: float = 0.0
     """Re-explore when the success rate of the last ``reexplore_window`` episodes falls more than this below the
     best such rate since the last re-exploration (0 disables; see :func:`atomlib.agent.train.performance_dropped`).
@@ -238,6 +244,8 @@ class SACConfig:
         for name in ("end_residual_nm", "end_range_nm"):
             if not (finite(getattr(self, name)) and getattr(self, name) > 0):
                 raise bad(name, "a finite number > 0 (nm)")
+        if self.actor_input not in ("state", "distance"):
+            raise bad("actor_input", "'state' or 'distance'")
         if self.state_features not in ("paper", "relative", "both"):
             raise bad("state_features", "'paper', 'relative' or 'both'")
         for name in ("her", "ere", "auto_entropy", "reexplore_ere", "reexplore_reset_actor", "reexplore_reset_critic",
@@ -455,7 +463,8 @@ class SACAgent:
         self.torch_gen = torch.Generator().manual_seed(int(torch_seed))
         self.rng = np.random.default_rng(np.random.SeedSequence(int(np_seed)))
         c = config
-        self.actor = Actor(self.state_dim, self.action_dim, c.hidden_sizes, c.log_std_bounds, self.torch_gen)
+        self.actor_dim = self.state_dim if c.actor_input == "state" else 1
+        self.actor = Actor(self.actor_dim, self.action_dim, c.hidden_sizes, c.log_std_bounds, self.torch_gen)
         self.critic = TwinQ(self.state_dim, self.action_dim, c.hidden_sizes, self.torch_gen)
         self.critic_target = TwinQ(self.state_dim, self.action_dim, c.hidden_sizes, self.torch_gen)
         self.critic_target.load_state_dict(self.critic.state_dict())
@@ -496,6 +505,13 @@ class SACAgent:
         self._stale = True
 
     # -- acting ----------------------------------------------------------------------------------------
+    def actor_state(self, observation: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
+        """The actor's input (``actor_input``), float32 (..., actor_dim)."""
+        if self.config.actor_input == "state":
+            return self.state(observation, desired_goal)
+        d = np.asarray(desired_goal, np.float32) - np.asarray(observation, np.float32)
+        return np.linalg.norm(d, axis=-1, keepdims=True).astype(np.float32) / np.float32(self.config.obs_scale_nm)
+
     def state(self, observation: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
         """The network input (``state_features``) / obs_scale_nm, float32, (..., state_dim)."""
         o, g = np.asarray(observation, np.float32), np.asarray(desired_goal, np.float32)
@@ -570,7 +586,7 @@ class SACAgent:
         """The normalised action for one state, float32 in [−1, 1]^action_dim (tanh of the mean if deterministic)."""
         if self._stale:  # updated since the last snapshot (a round of updates refreshes it once)
             self.refresh_policy()
-        x = self.state(observation, desired_goal)
+        x = self.actor_state(observation, desired_goal)
         net = self._np_actor
         for i, (w, b) in enumerate(zip(net.weights, net.biases)):
             x = x @ w + b
@@ -615,7 +631,7 @@ class SACAgent:
 
     def reset_actor(self) -> None:
         """Re-initialise the actor (as at construction, from the agent's generator) and forget its Adam moments."""
-        fresh = Actor(self.state_dim, self.action_dim, self.config.hidden_sizes, self.config.log_std_bounds,
+        fresh = Actor(self.actor_dim, self.action_dim, self.config.hidden_sizes, self.config.log_std_bounds,
                       self.torch_gen)
         with torch.no_grad():
             for p, q in zip(self._actor_params, fresh.parameters(), strict=True):
@@ -671,10 +687,15 @@ class SACAgent:
         with torch.no_grad():
             alpha = self.log_alpha.exp()
             # 1. the policy at s (rows :B, for the actor loss) and at s' (rows B:, for the target), one pass
-            pol = self._policy_forward(torch.cat([s, s2]))
+            if c.actor_input == "state":
+                x, x2 = s, s2
+            else:
+                x = torch.from_numpy(self.actor_state(batch.observation, batch.desired_goal))
+                x2 = torch.from_numpy(self.actor_state(batch.next_observation, batch.desired_goal))
+            pol = self._policy_forward(torch.cat([x, x2]))
             a_pi, a2 = pol["action"][:B], pol["action"][B:]
             if c.smooth_reg > 0:  # neighbouring states for the smoothness penalty (drawn after the policy's noise)
-                s_near = s + (c.smooth_sigma_nm / c.obs_scale_nm) * torch.randn(s.shape, generator=self.torch_gen)
+                s_near = x + (c.smooth_sigma_nm / c.obs_scale_nm) * torch.randn(x.shape, generator=self.torch_gen)
                 out_near, acts_near = _mlp_forward(self.actor.net.layers, s_near.unsqueeze(0))
                 mean_diff = pol["mean"][:B] - out_near[0, :, :self.action_dim]
             if c.action_frame != "env":
