@@ -524,8 +524,8 @@ class SACAgent:
 
         Returns (offset (..., action_dim), rotation (..., 2) = the unit vector (c, s) of R = [[c, −s], [s, c]]).
         M is block-diagonal: k·R for the tip start (0, 1), (end_residual / end_range)·R for the tip-end offset
-        (2, 3), k for the rest (k = 1 + ``frame_margin``); R is the identity for ``target`` and turns (along, across) the adatom → target direction
-        into (x, y) for ``aligned``. The offset puts the tip end on the target and everything else mid-range.
+        (2, 3), k for the rest (k = 1 + ``frame_margin``); R is the identity for ``target`` and turns (along,
+        across) the adatom → target direction into (x, y) for ``aligned``. The offset puts the tip end on the target and everything else mid-range.
         """
         if self.config.action_frame == "env":
             return None
@@ -542,29 +542,29 @@ class SACAgent:
         return off, rot
 
     @staticmethod
-    def _rotate(v, rot, inverse: bool = False):
-        """R v (or Rᵀ v) for 2-vectors v (..., 2) and R given by its first column ``rot`` (..., 2); numpy or torch."""
+    def _rotate_blocks(v, rot, inverse: bool = False):
+        """R (or Rᵀ) applied to the tip start (components 0, 1) and the tip-end offset (2, 3) of v (..., A), the
+        rest passed through; R is given by its first column ``rot`` (..., 2) = (c, s). numpy or torch."""
         c, s_ = rot[..., 0:1], rot[..., 1:2]
         if inverse:
             s_ = -s_
-        x, y = v[..., 0:1], v[..., 1:2]
-        parts = (c * x - s_ * y, s_ * x + c * y)
+        parts = []
+        for i in (0, 2):
+            x, y = v[..., i:i + 1], v[..., i + 1:i + 2]
+            parts += [c * x - s_ * y, s_ * x + c * y]
+        parts.append(v[..., 4:])
         return np.concatenate(parts, -1) if isinstance(v, np.ndarray) else torch.cat(parts, -1)
 
     def _apply_frame(self, t, off, rot):
         """Env action clip(offset + M t) and the pre-clip value, for frame coordinates t (numpy or torch)."""
         k = self._frame_scale if isinstance(t, np.ndarray) else torch.from_numpy(self._frame_scale)
-        m = t * k
-        parts = [self._rotate(m[..., 0:2], rot), self._rotate(m[..., 2:4], rot), m[..., 4:]]
-        raw = off + (np.concatenate(parts, -1) if isinstance(t, np.ndarray) else torch.cat(parts, -1))
+        raw = off + self._rotate_blocks(t * k, rot)
         return (np.clip(raw, -1.0, 1.0) if isinstance(t, np.ndarray) else raw.clamp(-1.0, 1.0)), raw
 
     def _unapply_frame(self, a, off, rot):
         """Frame coordinates M⁻¹(a − offset) of env actions a (numpy or torch): what the critic sees."""
         k = self._frame_scale if isinstance(a, np.ndarray) else torch.from_numpy(self._frame_scale)
-        v = a - off
-        parts = [self._rotate(v[..., 0:2], rot, inverse=True), self._rotate(v[..., 2:4], rot, inverse=True), v[..., 4:]]
-        return (np.concatenate(parts, -1) if isinstance(a, np.ndarray) else torch.cat(parts, -1)) / k
+        return self._rotate_blocks(a - off, rot, inverse=True) / k
 
     def to_env_action(self, squashed: np.ndarray, observation: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
         """The env action for the actor's tanh output in state (observation, goal): float32 in [−1, 1]."""
@@ -731,10 +731,8 @@ class SACAgent:
             if c.action_frame != "env":
                 # back through crit = M⁻¹(clip(off + M t) − off): dL/dt = Mᵀ(mask ⊙ M⁻ᵀ g); M's 2×2 blocks are k·R
                 k = torch.from_numpy(self._frame_scale)
-                g = g_a_pi / k
-                g = torch.cat([self._rotate(g[:, 0:2], rot_b), self._rotate(g[:, 2:4], rot_b), g[:, 4:]], 1) * mask
-                g_a_pi = torch.cat([self._rotate(g[:, 0:2], rot_b, inverse=True),
-                                    self._rotate(g[:, 2:4], rot_b, inverse=True), g[:, 4:]], 1) * k
+                g = self._rotate_blocks(g_a_pi / k, rot_b) * mask
+                g_a_pi = self._rotate_blocks(g, rot_b, inverse=True) * k
             # 4. back through the squashed Gaussian (reparameterisation; see Actor.sample for the density)
             tanh_u, std, eps, in_bounds = pol["action"][:B], pol["std"][:B], pol["eps"][:B], pol["in_bounds"][:B]
             g_u = g_a_pi * (1.0 - tanh_u.pow(2)) + (alpha / B) * 2.0 * tanh_u  # d log|1 − tanh²u|⁻¹/du = 2 tanh u
