@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import matplotlib
@@ -13,6 +14,7 @@ import pandas as pd
 
 from atomlib import analysis
 from atomlib.analysis import require_columns
+from atomlib.data.store import atomic_write, write_json
 
 PAPER_BASELINE_SUCCESS = {"tip1": 0.92, "tip2": 1.00, "tip3": 0.68}
 """The paper's baseline success per tip condition (Fig. 2d,e)."""
@@ -150,33 +152,21 @@ def fig2c_error_histogram(errors_nm, a_nm: float | None = None) -> plt.Figure:
 
 def save_figure(fig: plt.Figure, stem: str) -> list[str]:
     """Save ``fig`` as ``stem.png`` and ``stem.pdf`` (atomically: temp file, then rename); returns the paths."""
-    import os
-    from pathlib import Path
-
     out = []
     for ext in ("png", "pdf"):
         path = Path(f"{stem}.{ext}")
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
         # tight bounding box: titles and colourbars of equal-aspect panels are never clipped
-        fig.savefig(tmp, format=ext, dpi=150, bbox_inches="tight", pad_inches=0.05)
-        os.replace(tmp, path)
+        atomic_write(path, lambda f, ext=ext: fig.savefig(f, format=ext, dpi=150, bbox_inches="tight",
+                                                          pad_inches=0.05), durable=False)
         out.append(str(path))
     plt.close(fig)
     return out
 
 
 def write_json_atomic(obj: Any, path: str) -> None:
-    """Write JSON to ``path`` through a temporary file and a rename."""
-    import json
-    import os
-    from pathlib import Path
-
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    tmp = p.with_name(f".{p.name}.tmp")
-    tmp.write_text(json.dumps(obj, indent=2, sort_keys=True, default=float) + "\n")
-    os.replace(tmp, p)
+    """Write JSON to ``path`` through a temporary file and a rename (sorted keys, indent 2)."""
+    write_json(path, obj, indent=2, sort_keys=True, durable=False)
 
 
 def fig_s3_current_traces(

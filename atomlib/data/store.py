@@ -15,11 +15,13 @@ exists, and a process killed at any moment loses at most the episode in flight.
 from __future__ import annotations
 
 import io
+import json
 import os
 import re
-from collections.abc import Iterable, Mapping, Sequence
+import threading
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 import pandas as pd
@@ -29,7 +31,7 @@ import pyarrow.parquet as pq
 
 from atomlib.data.schema import column_names, episode_log_schema, validate_rows
 
-__all__ = ["EpisodeLog", "atomic_write_bytes", "read_episode_log"]
+__all__ = ["EpisodeLog", "atomic_write", "atomic_write_bytes", "read_episode_log", "to_jsonable", "write_json"]
 
 _ROW_RE = re.compile(r"^ep-(\d{8})\.parquet$")
 
@@ -47,18 +49,49 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes, durable: bool = True) -> None:
-    """Write ``data`` to ``path`` atomically: temporary file in the same folder, flush, fsync, ``os.replace``."""
+def atomic_write(path: str | os.PathLike, write: Callable[[BinaryIO], None], durable: bool = True) -> None:
+    """Write ``path`` atomically: ``write(f)`` fills a temporary file in the same folder, which is flushed,
+    fsynced (``durable``) and renamed over ``path``. On any error the temporary file is removed and ``path`` keeps
+    its previous content, so a reader never sees a half-written file."""
     path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        if durable:
-            os.fsync(f.fileno())
-    os.replace(tmp, path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{threading.get_ident()}")
+    try:
+        with open(tmp, "wb") as f:
+            write(f)
+            f.flush()
+            if durable:
+                os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     if durable:
         _fsync_dir(path.parent)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes, durable: bool = True) -> None:
+    """Write ``data`` to ``path`` atomically (see :func:`atomic_write`)."""
+    atomic_write(path, lambda f: f.write(data), durable)
+
+
+def to_jsonable(o: Any) -> Any:
+    """``json.dump`` default for what atomlib writes: numpy scalars and arrays, paths."""
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, os.PathLike):
+        return os.fspath(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def write_json(path: str | os.PathLike, obj: Any, *, indent: int | None = 2, sort_keys: bool = False,
+               durable: bool = True) -> None:
+    """Write ``obj`` as JSON (with a final newline) to ``path`` atomically, creating the folder."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    text = json.dumps(obj, indent=indent, sort_keys=sort_keys, default=to_jsonable) + "\n"
+    atomic_write_bytes(path, text.encode(), durable)
 
 
 class EpisodeLog:
