@@ -28,10 +28,11 @@ test-fast: $(STAMP) kernel
 repro: $(STAMP) kernel
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc repro
 
-# The reduced pipeline that CI runs: the same stages with base.budget=ci (DVC records the changed parameter,
-# so a later full `make repro` re-runs what the small run produced). Needs a git commit (a clone has one).
+# The reduced pipeline that CI runs: the same stages with base.budget=ci, in a temporary copy of the project
+# (dvc exp run --temp), so params.yaml, dvc.lock and the full run's outputs stay as they were and a later
+# `make repro` is the full run. Needs a git commit (a clone has one).
 repro-ci: $(STAMP) kernel
-	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --set-param base.budget=ci
+	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --temp --set-param base.budget=ci
 
 lock:
 	$(BIN)/python -m pip install --quiet pip-tools

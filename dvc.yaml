@@ -1,24 +1,38 @@
-# One stage per notebook (DESIGN.md's pipeline table); parameters from the matching params.yaml section
-# (papermill -p). Executed notebooks land in reports/ (outputs, never inputs to a later stage).
-# `make repro` = dvc repro; CI runs the same stages small: dvc exp run --set-param base.budget=ci
+# One stage per notebook (DESIGN.md's pipeline table). Each cmd is `python -m atomlib.stage NAME`: it validates
+# params.yaml, then runs notebooks/NN_NAME.ipynb under papermill with base.{seed,budget,ci_scale} and the NAME
+# section as typed parameters (nothing is pasted into a shell line); the executed notebook lands in reports/.
+# The atomlib entries of each stage's deps are derived from what its notebook can import (function-level imports
+# included): `python -m atomlib.stage --write` rewrites them, `--check` (run by the tests) fails when one is missing.
+# `make repro` = dvc repro; CI runs the same stages small in a temporary copy: dvc exp run --temp -S base.budget=ci
 stages:
   ingest:
-    cmd: python -m atomlib.params params.yaml && mkdir -p reports figures metrics plots data && papermill -k atomlib --progress-bar
-      notebooks/01_ingest.ipynb reports/01_ingest.ipynb -p seed ${base.seed} -p budget ${base.budget} -p ci_scale ${base.ci_scale}
-      -p published_path ${ingest.published_path} -p n_traces ${ingest.n_traces} -p tips ${ingest.tips}
+    cmd: python -m atomlib.stage ingest
     deps:
     - notebooks/01_ingest.ipynb
     - data/raw
-    - atomlib/pipeline.py
+    - atomlib/__init__.py
+    - atomlib/agent/__init__.py
+    - atomlib/agent/checkpoint.py
+    - atomlib/agent/replay.py
+    - atomlib/agent/sac.py
+    - atomlib/agent/train.py
+    - atomlib/analysis.py
     - atomlib/classifier.py
     - atomlib/data
-    - atomlib/figures.py
-    - atomlib/env.py
-    - atomlib/lattice.py
-    - atomlib/vision.py
-    - atomlib/sim
+    - atomlib/drivers/__init__.py
     - atomlib/drivers/base.py
+    - atomlib/env.py
+    - atomlib/figures.py
+    - atomlib/landing.py
+    - atomlib/lattice.py
     - atomlib/params.py
+    - atomlib/pipeline/__init__.py
+    - atomlib/pipeline/ingest.py
+    - atomlib/pipeline/outputs.py
+    - atomlib/policies.py
+    - atomlib/sim
+    - atomlib/stage.py
+    - atomlib/vision.py
     params:
     - base
     - ingest
@@ -34,16 +48,33 @@ stages:
     - metrics/ingest.json:
         cache: false
   classifier:
-    cmd: python -m atomlib.params params.yaml && mkdir -p reports figures metrics plots data && papermill -k atomlib --progress-bar
-      notebooks/02_classifier.ipynb reports/02_classifier.ipynb -p seed ${base.seed} -p budget ${base.budget} -p ci_scale
-      ${base.ci_scale} -p epochs ${classifier.epochs} -p test_fraction ${classifier.test_fraction} -p channels ${classifier.channels}
+    cmd: python -m atomlib.stage classifier
     deps:
     - notebooks/02_classifier.ipynb
     - data/ingest
-    - atomlib/pipeline.py
+    - atomlib/__init__.py
+    - atomlib/agent/__init__.py
+    - atomlib/agent/checkpoint.py
+    - atomlib/agent/replay.py
+    - atomlib/agent/sac.py
+    - atomlib/agent/train.py
+    - atomlib/analysis.py
     - atomlib/classifier.py
+    - atomlib/data
+    - atomlib/drivers/__init__.py
+    - atomlib/drivers/base.py
+    - atomlib/env.py
     - atomlib/figures.py
+    - atomlib/landing.py
+    - atomlib/lattice.py
+    - atomlib/params.py
+    - atomlib/pipeline/__init__.py
+    - atomlib/pipeline/ingest.py
+    - atomlib/pipeline/outputs.py
+    - atomlib/policies.py
     - atomlib/sim
+    - atomlib/stage.py
+    - atomlib/vision.py
     params:
     - base
     - classifier
@@ -57,26 +88,33 @@ stages:
     - metrics/classifier.json:
         cache: false
   train:
-    cmd: python -m atomlib.params params.yaml && mkdir -p reports figures metrics plots data && papermill -k atomlib --progress-bar
-      notebooks/03_train.ipynb reports/03_train.ipynb -p seed ${base.seed} -p budget ${base.budget} -p ci_scale ${base.ci_scale}
-      -p tip_schedule ${train.tip_schedule} -p episodes ${train.episodes} -p scan_policy ${train.scan_policy} -p random_scan_prob
-      ${train.random_scan_prob}
+    cmd: python -m atomlib.stage train
     deps:
     - notebooks/03_train.ipynb
     - data/ingest
     - data/classifier
-    - atomlib/agent
-    - atomlib/pipeline.py
+    - atomlib/__init__.py
+    - atomlib/agent/__init__.py
+    - atomlib/agent/checkpoint.py
+    - atomlib/agent/replay.py
+    - atomlib/agent/sac.py
+    - atomlib/agent/train.py
     - atomlib/analysis.py
     - atomlib/classifier.py
-    - atomlib/figures.py
     - atomlib/data
-    - atomlib/env.py
-    - atomlib/lattice.py
-    - atomlib/vision.py
-    - atomlib/sim
+    - atomlib/drivers/__init__.py
     - atomlib/drivers/base.py
+    - atomlib/env.py
+    - atomlib/figures.py
+    - atomlib/landing.py
+    - atomlib/lattice.py
     - atomlib/params.py
+    - atomlib/pipeline
+    - atomlib/policies.py
+    - atomlib/rewards.py
+    - atomlib/sim
+    - atomlib/stage.py
+    - atomlib/vision.py
     params:
     - base
     - train
@@ -108,23 +146,36 @@ stages:
         y: rolling_success
         title: 'training: rolling mean over 100 episodes'
   baseline:
-    cmd: python -m atomlib.params params.yaml && mkdir -p reports figures metrics plots data && papermill -k atomlib --progress-bar
-      notebooks/04_baseline.ipynb reports/04_baseline.ipynb -p seed ${base.seed} -p budget ${base.budget} -p ci_scale ${base.ci_scale}
-      -p tips ${baseline.tips} -p episodes ${baseline.episodes} -p seeds ${baseline.seeds} -p tune_episodes ${baseline.tune_episodes}
-      -p rl_episodes ${baseline.rl_episodes}
+    cmd: python -m atomlib.stage baseline
     deps:
     - notebooks/04_baseline.ipynb
     - data/train
-    - atomlib/policies.py
-    - atomlib/pipeline.py
-    - atomlib/agent
-    - atomlib/figures.py
-    - atomlib/env.py
-    - atomlib/lattice.py
-    - atomlib/vision.py
-    - atomlib/sim
+    - atomlib/__init__.py
+    - atomlib/agent/__init__.py
+    - atomlib/agent/checkpoint.py
+    - atomlib/agent/replay.py
+    - atomlib/agent/sac.py
+    - atomlib/agent/train.py
+    - atomlib/analysis.py
+    - atomlib/classifier.py
+    - atomlib/data/__init__.py
+    - atomlib/data/schema.py
+    - atomlib/data/store.py
+    - atomlib/drivers/__init__.py
     - atomlib/drivers/base.py
+    - atomlib/env.py
+    - atomlib/figures.py
+    - atomlib/landing.py
+    - atomlib/lattice.py
     - atomlib/params.py
+    - atomlib/pipeline/__init__.py
+    - atomlib/pipeline/outputs.py
+    - atomlib/pipeline/training.py
+    - atomlib/policies.py
+    - atomlib/rewards.py
+    - atomlib/sim
+    - atomlib/stage.py
+    - atomlib/vision.py
     params:
     - base
     - baseline
@@ -139,17 +190,35 @@ stages:
     - metrics/baseline.json:
         cache: false
   sites:
-    cmd: python -m atomlib.params params.yaml && mkdir -p reports figures metrics plots data && papermill -k atomlib --progress-bar
-      notebooks/05_sites.ipynb reports/05_sites.ipynb -p seed ${base.seed} -p budget ${base.budget} -p ci_scale ${base.ci_scale}
-      -p window_nm ${sites.window_nm} -p bandwidth_nm ${sites.bandwidth_nm}
+    cmd: python -m atomlib.stage sites
     deps:
     - notebooks/05_sites.ipynb
     - data/ingest
     - data/train
-    - atomlib/planning/registry.py
-    - atomlib/figures.py
+    - atomlib/__init__.py
+    - atomlib/agent/__init__.py
+    - atomlib/agent/checkpoint.py
+    - atomlib/agent/replay.py
+    - atomlib/agent/sac.py
+    - atomlib/agent/train.py
+    - atomlib/analysis.py
+    - atomlib/classifier.py
     - atomlib/data
+    - atomlib/drivers/__init__.py
+    - atomlib/drivers/base.py
+    - atomlib/env.py
+    - atomlib/figures.py
+    - atomlib/landing.py
+    - atomlib/lattice.py
+    - atomlib/params.py
+    - atomlib/pipeline/__init__.py
+    - atomlib/pipeline/ingest.py
+    - atomlib/pipeline/outputs.py
+    - atomlib/planning
+    - atomlib/policies.py
     - atomlib/sim
+    - atomlib/stage.py
+    - atomlib/vision.py
     params:
     - base
     - sites
@@ -162,22 +231,33 @@ stages:
     - metrics/sites.json:
         cache: false
   kagome:
-    cmd: python -m atomlib.params params.yaml && mkdir -p reports figures metrics plots data && papermill -k atomlib --progress-bar
-      notebooks/06_kagome.ipynb reports/06_kagome.ipynb -p seed ${base.seed} -p budget ${base.budget} -p ci_scale ${base.ci_scale}
-      -p design ${kagome.design} -p agent_tip ${kagome.agent_tip} -p seeds ${kagome.seeds}
+    cmd: python -m atomlib.stage kagome
     deps:
     - notebooks/06_kagome.ipynb
     - data/train
-    - atomlib/planning
-    - atomlib/agent
-    - atomlib/figures.py
-    - atomlib/policies.py
-    - atomlib/env.py
-    - atomlib/lattice.py
-    - atomlib/vision.py
-    - atomlib/sim
+    - atomlib/__init__.py
+    - atomlib/agent/__init__.py
+    - atomlib/agent/checkpoint.py
+    - atomlib/agent/replay.py
+    - atomlib/agent/sac.py
+    - atomlib/agent/train.py
+    - atomlib/analysis.py
+    - atomlib/classifier.py
+    - atomlib/data/__init__.py
+    - atomlib/data/schema.py
+    - atomlib/data/store.py
+    - atomlib/drivers/__init__.py
     - atomlib/drivers/base.py
+    - atomlib/env.py
+    - atomlib/figures.py
+    - atomlib/landing.py
+    - atomlib/lattice.py
     - atomlib/params.py
+    - atomlib/planning
+    - atomlib/policies.py
+    - atomlib/sim
+    - atomlib/stage.py
+    - atomlib/vision.py
     params:
     - base
     - kagome
@@ -193,24 +273,35 @@ stages:
     - metrics/kagome.json:
         cache: false
   supplement:
-    cmd: python -m atomlib.params params.yaml && mkdir -p reports figures metrics plots data && papermill -k atomlib --progress-bar
-      notebooks/07_supplement.ipynb reports/07_supplement.ipynb -p seed ${base.seed} -p budget ${base.budget} -p ci_scale
-      ${base.ci_scale} -p co_episodes ${supplement.co_episodes} -p alt_episodes ${supplement.alt_episodes} -p alt_weight ${supplement.alt_weight}
-      -p alt_tip ${supplement.alt_tip}
+    cmd: python -m atomlib.stage supplement
     deps:
     - notebooks/07_supplement.ipynb
-    - atomlib/pipeline.py
-    - atomlib/agent
-    - atomlib/rewards.py
+    - atomlib/__init__.py
+    - atomlib/agent/__init__.py
+    - atomlib/agent/checkpoint.py
+    - atomlib/agent/replay.py
+    - atomlib/agent/sac.py
+    - atomlib/agent/train.py
     - atomlib/analysis.py
-    - atomlib/figures.py
-    - atomlib/data
-    - atomlib/env.py
-    - atomlib/lattice.py
-    - atomlib/vision.py
-    - atomlib/sim
+    - atomlib/classifier.py
+    - atomlib/data/__init__.py
+    - atomlib/data/schema.py
+    - atomlib/data/store.py
+    - atomlib/drivers/__init__.py
     - atomlib/drivers/base.py
+    - atomlib/env.py
+    - atomlib/figures.py
+    - atomlib/landing.py
+    - atomlib/lattice.py
     - atomlib/params.py
+    - atomlib/pipeline/__init__.py
+    - atomlib/pipeline/outputs.py
+    - atomlib/pipeline/training.py
+    - atomlib/policies.py
+    - atomlib/rewards.py
+    - atomlib/sim
+    - atomlib/stage.py
+    - atomlib/vision.py
     params:
     - base
     - supplement

@@ -1,9 +1,8 @@
 # One section per pipeline stage (same name as the stage and its notebook) plus `base`.
-# `base.budget: ci` shrinks every stage to a smoke-size run (CI: `dvc exp run -S base.budget=ci`); the episode
+# `base.budget: ci` shrinks every stage to a smoke-size run (CI: `dvc exp run --temp -S base.budget=ci`); the episode
 # and trace counts below are the full (paper-scale) run, multiplied by `base.ci_scale` under the CI budget.
 base:
   seed: 0
-  backend: sim
   budget: full
   ci_scale: 0.05
 

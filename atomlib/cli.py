@@ -235,7 +235,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def cmd_ingest(args: argparse.Namespace) -> dict[str, Any]:
-    from atomlib.pipeline import ingest
+    from atomlib.pipeline.ingest import ingest
 
     tips = [t.strip() for t in args.tips.split(",") if t.strip()]
     bad = [t for t in tips if t not in TIP_PRESETS]

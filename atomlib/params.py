@@ -16,7 +16,6 @@ import yaml
 SCHEMA: dict[str, dict[str, tuple]] = {
     "base": {
         "seed": (int, 0, 2**31 - 1),
-        "backend": (str, ("sim",)),
         "budget": (str, ("full", "ci")),
         "ci_scale": (float, 1e-4, 1.0),
     },

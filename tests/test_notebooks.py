@@ -50,14 +50,20 @@ def test_tiny_parameters_cover_every_stage():
 
 @pytest.mark.slow
 def test_pipeline_notebooks_run_in_order_with_tiny_parameters(tmp_path, monkeypatch):
-    for d in ("reports", "figures", "metrics", "plots", "data"):
-        (tmp_path / d).mkdir()
+    """Each stage through the runner dvc.yaml calls (python -m atomlib.stage NAME), on a params.yaml of tiny
+    values, in a scratch project folder."""
+    from atomlib.stage import run_stage
+
+    params = yaml.safe_load((ROOT / "params.yaml").read_text())
+    params["base"].update(TINY_BASE)
+    for name, tiny in TINY.items():
+        params[name.split("_", 1)[1]].update(tiny)
+    (tmp_path / "params.yaml").write_text(yaml.safe_dump(params))
+    (tmp_path / "notebooks").mkdir()
     monkeypatch.chdir(tmp_path)
     for name in sorted(TINY):
-        src = ROOT / "notebooks" / f"{name}.ipynb"
-        shutil.copy(src, tmp_path / src.name)
-        pm.execute_notebook(src.name, f"reports/{src.name}", parameters={**TINY_BASE, **TINY[name]},
-                            kernel_name=_kernel(), progress_bar=False, cwd=str(tmp_path))
+        shutil.copy(ROOT / "notebooks" / f"{name}.ipynb", tmp_path / "notebooks")
+        run_stage(name.split("_", 1)[1], "params.yaml", tmp_path, progress_bar=False, kernel_name=_kernel())
         stems, metrics = EXPECT[name]
         for stem in stems:
             for ext in ("png", "pdf"):

@@ -7,7 +7,8 @@ import pandas as pd
 import pytest
 import yaml
 
-from atomlib import pipeline
+from atomlib.pipeline import ingest as ingest_stage
+from atomlib.pipeline import training
 from atomlib.classifier import TraceDataset
 from atomlib.env import AtomManipulationEnv
 from atomlib.params import ParamsError, validate
@@ -23,8 +24,8 @@ def _dataset():
 
 def test_trace_dataset_round_trip(tmp_path):
     ds = _dataset()
-    p = pipeline.save_trace_dataset(ds, tmp_path / "t.npz")
-    back = pipeline.load_trace_dataset(p)
+    p = ingest_stage.save_trace_dataset(ds, tmp_path / "t.npz")
+    back = ingest_stage.load_trace_dataset(p)
     assert [len(t) for t in back.traces] == [50, 3000, 700]
     assert all(np.array_equal(a, b) for a, b in zip(ds.traces, back.traces))
     assert back.labels.tolist() == [True, False, True] and back.tips.tolist() == ["tip1", "tip2", "tip1"]
@@ -34,35 +35,35 @@ def test_trace_dataset_round_trip(tmp_path):
 
 def test_trace_dataset_bad_files_are_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="run the ingest stage"):
-        pipeline.load_trace_dataset(tmp_path / "missing.npz")
+        ingest_stage.load_trace_dataset(tmp_path / "missing.npz")
     bad = tmp_path / "bad.npz"
     np.savez(bad, lengths=np.array([5, 5]), flat=np.zeros(7), labels=np.zeros(2, bool),
              meta=np.frombuffer(b"{}", dtype=np.uint8))
     with pytest.raises(ValueError, match="bad.npz.*sum to 10"):
-        pipeline.load_trace_dataset(bad)
+        ingest_stage.load_trace_dataset(bad)
 
 
 def test_published_folder_needs_episode_files(tmp_path):
-    assert pipeline.published_folder(tmp_path) is None
-    assert pipeline.published_folder(tmp_path / "nowhere") is None
-    assert pipeline.published_folder(None) is None
+    assert ingest_stage.published_folder(tmp_path) is None
+    assert ingest_stage.published_folder(tmp_path / "nowhere") is None
+    assert ingest_stage.published_folder(None) is None
     (tmp_path / "training_data").mkdir()
     np.save(tmp_path / "training_data" / "00001.npy", np.array({"x": 1}, dtype=object), allow_pickle=True)
-    assert pipeline.published_folder(tmp_path) == tmp_path
+    assert ingest_stage.published_folder(tmp_path) == tmp_path
 
 
 def test_ingest_simulated_writes_traces_and_says_so(tmp_path):
-    out = pipeline.ingest(tmp_path / "ingest", published_path=str(tmp_path / "raw"), n_traces=30, tips=["tip1", "tip3"],
+    out = ingest_stage.ingest(tmp_path / "ingest", published_path=str(tmp_path / "raw"), n_traces=30, tips=["tip1", "tip3"],
                           seed=1, progress=False)
     assert out["source"] == "simulator" and out["n_traces"] == 30
     assert out["traces_per_tip"] == {"tip1": 15, "tip3": 15}
     assert json.loads((tmp_path / "ingest" / "ingest.json").read_text()) == out
-    ds = pipeline.load_trace_dataset(tmp_path / "ingest" / "traces.npz")
+    ds = ingest_stage.load_trace_dataset(tmp_path / "ingest" / "traces.npz")
     assert len(ds) == 30 and 0 < ds.labels.mean() < 1
-    again = pipeline.ingest(tmp_path / "ingest", published_path=None, n_traces=30, tips=["tip1", "tip3"], seed=1,
+    again = ingest_stage.ingest(tmp_path / "ingest", published_path=None, n_traces=30, tips=["tip1", "tip3"], seed=1,
                             progress=False)
     # the same seed gives the same data
-    assert np.array_equal(pipeline.load_trace_dataset(tmp_path / "ingest" / "traces.npz").labels, ds.labels)
+    assert np.array_equal(ingest_stage.load_trace_dataset(tmp_path / "ingest" / "traces.npz").labels, ds.labels)
     assert again["n_traces"] == 30
 
 
@@ -71,42 +72,42 @@ def test_traces_from_log_labels_by_scanned_distance():
                         "atom_after_x_nm": [0.3, 0.05, np.nan, 0.2], "atom_after_y_nm": [0.0] * 4,
                         "tip": ["t"] * 4})
     tr = [np.full(40, 1e-9) + np.arange(40) * 1e-12, np.full(40, 1e-9) + np.arange(40) * 1e-12, np.ones(40), None]
-    ds = pipeline.traces_from_log(log, tr)
+    ds = ingest_stage.traces_from_log(log, tr)
     assert ds.labels.tolist() == [True, False]  # NaN position and missing trace left out
     assert ds.distances_nm.tolist() == pytest.approx([0.3, 0.05])
 
 
 def test_scaled_schedule_and_segments():
-    assert pipeline.scaled_schedule("0:tip1,1000:tip2,1600:tip3", "full", 0.05) == "0:tip1,1000:tip2,1600:tip3"
-    assert pipeline.scaled_schedule("0:tip1,1000:tip2,1600:tip3", "ci", 0.05) == "0:tip1,50:tip2,80:tip3"
+    assert training.scaled_schedule("0:tip1,1000:tip2,1600:tip3", "full", 0.05) == "0:tip1,1000:tip2,1600:tip3"
+    assert training.scaled_schedule("0:tip1,1000:tip2,1600:tip3", "ci", 0.05) == "0:tip1,50:tip2,80:tip3"
     # every stretch keeps the minimum length
-    assert pipeline.scaled_schedule("0:tip1,100:tip2,120:tip3", "ci", 0.01, minimum=10) == "0:tip1,10:tip2,20:tip3"
-    assert pipeline._segments([(0, "tip1"), (50, "tip2")], 80, "tip1") == [(0, 50, "tip1"), (50, 80, "tip2")]
-    assert pipeline._segments([(20, "tip2")], 30, "tip1") == [(0, 20, "tip1"), (20, 30, "tip2")]
-    assert pipeline._segments([(0, "tip1"), (50, "tip2")], 40, "tip1") == [(0, 40, "tip1")]
+    assert training.scaled_schedule("0:tip1,100:tip2,120:tip3", "ci", 0.01, minimum=10) == "0:tip1,10:tip2,20:tip3"
+    assert training._segments([(0, "tip1"), (50, "tip2")], 80, "tip1") == [(0, 50, "tip1"), (50, 80, "tip2")]
+    assert training._segments([(20, "tip2")], 30, "tip1") == [(0, 20, "tip1"), (20, 30, "tip2")]
+    assert training._segments([(0, "tip1"), (50, "tip2")], 40, "tip1") == [(0, 40, "tip1")]
 
 
 def test_train_continued_saves_an_agent_per_tip(tmp_path):
     from atomlib.agent import SACConfig, load_agent
 
     cfg = SACConfig.recommended(hidden_sizes=(16,), updates_per_step=1)
-    out = pipeline.train_continued(tmp_path / "train", tip_schedule="0:tip1,3:tip2", episodes=5, seed=0, fast=True,
+    out = training.train_continued(tmp_path / "train", tip_schedule="0:tip1,3:tip2", episodes=5, seed=0, fast=True,
                                    progress=False, config=cfg)
     assert [(s["tip"], s["start"], s["end"]) for s in out["stretches"]] == [("tip1", 0, 3), ("tip2", 3, 5)]
     _, info = load_agent(tmp_path / "train" / "agent_tip1.pt")
     assert info["episodes_done"] == 3
     assert load_agent(tmp_path / "train" / "agent_tip2.pt")[1]["episodes_done"] == 5
     assert (tmp_path / "train" / "run" / "log" / "rows").is_dir()
-    res = pipeline.evaluate_agent(tmp_path / "train" / "agent_tip2.pt", "tip2", 3, seed=0)
+    res = training.evaluate_agent(tmp_path / "train" / "agent_tip2.pt", "tip2", 3, seed=0)
     assert res["episodes"] == 3
 
 
 def test_tip_change_scans_pair_each_change():
-    pairs = pipeline.tip_change_scans("0:tip1,5:tip2,9:tip3", seed=0, pixels=32)
+    pairs = training.tip_change_scans("0:tip1,5:tip2,9:tip3", seed=0, pixels=32)
     assert [p[0] for p in pairs] == ["tip1 → tip2", "tip2 → tip3"]
     assert pairs[0][1].forward_nm.shape == (32, 32)
     assert not np.array_equal(pairs[0][1].forward_nm, pairs[0][2].forward_nm)
-    assert pipeline.tip_change_scans("0:tip1") == []
+    assert training.tip_change_scans("0:tip1") == []
 
 
 # -- the alternative reward ---------------------------------------------------------------------------------
@@ -154,8 +155,8 @@ def test_stage_params_are_checked(section, key, value, match):
 def test_train_many_runs_side_by_side_with_the_same_results(tmp_path):
     specs = [{"tip": "tip1", "episodes": 3, "seed": 0, "out": str(tmp_path / "a")},
              {"tip": "tip1", "episodes": 3, "seed": 0, "out": str(tmp_path / "b"), "directional_weight": 1.0}]
-    par = pipeline.train_many(specs, workers=2, progress=False)
-    ser = pipeline.train_many([{**s, "out": s["out"] + "_serial"} for s in specs], workers=1, progress=False)
+    par = training.train_many(specs, workers=2, progress=False)
+    ser = training.train_many([{**s, "out": s["out"] + "_serial"} for s in specs], workers=1, progress=False)
     strip = lambda d: {k: v for k, v in d.items() if k not in ("out", "wall_s")}
     assert [strip(s) for s in par] == [strip(s) for s in ser]
     assert all(s["episodes"] == 3 for s in par)

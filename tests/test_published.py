@@ -131,7 +131,7 @@ def test_pickle_protocol_numpy_scalars_are_allowed(tmp_path):
 def test_ingest_stage_uses_the_published_data_when_present(published, tmp_path):
     """The pipeline's ingest converts the published folder, labels its traces from the scanned positions and
     reports the files it could not read; the simulator is not used."""
-    from atomlib.pipeline import ingest, load_trace_dataset
+    from atomlib.pipeline.ingest import ingest, load_trace_dataset
 
     out = ingest(tmp_path / "ingest", published_path=str(published), n_traces=10_000, progress=False)
     assert out["source"] == "published"
