@@ -1,4 +1,4 @@
-"""Current-trace classifier speed on one CPU core, printed as JSON (issue 4: inference ≤ 1 ms per trace).
+"""Current-trace classifier speed on one CPU core, printed as JSON (aim: inference ≤ 1 ms per trace).
 
 Times what the env does after each manipulation — ``MovementClassifier.predict_proba`` on one trace
 (validation, standardisation, windowing, the CNN in eval mode) — and the full ``ScanPolicy.decide`` (CNN +

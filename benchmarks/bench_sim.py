@@ -1,6 +1,6 @@
 """Simulator speed, printed as JSON: env steps/s (manipulation + rendered scan + vision) and bare physics.
 
-Pinned to one CPU core with single-threaded numerical libraries. Aims (issue 2): ≥ 300 env steps/s and
+Pinned to one CPU core with single-threaded numerical libraries. Aims: ≥ 300 env steps/s and
 ≥ 5 000 manipulations/s.
 
     python benchmarks/bench_sim.py [--steps 2000] [--manipulations 20000]

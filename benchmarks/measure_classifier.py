@@ -1,4 +1,4 @@
-"""Held-out accuracy of the current-trace classifier per tip condition, printed as JSON (issue 4).
+"""Held-out accuracy of the current-trace classifier per tip condition, printed as JSON.
 
 Pretrains the CNN on ``--n-train`` simulated traces of tip1, tip2 and tip3 (the "earlier experiment"), then
 scores fresh traces (other seeds) of each preset and of random tips from the prior that pretraining never saw:

@@ -1,4 +1,4 @@
-"""Scans saved by the scan policy, and what they cost in success, printed as JSON (issue 4).
+"""Scans saved by the scan policy, and what they cost in success, printed as JSON.
 
 For each policy and tip condition, two arms on the same seeds: the env's default (scan after every
 manipulation) and the paper's scan policy (CNN pretrained on simulated tip1–3 traces, empirical formula c = 4,
@@ -20,7 +20,7 @@ succeeds in one manipulation can still save scans.
 
 The paper's rule cannot go much below one scan per manipulation for a good policy (nearly every manipulation
 moves the adatom); ``benchmarks/measure_scans_predicted.py`` measures the landing predictor that skips those
-scans too (issue 4).
+scans too.
 
     python benchmarks/measure_scan_policy.py [--episodes 500] [--p 0.2] [--weights PATH] [--policies tuned,random]
 """

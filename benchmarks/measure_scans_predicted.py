@@ -1,4 +1,4 @@
-"""Scans saved by predicting the landing site, and what they cost in TRUE success, printed as JSON (issue 4).
+"""Scans saved by predicting the landing site, and what they cost in TRUE success, printed as JSON.
 
 For each tip and seed, two arms on the same per-episode seeds (``seed + episode``; a seeded reset restarts the
 simulator, so both arms see the same targets and the same first manipulation):
