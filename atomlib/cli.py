@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from atomlib.backends import BACKENDS, DRY_RUNS, open_backend
 from atomlib.sim.presets import SPECIES_PRESETS, TIP_PRESETS
 
 TIP_CHOICES = sorted(TIP_PRESETS) + ["random"]
@@ -46,12 +47,10 @@ def _make_env_factory(args: argparse.Namespace):
             return AtomManipulationEnv(species=args.species, tip=args.tip, sim_seed=args.seed, fast=args.fast)
 
         return make
-    from atomlib.drivers.factory import open_backend
-
     if args.fast:
         raise ValueError(f"--fast needs the simulator's truth; it cannot be used with --backend {backend}")
     kw: dict[str, Any] = {"species": args.species}
-    if backend in ("createc", "nanonis"):
+    if backend in DRY_RUNS:
         kw["dry_run"] = args.dry_run
     if backend in ("nanonis", "nanonis-emulator"):
         if args.host is not None:
@@ -183,7 +182,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--tune-episodes", type=_positive_int, default=300, help="episodes per candidate of the tuned search")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.add_argument("--backend", default="sim",
-                    choices=["sim", "createc", "nanonis", "createc-emulator", "nanonis-emulator"],
+                    choices=sorted(BACKENDS),
                     help="microscope backend (default: the simulator)")
     ev.add_argument("--host", default=None, help="Nanonis TCP host")
     ev.add_argument("--port", type=int, default=None, help="Nanonis TCP port (the software's setting; often 6501)")

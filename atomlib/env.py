@@ -9,7 +9,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from atomlib.drivers.base import GroundTruth, Microscope, ScanRegion
+from atomlib.instrument import GroundTruth, Microscope, ScanRegion
 from atomlib.lattice import A_AG111_NM
 from atomlib.sim.presets import SpeciesPreset, get_species
 from atomlib.vision import VisionError, locate_adatom
@@ -40,7 +40,7 @@ def _prev_from_info(info: Any, n: int) -> np.ndarray:
 class AtomManipulationEnv(gym.Env):
     """Move one adatom to a target with lateral STM manipulation (Chen et al., the paper's Fig. 1a).
 
-    The env drives any :class:`~atomlib.drivers.base.Microscope` backend (the calibrated simulator by default).
+    The env drives any :class:`~atomlib.instrument.Microscope` backend (the calibrated simulator by default).
     It sees the surface only through scans: after every manipulation it scans and locates the adatom with
     :mod:`atomlib.vision` (or, given a ``scan_policy``, only when the policy asks; see "Scans" below). Ground
     truth from a simulated backend goes into ``info`` for evaluation only.

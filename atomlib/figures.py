@@ -247,7 +247,7 @@ def fig3c_build(before_scans, after_scans, sites_nm, moves=None, drift_nm=(0.0, 
 
     Parameters
     ----------
-    before_scans, after_scans : lists of :class:`~atomlib.drivers.base.Scan` (survey tiles) before and after.
+    before_scans, after_scans : lists of :class:`~atomlib.instrument.Scan` (survey tiles) before and after.
     sites_nm : ``(m, 2)`` design sites in the builder's surface frame, nm.
     moves : the builder's move records (``BuildResult.moves``): dicts with ``atom_before_nm``, ``atom_after_nm``,
         ``kind`` and ``site``, surface frame; each manipulation is drawn as an arrow, coloured per site.
@@ -605,7 +605,7 @@ def fig_s8_actions_by_tip(samples_by_tip: dict[str, pd.DataFrame]) -> plt.Figure
 def fig_s7_tip_change_scans(pairs) -> plt.Figure:
     """Fig. S7: the scans before and after each tip change, side by side with one colour scale per pair (pm).
 
-    ``pairs`` is a sequence of ``(label, scan_before, scan_after)`` with :class:`~atomlib.drivers.base.Scan`
+    ``pairs`` is a sequence of ``(label, scan_before, scan_after)`` with :class:`~atomlib.instrument.Scan`
     scans; the images are levelled as in :func:`fig1c_scan`.
     """
     pairs = list(pairs)

@@ -321,7 +321,7 @@ def tip_change_scans(schedule: str, seed: int = 0, size_nm: float = 4.0, pixels:
     """Scans of the same adatom before and after each tip change of ``schedule`` (the paper's Fig. S7): the
     tip's imaging (apex height and contrast) changes, the adatom does not."""
     from atomlib.agent.train import parse_tip_schedule
-    from atomlib.drivers.base import ScanRegion
+    from atomlib.instrument import ScanRegion
     from atomlib.sim.microscope import SimulatedMicroscope
 
     sched = parse_tip_schedule(schedule)

@@ -13,7 +13,7 @@ The pipeline for each of a scan's two images is
 :func:`locate_adatoms` runs this on the forward and the backward image, pairs the detections and averages
 each pair, which cancels the tip-lag shift between the two passes (+shift in forward, −shift in backward).
 
-Image conventions are those of :class:`atomlib.drivers.base.Scan`: ``[row, column]`` arrays of heights in nm,
+Image conventions are those of :class:`atomlib.instrument.Scan`: ``[row, column]`` arrays of heights in nm,
 row 0 at the frame's low-y edge, column 0 at its low-x edge.
 """
 
@@ -24,7 +24,7 @@ import math
 import cv2
 import numpy as np
 
-from atomlib.drivers.base import Scan
+from atomlib.instrument import Scan
 
 __all__ = [
     "VisionError",

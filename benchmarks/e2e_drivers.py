@@ -38,7 +38,7 @@ def main() -> None:
     import cv2
 
     cv2.setNumThreads(1)
-    from atomlib.drivers.factory import open_backend
+    from atomlib.backends import open_backend
     from atomlib.env import AtomManipulationEnv
     from atomlib.policies import baseline_policy, evaluate_policy
 

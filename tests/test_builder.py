@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from atomlib.data.store import EpisodeLog
-from atomlib.drivers.base import SafetyError, SafetyLimits
 from atomlib.figures import fig3c_build, fig_s9_units
+from atomlib.instrument import SafetyError, SafetyLimits
 from atomlib.planning.builder import (
     BuildConfig,
     Builder,
@@ -237,7 +237,7 @@ def test_unresolved_pairs_are_split_from_the_image():
     pair, _ = lat.nearest_site(np.array([[0.0, 0.0], [0.6, 0.1]]))  # 0.6 nm apart: one bump for vision
     singles, _ = lat.nearest_site(np.array([[-2.5, 2.5], [2.5, 2.5], [-2.5, -2.5], [2.5, -2.0]]))
     m.place_adatoms(np.concatenate([pair, singles]))
-    from atomlib.drivers.base import ScanRegion
+    from atomlib.instrument import ScanRegion
     from atomlib.vision import locate_adatoms
 
     scan = m.scan(ScanRegion((0.0, 0.0), 8.0, 146))

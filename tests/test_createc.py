@@ -13,19 +13,11 @@ import zlib
 import numpy as np
 import pytest
 
-from atomlib.drivers.base import SafetyError, SafetyLimits, ScanRegion
-from atomlib.drivers.createc import (
-    DAC_VOLT_PER_COUNT,
-    FRAME_PARAMS,
-    CreatecError,
-    CreatecMicroscope,
-    DatFormatError,
-    bias_ramp_mV,
-    read_dat,
-    write_dat,
-)
-from atomlib.drivers.emulators import FakeCOMError, FakeCreatecCOM
+from atomlib.drivers.createc import FRAME_PARAMS, CreatecError, CreatecMicroscope
+from atomlib.drivers.createc_dat import DAC_VOLT_PER_COUNT, DatFormatError, read_dat, write_dat
+from atomlib.instrument import SafetyError, SafetyLimits, ScanRegion, bias_ramp_mV
 from atomlib.sim.microscope import SimulatedMicroscope
+from atomlib.sim.twins.createc_com import FakeCOMError, FakeCreatecCOM
 
 # GainX 10 and Xpiezoconst 20 Å/V make one DAC count 10/2**19 · 10 · 20 = 0.003814697265625 Å (exact),
 # so frame sizes and pixel positions below are exact.
@@ -356,8 +348,9 @@ def test_connect_without_pywin32_names_what_is_missing(monkeypatch):
 
 def test_import_and_dry_run_do_not_touch_win32com():
     code = (
-        "import sys; sys.modules['win32com'] = None; from atomlib.drivers.createc import CreatecMicroscope; "
-        "d = CreatecMicroscope.connect(dry_run=True, seed=0); print(len(d.dry_run_log))"
+        "import sys; sys.modules['win32com'] = None; import atomlib.drivers.createc; "
+        "from atomlib.backends import dry_run_log, open_backend; "
+        "d = open_backend('createc', dry_run=True, seed=0); print(len(dry_run_log(d)))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr

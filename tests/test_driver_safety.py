@@ -18,12 +18,15 @@ import pytest
 from hypothesis import HealthCheck, assume, event, given, settings
 from hypothesis import strategies as st
 
-from atomlib.drivers.base import SafetyError, SafetyLimits, ScanRegion
+from atomlib.backends import dry_run_log, open_backend
 from atomlib.drivers.createc import CreatecError, CreatecMicroscope
-from atomlib.drivers.emulators import FakeCreatecCOM, NanonisEmulator
-from atomlib.drivers.factory import open_backend
-from atomlib.drivers.nanonis import NanonisClient, NanonisError, NanonisMicroscope
+from atomlib.drivers.nanonis import NanonisClient, NanonisMicroscope
+from atomlib.drivers.nanonis_wire import NanonisError
+from atomlib.instrument import SafetyError, SafetyLimits, ScanRegion
 from atomlib.sim.microscope import SimulatedMicroscope
+from atomlib.sim.presets import get_species
+from atomlib.sim.twins.createc_com import FakeCreatecCOM
+from atomlib.sim.twins.nanonis_server import NanonisEmulator
 
 SPD = 5  # ramp steps per decade used by the drivers under test
 STEP = 10 ** (1 / SPD) * (1 + 1e-9)
@@ -248,7 +251,7 @@ def test_createc_never_sends_a_command_outside_the_limits(fake, lim, data):
         before = dict(fake.params)
         fake.calls.clear()
         refused = _run(driver, cmd)
-        bad = check_createc_calls(fake.calls, before, lim, driver.max_tip_form_dip_nm)
+        bad = check_createc_calls(fake.calls, before, lim, driver.options.max_tip_form_dip_nm)
         assert not bad, (cmd, bad)
         if isinstance(refused, SafetyError):
             assert not [c for c in fake.calls if c[0] in ACTUATING_COM], (cmd, refused, fake.calls)
@@ -365,8 +368,6 @@ def test_the_checkers_catch_violations():
 @settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(data=st.data(), seed=st.integers(0, 1000))
 def test_dry_run_sends_nothing(nanonis, monkeypatch, data, seed):
-    from atomlib.sim.presets import get_species
-
     cmds = data.draw(
         st.lists(command_for(get_species("ag").limits, scan_pixels=(128,)), min_size=1, max_size=3)
     )
@@ -378,15 +379,16 @@ def test_dry_run_sends_nothing(nanonis, monkeypatch, data, seed):
 
     monkeypatch.setattr(socket, "create_connection", refuse)
     monkeypatch.setattr("atomlib.drivers.createc.dispatch_stmafm", refuse)
+    monkeypatch.setattr("atomlib.backends.dispatch_stmafm", refuse)
     for backend, kw in (
         ("nanonis", {"host": emu.host, "port": emu.port, "ramp_dwell_s": 0.0}),
         ("createc", {"ramp_step_ms": 0, "poll_interval_s": 0.0}),
     ):
         d = open_backend(backend, dry_run=True, seed=seed, **kw)
         for cmd in cmds:
-            before = len(d.dry_run_log)
+            before = len(dry_run_log(d))
             refused = _run(d, cmd)
             if refused is None and (backend == "createc" or cmd[0] != "tip_form"):
-                assert len(d.dry_run_log) > before  # every command that would have been sent is logged
+                assert len(dry_run_log(d)) > before  # every command that would have been sent is logged
         d.close()
     assert emu.received == []  # the emulator at host:port heard nothing

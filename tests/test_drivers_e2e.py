@@ -11,16 +11,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from atomlib.drivers.base import GroundTruth, Microscope, ScanRegion
+from atomlib.backends import BACKENDS, DRY_RUNS, dry_run_log, open_backend
 from atomlib.drivers.createc import CreatecMicroscope
-from atomlib.drivers.factory import BACKENDS, open_backend
 from atomlib.drivers.nanonis import NanonisMicroscope
 from atomlib.env import AtomManipulationEnv
+from atomlib.instrument import GroundTruth, Microscope, ScanRegion
 from atomlib.policies import baseline_policy, evaluate_policy
 from atomlib.sim.microscope import SimulatedMicroscope
 
 ROOT = Path(__file__).resolve().parents[1]
-DRIVERS = ("createc-emulator", "nanonis-emulator")
+DRIVERS = tuple(name for name in BACKENDS if name.endswith("-emulator"))  # the real drivers on the twins
 
 
 def _evaluate(backend: str, episodes: int, seed: int, tip: str = "tip1") -> dict:
@@ -101,7 +101,7 @@ def test_dry_run_is_for_hardware_backends_only():
 
 @pytest.mark.parametrize("name", BACKENDS)
 def test_every_backend_opens_and_implements_the_protocol(name):
-    kw = {"dry_run": True} if name in ("createc", "nanonis") else {}
+    kw = {"dry_run": True} if name in DRY_RUNS else {}
     scope = open_backend(name, seed=0, **kw)
     try:
         assert isinstance(scope, Microscope)
@@ -115,18 +115,36 @@ def test_every_backend_opens_and_implements_the_protocol(name):
         scope.close()  # idempotent
 
 
+@pytest.mark.parametrize("name", DRY_RUNS)
+def test_every_dry_run_logs_what_it_would_send(name):
+    scope = open_backend(name, dry_run=True, seed=0, ramp_dwell_s=0.0) if name == "nanonis" else open_backend(
+        name, dry_run=True, seed=0, poll_interval_s=0.0
+    )
+    try:
+        before = len(dry_run_log(scope))
+        scope.scan(ScanRegion((0.0, 0.0), 7.0, 128), 500.0)
+        assert len(dry_run_log(scope)) > before
+    finally:
+        scope.close()
+    with pytest.raises(ValueError, match="is not a dry run"):
+        dry_run_log(open_backend("sim", seed=0))
+
+
 def test_emulator_backend_options_reach_driver_and_emulator():
     scope = open_backend("nanonis-emulator", seed=0, scan_pixels=64, imaging_current_A=50e-12, timeout_s=0.5)
     try:
-        assert isinstance(scope, NanonisMicroscope) and scope.imaging_current_A == 50e-12
-        assert scope.emulator.core.scan_pixels == 64 and scope.client.timeout_s == 0.5
-        port = scope.emulator.port
+        assert isinstance(scope, NanonisMicroscope) and scope.options.imaging_current_A == 50e-12
+        # the emulator scans 64 pixels (the driver refuses a frame of another size)
+        assert scope.scan(ScanRegion((0.0, 0.0), 7.0, 64), 500.0).forward_nm.shape == (64, 64)
+        assert scope.client.timeout_s == 0.5
+        port = scope.client.address[1]
     finally:
         scope.close()
     with pytest.raises(OSError):  # close() stopped the emulator it started
         socket.create_connection(("127.0.0.1", port), timeout=0.5).close()
     c = open_backend("createc-emulator", seed=0, ramp_steps_per_decade=3)
-    assert isinstance(c, CreatecMicroscope) and c.ramp_steps_per_decade == 3 and c.poll_interval_s == 0.0
+    assert isinstance(c, CreatecMicroscope) and c.options.ramp_steps_per_decade == 3
+    assert c.options.poll_interval_s == 0.0
 
 
 # -- the notebook --------------------------------------------------------------------------------------------

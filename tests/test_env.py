@@ -11,7 +11,6 @@ import atomlib  # noqa: F401  (registers the env)
 from atomlib.env import AtomManipulationEnv, reward_eq1
 from atomlib.lattice import A_AG111_NM
 
-
 A = A_AG111_NM
 THR = A / math.sqrt(3)
 
@@ -172,7 +171,7 @@ def test_env_pickles_and_continues_identically():
 
 
 def test_fast_mode_needs_truth_and_is_close_to_vision():
-    from atomlib.drivers.base import SafetyLimits
+    from atomlib.instrument import SafetyLimits
 
     class NoTruth:
         limits = SafetyLimits()

@@ -164,7 +164,7 @@ def test_fig_s8_rows_per_tip():
 
 
 def _scan(height_nm, seed):
-    from atomlib.drivers.base import Scan, ScanRegion
+    from atomlib.instrument import Scan, ScanRegion
 
     rng = np.random.default_rng(seed)
     img = rng.normal(0, 0.002, (32, 32))

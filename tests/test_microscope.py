@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from atomlib.drivers.base import (
+from atomlib.instrument import (
     GroundTruth,
     Manipulation,
     Microscope,

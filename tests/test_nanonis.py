@@ -7,26 +7,25 @@ from __future__ import annotations
 import math
 import socket
 import time
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from atomlib.drivers.base import SafetyError, SafetyLimits, ScanRegion
-from atomlib.drivers.emulators import NanonisEmulator
-from atomlib.drivers.factory import open_backend
-from atomlib.drivers.nanonis import (
+from atomlib.backends import dry_run_log, open_backend
+from atomlib.drivers.nanonis import NanonisClient, NanonisMicroscope, SocketTransport
+from atomlib.drivers.nanonis_wire import (
     COMMANDS,
-    NanonisClient,
     NanonisError,
-    NanonisMicroscope,
     NanonisProtocolError,
     NanonisTimeout,
-    SocketTransport,
     encode_reply,
     encode_request,
     pack_values,
 )
+from atomlib.instrument import SafetyError, SafetyLimits, ScanRegion, bias_ramp_mV
 from atomlib.sim.microscope import SimulatedMicroscope
+from atomlib.sim.twins.nanonis_server import NanonisEmulator
 
 TIMEOUT_S = 0.5  # short timeouts keep the fault tests fast
 
@@ -290,17 +289,22 @@ def _f32(v: float) -> float:
 
 
 @pytest.fixture
-def scope():
+def scope_emu():
     sim = SimulatedMicroscope(tip="tip2", seed=5, hazards=False, drift_nm_per_h=0.0)
-    d = open_backend(
-        "nanonis-emulator", sim=sim, ramp_steps_per_decade=2, timeout_s=TIMEOUT_S, keep_raw=False
-    )
+    with NanonisEmulator(sim, keep_raw=False) as e:
+        yield e
+
+
+@pytest.fixture
+def scope(scope_emu):
+    client = NanonisClient.connect(scope_emu.host, scope_emu.port, timeout_s=TIMEOUT_S)
+    d = NanonisMicroscope(client, ramp_steps_per_decade=2, ramp_dwell_s=0.0)
     yield d
     d.close()
 
 
-def test_manipulation_command_sequence_and_record_units(scope):
-    emu = scope.emulator
+def test_manipulation_command_sequence_and_record_units(scope, scope_emu):
+    emu = scope_emu
     m = scope.lateral_manipulation((0.0, 0.0), (1.0, 0.2), 10.0, 6.0)
     down = [188.0301546543197, 70.71067811865476, 26.591479484724942, 10.0]
     up = [26.591479484724942, 70.71067811865476, 188.0301546543197, 500.0]
@@ -328,13 +332,11 @@ def test_manipulation_command_sequence_and_record_units(scope):
 
 
 def bias_ramp_from(a, b):
-    from atomlib.drivers.createc import bias_ramp_mV
-
     return bias_ramp_mV(a, b, 2)
 
 
-def test_scan_command_sequence_orientation_and_units(scope):
-    emu = scope.emulator
+def test_scan_command_sequence_orientation_and_units(scope, scope_emu):
+    emu = scope_emu
     region = ScanRegion((1.0, -0.5), 7.0, 128)
     scan = scope.scan(region, 500.0)
     assert emu.received == [
@@ -358,16 +360,17 @@ def test_scan_with_a_different_pixel_count_is_refused(scope):
         scope.scan(ScanRegion((0.0, 0.0), 7.0, 64), 500.0)
 
 
-def test_imaging_in_the_damage_corner_is_refused_before_sending(scope):
+def test_imaging_in_the_damage_corner_is_refused_before_sending(scope, scope_emu):
+    emu = scope_emu
     scope.limits = SafetyLimits(damage_bias_mV=400.0, damage_conductance_uA_per_V=1e-4)
-    scope.emulator.clear_log()
+    emu.clear_log()
     with pytest.raises(SafetyError, match="damaging corner"):
         scope.scan(ScanRegion((0.0, 0.0), 7.0, 128), 500.0)
-    assert scope.emulator.received == []
+    assert emu.received == []
 
 
-def test_error_mid_manipulation_restores_setpoint_then_bias(scope):
-    emu = scope.emulator
+def test_error_mid_manipulation_restores_setpoint_then_bias(scope, scope_emu):
+    emu = scope_emu
     emu.inject("error", command="Current.Get", status=9, description="current amplifier overload")
     with pytest.raises(NanonisError, match="overload"):
         scope.lateral_manipulation((0.0, 0.0), (1.0, 0.0), 10.0, 6.0)
@@ -378,8 +381,8 @@ def test_error_mid_manipulation_restores_setpoint_then_bias(scope):
     assert emu.core.setpoint_A == _f32(100e-12) and emu.core.bias_V == _f32(0.5)
 
 
-def test_disconnect_mid_manipulation_reconnects_and_restores(scope):
-    emu = scope.emulator
+def test_disconnect_mid_manipulation_reconnects_and_restores(scope, scope_emu):
+    emu = scope_emu
     emu.inject("disconnect", command="FolMe.XYPosGet", fraction=0.3)
     with pytest.raises(NanonisProtocolError, match="closed by the server"):
         scope.lateral_manipulation((0.0, 0.0), (1.0, 0.0), 10.0, 6.0)
@@ -388,12 +391,11 @@ def test_disconnect_mid_manipulation_reconnects_and_restores(scope):
     scope.lateral_manipulation((1.0, 0.0), (1.5, 0.0), 10.0, 6.0)  # and usable again
 
 
-def test_tip_that_never_arrives_times_out_and_restores(scope, monkeypatch):
-    emu = scope.emulator
+def test_tip_that_never_arrives_times_out_and_restores(scope, scope_emu, monkeypatch):
+    emu = scope_emu
     monkeypatch.setattr(emu.core, "_cmd_FolMe_XYPosGet", lambda wait: (0.0, 0.0))
     monkeypatch.setattr(emu.core, "samples_per_manipulation", 10**6)
-    scope.move_timeout_margin_s = 0.2
-    scope.tip_speed_nm_per_s = 100.0
+    scope.options = replace(scope.options, move_timeout_margin_s=0.2, tip_speed_nm_per_s=100.0)
     t0 = time.monotonic()
     with pytest.raises(NanonisTimeout, match="did not reach the end"):
         scope.lateral_manipulation((0.0, 0.0), (1.0, 0.0), 10.0, 6.0)
@@ -401,8 +403,8 @@ def test_tip_that_never_arrives_times_out_and_restores(scope, monkeypatch):
     assert emu.core.setpoint_A == _f32(100e-12) and emu.core.bias_V == _f32(0.5)
 
 
-def test_scan_that_times_out_is_stopped(scope, monkeypatch):
-    emu = scope.emulator
+def test_scan_that_times_out_is_stopped(scope, scope_emu, monkeypatch):
+    emu = scope_emu
     monkeypatch.setattr(emu.core, "_cmd_Scan_WaitEndOfScan", lambda ms: (1, ""))
     with pytest.raises(NanonisTimeout, match="did not finish"):
         scope.scan(ScanRegion((0.0, 0.0), 7.0, 128), 500.0)
@@ -418,7 +420,7 @@ def test_dry_run_opens_no_socket(monkeypatch):
     d = open_backend("nanonis", host="192.0.2.1", dry_run=True, seed=0, ramp_dwell_s=0.0)
     d.scan(ScanRegion((0.0, 0.0), 7.0, 128), 500.0)
     d.lateral_manipulation((0.0, 0.0), (1.0, 0.0), 10.0, 6.0)
-    names = d.dry_run_log.names()
+    names = dry_run_log(d).names()
     assert names[:3] == ["Bias.Get", "ZCtrl.SetpntSet", "Scan.FrameSet"]
     assert "FolMe.XYPosSet" in names and names.count("Current.Get") == 64
     d.close()

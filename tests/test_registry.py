@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from atomlib.drivers.base import ScanRegion
+from atomlib.instrument import ScanRegion
 from atomlib.lattice import Lattice
 from atomlib.planning.registry import (
     compare_lattices,

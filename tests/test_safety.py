@@ -1,4 +1,4 @@
-"""Tests of SafetyLimits / SafetyError (atomlib.drivers.base): strict validation; errors say what and why."""
+"""Tests of SafetyLimits / SafetyError (atomlib.instrument): strict validation; errors say what and why."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from atomlib.drivers.base import SafetyError, SafetyLimits, ScanRegion
+from atomlib.instrument import SafetyError, SafetyLimits, ScanRegion
 
 AG = SafetyLimits(bias_mV=(1.0, 20.0), conductance_uA_per_V=(0.5, 10.0), max_current_A=200e-9,
                   max_travel_nm=4.0)

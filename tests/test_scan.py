@@ -10,8 +10,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from atomlib.drivers.base import ScanRegion
-from atomlib.sim.scan import IMAGING_PRESETS, ImagingParams, render_scan, scan_mid_positions_nm
+from atomlib.instrument import ScanRegion
+from atomlib.sim.presets import TIP_PRESETS
+from atomlib.sim.scan import ImagingParams, render_scan, scan_mid_positions_nm
 
 REGION = ScanRegion((10.0, -4.0), 7.0, 128)
 # Everything off except the bumps: images are then exact and comparisons can be tight.
@@ -48,9 +49,9 @@ def test_shapes_and_dtype(pixels):
 
 def test_same_rng_state_gives_identical_images_and_another_seed_does_not():
     atoms = np.array([[10.2, -3.7], [8.9, -5.0]])
-    a = render_scan(atoms, REGION, IMAGING_PRESETS["tip3"], np.random.default_rng(42))
-    b = render_scan(atoms, REGION, IMAGING_PRESETS["tip3"], np.random.default_rng(42))
-    c = render_scan(atoms, REGION, IMAGING_PRESETS["tip3"], np.random.default_rng(43))
+    a = render_scan(atoms, REGION, TIP_PRESETS["tip3"].imaging, np.random.default_rng(42))
+    b = render_scan(atoms, REGION, TIP_PRESETS["tip3"].imaging, np.random.default_rng(42))
+    c = render_scan(atoms, REGION, TIP_PRESETS["tip3"].imaging, np.random.default_rng(43))
     np.testing.assert_array_equal(a[0], b[0])
     np.testing.assert_array_equal(a[1], b[1])
     assert not np.array_equal(a[0], c[0])
@@ -122,7 +123,7 @@ def test_empty_frame_is_the_tilted_plane():
     np.testing.assert_allclose(fwd, plane, atol=1e-12)
     np.testing.assert_allclose(bwd, plane, atol=1e-12)
     # With noise, what is left after the plane is the pixel noise and line offsets, nothing else.
-    noisy = replace(IMAGING_PRESETS["tip1"], tilt_nm_per_nm=tilt, corrugation_nm=0.0)
+    noisy = replace(TIP_PRESETS["tip1"].imaging, tilt_nm_per_nm=tilt, corrugation_nm=0.0)
     fwd, bwd = render_scan([], REGION, noisy, np.random.default_rng(1))
     for img in (fwd, bwd):
         res = img - plane
@@ -142,8 +143,8 @@ def test_backward_noise_can_differ():
 def test_far_atoms_leave_no_trace_and_edge_atoms_a_partial_bump():
     rng_state = 7
     far = np.array([[REGION.center_nm[0] + 30.0, REGION.center_nm[1]]])
-    empty = render_scan([], REGION, IMAGING_PRESETS["tip1"], np.random.default_rng(rng_state))
-    with_far = render_scan(far, REGION, IMAGING_PRESETS["tip1"], np.random.default_rng(rng_state))
+    empty = render_scan([], REGION, TIP_PRESETS["tip1"].imaging, np.random.default_rng(rng_state))
+    with_far = render_scan(far, REGION, TIP_PRESETS["tip1"].imaging, np.random.default_rng(rng_state))
     np.testing.assert_array_equal(empty[0], with_far[0])
     # An atom just outside the left edge still shows its flank at the edge.
     outside = np.array([[REGION.origin_nm[0] - 0.3, REGION.center_nm[1]]])
@@ -176,9 +177,9 @@ def test_corrugation_is_fixed_to_the_sample_and_drifts_with_it():
 
 
 def test_presets_follow_the_paper_tips():
-    assert (IMAGING_PRESETS["tip1"].fwhm_nm, IMAGING_PRESETS["tip1"].bump_height_nm) == (0.8, 0.10)
-    assert (IMAGING_PRESETS["tip2"].fwhm_nm, IMAGING_PRESETS["tip2"].noise_nm) == (0.7, 0.0015)
-    assert (IMAGING_PRESETS["tip3"].fwhm_nm, IMAGING_PRESETS["tip3"].bump_height_nm) == (1.0, 0.08)
+    assert (TIP_PRESETS["tip1"].imaging.fwhm_nm, TIP_PRESETS["tip1"].imaging.bump_height_nm) == (0.8, 0.10)
+    assert (TIP_PRESETS["tip2"].imaging.fwhm_nm, TIP_PRESETS["tip2"].imaging.noise_nm) == (0.7, 0.0015)
+    assert (TIP_PRESETS["tip3"].imaging.fwhm_nm, TIP_PRESETS["tip3"].imaging.bump_height_nm) == (1.0, 0.08)
     assert ImagingParams().sigma_nm == pytest.approx(0.8 / (2 * math.sqrt(2 * math.log(2))))
 
 

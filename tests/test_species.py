@@ -34,7 +34,7 @@ def test_co_close_proximity_runs_with_ag_ranges():
 
 
 def test_high_bias_with_high_conductance_is_refused_by_safety():
-    from atomlib.drivers.base import SafetyError
+    from atomlib.instrument import SafetyError
     from atomlib.sim.microscope import SimulatedMicroscope
 
     m = SimulatedMicroscope(species="co_highbias", tip="tip1", seed=0)

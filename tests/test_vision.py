@@ -7,8 +7,9 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from atomlib.drivers.base import Scan, ScanRegion
-from atomlib.sim.scan import IMAGING_PRESETS, ImagingParams, render_scan, scan_mid_positions_nm
+from atomlib.instrument import Scan, ScanRegion
+from atomlib.sim.presets import TIP_PRESETS
+from atomlib.sim.scan import ImagingParams, render_scan, scan_mid_positions_nm
 from atomlib.vision import (
     VisionError,
     detect_adatoms,
@@ -45,7 +46,7 @@ def random_atoms(rng: np.random.Generator, centre: np.ndarray, n: int) -> np.nda
 def random_imaging(rng: np.random.Generator, tip: str) -> ImagingParams:
     speed, angle = rng.uniform(0, MAX_DRIFT_NM_PER_S), rng.uniform(0, 2 * np.pi)
     return replace(
-        IMAGING_PRESETS[tip],
+        TIP_PRESETS[tip].imaging,
         drift_nm_per_s=(speed * np.cos(angle), speed * np.sin(angle)),
         tilt_nm_per_nm=tuple(rng.uniform(-0.03, 0.03, 2)),
     )
@@ -102,7 +103,7 @@ def test_no_false_detections_on_empty_scans(tip):
 
 def test_remove_background_levels_tilt_and_line_offsets_to_zero():
     region = ScanRegion((3.0, 4.0), 7.0, 128)
-    imaging = replace(IMAGING_PRESETS["tip1"], tilt_nm_per_nm=(0.04, -0.03), line_offset_nm=0.01)
+    imaging = replace(TIP_PRESETS["tip1"].imaging, tilt_nm_per_nm=(0.04, -0.03), line_offset_nm=0.01)
     atoms = np.array([[2.0, 3.5], [4.1, 5.0]])
     scan = make_scan(atoms, region, imaging, seed=3)
     levelled = remove_background(scan.forward_nm)
@@ -122,7 +123,7 @@ def test_remove_background_levels_tilt_and_line_offsets_to_zero():
 def test_detect_respects_height_and_separation():
     region = ScanRegion((0.0, 0.0), 7.0, 128)
     atoms = np.array([[-1.5, 0.0], [1.5, 0.0]])
-    levelled = remove_background(make_scan(atoms, region, IMAGING_PRESETS["tip2"]).forward_nm)
+    levelled = remove_background(make_scan(atoms, region, TIP_PRESETS["tip2"].imaging).forward_nm)
     peaks = detect_adatoms(levelled, region.pixel_nm)
     xs, _ys = region.pixel_centers_nm()
     assert sorted(xs[peaks[:, 1]].round(1).tolist()) == [-1.5, 1.5]
@@ -146,7 +147,7 @@ def test_refine_subpixel_is_exact_on_clean_bumps_and_deblends_close_pairs():
 
 def test_unmatched_detections_are_dropped_unless_asked_for():
     region = ScanRegion((0.0, 0.0), 7.0, 128)
-    imaging = IMAGING_PRESETS["tip1"]
+    imaging = TIP_PRESETS["tip1"].imaging
     with_atom = make_scan([[0.4, 0.2]], region, imaging, seed=1)
     without = make_scan([], region, imaging, seed=2)
     half = Scan(with_atom.forward_nm, without.backward_nm, region, bias_mV=500.0)
@@ -158,7 +159,7 @@ def test_unmatched_detections_are_dropped_unless_asked_for():
 def test_locate_adatom_picks_the_nearest():
     region = ScanRegion((20.0, 20.0), 7.0, 128)
     atoms = np.array([[18.5, 19.0], [21.0, 21.5], [20.6, 19.4]])
-    scan = make_scan(atoms, region, IMAGING_PRESETS["tip1"], seed=11)
+    scan = make_scan(atoms, region, TIP_PRESETS["tip1"].imaging, seed=11)
     found = locate_adatoms(scan)
     assert np.all(np.diff(found[:, 0]) > 0)  # sorted by x
     for atom in atoms:
@@ -174,7 +175,7 @@ def test_locate_adatom_picks_the_nearest():
 @pytest.mark.parametrize("offset", [(-2.5, 0.0), (2.5, 0.0), (0.0, -2.5), (0.0, 2.5), (2.5, 2.5)])
 def test_adatom_1nm_from_the_edge_is_found(tip, offset):
     region = ScanRegion((-7.0, 3.0), 7.0, 128)  # half width 3.5 nm: offset 2.5 nm is 1 nm from the edge
-    imaging = replace(IMAGING_PRESETS[tip], tilt_nm_per_nm=(0.01, 0.02))
+    imaging = replace(TIP_PRESETS[tip].imaging, tilt_nm_per_nm=(0.01, 0.02))
     atom = np.asarray(region.center_nm) + offset
     scan = make_scan(atom[None], region, imaging, seed=4)
     np.testing.assert_allclose(locate_adatom(scan, atom), atom, atol=0.02)
@@ -204,7 +205,7 @@ def test_bad_images_raise_vision_error(image, match):
 
 def test_bad_scans_raise_vision_error():
     region = ScanRegion((0.0, 0.0), 7.0, 128)
-    good = make_scan([[0.0, 0.0]], region, IMAGING_PRESETS["tip1"])
+    good = make_scan([[0.0, 0.0]], region, TIP_PRESETS["tip1"].imaging)
     nan_img = good.forward_nm.copy()
     nan_img[10, 20] = np.nan
     with pytest.raises(VisionError, match="forward_nm.*non-finite"):
@@ -229,7 +230,7 @@ def test_bad_parameters_raise():
 
 def test_averaging_forward_and_backward_cancels_the_tip_lag_shift():
     region = ScanRegion((0.0, 0.0), 7.0, 128)
-    imaging = replace(IMAGING_PRESETS["tip2"], fwd_bwd_shift_nm=0.05)  # 5× the default, to make it plain
+    imaging = replace(TIP_PRESETS["tip2"].imaging, fwd_bwd_shift_nm=0.05)  # 5× the default, to make it plain
     atom = np.array([0.31, -0.42])
     scan = make_scan(atom[None], region, imaging, seed=9)
     np.testing.assert_allclose(locate_adatom(scan), atom, atol=0.005)
@@ -246,7 +247,7 @@ def test_a_row_of_three_atoms_1nm_apart_is_deblended(tip):
     atoms = np.array([[4.0, 5.1], [5.0, 4.95], [6.0, 5.05]])
     errors = []
     for seed in range(10):
-        found = locate_adatoms(make_scan(atoms, region, IMAGING_PRESETS[tip], seed))
+        found = locate_adatoms(make_scan(atoms, region, TIP_PRESETS[tip].imaging, seed))
         assert found.shape == (3, 2)
         errors.append(np.hypot(*(found - atoms).T))  # both sorted by x
     rms = float(np.sqrt(np.mean(np.square(errors))))
@@ -257,7 +258,7 @@ def test_a_dense_frame_is_levelled_and_fully_found():
     region = ScanRegion((0.0, 0.0), 7.0, 128)
     grid = np.array([(x, y) for x in (-2.2, 0.0, 2.2) for y in (-2.2, 0.0, 2.2)])
     atoms = grid + np.random.default_rng(1).uniform(-0.2, 0.2, grid.shape)
-    imaging = replace(IMAGING_PRESETS["tip1"], tilt_nm_per_nm=(0.03, -0.02))
+    imaging = replace(TIP_PRESETS["tip1"].imaging, tilt_nm_per_nm=(0.03, -0.02))
     found = locate_adatoms(make_scan(atoms, region, imaging, seed=2))
     assert found.shape == (9, 2)
     d = np.hypot(*(found[:, None, :] - atoms[None, :, :]).transpose(2, 0, 1)).min(axis=0)

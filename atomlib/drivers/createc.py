@@ -1,8 +1,9 @@
 """The Createc STMAFM driver: the Microscope protocol over the ``pstmafm.stmafmrem`` COM object.
 
 The driver receives its transport: ``CreatecMicroscope(com=...)`` takes any object with the COM methods it
-uses (the real proxy from :meth:`CreatecMicroscope.connect`, the scripted stand-in
-:class:`atomlib.drivers.emulators.FakeCreatecCOM`, or the dry-run proxy of :mod:`atomlib.drivers.dryrun`).
+uses (the real proxy from :meth:`CreatecMicroscope.connect`, or the simulator's scripted stand-ins in
+:mod:`atomlib.sim.twins`, composed in :mod:`atomlib.backends`). The ``.dat`` files and the COM API's numbers
+are in :mod:`atomlib.drivers.createc_dat`.
 ``win32com`` is imported only inside :func:`dispatch_stmafm`, so this module imports on Linux.
 
 Conversions (all from the instrument's own parameters, read with ``getparam`` before each command)
@@ -22,7 +23,7 @@ amplifier gain and ``Xpiezoconst`` the piezo constant in Å per (high) volt (lik
   the tip;
 * frame geometry: the offset is the centre of the *first* scan line, so the frame spans
   ``x ∈ [x_off − L/2, x_off + L/2]``, ``y ∈ [y_off, y_off + L]``; row 0 of ``scandata`` is that first line,
-  the frame's low-y edge, which is the orientation of :class:`~atomlib.drivers.base.Scan`;
+  the frame's low-y edge, which is the orientation of :class:`~atomlib.instrument.Scan`;
 * image pixels (``latmanip``, ``btn_tipform``): ``px = (x − (x_off − L/2)) / pitch``,
   ``py = (y − y_off) / pitch`` with ``pitch = L / Num.X``, rounded to whole pixels (the software addresses
   pixels; the rounded end points are checked against SafetyLimits again and reported in the record). The
@@ -36,7 +37,7 @@ amplifier gain and ``Xpiezoconst`` the piezo constant in Å per (high) volt (lik
   (``I_pA = |V|_mV · G_µA/V · 1000``); ``LatmanVolt`` is the bias in mV;
 * tip forming: ``TipForm_Z = −1000 · dip_Å / Zpiezoconst`` (piezo millivolts, negative = towards the sample).
 
-Bias changes go through :func:`bias_ramp_mV` (log-spaced steps, ``waitms`` between them), never jumps.
+Bias changes go through :func:`~atomlib.instrument.bias_ramp_mV` (log-spaced steps, ``waitms`` between them), never jumps.
 """
 
 from __future__ import annotations
@@ -45,42 +46,51 @@ import math
 import threading
 import time
 import warnings
-import zlib
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from atomlib.drivers.base import Manipulation, SafetyError, SafetyLimits, Scan, ScanRegion
+from atomlib.drivers.createc_dat import (
+    CH_BACKWARD_TOPO,
+    CH_FORWARD_TOPO,
+    DAC_VOLT_PER_COUNT,
+    LATMAN_CURRENT,
+    LATMAN_TIME,
+    LATMAN_TOPO,
+    LATMAN_UNIT_A,
+    LATMAN_UNIT_DEFAULT,
+    LATMAN_UNIT_NM,
+    LATMAN_X,
+    LATMAN_Y,
+    SCANNING,
+    UNIT_NM,
+    CreatecFrame,
+    moved_frame,
+)
+from atomlib.instrument import (
+    Manipulation,
+    SafetyError,
+    SafetyLimits,
+    Scan,
+    ScanRegion,
+    Species,
+    as_species,
+    bias_ramp_mV,
+    check_int,
+    check_real,
+)
 
 __all__ = [
-    "DAC_VOLT_PER_COUNT",
     "PROG_ID",
     "CreatecError",
-    "CreatecFrame",
     "CreatecMicroscope",
-    "DatFormatError",
-    "DatImage",
-    "bias_ramp_mV",
+    "CreatecOptions",
     "dispatch_stmafm",
-    "read_dat",
-    "write_dat",
 ]
 
 PROG_ID = "pstmafm.stmafmrem"
-DAC_VOLT_PER_COUNT = 10.0 / 2**19
-"""One XY DAC count in volts (2¹⁹ counts = 10 V)."""
-
-SCANNING = 2
-"""``scanstatus`` while a scan runs."""
-CH_FORWARD_TOPO, CH_BACKWARD_TOPO = 1, 257
-"""``scandata`` channels of forward and backward topography."""
-UNIT_NM = 4
-LATMAN_TIME, LATMAN_X, LATMAN_Y, LATMAN_CURRENT, LATMAN_TOPO = 0, 1, 2, 3, 15
-"""``latmandata`` channels."""
-LATMAN_UNIT_DEFAULT, LATMAN_UNIT_A, LATMAN_UNIT_NM = 0, 3, 4
-"""``latmandata`` units used here (0 default: seconds for the time channel, 3 A, 4 nm)."""
 FRAME_PARAMS = (
     "Num.X",
     "Num.Y",
@@ -100,52 +110,6 @@ class CreatecError(RuntimeError):
     """The instrument answered something the driver cannot use (read-back mismatch, bad data, timeout)."""
 
 
-# -- bias ramps (shared with the Nanonis driver) -------------------------------------------------------------
-
-
-def bias_ramp_mV(
-    start_mV: float, end_mV: float, steps_per_decade: int = 10, flip_mV: float = 1.0
-) -> list[float]:
-    """The bias values to set, one after another, to go from ``start_mV`` to ``end_mV`` without a jump.
-
-    Steps are log-spaced in |V|: consecutive values differ by at most a factor ``10**(1/steps_per_decade)``.
-    A polarity change ramps down to ±``flip_mV`` (or less, if an end is smaller), crosses zero in one step
-    of at most 2·``flip_mV``, and ramps up again. ``start_mV`` itself is not in the list; ``end_mV`` is its
-    last item (exactly). Equal ends give an empty list.
-
-    Parameters
-    ----------
-    start_mV, end_mV : float
-        Present and wanted bias, mV; finite and non-zero (a log ramp cannot start or end at 0 V).
-    steps_per_decade : int
-        Steps per factor of ten in |V|.
-    flip_mV : float
-        Magnitude at which a polarity change crosses zero, mV.
-    """
-    s, e = float(start_mV), float(end_mV)
-    for name, v in (("start_mV", s), ("end_mV", e)):
-        if not math.isfinite(v) or v == 0.0:
-            raise ValueError(f"bias ramp {name} must be finite and non-zero, got {v!r}")
-    if int(steps_per_decade) != steps_per_decade or steps_per_decade < 1:
-        raise ValueError(f"steps_per_decade must be an integer >= 1, got {steps_per_decade!r}")
-    if not (math.isfinite(flip_mV) and flip_mV > 0):
-        raise ValueError(f"flip_mV must be > 0, got {flip_mV!r}")
-    if s == e:
-        return []
-    if (s > 0) != (e > 0):
-        a = math.copysign(min(flip_mV, abs(s)), s)
-        b = math.copysign(min(flip_mV, abs(e)), e)
-        return (
-            bias_ramp_mV(s, a, steps_per_decade, flip_mV)
-            + [b]
-            + bias_ramp_mV(b, e, steps_per_decade, flip_mV)
-        )
-    decades = abs(math.log10(e / s))
-    n = max(1, math.ceil(decades * steps_per_decade - 1e-9))
-    out = [s * (e / s) ** (k / n) for k in range(1, n)]
-    return out + [e]
-
-
 # -- the COM object ------------------------------------------------------------------------------------------
 
 
@@ -160,7 +124,7 @@ def dispatch_stmafm(prog_id: str = PROG_ID) -> Any:
     except ImportError as exc:
         raise CreatecError(
             "the Createc driver needs pywin32 (win32com) on the Windows PC that runs STMAFM; "
-            "elsewhere use backend 'createc-emulator' or dry_run=True"
+            "elsewhere use backend 'createc-emulator' or a dry run (atomlib.backends)"
         ) from exc
     errors = []
     for how in ("Dispatch", "DispatchEx"):
@@ -175,90 +139,32 @@ def dispatch_stmafm(prog_id: str = PROG_ID) -> Any:
 
 
 @dataclass(frozen=True)
-class CreatecFrame:
-    """The present scan frame and XY calibration, as the instrument reports them.
+class CreatecOptions:
+    """How :class:`CreatecMicroscope` drives STMAFM (checked on construction)."""
 
-    ``offset_x_dac``/``offset_y_dac`` are ``OffsetX``/``OffsetY`` (DAC counts), ``length_x_A``/``length_y_A``
-    the frame size in Å, ``gain_*`` the HV gains and ``piezo_*_A_per_V`` the piezo constants.
-    """
+    ramp_steps_per_decade: int = 10
+    """Bias ramp resolution (see :func:`~atomlib.instrument.bias_ramp_mV`)."""
+    ramp_step_ms: int = 10
+    """Instrument-side wait (``waitms``) after each ramp step, ms."""
+    poll_interval_s: float = 0.5
+    """Sleep between ``scanstatus`` polls, s."""
+    scan_start_grace_s: float = 5.0
+    """How long a scan may take to report "scanning" after ``scanstart()``, s."""
+    scan_timeout_factor: float = 3.0
+    """A scan may take this many times ``Sec/Image:`` (+ 30 s) before it counts as hung."""
+    max_tip_form_dip_nm: float = 1.0
+    """Deepest allowed tip-forming dip, nm."""
+    tip_form_wait_ms: int = 100
+    """Wait after ``btn_tipform``, ms."""
 
-    num_x: int
-    num_y: int
-    length_x_A: float
-    length_y_A: float
-    offset_x_dac: float
-    offset_y_dac: float
-    gain_x: float
-    gain_y: float
-    piezo_x_A_per_V: float
-    piezo_y_A_per_V: float
-
-    @property
-    def A_per_dac_x(self) -> float:
-        """Tip travel of one x DAC count, Å."""
-        return DAC_VOLT_PER_COUNT * self.gain_x * self.piezo_x_A_per_V
-
-    @property
-    def A_per_dac_y(self) -> float:
-        """Tip travel of one y DAC count, Å."""
-        return DAC_VOLT_PER_COUNT * self.gain_y * self.piezo_y_A_per_V
-
-    @property
-    def offset_nm(self) -> np.ndarray:
-        """Centre of the first scan line (instrument frame), nm."""
-        return np.array([-self.offset_x_dac * self.A_per_dac_x, -self.offset_y_dac * self.A_per_dac_y]) / 10.0
-
-    @property
-    def size_nm(self) -> float:
-        """Frame edge length (x), nm."""
-        return self.length_x_A / 10.0
-
-    @property
-    def pitch_nm(self) -> float:
-        """Pixel pitch, nm."""
-        return self.size_nm / self.num_x
-
-    @property
-    def pixel_origin_nm(self) -> np.ndarray:
-        """Where pixel coordinate (0, 0) lies: the first line's low-x end, nm."""
-        off = self.offset_nm
-        return np.array([off[0] - self.size_nm / 2, off[1]])
-
-    @property
-    def region(self) -> ScanRegion:
-        """The frame as a ScanRegion (square pixels)."""
-        off = self.offset_nm
-        return ScanRegion(
-            (float(off[0]) + 0.0, float(off[1] + self.length_y_A / 20.0) + 0.0), self.size_nm, self.num_x
-        )
-
-    def to_pixels(self, p_nm: Any) -> np.ndarray:
-        """Continuous image-pixel coordinates of an instrument-frame point (not rounded)."""
-        return (np.asarray(p_nm, dtype=float) - self.pixel_origin_nm) / self.pitch_nm
-
-    def from_pixels(self, px: Any) -> np.ndarray:
-        """Instrument-frame point of image-pixel coordinates, nm."""
-        return self.pixel_origin_nm + np.asarray(px, dtype=float) * self.pitch_nm
-
-
-def _moved(frame: CreatecFrame, first_line_centre_nm: np.ndarray) -> CreatecFrame:
-    """``frame`` with its first line centred on the point (unquantised): the frame a move will give."""
-    return replace(
-        frame,
-        offset_x_dac=-first_line_centre_nm[0] * 10.0 / frame.A_per_dac_x,
-        offset_y_dac=-first_line_centre_nm[1] * 10.0 / frame.A_per_dac_y,
-    )
-
-
-def _in_frame(limits: SafetyLimits, what: str, p: np.ndarray) -> None:
-    """SafetyError unless ``p`` lies in the square the tip may visit (SafetyLimits' check for tip points)."""
-    if p.shape != (2,) or not np.all(np.isfinite(p)):
-        raise SafetyError(f"{what} must be a finite (x, y) pair in nm, got {p!r}")
-    if np.any(np.abs(p - np.asarray(limits.frame_center_nm)) > limits.frame_half_width_nm):
-        raise SafetyError(
-            f"{what}={p.tolist()} nm is outside the allowed frame: centre {list(limits.frame_center_nm)} nm "
-            f"± {limits.frame_half_width_nm} nm"
-        )
+    def __post_init__(self) -> None:
+        check_int("ramp_steps_per_decade", self.ramp_steps_per_decade, 1)
+        for name in ("ramp_step_ms", "tip_form_wait_ms"):
+            check_int(name, getattr(self, name), 0, unit=" (ms)")
+        for name in ("poll_interval_s", "scan_start_grace_s"):
+            check_real(name, getattr(self, name), 0, strict=False, unit=" s")
+        check_real("scan_timeout_factor", self.scan_timeout_factor, 1, strict=False)
+        check_real("max_tip_form_dip_nm", self.max_tip_form_dip_nm, 0, strict=True)
 
 
 class CreatecMicroscope:
@@ -268,62 +174,28 @@ class CreatecMicroscope:
     ----------
     com : the STMAFM COM object or a stand-in with the same methods (see the module docstring);
         :meth:`connect` makes the real one.
-    species : species/regime preset key or SpeciesPreset; gives the default limits and scan bias.
-    limits : SafetyLimits checked before every command; default: the species preset's.
-    ramp_steps_per_decade : bias ramp resolution (see :func:`bias_ramp_mV`).
-    ramp_step_ms : instrument-side wait (``waitms``) after each ramp step, ms.
-    poll_interval_s : sleep between ``scanstatus`` polls, s.
-    scan_start_grace_s : how long a scan may take to report "scanning" after ``scanstart()``, s.
-    scan_timeout_factor : a scan may take this many times ``Sec/Image:`` (+ 30 s) before it counts as hung.
-    max_tip_form_dip_nm : deepest allowed tip-forming dip, nm.
-    tip_form_wait_ms : wait after ``btn_tipform``, ms.
-    dry_run_log : the command log when ``com`` is a dry-run proxy (set by :meth:`connect`).
+    species : species key or :class:`~atomlib.instrument.Species`; gives the default limits and scan bias.
+    limits : SafetyLimits checked before every command; default: the species'.
+    options : a :class:`CreatecOptions`; keyword arguments (its field names) override single fields.
     """
 
     def __init__(
         self,
         com: Any,
         *,
-        species: Any = "ag",
+        species: str | Species = "ag",
         limits: SafetyLimits | None = None,
-        ramp_steps_per_decade: int = 10,
-        ramp_step_ms: int = 10,
-        poll_interval_s: float = 0.5,
-        scan_start_grace_s: float = 5.0,
-        scan_timeout_factor: float = 3.0,
-        max_tip_form_dip_nm: float = 1.0,
-        tip_form_wait_ms: int = 100,
-        dry_run_log: Any = None,
+        options: CreatecOptions | None = None,
+        **option_values: Any,
     ) -> None:
-        from atomlib.sim.presets import get_species
-
         if com is None:
             raise ValueError(
                 "CreatecMicroscope needs a COM object (com=...); use CreatecMicroscope.connect()"
             )
-        self.species = get_species(species)
+        self.species = as_species(species)
         self.limits = limits if limits is not None else self.species.limits
-        if int(ramp_steps_per_decade) != ramp_steps_per_decade or ramp_steps_per_decade < 1:
-            raise ValueError(f"ramp_steps_per_decade must be an integer >= 1, got {ramp_steps_per_decade!r}")
-        for name, v in (("ramp_step_ms", ramp_step_ms), ("tip_form_wait_ms", tip_form_wait_ms)):
-            if int(v) != v or v < 0:
-                raise ValueError(f"{name} must be an integer >= 0 (ms), got {v!r}")
-        for name, v in (("poll_interval_s", poll_interval_s), ("scan_start_grace_s", scan_start_grace_s)):
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be >= 0 s, got {v!r}")
-        if not (math.isfinite(scan_timeout_factor) and scan_timeout_factor >= 1):
-            raise ValueError(f"scan_timeout_factor must be >= 1, got {scan_timeout_factor!r}")
-        if not (math.isfinite(max_tip_form_dip_nm) and max_tip_form_dip_nm > 0):
-            raise ValueError(f"max_tip_form_dip_nm must be > 0, got {max_tip_form_dip_nm!r}")
+        self.options = replace(options or CreatecOptions(), **option_values)
         self.com = com
-        self.ramp_steps_per_decade = int(ramp_steps_per_decade)
-        self.ramp_step_ms = int(ramp_step_ms)
-        self.poll_interval_s = float(poll_interval_s)
-        self.scan_start_grace_s = float(scan_start_grace_s)
-        self.scan_timeout_factor = float(scan_timeout_factor)
-        self.max_tip_form_dip_nm = float(max_tip_form_dip_nm)
-        self.tip_form_wait_ms = int(tip_form_wait_ms)
-        self.dry_run_log = dry_run_log
         # A COM proxy belongs to the thread that created it: refuse calls from any other thread.
         self._thread = threading.get_ident()
         self._closed = False
@@ -332,27 +204,9 @@ class CreatecMicroscope:
 
     # -- construction ------------------------------------------------------------------------------------
     @classmethod
-    def connect(
-        cls,
-        *,
-        dry_run: bool = False,
-        prog_id: str = PROG_ID,
-        species: Any = "ag",
-        tip: Any = "tip1",
-        seed: int | None = None,
-        **options: Any,
-    ) -> CreatecMicroscope:
-        """Open the STMAFM COM object (Windows), or with ``dry_run=True`` a proxy that sends nothing.
-
-        In dry run every command is logged (``.dry_run_log``) and answered by a simulated instrument
-        (``species``, ``tip``, ``seed`` configure it); no COM object is created and win32com is not imported.
-        """
-        if dry_run:
-            from atomlib.drivers.dryrun import dry_run_createc_com
-
-            com, log = dry_run_createc_com(species=species, tip=tip, seed=seed)
-            return cls(com, species=species, dry_run_log=log, **options)
-        return cls(dispatch_stmafm(prog_id), species=species, **options)
+    def connect(cls, *, prog_id: str = PROG_ID, **kwargs: Any) -> CreatecMicroscope:
+        """Open the STMAFM COM object (Windows, pywin32); ``kwargs`` go to the constructor."""
+        return cls(dispatch_stmafm(prog_id), **kwargs)
 
     # -- small helpers -----------------------------------------------------------------------------------
     def _check_usable(self) -> None:
@@ -411,10 +265,10 @@ class CreatecMicroscope:
     def _ramp_to(self, target_mV: float, present_mV: float | None = None) -> None:
         """Ramp ``Biasvolt.[mV]`` from its present value (read unless given) to ``target_mV`` in log steps."""
         present = self._get("Biasvolt.[mV]") if present_mV is None else present_mV
-        for v in bias_ramp_mV(present, target_mV, self.ramp_steps_per_decade):
+        for v in bias_ramp_mV(present, target_mV, self.options.ramp_steps_per_decade):
             self.com.setparam("Biasvolt.[mV]", v)
-            if self.ramp_step_ms:
-                self.com.waitms(self.ramp_step_ms)
+            if self.options.ramp_step_ms:
+                self.com.waitms(self.options.ramp_step_ms)
 
     def _set_offset(self, frame: CreatecFrame, first_line_centre_nm: np.ndarray) -> CreatecFrame:
         """Move the frame so its first line is centred on the point; verify the read-back; the new frame."""
@@ -495,7 +349,7 @@ class CreatecMicroscope:
 
     def _wait_scan(self) -> None:
         seconds_per_image = self._get("Sec/Image:")
-        timeout = self.scan_timeout_factor * max(seconds_per_image, 0.0) + 30.0
+        timeout = self.options.scan_timeout_factor * max(seconds_per_image, 0.0) + 30.0
         t0 = time.monotonic()
         seen = False
         while True:
@@ -504,18 +358,18 @@ class CreatecMicroscope:
                 seen = True
             elif seen:
                 return
-            elif time.monotonic() - t0 > self.scan_start_grace_s:
+            elif time.monotonic() - t0 > self.options.scan_start_grace_s:
                 raise CreatecError(
                     f"scanstart() was not followed by scanstatus == {SCANNING} within "
-                    f"{self.scan_start_grace_s} s (last status {status})"
+                    f"{self.options.scan_start_grace_s} s (last status {status})"
                 )
             if time.monotonic() - t0 > timeout:
                 raise CreatecError(
                     f"scan still running after {timeout:.0f} s (Sec/Image: {seconds_per_image}); "
                     "stop it in STMAFM"
                 )
-            if self.poll_interval_s:
-                time.sleep(self.poll_interval_s)
+            if self.options.poll_interval_s:
+                time.sleep(self.options.poll_interval_s)
 
     def _image(self, channel: int, frame: CreatecFrame) -> np.ndarray:
         img = np.asarray(self.com.scandata(channel, UNIT_NM), dtype=float)
@@ -545,7 +399,7 @@ class CreatecMicroscope:
         region = ScanRegion(tuple(centre), frame.size_nm, frame.num_x)
         half = frame.size_nm / 2
         for corner in (np.asarray(region.center_nm) - half, np.asarray(region.center_nm) + half):
-            _in_frame(self.limits, "re-centred frame corner", corner)
+            self.limits.check_point("re-centred frame corner", corner)
         return frame, first_line
 
     def lateral_manipulation(
@@ -568,7 +422,7 @@ class CreatecMicroscope:
         if move_to is not None:
             # Check the whole-pixel end points in the frame as it will be before moving anything, then again
             # in the frame the instrument reports (its offset is quantised to DAC counts).
-            self._whole_pixels(_moved(frame, move_to), s, e, v, g)
+            self._whole_pixels(moved_frame(frame, move_to), s, e, v, g)
             frame = self._set_offset(frame, move_to)
         px, s_sent, e_sent = self._whole_pixels(frame, s, e, v, g)
         current_pA = abs(v) * g * 1e3
@@ -647,30 +501,29 @@ class CreatecMicroscope:
         """
         self._check_usable()
         p = np.asarray(position_nm, dtype=float)
-        _in_frame(self.limits, "tip-forming point", p)
+        self.limits.check_point("tip-forming point", p)
         d = float(dip_nm)
-        if not (math.isfinite(d) and 0 < d <= self.max_tip_form_dip_nm):
+        if not (math.isfinite(d) and 0 < d <= self.options.max_tip_form_dip_nm):
             raise SafetyError(
-                f"tip-forming dip {d!r} nm is outside the allowed range (0, {self.max_tip_form_dip_nm}] nm"
+                f"tip-forming dip {d!r} nm is outside the allowed range (0, {self.options.max_tip_form_dip_nm}] nm"
             )
         frame, move_to = self._plan_points([p])
         if move_to is not None:
-            _in_frame(
-                self.limits,
+            self.limits.check_point(
                 "tip-forming point (whole pixels)",
-                _moved(frame, move_to).from_pixels(np.round(_moved(frame, move_to).to_pixels(p))),
+                moved_frame(frame, move_to).from_pixels(np.round(moved_frame(frame, move_to).to_pixels(p))),
             )
             frame = self._set_offset(frame, move_to)
         px = np.round(frame.to_pixels(p)).astype(int)
-        _in_frame(self.limits, "tip-forming point (whole pixels)", frame.from_pixels(px))
+        self.limits.check_point("tip-forming point (whole pixels)", frame.from_pixels(px))
         z_piezo = self._get("Zpiezoconst")
         if not z_piezo > 0:
             raise CreatecError(f"Zpiezoconst = {z_piezo!r} must be > 0")
         tipform_z = -1000.0 * d * 10.0 / z_piezo
         self.com.setparam("TipForm_Z", tipform_z)
         self.com.btn_tipform(int(px[0]), int(px[1]))
-        if self.tip_form_wait_ms:
-            self.com.waitms(self.tip_form_wait_ms)
+        if self.options.tip_form_wait_ms:
+            self.com.waitms(self.options.tip_form_wait_ms)
         return {"pixels": px.tolist(), "TipForm_Z": tipform_z, "position_nm": frame.from_pixels(px)}
 
     def save_image(self, path: str | Path | None = None) -> None:
@@ -686,184 +539,4 @@ class CreatecMicroscope:
         self._closed = True
 
     def __repr__(self) -> str:
-        mode = "dry-run" if self.dry_run_log is not None else type(self.com).__name__
-        return f"CreatecMicroscope({mode}, species={self.species.key!r})"
-
-
-# -- .dat image files ----------------------------------------------------------------------------------------
-
-DAT_HEADER_BYTES = 0x4000
-"""Size of the text header of a Createc ``.dat`` file; the data start right after it."""
-DAT_MAGIC = "[Paramco32]"
-
-
-class DatFormatError(ValueError):
-    """A ``.dat`` file is truncated, corrupt or of an unsupported kind; the message says which and where."""
-
-
-@dataclass
-class DatImage:
-    """A Createc ``.dat`` image: the header (``key -> value`` strings) and the channels as stored.
-
-    ``images`` has shape ``(channels, num_y, num_x)`` (float32, the file's raw values, row 0 = first line).
-    Keys of the form ``"Num.X / Num.X"`` can be looked up by either part (:meth:`param`).
-    """
-
-    path: Path | None
-    header: dict[str, str]
-    images: np.ndarray
-    aliases: dict[str, str] = field(default_factory=dict, repr=False)
-
-    def param(self, name: str) -> str:
-        """The raw header value for ``name`` (a full key or either side of ``a / b``); KeyError if absent."""
-        if name in self.header:
-            return self.header[name]
-        if name in self.aliases:
-            return self.header[self.aliases[name]]
-        raise KeyError(f"{name!r} is not in the .dat header{'' if self.path is None else f' of {self.path}'}")
-
-    def number(self, name: str) -> float:
-        """A header value as a float (``,`` decimal separators accepted)."""
-        raw = self.param(name)
-        try:
-            return float(raw.replace(",", "."))
-        except ValueError:
-            raise DatFormatError(f"header {name}={raw!r} is not a number") from None
-
-    @property
-    def num_x(self) -> int:
-        return self.images.shape[2]
-
-    @property
-    def num_y(self) -> int:
-        return self.images.shape[1]
-
-    @property
-    def channels(self) -> int:
-        return self.images.shape[0]
-
-    @property
-    def length_x_nm(self) -> float:
-        """Frame size along x (``Length x[A]``), nm."""
-        return self.number("Length x[A]") / 10.0
-
-    @property
-    def length_y_nm(self) -> float:
-        """Frame size along y (``Length y[A]``), nm."""
-        return self.number("Length y[A]") / 10.0
-
-
-def _parse_header(raw: bytes, where: str) -> tuple[dict[str, str], dict[str, str]]:
-    text = raw.decode("cp1252", errors="replace").replace("\x00", "")
-    lines = text.replace("\r\n", "\n").replace("\r", "\n").split("\n")
-    if not lines or lines[0].strip() != DAT_MAGIC:
-        raise DatFormatError(
-            f"{where}: first header line is {lines[0].strip()[:40]!r}, expected {DAT_MAGIC!r} "
-            "(only zlib-compressed float32 .dat files are supported)"
-        )
-    header: dict[str, str] = {}
-    aliases: dict[str, str] = {}
-    for line in lines[1:]:
-        if "=" not in line:
-            continue
-        key, value = line.split("=", 1)
-        key = key.strip()
-        if not key:
-            continue
-        header[key] = value.strip()
-        if " / " in key:
-            for part in key.split(" / "):
-                aliases.setdefault(part.strip(), key)
-    return header, aliases
-
-
-def read_dat(path: str | Path | None = None, *, data: bytes | None = None) -> DatImage:
-    """Read a Createc ``[Paramco32]`` ``.dat`` image (from ``path``, or from the file's bytes in ``data``).
-
-    Layout: a 16 384-byte cp1252 text header of ``key=value`` lines (first line ``[Paramco32]``), then from
-    byte 0x4000 a zlib stream of little-endian float32 values: one leading value that is skipped, then
-    ``channels × Num.Y × Num.X`` pixels. ``Channels`` comes from the header (if absent: from the data size).
-
-    Raises
-    ------
-    DatFormatError
-        For a file shorter than its header, a wrong first line, a missing or non-integer ``Num.X``/``Num.Y``,
-        a truncated or corrupt zlib stream, or fewer values than the header promises.
-    """
-    if (path is None) == (data is None):
-        raise ValueError("read_dat needs exactly one of path or data")
-    where = "data" if path is None else str(path)
-    blob = Path(path).read_bytes() if data is None else bytes(data)
-    if len(blob) < DAT_HEADER_BYTES:
-        raise DatFormatError(
-            f"{where}: {len(blob)} bytes, shorter than the {DAT_HEADER_BYTES}-byte header (truncated file)"
-        )
-    header, aliases = _parse_header(blob[:DAT_HEADER_BYTES], where)
-    img = DatImage(None if path is None else Path(path), header, np.zeros((0, 0, 0), np.float32), aliases)
-    dims = []
-    for name in ("Num.X", "Num.Y"):
-        try:
-            v = img.number(name)
-        except KeyError:
-            raise DatFormatError(f"{where}: header has no {name}") from None
-        if v != int(v) or v < 1:
-            raise DatFormatError(f"{where}: header {name}={img.param(name)!r} is not a positive integer")
-        dims.append(int(v))
-    nx, ny = dims
-    d = zlib.decompressobj()
-    try:
-        raw = d.decompress(blob[DAT_HEADER_BYTES:])
-    except zlib.error as exc:
-        raise DatFormatError(
-            f"{where}: image data from byte {DAT_HEADER_BYTES:#x} are not a valid zlib stream "
-            f"({exc}); the file is corrupt"
-        ) from None
-    if not d.eof:
-        raise DatFormatError(
-            f"{where}: the zlib stream ends early ({len(blob) - DAT_HEADER_BYTES} compressed bytes, "
-            f"{len(raw)} decompressed); the file is truncated"
-        )
-    if len(raw) % 4:
-        raise DatFormatError(
-            f"{where}: {len(raw)} decompressed bytes is not a whole number of float32 values"
-        )
-    values = np.frombuffer(raw, dtype="<f4")
-    try:
-        channels = int(img.number("Channels"))
-    except KeyError:
-        channels = (len(values) - 1) // (nx * ny)
-    if channels < 1:
-        raise DatFormatError(f"{where}: {len(values)} values cannot hold one {ny} × {nx} channel")
-    need = channels * ny * nx + 1
-    if len(values) < need:
-        raise DatFormatError(
-            f"{where}: {len(values)} float32 values, but 1 + {channels} channels × {ny} × {nx} = "
-            f"{need} are needed; the data are truncated"
-        )
-    img.images = values[1:need].reshape(channels, ny, nx).copy()
-    return img
-
-
-def write_dat(path: str | Path | None, header: dict[str, Any], images: Any) -> bytes:
-    """Write (and return the bytes of) a ``[Paramco32]`` ``.dat`` file: the inverse of :func:`read_dat`.
-
-    ``images`` is ``(channels, ny, nx)``; ``Num.X``, ``Num.Y`` and ``Channels`` are set from it (as
-    ``"Num.X / Num.X"`` etc., the way STMAFM writes them). ``path=None`` only returns the bytes.
-    """
-    arr = np.asarray(images, dtype="<f4")
-    if arr.ndim != 3 or 0 in arr.shape:
-        raise ValueError(f"images must be a non-empty (channels, ny, nx) array, got shape {arr.shape}")
-    ch, ny, nx = arr.shape
-    fields = {k: v for k, v in header.items() if k.split(" / ")[0] not in ("Num.X", "Num.Y", "Channels")}
-    fields.update({"Num.X / Num.X": nx, "Num.Y / Num.Y": ny, "Channels / Channels": ch})
-    text = DAT_MAGIC + "\r\n" + "".join(f"{k}={v}\r\n" for k, v in fields.items())
-    head = text.encode("cp1252")
-    if len(head) > DAT_HEADER_BYTES:
-        raise ValueError(
-            f"header text is {len(head)} bytes, more than the {DAT_HEADER_BYTES} a .dat file has"
-        )
-    payload = np.concatenate([np.zeros(1, "<f4"), arr.ravel()]).tobytes()
-    blob = head.ljust(DAT_HEADER_BYTES, b"\x00") + zlib.compress(payload)
-    if path is not None:
-        Path(path).write_bytes(blob)
-    return blob
+        return f"CreatecMicroscope({type(self.com).__name__}, species={self.species.key!r})"

@@ -1,12 +1,9 @@
 """The Nanonis driver: a small client of the Nanonis V5 TCP protocol and the Microscope protocol on top of it.
 
-Wire format (vendor document "TCP Protocol", R13742; all numbers big-endian)
---------------------------------------------------------------------------
-Request: 32-byte command name (ASCII, NUL-padded) · int32 body size · uint16 send-response flag (1) · 2 zero
-bytes · body. Response: 32-byte command name · int32 body size · 4 zero bytes · body, where the body is the
-return values followed by uint32 error status (non-zero = error) · int32 description length · description.
-Types: int32, uint16, uint32, float32, float64; strings are an int32 length and the bytes; 2-D float32 arrays
-are int32 rows · int32 cols · row-major data. :data:`COMMANDS` lists the commands used here with their types.
+The wire format (the vendor's "TCP Protocol", :data:`~atomlib.drivers.nanonis_wire.COMMANDS`) is in
+:mod:`atomlib.drivers.nanonis_wire`. The driver receives its transport, ``NanonisMicroscope(NanonisClient(t))``:
+a :class:`SocketTransport` (:meth:`NanonisMicroscope.connect`) or any object with ``send``, ``recv_exact`` and
+``close`` (the simulator's dry-run transport, composed in :mod:`atomlib.backends`).
 
 The client reads every reply by exact size (a loop until the declared body size is in hand) within a timeout,
 and checks that the reply names the command it answers. Any framing problem (wrong name, a connection that
@@ -19,7 +16,7 @@ The Microscope protocol
 * scan: ``ZCtrl.SetpntSet`` (imaging current) → bias ramp → ``Scan.FrameSet`` → ``Scan.Action`` (start, up)
   → ``Scan.WaitEndOfScan`` → ``Scan.FrameDataGrab`` of the Z channel, forward and backward (m → nm). The
   images are taken to come as displayed, first row at the top of the frame (high y); the driver flips them to
-  the :class:`~atomlib.drivers.base.Scan` orientation (row 0 at low y). Set ``rows_top_first=False`` if an
+  the :class:`~atomlib.instrument.Scan` orientation (row 0 at low y). Set ``rows_top_first=False`` if an
   instrument delivers them the other way up. The pixel count is the one set in the Nanonis scan module (the
   listed commands cannot set it); a frame of another size raises.
 * lateral manipulation: tip to the start at imaging conditions (``FolMe.XYPosSet``, wait) → bias ramp
@@ -37,223 +34,46 @@ from __future__ import annotations
 
 import math
 import socket
-import struct
 import threading
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
 
-from atomlib.drivers.base import Manipulation, SafetyError, SafetyLimits, Scan, ScanRegion
-from atomlib.drivers.createc import bias_ramp_mV
+from atomlib.drivers.nanonis_wire import (
+    COMMANDS,
+    DEFAULT_PORT,
+    HEADER_BYTES,
+    MAX_BODY_BYTES,
+    NanonisError,
+    NanonisProtocolError,
+    NanonisTimeout,
+    decode_reply_header,
+    encode_request,
+    pack_values,
+    unpack_values,
+)
+from atomlib.instrument import (
+    Manipulation,
+    SafetyError,
+    SafetyLimits,
+    Scan,
+    ScanRegion,
+    Species,
+    as_species,
+    bias_ramp_mV,
+    check_int,
+    check_real,
+)
 
 __all__ = [
-    "COMMANDS",
-    "DEFAULT_PORT",
-    "HEADER_BYTES",
-    "Command",
     "NanonisClient",
-    "NanonisError",
     "NanonisMicroscope",
-    "NanonisProtocolError",
-    "NanonisTimeout",
+    "NanonisOptions",
     "SocketTransport",
-    "decode_request",
-    "encode_reply",
-    "encode_request",
-    "pack_values",
-    "unpack_values",
 ]
-
-DEFAULT_PORT = 6501
-HEADER_BYTES = 40
-NAME_BYTES = 32
-MAX_BODY_BYTES = 256 * 2**20
-"""Largest reply body accepted (a 4096² float32 image is 64 MiB); a bigger size means a broken stream."""
-
-_REQUEST = struct.Struct(">32siHH")
-_REPLY = struct.Struct(">32si4x")
-_ERROR = struct.Struct(">Ii")
-
-
-class NanonisError(RuntimeError):
-    """The Nanonis software answered a command with a non-zero error status.
-
-    Attributes ``command``, ``status`` (uint32) and ``description`` (the software's text).
-    """
-
-    def __init__(self, command: str, status: int, description: str) -> None:
-        self.command, self.status, self.description = command, int(status), description
-        super().__init__(
-            f"Nanonis {command} failed with error status {status}: {description or '(no description)'}"
-        )
-
-
-class NanonisProtocolError(RuntimeError):
-    """The byte stream is not a valid answer: wrong command name, bad sizes, a connection closed mid-reply."""
-
-
-class NanonisTimeout(NanonisProtocolError):
-    """No complete reply within the timeout (the connection is closed so a late reply cannot be misread)."""
-
-
-# -- types and commands --------------------------------------------------------------------------------------
-
-_SCALARS = {
-    "i32": struct.Struct(">i"),
-    "u32": struct.Struct(">I"),
-    "u16": struct.Struct(">H"),
-    "f32": struct.Struct(">f"),
-    "f64": struct.Struct(">d"),
-}
-_INT_RANGES = {"i32": (-(2**31), 2**31 - 1), "u32": (0, 2**32 - 1), "u16": (0, 2**16 - 1)}
-TYPES = tuple(_SCALARS) + ("str", "str_u32", "f32_2d")
-"""Wire types: scalars; ``str`` (int32 length + bytes); ``str_u32`` (uint32 length + bytes); ``f32_2d``
-(int32 rows · int32 cols · float32 data, row-major)."""
-
-
-@dataclass(frozen=True)
-class Command:
-    """One Nanonis TCP command: its name and the wire types of its arguments and return values."""
-
-    name: str
-    args: tuple[str, ...]
-    returns: tuple[str, ...]
-
-
-COMMANDS: dict[str, Command] = {
-    c.name: c
-    for c in (
-        Command("Bias.Set", ("f32",), ()),  # bias, V
-        Command("Bias.Get", (), ("f32",)),  # → bias, V
-        Command("Current.Get", (), ("f32",)),  # → current, A
-        Command("ZCtrl.SetpntSet", ("f32",), ()),  # set-point current, A
-        Command("ZCtrl.OnOffSet", ("u32",), ()),  # 1 on, 0 off
-        Command("ZCtrl.ZPosGet", (), ("f32",)),  # → z, m
-        Command("FolMe.XYPosSet", ("f64", "f64", "u32"), ()),  # x, y (m), wait for the end of the move
-        Command("FolMe.XYPosGet", ("u32",), ("f64", "f64")),  # wait for newest data → x, y (m)
-        # centre x, y, width, height (m), angle (deg)
-        Command("Scan.FrameSet", ("f32", "f32", "f32", "f32", "f32"), ()),
-        Command("Scan.Action", ("u16", "u32"), ()),  # 0 start 1 stop 2 pause 3 resume; 0 down 1 up
-        Command("Scan.StatusGet", (), ("u32",)),  # → 1 while scanning
-        Command("Scan.WaitEndOfScan", ("i32",), ("u32", "str_u32")),  # timeout ms → timed out, file path
-        # channel, direction (1 forward, 0 backward) → channel name, data, scan direction
-        Command("Scan.FrameDataGrab", ("u32", "u32"), ("str", "f32_2d", "u32")),
-    )
-}
-
-
-def _encode_name(name: str) -> bytes:
-    raw = name.encode("ascii")
-    if not raw or len(raw) > NAME_BYTES or b"\x00" in raw:
-        raise ValueError(f"Nanonis command name must be 1–{NAME_BYTES} ASCII characters, got {name!r}")
-    return raw
-
-
-def _decode_name(raw: bytes) -> str:
-    name = raw.split(b"\x00", 1)[0]
-    try:
-        return name.decode("ascii")
-    except UnicodeDecodeError:
-        raise NanonisProtocolError(f"reply header carries a non-ASCII command name {raw!r}") from None
-
-
-def pack_values(types: tuple[str, ...], values: tuple[Any, ...], what: str = "values") -> bytes:
-    """Encode ``values`` as the wire ``types`` (big-endian); ValueError for a count, type or range error."""
-    if len(types) != len(values):
-        raise ValueError(
-            f"{what}: expected {len(types)} values ({', '.join(types) or 'none'}), got {len(values)}"
-        )
-    out = []
-    for t, v in zip(types, values):
-        if t in _INT_RANGES:
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-                raise ValueError(f"{what}: {t} value must be an integer, got {v!r}")
-            lo, hi = _INT_RANGES[t]
-            if not lo <= int(v) <= hi:
-                raise ValueError(f"{what}: {t} value {v} is outside [{lo}, {hi}]")
-            out.append(_SCALARS[t].pack(int(v)))
-        elif t in ("f32", "f64"):
-            f = float(v)
-            if not math.isfinite(f):
-                raise ValueError(f"{what}: {t} value must be finite, got {v!r}")
-            if t == "f32" and abs(f) > 3.4e38:
-                raise ValueError(f"{what}: {f!r} does not fit a float32")
-            out.append(_SCALARS[t].pack(f))
-        elif t in ("str", "str_u32"):
-            raw = v.encode("utf-8") if isinstance(v, str) else bytes(v)
-            out.append((_SCALARS["i32"] if t == "str" else _SCALARS["u32"]).pack(len(raw)) + raw)
-        elif t == "f32_2d":
-            a = np.asarray(v, dtype=float)
-            if a.ndim != 2:
-                raise ValueError(f"{what}: f32_2d value must be a 2-D array, got shape {a.shape}")
-            out.append(struct.pack(">ii", *a.shape) + a.astype(">f4").tobytes())
-        else:
-            raise ValueError(f"{what}: unknown wire type {t!r}; known: {TYPES}")
-    return b"".join(out)
-
-
-def unpack_values(
-    types: tuple[str, ...], buf: bytes | memoryview, offset: int = 0, what: str = "body"
-) -> tuple[tuple[Any, ...], int]:
-    """Decode wire ``types`` from ``buf`` at ``offset``; returns the values and the offset after them.
-
-    Raises NanonisProtocolError when the buffer ends early or a size field is negative.
-    """
-    mv = memoryview(buf)
-    values: list[Any] = []
-
-    def take(n: int, for_what: str) -> memoryview:
-        nonlocal offset
-        if n < 0 or offset + n > len(mv):
-            raise NanonisProtocolError(
-                f"{what}: {for_what} needs {n} bytes at offset {offset}, but the body has {len(mv)} bytes"
-            )
-        chunk = mv[offset : offset + n]
-        offset += n
-        return chunk
-
-    for t in types:
-        if t in _SCALARS:
-            s = _SCALARS[t]
-            values.append(s.unpack(take(s.size, t))[0])
-        elif t in ("str", "str_u32"):
-            n = (_SCALARS["i32"] if t == "str" else _SCALARS["u32"]).unpack(take(4, f"{t} length"))[0]
-            values.append(bytes(take(n, f"{t} of length {n}")).decode("utf-8", errors="replace"))
-        elif t == "f32_2d":
-            rows, cols = struct.unpack(">ii", take(8, "array dimensions"))
-            if rows < 0 or cols < 0:
-                raise NanonisProtocolError(f"{what}: array dimensions {rows} × {cols} are negative")
-            data = np.frombuffer(take(4 * rows * cols, f"{rows} × {cols} float32 array"), dtype=">f4")
-            values.append(data.astype(np.float64).reshape(rows, cols))
-        else:
-            raise ValueError(f"unknown wire type {t!r}; known: {TYPES}")
-    return tuple(values), offset
-
-
-def encode_request(name: str, body: bytes = b"", send_response: bool = True) -> bytes:
-    """The request bytes: 32-byte name · int32 body size · uint16 send-response · 2 zero bytes · body."""
-    return _REQUEST.pack(_encode_name(name), len(body), 1 if send_response else 0, 0) + body
-
-
-def encode_reply(name: str, returns: bytes = b"", status: int = 0, description: str = "") -> bytes:
-    """The reply bytes: 32-byte name · int32 body size · 4 zero bytes · returns · status · description."""
-    desc = description.encode("utf-8")
-    body = returns + _ERROR.pack(int(status), len(desc)) + desc
-    return _REPLY.pack(_encode_name(name), len(body)) + body
-
-
-def decode_request(header: bytes) -> tuple[str, int, bool]:
-    """Parse a 40-byte request header: (command name, body size, send-response flag)."""
-    if len(header) != HEADER_BYTES:
-        raise NanonisProtocolError(f"a request header is {HEADER_BYTES} bytes, got {len(header)}")
-    raw, size, flag, _ = _REQUEST.unpack(header)
-    if size < 0 or size > MAX_BODY_BYTES:
-        raise NanonisProtocolError(f"request body size {size} is outside [0, {MAX_BODY_BYTES}]")
-    return _decode_name(raw), size, bool(flag)
-
 
 # -- transport and client ------------------------------------------------------------------------------------
 
@@ -377,8 +197,7 @@ class NanonisClient:
                 deadline = time.monotonic() + timeout
                 self.transport.send(request, deadline)
                 header = self.transport.recv_exact(HEADER_BYTES, deadline, f"the reply header of {command}")
-                raw_name, size = _REPLY.unpack(header)
-                name = _decode_name(raw_name)
+                name, size = decode_reply_header(header)
                 if size < 0 or size > MAX_BODY_BYTES:
                     raise NanonisProtocolError(f"reply to {command} declares a body of {size} bytes")
                 body = self.transport.recv_exact(size, deadline, f"the {size}-byte reply body of {command}")
@@ -414,118 +233,87 @@ class NanonisClient:
 # -- the Microscope ------------------------------------------------------------------------------------------
 
 
+@dataclass(frozen=True)
+class NanonisOptions:
+    """How :class:`NanonisMicroscope` drives the instrument (checked on construction)."""
+
+    imaging_current_A: float = 100e-12
+    """The imaging set-point, set before each scan and restored after each manipulation, A."""
+    z_channel_index: int = 30
+    """The scan-buffer channel index of Z (check the Nanonis signals list)."""
+    ramp_steps_per_decade: int = 10
+    """Bias ramp resolution (see :func:`~atomlib.instrument.bias_ramp_mV`)."""
+    ramp_dwell_s: float = 0.01
+    """Wait after each bias ramp step, s."""
+    scan_timeout_s: float = 900.0
+    """The longest a scan may take, s."""
+    tip_speed_nm_per_s: float = 1.0
+    """The follow-me speed set in the software; used only for the move timeout, nm/s."""
+    move_timeout_margin_s: float = 5.0
+    """Extra time a move may take beyond twice its expected duration, s."""
+    position_tolerance_nm: float = 0.005
+    """The tip counts as arrived this close to the end, nm."""
+    sample_z: bool = True
+    """Also sample ``ZCtrl.ZPosGet`` during a manipulation."""
+    rows_top_first: bool = True
+    """The scan images arrive with the top (high-y) row first."""
+    max_samples: int = 100_000
+    """Most samples of one manipulation."""
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.imaging_current_A) and self.imaging_current_A > 0):
+            raise SafetyError(f"imaging_current_A={self.imaging_current_A!r} A must be > 0")
+        check_int("ramp_steps_per_decade", self.ramp_steps_per_decade, 1)
+        for name in ("ramp_dwell_s", "move_timeout_margin_s"):
+            check_real(name, getattr(self, name), 0, strict=False, unit=" s")
+        for name in ("scan_timeout_s", "tip_speed_nm_per_s", "position_tolerance_nm"):
+            check_real(name, getattr(self, name), 0, strict=True)
+        check_int("z_channel_index", self.z_channel_index, 0)
+        check_int("max_samples", self.max_samples, 2)
+
+
 class NanonisMicroscope:
     """A Nanonis-controlled STM behind the Microscope protocol, in nm, mV, µA/V, A and s.
 
     Parameters
     ----------
     client : the :class:`NanonisClient` (see :meth:`connect`).
-    species : species/regime preset key or SpeciesPreset: default limits and scan bias.
-    limits : SafetyLimits checked before every command; default: the species preset's.
-    imaging_current_A : the imaging set-point, set before each scan and restored after each manipulation, A.
-    z_channel_index : the scan-buffer channel index of Z (check the Nanonis signals list).
-    ramp_steps_per_decade, ramp_dwell_s : bias ramp resolution and the wait after each step, s.
-    scan_timeout_s : the longest a scan may take, s.
-    tip_speed_nm_per_s : the follow-me speed set in the software; used only for the move timeout.
-    move_timeout_margin_s : extra time a move may take beyond twice its expected duration, s.
-    position_tolerance_nm : the tip counts as arrived this close to the end, nm.
-    sample_z : also sample ``ZCtrl.ZPosGet`` during a manipulation.
-    rows_top_first : the scan images arrive with the top (high-y) row first.
-    max_samples : most samples of one manipulation.
-    on_close : called once by :meth:`close` (e.g. to stop an emulator the driver owns).
-    dry_run_log : the command log when the client talks to the dry-run transport.
+    species : species key or :class:`~atomlib.instrument.Species`: default limits and scan bias.
+    limits : SafetyLimits checked before every command; default: the species'.
+    options : a :class:`NanonisOptions`; keyword arguments (its field names) override single fields.
+    on_close : called once by :meth:`close` (e.g. to stop an emulator started for this driver).
     """
 
     def __init__(
         self,
         client: NanonisClient,
         *,
-        species: Any = "ag",
+        species: str | Species = "ag",
         limits: SafetyLimits | None = None,
-        imaging_current_A: float = 100e-12,
-        z_channel_index: int = 30,
-        ramp_steps_per_decade: int = 10,
-        ramp_dwell_s: float = 0.01,
-        scan_timeout_s: float = 900.0,
-        tip_speed_nm_per_s: float = 1.0,
-        move_timeout_margin_s: float = 5.0,
-        position_tolerance_nm: float = 0.005,
-        sample_z: bool = True,
-        rows_top_first: bool = True,
-        max_samples: int = 100_000,
+        options: NanonisOptions | None = None,
         on_close: Callable[[], None] | None = None,
-        dry_run_log: Any = None,
+        **option_values: Any,
     ) -> None:
-        from atomlib.sim.presets import get_species
-
-        self.species = get_species(species)
+        self.species = as_species(species)
         self.limits = limits if limits is not None else self.species.limits
-        if not (math.isfinite(imaging_current_A) and 0 < imaging_current_A <= self.limits.max_current_A):
+        self.options = replace(options or NanonisOptions(), **option_values)
+        if self.options.imaging_current_A > self.limits.max_current_A:
             raise SafetyError(
-                f"imaging_current_A={imaging_current_A!r} A must be in (0, max_current_A="
+                f"imaging_current_A={self.options.imaging_current_A!r} A must be in (0, max_current_A="
                 f"{self.limits.max_current_A:.3g}] A"
             )
-        if int(ramp_steps_per_decade) != ramp_steps_per_decade or ramp_steps_per_decade < 1:
-            raise ValueError(f"ramp_steps_per_decade must be an integer >= 1, got {ramp_steps_per_decade!r}")
-        for name, v in (("ramp_dwell_s", ramp_dwell_s), ("move_timeout_margin_s", move_timeout_margin_s)):
-            if not (math.isfinite(v) and v >= 0):
-                raise ValueError(f"{name} must be >= 0 s, got {v!r}")
-        for name, v in (
-            ("scan_timeout_s", scan_timeout_s),
-            ("tip_speed_nm_per_s", tip_speed_nm_per_s),
-            ("position_tolerance_nm", position_tolerance_nm),
-        ):
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be > 0, got {v!r}")
-        if int(z_channel_index) != z_channel_index or z_channel_index < 0:
-            raise ValueError(f"z_channel_index must be an integer >= 0, got {z_channel_index!r}")
-        if int(max_samples) != max_samples or max_samples < 2:
-            raise ValueError(f"max_samples must be an integer >= 2, got {max_samples!r}")
         self.client = client
-        self.imaging_current_A = float(imaging_current_A)
-        self.z_channel_index = int(z_channel_index)
-        self.ramp_steps_per_decade = int(ramp_steps_per_decade)
-        self.ramp_dwell_s = float(ramp_dwell_s)
-        self.scan_timeout_s = float(scan_timeout_s)
-        self.tip_speed_nm_per_s = float(tip_speed_nm_per_s)
-        self.move_timeout_margin_s = float(move_timeout_margin_s)
-        self.position_tolerance_nm = float(position_tolerance_nm)
-        self.sample_z = bool(sample_z)
-        self.rows_top_first = bool(rows_top_first)
-        self.max_samples = int(max_samples)
-        self.dry_run_log = dry_run_log
-        self.emulator: Any = None
-        """The NanonisEmulator behind this driver when ``open_backend("nanonis-emulator")`` opened it."""
         self._on_close = on_close
         self._closed = False
 
     @classmethod
     def connect(
-        cls,
-        host: str | None = None,
-        port: int = DEFAULT_PORT,
-        *,
-        timeout_s: float = 5.0,
-        dry_run: bool = False,
-        species: Any = "ag",
-        tip: Any = "tip1",
-        seed: int | None = None,
-        **options: Any,
+        cls, host: str | None = None, port: int = DEFAULT_PORT, *, timeout_s: float = 5.0, **kwargs: Any
     ) -> NanonisMicroscope:
-        """Connect to the Nanonis software at ``host``:``port``, or with ``dry_run=True`` open no connection.
-
-        In dry run every command is encoded and logged (``.dry_run_log``) and answered by an in-process
-        simulated instrument (``species``, ``tip``, ``seed`` configure it); no socket is opened.
-        """
-        if dry_run:
-            from atomlib.drivers.dryrun import dry_run_nanonis_transport
-
-            transport, log = dry_run_nanonis_transport(species=species, tip=tip, seed=seed)
-            client = NanonisClient(transport, timeout_s=timeout_s)
-            return cls(client, species=species, dry_run_log=log, **options)
+        """Connect to the Nanonis software at ``host``:``port``; ``kwargs`` go to the constructor."""
         if not host:
             raise ValueError("NanonisMicroscope.connect needs host= (the PC running the Nanonis software)")
-        return cls(NanonisClient.connect(host, port, timeout_s=timeout_s), species=species, **options)
+        return cls(NanonisClient.connect(host, port, timeout_s=timeout_s), **kwargs)
 
     # -- helpers -----------------------------------------------------------------------------------------
     def _check_open(self) -> None:
@@ -542,10 +330,10 @@ class NanonisMicroscope:
         v = abs(float(bias_mV))
         if v == 0 or not math.isfinite(v):
             raise SafetyError(f"{what} bias {bias_mV!r} mV: cannot ramp from or to 0 V")
-        g = self.imaging_current_A / (v * 1e-3) * 1e6
+        g = self.options.imaging_current_A / (v * 1e-3) * 1e6
         if v >= self.limits.damage_bias_mV and g >= self.limits.damage_conductance_uA_per_V:
             raise SafetyError(
-                f"imaging set-point {self.imaging_current_A:.3g} A at {what} bias {bias_mV} mV is "
+                f"imaging set-point {self.options.imaging_current_A:.3g} A at {what} bias {bias_mV} mV is "
                 f"{g:.3g} µA/V, in the "
                 f"damaging corner (|V| >= {self.limits.damage_bias_mV} mV and G >= "
                 f"{self.limits.damage_conductance_uA_per_V} µA/V)"
@@ -557,7 +345,7 @@ class NanonisMicroscope:
         The imaging conductance I/|V| changes along the ramp, so checking only its ends could miss a step
         inside the damaging high-bias/high-G corner.
         """
-        ramp = bias_ramp_mV(present_mV, target_mV, self.ramp_steps_per_decade)
+        ramp = bias_ramp_mV(present_mV, target_mV, self.options.ramp_steps_per_decade)
         for v in [present_mV, *ramp]:
             self._check_imaging(v, what)
         return ramp
@@ -565,8 +353,8 @@ class NanonisMicroscope:
     def _ramp(self, present_mV: float, target_mV: float, what: str = "ramp") -> None:
         for v in self._imaging_ramp(present_mV, target_mV, what):
             self.client.call("Bias.Set", v * 1e-3)
-            if self.ramp_dwell_s:
-                time.sleep(self.ramp_dwell_s)
+            if self.options.ramp_dwell_s:
+                time.sleep(self.options.ramp_dwell_s)
 
     # -- Microscope protocol -----------------------------------------------------------------------------
     def scan(self, region: ScanRegion, bias_mV: float | None = None) -> Scan:
@@ -579,38 +367,38 @@ class NanonisMicroscope:
         self._imaging_ramp(present, bias, "scan ramp")
         t0 = time.monotonic()
         # Set-point first, then the bias: whichever way the bias goes, the tip is at imaging current.
-        self.client.call("ZCtrl.SetpntSet", self.imaging_current_A)
+        self.client.call("ZCtrl.SetpntSet", self.options.imaging_current_A)
         self._ramp(present, bias, "scan ramp")
         c = region.center_nm
         w = region.size_nm * 1e-9
         self.client.call("Scan.FrameSet", c[0] * 1e-9, c[1] * 1e-9, w, w, 0.0)
         self.client.call("Scan.Action", 0, 1)
-        wait_ms = int(math.ceil(self.scan_timeout_s * 1e3))
+        wait_ms = int(math.ceil(self.options.scan_timeout_s * 1e3))
         timed_out, path = self.client.call(
-            "Scan.WaitEndOfScan", wait_ms, timeout_s=self.scan_timeout_s + self.client.timeout_s
+            "Scan.WaitEndOfScan", wait_ms, timeout_s=self.options.scan_timeout_s + self.client.timeout_s
         )
         if timed_out:
             self.client.call("Scan.Action", 1, 1)
             raise NanonisTimeout(
-                f"the scan did not finish within scan_timeout_s={self.scan_timeout_s} s; stopped it"
+                f"the scan did not finish within scan_timeout_s={self.options.scan_timeout_s} s; stopped it"
             )
         images = []
         for direction in (1, 0):
-            name, data, _ = self.client.call("Scan.FrameDataGrab", self.z_channel_index, direction)
+            name, data, _ = self.client.call("Scan.FrameDataGrab", self.options.z_channel_index, direction)
             if data.shape != (region.pixels, region.pixels):
                 raise ValueError(
-                    f"Scan.FrameDataGrab of channel {self.z_channel_index} ({name!r}) gave a "
+                    f"Scan.FrameDataGrab of channel {self.options.z_channel_index} ({name!r}) gave a "
                     f"{data.shape[0]} × {data.shape[1]} image, the region asks for "
                     f"{region.pixels} × {region.pixels}: set the scan "
                     "module's pixels and lines to match"
                 )
             if not np.all(np.isfinite(data)):
                 raise ValueError(
-                    f"Scan.FrameDataGrab of channel {self.z_channel_index} holds non-finite values "
+                    f"Scan.FrameDataGrab of channel {self.options.z_channel_index} holds non-finite values "
                     "(an unfinished scan?)"
                 )
             img = data * 1e9
-            images.append(img[::-1].copy() if self.rows_top_first else img)
+            images.append(img[::-1].copy() if self.options.rows_top_first else img)
         return Scan(
             forward_nm=images[0],
             backward_nm=images[1],
@@ -670,8 +458,8 @@ class NanonisMicroscope:
 
     def _drag(self, s: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, ...]:
         travel = float(np.linalg.norm(e - s))
-        timeout = 2 * travel / self.tip_speed_nm_per_s + self.move_timeout_margin_s
-        tol_m = self.position_tolerance_nm * 1e-9
+        timeout = 2 * travel / self.options.tip_speed_nm_per_s + self.options.move_timeout_margin_s
+        tol_m = self.options.position_tolerance_nm * 1e-9
         ex, ey = e[0] * 1e-9, e[1] * 1e-9
         t0 = time.monotonic()
         self.client.call("FolMe.XYPosSet", ex, ey, 0)
@@ -679,7 +467,7 @@ class NanonisMicroscope:
         while True:
             (i,) = self.client.call("Current.Get")
             x, y = self.client.call("FolMe.XYPosGet", 1)
-            z = self.client.call("ZCtrl.ZPosGet")[0] if self.sample_z else 0.0
+            z = self.client.call("ZCtrl.ZPosGet")[0] if self.options.sample_z else 0.0
             rows.append((time.monotonic() - t0, i, x * 1e9, y * 1e9, z * 1e9))
             if math.hypot(x - ex, y - ey) <= tol_m:
                 break
@@ -687,11 +475,11 @@ class NanonisMicroscope:
                 raise NanonisTimeout(
                     f"the tip did not reach the end {e.tolist()} nm within {timeout:.1f} s "
                     f"(last at {[x * 1e9, y * 1e9]} nm); is the follow-me speed "
-                    f"≈ tip_speed_nm_per_s={self.tip_speed_nm_per_s}?"
+                    f"≈ tip_speed_nm_per_s={self.options.tip_speed_nm_per_s}?"
                 )
-            if len(rows) >= self.max_samples:
+            if len(rows) >= self.options.max_samples:
                 raise RuntimeError(
-                    f"more than max_samples={self.max_samples} samples and the tip is not at the end"
+                    f"more than max_samples={self.options.max_samples} samples and the tip is not at the end"
                 )
         a = np.asarray(rows, dtype=float)
         return a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4]
@@ -701,11 +489,11 @@ class NanonisMicroscope:
         try:
             if self.client.broken and self.client.address is not None:
                 self.client.reopen()
-            self.client.call("ZCtrl.SetpntSet", self.imaging_current_A)
+            self.client.call("ZCtrl.SetpntSet", self.options.imaging_current_A)
             self._ramp(self.bias_mV(), imaging_bias_mV, "restore ramp")
         except Exception as exc:
             raise NanonisProtocolError(
-                f"could not restore the imaging set-point ({self.imaging_current_A:.3g} A) and bias "
+                f"could not restore the imaging set-point ({self.options.imaging_current_A:.3g} A) and bias "
                 f"({imaging_bias_mV} mV) after a manipulation at {bias_mV} mV"
                 + (f" that failed with {cause!r}" if cause is not None else "")
                 + f": {exc}. CHECK THE INSTRUMENT: the tip may still be at the manipulation set-point"
@@ -723,5 +511,5 @@ class NanonisMicroscope:
                 self._on_close()
 
     def __repr__(self) -> str:
-        where = "dry-run" if self.dry_run_log is not None else (self.client.address or "custom transport")
+        where = self.client.address or type(self.client.transport).__name__
         return f"NanonisMicroscope({where}, species={self.species.key!r})"

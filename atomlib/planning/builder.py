@@ -1,8 +1,8 @@
 """The assembly loop: scan, locate, place the design, assign, plan, move one segment, re-scan, repeat.
 
-:class:`Builder` drives any :class:`~atomlib.drivers.base.Microscope`. It sees the sample only through scans
+:class:`Builder` drives any :class:`~atomlib.instrument.Microscope`. It sees the sample only through scans
 (:func:`atomlib.vision.locate_adatoms`) and never asks a simulator for the truth while building; the truth is read
-once at the end, for the report, when the backend offers it (:class:`~atomlib.drivers.base.GroundTruth`).
+once at the end, for the report, when the backend offers it (:class:`~atomlib.instrument.GroundTruth`).
 
 One iteration:
 
@@ -38,7 +38,7 @@ from typing import Any, Self
 import numpy as np
 from tqdm.auto import tqdm
 
-from atomlib.drivers.base import GroundTruth, Microscope, SafetyError, ScanRegion
+from atomlib.instrument import GroundTruth, Microscope, SafetyError, ScanRegion
 from atomlib.lattice import A_AG111_NM, Lattice
 from atomlib.planning.assign import align_design, align_on_lattice, assign
 from atomlib.planning.designs import Design, DesignError, get_design

@@ -3,7 +3,7 @@
 It keeps the true adatom sites on a hidden Ag(111) lattice (random orientation per sample), the tip
 condition, the clock and the sample drift. Callers see only what a real microscope returns: scans and
 manipulation records. :meth:`true_adatom_positions_nm` and :meth:`true_nearest_site_nm` exist for
-evaluation (the :class:`~atomlib.drivers.base.GroundTruth` protocol) and are never used by the agent.
+evaluation (the :class:`~atomlib.instrument.GroundTruth` protocol) and are never used by the agent.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from atomlib.drivers.base import Manipulation, SafetyError, SafetyLimits, Scan, ScanRegion
+from atomlib.instrument import Manipulation, SafetyLimits, Scan, ScanRegion
 from atomlib.lattice import Lattice
 from atomlib.sim.physics import DEFAULT_CONSTANTS, PhysicsConstants, simulate_manipulation
 from atomlib.sim.presets import SpeciesPreset, TipCondition, get_species, get_tip, perturb_tip, random_tip
@@ -222,7 +222,3 @@ class SimulatedMicroscope:
     def __repr__(self) -> str:
         return (f"SimulatedMicroscope(species={self.species.key!r}, tip={self.tip.name!r}, "
                 f"adatoms={len(self._positions)}, t={self.time_s:.0f} s)")
-
-
-def _unused() -> None:  # pragma: no cover - keeps SafetyError importable from here for callers
-    raise SafetyError

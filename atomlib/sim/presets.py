@@ -3,21 +3,23 @@
 A :class:`TipCondition` sets how a tip pulls adatoms (G₅₀, lag, piezo scale, direction dependence, landing
 spread) and how it images (blur, contrast, noise). ``tip1``/``tip2``/``tip3`` are calibrated so that the
 paper's baseline parameters reproduce its Fig. 2d,e success rates (92 / 100 / 68 %).
-A :class:`SpeciesPreset` holds the action ranges and the SafetyLimits of an adatom/surface/regime.
+A :class:`SpeciesPreset` adds the drive physics to an adatom/surface/regime's instrument facts (action ranges,
+SafetyLimits: :class:`atomlib.instrument.Species`). Adding a tip is one entry in :data:`TIP_PRESETS`, whose
+keys are the allowed tip names everywhere (``tuple(TIP_PRESETS)``).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
 
 import numpy as np
 
-from atomlib.drivers.base import SafetyLimits
-from atomlib.lattice import A_AG111_NM
-from atomlib.sim.scan import IMAGING_PRESETS, ImagingParams
+from atomlib.instrument import SPECIES, Species
+from atomlib.sim.scan import ImagingParams
 
-__all__ = ["TipCondition", "TIP_PRESETS", "get_tip", "random_tip", "SpeciesPreset", "SPECIES_PRESETS", "get_species"]
+__all__ = ["SPECIES_PRESETS", "TIP_PRESETS", "SpeciesPreset", "TipCondition", "get_species", "get_tip", "random_tip"]
 
 
 def _positive(owner: str, name: str, value: float) -> None:
@@ -69,18 +71,20 @@ class TipCondition:
 
 TIP_PRESETS: dict[str, TipCondition] = {
     # G50 and A_dir calibrated against the paper's baseline success (Fig. 2d,e: 92 / 100 / 68 %) with
-    # `python -m atomlib evaluate --policy baseline` (tests/test_calibration.py holds it).
+    # `python -m atomlib evaluate --policy baseline` (tests/test_calibration.py holds it). Imaging: tip 1 ≈ the
+    # ImagingParams defaults, tip 2 sharper and quieter, tip 3 blunt and noisy; drift is zero here (the
+    # simulator sets it per session, up to 1 nm/h in any direction).
     "tip1": TipCondition(
         name="tip1", g50_uA_per_V=3.2, lag_nm=0.08, piezo_scale=1.02, a_dir=0.5,
-        imaging=IMAGING_PRESETS["tip1"],
+        imaging=ImagingParams(fwhm_nm=0.8, bump_height_nm=0.10, noise_nm=0.002),
     ),
     "tip2": TipCondition(
         name="tip2", g50_uA_per_V=1.0, lag_nm=0.07, piezo_scale=1.01, a_dir=0.3,
-        imaging=IMAGING_PRESETS["tip2"],
+        imaging=ImagingParams(fwhm_nm=0.7, bump_height_nm=0.11, noise_nm=0.0015),
     ),
     "tip3": TipCondition(
         name="tip3", g50_uA_per_V=4.35, lag_nm=0.10, piezo_scale=1.03, a_dir=0.3,
-        imaging=IMAGING_PRESETS["tip3"],
+        imaging=ImagingParams(fwhm_nm=1.0, bump_height_nm=0.08, noise_nm=0.003),
     ),
 }
 
@@ -129,20 +133,11 @@ def perturb_tip(tip: TipCondition, rng: np.random.Generator, scale: float = 0.05
     )
 
 
-@dataclass(frozen=True)
-class SpeciesPreset:
-    """An adatom/surface/regime combination: physics model, action ranges, safety limits."""
+@dataclass(frozen=True, kw_only=True)
+class SpeciesPreset(Species):
+    """An adatom/surface/regime of the simulator: the instrument facts of :class:`~atomlib.instrument.Species`
+    (action ranges, safety limits, …) and the drive physics."""
 
-    key: str
-    """Short name used in configs (``ag``, ``co_close``, ``co_highbias``)."""
-    label: str
-    """Human-readable name."""
-    a_nm: float
-    """Surface lattice constant, nm."""
-    bias_mV: tuple[float, float]
-    """Manipulation bias range of the action, mV."""
-    conductance_uA_per_V: tuple[float, float]
-    """Manipulation conductance range of the action, µA/V."""
     drive: str
     """``pulling`` (tip-adatom force, Bartels/Meyer/Rieder) or ``electron`` (inelastic-electron hopping)."""
     v_ref_mV: float
@@ -155,44 +150,23 @@ class SpeciesPreset:
     """Electron-driven regime: width of that rise, mV."""
     g50_scale: float = 1.0
     """Multiplies the tip's G₅₀ (species-specific binding)."""
-    scan_bias_mV: float = 500.0
-    """Imaging bias, mV (the paper's scans: 500 mV)."""
-    limits: SafetyLimits = field(default_factory=SafetyLimits)
-    """What any command for this species may do."""
 
     def __post_init__(self) -> None:
-        o = f"SpeciesPreset({self.key})"
-        for name in ("bias_mV", "conductance_uA_per_V"):
-            lo, hi = getattr(self, name)
-            if not (0 < lo < hi):
-                raise ValueError(f"{o}.{name} must be 0 < low < high, got {(lo, hi)}")
-            lim = getattr(self.limits, name)
-            if lo < lim[0] or hi > lim[1]:
-                raise ValueError(f"{o}.{name}={(lo, hi)} lies outside its SafetyLimits {lim}")
+        super().__post_init__()
         if self.drive not in ("pulling", "electron"):
-            raise ValueError(f"{o}.drive must be 'pulling' or 'electron', got {self.drive!r}")
+            raise ValueError(f"SpeciesPreset({self.key}).drive must be 'pulling' or 'electron', got {self.drive!r}")
+
+
+def _preset(key: str, **drive: Any) -> SpeciesPreset:
+    """The instrument facts of :data:`atomlib.instrument.SPECIES` ``[key]`` with the drive physics."""
+    facts = SPECIES[key]
+    return SpeciesPreset(**{f.name: getattr(facts, f.name) for f in fields(Species)}, **drive)
 
 
 SPECIES_PRESETS: dict[str, SpeciesPreset] = {
-    "ag": SpeciesPreset(
-        key="ag", label="Ag on Ag(111)", a_nm=A_AG111_NM, bias_mV=(5.0, 15.0), conductance_uA_per_V=(3.0, 6.0),
-        drive="pulling", v_ref_mV=10.0, gamma_bias=0.6,
-        limits=SafetyLimits(bias_mV=(1.0, 20.0), conductance_uA_per_V=(0.5, 10.0), max_current_A=200e-9,
-                            max_travel_nm=4.0),
-    ),
-    "co_close": SpeciesPreset(
-        key="co_close", label="Co on Ag(111), close proximity", a_nm=A_AG111_NM, bias_mV=(5.0, 15.0),
-        conductance_uA_per_V=(3.0, 6.0), drive="pulling", v_ref_mV=10.0, gamma_bias=0.5, g50_scale=1.2,
-        limits=SafetyLimits(bias_mV=(1.0, 20.0), conductance_uA_per_V=(0.5, 10.0), max_current_A=200e-9,
-                            max_travel_nm=4.0),
-    ),
-    "co_highbias": SpeciesPreset(
-        key="co_highbias", label="Co on Ag(111), high bias", a_nm=A_AG111_NM, bias_mV=(1500.0, 3000.0),
-        conductance_uA_per_V=(0.008, 0.024), drive="electron", v_ref_mV=2200.0, gamma_bias=0.0,
-        limits=SafetyLimits(bias_mV=(1.0, 3500.0), conductance_uA_per_V=(0.002, 10.0), max_current_A=200e-9,
-                            max_travel_nm=4.0, damage_bias_mV=500.0, damage_conductance_uA_per_V=0.1,
-                            scan_bias_mV=(10.0, 3500.0)),
-    ),
+    "ag": _preset("ag", drive="pulling", v_ref_mV=10.0, gamma_bias=0.6),
+    "co_close": _preset("co_close", drive="pulling", v_ref_mV=10.0, gamma_bias=0.5, g50_scale=1.2),
+    "co_highbias": _preset("co_highbias", drive="electron", v_ref_mV=2200.0, gamma_bias=0.0),
 }
 
 

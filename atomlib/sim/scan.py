@@ -4,7 +4,7 @@ Each adatom is a Gaussian bump of apparent height ``bump_height_nm`` and width `
 slightly corrugated substrate, with white pixel noise, random per-line offsets, a small forward/backward
 lateral shift (tip lag / piezo hysteresis) and constant sample drift during the frame. Overlapping bumps add.
 
-Conventions follow :class:`atomlib.drivers.base.Scan`: images are ``(pixels, pixels)``, indexed
+Conventions follow :class:`atomlib.instrument.Scan`: images are ``(pixels, pixels)``, indexed
 ``[row, column]``, row 0 at the frame's low-y edge, column 0 at its low-x edge, and the backward image is not
 mirrored. Row ``r`` is recorded at ``(r + 0.5) / pixels * scan_time_s`` after the start of the frame (the
 forward and backward passes of a line are taken back to back, so they share that time).
@@ -20,9 +20,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import ndtri
 
-from atomlib.drivers.base import ScanRegion
+from atomlib.instrument import ScanRegion
 
-__all__ = ["IMAGING_PRESETS", "ImagingParams", "render_scan", "scan_mid_positions_nm"]
+__all__ = ["ImagingParams", "render_scan", "scan_mid_positions_nm"]
 
 # Bumps are evaluated only within this many σ of their centre: the tail beyond is < 4e-4 of the height
 # (≈ 0.03 pm for a 0.1 nm bump), far below the pixel noise.
@@ -68,7 +68,7 @@ def _pair(name: str, value: object, bound: float) -> tuple[float, float]:
 
 @dataclass(frozen=True)
 class ImagingParams:
-    """How the (simulated) tip images the surface. Defaults are the paper's tip 1 (see ``IMAGING_PRESETS``)."""
+    """How the (simulated) tip images the surface. Defaults are the paper's tip 1 (see ``atomlib.sim.presets.TIP_PRESETS``)."""
 
     bump_height_nm: float = 0.10
     """Apparent height of an isolated adatom above the substrate, nm."""
@@ -115,15 +115,6 @@ class ImagingParams:
     def sigma_nm(self) -> float:
         """Gaussian σ of a bump, nm."""
         return self.fwhm_nm / _FWHM_PER_SIGMA
-
-
-#: Imaging per tip condition of the paper (tip 1 ≈ default; tip 2 sharper and quieter; tip 3 blunt and noisy).
-#: Drift is zero here; the simulator sets it per session (up to 1 nm/h in any direction).
-IMAGING_PRESETS: dict[str, ImagingParams] = {
-    "tip1": ImagingParams(fwhm_nm=0.8, bump_height_nm=0.10, noise_nm=0.002),
-    "tip2": ImagingParams(fwhm_nm=0.7, bump_height_nm=0.11, noise_nm=0.0015),
-    "tip3": ImagingParams(fwhm_nm=1.0, bump_height_nm=0.08, noise_nm=0.003),
-}
 
 
 def _as_positions(adatoms_nm: object) -> np.ndarray:

@@ -3,15 +3,16 @@
 Both drivers receive their transport, so a dry run is a transport that never reaches an instrument:
 
 * Createc: :class:`DryRunCOM` stands in for the COM proxy. Every method call and property read is logged and
-  answered by a :class:`~atomlib.drivers.emulators.FakeCreatecCOM` on a simulated microscope; win32com is
+  answered by a :class:`~atomlib.sim.twins.createc_com.FakeCreatecCOM` on a simulated microscope; win32com is
   never imported.
 * Nanonis: :class:`DryRunNanonisTransport` stands in for the socket. Every request is encoded to its exact
   bytes, decoded and logged, and answered in-process by a
-  :class:`~atomlib.drivers.emulators.NanonisEmulatorCore`; no socket is opened.
+  :class:`~atomlib.sim.twins.nanonis_core.NanonisEmulatorCore`; no socket is opened.
 
 So a dry run exercises the drivers' real code paths (limits, conversions, ramps, framing) with plausible
 answers, and the log is exactly what would have gone to the instrument. Each entry is also logged at INFO
-level on the ``atomlib.drivers.dryrun`` logger.
+level on the ``atomlib.sim.twins.dryrun`` logger. The drivers never learn they are in a dry run:
+:mod:`atomlib.backends` composes e.g. ``NanonisMicroscope(NanonisClient(DryRunNanonisTransport(core)))``.
 """
 
 from __future__ import annotations
@@ -21,18 +22,17 @@ import time
 from collections.abc import Iterator
 from typing import Any, NamedTuple
 
-from atomlib.drivers.nanonis import HEADER_BYTES, NanonisProtocolError, NanonisTimeout, decode_request
+from atomlib.drivers.nanonis_wire import HEADER_BYTES, NanonisProtocolError, NanonisTimeout, decode_request
+from atomlib.sim.twins.nanonis_core import EmulatorCommandError, NanonisEmulatorCore
 
 __all__ = [
     "CommandLog",
     "DryRunCOM",
     "DryRunNanonisTransport",
     "LoggedCommand",
-    "dry_run_createc_com",
-    "dry_run_nanonis_transport",
 ]
 
-logger = logging.getLogger("atomlib.drivers.dryrun")
+logger = logging.getLogger("atomlib.sim.twins.dryrun")
 
 
 class LoggedCommand(NamedTuple):
@@ -96,20 +96,10 @@ class DryRunCOM:
         return logged
 
 
-def dry_run_createc_com(
-    *, species: Any = "ag", tip: Any = "tip1", seed: int | None = None, **fake_options: Any
-) -> tuple[DryRunCOM, CommandLog]:
-    """A dry-run COM proxy answered by a simulated instrument, and its log."""
-    from atomlib.drivers.emulators import FakeCreatecCOM
-
-    log = CommandLog()
-    return DryRunCOM(FakeCreatecCOM(species=species, tip=tip, seed=seed, **fake_options), log), log
-
-
 class DryRunNanonisTransport:
     """A stand-in for the Nanonis socket: requests are logged and answered in-process, nothing is sent."""
 
-    def __init__(self, core: Any, log: CommandLog | None = None) -> None:
+    def __init__(self, core: NanonisEmulatorCore, log: CommandLog | None = None) -> None:
         self.core = core
         self.log = log if log is not None else CommandLog()
         self._pending = bytearray()
@@ -120,8 +110,6 @@ class DryRunNanonisTransport:
             raise NanonisProtocolError("the dry-run transport is closed")
         name, size, respond = decode_request(data[:HEADER_BYTES])
         body = bytes(data[HEADER_BYTES : HEADER_BYTES + size])
-        from atomlib.drivers.emulators import EmulatorCommandError
-
         try:
             args, error = self.core.decode_args(name, body), None
         except EmulatorCommandError as exc:
@@ -141,15 +129,3 @@ class DryRunNanonisTransport:
 
     def close(self) -> None:
         self.closed = True
-
-
-def dry_run_nanonis_transport(
-    *, species: Any = "ag", tip: Any = "tip1", seed: int | None = None, **core_options: Any
-) -> tuple[DryRunNanonisTransport, CommandLog]:
-    """A dry-run Nanonis transport answered by an in-process emulated instrument, and its log."""
-    from atomlib.drivers.emulators import NanonisEmulatorCore
-
-    log = CommandLog()
-    return DryRunNanonisTransport(
-        NanonisEmulatorCore(species=species, tip=tip, seed=seed, **core_options), log
-    ), log

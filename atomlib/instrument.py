@@ -1,8 +1,16 @@
-"""The Microscope protocol, its result types, and SafetyLimits (DESIGN.md seam 1).
+"""Physics-free facts shared by the hardware drivers and the simulator (DESIGN.md seam 1).
 
-Every backend — the simulator, Createc, Nanonis — implements :class:`Microscope`. Physical units are in the
-names: ``_nm``, ``_mV``, ``_uA_per_V``, ``_A``, ``_s``. Every command passes :class:`SafetyLimits` before
-anything is sent; a refused command raises :class:`SafetyError` and nothing partial happens.
+* the :class:`Microscope` protocol every backend — the simulator, Createc, Nanonis — implements, its records
+  (:class:`ScanRegion`, :class:`Scan`, :class:`Manipulation`) and the optional :class:`GroundTruth` protocol;
+* :class:`SafetyLimits`: every command passes them before anything is sent; a refused command raises
+  :class:`SafetyError` and nothing partial happens;
+* :func:`bias_ramp_mV`: how every backend changes the bias (log steps, never a jump);
+* :class:`Species` / :data:`SPECIES`: what an instrument must know of an adatom/surface/regime (lattice
+  constant, action ranges, scan bias, default SafetyLimits). The drive physics of each species lives in
+  :mod:`atomlib.sim.presets`, which extends these facts.
+
+Physical units are in the names: ``_nm``, ``_mV``, ``_uA_per_V``, ``_A``, ``_s``. This module imports only
+numpy, the standard library and :mod:`atomlib.lattice`: both the drivers and the simulator build on it.
 """
 
 from __future__ import annotations
@@ -13,14 +21,22 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from atomlib.lattice import A_AG111_NM
+
 __all__ = [
-    "ScanRegion",
-    "Scan",
+    "SPECIES",
+    "GroundTruth",
     "Manipulation",
     "Microscope",
-    "GroundTruth",
-    "SafetyLimits",
     "SafetyError",
+    "SafetyLimits",
+    "Scan",
+    "ScanRegion",
+    "Species",
+    "as_species",
+    "bias_ramp_mV",
+    "check_int",
+    "check_real",
 ]
 
 
@@ -118,7 +134,7 @@ class Manipulation:
 class Microscope(Protocol):
     """What atomlib needs from a microscope. Coordinates are in the instrument frame, nm."""
 
-    limits: "SafetyLimits"
+    limits: SafetyLimits
 
     def scan(self, region: ScanRegion, bias_mV: float) -> Scan:
         """Take a forward + backward topographic scan of ``region`` at ``bias_mV``."""
@@ -202,12 +218,10 @@ class SafetyLimits:
                 f"SafetyLimits are inconsistent: the smallest allowed bias × conductance gives "
                 f"{lowest_current:.3g} A, above max_current_A={self.max_current_A:.3g} A"
             )
-        if self.bias_mV[1] >= self.damage_bias_mV and self.conductance_uA_per_V[1] >= self.damage_conductance_uA_per_V:
-            # Allowed, but then the combination check below refuses the corner; nothing to do here.
-            pass
 
     # -- checks ---------------------------------------------------------------------------------------------
-    def _check_point(self, what: str, p: np.ndarray) -> None:
+    def check_point(self, what: str, p: np.ndarray) -> None:
+        """Raise :class:`SafetyError` unless ``p`` is a finite (x, y) inside the square the tip may visit."""
         if p.shape != (2,) or not np.all(np.isfinite(p)):
             raise SafetyError(f"{what} must be a finite (x, y) pair in nm, got {p!r}")
         off = np.abs(p - np.asarray(self.frame_center_nm))
@@ -221,8 +235,8 @@ class SafetyLimits:
         """Raise :class:`SafetyError` unless the lateral manipulation is allowed."""
         s = np.asarray(start_nm, dtype=float)
         e = np.asarray(end_nm, dtype=float)
-        self._check_point("tip start", s)
-        self._check_point("tip end", e)
+        self.check_point("tip start", s)
+        self.check_point("tip end", e)
         v = float(bias_mV)
         g = float(conductance_uA_per_V)
         if not math.isfinite(v) or not (self.bias_mV[0] <= abs(v) <= self.bias_mV[1]):
@@ -256,4 +270,134 @@ class SafetyLimits:
         c = np.asarray(region.center_nm, dtype=float)
         h = region.size_nm / 2
         for corner in (c + [-h, -h], c + [h, h]):
-            self._check_point("scan frame corner", corner)
+            self.check_point("scan frame corner", corner)
+
+
+# -- option validation (shared by every driver's options) ---------------------------------------------------
+
+
+def check_int(name: str, value: Any, minimum: int, unit: str = "") -> None:
+    """ValueError unless ``value`` is an integer >= ``minimum``; ``unit`` (e.g. ``" (ms)"``) ends the message."""
+    if int(value) != value or value < minimum:
+        raise ValueError(f"{name} must be an integer >= {minimum}{unit}, got {value!r}")
+
+
+def check_real(name: str, value: float, minimum: float, *, strict: bool, unit: str = "") -> None:
+    """ValueError unless ``value`` is finite and > ``minimum`` (``strict``) or >= ``minimum``."""
+    ok = math.isfinite(value) and (value > minimum if strict else value >= minimum)
+    if not ok:
+        raise ValueError(f"{name} must be {'>' if strict else '>='} {minimum}{unit}, got {value!r}")
+
+
+# -- bias ramps ----------------------------------------------------------------------------------------------
+
+
+def bias_ramp_mV(
+    start_mV: float, end_mV: float, steps_per_decade: int = 10, flip_mV: float = 1.0
+) -> list[float]:
+    """The bias values to set, one after another, to go from ``start_mV`` to ``end_mV`` without a jump.
+
+    Steps are log-spaced in |V|: consecutive values differ by at most a factor ``10**(1/steps_per_decade)``.
+    A polarity change ramps down to ±``flip_mV`` (or less, if an end is smaller), crosses zero in one step
+    of at most 2·``flip_mV``, and ramps up again. ``start_mV`` itself is not in the list; ``end_mV`` is its
+    last item (exactly). Equal ends give an empty list.
+
+    Parameters
+    ----------
+    start_mV, end_mV : float
+        Present and wanted bias, mV; finite and non-zero (a log ramp cannot start or end at 0 V).
+    steps_per_decade : int
+        Steps per factor of ten in |V|.
+    flip_mV : float
+        Magnitude at which a polarity change crosses zero, mV.
+    """
+    s, e = float(start_mV), float(end_mV)
+    for name, v in (("start_mV", s), ("end_mV", e)):
+        if not math.isfinite(v) or v == 0.0:
+            raise ValueError(f"bias ramp {name} must be finite and non-zero, got {v!r}")
+    check_int("steps_per_decade", steps_per_decade, 1)
+    check_real("flip_mV", flip_mV, 0, strict=True)
+    if s == e:
+        return []
+    if (s > 0) != (e > 0):
+        a = math.copysign(min(flip_mV, abs(s)), s)
+        b = math.copysign(min(flip_mV, abs(e)), e)
+        return (
+            bias_ramp_mV(s, a, steps_per_decade, flip_mV)
+            + [b]
+            + bias_ramp_mV(b, e, steps_per_decade, flip_mV)
+        )
+    decades = abs(math.log10(e / s))
+    n = max(1, math.ceil(decades * steps_per_decade - 1e-9))
+    out = [s * (e / s) ** (k / n) for k in range(1, n)]
+    return out + [e]
+
+
+# -- species facts -------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Species:
+    """What an instrument must know of an adatom/surface/regime: geometry, action ranges, limits.
+
+    The simulator's :class:`~atomlib.sim.presets.SpeciesPreset` extends it with the drive physics.
+    """
+
+    key: str
+    """Short name used in configs (``ag``, ``co_close``, ``co_highbias``)."""
+    label: str
+    """Human-readable name."""
+    a_nm: float
+    """Surface lattice constant, nm."""
+    bias_mV: tuple[float, float]
+    """Manipulation bias range of the action, mV."""
+    conductance_uA_per_V: tuple[float, float]
+    """Manipulation conductance range of the action, µA/V."""
+    scan_bias_mV: float = 500.0
+    """Imaging bias, mV (the paper's scans: 500 mV)."""
+    limits: SafetyLimits = field(default_factory=SafetyLimits)
+    """What any command for this species may do."""
+
+    def __post_init__(self) -> None:
+        o = f"{type(self).__name__}({self.key})"
+        for name in ("bias_mV", "conductance_uA_per_V"):
+            lo, hi = getattr(self, name)
+            if not (0 < lo < hi):
+                raise ValueError(f"{o}.{name} must be 0 < low < high, got {(lo, hi)}")
+            lim = getattr(self.limits, name)
+            if lo < lim[0] or hi > lim[1]:
+                raise ValueError(f"{o}.{name}={(lo, hi)} lies outside its SafetyLimits {lim}")
+
+
+_PULLING_LIMITS = SafetyLimits(
+    bias_mV=(1.0, 20.0), conductance_uA_per_V=(0.5, 10.0), max_current_A=200e-9, max_travel_nm=4.0
+)
+
+SPECIES: dict[str, Species] = {
+    "ag": Species(
+        key="ag", label="Ag on Ag(111)", a_nm=A_AG111_NM, bias_mV=(5.0, 15.0), conductance_uA_per_V=(3.0, 6.0),
+        limits=_PULLING_LIMITS,
+    ),
+    "co_close": Species(
+        key="co_close", label="Co on Ag(111), close proximity", a_nm=A_AG111_NM, bias_mV=(5.0, 15.0),
+        conductance_uA_per_V=(3.0, 6.0), limits=_PULLING_LIMITS,
+    ),
+    "co_highbias": Species(
+        key="co_highbias", label="Co on Ag(111), high bias", a_nm=A_AG111_NM, bias_mV=(1500.0, 3000.0),
+        conductance_uA_per_V=(0.008, 0.024),
+        limits=SafetyLimits(bias_mV=(1.0, 3500.0), conductance_uA_per_V=(0.002, 10.0), max_current_A=200e-9,
+                            max_travel_nm=4.0, damage_bias_mV=500.0, damage_conductance_uA_per_V=0.1,
+                            scan_bias_mV=(10.0, 3500.0)),
+    ),
+}
+"""The instrument facts of each species/regime, by key (the simulator's presets extend these)."""
+
+
+def as_species(key: str | Species) -> Species:
+    """The species facts for ``key``; a :class:`Species` (or SpeciesPreset) passes through."""
+    if isinstance(key, Species):
+        return key
+    try:
+        return SPECIES[key]
+    except KeyError:
+        raise ValueError(f"unknown species {key!r}; allowed: {sorted(SPECIES)}") from None
