@@ -84,17 +84,23 @@ def _check(name: str, kwargs: dict[str, Any], allowed: set[str]) -> None:
 # -- openers -------------------------------------------------------------------------------------------------
 
 
-def _open_sim(*, species: Any = "ag", tip: Any = "tip1", seed: int | None = None, **kw: Any) -> Microscope:
+def _open_sim(
+    *, species: Any = "ag", tip: Any = "tip1", seed: int | None = None, **kw: Any
+) -> Microscope:
     _check("sim", kw, _SIM_OPTIONS)
     return SimulatedMicroscope(species=species, tip=tip, seed=seed, **kw)
 
 
-def _open_createc(*, species: Any = "ag", tip: Any = "tip1", seed: int | None = None, **kw: Any) -> Microscope:
+def _open_createc(
+    *, species: Any = "ag", tip: Any = "tip1", seed: int | None = None, **kw: Any
+) -> Microscope:
     _check("createc", kw, _CREATEC_OPTIONS | {"prog_id"})
     return CreatecMicroscope(dispatch_stmafm(kw.pop("prog_id", PROG_ID)), species=species, **kw)
 
 
-def _dry_run_createc(*, species: Any = "ag", tip: Any = "tip1", seed: int | None = None, **kw: Any) -> Microscope:
+def _dry_run_createc(
+    *, species: Any = "ag", tip: Any = "tip1", seed: int | None = None, **kw: Any
+) -> Microscope:
     _check("createc", kw, _CREATEC_OPTIONS | {"prog_id"})
     kw.pop("prog_id", None)  # no COM object is created
     com = DryRunCOM(FakeCreatecCOM(species=species, tip=tip, seed=seed))
@@ -117,14 +123,18 @@ def _open_createc_emulator(
     return CreatecMicroscope(fake, species=species, **kw)
 
 
-def _open_nanonis(*, species: Any = "ag", tip: Any = "tip1", seed: int | None = None, **kw: Any) -> Microscope:
+def _open_nanonis(
+    *, species: Any = "ag", tip: Any = "tip1", seed: int | None = None, **kw: Any
+) -> Microscope:
     _check("nanonis", kw, _NANONIS_OPTIONS | {"host", "port", "timeout_s"})
     host = kw.pop("host", None)
     port = kw.pop("port", DEFAULT_PORT)
     return NanonisMicroscope.connect(host, port, species=species, **kw)
 
 
-def _dry_run_nanonis(*, species: Any = "ag", tip: Any = "tip1", seed: int | None = None, **kw: Any) -> Microscope:
+def _dry_run_nanonis(
+    *, species: Any = "ag", tip: Any = "tip1", seed: int | None = None, **kw: Any
+) -> Microscope:
     _check("nanonis", kw, _NANONIS_OPTIONS | {"host", "port", "timeout_s"})
     kw.pop("host", None)  # no socket is opened
     kw.pop("port", None)

@@ -375,8 +375,8 @@ _PULLING_LIMITS = SafetyLimits(
 
 SPECIES: dict[str, Species] = {
     "ag": Species(
-        key="ag", label="Ag on Ag(111)", a_nm=A_AG111_NM, bias_mV=(5.0, 15.0), conductance_uA_per_V=(3.0, 6.0),
-        limits=_PULLING_LIMITS,
+        key="ag", label="Ag on Ag(111)", a_nm=A_AG111_NM, bias_mV=(5.0, 15.0),
+        conductance_uA_per_V=(3.0, 6.0), limits=_PULLING_LIMITS,
     ),
     "co_close": Species(
         key="co_close", label="Co on Ag(111), close proximity", a_nm=A_AG111_NM, bias_mV=(5.0, 15.0),

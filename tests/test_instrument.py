@@ -25,13 +25,14 @@ def test_as_species_passes_facts_and_presets_through_and_names_the_allowed_keys(
     assert as_species("ag") is SPECIES["ag"]
     preset = get_species("co_highbias")
     assert as_species(preset) is preset
-    with pytest.raises(ValueError, match=r"unknown species 'cu'; allowed: \['ag', 'co_close', 'co_highbias'\]"):
+    allowed = r"\['ag', 'co_close', 'co_highbias'\]"
+    with pytest.raises(ValueError, match=rf"unknown species 'cu'; allowed: {allowed}"):
         as_species("cu")
 
 
 def test_species_action_ranges_must_lie_inside_their_limits():
     base = SPECIES["ag"]
-    with pytest.raises(ValueError, match=r"Species\(x\)\.bias_mV=\(5\.0, 50\.0\) lies outside its SafetyLimits"):
+    with pytest.raises(ValueError, match=r"Species\(x\)\.bias_mV=\(5\.0, 50\.0\) lies outside"):
         Species(key="x", label="x", a_nm=base.a_nm, bias_mV=(5.0, 50.0), conductance_uA_per_V=(3.0, 6.0),
                 limits=base.limits)
 

@@ -37,7 +37,8 @@ amplifier gain and ``Xpiezoconst`` the piezo constant in Å per (high) volt (lik
   (``I_pA = |V|_mV · G_µA/V · 1000``); ``LatmanVolt`` is the bias in mV;
 * tip forming: ``TipForm_Z = −1000 · dip_Å / Zpiezoconst`` (piezo millivolts, negative = towards the sample).
 
-Bias changes go through :func:`~atomlib.instrument.bias_ramp_mV` (log-spaced steps, ``waitms`` between them), never jumps.
+Bias changes go through :func:`~atomlib.instrument.bias_ramp_mV` (log-spaced steps, ``waitms`` between
+them), never jumps.
 """
 
 from __future__ import annotations
@@ -505,7 +506,8 @@ class CreatecMicroscope:
         d = float(dip_nm)
         if not (math.isfinite(d) and 0 < d <= self.options.max_tip_form_dip_nm):
             raise SafetyError(
-                f"tip-forming dip {d!r} nm is outside the allowed range (0, {self.options.max_tip_form_dip_nm}] nm"
+                f"tip-forming dip {d!r} nm is outside the allowed range "
+                f"(0, {self.options.max_tip_form_dip_nm}] nm"
             )
         frame, move_to = self._plan_points([p])
         if move_to is not None:

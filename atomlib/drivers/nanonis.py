@@ -1,9 +1,10 @@
 """The Nanonis driver: a small client of the Nanonis V5 TCP protocol and the Microscope protocol on top of it.
 
 The wire format (the vendor's "TCP Protocol", :data:`~atomlib.drivers.nanonis_wire.COMMANDS`) is in
-:mod:`atomlib.drivers.nanonis_wire`. The driver receives its transport, ``NanonisMicroscope(NanonisClient(t))``:
-a :class:`SocketTransport` (:meth:`NanonisMicroscope.connect`) or any object with ``send``, ``recv_exact`` and
-``close`` (the simulator's dry-run transport, composed in :mod:`atomlib.backends`).
+:mod:`atomlib.drivers.nanonis_wire`. The driver receives its transport,
+``NanonisMicroscope(NanonisClient(t))``: a :class:`SocketTransport` (:meth:`NanonisMicroscope.connect`) or
+any object with ``send``, ``recv_exact`` and ``close`` (the simulator's dry-run transport, composed in
+:mod:`atomlib.backends`).
 
 The client reads every reply by exact size (a loop until the declared body size is in hand) within a timeout,
 and checks that the reply names the command it answers. Any framing problem (wrong name, a connection that

@@ -19,7 +19,15 @@ import numpy as np
 from atomlib.instrument import SPECIES, Species
 from atomlib.sim.scan import ImagingParams
 
-__all__ = ["SPECIES_PRESETS", "TIP_PRESETS", "SpeciesPreset", "TipCondition", "get_species", "get_tip", "random_tip"]
+__all__ = [
+    "SPECIES_PRESETS",
+    "TIP_PRESETS",
+    "SpeciesPreset",
+    "TipCondition",
+    "get_species",
+    "get_tip",
+    "random_tip",
+]
 
 
 def _positive(owner: str, name: str, value: float) -> None:
@@ -71,8 +79,8 @@ class TipCondition:
 
 TIP_PRESETS: dict[str, TipCondition] = {
     # G50 and A_dir calibrated against the paper's baseline success (Fig. 2d,e: 92 / 100 / 68 %) with
-    # `python -m atomlib evaluate --policy baseline` (tests/test_calibration.py holds it). Imaging: tip 1 ≈ the
-    # ImagingParams defaults, tip 2 sharper and quieter, tip 3 blunt and noisy; drift is zero here (the
+    # `python -m atomlib evaluate --policy baseline` (tests/test_calibration.py holds it). Imaging: tip 1 ≈
+    # the ImagingParams defaults, tip 2 sharper and quieter, tip 3 blunt and noisy; drift is zero here (the
     # simulator sets it per session, up to 1 nm/h in any direction).
     "tip1": TipCondition(
         name="tip1", g50_uA_per_V=3.2, lag_nm=0.08, piezo_scale=1.02, a_dir=0.5,
@@ -154,7 +162,9 @@ class SpeciesPreset(Species):
     def __post_init__(self) -> None:
         super().__post_init__()
         if self.drive not in ("pulling", "electron"):
-            raise ValueError(f"SpeciesPreset({self.key}).drive must be 'pulling' or 'electron', got {self.drive!r}")
+            raise ValueError(
+                f"SpeciesPreset({self.key}).drive must be 'pulling' or 'electron', got {self.drive!r}"
+            )
 
 
 def _preset(key: str, **drive: Any) -> SpeciesPreset:

@@ -68,7 +68,8 @@ def _pair(name: str, value: object, bound: float) -> tuple[float, float]:
 
 @dataclass(frozen=True)
 class ImagingParams:
-    """How the (simulated) tip images the surface. Defaults are the paper's tip 1 (see ``atomlib.sim.presets.TIP_PRESETS``)."""
+    """How the (simulated) tip images the surface. Defaults are the paper's tip 1 (see
+    ``atomlib.sim.presets.TIP_PRESETS``)."""
 
     bump_height_nm: float = 0.10
     """Apparent height of an isolated adatom above the substrate, nm."""

@@ -9,7 +9,9 @@ from atomlib.sim.microscope import SimulatedMicroscope
 __all__ = ["simulator", "tidy"]
 
 
-def simulator(sim: SimulatedMicroscope | None, species: Any, tip: Any, seed: int | None) -> SimulatedMicroscope:
+def simulator(
+    sim: SimulatedMicroscope | None, species: Any, tip: Any, seed: int | None
+) -> SimulatedMicroscope:
     """``sim``, or a new SimulatedMicroscope of ``species``/``tip``/``seed`` when ``sim`` is None."""
     if sim is not None:
         return sim

@@ -1,9 +1,9 @@
 """The emulated Nanonis software: the commands of the Nanonis TCP protocol answered by the simulator.
 
 :class:`NanonisEmulatorCore` decodes request bodies, runs them on a
-:class:`~atomlib.sim.microscope.SimulatedMicroscope` and encodes the replies (bytes in, bytes out). The loopback
-server (:mod:`atomlib.sim.twins.nanonis_server`) and the dry-run transport (:mod:`atomlib.sim.twins.dryrun`)
-both answer through it.
+:class:`~atomlib.sim.microscope.SimulatedMicroscope` and encodes the replies (bytes in, bytes out). The
+loopback server (:mod:`atomlib.sim.twins.nanonis_server`) and the dry-run transport
+(:mod:`atomlib.sim.twins.dryrun`) both answer through it.
 """
 
 from __future__ import annotations
@@ -39,7 +39,8 @@ def _zero(t: str) -> Any:
 
 
 class NanonisEmulatorCore:
-    """The emulated Nanonis software: the commands of :data:`atomlib.drivers.nanonis_wire.COMMANDS` on a simulator.
+    """The emulated Nanonis software: the commands of :data:`~atomlib.drivers.nanonis_wire.COMMANDS` on a
+    simulator.
 
     Parameters
     ----------
