@@ -117,9 +117,7 @@ def test_every_backend_opens_and_implements_the_protocol(name):
 
 @pytest.mark.parametrize("name", DRY_RUNS)
 def test_every_dry_run_logs_what_it_would_send(name):
-    scope = open_backend(name, dry_run=True, seed=0, ramp_dwell_s=0.0) if name == "nanonis" else open_backend(
-        name, dry_run=True, seed=0, poll_interval_s=0.0
-    )
+    scope = open_backend(name, dry_run=True, seed=0)
     try:
         before = len(dry_run_log(scope))
         scope.scan(ScanRegion((0.0, 0.0), 7.0, 128), 500.0)
