@@ -19,10 +19,9 @@ stages:
     - atomlib/analysis.py
     - atomlib/classifier.py
     - atomlib/data
-    - atomlib/drivers/__init__.py
-    - atomlib/drivers/base.py
     - atomlib/env.py
     - atomlib/figures.py
+    - atomlib/instrument.py
     - atomlib/landing.py
     - atomlib/lattice.py
     - atomlib/params.py
@@ -30,7 +29,12 @@ stages:
     - atomlib/pipeline/ingest.py
     - atomlib/pipeline/outputs.py
     - atomlib/policies.py
-    - atomlib/sim
+    - atomlib/sim/__init__.py
+    - atomlib/sim/microscope.py
+    - atomlib/sim/physics.py
+    - atomlib/sim/presets.py
+    - atomlib/sim/scan.py
+    - atomlib/sim/trace.py
     - atomlib/stage.py
     - atomlib/vision.py
     params:
@@ -61,10 +65,9 @@ stages:
     - atomlib/analysis.py
     - atomlib/classifier.py
     - atomlib/data
-    - atomlib/drivers/__init__.py
-    - atomlib/drivers/base.py
     - atomlib/env.py
     - atomlib/figures.py
+    - atomlib/instrument.py
     - atomlib/landing.py
     - atomlib/lattice.py
     - atomlib/params.py
@@ -72,7 +75,12 @@ stages:
     - atomlib/pipeline/ingest.py
     - atomlib/pipeline/outputs.py
     - atomlib/policies.py
-    - atomlib/sim
+    - atomlib/sim/__init__.py
+    - atomlib/sim/microscope.py
+    - atomlib/sim/physics.py
+    - atomlib/sim/presets.py
+    - atomlib/sim/scan.py
+    - atomlib/sim/trace.py
     - atomlib/stage.py
     - atomlib/vision.py
     params:
@@ -102,17 +110,21 @@ stages:
     - atomlib/analysis.py
     - atomlib/classifier.py
     - atomlib/data
-    - atomlib/drivers/__init__.py
-    - atomlib/drivers/base.py
     - atomlib/env.py
     - atomlib/figures.py
+    - atomlib/instrument.py
     - atomlib/landing.py
     - atomlib/lattice.py
     - atomlib/params.py
     - atomlib/pipeline
     - atomlib/policies.py
     - atomlib/rewards.py
-    - atomlib/sim
+    - atomlib/sim/__init__.py
+    - atomlib/sim/microscope.py
+    - atomlib/sim/physics.py
+    - atomlib/sim/presets.py
+    - atomlib/sim/scan.py
+    - atomlib/sim/trace.py
     - atomlib/stage.py
     - atomlib/vision.py
     params:
@@ -161,10 +173,9 @@ stages:
     - atomlib/data/__init__.py
     - atomlib/data/schema.py
     - atomlib/data/store.py
-    - atomlib/drivers/__init__.py
-    - atomlib/drivers/base.py
     - atomlib/env.py
     - atomlib/figures.py
+    - atomlib/instrument.py
     - atomlib/landing.py
     - atomlib/lattice.py
     - atomlib/params.py
@@ -173,7 +184,12 @@ stages:
     - atomlib/pipeline/training.py
     - atomlib/policies.py
     - atomlib/rewards.py
-    - atomlib/sim
+    - atomlib/sim/__init__.py
+    - atomlib/sim/microscope.py
+    - atomlib/sim/physics.py
+    - atomlib/sim/presets.py
+    - atomlib/sim/scan.py
+    - atomlib/sim/trace.py
     - atomlib/stage.py
     - atomlib/vision.py
     params:
@@ -204,10 +220,9 @@ stages:
     - atomlib/analysis.py
     - atomlib/classifier.py
     - atomlib/data
-    - atomlib/drivers/__init__.py
-    - atomlib/drivers/base.py
     - atomlib/env.py
     - atomlib/figures.py
+    - atomlib/instrument.py
     - atomlib/landing.py
     - atomlib/lattice.py
     - atomlib/params.py
@@ -216,7 +231,12 @@ stages:
     - atomlib/pipeline/outputs.py
     - atomlib/planning
     - atomlib/policies.py
-    - atomlib/sim
+    - atomlib/sim/__init__.py
+    - atomlib/sim/microscope.py
+    - atomlib/sim/physics.py
+    - atomlib/sim/presets.py
+    - atomlib/sim/scan.py
+    - atomlib/sim/trace.py
     - atomlib/stage.py
     - atomlib/vision.py
     params:
@@ -246,16 +266,20 @@ stages:
     - atomlib/data/__init__.py
     - atomlib/data/schema.py
     - atomlib/data/store.py
-    - atomlib/drivers/__init__.py
-    - atomlib/drivers/base.py
     - atomlib/env.py
     - atomlib/figures.py
+    - atomlib/instrument.py
     - atomlib/landing.py
     - atomlib/lattice.py
     - atomlib/params.py
     - atomlib/planning
     - atomlib/policies.py
-    - atomlib/sim
+    - atomlib/sim/__init__.py
+    - atomlib/sim/microscope.py
+    - atomlib/sim/physics.py
+    - atomlib/sim/presets.py
+    - atomlib/sim/scan.py
+    - atomlib/sim/trace.py
     - atomlib/stage.py
     - atomlib/vision.py
     params:
@@ -287,10 +311,9 @@ stages:
     - atomlib/data/__init__.py
     - atomlib/data/schema.py
     - atomlib/data/store.py
-    - atomlib/drivers/__init__.py
-    - atomlib/drivers/base.py
     - atomlib/env.py
     - atomlib/figures.py
+    - atomlib/instrument.py
     - atomlib/landing.py
     - atomlib/lattice.py
     - atomlib/params.py
@@ -299,7 +322,12 @@ stages:
     - atomlib/pipeline/training.py
     - atomlib/policies.py
     - atomlib/rewards.py
-    - atomlib/sim
+    - atomlib/sim/__init__.py
+    - atomlib/sim/microscope.py
+    - atomlib/sim/physics.py
+    - atomlib/sim/presets.py
+    - atomlib/sim/scan.py
+    - atomlib/sim/trace.py
     - atomlib/stage.py
     - atomlib/vision.py
     params:

@@ -16,8 +16,8 @@ from atomlib.agent.checkpoint import save_checkpoint
 from atomlib.agent.train import parse_tip_schedule, rolling_metrics
 from atomlib.classifier import MovementClassifier, ScanPolicy
 from atomlib.data.store import atomic_write_bytes
-from atomlib.drivers.base import ScanRegion
 from atomlib.env import AtomManipulationEnv
+from atomlib.instrument import ScanRegion
 from atomlib.params import scaled
 from atomlib.pipeline.outputs import fresh_dir
 from atomlib.policies import evaluate_policy
