@@ -12,6 +12,8 @@ from typing import Any
 
 import yaml
 
+from atomlib.sim.presets import TIP_PRESETS
+
 # section -> key -> (type, low, high) ; low/high None = unbounded; for str the third item lists allowed values
 SCHEMA: dict[str, dict[str, tuple]] = {
     "base": {
@@ -59,7 +61,8 @@ SCHEMA: dict[str, dict[str, tuple]] = {
     },
 }
 
-_TIPS = ("tip1", "tip2", "tip3")
+_TIPS = tuple(TIP_PRESETS)
+"""Tip names a stage parameter may name: the simulator's presets, defined once in :mod:`atomlib.sim.presets`."""
 
 
 def _check_text(name: str, value: str, kind: Any) -> None:
