@@ -140,8 +140,6 @@ def cmd_train(args: argparse.Namespace) -> dict[str, Any]:
         overrides["ere"] = False
     if args.updates_per_step is not None:
         overrides["updates_per_step"] = args.updates_per_step
-    if args.checkpoint_every is not None:
-        overrides["checkpoint_every"] = args.checkpoint_every
     if args.hidden_sizes is not None:
         overrides["hidden_sizes"] = args.hidden_sizes
     for item in args.set or []:
@@ -160,7 +158,8 @@ def cmd_train(args: argparse.Namespace) -> dict[str, Any]:
     config = SACConfig.paper(**overrides) if preset == "paper" else SACConfig.recommended(**overrides)
     env = AtomManipulationEnv(species=args.species, tip=tip, sim_seed=args.seed, fast=args.fast)
     trainer = Trainer(env, config, seed=args.seed, out_dir=args.out, resume=args.resume, tip_schedule=schedule,
-                      run_info={"tip": tip}, durable=not args.no_fsync)
+                      run_info={"tip": tip}, durable=not args.no_fsync,
+                      **({} if args.checkpoint_every is None else {"checkpoint_every": args.checkpoint_every}))
     out = trainer.run(args.episodes, progress=not args.quiet)
     env.close()
     out.update({"seed": args.seed, "species": args.species, "fast": args.fast, "config": preset,

@@ -58,7 +58,7 @@ def run_one(tip: str, seed: int, episodes: int, overrides: dict[str, Any], sched
     h = tr.history
     out = {"success": h["success"], "error_nm": h["error_nm"], "steps": h["steps"], "tip": h["tip"], "wall_s": wall,
            "updates": tr.agent.n_updates, "alpha": tr.agent.alpha, "config": cfg.to_dict(),
-           "reexplorations": list(tr.reexplorations)}
+           "reexplorations": list(tr.reexploration.starts)}
     if eval_episodes:
         # The learnt policy without its exploration noise (tanh of the mean), on a fresh simulator of the final tip:
         # the training rolling error includes the stochastic policy's spread, the tuned policy's does not.
@@ -98,7 +98,8 @@ def main() -> None:
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0)) if args.cpu is None else args.cpu})
 
     from atomlib.agent import episodes_to_threshold
-    from atomlib.agent.train import performance_dropped, rolling_metrics
+    from atomlib.agent.reexplore import performance_dropped
+    from atomlib.agent.train import rolling_metrics
 
     overrides: dict[str, Any] = {}
     if args.no_her:

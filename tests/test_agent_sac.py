@@ -50,12 +50,10 @@ def test_every_field_has_a_docstring():
     ("learning_rate", -1e-3), ("learning_rate", float("nan")), ("ere_eta", 0.0), ("ere_eta", 1.5),
     ("ere_c_min", 2_000_000), ("gamma", 1.0), ("tau", 0.0), ("hidden_sizes", ()), ("hidden_sizes", (256, 0)),
     ("batch_size", 0), ("her_goals", -1), ("updates_per_step", 0), ("obs_scale_nm", 0.0), ("init_alpha", 0.0),
-    ("log_std_bounds", (2.0, -20.0)), ("checkpoint_every", 0), ("buffer_size", 0), ("her", "yes"),
+    ("log_std_bounds", (2.0, -20.0)), ("buffer_size", 0), ("her", "yes"),
     ("reexplore_drop", -0.1), ("reexplore_drop", 1.5), ("reexplore_window", 0), ("reexplore_episodes", 0),
-    ("reexplore_target_entropy", float("nan")), ("reexplore_ere", "yes"),
-    ("reexplore_reset_actor", 1), ("reexplore_forget", "no"), ("reexplore_updates_per_step", 0),
-    ("action_frame", "tip"), ("end_residual_nm", 0.0), ("end_range_nm", float("inf")), ("frame_margin", -0.1),
-    ("smooth_reg", -1.0), ("smooth_sigma_nm", 0.0), ("actor_input", "goal"),
+    ("reexplore_forget", "no"), ("action_frame", "tip"), ("action_frame", "target"), ("end_residual_nm", 0.0),
+    ("frame_margin", -0.1), ("state_features", "both"),
 ])
 def test_invalid_config_fails_at_construction_naming_the_field(field, value):
     with pytest.raises(ValueError, match=f"SACConfig.{field}"):
@@ -74,8 +72,19 @@ def test_config_dict_round_trip():
         SACConfig.from_dict({**c.to_dict(), "bogus": 1})
 
 
+def test_a_config_of_an_earlier_version_loads_without_its_removed_and_moved_fields():
+    from atomlib.agent.sac import REMOVED_FIELDS
+
+    c = SACConfig.recommended()
+    old = {**c.to_dict(), **REMOVED_FIELDS, "checkpoint_every": 10, "end_range_nm": 2.0}
+    assert SACConfig.from_dict(old) == c
+    for name, value in (("acting_polyak", 0.01), ("actor_input", "distance"), ("reexplore_reset_actor", True)):
+        with pytest.raises(ValueError, match=f"SACConfig.{name} = .*removed"):
+            SACConfig.from_dict({**old, name: value})
+
+
 def _agent(seed=0, **kw):
-    return SACAgent(SACConfig(**{"hidden_sizes": (32, 32), **kw}), seed=seed)
+    return SACAgent(SACConfig(**{"hidden_sizes": (32, 32), **kw}), seed=seed, end_range_nm=2.0)
 
 
 def _batch(n=64, seed=0):
@@ -103,8 +112,6 @@ def test_input_is_normalised_by_2_nm():
     np.testing.assert_allclose(ag.state(np.array([2.0, -1.0]), np.array([4.0, 0.0])), [1.0, -0.5, 2.0, 0.0])
     rel = _agent(state_features="relative")
     np.testing.assert_allclose(rel.state(np.array([2.0, -1.0]), np.array([4.0, 0.0])), [1.0, 0.5])
-    both = _agent(state_features="both")
-    assert both.state_dim == 6 and both.act(np.zeros(2), np.ones(2)).shape == (6,)
     with pytest.raises(ValueError, match="state_features"):
         SACConfig(state_features="absolute")
 
@@ -178,161 +185,67 @@ def test_loading_a_mismatched_agent_fails_clearly():
         SACAgent({"learning_rate": 1e-3})
 
 
-@pytest.mark.parametrize("features, mean_reg, frame, per_dim", [
-    ("paper", 0.0, "env", False), ("relative", 0.0, "env", False), ("relative", 0.05, "env", False),
-    ("relative", 0.0, "target", False), ("relative", 0.0, "aligned", False), ("relative", 0.0, "aligned", True),
-    ("relative", 0.0, "aligned", "smooth"), ("relative", 0.0, "aligned", "distance")])
-def test_hand_written_gradients_match_autograd(features, mean_reg, frame, per_dim):
-    smooth = 0.7 if per_dim in ("smooth", "distance") else 0.0
-    actor_input = "distance" if per_dim == "distance" else "state"
-    per_dim = bool(per_dim)
-    import copy
+@pytest.mark.parametrize("features, frame, per_dim, auto_entropy", [
+    ("paper", "env", False, True), ("relative", "env", False, False), ("relative", "aligned", False, True),
+    ("relative", "aligned", True, True)])
+def test_hand_written_update_matches_the_autograd_reference(features, frame, per_dim, auto_entropy):
+    from atomlib.agent import sac_reference
 
-    margin = 0.1 if frame == "aligned" else 0.0
     te = (-3.0, -2.0, -4.0, -1.0, -0.5, -0.7) if per_dim else None
-    ag = _agent(seed=7, hidden_sizes=(24, 16), state_features=features, mean_reg=mean_reg, action_frame=frame,
-                frame_margin=margin, target_entropy_per_dim=te, smooth_reg=smooth, actor_input=actor_input)
-    if per_dim:  # distinct coefficients per component, so that a mix-up would show
-        ag.log_alpha = torch.log(torch.tensor([0.3, 0.1, 0.05, 0.2, 0.6, 0.02]))
-    for _ in range(3):
-        ag.update(_batch(seed=1))  # away from the initialisation
+    fast, ref = (_agent(seed=7, hidden_sizes=(24, 16), state_features=features, action_frame=frame,
+                        frame_margin=0.1 if frame == "aligned" else 0.0, target_entropy_per_dim=te,
+                        auto_entropy=auto_entropy) for _ in range(2))
+    for ag in (fast, ref):
+        if per_dim:  # distinct coefficients per component, so that a mix-up would show
+            ag.log_alpha.copy_(torch.log(torch.tensor([0.3, 0.1, 0.05, 0.2, 0.6, 0.02])))
+        for _ in range(3):
+            ag.update(_batch(seed=1))  # away from the initialisation, the same steps for both
     b = _batch(n=40, seed=2)
-    gen_state = ag.torch_gen.get_state()
-    actor, critic, target = (copy.deepcopy(m) for m in (ag.actor, ag.critic, ag.critic_target))
-    for m in (actor, critic):
-        m.requires_grad_(True)
-    alpha = ag.log_alpha.exp().clone()
-    got = []
-
-    def capture(layers, grads):
-        got.append([g.clone() for pair in grads for g in pair])
-
-    ag._set_grads = capture
-    ag.update(b)
-    # the same losses through autograd, with the same noise draws
-    B = len(b.reward)
-    s = torch.from_numpy(ag.state(b.observation, b.desired_goal))
-    s2 = torch.from_numpy(ag.state(b.next_observation, b.desired_goal))
-    g = torch.Generator().set_state(gen_state)
-    if actor_input == "state":
-        x, x2 = s, s2
-    else:  # the actor sees |target - adatom| / 2 nm only
-        x = torch.from_numpy(np.linalg.norm(b.desired_goal - b.observation, axis=1, keepdims=True) / 2.0)
-        x2 = torch.from_numpy(np.linalg.norm(b.desired_goal - b.next_observation, axis=1, keepdims=True) / 2.0)
-        assert x.shape == (B, 1) and ag.actor_dim == 1
-    mean, log_std = actor(torch.cat([x, x2]))
-    eps = torch.randn(mean.shape, generator=g)
-    s_near = x + 0.05 * torch.randn(x.shape, generator=g)  # smooth_sigma_nm 0.1 / obs_scale_nm 2
-    u = mean + log_std.exp() * eps
-    squashed = torch.tanh(u)
-    logp_dim = torch.distributions.Normal(mean, log_std.exp()).log_prob(u) - torch.log1p(-squashed.pow(2) + 1e-12)
-    logp = (logp_dim * alpha).sum(-1) if per_dim else alpha * logp_dim.sum(-1)  # the entropy bonus α log π
-    act, a = squashed, torch.from_numpy(b.action)
-    if frame != "env":
-        # an independent reference: explicit 2x2 matrices per row, env = clamp(off + M t), critic sees M^-1 (env - off)
-        def mats(o, gl):
-            d = torch.from_numpy(gl - o)
-            n = d.norm(dim=1, keepdim=True)
-            u = d / n if frame == "aligned" else torch.tensor([[1.0, 0.0]]).expand(len(d), 2)
-            R = torch.stack([torch.stack([u[:, 0], -u[:, 1]], 1), torch.stack([u[:, 1], u[:, 0]], 1)], 1)
-            M = torch.zeros(len(d), 6, 6)
-            M[:, 0:2, 0:2], M[:, 2:4, 2:4] = (1 + margin) * R, 0.25 * R
-            M[:, 4, 4] = M[:, 5, 5] = 1 + margin
-            off = torch.zeros(len(d), 6)
-            off[:, 2:4] = d / 2.0
-            return M, off
-        M1, off1 = mats(b.observation, b.desired_goal)
-        M2, off2 = mats(b.next_observation, b.desired_goal)
-        M, off = torch.cat([M1, M2]), torch.cat([off1, off2])
-        raw = off + (M @ squashed.unsqueeze(-1)).squeeze(-1)
-        assert (raw.abs() > 1).any()  # the clipped rows' gradient is checked too
-        act = torch.linalg.solve(M, (raw.clamp(-1, 1) - off).unsqueeze(-1)).squeeze(-1)
-        a = torch.linalg.solve(M1, (a - off1).unsqueeze(-1)).squeeze(-1)
-    with torch.no_grad():
-        y = torch.from_numpy(b.reward) + 0.9 * (1 - torch.from_numpy(b.terminated)) * (
-            target(s2, act[B:]).min(0).values - logp[B:])
-    critic_loss = (critic(s, a) - y).pow(2).mean(1).sum()
-    actor_loss = (logp[:B] - critic(s, act[:B]).min(0).values).mean()
-    actor_loss = actor_loss + mean_reg * mean[:B].pow(2).sum(-1).mean()
-    if smooth:
-        actor_loss = actor_loss + smooth * (mean[:B] - actor(s_near)[0]).pow(2).sum(-1).mean()
-    ref_c = torch.autograd.grad(critic_loss, list(critic.parameters()))
-    ref_a = torch.autograd.grad(actor_loss, list(actor.parameters()))
-    for mine, ref in ((got[0], ref_c), (got[1], ref_a)):  # critic, then actor
-        assert len(mine) == len(ref)
-        for m, r in zip(mine, ref):
-            np.testing.assert_allclose(m.numpy(), r.numpy(), rtol=2e-3, atol=2e-5)
+    if frame == "aligned":  # some rows are clipped to the box, so that their zero gradient is checked too
+        off, rot = fast.frame.at(b.observation, b.desired_goal)
+        _, raw = fast.frame.to_env(np.ones((40, 6), np.float32), off, rot)
+        assert (np.abs(raw) > 1).any()
+    out_fast, out_ref = fast.update(b), sac_reference.update(ref, b)
+    for k in out_fast:
+        assert out_fast[k] == pytest.approx(out_ref[k], rel=1e-4, abs=1e-6), k
+    pairs = [*zip(fast.actor.parameters(), ref.actor.parameters()), *zip(fast.critic.parameters(),
+             ref.critic.parameters()), (fast.log_alpha, ref.log_alpha)]
+    for p, q in pairs:  # the same gradients ...
+        if p.grad is None:
+            assert q.grad is None and not auto_entropy
+            continue
+        np.testing.assert_allclose(p.grad.numpy(), q.grad.numpy(), rtol=2e-3, atol=2e-5)
+    for p, q in [*pairs, *zip(fast.critic_target.parameters(), ref.critic_target.parameters())]:  # ... and step
+        np.testing.assert_allclose(p.detach().numpy(), q.detach().numpy(), rtol=1e-5, atol=1e-6)
+    assert fast.n_updates == ref.n_updates == 4
+    x = (np.array([0.3, 0.1]), np.array([-1.0, 1.2]))
+    np.testing.assert_allclose(fast.act(*x, deterministic=True), ref.act(*x, deterministic=True), atol=1e-5)
 
 
-def test_reexplore_raises_the_entropy_target_and_alpha_then_restores_the_target():
-    c = SACConfig(hidden_sizes=(8,), init_alpha=0.1, target_entropy=-18.0, reexplore_target_entropy=-6.0)
-    ag = SACAgent(c, seed=0)
+def test_reexplore_raises_alpha_to_its_initial_value_and_never_lowers_it():
+    ag = _agent(init_alpha=0.1)
     with torch.no_grad():
         ag.log_alpha.fill_(math.log(0.005))  # tuned down, as after a long stationary run
-    ag.reexplore(True)
-    assert ag.target_entropy == -6.0 and ag.alpha == pytest.approx(0.1)
-    st = ag.state_dict()
-    ag2 = SACAgent(c, seed=1)
-    ag2.load_state_dict(st)
-    assert ag2.target_entropy == -6.0  # a resumed run keeps re-exploring
-    ag.reexplore(False)
-    assert ag.target_entropy == -18.0 and ag.alpha == pytest.approx(0.1)  # α is left to its loss
+    ag.reexplore()
+    assert ag.alpha == pytest.approx(0.1) and ag.target_entropy == -6.0
     with torch.no_grad():
         ag.log_alpha.fill_(math.log(0.5))
-    ag.reexplore(True)
-    assert ag.alpha == pytest.approx(0.5)  # never lowered
+    ag.reexplore()
+    assert ag.alpha == pytest.approx(0.5)
 
 
-def test_reset_actor_reinitialises_the_actor_and_its_adam_moments_only():
-    c = SACConfig(hidden_sizes=(16,), reexplore_reset_actor=True)
-    ag = SACAgent(c, seed=0)
-    rng = np.random.default_rng(0)
-    n = 32
-    batch = Batch(rng.normal(size=(n, 2)).astype(np.float32), rng.normal(size=(n, 2)).astype(np.float32),
-                  rng.uniform(-1, 1, (n, 6)).astype(np.float32), rng.normal(size=n).astype(np.float32),
-                  rng.normal(size=(n, 2)).astype(np.float32), np.zeros(n, np.float32), n)
-    for _ in range(3):
-        ag.update(batch)
-    actor_before = [p.clone() for p in ag.actor.parameters()]
-    critic_before = [p.clone() for p in ag.critic.parameters()]
-    a_before = ag.act(np.zeros(2), np.ones(2), deterministic=True)
-    ag.reexplore(True)
-    assert all(not torch.equal(p, q) for p, q in zip(ag.actor.parameters(), actor_before))
-    assert all(torch.equal(p, q) for p, q in zip(ag.critic.parameters(), critic_before))
-    assert all(p not in ag.optimizer.state for p in ag.actor.parameters())
-    assert all(p in ag.optimizer.state for p in ag.critic.parameters())
-    assert not np.allclose(ag.act(np.zeros(2), np.ones(2), deterministic=True), a_before)  # the snapshot follows
-    ag.update(batch)  # Adam starts the actor's moments afresh
-    assert all(p in ag.optimizer.state for p in ag.actor.parameters())
-
-
-def test_target_frame_puts_the_tip_end_on_the_target_plus_a_bounded_offset():
-    ag = _agent(action_frame="target", end_residual_nm=0.5)
-    obs, goal = np.array([0.1, -0.2]), np.array([1.0, 0.5])
-    for _ in range(50):
-        a = ag.act(obs, goal)
-        assert np.all(np.abs(a) <= 1)
-        end_nm = a[2:4] * 2.0  # env: ±1 = ±2 nm relative to the adatom
-        assert np.all(np.abs(end_nm - (goal - obs)) <= 0.5 + 1e-5)
-    det = ag.act(obs, goal, deterministic=True)
-    with torch.no_grad():
-        mean, _ = ag.actor(torch.from_numpy(ag.state(obs[None], goal[None])))
-    t = np.tanh(mean.numpy()[0])
-    np.testing.assert_allclose(det[[0, 1, 4, 5]], t[[0, 1, 4, 5]], atol=1e-6)
-    np.testing.assert_allclose(det[2:4], (goal - obs) / 2.0 + 0.25 * t[2:4], atol=1e-6)
-    # a target beyond the box: the action is clipped, never outside [-1, 1]
-    far = ag.act(obs, np.array([2.5, -2.5]), deterministic=True)
-    assert far[2] == 1.0 and far[3] == -1.0
-
-
-def test_target_frame_refuses_an_env_with_another_tip_end_range():
+def test_the_aligned_frame_reads_the_tip_end_range_from_the_env():
     from atomlib.agent import Trainer
     from atomlib.env import AtomManipulationEnv
 
     env = AtomManipulationEnv(tip="tip1", sim_seed=0, fast=True, end_range_nm=3.0)
+    tr = Trainer(env, SACConfig(hidden_sizes=(8,), action_frame="aligned"), seed=0)
+    obs, goal = np.array([0.1, -0.2]), np.array([1.0, 0.5])
+    a = tr.agent.act(obs, goal, deterministic=True)
+    end_nm = a[2:4] * 3.0  # env: ±1 = ±3 nm relative to the adatom
+    assert np.linalg.norm(end_nm - (goal - obs)) <= 0.5 * math.sqrt(2) + 1e-5  # the target ± end_residual_nm
     with pytest.raises(ValueError, match="end_range_nm"):
-        Trainer(env, SACConfig(hidden_sizes=(8,), action_frame="target"), seed=0)
-    Trainer(env, SACConfig(hidden_sizes=(8,), action_frame="target", end_range_nm=3.0), seed=0)
+        SACAgent(SACConfig(action_frame="aligned"), seed=0)
 
 
 def test_aligned_frame_turns_start_and_end_offset_with_the_target_direction():
@@ -350,7 +263,9 @@ def test_aligned_frame_turns_start_and_end_offset_with_the_target_direction():
         np.testing.assert_allclose(a[2:4], (goal - obs) / 2.0 + 0.25 * (R @ t[2:4]), atol=1e-6)
         np.testing.assert_allclose(a[4:], t[4:], atol=1e-6)
     # the critic's view of an env action inverts the frame exactly (unclipped)
-    off, rot = ag.frame(obs[None], goal[None])
+    off, rot = ag.frame.at(obs[None], goal[None])
     tt = np.array([[0.2, -0.3, 0.5, -0.7, 0.1, 0.9]], np.float32)
-    env, _ = ag._apply_frame(tt, off, rot)
-    np.testing.assert_allclose(ag._unapply_frame(env, off, rot), tt, atol=1e-6)
+    env, _ = ag.frame.to_env(tt, off, rot)
+    np.testing.assert_allclose(ag.frame.to_frame(env, off, rot), tt, atol=1e-6)
+    far = ag.act(obs, np.array([2.5, -2.5]), deterministic=True)  # a target beyond the box: clipped
+    assert np.all(np.abs(far) <= 1) and far[2] == 1.0 and far[3] == -1.0

@@ -1,9 +1,11 @@
 """The training loop: learning on a toy env, the episode log, checkpoints, exact resume, tip schedules."""
 
 import json
+import math
 
 import numpy as np
 import pytest
+import torch
 
 from atomlib.agent import (
     CheckpointError,
@@ -13,12 +15,14 @@ from atomlib.agent import (
     load_agent,
     parse_tip_schedule,
 )
+from atomlib.agent.reexplore import performance_dropped
 from atomlib.agent.toy import PointReachEnv
-from atomlib.agent.train import performance_dropped, rolling_metrics
+from atomlib.agent.train import rolling_metrics
 from atomlib.data import read_episode_log
 from atomlib.env import AtomManipulationEnv
 
-SMALL = {"hidden_sizes": (32, 32), "checkpoint_every": 5}
+SMALL = {"hidden_sizes": (32, 32)}
+CK = 5  # checkpoint_every of the run-folder tests
 
 
 # -- pure helpers -------------------------------------------------------------------------------------------
@@ -59,39 +63,42 @@ def test_performance_dropped():
 
 
 def test_a_success_drop_starts_and_ends_a_reexploration(tmp_path):
-    cfg = SACConfig(hidden_sizes=(8,), init_alpha=0.1, target_entropy=-18.0, ere=False, ere_c_min=2, reexplore_drop=0.3,
-                    reexplore_window=10, reexplore_episodes=5, reexplore_target_entropy=-6.0, reexplore_ere=True,
-                    checkpoint_every=1000)
-    tr = Trainer(PointReachEnv(), cfg, seed=0, out_dir=tmp_path / "run")
+    cfg = SACConfig(hidden_sizes=(8,), init_alpha=0.1, ere=False, reexplore_drop=0.3, reexplore_window=10,
+                    reexplore_episodes=5)
+    tr = Trainer(PointReachEnv(), cfg, seed=0, out_dir=tmp_path / "run", checkpoint_every=1000)
     tr.run(3, progress=False)  # fills the buffer; too few episodes for a drop
-    assert not tr.reexploring
-    windows = []
-    sample = tr.buffer.sample
-    tr.buffer.sample = lambda *a, window, **kw: windows.append(window) or sample(*a, window=window, **kw)
-    tr._learn(20)
-    assert set(windows) == {len(tr.buffer)}  # ere=False: the whole buffer
+    rx = tr.reexploration
+    assert not rx.active
+    with torch.no_grad():
+        tr.agent.log_alpha.fill_(math.log(0.005))  # tuned down, as after a long stationary run
     tr.history["success"] = [True] * 20 + [False] * 3
-    tr.episode = 23
-    tr._watch_performance()
-    assert not tr.reexploring and tr.agent.target_entropy == -18.0
+    assert not rx.after_episode(tr.history["success"], 23) and not rx.active
     tr.history["success"].append(False)
-    tr.episode = 24
-    tr._watch_performance()  # rolling-10 = 0.6 < 1.0 − 0.3
-    assert tr.reexploring and tr.reexplorations == [24] and tr.agent.target_entropy == cfg.reexplore_target_entropy
-    # while re-exploring the updates use ERE's windows (ere=False otherwise): fewer distinct old transitions
-    windows.clear()
-    tr._learn(20)
-    assert max(windows) == len(tr.buffer) and min(windows) == cfg.ere_c_min  # ERE: from all down to c_min
-    for tr.episode in range(25, 29):
-        tr._watch_performance()
-        assert tr.reexploring
-    tr.save()
-    tr2 = Trainer(PointReachEnv(), cfg, seed=0, out_dir=tmp_path / "run", resume=True)
-    assert tr2.reexploring and tr2.reexplorations == [24] and tr2.agent.target_entropy == cfg.reexplore_target_entropy
-    tr.episode = 29
+    assert rx.after_episode(tr.history["success"], 24)  # rolling-10 = 0.6 < 1.0 − 0.3
+    assert rx.active and rx.starts == [24]
+    for e in range(25, 29):
+        assert not rx.after_episode(tr.history["success"], e) and rx.active  # no new one while it lasts
     tr.history["error_nm"] = [0.1] * len(tr.history["success"])
-    tr._watch_performance()  # 5 episodes on: back to the usual target
-    assert not tr.reexploring and tr.agent.target_entropy == -18.0 and tr.summary()["reexplorations"] == [24]
+    tr.episode = 28
+    tr.save()
+    tr2 = Trainer(PointReachEnv(), cfg, seed=0, out_dir=tmp_path / "run", resume=True, checkpoint_every=1000)
+    assert tr2.reexploration.active and tr2.reexploration.starts == [24]
+    assert not rx.after_episode(tr.history["success"], 29)  # 5 episodes on: over
+    assert not rx.active and tr.summary()["reexplorations"] == [24]
+
+
+def test_a_started_reexploration_raises_alpha_to_its_initial_value_never_lowers_it():
+    tr = Trainer(PointReachEnv(), SACConfig(hidden_sizes=(8,), init_alpha=0.1, reexplore_drop=0.3), seed=0)
+    tr.run(1, progress=False)
+    with torch.no_grad():
+        tr.agent.log_alpha.fill_(math.log(0.005))  # tuned down, as after a long stationary run
+    tr.reexploration.after_episode = lambda success, episodes_done: True  # the drop is seen after this episode
+    tr.run_episode()
+    assert tr.agent.alpha == pytest.approx(0.1)
+    with torch.no_grad():
+        tr.agent.log_alpha.fill_(math.log(0.5))
+    tr.agent.reexplore()
+    assert tr.agent.alpha == pytest.approx(0.5)  # never lowered
 
 
 def test_forgetting_samples_only_what_came_after_the_watched_window():
@@ -101,25 +108,19 @@ def test_forgetting_samples_only_what_came_after_the_watched_window():
     windows = []
     sample = tr.buffer.sample
     tr.buffer.sample = lambda *a, window, **kw: windows.append(window) or sample(*a, window=window, **kw)
-    tr.reexplorations = [5]  # the window watched for it began at episode 3
+    tr._learn(4)
+    assert set(windows) == {len(tr.buffer)}  # no re-exploration yet: the whole buffer
+    windows.clear()
+    tr.reexploration.starts = [5]  # the window watched for it began at episode 3
     tr._learn(4)
     assert set(windows) == {sum(tr.history["steps"][3:]) + 4} and max(windows) < len(tr.buffer)
-
-
-def test_reexploration_can_run_more_update_rounds():
-    cfg = SACConfig(hidden_sizes=(8,), updates_per_step=2, reexplore_drop=0.3, reexplore_updates_per_step=5)
-    tr = Trainer(PointReachEnv(), cfg, seed=0)
-    tr.run(2, progress=False)
-    assert tr._learn(3) == 6
-    tr.reexploring = True
-    assert tr._learn(3) == 15
 
 
 def test_reexploration_is_off_by_default_and_never_triggers_when_off():
     tr = Trainer(PointReachEnv(), SACConfig(hidden_sizes=(8,)), seed=0)
     tr.history["success"] = [True] * 100 + [False] * 100
-    tr._watch_performance()
-    assert not tr.reexploring and tr.reexplorations == []
+    assert not tr.reexploration.after_episode(tr.history["success"], 200)
+    assert not tr.reexploration.active and tr.reexploration.starts == []
 
 
 # -- learning ---------------------------------------------------------------------------------------------
@@ -145,7 +146,7 @@ def _env(seed=0):
 
 
 def test_log_has_one_row_per_manipulation(tmp_path):
-    tr = Trainer(_env(), SACConfig(**SMALL), seed=0, out_dir=tmp_path / "run", durable=False)
+    tr = Trainer(_env(), SACConfig(**SMALL), checkpoint_every=CK, seed=0, out_dir=tmp_path / "run", durable=False)
     out = tr.run(6, progress=False)
     df = read_episode_log(tmp_path / "run" / "log")
     assert len(df) == sum(tr.history["steps"]) and sorted(df["episode"].unique()) == list(range(6))
@@ -163,24 +164,24 @@ def test_log_has_one_row_per_manipulation(tmp_path):
 
 
 def test_a_second_run_into_the_same_folder_is_refused(tmp_path):
-    Trainer(_env(), SACConfig(**SMALL), out_dir=tmp_path, durable=False).run(2, progress=False)
+    Trainer(_env(), SACConfig(**SMALL), checkpoint_every=CK, out_dir=tmp_path, durable=False).run(2, progress=False)
     with pytest.raises(ValueError, match="already holds"):
-        Trainer(_env(), SACConfig(**SMALL), out_dir=tmp_path, durable=False)
+        Trainer(_env(), SACConfig(**SMALL), checkpoint_every=CK, out_dir=tmp_path, durable=False)
 
 
 def test_resume_repeats_the_uninterrupted_run_exactly(tmp_path):
-    full = Trainer(_env(), SACConfig(**SMALL), seed=4, out_dir=tmp_path / "a", durable=False)
+    full = Trainer(_env(), SACConfig(**SMALL), checkpoint_every=CK, seed=4, out_dir=tmp_path / "a", durable=False)
     full.run(12, progress=False)
-    part = Trainer(_env(), SACConfig(**SMALL), seed=4, out_dir=tmp_path / "b", durable=False)
+    part = Trainer(_env(), SACConfig(**SMALL), checkpoint_every=CK, seed=4, out_dir=tmp_path / "b", durable=False)
     part.run(7, progress=False)  # checkpoints at 5 and at the end (7)
     # throw away the end-of-run checkpoint: continue from episode 5 as after a crash at 7
     import shutil
 
     shutil.copy(tmp_path / "a" / "checkpoint.pt", tmp_path / "a_ck12.pt")
-    ck5 = Trainer(_env(), SACConfig(**SMALL), seed=4, out_dir=tmp_path / "c", durable=False)
+    ck5 = Trainer(_env(), SACConfig(**SMALL), checkpoint_every=CK, seed=4, out_dir=tmp_path / "c", durable=False)
     ck5.run(5, progress=False)
     shutil.copy(tmp_path / "c" / "checkpoint.pt", tmp_path / "b" / "checkpoint.pt")
-    resumed = Trainer(_env(), SACConfig(**SMALL), seed=4, out_dir=tmp_path / "b", resume=True, durable=False)
+    resumed = Trainer(_env(), SACConfig(**SMALL), checkpoint_every=CK, seed=4, out_dir=tmp_path / "b", resume=True, durable=False)
     assert resumed.episode == 5
     resumed.run(12, progress=False)
     assert resumed.history == full.history
@@ -196,7 +197,7 @@ def test_resume_repeats_the_uninterrupted_run_exactly(tmp_path):
 
 
 def test_tip_schedule_switches_the_tip_without_resetting_the_agent(tmp_path):
-    tr = Trainer(_env(), SACConfig(**SMALL), seed=0, tip_schedule="0:tip2,3:tip3", out_dir=tmp_path, durable=False)
+    tr = Trainer(_env(), SACConfig(**SMALL), checkpoint_every=CK, seed=0, tip_schedule="0:tip2,3:tip3", out_dir=tmp_path, durable=False)
     tr.run(3, progress=False)
     n_updates = tr.agent.n_updates
     tr.run(5, progress=False)
@@ -205,15 +206,15 @@ def test_tip_schedule_switches_the_tip_without_resetting_the_agent(tmp_path):
     df = read_episode_log(tmp_path / "log")
     assert df.groupby("episode")["tip"].first().tolist() == tr.history["tip"]
     with pytest.raises(ValueError, match="set_tip"):
-        Trainer(PointReachEnv(), SACConfig(**SMALL), tip_schedule="2:tip2")
+        Trainer(PointReachEnv(), SACConfig(**SMALL), checkpoint_every=CK, tip_schedule="2:tip2")
 
 
 def test_resume_keeps_the_tip_schedule_state(tmp_path):
-    full = Trainer(_env(), SACConfig(**SMALL), seed=1, tip_schedule="0:tip1,7:tip3")
+    full = Trainer(_env(), SACConfig(**SMALL), checkpoint_every=CK, seed=1, tip_schedule="0:tip1,7:tip3")
     full.run(10, progress=False)
-    part = Trainer(_env(), SACConfig(**SMALL), seed=1, tip_schedule="0:tip1,7:tip3", out_dir=tmp_path, durable=False)
+    part = Trainer(_env(), SACConfig(**SMALL), checkpoint_every=CK, seed=1, tip_schedule="0:tip1,7:tip3", out_dir=tmp_path, durable=False)
     part.run(5, progress=False)
-    again = Trainer(_env(), SACConfig(**SMALL), seed=1, tip_schedule="0:tip1,7:tip3", out_dir=tmp_path, resume=True,
+    again = Trainer(_env(), SACConfig(**SMALL), checkpoint_every=CK, seed=1, tip_schedule="0:tip1,7:tip3", out_dir=tmp_path, resume=True,
                     durable=False)
     again.run(10, progress=False)
     assert again.history == full.history and again.history["tip"][-1] == "tip3"
@@ -221,16 +222,16 @@ def test_resume_keeps_the_tip_schedule_state(tmp_path):
 
 # -- bad checkpoints ------------------------------------------------------------------------------------------
 def test_corrupt_or_mismatched_checkpoints_fail_clearly(tmp_path):
-    Trainer(_env(), SACConfig(**SMALL), out_dir=tmp_path / "r", durable=False).run(5, progress=False)
+    Trainer(_env(), SACConfig(**SMALL), checkpoint_every=CK, out_dir=tmp_path / "r", durable=False).run(5, progress=False)
     with pytest.raises(CheckpointError, match="config.hidden_sizes: saved \\[32, 32\\], now \\[16, 16\\]"):
-        Trainer(_env(), SACConfig(hidden_sizes=(16, 16), checkpoint_every=5), out_dir=tmp_path / "r", resume=True)
+        Trainer(_env(), SACConfig(hidden_sizes=(16, 16)), checkpoint_every=CK, out_dir=tmp_path / "r", resume=True)
     with pytest.raises(CheckpointError, match="seed"):
-        Trainer(_env(), SACConfig(**SMALL), seed=9, out_dir=tmp_path / "r", resume=True)
+        Trainer(_env(), SACConfig(**SMALL), checkpoint_every=CK, seed=9, out_dir=tmp_path / "r", resume=True)
     ck = tmp_path / "r" / "checkpoint.pt"
     data = ck.read_bytes()
     ck.write_bytes(data[: len(data) // 2])  # truncated, as by a full disk
     with pytest.raises(CheckpointError, match="corrupt"):
-        Trainer(_env(), SACConfig(**SMALL), out_dir=tmp_path / "r", resume=True)
+        Trainer(_env(), SACConfig(**SMALL), checkpoint_every=CK, out_dir=tmp_path / "r", resume=True)
     with pytest.raises(CheckpointError, match="corrupt"):
         load_agent(ck)
     with pytest.raises(CheckpointError, match="no checkpoint"):
@@ -242,8 +243,40 @@ def test_corrupt_or_mismatched_checkpoints_fail_clearly(tmp_path):
         load_agent(tmp_path / "other.pt")
 
 
+def test_a_run_saved_with_the_earlier_config_fields_resumes_exactly_or_fails_naming_the_option(tmp_path):
+    from atomlib.agent.checkpoint import load_checkpoint, save_checkpoint
+    from atomlib.agent.sac import REMOVED_FIELDS
+
+    cfg = SACConfig.recommended(hidden_sizes=(32, 32))
+    full = Trainer(_env(), cfg, seed=2)
+    full.run(8, progress=False)
+    Trainer(_env(), cfg, seed=2, out_dir=tmp_path, durable=False, checkpoint_every=CK).run(5, progress=False)
+
+    def write_as_earlier_version(**config):
+        # the fields an earlier atomlib stored: the removed options, checkpoint_every, end_range_nm in the config
+        legacy = {**REMOVED_FIELDS, "checkpoint_every": 5, "end_range_nm": 2.0, **config}
+        run = json.loads((tmp_path / "run.json").read_text())
+        run["config"].update(legacy)
+        (tmp_path / "run.json").write_text(json.dumps(run))
+        ck = load_checkpoint(tmp_path)
+        ck["config"].update(legacy)
+        ck["run"]["config"].update(legacy)
+        ck["agent"].pop("end_range_nm", None)
+        save_checkpoint(tmp_path, {k: v for k, v in ck.items() if k not in ("format", "version")}, durable=False)
+
+    write_as_earlier_version()
+    agent, _ = load_agent(tmp_path)
+    assert agent.frame is not None and agent.frame.end_range_nm == 2.0
+    resumed = Trainer(_env(), cfg, seed=2, out_dir=tmp_path, resume=True, durable=False)
+    resumed.run(8, progress=False)
+    assert resumed.history == full.history
+    write_as_earlier_version(mean_reg=1e-3)
+    with pytest.raises(CheckpointError, match="mean_reg = 0.001: this option was removed"):
+        Trainer(_env(), cfg, seed=2, out_dir=tmp_path, resume=True, durable=False)
+
+
 def test_load_agent_gives_the_trained_policy(tmp_path):
-    tr = Trainer(_env(), SACConfig(**SMALL), out_dir=tmp_path, durable=False)
+    tr = Trainer(_env(), SACConfig(**SMALL), checkpoint_every=CK, out_dir=tmp_path, durable=False)
     tr.run(5, progress=False)
     agent, run = load_agent(tmp_path)
     assert run["episodes_done"] == 5
@@ -254,7 +287,7 @@ def test_load_agent_gives_the_trained_policy(tmp_path):
 def test_same_seed_same_run_different_seed_different_run():
     runs = []
     for seed in (3, 3, 4):
-        tr = Trainer(_env(seed), SACConfig(**SMALL), seed=seed)
+        tr = Trainer(_env(seed), SACConfig(**SMALL), checkpoint_every=CK, seed=seed)
         tr.run(4, progress=False)
         runs.append((tr.history, [p.detach().clone() for p in tr.agent.actor.parameters()]))
     assert runs[0][0] == runs[1][0] and all((p == q).all() for p, q in zip(runs[0][1], runs[1][1]))

@@ -1,7 +1,8 @@
 """The learning agent: soft actor-critic with Hindsight Experience Replay and Emphasizing Recent Experience.
 
-``sac`` holds the configuration and the networks, ``replay`` the buffer with HER and ERE, ``train`` the loop,
-checkpoints and resume, ``checkpoint`` the file format.
+``sac`` holds the configuration and the agent (``networks`` its MLPs, ``frame`` the aligned action frame,
+``sac_reference`` the same update through autograd), ``replay`` the buffer with HER and ERE, ``train`` the loop,
+checkpoints and resume, ``reexplore`` the reaction to a drop in success, ``checkpoint`` the file format.
 """
 
 from atomlib.agent.checkpoint import CheckpointError, load_checkpoint, save_checkpoint

@@ -4,7 +4,7 @@ A checkpoint holds everything :class:`~atomlib.agent.train.Trainer` needs to con
 networks, optimisers and log α, the replay buffer, every random state (the agent's numpy and torch generators,
 torch's global generator, the env's ``np_random`` and, for a picklable backend such as the simulator, the whole
 simulated microscope), the episode counter, the per-episode history and the re-exploration state (its start
-episodes, whether one is on, and the agent's current entropy target).
+episodes and whether one is on).
 
 The container is read with ``torch.load(weights_only=True)`` (tensors, numbers, strings, bytes, lists, dicts),
 so a damaged or foreign file cannot run code while it is being opened. The simulator's state inside it is a

@@ -4,23 +4,23 @@ The one configuration of the agent is :class:`SACConfig` (SAC, HER, ERE and the 
 default written once: the paper's); :meth:`SACConfig.recommended` applies atomlib's measured improvements
 (:data:`RECOMMENDED`). :class:`SACAgent` holds the networks, the Adam optimiser, log α and the agent's random
 generators; :meth:`SACAgent.update` is one gradient step on a minibatch from
-:class:`~atomlib.agent.replay.ReplayBuffer`.
+:class:`~atomlib.agent.replay.ReplayBuffer`. :mod:`atomlib.agent.sac_reference` is the same update written with
+autograd, the specification this one is tested against.
 
 The agent's input is, by default, the paper's 4-D state (adatom x, y and target x, y, nm relative to the
 episode's start); ``state_features="relative"`` uses target − adatom instead. Either is divided by 2 nm, as the
 paper's code did, so that the inputs are of order one.
 
 Speed (a method developer runs thousands of episodes, on a CPU): the twin critics are one batched module (one
-matmul per layer for both), the gradients of these small ReLU MLPs are written out by hand (checked against
-autograd in the tests) instead of recording an autograd graph per update, Adam is the fused kernel, the target
-networks move with one ``torch._foreach_lerp_``, and action selection runs the actor in numpy on a weight snapshot
-(a 1-row torch forward costs more in dispatch than in arithmetic).
+matmul per layer for both), the gradients of these small ReLU MLPs are written out by hand instead of recording
+an autograd graph per update (``benchmarks/bench_update.py`` measures the difference), Adam is the fused kernel,
+the target networks move with one ``torch._foreach_lerp_``, and action selection runs the actor in numpy on a
+weight snapshot (a 1-row torch forward costs more in dispatch than in arithmetic).
 """
 
 from __future__ import annotations
 
 import copy
-import itertools
 import math
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
@@ -29,9 +29,10 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["Actor", "SACAgent", "SACConfig", "TwinQ"]
+from atomlib.agent.frame import AlignedFrame
+from atomlib.agent.networks import LOG2, Actor, TwinQ, mlp_backward, mlp_forward
 
-LOG2 = math.log(2.0)
+__all__ = ["RECOMMENDED", "REMOVED_FIELDS", "SACAgent", "SACConfig"]
 
 
 @dataclass(frozen=True)
@@ -84,86 +85,34 @@ class SACConfig:
     """Transitions stored before the first update (0: update from the first episode on, as the paper)."""
     obs_scale_nm: float = 2.0
     """The network input is the state in nm divided by this (the paper's code: 2 nm)."""
-    mean_reg: float = 0.0
-    """Weight of an L2 penalty on the actor's pre-tanh mean, mean over the batch of Σ μ² (SAC v1's reference code
-    used 1e-3 on mean and log-std): keeps a mean that no loss pushes (an action that does not matter under the
-    current tip) from drifting deep into tanh's saturation, where its gradient vanishes after a tip change."""
-    smooth_reg: float = 0.0
-    """Weight of a spatial smoothness penalty on the actor (CAPS, Mysore et al. 2021): mean over the batch of
-    Σ (μ(s) − μ(s̃))², s̃ = s + N(0, ``smooth_sigma_nm``²) in the network's input units, μ the pre-tanh mean.
-    The critic's noise otherwise leaves the actor's tip end a bumpy function of the target (±0.05 nm from one
-    direction to the next), which costs precision at the scale of the lattice."""
-    smooth_sigma_nm: float = 0.1
-    """Spread of the neighbouring states s̃ of ``smooth_reg``, nm of the network input before its division by
-    ``obs_scale_nm``."""
-    acting_polyak: float = 0.0
-    """Act with a Polyak average of the actor, updated by this fraction after every update (0: act with the actor
-    itself). Averaging removes the step-to-step jitter of the actor's mean that Adam's steps leave at the scale of
-    the manipulation precision; learning is unchanged (the critic's targets use the actor itself)."""
     state_features: str = "paper"
     """Network input: ``paper`` = (observation, desired goal), the paper's 4-D state; ``relative`` = desired goal −
-    observation (the task is translation invariant); ``both`` = the paper's state and the relative vector."""
-    actor_input: str = "state"
-    """What the actor sees: ``state`` (the critic's input, ``state_features``) or ``distance`` (only |target −
-    adatom| / ``obs_scale_nm``): with ``action_frame="aligned"``, a policy that is the same for every target
-    direction (the critic still sees the direction). The lattice breaks the rotation symmetry only weakly (the
-    tuned fixed policy ignores it), and an actor that cannot tell directions apart cannot make its tip end a bumpy
-    function of them either."""
+    observation (the task is translation invariant)."""
     reexplore_drop: float = 0.0
     """Re-explore when the success rate of the last ``reexplore_window`` episodes falls more than this below the
-    best such rate since the last re-exploration (0 disables; see :func:`atomlib.agent.train.performance_dropped`).
-    A reaction to a performance drop read from the success alone (a tip change is the case it is meant for): an
-    entropy bonus tuned down to a near-deterministic policy leaves the action components that did not matter
-    under the old tip wherever they drifted, and little moves them again. A re-exploration raises α to at least
-    ``init_alpha`` and applies the other ``reexplore_*`` settings."""
+    best such rate since the last re-exploration (0 disables; see :mod:`atomlib.agent.reexplore`). A reaction to
+    a performance drop read from the success alone (a tip change is the case it is meant for): an entropy bonus
+    tuned down to a near-deterministic policy leaves the action components that did not matter under the old tip
+    wherever they drifted, and little moves them again; a re-exploration raises α to at least ``init_alpha``."""
     reexplore_window: int = 50
     """Episodes of the rolling success that :attr:`reexplore_drop` watches."""
     reexplore_episodes: int = 150
-    """How long a re-exploration lasts, episodes (``reexplore_target_entropy``, ``reexplore_ere`` and
-    ``reexplore_updates_per_step`` hold that long; the actor reset and the forgetting are one-off/permanent)."""
-    reexplore_target_entropy: float | None = None
-    """Entropy target while re-exploring, nats; None keeps ``target_entropy``."""
-    reexplore_ere: bool = False
-    """Sample with ERE's recent-experience windows while re-exploring (the paper's reason for ERE: the transitions
-    of the old tip, which no longer hold, fade from the minibatches), even where ``ere`` is False."""
-    reexplore_updates_per_step: int | None = None
-    """``updates_per_step`` while re-exploring (None: unchanged); failing episodes are short, so more rounds let
-    the critic catch up with the new conditions sooner."""
-    reexplore_her_goals: int | None = None
-    """``her_goals`` while re-exploring (None: unchanged; 0: no relabelling). A relabelled goal is where the adatom
-    really stopped, so it counts as a success whatever bias and conductance did: after a tip change that needs
-    other values, those transitions tell the critic they do not matter."""
-    reexplore_reset_actor: bool = False
-    """At a re-exploration, re-initialise the actor (and its Adam moments); the critics keep what they know. A
-    policy whose unneeded action components sit in tanh's saturation gets no gradient to leave it."""
-    reexplore_reset_critic: bool = False
-    """At a re-exploration, re-initialise the critics and their targets (and their Adam moments) too: with
-    ``reexplore_forget`` the agent then learns the new conditions from scratch, from the new transitions only;
-    a critic that learnt the old tip's values unlearns them more slowly than a fresh one learns the new ones."""
+    """How long a re-exploration lasts, episodes (no new one starts within it)."""
     reexplore_forget: bool = False
     """From a re-exploration on, sample only the transitions stored since the watched window began (those of the
     old conditions contradict the new ones: the state does not say which tip made them)."""
     action_frame: str = "env"
     """Coordinates of the actor's tanh outputs (and of the critic's action input). ``env``: the env's normalised
-    action itself (the paper). ``target``: the same, except the tip end (action 2, 3), which becomes an offset from
-    the target within ±``end_residual_nm``: the tip end of a lateral manipulation lies near the target, so the
-    actor learns the small correction (lag, piezo scale) instead of the whole ±2 nm map, and explores where
-    manipulations can succeed. ``aligned``: as ``target``, with tip start and tip-end offset along and across the
-    adatom → target direction, so the correction is the same for every direction (the task's rotation symmetry,
-    broken only by the lattice, which the state still shows). Env action = clip(frame offset + frame map · tanh u),
-    a per-state affine map; the replay buffer stores the env's action, and the critic sees it mapped back into
-    the frame of the (possibly relabelled) goal, so HER needs no change. The entropy is the actor's own."""
+    action itself (the paper). ``aligned``: the tip end is an offset from the target within ±``end_residual_nm``,
+    tip start and offset along and across the adatom → target direction (:mod:`atomlib.agent.frame`). The replay
+    buffer stores the env's action, and the critic sees it mapped back into the frame of the (possibly
+    relabelled) goal, so HER needs no change. The entropy is the actor's own."""
     end_residual_nm: float = 0.5
-    """Half-range of the tip end's offset from the target, nm, with ``action_frame="target"``."""
+    """Half-range of the tip end's offset from the target, nm, with ``action_frame="aligned"``."""
     frame_margin: float = 0.0
-    """With ``action_frame`` ``target`` or ``aligned``: the actor's range for the tip start, bias and conductance
-    is the env's widened by this fraction and then clipped to the box, so that the policy can sit exactly on a
-    limit (a tanh mean never reaches ±1; tip3 needs bias and conductance at their maxima)."""
-    end_range_nm: float = 2.0
-    """The env's tip-end range (``AtomManipulationEnv.end_range_nm``: action ±1 = ±this many nm), with
-    ``action_frame="target"``; the trainer refuses an env whose range differs."""
-    checkpoint_every: int = 50
-    """Write a checkpoint every this many episodes (and at the end of a run)."""
+    """With ``action_frame="aligned"``: the actor's range for the tip start, bias and conductance is the env's
+    widened by this fraction and then clipped to the box, so that the policy can sit exactly on a limit (a tanh
+    mean never reaches ±1; tip3 needs bias and conductance at their maxima)."""
 
     def __post_init__(self) -> None:
         def bad(name: str, allowed: str) -> ValueError:
@@ -181,8 +130,8 @@ class SACConfig:
         if len(hs) < 1 or not all(pos_int(h) for h in hs):
             raise bad("hidden_sizes", "a non-empty sequence of positive integers")
         object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in hs))
-        for name in ("batch_size", "buffer_size", "ere_c_min", "updates_per_step", "checkpoint_every",
-                     "reexplore_window", "reexplore_episodes"):
+        for name in ("batch_size", "buffer_size", "ere_c_min", "updates_per_step", "reexplore_window",
+                     "reexplore_episodes"):
             if not pos_int(getattr(self, name)):
                 raise bad(name, "a positive integer")
         if not (isinstance(self.her_goals, (int, np.integer)) and not isinstance(self.her_goals, bool) and self.her_goals >= 0):
@@ -202,9 +151,6 @@ class SACConfig:
             if not te or not all(finite(v) for v in te):
                 raise bad("target_entropy_per_dim", "None or a non-empty sequence of finite numbers (nats)")
             object.__setattr__(self, "target_entropy_per_dim", tuple(float(v) for v in te))
-            if self.reexplore_target_entropy is not None:
-                raise ValueError("SACConfig.reexplore_target_entropy is for the one-α agent; with "
-                                 "target_entropy_per_dim it must be None")
         lo, hi = self.log_std_bounds
         if not (finite(lo) and finite(hi) and lo < hi):
             raise bad("log_std_bounds", "(low, high) with low < high, both finite")
@@ -219,37 +165,17 @@ class SACConfig:
             raise ValueError(f"SACConfig.batch_size must be <= buffer_size ({self.buffer_size}), got {self.batch_size!r}")
         if not (finite(self.obs_scale_nm) and self.obs_scale_nm > 0):
             raise bad("obs_scale_nm", "a finite number > 0 (nm)")
-        if not (finite(self.mean_reg) and self.mean_reg >= 0):
-            raise bad("mean_reg", "a finite number >= 0")
-        if not (finite(self.smooth_reg) and self.smooth_reg >= 0):
-            raise bad("smooth_reg", "a finite number >= 0")
-        if not (finite(self.smooth_sigma_nm) and self.smooth_sigma_nm > 0):
-            raise bad("smooth_sigma_nm", "a finite number > 0 (nm)")
-        if not (finite(self.acting_polyak) and 0.0 <= self.acting_polyak <= 1.0):
-            raise bad("acting_polyak", "in [0, 1]")
         if not (finite(self.reexplore_drop) and 0.0 <= self.reexplore_drop <= 1.0):
             raise bad("reexplore_drop", "in [0, 1] (0 disables)")
-        if self.reexplore_her_goals is not None and not (
-                isinstance(self.reexplore_her_goals, (int, np.integer)) and not isinstance(self.reexplore_her_goals, bool)
-                and self.reexplore_her_goals >= 0):
-            raise bad("reexplore_her_goals", "None or an integer >= 0")
-        if self.reexplore_updates_per_step is not None and not pos_int(self.reexplore_updates_per_step):
-            raise bad("reexplore_updates_per_step", "None or a positive integer")
-        if self.reexplore_target_entropy is not None and not finite(self.reexplore_target_entropy):
-            raise bad("reexplore_target_entropy", "None or a finite number (nats)")
-        if self.action_frame not in ("env", "target", "aligned"):
-            raise bad("action_frame", "'env', 'target' or 'aligned'")
+        if self.action_frame not in ("env", "aligned"):
+            raise bad("action_frame", "'env' or 'aligned'")
         if not (finite(self.frame_margin) and 0.0 <= self.frame_margin <= 1.0):
             raise bad("frame_margin", "in [0, 1]")
-        for name in ("end_residual_nm", "end_range_nm"):
-            if not (finite(getattr(self, name)) and getattr(self, name) > 0):
-                raise bad(name, "a finite number > 0 (nm)")
-        if self.actor_input not in ("state", "distance"):
-            raise bad("actor_input", "'state' or 'distance'")
-        if self.state_features not in ("paper", "relative", "both"):
-            raise bad("state_features", "'paper', 'relative' or 'both'")
-        for name in ("her", "ere", "auto_entropy", "reexplore_ere", "reexplore_reset_actor", "reexplore_reset_critic",
-                     "reexplore_forget"):
+        if not (finite(self.end_residual_nm) and self.end_residual_nm > 0):
+            raise bad("end_residual_nm", "a finite number > 0 (nm)")
+        if self.state_features not in ("paper", "relative"):
+            raise bad("state_features", "'paper' or 'relative'")
+        for name in ("her", "ere", "auto_entropy", "reexplore_forget"):
             if not isinstance(getattr(self, name), (bool, np.bool_)):
                 raise bad(name, "True or False")
 
@@ -269,17 +195,37 @@ class SACConfig:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> SACConfig:
-        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError`` naming them."""
+        """Inverse of :meth:`to_dict`; unknown keys raise ``ValueError`` naming them.
+
+        A config saved by an earlier atomlib may hold the fields of :data:`REMOVED_FIELDS`: at the value listed
+        there (the agent this version still is) they are dropped, at any other value refused. Its
+        ``checkpoint_every`` (now an argument of the trainer) and ``end_range_nm`` (now read from the env) are
+        dropped.
+        """
+        kw = dict(d)
+        for k in ("checkpoint_every", "end_range_nm"):
+            kw.pop(k, None)
+        for k, kept in REMOVED_FIELDS.items():
+            if k in kw and kw.pop(k) != kept:
+                raise ValueError(f"SACConfig.{k} = {d[k]!r}: this option was removed (benchmarks/RESULTS.md says "
+                                 f"what it did and what was measured); only {kept!r}, its default, can be loaded")
         names = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - names)
+        unknown = sorted(set(kw) - names)
         if unknown:
             raise ValueError(f"unknown SACConfig fields {unknown}; allowed: {sorted(names)}")
-        kw = dict(d)
         for k in ("hidden_sizes", "log_std_bounds", "target_entropy_per_dim"):
             if kw.get(k) is not None:
                 kw[k] = tuple(kw[k])
         return cls(**kw)
 
+
+REMOVED_FIELDS: dict[str, Any] = {
+    "mean_reg": 0.0, "smooth_reg": 0.0, "smooth_sigma_nm": 0.1, "acting_polyak": 0.0, "actor_input": "state",
+    "reexplore_target_entropy": None, "reexplore_ere": False, "reexplore_updates_per_step": None,
+    "reexplore_her_goals": None, "reexplore_reset_actor": False, "reexplore_reset_critic": False,
+}
+"""Options of earlier versions that no measured configuration used, with the value that meant "off"
+(``benchmarks/RESULTS.md`` records each and what was measured)."""
 
 RECOMMENDED: dict[str, Any] = {
     # The task is translation invariant: feeding target − adatom lets every later manipulation of an episode use
@@ -321,113 +267,6 @@ RECOMMENDED: dict[str, Any] = {
 """What :meth:`SACConfig.recommended` changes relative to the paper, and why (measured on the simulator)."""
 
 
-# -- networks -------------------------------------------------------------------------------------------------
-def _uniform_(t: torch.Tensor, bound: float, gen: torch.Generator) -> None:
-    with torch.no_grad():
-        t.uniform_(-bound, bound, generator=gen)
-
-
-class _EnsembleLinear(nn.Module):
-    """E independent linear layers applied as one batched matmul: x (E, B, in) → (E, B, out)."""
-
-    def __init__(self, n: int, d_in: int, d_out: int, gen: torch.Generator) -> None:
-        super().__init__()
-        self.weight = nn.Parameter(torch.empty(n, d_in, d_out))
-        self.bias = nn.Parameter(torch.empty(n, 1, d_out))
-        # nn.Linear's default initialisation (U(±1/√fan_in) for weight and bias), drawn from the agent's generator.
-        _uniform_(self.weight, 1.0 / math.sqrt(d_in), gen)
-        _uniform_(self.bias, 1.0 / math.sqrt(d_in), gen)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return torch.baddbmm(self.bias, x, self.weight)
-
-
-class _MLP(nn.Module):
-    """E parallel MLPs with ReLU between the layers."""
-
-    def __init__(self, n: int, sizes: list[int], gen: torch.Generator) -> None:
-        super().__init__()
-        self.layers = nn.ModuleList(_EnsembleLinear(n, a, b, gen) for a, b in itertools.pairwise(sizes))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        for i, layer in enumerate(self.layers):
-            x = layer(x)
-            if i < len(self.layers) - 1:
-                x = torch.relu(x)
-        return x
-
-
-def _mlp_forward(layers, x: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
-    """Forward through ensemble linear layers with ReLU between; returns the output and each layer's input."""
-    acts = []
-    for i, layer in enumerate(layers):
-        acts.append(x)
-        x = torch.baddbmm(layer.bias, x, layer.weight)
-        if i < len(layers) - 1:
-            x = torch.relu_(x)
-    return x, acts
-
-
-def _mlp_backward(layers, acts: list[torch.Tensor], g: torch.Tensor, *, param_grads: bool = True,
-                  input_grad: bool = False) -> tuple[list[tuple[torch.Tensor, torch.Tensor]], torch.Tensor | None]:
-    """Backpropagate dL/d(output) ``g`` (E, R, out) through :func:`_mlp_forward`'s layers.
-
-    Returns [(dL/dW, dL/db)] per layer (empty unless ``param_grads``) and dL/d(input) (None unless
-    ``input_grad``).
-    """
-    grads: list[tuple[torch.Tensor, torch.Tensor]] = []
-    for i in range(len(layers) - 1, -1, -1):
-        a = acts[i]
-        if param_grads:
-            grads.append((torch.bmm(a.transpose(1, 2), g), g.sum(1, keepdim=True)))
-        if i > 0:
-            # ReLU's backward: pass the gradient where the layer's output a was > 0 (one fused kernel).
-            g = torch.ops.aten.threshold_backward(torch.bmm(g, layers[i].weight.transpose(1, 2)), a, 0.0)
-        elif input_grad:
-            return grads[::-1], torch.bmm(g, layers[i].weight.transpose(1, 2))
-    return grads[::-1], None
-
-
-class TwinQ(nn.Module):
-    """The two soft Q-functions (clipped double-Q), evaluated together. Returns (2, B)."""
-
-    def __init__(self, state_dim: int, action_dim: int, hidden: tuple[int, ...], gen: torch.Generator) -> None:
-        super().__init__()
-        self.net = _MLP(2, [state_dim + action_dim, *hidden, 1], gen)
-
-    def forward(self, state: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        x = torch.cat([state, action], dim=-1)
-        return self.net(x.unsqueeze(0).expand(2, -1, -1)).squeeze(-1)
-
-
-class Actor(nn.Module):
-    """Squashed Gaussian policy: a = tanh(u), u ~ N(μ(s), σ(s)²), in [−1, 1]^action_dim."""
-
-    def __init__(self, state_dim: int, action_dim: int, hidden: tuple[int, ...], log_std_bounds: tuple[float, float],
-                 gen: torch.Generator) -> None:
-        super().__init__()
-        self.net = _MLP(1, [state_dim, *hidden, 2 * action_dim], gen)
-        self.action_dim = action_dim
-        self.log_std_min, self.log_std_max = log_std_bounds
-
-    def forward(self, state: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        out = self.net(state.unsqueeze(0)).squeeze(0)
-        mean, log_std = out.split(self.action_dim, dim=-1)
-        return mean, log_std.clamp(self.log_std_min, self.log_std_max)
-
-    def sample(self, state: torch.Tensor, gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-        """A reparameterised sample and its log-probability (tanh change of variables), (B, A) and (B,)."""
-        mean, log_std = self(state)
-        std = log_std.exp()
-        eps = torch.randn(mean.shape, generator=gen, dtype=mean.dtype)
-        u = mean + std * eps
-        # log N(u; μ, σ) − Σ log(1 − tanh²u), the latter as 2(log 2 − u − softplus(−2u)) for stability
-        # (the form used by SAC's and Stable-Baselines3's implementations).
-        logp = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
-        logp = logp - (2.0 * (LOG2 - u - nn.functional.softplus(-2.0 * u))).sum(-1)
-        return torch.tanh(u), logp
-
-
 # -- the agent ----------------------------------------------------------------------------------------------
 @dataclass
 class _NumpyActor:
@@ -445,41 +284,45 @@ class SACAgent:
     config : the hyper-parameters.
     obs_dim, goal_dim, action_dim : widths of the env's ``observation``, goals and action (2, 2, 6 here).
     seed : seeds the network initialisation, the action noise and the replay sampling.
+    end_range_nm : the env's tip-end range (``AtomManipulationEnv.end_range_nm``: action ±1 = ±this many nm);
+        needed with ``action_frame="aligned"``.
     """
 
     def __init__(self, config: SACConfig, obs_dim: int = 2, goal_dim: int = 2, action_dim: int = 6,
-                 seed: int | None = 0) -> None:
+                 seed: int | None = 0, *, end_range_nm: float | None = None) -> None:
         if not isinstance(config, SACConfig):
             raise TypeError(f"config must be a SACConfig, got {type(config).__name__}")
-        self.config = config
+        self.config = c = config
         self.obs_dim, self.goal_dim, self.action_dim = int(obs_dim), int(goal_dim), int(action_dim)
-        if config.state_features != "paper" and self.obs_dim != self.goal_dim:
-            raise ValueError(f"state_features={config.state_features!r} needs observation and goal of the same width, "
+        if c.state_features != "paper" and self.obs_dim != self.goal_dim:
+            raise ValueError(f"state_features={c.state_features!r} needs observation and goal of the same width, "
                              f"got {self.obs_dim} and {self.goal_dim}")
-        self.state_dim = {"paper": self.obs_dim + self.goal_dim, "relative": self.goal_dim,
-                          "both": self.obs_dim + 2 * self.goal_dim}[config.state_features]
+        self.state_dim = self.obs_dim + self.goal_dim if c.state_features == "paper" else self.goal_dim
+        self.end_range_nm = None if end_range_nm is None else float(end_range_nm)
+        self.frame: AlignedFrame | None = None
+        if c.action_frame == "aligned":
+            if end_range_nm is None:
+                raise ValueError("action_frame='aligned' needs the env's tip-end range: pass end_range_nm")
+            self.frame = AlignedFrame(self.action_dim, c.frame_margin, c.end_residual_nm, end_range_nm)
         seq = np.random.SeedSequence(seed)
         torch_seed, np_seed = seq.generate_state(2, dtype=np.uint64)
         self.torch_gen = torch.Generator().manual_seed(int(torch_seed))
         self.rng = np.random.default_rng(np.random.SeedSequence(int(np_seed)))
-        c = config
-        self.actor_dim = self.state_dim if c.actor_input == "state" else 1
-        self.actor = Actor(self.actor_dim, self.action_dim, c.hidden_sizes, c.log_std_bounds, self.torch_gen)
+        self.actor = Actor(self.state_dim, self.action_dim, c.hidden_sizes, c.log_std_bounds, self.torch_gen)
         self.critic = TwinQ(self.state_dim, self.action_dim, c.hidden_sizes, self.torch_gen)
         self.critic_target = TwinQ(self.state_dim, self.action_dim, c.hidden_sizes, self.torch_gen)
         self.critic_target.load_state_dict(self.critic.state_dict())
         self.critic_target.requires_grad_(False)
-        # The acting policy: the actor itself, or its Polyak average (acting_polyak > 0).
-        self.actor_avg = copy.deepcopy(self.actor) if c.acting_polyak > 0 else None
         self.per_dim_alpha = c.target_entropy_per_dim is not None
         if self.per_dim_alpha and len(c.target_entropy_per_dim) != self.action_dim:
             raise ValueError(f"SACConfig.target_entropy_per_dim has {len(c.target_entropy_per_dim)} entries, the action "
                              f"has {self.action_dim} components")
         if self.per_dim_alpha:
             self.log_alpha = torch.full((self.action_dim,), math.log(c.init_alpha))
+            self.target_entropy = torch.tensor(c.target_entropy_per_dim, dtype=torch.float32)
         else:
             self.log_alpha = torch.tensor(math.log(c.init_alpha))
-        self.target_entropy = self._base_target_entropy()
+            self.target_entropy = float(-self.action_dim if c.target_entropy is None else c.target_entropy)
         # fused=True: one kernel per optimiser step instead of a dozen per tensor (same arithmetic as Adam).
         # One Adam for actor, critics and log α: Adam is elementwise, so this is exactly three Adams with the same
         # hyper-parameters, in one fused kernel call per update instead of three optimiser steps.
@@ -487,95 +330,30 @@ class SACAgent:
             [{"params": list(self.actor.parameters())}, {"params": list(self.critic.parameters())},
              {"params": [self.log_alpha]}], lr=c.learning_rate, fused=True)
         self._critic_params = list(self.critic.parameters())
-        self._actor_params = list(self.actor.parameters())
-        self._avg_params = list(self.actor_avg.parameters()) if self.actor_avg is not None else []
         for p in (*self.actor.parameters(), *self.critic.parameters()):
             p.requires_grad_(False)  # gradients are written by hand (see update)
         self._target_params = list(self.critic_target.parameters())
-        if c.action_frame != "env" and self.action_dim < 4:
-            raise ValueError(f"action_frame={c.action_frame!r} needs the tip end at action indices 2, 3, got action_dim "
-                             f"{self.action_dim}")
-        # the frame's per-component scale (see frame()): 1, except the tip-end offset's end_residual / end_range
-        self._frame_scale = np.ones(self.action_dim, np.float32)
-        if c.action_frame != "env":
-            self._frame_scale[:] = 1.0 + c.frame_margin
-            self._frame_scale[2:4] = c.end_residual_nm / c.end_range_nm
         self.n_updates = 0
         self._np_actor = _NumpyActor()
         self._stale = True
 
     # -- acting ----------------------------------------------------------------------------------------
-    def actor_state(self, observation: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
-        """The actor's input (``actor_input``), float32 (..., actor_dim)."""
-        if self.config.actor_input == "state":
-            return self.state(observation, desired_goal)
-        d = np.asarray(desired_goal, np.float32) - np.asarray(observation, np.float32)
-        return np.linalg.norm(d, axis=-1, keepdims=True).astype(np.float32) / np.float32(self.config.obs_scale_nm)
-
     def state(self, observation: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
         """The network input (``state_features``) / obs_scale_nm, float32, (..., state_dim)."""
         o, g = np.asarray(observation, np.float32), np.asarray(desired_goal, np.float32)
-        f = self.config.state_features
-        parts = [o, g] if f == "paper" else [g - o] if f == "relative" else [o, g, g - o]
+        parts = [o, g] if self.config.state_features == "paper" else [g - o]
         return np.concatenate(parts, axis=-1) / np.float32(self.config.obs_scale_nm)
-
-    def frame(self, observation: np.ndarray, desired_goal: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
-        """The per-state affine map of ``action_frame`` (None for ``env``): env action = clip(offset + M t).
-
-        Returns (offset (..., action_dim), rotation (..., 2) = the unit vector (c, s) of R = [[c, −s], [s, c]]).
-        M is block-diagonal: k·R for the tip start (0, 1), (end_residual / end_range)·R for the tip-end offset
-        (2, 3), k for the rest (k = 1 + ``frame_margin``); R is the identity for ``target`` and turns (along,
-        across) the adatom → target direction into (x, y) for ``aligned``. The offset puts the tip end on the target and everything else mid-range.
-        """
-        if self.config.action_frame == "env":
-            return None
-        o, g = np.asarray(observation, np.float32), np.asarray(desired_goal, np.float32)
-        d = g - o
-        off = np.zeros((*d.shape[:-1], self.action_dim), np.float32)
-        off[..., 2:4] = d / np.float32(self.config.end_range_nm)
-        rot = np.zeros(d.shape, np.float32)
-        rot[..., 0] = 1.0
-        if self.config.action_frame == "aligned":
-            n = np.linalg.norm(d, axis=-1, keepdims=True)
-            ok = n[..., 0] > 1e-6  # a goal on the adatom has no direction: keep x, y
-            rot[ok] = d[ok] / n[ok]
-        return off, rot
-
-    @staticmethod
-    def _rotate_blocks(v, rot, inverse: bool = False):
-        """R (or Rᵀ) applied to the tip start (components 0, 1) and the tip-end offset (2, 3) of v (..., A), the
-        rest passed through; R is given by its first column ``rot`` (..., 2) = (c, s). numpy or torch."""
-        c, s_ = rot[..., 0:1], rot[..., 1:2]
-        if inverse:
-            s_ = -s_
-        parts = []
-        for i in (0, 2):
-            x, y = v[..., i:i + 1], v[..., i + 1:i + 2]
-            parts += [c * x - s_ * y, s_ * x + c * y]
-        parts.append(v[..., 4:])
-        return np.concatenate(parts, -1) if isinstance(v, np.ndarray) else torch.cat(parts, -1)
-
-    def _apply_frame(self, t, off, rot):
-        """Env action clip(offset + M t) and the pre-clip value, for frame coordinates t (numpy or torch)."""
-        k = self._frame_scale if isinstance(t, np.ndarray) else torch.from_numpy(self._frame_scale)
-        raw = off + self._rotate_blocks(t * k, rot)
-        return (np.clip(raw, -1.0, 1.0) if isinstance(t, np.ndarray) else raw.clamp(-1.0, 1.0)), raw
-
-    def _unapply_frame(self, a, off, rot):
-        """Frame coordinates M⁻¹(a − offset) of env actions a (numpy or torch): what the critic sees."""
-        k = self._frame_scale if isinstance(a, np.ndarray) else torch.from_numpy(self._frame_scale)
-        return self._rotate_blocks(a - off, rot, inverse=True) / k
 
     def to_env_action(self, squashed: np.ndarray, observation: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
         """The env action for the actor's tanh output in state (observation, goal): float32 in [−1, 1]."""
-        fr = self.frame(observation, desired_goal)
-        if fr is None:
+        if self.frame is None:
             return np.asarray(squashed, np.float32)
-        return self._apply_frame(np.asarray(squashed, np.float32), *fr)[0].astype(np.float32)
+        off, rot = self.frame.at(observation, desired_goal)
+        return self.frame.to_env(np.asarray(squashed, np.float32), off, rot)[0].astype(np.float32)
 
     def refresh_policy(self) -> None:
         """Copy the actor's weights into the numpy snapshot that :meth:`act` uses (done lazily after updates)."""
-        layers = (self.actor_avg if self.actor_avg is not None else self.actor).net.layers
+        layers = self.actor.net.layers
         self._np_actor = _NumpyActor(
             [layer.weight.detach()[0].numpy().copy() for layer in layers],
             [layer.bias.detach()[0, 0].numpy().copy() for layer in layers],
@@ -586,7 +364,7 @@ class SACAgent:
         """The normalised action for one state, float32 in [−1, 1]^action_dim (tanh of the mean if deterministic)."""
         if self._stale:  # updated since the last snapshot (a round of updates refreshes it once)
             self.refresh_policy()
-        x = self.actor_state(observation, desired_goal)
+        x = self.state(observation, desired_goal)
         net = self._np_actor
         for i, (w, b) in enumerate(zip(net.weights, net.biases)):
             x = x @ w + b
@@ -608,48 +386,11 @@ class SACAgent:
 
         return pi
 
-    def _base_target_entropy(self):
-        c = self.config
-        if c.target_entropy_per_dim is not None:
-            return torch.tensor(c.target_entropy_per_dim, dtype=torch.float32)
-        return float(-self.action_dim if c.target_entropy is None else c.target_entropy)
-
-    def reexplore(self, active: bool) -> None:
-        """Start (``active``) or end a re-exploration: the entropy target becomes ``reexplore_target_entropy`` and
-        α at least ``init_alpha``; ending it restores ``target_entropy`` (α is then tuned down by the usual loss)."""
-        c = self.config
-        base = self._base_target_entropy()
-        raised = base if c.reexplore_target_entropy is None else float(c.reexplore_target_entropy)
-        self.target_entropy = raised if active else base
-        if active:
-            with torch.no_grad():
-                self.log_alpha.clamp_(min=math.log(c.init_alpha))
-            if c.reexplore_reset_actor:
-                self.reset_actor()
-            if c.reexplore_reset_critic:
-                self.reset_critic()
-
-    def reset_actor(self) -> None:
-        """Re-initialise the actor (as at construction, from the agent's generator) and forget its Adam moments."""
-        fresh = Actor(self.actor_dim, self.action_dim, self.config.hidden_sizes, self.config.log_std_bounds,
-                      self.torch_gen)
+    def reexplore(self) -> None:
+        """Start a re-exploration (:mod:`atomlib.agent.reexplore`): α becomes at least ``init_alpha``; its loss
+        tunes it down again as the policy's entropy exceeds the target."""
         with torch.no_grad():
-            for p, q in zip(self._actor_params, fresh.parameters(), strict=True):
-                p.copy_(q)
-                self.optimizer.state.pop(p, None)  # Adam re-initialises missing state lazily (step 0)
-            for p, q in zip(self._avg_params, fresh.parameters()):
-                p.copy_(q)
-        self._stale = True
-
-    def reset_critic(self) -> None:
-        """Re-initialise both critics (as at construction, from the agent's generator), copy them into the targets
-        and forget the critics' Adam moments."""
-        fresh = TwinQ(self.state_dim, self.action_dim, self.config.hidden_sizes, self.torch_gen)
-        with torch.no_grad():
-            for p, t, q in zip(self._critic_params, self._target_params, fresh.parameters(), strict=True):
-                p.copy_(q)
-                t.copy_(q)
-                self.optimizer.state.pop(p, None)
+            self.log_alpha.clamp_(min=math.log(self.config.init_alpha))
 
     @property
     def alpha(self) -> float:
@@ -662,6 +403,16 @@ class SACAgent:
         return [float(v) for v in self.log_alpha.detach().exp().reshape(-1)]
 
     # -- learning --------------------------------------------------------------------------------------
+    def batch_tensors(self, batch) -> tuple[torch.Tensor, ...]:
+        """(s, s', a, r, done) of a minibatch, float32: the network inputs at the state and the next state (for the
+        same desired goal), the env's actions, the rewards and the terminal flags."""
+        s = torch.from_numpy(self.state(batch.observation, batch.desired_goal))
+        s2 = torch.from_numpy(self.state(batch.next_observation, batch.desired_goal))
+        a = torch.from_numpy(np.ascontiguousarray(batch.action, np.float32))
+        r = torch.from_numpy(np.ascontiguousarray(batch.reward, np.float32))
+        done = torch.from_numpy(np.ascontiguousarray(batch.terminated, np.float32))
+        return s, s2, a, r, done
+
     def update(self, batch) -> dict[str, float]:
         """One SAC gradient step on a :class:`~atomlib.agent.replay.Batch`: critics, actor, α, then targets.
 
@@ -672,82 +423,58 @@ class SACAgent:
         * α: −mean(log α · (log π(ã|s) + H̄)).
 
         All three are computed from the same (pre-update) parameters and then applied together, as in SAC's
-        reference implementation (softlearning); SB3 and CleanRL step the critic before the actor's loss. The gradients are written
-        out by hand (the networks are plain ReLU MLPs) instead of going through autograd: the same arithmetic with
-        a fraction of the per-operation overhead, which dominates at these sizes on a CPU.
-        ``tests/test_agent_sac.py`` checks them against autograd.
+        reference implementation (softlearning); SB3 and CleanRL step the critic before the actor's loss.
+        :func:`atomlib.agent.sac_reference.update` is this step through autograd, top to bottom; here the
+        gradients of the plain ReLU MLPs are written out by hand: the same arithmetic with a fraction of the
+        per-operation overhead, which dominates at these sizes on a CPU (the tests check the two agree).
         """
         c = self.config
         B = len(batch.reward)
-        s = torch.from_numpy(self.state(batch.observation, batch.desired_goal))
-        s2 = torch.from_numpy(self.state(batch.next_observation, batch.desired_goal))
-        a = torch.from_numpy(np.ascontiguousarray(batch.action, np.float32))
-        r = torch.from_numpy(np.ascontiguousarray(batch.reward, np.float32))
-        done = torch.from_numpy(np.ascontiguousarray(batch.terminated, np.float32))
+        s, s2, a, r, done = self.batch_tensors(batch)
         with torch.no_grad():
             alpha = self.log_alpha.exp()
             # 1. the policy at s (rows :B, for the actor loss) and at s' (rows B:, for the target), one pass
-            if c.actor_input == "state":
-                x, x2 = s, s2
-            else:
-                x = torch.from_numpy(self.actor_state(batch.observation, batch.desired_goal))
-                x2 = torch.from_numpy(self.actor_state(batch.next_observation, batch.desired_goal))
-            pol = self._policy_forward(torch.cat([x, x2]))
+            pol = self._policy_forward(torch.cat([s, s2]))
             a_pi, a2 = pol["action"][:B], pol["action"][B:]
-            if c.smooth_reg > 0:  # neighbouring states for the smoothness penalty (drawn after the policy's noise)
-                s_near = x + (c.smooth_sigma_nm / c.obs_scale_nm) * torch.randn(x.shape, generator=self.torch_gen)
-                out_near, acts_near = _mlp_forward(self.actor.net.layers, s_near.unsqueeze(0))
-                mean_diff = pol["mean"][:B] - out_near[0, :, :self.action_dim]
-            if c.action_frame != "env":
-                # The critic sees actions in the frame (SACConfig.action_frame): the stored env actions mapped back,
-                # and the policy's as the env would execute them (clipped to the box), mapped back.
+            if self.frame is not None:
+                # The critic sees actions in the frame: the stored env actions mapped back, and the policy's as the
+                # env would execute them (clipped to the box), mapped back.
                 off, rot = (torch.from_numpy(np.concatenate(z)) for z in zip(
-                    self.frame(batch.observation, batch.desired_goal),
-                    self.frame(batch.next_observation, batch.desired_goal)))
-                a = self._unapply_frame(a, off[:B], rot[:B])
-                a_env, raw = self._apply_frame(pol["action"], off, rot)
-                a_crit = self._unapply_frame(a_env, off, rot)
+                    self.frame.at(batch.observation, batch.desired_goal),
+                    self.frame.at(batch.next_observation, batch.desired_goal)))
+                a = self.frame.to_frame(a, off[:B], rot[:B])
+                a_env, raw = self.frame.to_env(pol["action"], off, rot)
+                a_crit = self.frame.to_frame(a_env, off, rot)
                 a_pi, a2 = a_crit[:B], a_crit[B:]
-                mask, rot_b = (raw[:B].abs() <= 1.0).to(raw.dtype), rot[:B]
-            logp, logp2 = pol["logp"][:B], pol["logp"][B:]
+            logp = pol["logp"][:B]
             # the entropy bonus α log π: one α for the sum, or one per component (target_entropy_per_dim)
             bonus = (pol["logp_dim"] * alpha).sum(-1) if self.per_dim_alpha else alpha * pol["logp"]
             bonus, bonus2 = bonus[:B], bonus[B:]
             # 2. the target
-            q_t, _ = _mlp_forward(self.critic_target.net.layers, torch.cat([s2, a2], 1).expand(2, -1, -1))
+            q_t, _ = mlp_forward(self.critic_target.net.layers, torch.cat([s2, a2], 1).expand(2, -1, -1))
             y = r + c.gamma * (1.0 - done) * (q_t.squeeze(-1).min(0).values - bonus2)
             # 3. both critics at (s, a) for the critic loss, and at (s, ã) for the actor loss
-            q_sa, acts = _mlp_forward(self.critic.net.layers, torch.cat([s, a], 1).expand(2, -1, -1))
-            q_pi, acts_pi = _mlp_forward(self.critic.net.layers, torch.cat([s, a_pi], 1).expand(2, -1, -1))
+            q_sa, acts = mlp_forward(self.critic.net.layers, torch.cat([s, a], 1).expand(2, -1, -1))
+            q_pi, acts_pi = mlp_forward(self.critic.net.layers, torch.cat([s, a_pi], 1).expand(2, -1, -1))
             q, q_pi = q_sa.squeeze(-1), q_pi.squeeze(-1)
             critic_loss = (q - y).pow(2).mean(1).sum()
             min_q_pi, which = q_pi.min(0)
             actor_loss = (bonus - min_q_pi).mean()
-            critic_grads, _ = _mlp_backward(self.critic.net.layers, acts, ((2.0 / B) * (q - y)).unsqueeze(-1))
+            critic_grads, _ = mlp_backward(self.critic.net.layers, acts, ((2.0 / B) * (q - y)).unsqueeze(-1))
             # the actor loss reaches ã through the smaller head only; only dL/dã is wanted here
             g_min = (-(1.0 / B) * (which == torch.arange(2).unsqueeze(1)).to(q.dtype)).unsqueeze(-1)
-            _, g_x = _mlp_backward(self.critic.net.layers, acts_pi, g_min, param_grads=False, input_grad=True)
+            _, g_x = mlp_backward(self.critic.net.layers, acts_pi, g_min, param_grads=False, input_grad=True)
             g_a_pi = g_x[:, :, self.state_dim:].sum(0)  # dL_actor/dã
-            if c.action_frame != "env":
-                # back through crit = M⁻¹(clip(off + M t) − off): dL/dt = Mᵀ(mask ⊙ M⁻ᵀ g); M's 2×2 blocks are k·R
-                k = torch.from_numpy(self._frame_scale)
-                g = self._rotate_blocks(g_a_pi / k, rot_b) * mask
-                g_a_pi = self._rotate_blocks(g, rot_b, inverse=True) * k
+            if self.frame is not None:  # back through the frame's map (zero where the box clipped)
+                g_a_pi = self.frame.backward(g_a_pi, rot[:B], (raw[:B].abs() <= 1.0).to(raw.dtype))
             # 4. back through the squashed Gaussian (reparameterisation; see Actor.sample for the density)
             tanh_u, std, eps, in_bounds = pol["action"][:B], pol["std"][:B], pol["eps"][:B], pol["in_bounds"][:B]
             g_u = g_a_pi * (1.0 - tanh_u.pow(2)) + (alpha / B) * 2.0 * tanh_u  # d log|1 − tanh²u|⁻¹/du = 2 tanh u
             g_log_std = (g_u * std * eps - alpha / B) * in_bounds  # zero where the clamp is active
-            g_mean = g_u + (2.0 * c.mean_reg / B) * pol["mean"][:B] if c.mean_reg > 0 else g_u
-            if c.smooth_reg > 0:
-                g_mean = g_mean + (2.0 * c.smooth_reg / B) * mean_diff
-            g_out = torch.cat([g_mean, g_log_std], 1).unsqueeze(0)
+            g_out = torch.cat([g_u, g_log_std], 1).unsqueeze(0)
             # rows :B of the (1, 2B, ·) caches are contiguous: the actor loss is on s, not s'
             actor_acts = [t[:, :B] for t in pol["acts"]]
-            actor_grads, _ = _mlp_backward(self.actor.net.layers, actor_acts, g_out)
-            if c.smooth_reg > 0:  # the penalty's other end, at s̃ (the mean only)
-                g_near = torch.cat([(-2.0 * c.smooth_reg / B) * mean_diff, torch.zeros_like(mean_diff)], 1)
-                near_grads, _ = _mlp_backward(self.actor.net.layers, acts_near, g_near.unsqueeze(0))
-                actor_grads = [(gw + nw, gb + nb) for (gw, gb), (nw, nb) in zip(actor_grads, near_grads, strict=True)]
+            actor_grads, _ = mlp_backward(self.actor.net.layers, actor_acts, g_out)
         self._set_grads(self.critic.net.layers, critic_grads)
         self._set_grads(self.actor.net.layers, actor_grads)
         # log α's gradient (None without automatic entropy: Adam then leaves it alone)
@@ -760,8 +487,6 @@ class SACAgent:
         self.optimizer.step()
         with torch.no_grad():
             torch._foreach_lerp_(self._target_params, self._critic_params, c.tau)
-            if self._avg_params:
-                torch._foreach_lerp_(self._avg_params, self._actor_params, c.acting_polyak)
         self.n_updates += 1
         self._stale = True
         return {"critic_loss": float(critic_loss), "actor_loss": float(actor_loss), "alpha": self.alpha,
@@ -769,7 +494,7 @@ class SACAgent:
 
     def _policy_forward(self, state: torch.Tensor) -> dict[str, torch.Tensor]:
         """Actor forward with what the hand-written backward needs: a reparameterised sample, its log π, caches."""
-        out, acts = _mlp_forward(self.actor.net.layers, state.unsqueeze(0))
+        out, acts = mlp_forward(self.actor.net.layers, state.unsqueeze(0))
         mean, raw_log_std = out[0].split(self.action_dim, dim=-1)
         lo, hi = self.config.log_std_bounds
         log_std = raw_log_std.clamp(lo, hi)
@@ -778,8 +503,8 @@ class SACAgent:
         u = mean + std * eps
         logp_dim = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)
                     - 2.0 * (LOG2 - u - nn.functional.softplus(-2.0 * u)))
-        return {"action": torch.tanh(u), "logp": logp_dim.sum(-1), "logp_dim": logp_dim, "mean": mean, "std": std, "eps": eps, "acts": acts,
-                "in_bounds": ((raw_log_std >= lo) & (raw_log_std <= hi)).to(mean.dtype)}
+        return {"action": torch.tanh(u), "logp": logp_dim.sum(-1), "logp_dim": logp_dim, "std": std, "eps": eps,
+                "acts": acts, "in_bounds": ((raw_log_std >= lo) & (raw_log_std <= hi)).to(mean.dtype)}
 
     @staticmethod
     def _set_grads(layers, grads: list[tuple[torch.Tensor, torch.Tensor]]) -> None:
@@ -792,13 +517,11 @@ class SACAgent:
         """A snapshot of networks, optimisers, log α, update count and random generators (torch-loadable)."""
         return {
             "dims": [self.obs_dim, self.goal_dim, self.action_dim],
+            "end_range_nm": self.end_range_nm,
             "actor": copy.deepcopy(self.actor.state_dict()),
             "critic": copy.deepcopy(self.critic.state_dict()),
             "critic_target": copy.deepcopy(self.critic_target.state_dict()),
-            "actor_avg": copy.deepcopy(self.actor_avg.state_dict()) if self.actor_avg is not None else None,
             "log_alpha": self.log_alpha.detach().clone(),
-            "target_entropy": (self.target_entropy.clone() if isinstance(self.target_entropy, torch.Tensor)
-                               else self.target_entropy),
             # A deep copy: an optimiser's state_dict shares its moment tensors, and loading shares them again, so
             # without the copy two agents would update the same Adam state.
             "optimizer": copy.deepcopy(self.optimizer.state_dict()),
@@ -813,12 +536,14 @@ class SACAgent:
         if dims != [self.obs_dim, self.goal_dim, self.action_dim]:
             raise ValueError(f"checkpoint is for (obs, goal, action) dims {dims}, this agent has "
                              f"{[self.obs_dim, self.goal_dim, self.action_dim]}")
+        saved_range = state.get("end_range_nm")  # absent in checkpoints that kept it in the config
+        if self.frame is not None and saved_range is not None and not math.isclose(saved_range, self.end_range_nm):
+            raise ValueError(f"checkpoint is for an env with tip-end range {saved_range} nm, this agent's env has "
+                             f"{self.end_range_nm} nm (end_range_nm)")
         try:
             self.actor.load_state_dict(state["actor"])
             self.critic.load_state_dict(state["critic"])
             self.critic_target.load_state_dict(state["critic_target"])
-            if self.actor_avg is not None:
-                self.actor_avg.load_state_dict(state["actor_avg"])
         except RuntimeError as exc:
             raise ValueError(f"checkpoint networks do not match this agent's configuration: {exc}") from None
         if tuple(state["log_alpha"].shape) != tuple(self.log_alpha.shape):
@@ -831,9 +556,6 @@ class SACAgent:
         except (KeyError, ValueError) as exc:
             raise ValueError(f"checkpoint optimiser state does not match this agent: {exc}") from None
         self.n_updates = int(state["n_updates"])
-        if "target_entropy" in state:  # absent in checkpoints written before re-exploration existed
-            te = state["target_entropy"]
-            self.target_entropy = te.clone() if isinstance(te, torch.Tensor) else float(te)
         self.torch_gen.set_state(state["torch_gen"])
         self.rng.bit_generator.state = state["np_rng"]
         self.refresh_policy()

@@ -8,9 +8,8 @@ One episode (the paper's Methods):
 3. write the episode to the log (append-only, atomic: a killed process loses at most this episode);
 4. store the episode in the replay buffer and run ``updates_per_step`` rounds of K = (episode length) SAC
    updates, the k-th of each round on a minibatch from the ERE window c_k, with HER relabellings added;
-5. with ``SACConfig.reexplore_drop`` > 0, watch the rolling success: when it drops (:func:`performance_dropped`),
-   re-explore for ``reexplore_episodes`` episodes (α raised, optionally a higher entropy target, ERE, more update
-   rounds, a fresh actor, and sampling only what came after the drop began);
+5. with ``SACConfig.reexplore_drop`` > 0, watch the rolling success: when it drops, re-explore
+   (:mod:`atomlib.agent.reexplore`: α raised, optionally sampling only what came after the drop began);
 6. every ``checkpoint_every`` episodes (and at the end), write the checkpoint atomically.
 
 ``Trainer(..., out_dir=D, resume=True)`` continues from ``D/checkpoint.pt``: the episodes logged after it are
@@ -44,6 +43,7 @@ from atomlib.agent.checkpoint import (
     save_checkpoint,
     tensors_to_arrays,
 )
+from atomlib.agent.reexplore import Reexploration
 from atomlib.agent.replay import ReplayBuffer, ere_window_sizes
 from atomlib.agent.sac import SACAgent, SACConfig
 from atomlib.data.store import EpisodeLog, atomic_write_bytes
@@ -54,7 +54,6 @@ __all__ = [
     "episodes_to_threshold",
     "load_agent",
     "parse_tip_schedule",
-    "performance_dropped",
     "rolling_metrics",
     "train",
 ]
@@ -140,21 +139,6 @@ def episodes_to_threshold(
     return int(hit[0] + 1) if len(hit) else None
 
 
-def performance_dropped(success: Sequence[bool], window: int, drop: float, since: int = 0) -> bool:
-    """Whether the success rate of the last ``window`` episodes is more than ``drop`` below the best rate of any
-    ``window`` consecutive episodes from episode ``since`` on (False until two such windows exist).
-
-    The trigger of the trainer's re-exploration (``SACConfig.reexplore_drop``): it reads the success alone, so it
-    reacts to anything that makes a learnt policy fail (a tip change is the case it is meant for).
-    """
-    s = np.asarray(success, dtype=float)[since:]
-    if drop <= 0 or len(s) < window + 1:
-        return False
-    c = np.concatenate([[0.0], np.cumsum(s)])
-    rates = (c[window:] - c[:-window]) / window
-    return bool(rates[-1] < rates.max() - drop - 1e-12)
-
-
 # -- the trainer --------------------------------------------------------------------------------------------
 @dataclass
 class EpisodeResult:
@@ -205,6 +189,7 @@ class Trainer:
     run_info : extra run parameters (e.g. the CLI's tip, species, fast) stored in ``run.json`` and required to
         match on resume.
     durable : fsync log files and checkpoints (see :class:`~atomlib.data.store.EpisodeLog`).
+    checkpoint_every : write the checkpoint every this many episodes (and at the end of :meth:`run`).
     torch_threads : ``torch.set_num_threads`` value (1: deterministic and polite on a shared machine); None
         leaves it.
     """
@@ -221,10 +206,14 @@ class Trainer:
         run_info: dict[str, Any] | None = None,
         durable: bool = True,
         torch_threads: int | None = 1,
+        checkpoint_every: int = 50,
     ) -> None:
         self.config = config if config is not None else SACConfig.recommended()
         if not isinstance(self.config, SACConfig):
             raise TypeError(f"config must be a SACConfig, got {type(self.config).__name__}")
+        if isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int) or checkpoint_every < 1:
+            raise ValueError(f"checkpoint_every must be a positive integer (episodes), got {checkpoint_every!r}")
+        self.checkpoint_every = checkpoint_every
         if torch_threads is not None:
             torch.set_num_threads(int(torch_threads))
         self.env = env
@@ -238,12 +227,12 @@ class Trainer:
         self.obs_dim = int(np.prod(obs_space["observation"].shape))
         self.goal_dim = int(np.prod(obs_space["desired_goal"].shape))
         self.action_dim = int(np.prod(env.action_space.shape))
-        if self.config.action_frame != "env":
-            env_range = getattr(self.base, "end_range_nm", None)
-            if env_range is None or not math.isclose(float(env_range), self.config.end_range_nm):
-                raise ValueError(f"SACConfig.end_range_nm is {self.config.end_range_nm} nm but the env's tip-end range "
-                                 f"(end_range_nm) is {env_range!r}: action_frame={self.config.action_frame!r} needs them equal")
-        self.agent = SACAgent(self.config, self.obs_dim, self.goal_dim, self.action_dim, seed=self.seed)
+        end_range_nm = getattr(self.base, "end_range_nm", None)
+        if self.config.action_frame != "env" and end_range_nm is None:
+            raise ValueError(f"action_frame={self.config.action_frame!r} needs an env with a tip-end range "
+                             f"(end_range_nm); {type(self.base).__name__} has none")
+        self.agent = SACAgent(self.config, self.obs_dim, self.goal_dim, self.action_dim, seed=self.seed,
+                              end_range_nm=end_range_nm)
         self.buffer = ReplayBuffer(self.config.buffer_size, self.obs_dim, self.goal_dim, self.action_dim)
         self.reward_fn = self.base.compute_reward
         self.terminal_fn = self._make_terminal_fn()
@@ -258,9 +247,7 @@ class Trainer:
             "env": self._env_description(),
             **(run_info or {}),
         }
-        # Re-exploration (SACConfig.reexplore_drop): the episodes at which one started, and whether one is on.
-        self.reexplorations: list[int] = []
-        self.reexploring = False
+        self.reexploration = Reexploration.from_config(self.config)
         self.log: EpisodeLog | None = None
         self.resumed_from: int | None = None
         if self.out_dir is not None:
@@ -308,6 +295,11 @@ class Trainer:
 
     def _check_run_matches(self, saved: dict[str, Any], where: str) -> None:
         now = json.loads(json.dumps(self.run_info))
+        if isinstance(saved.get("config"), dict):  # an earlier version's fields, dropped or refused (from_dict)
+            try:
+                saved = {**saved, "config": SACConfig.from_dict(saved["config"]).to_dict()}
+            except (TypeError, ValueError) as exc:
+                raise CheckpointError(f"the run in {where} holds an invalid config: {exc}") from None
         diff = _diff(saved, now)
         if diff:
             detail = "; ".join(f"{k}: saved {a!r}, now {b!r}" for k, a, b in diff)
@@ -363,8 +355,9 @@ class Trainer:
         self.history["return"].append(ret)
         self.history["tip"].append(tip)
         self.episode += 1
-        self._watch_performance()
-        if self.out_dir is not None and self.episode % self.config.checkpoint_every == 0:
+        if self.reexploration.after_episode(self.history["success"], self.episode):
+            self.agent.reexplore()
+        if self.out_dir is not None and self.episode % self.checkpoint_every == 0:
             self.save()
         return EpisodeResult(e, steps, success, self.history["error_nm"][-1], ret, tip, n_upd)
 
@@ -395,23 +388,6 @@ class Trainer:
         row.update({f"action_{i}": float(v) for i, v in enumerate(np.asarray(a, float))})
         return row
 
-    def _watch_performance(self) -> None:
-        """Start a re-exploration when the rolling success drops (``reexplore_drop``), end it when it has run
-        ``reexplore_episodes`` episodes. Applies from the next episode's updates on."""
-        c = self.config
-        if c.reexplore_drop <= 0:
-            return
-        if self.reexploring:
-            if self.episode - self.reexplorations[-1] >= c.reexplore_episodes:
-                self.reexploring = False
-                self.agent.reexplore(False)
-            return
-        since = self.reexplorations[-1] if self.reexplorations else 0
-        if performance_dropped(self.history["success"], c.reexplore_window, c.reexplore_drop, since):
-            self.reexplorations.append(self.episode)
-            self.reexploring = True
-            self.agent.reexplore(True)
-
     def _learn(self, episode_length: int) -> int:
         """K = updates_per_step × episode length SAC updates after an episode, each from an ERE window.
 
@@ -424,20 +400,13 @@ class Trainer:
         n = len(self.buffer)
         if n == 0 or n < c.learning_starts:
             return 0
-        if c.reexplore_forget and self.reexplorations:
-            # only what was stored since the watched window of the last re-exploration began
-            first = max(self.reexplorations[-1] - c.reexplore_window, 0)
-            n = min(n, int(sum(self.history["steps"][first:])) + episode_length)
+        n = self.reexploration.sample_window(n, self.history["steps"], episode_length)
         m = c.updates_per_step
-        if self.reexploring and c.reexplore_updates_per_step is not None:
-            m = c.reexplore_updates_per_step
-        if c.ere or (self.reexploring and c.reexplore_ere):
+        if c.ere:
             windows = np.tile(ere_window_sizes(n, episode_length, c.ere_eta, c.ere_c_min), m)
         else:
             windows = np.full(m * episode_length, n)
         her_goals = c.her_goals if c.her else 0
-        if self.reexploring and c.reexplore_her_goals is not None:
-            her_goals = c.reexplore_her_goals if c.her else 0
         for w in windows:
             batch = self.buffer.sample(c.batch_size, self.agent.rng, window=int(w), her_goals=her_goals,
                                        reward_fn=self.reward_fn, terminal_fn=self.terminal_fn)
@@ -465,7 +434,7 @@ class Trainer:
                     callback(res)
         finally:
             bar.close()
-        if self.out_dir is not None and self.episode % self.config.checkpoint_every != 0:
+        if self.out_dir is not None and self.episode % self.checkpoint_every != 0:
             self.save()
         out = self.summary()
         out["episodes_this_run"] = self.episode - start
@@ -484,7 +453,7 @@ class Trainer:
             "updates": self.agent.n_updates,
             "transitions": len(self.buffer),
             "alpha": self.agent.alpha,
-            "reexplorations": list(self.reexplorations),
+            "reexplorations": list(self.reexploration.starts),
             "tip": h["tip"][-1] if h["tip"] else _tip_name(self.backend),
             "resumed_from": self.resumed_from,
             "out": str(self.out_dir) if self.out_dir is not None else None,
@@ -504,7 +473,7 @@ class Trainer:
             "agent": self.agent.state_dict(),
             "replay": arrays_to_tensors(self.buffer.state_dict()),
             "history": {k: list(v) for k, v in self.history.items()},
-            "reexplore": {"starts": list(self.reexplorations), "active": self.reexploring},
+            "reexplore": self.reexploration.state_dict(),
             "env_pickle": env_blob,
             "env_np_random": self.base.np_random.bit_generator.state,
             "torch_global_rng": torch.get_rng_state(),
@@ -527,7 +496,7 @@ class Trainer:
         except (TypeError, ValueError) as exc:
             raise CheckpointError(f"checkpoint {where} holds an invalid config: {exc}") from None
         if saved_cfg != self.config:
-            detail = "; ".join(f"{k}: saved {a!r}, now {b!r}" for k, a, b in _diff(ck["config"], self.config.to_dict()))
+            detail = "; ".join(f"{k}: saved {a!r}, now {b!r}" for k, a, b in _diff(saved_cfg.to_dict(), self.config.to_dict()))
             raise CheckpointError(f"checkpoint {where} was trained with another config ({detail}); "
                                   "pass the same options as the original run")
         if "run" in ck:
@@ -553,8 +522,7 @@ class Trainer:
         torch.set_rng_state(ck["torch_global_rng"])
         self.history = {k: list(v) for k, v in ck["history"].items()}
         self.episode = int(ck["episodes_done"])
-        rx = ck.get("reexplore", {"starts": [], "active": False})
-        self.reexplorations, self.reexploring = [int(e) for e in rx["starts"]], bool(rx["active"])
+        self.reexploration.load_state_dict(ck.get("reexplore", {"starts": [], "active": False}))
         self.resumed_from = self.episode
 
 
@@ -570,6 +538,7 @@ def train(
     progress: bool = True,
     run_info: dict[str, Any] | None = None,
     durable: bool = True,
+    checkpoint_every: int = 50,
 ) -> dict[str, Any]:
     """Train a SAC + HER + ERE agent for ``episodes`` episodes in total and return the summary dict.
 
@@ -577,7 +546,7 @@ def train(
     ``rolling100_mean_error_nm``, ``wall_s``, ``updates``, ``alpha`` and ``out``.
     """
     tr = Trainer(env, config, seed=seed, out_dir=out_dir, resume=resume, tip_schedule=tip_schedule,
-                 run_info=run_info, durable=durable)
+                 run_info=run_info, durable=durable, checkpoint_every=checkpoint_every)
     return tr.run(episodes, progress=progress)
 
 
@@ -591,7 +560,9 @@ def load_agent(path: str | os.PathLike) -> tuple[SACAgent, dict[str, Any]]:
     try:
         cfg = SACConfig.from_dict(ck["config"])
         dims = [int(d) for d in ck["agent"]["dims"]]
-        agent = SACAgent(cfg, *dims, seed=0)
+        # the env's tip-end range; checkpoints of earlier versions held it in the config (2 nm unless changed)
+        end_range_nm = ck["agent"].get("end_range_nm", ck["config"].get("end_range_nm", 2.0))
+        agent = SACAgent(cfg, *dims, seed=0, end_range_nm=end_range_nm)
         agent.load_state_dict(ck["agent"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise CheckpointError(f"checkpoint {where} does not hold a usable agent: {exc}") from None
