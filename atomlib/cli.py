@@ -206,7 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--paper", action="store_true", help="same as --config paper")
     tr.add_argument("--updates-per-step", type=_positive_int, default=None, help="SAC updates per manipulation")
     tr.add_argument("--hidden-sizes", type=_int_list, default=None, metavar="N,N",
-                    help="hidden layer widths of actor and critics (default: the paper's 256,256)")
+                    help="hidden layer widths of actor and critics (default: the config's, 64,64 recommended, 256,256 paper)")
     tr.add_argument("--set", action="append", metavar="FIELD=JSON",
                     help="any SACConfig field, e.g. --set reexplore_drop=0.3 --set ere=true (repeatable)")
     tr.add_argument("--checkpoint-every", type=_positive_int, default=None, help="episodes between checkpoints")
