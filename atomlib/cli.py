@@ -139,8 +139,6 @@ def cmd_train(args: argparse.Namespace) -> dict[str, Any]:
         overrides["ere"] = False
     if args.updates_per_step is not None:
         overrides["updates_per_step"] = args.updates_per_step
-    if args.checkpoint_every is not None:
-        overrides["checkpoint_every"] = args.checkpoint_every
     if args.hidden_sizes is not None:
         overrides["hidden_sizes"] = args.hidden_sizes
     for item in args.set or []:
@@ -159,7 +157,8 @@ def cmd_train(args: argparse.Namespace) -> dict[str, Any]:
     config = SACConfig.paper(**overrides) if preset == "paper" else SACConfig.recommended(**overrides)
     env = AtomManipulationEnv(species=args.species, tip=tip, sim_seed=args.seed, fast=args.fast)
     trainer = Trainer(env, config, seed=args.seed, out_dir=args.out, resume=args.resume, tip_schedule=schedule,
-                      run_info={"tip": tip}, durable=not args.no_fsync)
+                      run_info={"tip": tip}, durable=not args.no_fsync,
+                      **({} if args.checkpoint_every is None else {"checkpoint_every": args.checkpoint_every}))
     out = trainer.run(args.episodes, progress=not args.quiet)
     env.close()
     out.update({"seed": args.seed, "species": args.species, "fast": args.fast, "config": preset,
@@ -206,7 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--paper", action="store_true", help="same as --config paper")
     tr.add_argument("--updates-per-step", type=_positive_int, default=None, help="SAC updates per manipulation")
     tr.add_argument("--hidden-sizes", type=_int_list, default=None, metavar="N,N",
-                    help="hidden layer widths of actor and critics (default: the paper's 256,256)")
+                    help="hidden layer widths of actor and critics (default: the config's, 64,64 recommended, 256,256 paper)")
     tr.add_argument("--set", action="append", metavar="FIELD=JSON",
                     help="any SACConfig field, e.g. --set reexplore_drop=0.3 --set ere=true (repeatable)")
     tr.add_argument("--checkpoint-every", type=_positive_int, default=None, help="episodes between checkpoints")
