@@ -11,11 +11,6 @@ stages:
     - notebooks/01_ingest.ipynb
     - data/raw
     - atomlib/__init__.py
-    - atomlib/agent/__init__.py
-    - atomlib/agent/checkpoint.py
-    - atomlib/agent/replay.py
-    - atomlib/agent/sac.py
-    - atomlib/agent/train.py
     - atomlib/analysis.py
     - atomlib/classifier.py
     - atomlib/data
@@ -28,7 +23,6 @@ stages:
     - atomlib/pipeline/__init__.py
     - atomlib/pipeline/ingest.py
     - atomlib/pipeline/outputs.py
-    - atomlib/policies.py
     - atomlib/sim/__init__.py
     - atomlib/sim/microscope.py
     - atomlib/sim/physics.py
@@ -57,11 +51,6 @@ stages:
     - notebooks/02_classifier.ipynb
     - data/ingest
     - atomlib/__init__.py
-    - atomlib/agent/__init__.py
-    - atomlib/agent/checkpoint.py
-    - atomlib/agent/replay.py
-    - atomlib/agent/sac.py
-    - atomlib/agent/train.py
     - atomlib/analysis.py
     - atomlib/classifier.py
     - atomlib/data
@@ -74,7 +63,6 @@ stages:
     - atomlib/pipeline/__init__.py
     - atomlib/pipeline/ingest.py
     - atomlib/pipeline/outputs.py
-    - atomlib/policies.py
     - atomlib/sim/__init__.py
     - atomlib/sim/microscope.py
     - atomlib/sim/physics.py
@@ -104,6 +92,9 @@ stages:
     - atomlib/__init__.py
     - atomlib/agent/__init__.py
     - atomlib/agent/checkpoint.py
+    - atomlib/agent/frame.py
+    - atomlib/agent/networks.py
+    - atomlib/agent/reexplore.py
     - atomlib/agent/replay.py
     - atomlib/agent/sac.py
     - atomlib/agent/train.py
@@ -165,6 +156,9 @@ stages:
     - atomlib/__init__.py
     - atomlib/agent/__init__.py
     - atomlib/agent/checkpoint.py
+    - atomlib/agent/frame.py
+    - atomlib/agent/networks.py
+    - atomlib/agent/reexplore.py
     - atomlib/agent/replay.py
     - atomlib/agent/sac.py
     - atomlib/agent/train.py
@@ -214,6 +208,9 @@ stages:
     - atomlib/__init__.py
     - atomlib/agent/__init__.py
     - atomlib/agent/checkpoint.py
+    - atomlib/agent/frame.py
+    - atomlib/agent/networks.py
+    - atomlib/agent/reexplore.py
     - atomlib/agent/replay.py
     - atomlib/agent/sac.py
     - atomlib/agent/train.py
@@ -258,6 +255,9 @@ stages:
     - atomlib/__init__.py
     - atomlib/agent/__init__.py
     - atomlib/agent/checkpoint.py
+    - atomlib/agent/frame.py
+    - atomlib/agent/networks.py
+    - atomlib/agent/reexplore.py
     - atomlib/agent/replay.py
     - atomlib/agent/sac.py
     - atomlib/agent/train.py
@@ -303,6 +303,9 @@ stages:
     - atomlib/__init__.py
     - atomlib/agent/__init__.py
     - atomlib/agent/checkpoint.py
+    - atomlib/agent/frame.py
+    - atomlib/agent/networks.py
+    - atomlib/agent/reexplore.py
     - atomlib/agent/replay.py
     - atomlib/agent/sac.py
     - atomlib/agent/train.py

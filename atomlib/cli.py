@@ -123,8 +123,9 @@ def cmd_train(args: argparse.Namespace) -> dict[str, Any]:
     import torch
 
     from atomlib.agent.sac import SACConfig
-    from atomlib.agent.train import Trainer, parse_tip_schedule
+    from atomlib.agent.train import Trainer
     from atomlib.env import AtomManipulationEnv
+    from atomlib.sim.presets import parse_tip_schedule
 
     # One thread and deterministic kernels: the same seed gives the same run, and a resumed run repeats the
     # uninterrupted one exactly (and one core is polite on a shared machine).

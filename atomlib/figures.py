@@ -14,7 +14,20 @@ import pandas as pd
 
 from atomlib import analysis
 from atomlib.analysis import require_columns
+from atomlib.classifier import validate_trace
 from atomlib.data.store import atomic_write, write_json
+from atomlib.lattice import (
+    A_AG111_NM,
+    FCC,
+    HCP,
+    TOP,
+    Lattice,
+    integrated_p_nearest,
+    p_nearest_given_error,
+    success_threshold_nm,
+)
+from atomlib.sim.presets import get_species
+from atomlib.vision import remove_background
 
 PAPER_BASELINE_SUCCESS = {"tip1": 0.92, "tip2": 1.00, "tip3": 0.68}
 """The paper's baseline success per tip condition (Fig. 2d,e)."""
@@ -67,7 +80,6 @@ def _mark_paper_baseline(ax, tips, policies) -> None:
 
 def fig1b_adsorption_sites(lattice=None, target_nm=(0.05, 0.03), extent_nm: float = 0.75) -> plt.Figure:
     """Fig. 1b: fcc and hcp hollow sites of Ag(111), a target, and the a/√3 precision limit around it."""
-    from atomlib.lattice import FCC, HCP, TOP, Lattice
 
     lat = lattice or Lattice()
     fig, ax = plt.subplots(figsize=(4.2, 4.0), constrained_layout=True)
@@ -94,7 +106,6 @@ def fig1b_adsorption_sites(lattice=None, target_nm=(0.05, 0.03), extent_nm: floa
 
 def _scan_image_pm(scan, shift_nm=(0.0, 0.0)) -> tuple[np.ndarray, list[float]]:
     """A scan's levelled forward image in pm and its imshow extent in nm, shifted by ``-shift_nm``."""
-    from atomlib.vision import remove_background
 
     sx, sy = (float(v) for v in shift_nm)
     x0, y0 = scan.region.origin_nm
@@ -123,7 +134,6 @@ def fig2c_error_histogram(errors_nm, a_nm: float | None = None) -> plt.Figure:
 
     No errors (a short run without a successful episode) draws the two curves alone and says so; non-finite
     errors raise ``ValueError``."""
-    from atomlib.lattice import A_AG111_NM, integrated_p_nearest, p_nearest_given_error
 
     a = a_nm or A_AG111_NM
     e = np.asarray(errors_nm, dtype=float).ravel()
@@ -189,7 +199,6 @@ def fig_s3_current_traces(
     moved_threshold_nm : d above which a trace is marked "moved" (the classifier's label), nm.
     max_traces : draw at most this many (the first ones), one panel each.
     """
-    from atomlib.classifier import validate_trace
 
     trs = list(traces)
     d = np.asarray(distances_nm, dtype=float).ravel()
@@ -324,7 +333,6 @@ def fig3a_displacement_kde(displacements_nm, orientation_rad: float | None = Non
     """
     from scipy.stats import gaussian_kde
 
-    from atomlib.lattice import A_AG111_NM
 
     a = a_nm or A_AG111_NM
     d = np.asarray(displacements_nm, dtype=float).reshape(-1, 2)
@@ -384,7 +392,6 @@ def _rolling_panels(episodes: pd.DataFrame, panels, window: int, tip_changes=Non
     ``panels`` is a sequence of (column, y label); ``tip_changes`` a list of (episode, tip) (default: from the
     ``tip`` column with :func:`atomlib.analysis.tip_changes`).
     """
-    from atomlib.lattice import success_threshold_nm
 
     require_columns(episodes, ["episode", *(c for c, _ in panels), *(["tip"] if tip_changes is None else [])],
                     "episodes")
@@ -434,7 +441,6 @@ def fig2ab_training_curves(episodes: pd.DataFrame, window: int = 100, tip_change
 def fig_s1s2_co_training(episodes: pd.DataFrame, regime: str, window: int = 100, tip_changes=None) -> plt.Figure:
     """Fig. S1/S2: Co/Ag(111) training curves (as Fig. 2a,b) for one regime preset (``co_close``,
     ``co_highbias``), titled with the regime and its bias and conductance ranges; ``tip_changes`` as there."""
-    from atomlib.sim.presets import get_species
 
     sp = get_species(regime)
     (vlo, vhi), (glo, ghi) = sp.bias_mV, sp.conductance_uA_per_V
@@ -462,7 +468,6 @@ def fig_s4_site_probability(lattice=None, n_targets: int = 2000, seed: int = 0, 
     Right: the closed forms of :func:`atomlib.lattice.p_nearest_given_error` for both geometries, the fraction of
     sampled targets per ε bin (markers), and the a/√3 limit.
     """
-    from atomlib.lattice import Lattice, p_nearest_given_error, success_threshold_nm
 
     lat = lattice or Lattice()
     a, r_max = lat.a_nm, success_threshold_nm(lat.a_nm)
@@ -666,15 +671,15 @@ def fig2de_baseline_vs_rl(results: pd.DataFrame) -> plt.Figure:
     return fig
 
 
-def fig2f_baseline_tip_path(extension_nm: float = 0.1, target_nm=(0.6, 0.3)) -> plt.Figure:
-    """Fig. 2f: the baseline's tip path, from the adatom (at the origin) to the target extended by
-    ``extension_nm`` along the adatom–target direction (:class:`atomlib.policies.FixedPolicy`)."""
-    from atomlib.policies import FixedPolicy
-
-    if not (np.isfinite(extension_nm) and extension_nm >= 0):
-        raise ValueError(f"extension_nm must be finite and >= 0, got {extension_nm!r}")
+def fig2f_baseline_tip_path(tip_end_nm, target_nm=(0.6, 0.3)) -> plt.Figure:
+    """Fig. 2f: the baseline's tip path, from the adatom (at the origin) to its tip end ``tip_end_nm`` for the
+    target ``target_nm`` (both nm, relative to the adatom; e.g. ``baseline_policy().tip_end_rel_nm(target)``),
+    with the extension past the target annotated."""
     t = np.asarray(target_nm, dtype=float)
-    end = FixedPolicy(overshoot_nm=float(extension_nm)).tip_end_rel_nm(t)
+    end = np.asarray(tip_end_nm, dtype=float)
+    if end.shape != (2,) or t.shape != (2,) or not (np.all(np.isfinite(end)) and np.all(np.isfinite(t))):
+        raise ValueError(f"tip_end_nm and target_nm must be finite (x, y) pairs, got {tip_end_nm!r}, {target_nm!r}")
+    extension_nm = round(float(np.linalg.norm(end) - np.linalg.norm(t)), 9)
     fig, ax = plt.subplots(figsize=(4.4, 3.2), constrained_layout=True)
     ax.plot([0, end[0]], [0, end[1]], "-", color="tab:orange", lw=2, label="tip path", zorder=1)
     ax.annotate("", xy=end, xytext=0.8 * end, arrowprops={"arrowstyle": "->", "color": "tab:orange", "lw": 2})

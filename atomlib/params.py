@@ -12,7 +12,7 @@ from typing import Any
 
 import yaml
 
-from atomlib.sim.presets import TIP_PRESETS
+from atomlib.sim.presets import TIP_PRESETS, parse_tip_schedule
 
 # section -> key -> (type, low, high) ; low/high None = unbounded; for str the third item lists allowed values
 SCHEMA: dict[str, dict[str, tuple]] = {
@@ -78,8 +78,6 @@ def _check_text(name: str, value: str, kind: Any) -> None:
         if not items or bad:
             raise ParamsError(f"params.yaml: {name}={value!r} must list tips from {list(_TIPS)}, comma-separated")
     elif kind == "schedule":
-        from atomlib.agent.train import parse_tip_schedule
-
         try:
             parse_tip_schedule(value, allowed=_TIPS)
         except ValueError as exc:

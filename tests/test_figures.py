@@ -199,7 +199,8 @@ def test_fig2de_means_over_seeds_and_paper_baseline():
 
 
 def test_fig2f_tip_path_is_extended():
-    fig = figures.fig2f_baseline_tip_path(0.1)
+    t = np.array([0.6, 0.3])
+    fig = figures.fig2f_baseline_tip_path(t + 0.1 * t / np.linalg.norm(t), t)
     path = next(line for line in fig.axes[0].lines if line.get_label() == "tip path")
     end = np.array([path.get_xdata()[1], path.get_ydata()[1]])
     assert np.linalg.norm(end) == pytest.approx(np.hypot(0.6, 0.3) + 0.1)

@@ -13,13 +13,13 @@ from atomlib.agent import (
     Trainer,
     episodes_to_threshold,
     load_agent,
-    parse_tip_schedule,
 )
 from atomlib.agent.reexplore import performance_dropped
 from atomlib.agent.toy import PointReachEnv
 from atomlib.agent.train import rolling_metrics
 from atomlib.data import read_episode_log
 from atomlib.env import AtomManipulationEnv
+from atomlib.sim.presets import parse_tip_schedule
 
 SMALL = {"hidden_sizes": (32, 32)}
 CK = 5  # checkpoint_every of the run-folder tests

@@ -12,7 +12,6 @@ from atomlib.agent.train import (
     Trainer,
     episodes_to_threshold,
     load_agent,
-    parse_tip_schedule,
     rolling_metrics,
     train,
 )
@@ -29,7 +28,6 @@ __all__ = [
     "her_future_offsets",
     "load_agent",
     "load_checkpoint",
-    "parse_tip_schedule",
     "recent_indices",
     "rolling_metrics",
     "save_checkpoint",

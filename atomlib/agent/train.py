@@ -19,7 +19,6 @@ run, since every random state and the simulator itself are in the checkpoint.
 
 from __future__ import annotations
 
-import itertools
 import json
 import math
 import os
@@ -47,13 +46,13 @@ from atomlib.agent.reexplore import Reexploration
 from atomlib.agent.replay import ReplayBuffer, ere_window_sizes
 from atomlib.agent.sac import SACAgent, SACConfig
 from atomlib.data.store import EpisodeLog, atomic_write_bytes
+from atomlib.sim.presets import parse_tip_schedule
 
 __all__ = [
     "RUN_FILE",
     "Trainer",
     "episodes_to_threshold",
     "load_agent",
-    "parse_tip_schedule",
     "rolling_metrics",
     "train",
 ]
@@ -64,37 +63,6 @@ ROLLING_WINDOW = 100
 
 
 # -- pure helpers ---------------------------------------------------------------------------------------------
-def parse_tip_schedule(text: str | Sequence[tuple[int, str]] | None, allowed: Sequence[str] | None = None) -> list[tuple[int, str]]:
-    """Parse ``"0:tip1,800:tip2,1400:tip3"`` into [(0, 'tip1'), (800, 'tip2'), (1400, 'tip3')].
-
-    Episodes are ≥ 0 and strictly increasing; with ``allowed``, every tip must be one of them.
-    """
-    if text is None or text == "":
-        return []
-    if isinstance(text, str):
-        items = []
-        for part in text.split(","):
-            ep, sep, tip = part.strip().partition(":")
-            if not sep or not tip.strip():
-                raise ValueError(f"tip schedule entry {part.strip()!r} is not EPISODE:TIP (e.g. '800:tip2')")
-            try:
-                items.append((int(ep), tip.strip()))
-            except ValueError:
-                raise ValueError(f"tip schedule entry {part.strip()!r}: episode {ep!r} is not an integer") from None
-    else:
-        items = [(int(e), str(t)) for e, t in text]
-    eps = [e for e, _ in items]
-    if any(e < 0 for e in eps):
-        raise ValueError(f"tip schedule episodes must be >= 0, got {eps}")
-    if any(b <= a for a, b in itertools.pairwise(eps)):
-        raise ValueError(f"tip schedule episodes must be strictly increasing, got {eps}")
-    if allowed is not None:
-        bad = [t for _, t in items if t not in allowed]
-        if bad:
-            raise ValueError(f"unknown tips {bad} in the tip schedule; allowed: {sorted(allowed)}")
-    return items
-
-
 def rolling_metrics(success: Sequence[bool], error_nm: Sequence[float], window: int = ROLLING_WINDOW) -> tuple[np.ndarray, np.ndarray]:
     """Rolling success rate and rolling mean error of the successful episodes, over the last ``window`` episodes.
 

@@ -13,7 +13,7 @@ from typing import Any
 
 from atomlib.agent import SACConfig, Trainer, load_agent
 from atomlib.agent.checkpoint import save_checkpoint
-from atomlib.agent.train import parse_tip_schedule, rolling_metrics
+from atomlib.agent.train import rolling_metrics
 from atomlib.classifier import MovementClassifier, ScanPolicy
 from atomlib.data.store import atomic_write_bytes
 from atomlib.env import AtomManipulationEnv
@@ -23,6 +23,7 @@ from atomlib.pipeline.outputs import fresh_dir
 from atomlib.policies import evaluate_policy
 from atomlib.rewards import DirectionalRewardEnv
 from atomlib.sim.microscope import SimulatedMicroscope
+from atomlib.sim.presets import parse_tip_schedule
 
 __all__ = ["evaluate_agent", "save_agent_file", "scaled_schedule", "tip_change_scans", "train_continued", "train_many"]
 

@@ -10,7 +10,9 @@ keys are the allowed tip names everywhere (``tuple(TIP_PRESETS)``).
 
 from __future__ import annotations
 
+import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
@@ -188,3 +190,34 @@ def get_species(key: str | SpeciesPreset) -> SpeciesPreset:
         return SPECIES_PRESETS[key]
     except KeyError:
         raise ValueError(f"unknown species {key!r}; allowed: {sorted(SPECIES_PRESETS)}") from None
+
+
+def parse_tip_schedule(text: str | Sequence[tuple[int, str]] | None, allowed: Sequence[str] | None = None) -> list[tuple[int, str]]:
+    """Parse ``"0:tip1,800:tip2,1400:tip3"`` into [(0, 'tip1'), (800, 'tip2'), (1400, 'tip3')].
+
+    Episodes are ≥ 0 and strictly increasing; with ``allowed``, every tip must be one of them.
+    """
+    if text is None or text == "":
+        return []
+    if isinstance(text, str):
+        items = []
+        for part in text.split(","):
+            ep, sep, tip = part.strip().partition(":")
+            if not sep or not tip.strip():
+                raise ValueError(f"tip schedule entry {part.strip()!r} is not EPISODE:TIP (e.g. '800:tip2')")
+            try:
+                items.append((int(ep), tip.strip()))
+            except ValueError:
+                raise ValueError(f"tip schedule entry {part.strip()!r}: episode {ep!r} is not an integer") from None
+    else:
+        items = [(int(e), str(t)) for e, t in text]
+    eps = [e for e, _ in items]
+    if any(e < 0 for e in eps):
+        raise ValueError(f"tip schedule episodes must be >= 0, got {eps}")
+    if any(b <= a for a, b in itertools.pairwise(eps)):
+        raise ValueError(f"tip schedule episodes must be strictly increasing, got {eps}")
+    if allowed is not None:
+        bad = [t for _, t in items if t not in allowed]
+        if bad:
+            raise ValueError(f"unknown tips {bad} in the tip schedule; allowed: {sorted(allowed)}")
+    return items
