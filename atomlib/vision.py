@@ -12,6 +12,9 @@ The pipeline for each of a scan's two images is
 
 :func:`locate_adatoms` runs this on the forward and the backward image, pairs the detections and averages
 each pair, which cancels the tip-lag shift between the two passes (+shift in forward, −shift in backward).
+:func:`resolve_pairs` then completes a detection list from the image residual (pairs closer than the bump
+width, which image as one bump), given the single-adatom bump shape from :func:`blob_reference`. The fits
+themselves are in :mod:`atomlib.subpixel`.
 
 Image conventions are those of :class:`atomlib.drivers.base.Scan`: ``[row, column]`` arrays of heights in nm,
 row 0 at the frame's low-y edge, column 0 at its low-x edge.
@@ -20,19 +23,24 @@ row 0 at the frame's low-y edge, column 0 at its low-x edge.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from atomlib.drivers.base import Scan
+from atomlib.subpixel import fit_bounded, refine_peaks, render_gaussians
 
 __all__ = [
+    "BlobReference",
     "VisionError",
+    "blob_reference",
     "detect_adatoms",
     "locate_adatom",
     "locate_adatoms",
     "refine_subpixel",
     "remove_background",
+    "resolve_pairs",
 ]
 
 _MIN_SIDE_PX = 4
@@ -47,11 +55,6 @@ _SMOOTH_NM = 0.1
 _WINDOW_NM = 1.0
 _FIT_FRACTION = 0.3
 _MAX_ITERATIONS = 30
-# Bumps closer than this many σ pull each other's single fits (by ≈ d·exp(−d²/2σ²), < 1 pm beyond 4 σ) and
-# are fitted jointly; a joint fit covers every bump out to _FIT_RADIUS_SIGMA σ, the pixels that carry nearly
-# all the positional information (the gradient of a Gaussian peaks at 1 σ).
-_OVERLAP_SIGMA = 4.0
-_FIT_RADIUS_SIGMA = 2.0
 
 
 class VisionError(ValueError):
@@ -245,218 +248,6 @@ def _detect(
 # -- 3. sub-pixel refinement -----------------------------------------------------------------------------------
 
 
-def _fit_log_quadratic(
-    patch: np.ndarray, gx: np.ndarray, gy: np.ndarray, x_ref: float, y_ref: float, select: np.ndarray
-) -> tuple[float, float, float, float] | None:
-    """Fit one Gaussian bump in closed form: weighted least squares of a quadratic to ln z on ``select``.
-
-    ``ln z = c0 + c1·u + c2·v + c3·u² + c4·v² + c5·u·v`` (u, v relative to ``x_ref``, ``y_ref``) is exact for
-    an anisotropic Gaussian. Weighting the log residuals by z makes the fit equivalent, to first order, to
-    least squares on z itself with uniform noise, so that faint pixels do not dominate.
-
-    Returns ``(x, y, height, sigma)`` in nm (``sigma``: the isotropic equivalent), or None if the selection is
-    too small or its shape is not a bump (Hessian not negative definite).
-    """
-    rr, cc = np.divmod(np.flatnonzero(select), select.shape[1])
-    if rr.size < 8:
-        return None
-    vals = patch[rr, cc].astype(np.float64)
-    u = gx[cc] - x_ref
-    v = gy[rr] - y_ref
-    design = np.empty((rr.size, 6))
-    design[:, 0] = vals
-    design[:, 1] = u * vals
-    design[:, 2] = v * vals
-    design[:, 3] = u * design[:, 1]
-    design[:, 4] = v * design[:, 2]
-    design[:, 5] = u * design[:, 2]
-    # Normal equations: 6 unknowns, a few hundred pixels — well conditioned in nm units, and much faster
-    # than a general lstsq.
-    try:
-        coef = np.linalg.solve(design.T @ design, design.T @ (vals * np.log(vals)))
-    except np.linalg.LinAlgError:  # degenerate selection, e.g. all pixels on one line
-        return None
-    hxx, hyy, hxy = 2.0 * coef[3], 2.0 * coef[4], coef[5]
-    det = hxx * hyy - hxy * hxy
-    if not (hxx < 0 and hyy < 0 and det > 0):
-        return None
-    gxv, gyv = coef[1], coef[2]
-    # Centre where the gradient vanishes: H · d0 = −g (2 × 2, by hand).
-    dx0 = -(hyy * gxv - hxy * gyv) / det
-    dy0 = -(hxx * gyv - hxy * gxv) / det
-    log_h = coef[0] + 0.5 * (gxv * dx0 + gyv * dy0)
-    # A nearly flat selection gives a tiny curvature and a centre (and height) far off: not a bump.
-    span = float(max(np.ptp(u), np.ptp(v), 1e-12))
-    if not (math.isfinite(log_h) and log_h < 2.0 and abs(dx0) <= span and abs(dy0) <= span):
-        return None
-    sigma = math.sqrt(-2.0 / (hxx + hyy))  # H = −I/σ² for an isotropic bump
-    return x_ref + dx0, y_ref + dy0, math.exp(log_h), sigma
-
-
-def _joint_fit(
-    img: np.ndarray, xs: np.ndarray, ys: np.ndarray, init: np.ndarray, window_nm: float, max_iterations: int
-) -> np.ndarray:
-    """Least-squares fit of a sum of isotropic Gaussians to a group of overlapping bumps (Levenberg–Marquardt).
-
-    ``init`` is ``(k, 4)``: x, y, height, sigma (nm) per bump. The fit covers the rectangle that holds every
-    bump out to 2 σ (at most ``window_nm``). Returns the fitted ``(k, 4)`` parameters, or ``init`` unchanged
-    if the fit runs off to something implausible (a bump leaving its window, a non-positive height or width).
-
-    An isotropic Gaussian is separable, ``h · ey[row] · ex[col]``, and so is every column of the Jacobian
-    (the σ derivative is a sum of two separable terms). The normal equations then follow from 1-D dot
-    products and a single matrix product with the residual image, instead of from a pixels × parameters
-    Jacobian: a few tens of microseconds per iteration.
-    """
-    k = len(init)
-    reach = np.minimum(_FIT_RADIUS_SIGMA * init[:, 3], window_nm)
-    c0, c1 = np.searchsorted(xs, [np.min(init[:, 0] - reach), np.max(init[:, 0] + reach)])
-    r0, r1 = np.searchsorted(ys, [np.min(init[:, 1] - reach), np.max(init[:, 1] + reach)])
-    gx, gy = xs[c0:c1], ys[r0:r1]
-    patch = img[r0:r1, c0:c1]
-    # Five separable parts per bump (x, y, height, σ via x, σ via y) → its four parameters.
-    parts_to_params = np.zeros((4 * k, 5 * k))
-    for i in range(k):
-        parts_to_params[4 * i + np.array([0, 1, 2, 3, 3]), 5 * i + np.arange(5)] = 1.0
-
-    def evaluate(theta: np.ndarray) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
-        dx = gx[None, :] - theta[:, 0:1]  # (k, cols)
-        dy = gy[None, :] - theta[:, 1:2]  # (k, rows)
-        inv_s2 = 1.0 / (theta[:, 3:4] * theta[:, 3:4])
-        ex = np.exp(-0.5 * inv_s2 * dx * dx)
-        ey = np.exp(-0.5 * inv_s2 * dy * dy)
-        hy = theta[:, 2:3] * ey
-        res = patch - hy.T @ ex
-        return res, (dx, dy, inv_s2, ex, ey, hy)
-
-    theta = init.astype(float).copy()
-    res, state = evaluate(theta)
-    cost = float(np.vdot(res, res))
-    lam = 1e-3
-    u = np.empty((k, 5, gy.size))
-    v = np.empty((k, 5, gx.size))
-    for _ in range(max_iterations):
-        dx, dy, inv_s2, ex, ey, hy = state
-        inv_s = np.sqrt(inv_s2)
-        # Row factors u and column factors v of the five parts: x, y, height, σ via x, σ via y.
-        u[:, 0] = u[:, 2] = u[:, 3] = ey
-        np.multiply(hy * dy, inv_s2, out=u[:, 1])
-        np.multiply(u[:, 1] * dy, inv_s, out=u[:, 4])
-        v[:, 1] = v[:, 2] = v[:, 4] = ex
-        np.multiply(theta[:, 2:3] * ex * dx, inv_s2, out=v[:, 0])
-        np.multiply(v[:, 0] * dx, inv_s, out=v[:, 3])
-        u2, v2 = u.reshape(5 * k, -1), v.reshape(5 * k, -1)
-        # Σ_pixels J_a J_b = (Σ_rows u_a u_b)·(Σ_cols v_a v_b);  Σ_pixels J_a res = u_a · res · v_a.
-        jtj = parts_to_params @ ((u2 @ u2.T) * (v2 @ v2.T)) @ parts_to_params.T
-        jtr = parts_to_params @ np.einsum("ij,ij->i", u2 @ res, v2)
-        diagonal = jtj.diagonal().copy()
-        while True:  # Levenberg–Marquardt: damp until the step lowers the cost
-            jtj.flat[:: 4 * k + 1] = diagonal * (1.0 + lam)
-            try:
-                step = np.linalg.solve(jtj, jtr).reshape(k, 4)
-            except np.linalg.LinAlgError:  # no pixels constrain some parameter
-                return init
-            trial = theta + step
-            if np.all(trial[:, 2:] > 0):
-                t_res, t_state = evaluate(trial)
-                t_cost = float(np.vdot(t_res, t_res))
-                if t_cost <= cost:
-                    break
-            lam *= 10.0
-            if lam > 1e6:
-                return theta if _sane(theta, init, window_nm) else init
-        theta, cost, res, state = trial, t_cost, t_res, t_state
-        lam = max(lam * 0.1, 1e-7)
-        # Near the optimum steps shrink 15–30× per iteration: after one below 5e-3 nm the error is < 5e-4 nm.
-        if np.abs(step[:, :2]).max() < 5e-3:
-            break
-    return theta if _sane(theta, init, window_nm) else init
-
-
-def _sane(theta: np.ndarray, init: np.ndarray, window_nm: float) -> bool:
-    moved = np.hypot(theta[:, 0] - init[:, 0], theta[:, 1] - init[:, 1])
-    return bool(np.all(moved <= window_nm) and np.all(theta[:, 2:] > 0))
-
-
-def _groups(linked: np.ndarray) -> list[list[int]]:
-    """Connected components (lists of indices) of a symmetric boolean adjacency matrix; few nodes."""
-    label = list(range(len(linked)))
-    for i, j in zip(*np.nonzero(linked)):
-        a, b = label[i], label[j]
-        if a != b:
-            label = [a if v == b else v for v in label]
-    groups: dict[int, list[int]] = {}
-    for i, v in enumerate(label):
-        groups.setdefault(v, []).append(i)
-    return list(groups.values())
-
-
-def _refine(
-    img: np.ndarray,
-    pk: np.ndarray,
-    pixel_nm: float,
-    window_nm: float,
-    fit_fraction: float,
-    max_iterations: int,
-) -> np.ndarray:
-    n_rows, n_cols = img.shape
-    xs = (np.arange(n_cols) + 0.5) * pixel_nm
-    ys = (np.arange(n_rows) + 0.5) * pixel_nm
-    w_px = math.ceil(window_nm / pixel_nm)
-    offs_nm = np.arange(-w_px, w_px + 1) * pixel_nm
-    disc = offs_nm[:, None] ** 2 + offs_nm[None, :] ** 2 <= window_nm * window_nm  # the window, centred
-    # Few peaks: per-peak bookkeeping in plain Python floats is faster than tiny numpy arrays.
-    peaks = pk.tolist()
-    centres = [((c + 0.5) * pixel_nm, (r + 0.5) * pixel_nm) for r, c in peaks]
-    n = len(peaks)
-    dist = np.full((n, n), np.inf)
-    for i in range(n):
-        for j in range(i + 1, n):
-            dist[i, j] = dist[j, i] = math.dist(centres[i], centres[j])
-
-    # 1. Closed-form fit of each bump on its own.
-    fits = np.empty((n, 4))  # x, y, height, sigma (nm); sigma NaN where the fit failed
-    for i, (r, c) in enumerate(peaks):
-        r0, r1 = max(r - w_px, 0), min(r + w_px + 1, n_rows)
-        c0, c1 = max(c - w_px, 0), min(c + w_px + 1, n_cols)
-        gx, gy = xs[c0:c1], ys[r0:r1]
-        patch = img[r0:r1, c0:c1]
-        x_ref, y_ref = centres[i]
-        peak_h = float(img[r, c])
-        # The top of the bump (and never a pixel at or below 0, whose log is undefined).
-        threshold = max(fit_fraction * peak_h, 1e-9)
-        select = disc[r0 - r + w_px : r1 - r + w_px, c0 - c + w_px : c1 - c + w_px] & (patch > threshold)
-        for j in range(n):
-            if dist[i, j] < 2.0 * window_nm:
-                # Give each pixel to its nearest peak (a Voronoi split) so a neighbour's top stays out:
-                # |p − c_i| < |p − c_j|  ⇔  2 p·(c_j − c_i) < |c_j|² − |c_i|².
-                xj, yj = centres[j]
-                bound = xj * xj + yj * yj - x_ref * x_ref - y_ref * y_ref
-                select &= (2.0 * (yj - y_ref) * gy)[:, None] + (2.0 * (xj - x_ref) * gx)[None, :] < bound
-        fit = _fit_log_quadratic(patch, gx, gy, x_ref, y_ref, select)
-        # A centre off the window means the fit extrapolated (e.g. a bump clipped by the frame edge):
-        # keep the pixel centre then.
-        if fit is None or math.hypot(fit[0] - x_ref, fit[1] - y_ref) > window_nm:
-            fits[i] = x_ref, y_ref, max(peak_h, 1e-6), np.nan
-        else:
-            fits[i] = fit
-    if n == 1:
-        return fits[:, :2].copy()
-
-    # 2. Bumps that overlap pull each other's single fits (the Voronoi half of a bump plus the neighbour's
-    # flank): refit each such group jointly, starting from the single fits.
-    sigma = fits[:, 3]
-    failed = ~np.isfinite(sigma)
-    if failed.any():  # no width from a failed fit: assume the others' typical width
-        fits[failed, 3] = float(np.median(sigma[~failed])) if not failed.all() else 0.25 * window_nm
-    overlap = dist < _OVERLAP_SIGMA * np.maximum(fits[:, 3][:, None], fits[:, 3][None, :])
-    out = fits[:, :2].copy()
-    if overlap.any():
-        for members in _groups(overlap):
-            if len(members) > 1:
-                out[members] = _joint_fit(img, xs, ys, fits[members], window_nm, max_iterations)[:, :2]
-    return out
-
-
 def refine_subpixel(
     image_nm: object,
     peaks: object,
@@ -512,7 +303,7 @@ def refine_subpixel(
     n_rows, n_cols = img.shape
     if np.any(pk < 0) or np.any(pk[:, 0] >= n_rows) or np.any(pk[:, 1] >= n_cols):
         raise ValueError(f"peaks must lie inside the {n_rows} × {n_cols} image, got {pk.tolist()}")
-    return _refine(img, pk.astype(np.intp), pixel_nm, window_nm, fit_fraction, int(max_iterations))
+    return refine_peaks(img, pk.astype(np.intp), pixel_nm, window_nm, fit_fraction, int(max_iterations))
 
 
 # -- 4. whole scans --------------------------------------------------------------------------------------------
@@ -537,7 +328,7 @@ def _positions_in_image(
     peaks = _detect(levelled, pixel_nm, min_height_nm, min_separation_nm, _SMOOTH_NM)
     if len(peaks) == 0:
         return np.zeros((0, 2))
-    return _refine(levelled, peaks, pixel_nm, _WINDOW_NM, _FIT_FRACTION, _MAX_ITERATIONS) + origin_nm
+    return refine_peaks(levelled, peaks, pixel_nm, _WINDOW_NM, _FIT_FRACTION, _MAX_ITERATIONS) + origin_nm
 
 
 def _match(a: np.ndarray, b: np.ndarray, tol_nm: float) -> list[tuple[int, int]]:
@@ -669,3 +460,159 @@ def locate_adatom(
             f"{d[best]:.3f} nm away, at {pos[best].round(3).tolist()} nm"
         )
     return pos[best].copy()
+
+
+# -- 5. unresolved pairs --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class BlobReference:
+    """Apparent height and width of a single adatom in this microscope's scans (from isolated adatoms)."""
+
+    height_nm: float
+    sigma_nm: float
+
+
+def _window(img: np.ndarray, xs: np.ndarray, ys: np.ndarray, c: np.ndarray, r: float):
+    c0, c1 = np.searchsorted(xs, [c[0] - r, c[0] + r])
+    r0, r1 = np.searchsorted(ys, [c[1] - r, c[1] + r])
+    return img[r0:r1, c0:c1], xs[c0:c1], ys[r0:r1]
+
+
+def _levelled(scan) -> np.ndarray:
+    return 0.5 * (remove_background(scan.forward_nm) + remove_background(scan.backward_nm))
+
+
+def blob_reference(scan, positions_nm: np.ndarray) -> BlobReference | None:
+    """Height and width of single adatoms: the median single-Gaussian fit over isolated detections (none
+    within 2 nm), which are single adatoms in all but rare cases. None with fewer than 3 isolated ones."""
+    p = np.asarray(positions_nm, dtype=float).reshape(-1, 2)
+    if len(p) < 3:
+        return None
+    d = np.linalg.norm(p[:, None] - p[None], axis=2)
+    d[np.diag_indices(len(p))] = np.inf
+    iso = np.flatnonzero(d.min(axis=1) > 2.0)[:12]
+    if len(iso) < 3:
+        return None
+    img = _levelled(scan)
+    xs, ys = scan.region.pixel_centers_nm()
+    hs, ss = [], []
+    for i in iso:
+        w, gx, gy = _window(img, xs, ys, p[i], 0.9)
+        if w.size < 50:
+            continue
+        fit, _ = fit_bounded(w, gx, gy, np.array([[p[i][0], p[i][1], float(w.max())]]), None)
+        hs.append(fit[0, 2])
+        ss.append(fit[1, 0])
+    if len(hs) < 3:
+        return None
+    return BlobReference(float(np.median(hs)), float(np.median(ss)))
+
+
+def resolve_pairs(scan, positions_nm: np.ndarray, ref: BlobReference, *, threshold: float = 0.3,
+                  max_added: int = 40, edge_nm: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Complete a scan's adatom list from the image residual: split unresolved pairs, find missed adatoms.
+
+    Two adatoms closer than about the bump width (0.7–1 nm, tip dependent) image as one bump and vision reports
+    one adatom at their midpoint (or none); a path planned past that point can hit the hidden partner. Here the
+    image is modelled as single-adatom bumps (height and width from :func:`blob_reference`) at the detections;
+    wherever the residual (image − model) rises above ``threshold`` × the bump height, an adatom is added there
+    and the adatoms within 1 nm of it are refitted jointly (positions and heights, the width fixed), until no
+    such residual is left. Fitted pairs closer than 0.3 nm (a dimer, one bump of twice the height) are returned
+    as clusters.
+
+    Returns
+    -------
+    atoms_nm : ``(k, 2)`` adatom positions (instrument frame), nm.
+    clusters_nm : ``(c, 2)`` positions of bumps that hold more than one adatom but could not be split, nm.
+    """
+    p = np.asarray(positions_nm, dtype=float).reshape(-1, 2)
+    img = _levelled(scan)
+    xs, ys = scan.region.pixel_centers_nm()
+    s0, h0 = ref.sigma_nm, ref.height_nm
+    atoms = [q for q in p]
+    heights = [h0] * len(atoms)
+    resid = img - render_gaussians(xs, ys, np.asarray(atoms).reshape(-1, 2), np.asarray(heights), s0)
+    e = math.ceil(edge_nm / scan.region.pixel_nm)
+    interior = np.zeros_like(resid, dtype=bool)
+    interior[e:-e or None, e:-e or None] = True
+    def refit(group: list[int], extra: np.ndarray | None) -> None:
+        """Jointly refit the adatoms ``group`` (and a new one at ``extra``) against the image, others fixed."""
+        arr = np.asarray(atoms).reshape(-1, 2)
+        init = [[*arr[i], heights[i]] for i in group]
+        if extra is not None:
+            init.append([extra[0], extra[1], h0])
+        init = np.asarray(init)
+        lo = init[:, :2].min(axis=0) - 2.5 * s0
+        hi = init[:, :2].max(axis=0) + 2.5 * s0
+        c0, c1 = np.searchsorted(xs, [lo[0], hi[0]])
+        r0, r1 = np.searchsorted(ys, [lo[1], hi[1]])
+        gx, gy = xs[c0:c1], ys[r0:r1]
+        rest = [i for i in range(len(arr)) if i not in group]
+        w = img[r0:r1, c0:c1] - render_gaussians(gx, gy, arr[rest].reshape(-1, 2), np.asarray(heights)[rest], s0)
+        # Heights bounded near a single adatom's: a bump that needs more is more than one adatom, and the
+        # residual then calls for another one.
+        init[:, 2] = np.clip(init[:, 2], 0.5 * h0, 1.25 * h0)
+        fit, _ = fit_bounded(w, gx, gy, init, s0, bounds_h=(0.5 * h0, 1.25 * h0))
+        for k, i in enumerate(group):
+            atoms[i] = fit[k, :2]
+            heights[i] = fit[k, 2]
+        if extra is not None:
+            atoms.append(fit[-1, :2])
+            heights.append(fit[-1, 2])
+        # Refresh the residual where the group's bumps changed.
+        arr = np.asarray(atoms).reshape(-1, 2)
+        lo2 = np.minimum(lo, fit[:, :2].min(axis=0)) - 2.0 * s0
+        hi2 = np.maximum(hi, fit[:, :2].max(axis=0)) + 2.0 * s0
+        c0, c1 = np.searchsorted(xs, [lo2[0], hi2[0]])
+        r0, r1 = np.searchsorted(ys, [lo2[1], hi2[1]])
+        resid[r0:r1, c0:c1] = img[r0:r1, c0:c1] - render_gaussians(xs[c0:c1], ys[r0:r1], arr, np.asarray(heights), s0)
+
+    def add_from_residual(budget: int) -> None:
+        for _ in range(budget):
+            masked = np.where(interior, resid, -np.inf)
+            r, c = np.unravel_index(int(np.argmax(masked)), masked.shape)
+            if masked[r, c] <= threshold * h0:
+                return
+            new = np.array([xs[c], ys[r]])
+            arr = np.asarray(atoms).reshape(-1, 2)
+            group = [i for i in range(len(arr)) if np.linalg.norm(arr[i] - new) < 1.0]
+            refit(group, new)
+
+    touched = len(atoms)
+    add_from_residual(int(max_added))
+    if len(atoms) > touched:
+        # Polish: refit every close group (adatoms within 1.2 nm of each other, chained) that holds an addition.
+        arr = np.asarray(atoms).reshape(-1, 2)
+        dd = np.linalg.norm(arr[:, None] - arr[None], axis=2)
+        seen = np.zeros(len(arr), dtype=bool)
+        for i in range(touched, len(arr)):
+            if seen[i]:
+                continue
+            comp, stack = [], [i]
+            while stack:
+                j = stack.pop()
+                if seen[j]:
+                    continue
+                seen[j] = True
+                comp.append(j)
+                stack.extend(np.flatnonzero((dd[j] < 1.2) & ~seen).tolist())
+            if len(comp) > 1:
+                refit(sorted(comp), None)
+        add_from_residual(max(1, int(max_added) // 4))
+    arr = np.asarray(atoms).reshape(-1, 2)
+    h = np.asarray(heights)
+    keep = h >= 0.4 * h0  # a fitted bump much fainter than an adatom is noise or an edge artefact
+    arr, h = arr[keep], h[keep]
+    # Fitted centres closer than 0.3 nm: a dimer or cluster, not two movable adatoms.
+    out, clusters, used = [], [], np.zeros(len(arr), dtype=bool)
+    for i in range(len(arr)):
+        if used[i]:
+            continue
+        close = np.flatnonzero((np.linalg.norm(arr - arr[i], axis=1) < 0.3) & ~used)
+        used[close] = True
+        if len(close) > 1 or h[i] > 1.6 * h0:
+            clusters.append(arr[close].mean(axis=0))
+        else:
+            out.append(arr[i])
+    return np.asarray(out).reshape(-1, 2), np.asarray(clusters).reshape(-1, 2)

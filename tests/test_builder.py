@@ -18,13 +18,12 @@ from atomlib.planning.builder import (
     BuildError,
     SimulatedCrash,
     add_build_parser,
-    blob_reference,
-    resolve_pairs,
     run_build,
 )
 from atomlib.planning.designs import Design, get_design
 from atomlib.sim.microscope import SimulatedMicroscope
 from atomlib.sim.presets import get_species
+from atomlib.vision import blob_reference, resolve_pairs
 
 A = 0.288
 

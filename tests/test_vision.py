@@ -273,11 +273,11 @@ def test_refine_subpixel_keeps_the_pixel_centre_where_there_is_no_bump():
 def test_log_quadratic_fit_rejects_nearly_flat_patches_without_overflow():
     """A nearly flat selection (tiny curvature) once gave a centre and height far outside the patch and an
     OverflowError in exp(); it must be rejected as 'not a bump'."""
-    from atomlib.vision import _fit_log_quadratic
+    from atomlib.subpixel import fit_log_quadratic
 
     n = 15
     g = np.arange(n) * 0.055
     xx, yy = np.meshgrid(g, g)
     patch = 0.05 * np.exp(-1e-6 * ((xx - 40.0) ** 2 + (yy - 40.0) ** 2))  # maximum 40 nm away
     select = np.ones((n, n), dtype=bool)
-    assert _fit_log_quadratic(patch, g, g, 0.4, 0.4, select) is None
+    assert fit_log_quadratic(patch, g, g, 0.4, 0.4, select) is None
