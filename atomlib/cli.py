@@ -68,16 +68,9 @@ def _make_env_factory(args: argparse.Namespace):
 
 
 def _tuned(args: argparse.Namespace):
-    from atomlib.policies import tune_fixed_policy
+    from atomlib.policies import tuned_policy
 
-    # Tuning runs in fast mode (true position + 10 pm noise) on its own seed stream: its episodes are not the
-    # evaluation's episodes.
-    def make():
-        from atomlib.env import AtomManipulationEnv
-
-        return AtomManipulationEnv(species=args.species, tip=args.tip, sim_seed=args.seed + 10_000, fast=True)
-
-    return tune_fixed_policy(make, episodes=args.tune_episodes, seed=args.seed + 10_000, progress=not args.quiet)
+    return tuned_policy(args.tip, args.seed, args.tune_episodes, species=args.species, progress=not args.quiet)
 
 
 def cmd_evaluate(args: argparse.Namespace) -> dict[str, Any]:
@@ -228,9 +221,35 @@ def build_parser() -> argparse.ArgumentParser:
     ing.add_argument("--quiet", action="store_true", help="no progress bar")
     ing.set_defaults(func=cmd_ingest)
 
-    from atomlib.planning.builder import add_build_parser
-
     add_build_parser(sub)
+    return p
+
+
+def add_build_parser(subparsers) -> Any:
+    """Register ``build`` on the CLI's subparsers; the handler returns the JSON summary."""
+    p = subparsers.add_parser("build", help="build a design from randomly deposited adatoms on the simulator; prints JSON")
+    p.add_argument("--design", default="kagome42", help="design name (kagome42, kagome_unit, line10, ring12, honeycomb, lieb)")
+    p.add_argument("--policy", default="baseline", help="baseline, tuned, or a trained agent's checkpoint folder")
+    p.add_argument("--tip", default="tip1", choices=TIP_CHOICES, help="simulated tip condition")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="folder for the episode log and the plan (resumable)")
+    p.add_argument("--resume", action="store_true", help="continue the build in --out")
+    p.add_argument("--n-atoms", type=int, default=None, help="adatoms to deposit (default 1.5 × the design)")
+    p.add_argument("--registry", default="lattice", choices=["lattice", "snap", "none"])
+    p.add_argument("--planner", default="exact", choices=["exact", "rrt"])
+    p.add_argument("--cost", default="manipulations", choices=["manipulations", "distance"])
+    p.add_argument("--no-align", action="store_true", help="keep the nominal placement (the paper's)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    def handler(args) -> dict[str, Any]:
+        from atomlib.planning.builder import BuildConfig
+        from atomlib.planning.sim_build import run_build
+
+        cfg = BuildConfig(registry=args.registry, planner=args.planner, cost=args.cost, align=not args.no_align)
+        return run_build(args.design, args.policy, args.tip, args.seed, out_dir=args.out, resume=args.resume,
+                         n_atoms=args.n_atoms, config=cfg, progress=not args.quiet)
+
+    p.set_defaults(func=handler)
     return p
 
 

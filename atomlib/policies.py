@@ -10,16 +10,31 @@ from __future__ import annotations
 import itertools
 import math
 import sys
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 from tqdm.auto import tqdm
 
 from atomlib.env import AtomManipulationEnv
 
-__all__ = ["FixedPolicy", "baseline_policy", "RandomPolicy", "evaluate_policy", "tune_fixed_policy", "fit_overshoot",
-           "fit_tip_geometry"]
+__all__ = [
+    "HELD_OUT_SEED_OFFSET",
+    "FixedPolicy",
+    "RandomPolicy",
+    "baseline_policy",
+    "evaluate_policy",
+    "fit_overshoot",
+    "fit_tip_geometry",
+    "held_out_env",
+    "tune_fixed_policy",
+    "tuned_policy",
+]
+
+HELD_OUT_SEED_OFFSET = 10_000
+"""Tuning and held-out evaluations run on the seed stream ``seed + HELD_OUT_SEED_OFFSET``, so that their episodes
+are not the evaluation's (which use ``seed`` itself)."""
 
 Policy = Callable[[dict[str, np.ndarray]], np.ndarray]
 
@@ -159,7 +174,7 @@ def fit_tip_geometry(
         u = np.array([math.cos(th), math.sin(th)])
         before = np.asarray(obs["achieved_goal"], float)
         a = env.physical_to_action(np.zeros(2), d * u, bias_mV, conductance_uA_per_V)
-        obs, _, term, trunc, info = env.step(a)
+        obs, _, term, trunc, _info = env.step(a)
         moved = float((np.asarray(obs["achieved_goal"]) - before) @ u)
         if abs(moved - d) < 0.3:
             travel.append(d)
@@ -232,3 +247,18 @@ def tune_fixed_policy(
             best = (s, p)
     bar.close()
     return best[1], {"table": table, "geometry_fit": geom, "best": asdict(best[1])}
+
+
+def held_out_env(tip: str = "tip1", seed: int = 0, species: str = "ag") -> AtomManipulationEnv:
+    """A fast simulated env (true position + 10 pm noise, no scans) on the held-out seed stream of ``seed``
+    (``seed + HELD_OUT_SEED_OFFSET``): where fixed parameters are tuned and where an agent's deterministic
+    policy is checked, apart from the evaluation's episodes."""
+    return AtomManipulationEnv(species=species, tip=tip, sim_seed=seed + HELD_OUT_SEED_OFFSET, fast=True)
+
+
+def tuned_policy(tip: str = "tip1", seed: int = 0, episodes: int = 300, *, species: str = "ag",
+                 progress: bool = True) -> tuple[FixedPolicy, dict[str, Any]]:
+    """The ``tuned`` reference policy for one tip: :func:`tune_fixed_policy` on :func:`held_out_env` (``episodes``
+    per candidate, seeded ``seed + HELD_OUT_SEED_OFFSET``). Returns the policy and the search record."""
+    return tune_fixed_policy(lambda: held_out_env(tip, seed, species), episodes=episodes,
+                             seed=seed + HELD_OUT_SEED_OFFSET, progress=progress)

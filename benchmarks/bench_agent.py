@@ -62,11 +62,10 @@ def run_one(tip: str, seed: int, episodes: int, overrides: dict[str, Any], sched
     if eval_episodes:
         # The learnt policy without its exploration noise (tanh of the mean), on a fresh simulator of the final tip:
         # the training rolling error includes the stochastic policy's spread, the tuned policy's does not.
-        from atomlib.policies import evaluate_policy
+        from atomlib.policies import HELD_OUT_SEED_OFFSET, evaluate_policy, held_out_env
 
-        ev_env = AtomManipulationEnv(tip=h["tip"][-1], sim_seed=10_000 + seed, fast=True)
-        ev = evaluate_policy(tr.agent.policy(deterministic=True), ev_env, eval_episodes, seed=10_000 + seed,
-                             progress=False)
+        ev = evaluate_policy(tr.agent.policy(deterministic=True), held_out_env(h["tip"][-1], seed), eval_episodes,
+                             seed=seed + HELD_OUT_SEED_OFFSET, progress=False)
         out["deterministic_eval"] = {"episodes": eval_episodes, "success_rate": ev["success_rate"],
                                      "mean_error_nm": ev["mean_error_nm"], "mean_steps": ev["mean_steps"]}
     return out

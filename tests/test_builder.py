@@ -9,18 +9,13 @@ import matplotlib
 import numpy as np
 import pytest
 
+from atomlib.cli import add_build_parser
 from atomlib.data.store import EpisodeLog
 from atomlib.drivers.base import SafetyError, SafetyLimits
 from atomlib.figures import fig3c_build, fig_s9_units
-from atomlib.planning.builder import (
-    BuildConfig,
-    Builder,
-    BuildError,
-    SimulatedCrash,
-    add_build_parser,
-    run_build,
-)
-from atomlib.planning.designs import Design, get_design
+from atomlib.planning.builder import BuildConfig, Builder
+from atomlib.planning.designs import BuildError, Design, get_design
+from atomlib.planning.sim_build import SimulatedCrash, run_build
 from atomlib.sim.microscope import SimulatedMicroscope
 from atomlib.sim.presets import get_species
 from atomlib.vision import blob_reference, resolve_pairs

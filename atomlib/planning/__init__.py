@@ -6,22 +6,19 @@
 * :mod:`~atomlib.planning.assign` — Hungarian assignment (cost in manipulations) and design placement;
 * :mod:`~atomlib.planning.paths` — the exact any-angle shortest path among disc obstacles, RRT, splitting into
   moves of at most 2 nm;
-* :mod:`~atomlib.planning.builder` — the scan → assign → plan → move loop, resumable, and ``run_build`` (the
-  CLI's ``build`` command).
+* :mod:`~atomlib.planning.policy_adapter` — the policy a build uses (baseline, tuned, a checkpoint, any object),
+  called in the env's convention;
+* :mod:`~atomlib.planning.builder` — the scan → assign → plan → move loop, resumable;
+* :mod:`~atomlib.planning.score` — a finished build against the simulator's truth;
+* :mod:`~atomlib.planning.sim_build` — ``run_build``, a build on the simulator from random deposits (the CLI's
+  ``build`` command).
 """
 
 from atomlib.planning.assign import Assignment, Placement, align_design, align_on_lattice, assign, cost_matrix
-from atomlib.planning.builder import (
-                                      BuildConfig,
-                                      Builder,
-                                      BuildError,
-                                      BuildResult,
-                                      add_build_parser,
-                                      make_policy,
-                                      run_build,
-)
-from atomlib.planning.designs import DESIGNS, Design, DesignError, get_design, kagome, kagome42
+from atomlib.planning.builder import BuildConfig, Builder, BuildResult
+from atomlib.planning.designs import DESIGNS, BuildError, Design, DesignError, get_design, kagome, kagome42
 from atomlib.planning.paths import PlannedPath, plan_path, rrt_path, shortest_path, split_path
+from atomlib.planning.policy_adapter import make_policy
 from atomlib.planning.registry import (
                                       RegistryEstimate,
                                       compare_lattices,
@@ -30,6 +27,7 @@ from atomlib.planning.registry import (
                                       orientation_from_displacements,
                                       snap_to_sites,
 )
+from atomlib.planning.sim_build import run_build
 
 __all__ = [
                                       "DESIGNS",
@@ -43,7 +41,6 @@ __all__ = [
                                       "Placement",
                                       "PlannedPath",
                                       "RegistryEstimate",
-                                      "add_build_parser",
                                       "align_design",
                                       "align_on_lattice",
                                       "assign",

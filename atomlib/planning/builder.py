@@ -27,7 +27,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import pickle
 import sys
 import time
 from collections.abc import Callable
@@ -38,11 +37,13 @@ from typing import Any, Self
 import numpy as np
 from tqdm.auto import tqdm
 
+from atomlib.data.store import EpisodeLog, write_json
 from atomlib.drivers.base import GroundTruth, Microscope, SafetyError, ScanRegion
 from atomlib.lattice import A_AG111_NM, Lattice
 from atomlib.planning.assign import align_design, align_on_lattice, assign
-from atomlib.planning.designs import Design, DesignError, get_design
+from atomlib.planning.designs import BuildError, Design, DesignError, get_design
 from atomlib.planning.paths import plan_path, segment_clearance_nm, split_path
+from atomlib.planning.policy_adapter import PolicyDriver, make_policy, policy_reach
 from atomlib.planning.registry import (
     RegistryEstimate,
     compare_lattices,
@@ -51,23 +52,9 @@ from atomlib.planning.registry import (
 )
 from atomlib.vision import BlobReference, VisionError, blob_reference, locate_adatoms, resolve_pairs
 
-__all__ = [
-    "BuildConfig",
-    "BuildError",
-    "BuildResult",
-    "Builder",
-    "SimulatedCrash",
-    "add_build_parser",
-    "make_policy",
-    "policy_reach",
-    "run_build",
-]
+__all__ = ["BuildConfig", "BuildResult", "Builder"]
 
 _SQRT3 = math.sqrt(3.0)
-
-
-class BuildError(DesignError):
-    """A build cannot start (raised before anything moves)."""
 
 
 @dataclass(frozen=True)
@@ -136,77 +123,6 @@ class BuildConfig:
             raise ValueError(f"BuildConfig.max_manipulations must be >= 1, got {self.max_manipulations!r}")
 
 
-# -- policies --------------------------------------------------------------------------------------------------
-
-
-def make_policy(spec: Any, tip: str | None = None, seed: int = 0) -> Any:
-    """A policy from a spec: ``baseline``, ``tuned`` (tuned fixed parameters for ``tip`` on the simulator), a
-    trained agent's checkpoint folder or file, or an object with ``.action(env, obs)`` / a callable ``obs → action``.
-    """
-    from atomlib.policies import baseline_policy
-
-    if not isinstance(spec, (str, os.PathLike)):
-        if hasattr(spec, "action") or callable(spec):
-            return spec
-        raise TypeError(f"policy must be 'baseline', 'tuned', a checkpoint path, or have .action(env, obs); got {spec!r}")
-    if spec == "baseline":
-        return baseline_policy()
-    if spec == "tuned":
-        from atomlib.env import AtomManipulationEnv
-        from atomlib.policies import tune_fixed_policy
-
-        def make():
-            return AtomManipulationEnv(tip=tip or "tip1", sim_seed=seed + 10_000, fast=True)
-
-        pol, _ = tune_fixed_policy(make, episodes=200, seed=seed + 10_000, progress=False)
-        return pol
-    path = Path(spec)
-    if not path.exists():
-        raise BuildError(f"policy {spec!r} is neither 'baseline', 'tuned' nor an existing checkpoint path")
-    from atomlib.agent import load_agent
-
-    agent, _ = load_agent(path)
-    return agent.policy(deterministic=True)
-
-
-def policy_reach(policy: Any, end_range_nm: float = 2.0) -> Callable[[np.ndarray], np.ndarray]:
-    """Longest target the policy can reach per direction before its tip end hits the action box, nm.
-
-    The env's tip end is limited per axis (± ``end_range_nm``); a fixed policy needs scale·d + overshoot there.
-    Other policies (an agent) are assumed to need up to 1.04·d + 0.1 nm (the simulator's tip prior).
-    """
-    scale = float(getattr(policy, "scale", 1.04))
-    over = float(getattr(policy, "overshoot_nm", 0.1))
-
-    def reach(u: np.ndarray) -> np.ndarray:
-        u = np.asarray(u, dtype=float).reshape(-1, 2)
-        box = end_range_nm / np.maximum(np.abs(u).max(axis=1), 1e-12)
-        return (box - over) / scale
-
-    return reach
-
-
-class _PolicyDriver:
-    """Calls a policy in the env's convention: Dict observation relative to the adatom, normalised 6-D action."""
-
-    def __init__(self, policy: Any, microscope: Microscope) -> None:
-        from atomlib.env import AtomManipulationEnv
-
-        species = getattr(microscope, "species", "ag")
-        self.env = AtomManipulationEnv(microscope, species=species)
-        self.policy = policy
-
-    def physical(self, target_rel_nm: np.ndarray) -> tuple[dict[str, Any], np.ndarray]:
-        zero = np.zeros(2)
-        obs = {"observation": zero.copy(), "achieved_goal": zero.copy(), "desired_goal": np.asarray(target_rel_nm, float)}
-        if hasattr(self.policy, "action"):
-            a = self.policy.action(self.env, obs)
-        else:
-            a = self.policy(obs)
-        a = np.asarray(a, dtype=float)
-        return self.env.action_to_physical(a), a
-
-
 # -- the builder --------------------------------------------------------------------------------------------
 
 
@@ -246,25 +162,6 @@ class _PlanningClock:
         self.wall_s += time.perf_counter() - self._w
 
 
-def _write_json_atomic(path: Path, obj: Any) -> None:
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w") as f:
-        json.dump(obj, f, default=_jsonable, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def _jsonable(o: Any):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
 class Builder:
     """Build a design out of the adatoms on a microscope's sample.
 
@@ -293,7 +190,7 @@ class Builder:
         self.design = get_design(design)
         self.cfg = config
         self.policy = make_policy(policy, tip, seed)
-        self.driver = _PolicyDriver(self.policy, microscope)
+        self.driver = PolicyDriver(self.policy, microscope)
         self.reach = policy_reach(self.policy, self.driver.env.end_range_nm)
         self.center = np.asarray(center_nm, dtype=float).reshape(2)
         self.a_nm = float(getattr(getattr(microscope, "species", None), "a_nm", A_AG111_NM))
@@ -306,7 +203,7 @@ class Builder:
         self.log = None
         if self.out_dir is not None:
             self.out_dir.mkdir(parents=True, exist_ok=True)
-            self.log = _open_log(self.out_dir / "log")
+            self.log = EpisodeLog(self.out_dir / "log")
             if not resume and (len(self.log) or (self.out_dir / "build_state.json").exists()):
                 raise BuildError(f"{self.out_dir} already holds a build; pass resume=True (CLI: --resume) to continue it, or use a new folder")
         # state
@@ -809,7 +706,7 @@ class Builder:
     def save(self) -> None:
         """Write the plan and progress (atomically) next to the episode log."""
         if self.out_dir is not None:
-            _write_json_atomic(self.out_dir / "build_state.json", self._state())
+            write_json(self.out_dir / "build_state.json", self._state(), indent=1)
 
     def _load(self) -> None:
         st = json.loads((self.out_dir / "build_state.json").read_text())
@@ -924,7 +821,7 @@ class Builder:
         self.save()
         summary = self.summary(time.perf_counter() - t_wall)
         if self.out_dir is not None:
-            _write_json_atomic(self.out_dir / "build_result.json", summary)
+            write_json(self.out_dir / "build_result.json", summary, indent=1)
         return BuildResult(summary, self.before_scans, self.after_scans, self.moves, self.sites.copy(), self.drift.copy(),
                            self.design)
 
@@ -1014,109 +911,3 @@ def _dedupe(pos: np.ndarray, min_nm: float, prefer_last: int = 0) -> np.ndarray:
         if not (close[i] & keep).any():
             keep[i] = True
     return pos[keep]
-
-
-def _open_log(path: Path):
-    """The episode log (:class:`atomlib.data.store.EpisodeLog`: append-only, crash-safe Parquet)."""
-    from atomlib.data.store import EpisodeLog
-
-    return EpisodeLog(path)
-
-
-# -- the command ---------------------------------------------------------------------------------------------
-
-
-def run_build(design: str | Design = "kagome42", policy: Any = "baseline", tip: str = "tip1", seed: int = 0, *,
-              out_dir: str | os.PathLike | None = None, resume: bool = False, n_atoms: int | None = None,
-              config: BuildConfig | None = None, progress: bool = True, deposit_margin_nm: float = 2.0,
-              return_result: bool = False, crash_after: int | None = None) -> dict[str, Any] | BuildResult:
-    """Build a design on the simulated microscope from randomly deposited adatoms; the CLI's ``build`` command.
-
-    ``n_atoms`` adatoms (default 1.5 × the design's sites) are deposited uniformly over the design's bounding box
-    enlarged by ``deposit_margin_nm`` on each side (``SimulatedMicroscope.deposit_random``), then the design is
-    built with ``policy`` (``baseline``, ``tuned``, a checkpoint path or a policy object) on tip ``tip``.
-    With ``out_dir`` the episode log, the plan and a pickle of the simulator (standing in for the physical
-    sample, which survives a crash) are written after every manipulation; ``resume=True`` continues from them.
-    ``crash_after`` raises a RuntimeError after that many manipulations, to test resuming.
-
-    Returns the JSON summary (or the :class:`BuildResult` with ``return_result``).
-    """
-    from atomlib.sim.microscope import SimulatedMicroscope
-
-    d = get_design(design)
-    cfg = config or BuildConfig()
-    out = Path(out_dir) if out_dir is not None else None
-    sim_path = out / "microscope.pkl" if out is not None else None
-    if resume:
-        if sim_path is None or not sim_path.exists():
-            raise BuildError(f"nothing to resume in {out_dir!r}: no microscope.pkl")
-        with open(sim_path, "rb") as f:
-            payload = pickle.load(f)
-        mic, done = payload["microscope"], int(payload["manipulations"])
-        log = _open_log(out / "log")
-        if len(log) > done:
-            # The sample's pickle lags the log by the manipulation in flight: that row never happened for it.
-            log.supersede(done)
-            st_path = out / "build_state.json"
-            st = json.loads(st_path.read_text())
-            st["manipulations"] = min(int(st["manipulations"]), done)
-            st["moves"] = st["moves"][:done]
-            _write_json_atomic(st_path, st)
-    else:
-        mic = SimulatedMicroscope(tip=tip, seed=seed)
-        n = int(n_atoms) if n_atoms is not None else math.ceil(1.5 * d.n_sites)
-        lo, hi = d.bounding_box_nm()
-        mic.deposit_random(n, lo - deposit_margin_nm, hi + deposit_margin_nm)
-
-    def checkpoint(k: int) -> None:
-        if sim_path is not None:
-            tmp = sim_path.with_name(f".{sim_path.name}.tmp-{os.getpid()}")
-            with open(tmp, "wb") as f:
-                pickle.dump({"microscope": mic, "manipulations": k}, f)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, sim_path)
-        if crash_after is not None and k >= crash_after:
-            raise SimulatedCrash(f"injected crash after {k} manipulations")
-
-    if out is not None and not resume:
-        out.mkdir(parents=True, exist_ok=True)
-    b = Builder(mic, d, policy, cfg, out_dir=out, resume=resume, progress=progress, checkpoint_fn=checkpoint,
-                tip=tip, seed=seed)
-    if out is not None and not resume:
-        checkpoint(0)
-    res = b.run()
-    res.summary.update({"policy": policy if isinstance(policy, str) else type(policy).__name__, "tip": tip,
-                        "seed": seed, "adatoms_deposited": int(n_atoms if n_atoms is not None else math.ceil(1.5 * d.n_sites))})
-    return res if return_result else res.summary
-
-
-class SimulatedCrash(BaseException):
-    """Raised by ``run_build(crash_after=...)`` to stand for a crash mid-build (not caught like an error)."""
-
-
-def add_build_parser(subparsers) -> Any:
-    """Register ``build`` on the CLI's subparsers; the handler returns the JSON summary."""
-    from atomlib.sim.presets import TIP_PRESETS
-
-    p = subparsers.add_parser("build", help="build a design from randomly deposited adatoms on the simulator; prints JSON")
-    p.add_argument("--design", default="kagome42", help="design name (kagome42, kagome_unit, line10, ring12, honeycomb, lieb)")
-    p.add_argument("--policy", default="baseline", help="baseline, tuned, or a trained agent's checkpoint folder")
-    p.add_argument("--tip", default="tip1", choices=sorted(TIP_PRESETS) + ["random"], help="simulated tip condition")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default=None, help="folder for the episode log and the plan (resumable)")
-    p.add_argument("--resume", action="store_true", help="continue the build in --out")
-    p.add_argument("--n-atoms", type=int, default=None, help="adatoms to deposit (default 1.5 × the design)")
-    p.add_argument("--registry", default="lattice", choices=["lattice", "snap", "none"])
-    p.add_argument("--planner", default="exact", choices=["exact", "rrt"])
-    p.add_argument("--cost", default="manipulations", choices=["manipulations", "distance"])
-    p.add_argument("--no-align", action="store_true", help="keep the nominal placement (the paper's)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-
-    def handler(args) -> dict[str, Any]:
-        cfg = BuildConfig(registry=args.registry, planner=args.planner, cost=args.cost, align=not args.no_align)
-        return run_build(args.design, args.policy, args.tip, args.seed, out_dir=args.out, resume=args.resume,
-                         n_atoms=args.n_atoms, config=cfg, progress=not args.quiet)
-
-    p.set_defaults(func=handler)
-    return p

@@ -25,6 +25,7 @@ from atomlib.lattice import A_AG111_NM, FCC, HCP, Lattice
 __all__ = [
     "DESIGNS",
     "KAGOME_NN_IJ",
+    "BuildError",
     "Design",
     "DesignError",
     "get_design",
@@ -48,6 +49,10 @@ _KAGOME_UNIT_MN = ((0, 0), (0, 1), (0, 2), (1, 1), (2, 0), (2, -1), (2, -2), (1,
 
 class DesignError(ValueError):
     """A design cannot be built as given (sites too close, too many sites, unreachable sites, ...)."""
+
+
+class BuildError(DesignError):
+    """A build cannot start (raised before anything moves): the design, the sample, the scan area or the policy."""
 
 
 def _rot60_ij(ij: np.ndarray, steps: int) -> np.ndarray:

@@ -1,0 +1,83 @@
+"""Policies as the builder uses them: from a spec, their reach per direction, and one call in the env's convention.
+
+A build hands each move's first segment to a policy as a one-step goal. The policy may be the paper's
+``baseline``, the ``tuned`` fixed parameters (:func:`atomlib.policies.tuned_policy`), a trained agent's
+checkpoint, or any object with ``.action(env, obs)`` or a callable ``obs -> action`` (:func:`make_policy`);
+:class:`PolicyDriver` calls it as the env would and returns the physical manipulation parameters.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from atomlib.drivers.base import Microscope
+from atomlib.env import AtomManipulationEnv
+from atomlib.planning.designs import BuildError
+from atomlib.policies import baseline_policy, tuned_policy
+
+__all__ = ["PolicyDriver", "make_policy", "policy_reach"]
+
+
+def make_policy(spec: Any, tip: str | None = None, seed: int = 0) -> Any:
+    """A policy from a spec: ``baseline``, ``tuned`` (tuned fixed parameters for ``tip`` on the simulator), a
+    trained agent's checkpoint folder or file, or an object with ``.action(env, obs)`` / a callable ``obs → action``.
+    """
+    if not isinstance(spec, (str, os.PathLike)):
+        if hasattr(spec, "action") or callable(spec):
+            return spec
+        raise TypeError(f"policy must be 'baseline', 'tuned', a checkpoint path, or have .action(env, obs); got {spec!r}")
+    if spec == "baseline":
+        return baseline_policy()
+    if spec == "tuned":
+        pol, _ = tuned_policy(tip or "tip1", seed, 200, progress=False)
+        return pol
+    path = Path(spec)
+    if not path.exists():
+        raise BuildError(f"policy {spec!r} is neither 'baseline', 'tuned' nor an existing checkpoint path")
+    from atomlib.agent import load_agent
+
+    agent, _ = load_agent(path)
+    return agent.policy(deterministic=True)
+
+
+def policy_reach(policy: Any, end_range_nm: float = 2.0) -> Callable[[np.ndarray], np.ndarray]:
+    """Longest target the policy can reach per direction before its tip end hits the action box, nm.
+
+    The env's tip end is limited per axis (± ``end_range_nm``); a fixed policy needs scale·d + overshoot there.
+    Other policies (an agent) are assumed to need up to 1.04·d + 0.1 nm (the simulator's tip prior).
+    """
+    scale = float(getattr(policy, "scale", 1.04))
+    over = float(getattr(policy, "overshoot_nm", 0.1))
+
+    def reach(u: np.ndarray) -> np.ndarray:
+        u = np.asarray(u, dtype=float).reshape(-1, 2)
+        box = end_range_nm / np.maximum(np.abs(u).max(axis=1), 1e-12)
+        return (box - over) / scale
+
+    return reach
+
+
+class PolicyDriver:
+    """Calls a policy in the env's convention: Dict observation relative to the adatom, normalised 6-D action."""
+
+    def __init__(self, policy: Any, microscope: Microscope) -> None:
+        species = getattr(microscope, "species", "ag")
+        self.env = AtomManipulationEnv(microscope, species=species)
+        self.policy = policy
+
+    def physical(self, target_rel_nm: np.ndarray) -> tuple[dict[str, Any], np.ndarray]:
+        """The policy's physical parameters (``start_rel_nm``, ``end_rel_nm``, bias, conductance) and its normalised
+        action for a target ``target_rel_nm`` relative to the adatom (instrument frame), nm."""
+        zero = np.zeros(2)
+        obs = {"observation": zero.copy(), "achieved_goal": zero.copy(), "desired_goal": np.asarray(target_rel_nm, float)}
+        if hasattr(self.policy, "action"):
+            a = self.policy.action(self.env, obs)
+        else:
+            a = self.policy(obs)
+        a = np.asarray(a, dtype=float)
+        return self.env.action_to_physical(a), a

@@ -1,0 +1,84 @@
+"""A build on the simulated microscope from randomly deposited adatoms: the CLI's ``build`` command.
+
+The simulator stands in for the physical sample: with an output folder it is pickled after every manipulation
+(``microscope.pkl``), as the sample on a real instrument survives a crash of the controlling process, so that
+``run_build(..., resume=True)`` continues from the episode log, the plan and the sample as they were.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pickle
+from pathlib import Path
+from typing import Any
+
+from atomlib.data.store import EpisodeLog, atomic_write, write_json
+from atomlib.planning.builder import BuildConfig, Builder, BuildResult
+from atomlib.planning.designs import BuildError, Design, get_design
+from atomlib.sim.microscope import SimulatedMicroscope
+
+__all__ = ["SimulatedCrash", "run_build"]
+
+
+def run_build(design: str | Design = "kagome42", policy: Any = "baseline", tip: str = "tip1", seed: int = 0, *,
+              out_dir: str | os.PathLike | None = None, resume: bool = False, n_atoms: int | None = None,
+              config: BuildConfig | None = None, progress: bool = True, deposit_margin_nm: float = 2.0,
+              return_result: bool = False, crash_after: int | None = None) -> dict[str, Any] | BuildResult:
+    """Build a design on the simulated microscope from randomly deposited adatoms; the CLI's ``build`` command.
+
+    ``n_atoms`` adatoms (default 1.5 × the design's sites) are deposited uniformly over the design's bounding box
+    enlarged by ``deposit_margin_nm`` on each side (``SimulatedMicroscope.deposit_random``), then the design is
+    built with ``policy`` (``baseline``, ``tuned``, a checkpoint path or a policy object) on tip ``tip``.
+    With ``out_dir`` the episode log, the plan and a pickle of the simulator (standing in for the physical
+    sample, which survives a crash) are written after every manipulation; ``resume=True`` continues from them.
+    ``crash_after`` raises :class:`SimulatedCrash` after that many manipulations, to test resuming.
+
+    Returns the JSON summary (or the :class:`BuildResult` with ``return_result``).
+    """
+    d = get_design(design)
+    cfg = config or BuildConfig()
+    out = Path(out_dir) if out_dir is not None else None
+    sim_path = out / "microscope.pkl" if out is not None else None
+    if resume:
+        if sim_path is None or not sim_path.exists():
+            raise BuildError(f"nothing to resume in {out_dir!r}: no microscope.pkl")
+        with open(sim_path, "rb") as f:
+            payload = pickle.load(f)
+        mic, done = payload["microscope"], int(payload["manipulations"])
+        log = EpisodeLog(out / "log")
+        if len(log) > done:
+            # The sample's pickle lags the log by the manipulation in flight: that row never happened for it.
+            log.supersede(done)
+            st_path = out / "build_state.json"
+            st = json.loads(st_path.read_text())
+            st["manipulations"] = min(int(st["manipulations"]), done)
+            st["moves"] = st["moves"][:done]
+            write_json(st_path, st, indent=1)
+    else:
+        mic = SimulatedMicroscope(tip=tip, seed=seed)
+        n = int(n_atoms) if n_atoms is not None else math.ceil(1.5 * d.n_sites)
+        lo, hi = d.bounding_box_nm()
+        mic.deposit_random(n, lo - deposit_margin_nm, hi + deposit_margin_nm)
+
+    def checkpoint(k: int) -> None:
+        if sim_path is not None:
+            atomic_write(sim_path, lambda f: pickle.dump({"microscope": mic, "manipulations": k}, f))
+        if crash_after is not None and k >= crash_after:
+            raise SimulatedCrash(f"injected crash after {k} manipulations")
+
+    if out is not None and not resume:
+        out.mkdir(parents=True, exist_ok=True)
+    b = Builder(mic, d, policy, cfg, out_dir=out, resume=resume, progress=progress, checkpoint_fn=checkpoint,
+                tip=tip, seed=seed)
+    if out is not None and not resume:
+        checkpoint(0)
+    res = b.run()
+    res.summary.update({"policy": policy if isinstance(policy, str) else type(policy).__name__, "tip": tip,
+                        "seed": seed, "adatoms_deposited": int(n_atoms if n_atoms is not None else math.ceil(1.5 * d.n_sites))})
+    return res if return_result else res.summary
+
+
+class SimulatedCrash(BaseException):
+    """Raised by ``run_build(crash_after=...)`` to stand for a crash mid-build (not caught like an error)."""
