@@ -49,6 +49,14 @@ class Proxy:
     def true_nearest_site_nm(self, p):
         return self.mic.true_nearest_site_nm(p)
 
+    @property
+    def drift_offset_nm(self):
+        return self.mic.drift_offset_nm
+
+    @property
+    def lattice(self):
+        return self.mic.lattice
+
 
 def _deposited(design, n, seed, tip="tip2", limits=None):
     m = SimulatedMicroscope(tip=tip, seed=seed, limits=limits)

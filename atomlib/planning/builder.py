@@ -2,7 +2,7 @@
 
 :class:`Builder` drives any :class:`~atomlib.drivers.base.Microscope`. It sees the sample only through scans
 (:func:`atomlib.vision.locate_adatoms`) and never asks a simulator for the truth while building; the truth is read
-once at the end, for the report, when the backend offers it (:class:`~atomlib.drivers.base.GroundTruth`).
+once at the end, for the report, when the backend offers it (:mod:`atomlib.planning.score`).
 
 One iteration:
 
@@ -38,18 +38,18 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from atomlib.data.store import EpisodeLog, write_json
-from atomlib.drivers.base import GroundTruth, Microscope, SafetyError, ScanRegion
-from atomlib.lattice import A_AG111_NM, Lattice
+from atomlib.drivers.base import Microscope, SafetyError, ScanRegion
+from atomlib.lattice import A_AG111_NM
 from atomlib.planning.assign import align_design, align_on_lattice, assign
 from atomlib.planning.designs import BuildError, Design, DesignError, get_design
 from atomlib.planning.paths import plan_path, segment_clearance_nm, split_path
 from atomlib.planning.policy_adapter import PolicyDriver, make_policy, policy_reach
 from atomlib.planning.registry import (
     RegistryEstimate,
-    compare_lattices,
     estimate_registry,
     orientation_from_displacements,
 )
+from atomlib.planning.score import BuildTruth, orientation_error_mrad, score_against_truth
 from atomlib.vision import BlobReference, VisionError, blob_reference, locate_adatoms, resolve_pairs
 
 __all__ = ["BuildConfig", "BuildResult", "Builder"]
@@ -830,7 +830,6 @@ class Builder:
         """The JSON summary (observed numbers, and the simulator's truth where the backend knows it)."""
         tol = self._site_tolerance()
         fill, _ = self._filled()
-        thr = self.a_nm / _SQRT3
         out: dict[str, Any] = {
             "design": self.design.name, "atoms": int(self.design.n_sites), "status": self.status, "error": self.error,
             "manipulations": int(self.n_manip), "scans": int(self.n_scans), "planning_s": round(self.clock.cpu_s, 4),
@@ -845,54 +844,18 @@ class Builder:
         out["moves_final"] = int(sum(1 for m in self.moves if m.get("final")))
         if self.registry is not None:
             out["registry"] = {k: v for k, v in self.registry.to_dict().items()}
-        if isinstance(self.mic, GroundTruth) and len(self.sites):
-            truth = self.mic.true_adatom_positions_nm()
-            sites_instr = self.sites + self.drift
-            d = np.linalg.norm(sites_instr[:, None] - truth[None], axis=2)
-            # Each site's adatom: one-to-one (Hungarian) so that one adatom cannot count for two sites.
-            from scipy.optimize import linear_sum_assignment
-
-            r, c = linear_sum_assignment(d)
-            err = d[r, c]
-            near = getattr(self.mic, "true_nearest_site_nm", None)
-            on_site = []
-            if near is not None:
-                for s_i, t_j in zip(r, c):
-                    on_site.append(bool(np.linalg.norm(near(sites_instr[s_i]) - truth[t_j]) < 0.01))
-            ideal_err = np.linalg.norm(self.ideal_sites[r] + self.drift - truth[c], axis=1)
-            pair = np.linalg.norm(truth[:, None] - truth[None], axis=2)
-            pair[np.diag_indices(len(truth))] = np.inf
-            out.update({
-                "placed_fraction": float((err < thr).mean()),
-                "all_within_a_over_sqrt3": bool((err < thr).all()),
-                "mean_site_error_nm": float(err.mean()),
-                "max_site_error_nm": float(err.max()),
-                "mean_ideal_site_error_nm": float(ideal_err.mean()),
-                "on_design_site_fraction": float(np.mean(on_site)) if on_site else None,
-                "dimers_formed": int(sum(1 for m in self.moves if m.get("dimer_true"))),
-                "true_pairs_closer_than_a": int((pair < self.a_nm - 1e-6).sum() // 2),
-                "drift_error_nm": float(np.linalg.norm(self.drift - getattr(self.mic, "drift_offset_nm", self.drift))),
-            })
-            lat = getattr(self.mic, "lattice", None)
-            if lat is not None and self.registry is not None:
-                # The estimate lives in the surface frame (the instrument frame at the survey); the truth moved
-                # with the drift since: compare at the survey time.
-                t_lat = Lattice(lat.a_nm, lat.orientation_rad, tuple(np.asarray(lat.offset_nm)))
-                est = Lattice(self.registry.a_nm, self.registry.orientation_rad,
-                              tuple(np.asarray(self.registry.offset_nm) + self.drift - getattr(self.mic, "drift_offset_nm", 0.0)))
-                cmp = compare_lattices(est, t_lat, self.sites + self.drift - getattr(self.mic, "drift_offset_nm", 0.0))
-                out["registry_vs_truth"] = cmp
-                out["true_orientation_rad"] = float(lat.orientation_rad)
+        truth = self.mic if isinstance(self.mic, BuildTruth) else None
+        if truth is not None and len(self.sites):
+            out.update(score_against_truth(truth, self.sites, self.ideal_sites, self.drift, self.moves, self.registry,
+                                           self.a_nm))
         disp = np.array([np.subtract(m["atom_after_nm"], m["atom_before_nm"]) for m in self.moves]) if self.moves else None
         if disp is not None and len(disp) >= 10:
             try:
                 o, _score, n = orientation_from_displacements(disp, self.a_nm)
                 out["displacement_orientation_rad"] = o
                 out["displacement_orientation_n"] = n
-                lat = getattr(self.mic, "lattice", None)
-                if lat is not None:
-                    dd = (o - lat.orientation_rad) % (math.pi / 3)
-                    out["displacement_orientation_error_mrad"] = 1e3 * (dd - math.pi / 3 if dd > math.pi / 6 else dd)
+                if truth is not None:
+                    out["displacement_orientation_error_mrad"] = orientation_error_mrad(o, truth.lattice)
             except ValueError:
                 pass
         return out
