@@ -12,7 +12,6 @@ adatom), bias = a[4]·15 mV, conductance = a[5]·6 µA/V (current = a[5]·6000 p
 from __future__ import annotations
 
 import io
-import math
 import pickle
 import re
 from dataclasses import dataclass, field
@@ -21,10 +20,18 @@ from typing import Any
 
 import numpy as np
 
-from atomlib.lattice import A_AG111_NM
+from atomlib.data.schema import row_from_step
+from atomlib.lattice import A_AG111_NM, success_threshold_nm
 
-__all__ = ["PublishedDataError", "RestrictedUnpickler", "load_episode_file", "find_episode_files",
-           "episode_to_rows", "convert_published", "ConversionReport"]
+__all__ = [
+    "ConversionReport",
+    "PublishedDataError",
+    "RestrictedUnpickler",
+    "convert_published",
+    "episode_to_rows",
+    "find_episode_files",
+    "load_episode_file",
+]
 
 _EPISODE_RE = re.compile(r"^(\d{5})\.npy$")
 
@@ -67,9 +74,9 @@ def load_episode_file(path: str | Path) -> dict[str, Any]:
             try:
                 version = np.lib.format.read_magic(f)
                 if version == (1, 0):
-                    shape, _fortran, dtype = np.lib.format.read_array_header_1_0(f)
+                    _shape, _fortran, dtype = np.lib.format.read_array_header_1_0(f)
                 else:
-                    shape, _fortran, dtype = np.lib.format.read_array_header_2_0(f)
+                    _shape, _fortran, dtype = np.lib.format.read_array_header_2_0(f)
             except (ValueError, EOFError, SyntaxError) as exc:
                 raise PublishedDataError(f"{p}: not a valid .npy file ({exc})") from None
             if dtype != np.dtype(object):
@@ -132,7 +139,7 @@ def episode_to_rows(episode: int, data: dict[str, Any], a_nm: float = A_AG111_NM
         raise PublishedDataError(f"episode {episode}: transitions have unequal lengths "
                                  f"(action {n}, reward {len(rewards)}, done {len(dones)}, info {len(infos)})")
     rows, traces = [], []
-    threshold = a_nm / math.sqrt(3)
+    threshold = success_threshold_nm(a_nm)
     for t in range(n):
         a = np.asarray(actions[t], dtype=float).reshape(-1)
         if a.shape != (6,):
@@ -146,21 +153,14 @@ def episode_to_rows(episode: int, data: dict[str, Any], a_nm: float = A_AG111_NM
         success = err < threshold
         trace = np.asarray(info.get("current_series", np.zeros(0)), dtype=np.float64).reshape(-1)
         traces.append(trace)
-        rows.append({
-            "source": "published", "episode": int(episode), "step": t, "tip": "unknown",
-            "target_x_nm": target[0], "target_y_nm": target[1],
-            "atom_before_x_nm": atom[0], "atom_before_y_nm": atom[1],
-            "atom_after_x_nm": after[0], "atom_after_y_nm": after[1],
-            "tip_start_x_nm": atom[0] + start_rel[0], "tip_start_y_nm": atom[1] + start_rel[1],
-            "tip_end_x_nm": atom[0] + end_rel[0], "tip_end_y_nm": atom[1] + end_rel[1],
-            "bias_mV": float(a[4] * 15.0), "conductance_uA_per_V": float(a[5] * 6.0),
-            **{f"action_{i}": float(a[i]) for i in range(6)},
-            "reward": float(rewards[t]), "success": bool(success), "error_nm": err,
-            "terminated": bool(success and (bool(dones[t]) or last)),
-            "truncated": bool(last and not success),
+        rows.append(row_from_step(
+            "published", int(episode), t, tip="unknown", target_nm=target, atom_before_nm=atom, atom_after_nm=after,
+            tip_start_nm=atom + start_rel, tip_end_nm=atom + end_rel,
+            bias_mV=float(a[4] * 15.0), conductance_uA_per_V=float(a[5] * 6.0), action=a,
+            reward=float(rewards[t]), success=bool(success), error_nm=err,
+            terminated=bool(success and (bool(dones[t]) or last)), truncated=bool(last and not success),
             # the published positions come from scans; whether a scan was skipped is not recorded
-            "scanned": True, "n_scans": -1, "trace_samples": int(trace.size),
-        })
+            scanned=True, n_scans=-1, trace_samples=int(trace.size)))
         atom = after
     return rows, traces
 

@@ -18,9 +18,11 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 
-__all__ = ["COLUMNS", "SCHEMA_VERSION", "Column", "column_names", "episode_log_schema", "make_row", "validate_rows"]
+__all__ = ["COLUMNS", "SCHEMA_VERSION", "Column", "column_names", "episode_log_schema", "make_row", "row_from_step",
+           "validate_rows"]
 
 SCHEMA_VERSION = 1
 
@@ -123,6 +125,51 @@ def make_row(values: Mapping[str, Any]) -> dict[str, Any]:
     if absent:
         raise ValueError(f"episode-log row lacks required columns {absent}")
     return row
+
+
+def _xy(v: Any) -> tuple[float, float]:
+    if v is None:
+        return math.nan, math.nan
+    a = np.asarray(v, dtype=float).reshape(2)
+    return float(a[0]), float(a[1])
+
+
+def row_from_step(source: str, episode: int, step: int, *, target_nm: Any, atom_before_nm: Any, atom_after_nm: Any,
+                  tip_start_nm: Any, tip_end_nm: Any, bias_mV: float, conductance_uA_per_V: float, reward: float,
+                  success: bool, error_nm: float, terminated: bool, truncated: bool, action: Any = None,
+                  tip: str | None = None, true_atom_before_nm: Any = None, true_atom_after_nm: Any = None,
+                  true_error_nm: float | None = None, adatom_lost: bool | None = None, scanned: bool | None = None,
+                  n_scans: int | None = None, classifier_prob: float | None = None, true_n_hops: int | None = None,
+                  trace_samples: int | None = None, timestamp_s: float | None = None) -> dict[str, Any]:
+    """One manipulation as an episode-log row (the columns' names, units and meaning are in :data:`COLUMNS`).
+
+    Positions are ``(x, y)`` pairs in the instrument frame, nm, split here into the ``_x_nm``/``_y_nm`` columns
+    (None: NaN, unknown); ``action`` is the normalised 6-D action (columns ``action_0`` … ``action_5``). An
+    optional argument left None is left out of the row, so the log writes its missing value
+    (:func:`make_row`); the trace's length (``trace_samples``) is set by the log when it stores the trace.
+    """
+    tx, ty = _xy(target_nm)
+    bx, by = _xy(atom_before_nm)
+    ax, ay = _xy(atom_after_nm)
+    sx, sy = _xy(tip_start_nm)
+    ex, ey = _xy(tip_end_nm)
+    row: dict[str, Any] = {
+        "source": source, "episode": episode, "step": step, "tip": tip,
+        "target_x_nm": tx, "target_y_nm": ty, "atom_before_x_nm": bx, "atom_before_y_nm": by,
+        "atom_after_x_nm": ax, "atom_after_y_nm": ay,
+        "tip_start_x_nm": sx, "tip_start_y_nm": sy, "tip_end_x_nm": ex, "tip_end_y_nm": ey,
+        "bias_mV": bias_mV, "conductance_uA_per_V": conductance_uA_per_V,
+        "reward": reward, "success": success, "error_nm": error_nm, "true_error_nm": true_error_nm,
+        "terminated": terminated, "truncated": truncated, "adatom_lost": adatom_lost, "scanned": scanned,
+        "n_scans": n_scans, "classifier_prob": classifier_prob, "true_n_hops": true_n_hops,
+        "trace_samples": trace_samples, "timestamp_s": timestamp_s,
+    }
+    if true_atom_before_nm is not None or true_atom_after_nm is not None:
+        row["true_atom_before_x_nm"], row["true_atom_before_y_nm"] = _xy(true_atom_before_nm)
+        row["true_atom_after_x_nm"], row["true_atom_after_y_nm"] = _xy(true_atom_after_nm)
+    if action is not None:
+        row.update({f"action_{i}": float(v) for i, v in enumerate(np.asarray(action, float).reshape(6))})
+    return {k: v for k, v in row.items() if v is not None}
 
 
 def validate_rows(rows: Iterable[Mapping[str, Any]]) -> pa.Table:

@@ -37,9 +37,11 @@ from typing import Any, Self
 import numpy as np
 from tqdm.auto import tqdm
 
+from atomlib.data.schema import row_from_step
 from atomlib.data.store import EpisodeLog, write_json
 from atomlib.drivers.base import Microscope, SafetyError, ScanRegion
-from atomlib.lattice import A_AG111_NM
+from atomlib.env import reward_eq1
+from atomlib.lattice import A_AG111_NM, success_threshold_nm
 from atomlib.planning.assign import align_design, align_on_lattice, assign
 from atomlib.planning.designs import BuildError, Design, DesignError, get_design
 from atomlib.planning.paths import plan_path, segment_clearance_nm, split_path
@@ -54,7 +56,7 @@ from atomlib.vision import BlobReference, VisionError, blob_reference, locate_ad
 
 __all__ = ["BuildConfig", "BuildResult", "Builder"]
 
-_SQRT3 = math.sqrt(3.0)
+_SQRT3 = math.sqrt(3.0)  # geometry: adjacent fcc and hcp hollow sites are a/√3 apart
 
 
 @dataclass(frozen=True)
@@ -379,11 +381,11 @@ class Builder:
         return np.where(inside, 1.0 + 1e-3 * (self.cfg.keep_clear_nm - d), 0.0)
 
     def _site_tolerance(self) -> float:
-        """An adatom this close to its site is on it: half the hollow spacing with a registry (it is on that very
-        site; vision errors are ~0.01 nm), else 90 % of the paper's a/√3 (margin for vision)."""
+        """An adatom this close to its site is on it: half the hollow spacing a/√3 with a registry (it is on that
+        very site; vision errors are ~0.01 nm), else 97 % of the paper's success threshold a/√3 (margin for vision)."""
         if self.cfg.registry != "none":
             return self.a_nm / (2 * _SQRT3)
-        return 0.97 * self.a_nm / _SQRT3
+        return 0.97 * success_threshold_nm(self.a_nm)
 
     def place(self) -> None:
         """Choose where the design goes (surface frame) and, with a registry, put its sites on adsorption sites."""
@@ -647,35 +649,25 @@ class Builder:
     def _log_row(self, rec, action, manip, atom_instr, target_instr, after_instr) -> None:
         if self.log is None:
             return
-        from atomlib.env import reward_eq1
-
         md = manip.metadata or {}
         prev_err = float(np.linalg.norm(atom_instr - target_instr))
         err = float(np.linalg.norm(after_instr - target_instr))
-        row = {
-            "source": str(md.get("backend", "unknown")), "episode": rec["n"], "step": 0, "tip": str(md.get("tip", "unknown")),
-            "target_x_nm": target_instr[0], "target_y_nm": target_instr[1],
-            "atom_before_x_nm": atom_instr[0], "atom_before_y_nm": atom_instr[1],
-            "atom_after_x_nm": after_instr[0], "atom_after_y_nm": after_instr[1],
-            "tip_start_x_nm": rec["tip_start_nm"][0], "tip_start_y_nm": rec["tip_start_nm"][1],
-            "tip_end_x_nm": rec["tip_end_nm"][0], "tip_end_y_nm": rec["tip_end_nm"][1],
-            "bias_mV": rec["bias_mV"], "conductance_uA_per_V": rec["conductance_uA_per_V"],
-            **{f"action_{k}": float(action[k]) for k in range(6)},
-            "reward": float(reward_eq1(prev_err, err, self.a_nm)) if math.isfinite(err) else math.nan,
-            "success": bool(err < self.a_nm / _SQRT3), "error_nm": err, "terminated": bool(err < self.a_nm / _SQRT3),
-            "truncated": not bool(err < self.a_nm / _SQRT3),
-            "adatom_lost": rec["lost"], "scanned": True, "n_scans": 1, "timestamp_s": time.time(),
-        }
+        reward, success = _reward_and_success(prev_err, err, self.a_nm)
         tb, ta = md.get("true_before_nm"), md.get("true_after_nm")
+        true_before = true_after = true_err = None
         if tb is not None and ta is not None and len(tb):
             j = md.get("moved_index")
             if j is None:
                 j = int(np.argmin(np.linalg.norm(np.asarray(tb) - atom_instr, axis=1)))
-            row.update({"true_atom_before_x_nm": tb[j][0], "true_atom_before_y_nm": tb[j][1],
-                        "true_atom_after_x_nm": ta[j][0], "true_atom_after_y_nm": ta[j][1],
-                        "true_error_nm": float(np.linalg.norm(np.asarray(ta[j]) - target_instr))})
-        if "n_hops" in md:
-            row["true_n_hops"] = int(md["n_hops"])
+            true_before, true_after = tb[j], ta[j]
+            true_err = float(np.linalg.norm(np.asarray(ta[j]) - target_instr))
+        row = row_from_step(
+            str(md.get("backend", "unknown")), rec["n"], 0, tip=str(md.get("tip", "unknown")), target_nm=target_instr,
+            atom_before_nm=atom_instr, atom_after_nm=after_instr, true_atom_before_nm=true_before,
+            true_atom_after_nm=true_after, tip_start_nm=rec["tip_start_nm"], tip_end_nm=rec["tip_end_nm"],
+            bias_mV=rec["bias_mV"], conductance_uA_per_V=rec["conductance_uA_per_V"], action=action, reward=reward,
+            success=success, error_nm=err, true_error_nm=true_err, terminated=success, truncated=not success,
+            adatom_lost=rec["lost"], scanned=True, n_scans=1, true_n_hops=md.get("n_hops"), timestamp_s=time.time())
         self.log.append_episode([row], [manip.current_A])
 
     def _resurvey(self) -> None:
@@ -859,6 +851,13 @@ class Builder:
             except ValueError:
                 pass
         return out
+
+
+def _reward_and_success(prev_error_nm: float, error_nm: float, a_nm: float) -> tuple[float, bool]:
+    """A one-step episode's reward (Eq. 1; NaN when the adatom's position is unknown) and success (error below
+    a/√3), as the episode log records a build's manipulation."""
+    reward = float(reward_eq1(prev_error_nm, error_nm, a_nm)) if math.isfinite(error_nm) else math.nan
+    return reward, bool(error_nm < success_threshold_nm(a_nm))
 
 
 def _dedupe(pos: np.ndarray, min_nm: float, prefer_last: int = 0) -> np.ndarray:

@@ -35,7 +35,7 @@ __all__ = [
     "snap_to_sites",
 ]
 
-_SQRT3 = math.sqrt(3.0)
+_SQRT3 = math.sqrt(3.0)  # geometry: the hollow sites (fcc and hcp) form a honeycomb of spacing a/√3
 
 
 def _site_g_vectors(psi_rad: np.ndarray, a_nm: float, scale: float = 1.0) -> np.ndarray:
