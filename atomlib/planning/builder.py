@@ -52,6 +52,7 @@ from atomlib.planning.registry import (
     orientation_from_displacements,
 )
 from atomlib.planning.score import BuildTruth, orientation_error_mrad, score_against_truth
+from atomlib.planning.surface import dedupe, enclosing_frame, merge_local_scan, survey_drift, tile_frames
 from atomlib.vision import BlobReference, VisionError, blob_reference, locate_adatoms, resolve_pairs
 
 __all__ = ["BuildConfig", "BuildResult", "Builder"]
@@ -233,20 +234,11 @@ class Builder:
 
     # -- frames and scans -----------------------------------------------------------------------------
     def _tiles(self, lo: np.ndarray, hi: np.ndarray) -> list[ScanRegion]:
-        """Square frames whose interiors (frame less the edge margin) cover the box [lo, hi] (instrument frame),
-        each within ``SafetyLimits.max_scan_size_nm`` and ``max_pixels`` at the configured pixel pitch."""
-        m = self.cfg.edge_margin_nm
-        max_size = min(self.mic.limits.max_scan_size_nm, self.cfg.max_pixels * self.cfg.pixel_nm)
-        if max_size <= 2 * m + 0.5:
-            raise BuildError(f"scan frames of at most {max_size:.2f} nm cannot cover anything beyond their "
-                             f"{m} nm edge margins")
-        ext = np.maximum(np.asarray(hi, float) - np.asarray(lo, float), 0.0)
-        n = np.maximum(1, np.ceil(ext / (max_size - 2 * m))).astype(int)
-        size = float(min(max_size, max(float(np.max(ext / n)) + 2 * m, self.cfg.local_scan_nm)))
-        px = math.ceil(size / self.cfg.pixel_nm)
-        step = ext / n
-        return [ScanRegion((float(lo[0] + (i + 0.5) * step[0]), float(lo[1] + (j + 0.5) * step[1])), size, px)
-                for i in range(n[0]) for j in range(n[1])]
+        """Frames that cover the box [lo, hi] (instrument frame), each within ``SafetyLimits.max_scan_size_nm`` and
+        ``max_pixels`` at the configured pixel pitch."""
+        cfg = self.cfg
+        return tile_frames(lo, hi, max_size_nm=min(self.mic.limits.max_scan_size_nm, cfg.max_pixels * cfg.pixel_nm),
+                           edge_margin_nm=cfg.edge_margin_nm, min_size_nm=cfg.local_scan_nm, pixel_nm=cfg.pixel_nm)
 
     def _scan_positions(self, region: ScanRegion) -> tuple[np.ndarray, np.ndarray, Any]:
         """Scan a frame; return the adatoms and clusters inside its interior (instrument frame), and the scan."""
@@ -283,93 +275,34 @@ class Builder:
             scans.append(scan)
         pos = np.concatenate(found) if found else np.zeros((0, 2))
         cl = np.concatenate(clus) if clus else np.zeros((0, 2))
-        return _dedupe(pos, 0.25), _dedupe(cl, 0.25), scans
+        return dedupe(pos, 0.25), dedupe(cl, 0.25), scans
 
     # -- drift and registry ---------------------------------------------------------------------------
     def _update_from_local(self, pos_instr: np.ndarray, region: ScanRegion, moved_from: np.ndarray | None,
                            clusters_instr: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """Merge a local scan into the adatom list and update the drift estimate.
-
-        The drift correction is the median shift of adatoms seen before and now that were not the one moved;
-        with a registry it is then locked to the lattice (every adatom sits on an adsorption site), which keeps
-        the estimate from wandering over a long build. Returns the detections (surface frame) and which of them
-        matched an adatom that should not have moved.
-        """
-        half = region.size_nm / 2 - self.cfg.edge_margin_nm
-        c_surf = np.asarray(region.center_nm) - self.drift
-        inside_old = np.all(np.abs(self.atoms - c_surf) <= half, axis=1) if len(self.atoms) else np.zeros(0, bool)
-        old_in = self.atoms[inside_old]
-        new = pos_instr - self.drift
-        matched = np.zeros(len(new), dtype=bool)
-        static = old_in
-        if moved_from is not None and len(old_in):
-            static = old_in[np.linalg.norm(old_in - moved_from, axis=1) > 0.05]
-        if len(static) and len(new):
-            for _ in range(2):  # match, correct the drift, match again with the corrected positions
-                d = new[:, None, :] - static[None, :, :]
-                dist = np.linalg.norm(d, axis=2)
-                j = np.argmin(dist, axis=0)
-                ok = dist[j, np.arange(len(static))] < 0.12
-                if ok.sum() < 2:
-                    break
-                shift = np.median(d[j[ok], np.flatnonzero(ok)], axis=0)
-                self.drift = self.drift + shift
-                new = pos_instr - self.drift
-            dist = np.linalg.norm(new[:, None, :] - static[None, :, :], axis=2)
-            matched = dist.min(axis=1) < 0.12
-        if self.registry is not None and len(new) >= 3:
-            site, _ = self.registry.lattice.nearest_site(new)
-            res = new - site
-            small = np.linalg.norm(res, axis=1) < 0.06
-            if small.sum() >= 3:
-                self.drift = self.drift + np.median(res[small], axis=0)
-                new = pos_instr - self.drift
-        if moved_from is not None and len(new) < len(old_in):
-            self.events.append(f"manipulation {self.n_manip - 1}: {len(old_in) - len(new)} adatom(s) fewer in the frame")
-        # (the count may also drop because an adatom near the edge was missed; see the merge below)
-        # An adatom seen before but not now is gone only where the scan is trustworthy: away from the frame's
-        # edges (bumps cut by the edge are fitted badly or missed); nearer the edges it stays until seen elsewhere.
-        trust = region.size_nm / 2 - 1.5
-        keep_old = ~inside_old
-        if len(self.atoms):
-            near_edge = inside_old & ~np.all(np.abs(self.atoms - c_surf) <= trust, axis=1)
-            if near_edge.any() and len(new):
-                seen = np.min(np.linalg.norm(self.atoms[near_edge][:, None] - new[None], axis=2), axis=1) < 0.25
-                idx = np.flatnonzero(near_edge)
-                keep_old[idx[~seen]] = True
-            elif near_edge.any():
-                keep_old |= near_edge
-        self.atoms = _dedupe(np.concatenate([self.atoms[keep_old], new]), 0.25, prefer_last=len(new))
-        if clusters_instr is not None:
-            cin = np.all(np.abs(self.clusters - c_surf) <= half, axis=1) if len(self.clusters) else np.zeros(0, bool)
-            self.clusters = _dedupe(np.concatenate([self.clusters[~cin], clusters_instr - self.drift]), 0.25,
-                                    prefer_last=len(clusters_instr))
-        return new, matched
+        """Merge a local scan into the adatom list and update the drift estimate (:func:`merge_local_scan`).
+        Returns the detections (surface frame) and which of them matched an adatom that should not have moved."""
+        m = merge_local_scan(self.atoms, self.clusters, self.drift, self.registry, pos_instr, region, moved_from,
+                             clusters_instr, self.cfg.edge_margin_nm)
+        if moved_from is not None and m.n_fewer > 0:
+            self.events.append(f"manipulation {self.n_manip - 1}: {m.n_fewer} adatom(s) fewer in the frame")
+        self.atoms, self.clusters, self.drift = m.atoms_nm, m.clusters_nm, m.drift_nm
+        return m.detections_nm, m.matched
 
     def _match_survey(self, pos_instr: np.ndarray, clusters_instr: np.ndarray | None = None) -> None:
-        """After a restart: find the drift that maps the stored adatoms onto a new survey (a vote over pair shifts)."""
-        if len(self.atoms) == 0 or len(pos_instr) == 0:
+        """After a restart: find the drift that maps the stored adatoms onto a new survey, then merge it."""
+        drift = survey_drift(self.atoms, self.drift, pos_instr)
+        if drift is None:
             return
-        cand = (pos_instr[:, None, :] - self.atoms[None, :, :]).reshape(-1, 2)
-        cand = cand[np.linalg.norm(cand - self.drift, axis=1) < 5.0]
-        if len(cand) == 0:
-            return
-        best, best_n = self.drift, -1
-        for c in cand[:: max(1, len(cand) // 2000)]:
-            moved = pos_instr - c
-            n = int((np.min(np.linalg.norm(moved[:, None] - self.atoms[None], axis=2), axis=1) < 0.1).sum())
-            if n > best_n:
-                best, best_n = c, n
-        self.drift = np.asarray(best, dtype=float)
+        self.drift = drift
         self.atoms = np.zeros((0, 2))
         self.clusters = np.zeros((0, 2))
         self._update_from_local(pos_instr, self._everything(pos_instr), None, clusters_instr)
 
     def _everything(self, pos_instr: np.ndarray) -> ScanRegion:
-        """A notional frame that holds every given point (to merge a whole survey)."""
+        """A notional frame that holds every given point and every adatom known (to merge a whole survey)."""
         pts = np.concatenate([pos_instr.reshape(-1, 2), self.atoms + self.drift]) if len(self.atoms) else pos_instr
-        lo, hi = pts.min(axis=0) - 5, pts.max(axis=0) + 5
-        return ScanRegion(tuple((lo + hi) / 2), float(max(hi - lo)) + 2 * self.cfg.edge_margin_nm, 64)
+        return enclosing_frame(pts, self.cfg.edge_margin_nm)
 
     # -- placement ---------------------------------------------------------------------------------------
     def _park_cost(self, atoms: np.ndarray, sites: np.ndarray) -> np.ndarray:
@@ -858,18 +791,3 @@ def _reward_and_success(prev_error_nm: float, error_nm: float, a_nm: float) -> t
     a/√3), as the episode log records a build's manipulation."""
     reward = float(reward_eq1(prev_error_nm, error_nm, a_nm)) if math.isfinite(error_nm) else math.nan
     return reward, bool(error_nm < success_threshold_nm(a_nm))
-
-
-def _dedupe(pos: np.ndarray, min_nm: float, prefer_last: int = 0) -> np.ndarray:
-    """Drop points closer than ``min_nm`` to an earlier kept one; the last ``prefer_last`` points (a new scan) are
-    considered first, so they win over the old positions they replace."""
-    n = len(pos)
-    if n < 2:
-        return pos
-    order = np.r_[np.arange(n - prefer_last, n), np.arange(n - prefer_last)]
-    close = np.linalg.norm(pos[:, None] - pos[None], axis=2) < min_nm
-    keep = np.zeros(n, dtype=bool)
-    for i in order:
-        if not (close[i] & keep).any():
-            keep[i] = True
-    return pos[keep]
