@@ -242,7 +242,7 @@ def add_build_parser(subparsers) -> Any:
     p.add_argument("--quiet", action="store_true", help="no progress bar")
 
     def handler(args) -> dict[str, Any]:
-        from atomlib.planning.builder import BuildConfig
+        from atomlib.planning.records import BuildConfig
         from atomlib.planning.sim_build import run_build
 
         cfg = BuildConfig(registry=args.registry, planner=args.planner, cost=args.cost, align=not args.no_align)

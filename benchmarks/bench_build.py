@@ -26,10 +26,11 @@ import time
 import numpy as np
 
 from atomlib.planning.assign import align_design, align_on_lattice, assign
-from atomlib.planning.builder import BuildConfig, Builder
+from atomlib.planning.builder import Builder
 from atomlib.planning.designs import BuildError, Design, get_design
 from atomlib.planning.paths import rrt_path, shortest_path
 from atomlib.planning.policy_adapter import make_policy
+from atomlib.planning.records import BuildConfig
 from atomlib.planning.sim_build import run_build
 from atomlib.sim.microscope import SimulatedMicroscope
 

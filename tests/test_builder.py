@@ -13,8 +13,9 @@ from atomlib.cli import add_build_parser
 from atomlib.data.store import EpisodeLog
 from atomlib.drivers.base import SafetyError, SafetyLimits
 from atomlib.figures import fig3c_build, fig_s9_units
-from atomlib.planning.builder import BuildConfig, Builder
+from atomlib.planning.builder import Builder
 from atomlib.planning.designs import BuildError, Design, get_design
+from atomlib.planning.records import BuildConfig
 from atomlib.planning.sim_build import SimulatedCrash, run_build
 from atomlib.sim.microscope import SimulatedMicroscope
 from atomlib.sim.presets import get_species

@@ -15,10 +15,11 @@
 """
 
 from atomlib.planning.assign import Assignment, Placement, align_design, align_on_lattice, assign, cost_matrix
-from atomlib.planning.builder import BuildConfig, Builder, BuildResult
+from atomlib.planning.builder import Builder
 from atomlib.planning.designs import DESIGNS, BuildError, Design, DesignError, get_design, kagome, kagome42
 from atomlib.planning.paths import PlannedPath, plan_path, rrt_path, shortest_path, split_path
 from atomlib.planning.policy_adapter import make_policy
+from atomlib.planning.records import BuildConfig, BuildResult, BuildState
 from atomlib.planning.registry import (
                                       RegistryEstimate,
                                       compare_lattices,
@@ -35,6 +36,7 @@ __all__ = [
                                       "BuildConfig",
                                       "BuildError",
                                       "BuildResult",
+                                      "BuildState",
                                       "Builder",
                                       "Design",
                                       "DesignError",

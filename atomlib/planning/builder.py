@@ -24,15 +24,14 @@ manipulations, ``build_state.json`` for the plan), so a crashed build resumes wh
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict
 from pathlib import Path
-from typing import Any, Self
+from typing import Any
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -46,6 +45,7 @@ from atomlib.planning.assign import align_design, align_on_lattice, assign
 from atomlib.planning.designs import BuildError, Design, DesignError, get_design
 from atomlib.planning.paths import plan_path, segment_clearance_nm, split_path
 from atomlib.planning.policy_adapter import PolicyDriver, make_policy, policy_reach
+from atomlib.planning.records import BuildConfig, BuildResult, BuildState, PlannedMove, PlanningClock
 from atomlib.planning.registry import (
     RegistryEstimate,
     estimate_registry,
@@ -55,114 +55,9 @@ from atomlib.planning.score import BuildTruth, orientation_error_mrad, score_aga
 from atomlib.planning.surface import dedupe, enclosing_frame, merge_local_scan, survey_drift, tile_frames
 from atomlib.vision import BlobReference, VisionError, blob_reference, locate_adatoms, resolve_pairs
 
-__all__ = ["BuildConfig", "BuildResult", "Builder"]
+__all__ = ["Builder"]
 
 _SQRT3 = math.sqrt(3.0)  # geometry: adjacent fcc and hcp hollow sites are a/√3 apart
-
-
-@dataclass(frozen=True)
-class BuildConfig:
-    """How the builder plans and moves. Lengths in nm."""
-
-    max_segment_nm: float = 2.0
-    """Longest single move handed to the policy (the agent's training range), nm."""
-    safety_radius_nm: float = 0.6
-    """Planned paths keep this far from other adatoms: a (dimer) + a/√3 (side jump) + zig-zag and vision, nm."""
-    clearance_nm: float = 0.55
-    """Each straight move keeps at least this far from other adatoms (chords may cut the planned path's corners), nm."""
-    planner: str = "exact"
-    """``exact`` (any-angle shortest path among discs, default) or ``rrt`` (the paper's)."""
-    cost: str = "manipulations"
-    """Assignment cost: ``manipulations`` (⌈d/max_segment⌉ + distance tie-break) or ``distance`` (the paper's)."""
-    registry: str = "lattice"
-    """``lattice``: estimate the lattice and place the design commensurately (every site an adsorption site);
-    ``snap``: place the design freely and snap each site to its nearest adsorption site; ``none``: no registry
-    (the paper's: sites anywhere, success within a/√3)."""
-    align: bool = True
-    """Search the design's placement (translation, and the lattice's 60° rotations) to minimise manipulations;
-    False: keep the nominal placement (the paper's)."""
-    search_nm: float = 2.5
-    """Placement search range around the nominal centre, ± nm."""
-    keep_clear_nm: float = 1.0
-    """Spare adatoms closer than this to a design site are moved out of the structure, nm."""
-    max_manipulations: int | None = None
-    """Budget; default 3 × the number of sites. The build stops (partial) when it is spent."""
-    pixel_nm: float = 7.0 / 128
-    """Scan pixel pitch, nm (the paper's 7 nm / 128 px)."""
-    max_pixels: int = 1024
-    """Largest scan frame in pixels; larger areas are tiled."""
-    local_scan_nm: float = 8.0
-    """Edge of the scan taken after each manipulation (centred on the move), nm."""
-    survey_margin_nm: float = 2.7
-    """The survey covers the design's box enlarged by this, nm (deposit box + 2 nm, plus the edge margin)."""
-    edge_margin_nm: float = 0.7
-    """Detections closer than this to a frame edge are ignored (bumps cut by the edge fit badly), nm."""
-    scan_bias_mV: float | None = None
-    """Imaging bias, mV; default the microscope species' (500 mV)."""
-    rrt_seed: int = 0
-    """Seed of the RRT planner (each planning call derives its own stream from it)."""
-    max_stuck: int = 3
-    """Give up (partial build) after this many consecutive iterations without a plannable move."""
-    max_attempts_per_site: int = 8
-    """Final moves onto one site before the builder leaves it as it is (e.g. a site that no adsorption site lies
-    within the tolerance of, without a registry) instead of spending the budget on it."""
-
-    def __post_init__(self) -> None:
-        for name in ("max_segment_nm", "safety_radius_nm", "clearance_nm", "search_nm", "keep_clear_nm", "pixel_nm",
-                     "local_scan_nm", "survey_margin_nm"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"BuildConfig.{name} must be a finite number > 0, got {v!r}")
-        if self.clearance_nm > self.safety_radius_nm:
-            raise ValueError(f"BuildConfig.clearance_nm ({self.clearance_nm}) must not exceed safety_radius_nm "
-                             f"({self.safety_radius_nm})")
-        if self.planner not in ("exact", "rrt"):
-            raise ValueError(f"BuildConfig.planner must be 'exact' or 'rrt', got {self.planner!r}")
-        if self.cost not in ("manipulations", "distance"):
-            raise ValueError(f"BuildConfig.cost must be 'manipulations' or 'distance', got {self.cost!r}")
-        if self.registry not in ("lattice", "snap", "none"):
-            raise ValueError(f"BuildConfig.registry must be 'lattice', 'snap' or 'none', got {self.registry!r}")
-        if self.max_manipulations is not None and int(self.max_manipulations) < 1:
-            raise ValueError(f"BuildConfig.max_manipulations must be >= 1, got {self.max_manipulations!r}")
-
-
-# -- the builder --------------------------------------------------------------------------------------------
-
-
-@dataclass
-class BuildResult:
-    """What a build did: the JSON summary plus the data the figures need (``fig3c_build``, ``fig_s9_units``)."""
-
-    summary: dict[str, Any]
-    """The JSON summary (see :meth:`Builder.summary`)."""
-    before_scans: list = field(default_factory=list)
-    """Survey scans before the first manipulation (empty after a resume)."""
-    after_scans: list = field(default_factory=list)
-    """Survey scans after the build."""
-    moves: list[dict[str, Any]] = field(default_factory=list)
-    """One record per manipulation (surface frame, nm)."""
-    sites_nm: np.ndarray | None = None
-    """Design sites in the surface frame (the instrument frame at the first survey), nm."""
-    drift_nm: np.ndarray | None = None
-    """Drift at the end: instrument = surface + drift, nm."""
-    design: Design | None = None
-    """The design built."""
-
-
-class _PlanningClock:
-    """Adds up planning time two ways: CPU time of this thread (what planning costs, whatever else the machine
-    runs) and wall-clock time."""
-
-    def __init__(self, cpu_s: float = 0.0, wall_s: float = 0.0) -> None:
-        self.cpu_s, self.wall_s = cpu_s, wall_s
-
-    def __enter__(self) -> Self:
-        self._c, self._w = time.thread_time(), time.perf_counter()
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.cpu_s += time.thread_time() - self._c
-        self.wall_s += time.perf_counter() - self._w
 
 
 class Builder:
@@ -184,20 +79,20 @@ class Builder:
     """
 
     def __init__(self, microscope: Microscope, design: Design | str, policy: Any = "baseline",
-                 config: BuildConfig = BuildConfig(), *, center_nm=(0.0, 0.0), out_dir: str | os.PathLike | None = None,
+                 config: BuildConfig | None = None, *, center_nm=(0.0, 0.0), out_dir: str | os.PathLike | None = None,
                  resume: bool = False, progress: bool = True, checkpoint_fn: Callable[[int], None] | None = None,
                  tip: str | None = None, seed: int = 0) -> None:
         if not isinstance(microscope, Microscope):
             raise TypeError(f"microscope must implement the Microscope protocol, got {type(microscope).__name__}")
         self.mic = microscope
         self.design = get_design(design)
-        self.cfg = config
+        self.cfg = config if config is not None else BuildConfig()
         self.policy = make_policy(policy, tip, seed)
         self.driver = PolicyDriver(self.policy, microscope)
         self.reach = policy_reach(self.policy, self.driver.env.end_range_nm)
         self.center = np.asarray(center_nm, dtype=float).reshape(2)
         self.a_nm = float(getattr(getattr(microscope, "species", None), "a_nm", A_AG111_NM))
-        self.scan_bias = config.scan_bias_mV if config.scan_bias_mV is not None else float(
+        self.scan_bias = self.cfg.scan_bias_mV if self.cfg.scan_bias_mV is not None else float(
             getattr(getattr(microscope, "species", None), "scan_bias_mV", 500.0))
         self.progress = progress
         self.checkpoint_fn = checkpoint_fn
@@ -207,7 +102,7 @@ class Builder:
         if self.out_dir is not None:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             self.log = EpisodeLog(self.out_dir / "log")
-            if not resume and (len(self.log) or (self.out_dir / "build_state.json").exists()):
+            if not resume and (len(self.log) or (self.out_dir / BuildState.FILE).exists()):
                 raise BuildError(f"{self.out_dir} already holds a build; pass resume=True (CLI: --resume) to continue it, or use a new folder")
         # state
         self.atoms = np.zeros((0, 2))  # surface frame, nm
@@ -219,7 +114,7 @@ class Builder:
         self.registry: RegistryEstimate | None = None
         self.n_manip = 0
         self.n_scans = 0
-        self.clock = _PlanningClock()
+        self.clock = PlanningClock()
         self.moves: list[dict[str, Any]] = []
         self.events: list[str] = []
         self.before_scans: list = []
@@ -456,12 +351,12 @@ class Builder:
                 break
         return None, None
 
-    def step_plan(self) -> dict[str, Any] | None:
-        """Choose the next move: ``{"atom", "goal", "path", "kind", "site"}``, or None when nothing can move."""
+    def step_plan(self) -> PlannedMove | None:
+        """Choose the next move, or None when nothing can move."""
         with self.clock:
             return self._step_plan()
 
-    def _step_plan(self) -> dict[str, Any] | None:
+    def _step_plan(self) -> PlannedMove | None:
         cfg = self.cfg
         fill, on = self._filled()
         open_sites = np.flatnonzero(fill == -1)
@@ -504,17 +399,17 @@ class Builder:
                 goal = self.sites[s]
                 path = self._plan(i, goal, call)
             if path is not None:
-                return {"atom": i, "goal": goal, "path": path, "kind": kind, "site": s}
+                return PlannedMove(i, goal, path, kind, s)
         return None
 
-    def execute(self, move: dict[str, Any]) -> dict[str, Any]:
+    def execute(self, move: PlannedMove) -> dict[str, Any]:
         """Do the first segment of a planned move: policy action, manipulation, local scan, log row."""
         cfg = self.cfg
-        i = move["atom"]
+        i = move.atom
         x0 = self.atoms[i].copy()
         others, _ = self._obstacles(i)
         with self.clock:
-            way = split_path(move["path"].points_nm, cfg.max_segment_nm, others, cfg.clearance_nm, reach_nm=self.reach)
+            way = split_path(move.path.points_nm, cfg.max_segment_nm, others, cfg.clearance_nm, reach_nm=self.reach)
         target = way[1]
         final = len(way) == 2
         atom_instr = x0 + self.drift
@@ -530,9 +425,9 @@ class Builder:
         manip = self.mic.lateral_manipulation(start, end, phys["bias_mV"], phys["conductance_uA_per_V"])
         self.n_manip += 1
         rec = {
-            "n": self.n_manip - 1, "kind": move["kind"], "site": int(move["site"]), "final": bool(final),
+            "n": self.n_manip - 1, "kind": move.kind, "site": int(move.site), "final": bool(final),
             "atom_before_nm": x0.tolist(), "target_nm": target.tolist(),
-            "path_nm": move["path"].points_nm.tolist(), "segments_planned": len(way) - 1,
+            "path_nm": move.path.points_nm.tolist(), "segments_planned": len(way) - 1,
             "tip_start_nm": start.tolist(), "tip_end_nm": end.tolist(), "bias_mV": phys["bias_mV"],
             "conductance_uA_per_V": phys["conductance_uA_per_V"],
             # simulator truth, for evaluation only (the builder never acts on it)
@@ -569,11 +464,11 @@ class Builder:
         self._log_row(rec, action, manip, atom_instr, target_instr, after + self.drift)
         self.moves.append(rec)
         self._last_atom = after
-        self._last_site = int(move["site"]) if move["kind"] == "site" else None
-        if move["kind"] == "site" and final:
-            self.site_attempts[int(move["site"])] += 1
-            if self.site_attempts[int(move["site"])] == cfg.max_attempts_per_site:
-                self.events.append(f"site {move['site']}: given up after {cfg.max_attempts_per_site} final moves")
+        self._last_site = int(move.site) if move.kind == "site" else None
+        if move.kind == "site" and final:
+            self.site_attempts[int(move.site)] += 1
+            if self.site_attempts[int(move.site)] == cfg.max_attempts_per_site:
+                self.events.append(f"site {move.site}: given up after {cfg.max_attempts_per_site} final moves")
         if lost:
             self.events.append(f"manipulation {rec['n']}: adatom not found near its target; re-surveying")
             self._resurvey()
@@ -614,45 +509,37 @@ class Builder:
         return lo - m, hi + m
 
     # -- state ---------------------------------------------------------------------------------------------
-    def _state(self) -> dict[str, Any]:
-        return {
-            "version": 1, "design": self.design.name, "center_nm": self.center.tolist(), "config": asdict(self.cfg),
-            "sites_nm": self.sites.tolist(), "ideal_sites_nm": self.ideal_sites.tolist(),
-            "atoms_nm": self.atoms.tolist(), "clusters_nm": self.clusters.tolist(), "drift_nm": self.drift.tolist(),
-            "blob_reference": asdict(self.blob_ref) if self.blob_ref is not None else None,
-            "registry": self.registry.to_dict() if self.registry is not None else None,
-            "manipulations": self.n_manip, "scans": self.n_scans, "planning_s": self.clock.cpu_s,
-            "planning_wall_s": self.clock.wall_s,
-            "placement": self.placement_info, "moves": self.moves, "events": self.events, "status": self.status,
-            "site_attempts": self.site_attempts.tolist(),
-            "error": self.error, "error_traceback": self.error_traceback,
-        }
+    def _state(self) -> BuildState:
+        return BuildState(
+            design=self.design.name, center_nm=self.center.tolist(), config=asdict(self.cfg), sites_nm=self.sites,
+            ideal_sites_nm=self.ideal_sites, atoms_nm=self.atoms, clusters_nm=self.clusters, drift_nm=self.drift,
+            blob_reference=self.blob_ref, registry=self.registry, manipulations=self.n_manip, scans=self.n_scans,
+            planning_s=self.clock.cpu_s, planning_wall_s=self.clock.wall_s, placement=self.placement_info,
+            moves=self.moves, events=self.events, status=self.status, site_attempts=self.site_attempts,
+            error=self.error, error_traceback=self.error_traceback)
 
     def save(self) -> None:
         """Write the plan and progress (atomically) next to the episode log."""
         if self.out_dir is not None:
-            write_json(self.out_dir / "build_state.json", self._state(), indent=1)
+            self._state().write(self.out_dir / BuildState.FILE)
 
     def _load(self) -> None:
-        st = json.loads((self.out_dir / "build_state.json").read_text())
-        if st.get("design") != self.design.name:
-            raise BuildError(f"{self.out_dir} holds a build of {st.get('design')!r}, not {self.design.name!r}")
-        self.sites = np.asarray(st["sites_nm"], float).reshape(-1, 2)
-        self.ideal_sites = np.asarray(st["ideal_sites_nm"], float).reshape(-1, 2)
-        self.atoms = np.asarray(st["atoms_nm"], float).reshape(-1, 2)
-        self.clusters = np.asarray(st.get("clusters_nm", []), float).reshape(-1, 2)
-        if st.get("blob_reference"):
-            self.blob_ref = BlobReference(**st["blob_reference"])
-        self.drift = np.asarray(st["drift_nm"], float)
-        self.registry = RegistryEstimate.from_dict(st["registry"]) if st.get("registry") else None
-        self.n_scans = int(st["scans"])
-        self.clock = _PlanningClock(float(st["planning_s"]), float(st.get("planning_wall_s", st["planning_s"])))
-        self.placement_info = dict(st["placement"])
-        self.moves = list(st["moves"])
-        self.site_attempts = np.asarray(st.get("site_attempts", np.zeros(len(self.sites))), dtype=int)
-        self.events = list(st["events"])
+        st = BuildState.read(self.out_dir / BuildState.FILE)
+        if st.design != self.design.name:
+            raise BuildError(f"{self.out_dir} holds a build of {st.design!r}, not {self.design.name!r}")
+        self.sites, self.ideal_sites, self.atoms, self.clusters = st.sites_nm, st.ideal_sites_nm, st.atoms_nm, st.clusters_nm
+        if st.blob_reference is not None:
+            self.blob_ref = st.blob_reference
+        self.drift = st.drift_nm
+        self.registry = st.registry
+        self.n_scans = st.scans
+        self.clock = PlanningClock(st.planning_s, st.planning_wall_s)
+        self.placement_info = st.placement
+        self.moves = st.moves
+        self.site_attempts = st.site_attempts
+        self.events = st.events
         # The log is the record of what the microscope did; the state may lag it by the manipulation in flight.
-        self.n_manip = max(int(st["manipulations"]), len(self.log) if self.log is not None else 0)
+        self.n_manip = max(st.manipulations, len(self.log) if self.log is not None else 0)
         if self.n_manip > len(self.moves):
             self.events.append(f"resumed: {self.n_manip - len(self.moves)} manipulation(s) logged after the last saved plan")
 
@@ -670,7 +557,7 @@ class Builder:
                 self.mic.limits.check_scan(region, self.scan_bias)  # refuse before anything is scanned or moved
             except SafetyError as exc:
                 raise BuildError(f"the survey of the build area cannot be scanned: {exc}") from None
-        if self.resume and self.out_dir is not None and (self.out_dir / "build_state.json").exists():
+        if self.resume and self.out_dir is not None and (self.out_dir / BuildState.FILE).exists():
             self._load()
             pos, clus, scans = self.survey(lo + self.drift, hi + self.drift)
             self._match_survey(pos, clus)

@@ -7,16 +7,16 @@ The simulator stands in for the physical sample: with an output folder it is pic
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import pickle
 from pathlib import Path
 from typing import Any
 
-from atomlib.data.store import EpisodeLog, atomic_write, write_json
-from atomlib.planning.builder import BuildConfig, Builder, BuildResult
+from atomlib.data.store import EpisodeLog, atomic_write
+from atomlib.planning.builder import Builder
 from atomlib.planning.designs import BuildError, Design, get_design
+from atomlib.planning.records import BuildConfig, BuildResult, BuildState
 from atomlib.sim.microscope import SimulatedMicroscope
 
 __all__ = ["SimulatedCrash", "run_build"]
@@ -51,11 +51,10 @@ def run_build(design: str | Design = "kagome42", policy: Any = "baseline", tip: 
         if len(log) > done:
             # The sample's pickle lags the log by the manipulation in flight: that row never happened for it.
             log.supersede(done)
-            st_path = out / "build_state.json"
-            st = json.loads(st_path.read_text())
-            st["manipulations"] = min(int(st["manipulations"]), done)
-            st["moves"] = st["moves"][:done]
-            write_json(st_path, st, indent=1)
+            st = BuildState.read(out / BuildState.FILE)
+            st.manipulations = min(st.manipulations, done)
+            st.moves = st.moves[:done]
+            st.write(out / BuildState.FILE)
     else:
         mic = SimulatedMicroscope(tip=tip, seed=seed)
         n = int(n_atoms) if n_atoms is not None else math.ceil(1.5 * d.n_sites)
