@@ -41,9 +41,10 @@ from atomlib.data.store import EpisodeLog, write_json
 from atomlib.drivers.base import Microscope, SafetyError, ScanRegion
 from atomlib.env import reward_eq1
 from atomlib.lattice import A_AG111_NM, success_threshold_nm
-from atomlib.planning.assign import align_design, align_on_lattice, assign
-from atomlib.planning.designs import BuildError, Design, DesignError, get_design
+from atomlib.planning.assign import assign
+from atomlib.planning.designs import BuildError, Design, get_design
 from atomlib.planning.paths import plan_path, segment_clearance_nm, split_path
+from atomlib.planning.placement import check_atoms, check_design, park_cost, place_design, site_tolerance_nm
 from atomlib.planning.policy_adapter import PolicyDriver, make_policy, policy_reach
 from atomlib.planning.records import BuildConfig, BuildResult, BuildState, PlannedMove, PlanningClock
 from atomlib.planning.registry import (
@@ -56,9 +57,6 @@ from atomlib.planning.surface import dedupe, enclosing_frame, merge_local_scan, 
 from atomlib.vision import BlobReference, VisionError, blob_reference, locate_adatoms, resolve_pairs
 
 __all__ = ["Builder"]
-
-_SQRT3 = math.sqrt(3.0)  # geometry: adjacent fcc and hcp hollow sites are a/√3 apart
-
 
 class Builder:
     """Build a design out of the adatoms on a microscope's sample.
@@ -201,94 +199,19 @@ class Builder:
 
     # -- placement ---------------------------------------------------------------------------------------
     def _park_cost(self, atoms: np.ndarray, sites: np.ndarray) -> np.ndarray:
-        if len(sites) == 0:
-            return np.zeros(len(atoms))
-        d = np.min(np.linalg.norm(atoms[:, None] - sites[None], axis=2), axis=1)
-        inside = d < self.cfg.keep_clear_nm
-        # One manipulation to leave the zone, plus a tie-break by how far it has to go.
-        return np.where(inside, 1.0 + 1e-3 * (self.cfg.keep_clear_nm - d), 0.0)
+        return park_cost(atoms, sites, self.cfg.keep_clear_nm)
 
     def _site_tolerance(self) -> float:
-        """An adatom this close to its site is on it: half the hollow spacing a/√3 with a registry (it is on that
-        very site; vision errors are ~0.01 nm), else 97 % of the paper's success threshold a/√3 (margin for vision)."""
-        if self.cfg.registry != "none":
-            return self.a_nm / (2 * _SQRT3)
-        return 0.97 * success_threshold_nm(self.a_nm)
+        return site_tolerance_nm(self.cfg.registry, self.a_nm)
 
     def place(self) -> None:
         """Choose where the design goes (surface frame) and, with a registry, put its sites on adsorption sites."""
-        cfg = self.cfg
-        nominal = self.design.nominal_positions_nm(self.center)
-        tol = self._site_tolerance()
-        # Clusters (dimers) cannot be moved: no site may lie within their obstacle radius.
-        kw = {"cost": cfg.cost, "max_segment_nm": cfg.max_segment_nm, "tolerance_nm": tol, "park_cost_fn": self._park_cost,
-                  "forbidden_nm": self.clusters, "forbidden_radius_nm": cfg.safety_radius_nm + 0.4}
-        paper = assign(self.atoms, nominal, cost="distance", max_segment_nm=cfg.max_segment_nm, tolerance_nm=tol)
-        info: dict[str, Any] = {"paper_assignment_moves_lower_bound": paper.moves_lower_bound}
-        if cfg.registry == "lattice" and self.registry is not None:
-            if cfg.align:
-                pl = align_on_lattice(self.atoms, self.design, self.registry.lattice, center_nm=nominal.mean(axis=0),
-                                      search_nm=cfg.search_nm, **kw)
-            else:
-                pl = align_on_lattice(self.atoms, self.design, self.registry.lattice, center_nm=nominal.mean(axis=0),
-                                      search_nm=0.3, **kw)
-            self.sites = pl.sites_nm
-            self.ideal_sites = pl.sites_nm.copy()
-            info.update(pl.info)
-        else:
-            if cfg.align:
-                pl = align_design(self.atoms, nominal, search_nm=cfg.search_nm, center_nm=nominal.mean(axis=0), **kw)
-                ideal = pl.sites_nm
-            else:
-                ideal = nominal
-                pl = None
-            self.ideal_sites = ideal
-            if cfg.registry == "snap" and self.registry is not None:
-                self.sites, _ = self.registry.lattice.nearest_site(ideal)
-            else:
-                self.sites = ideal.copy()
-            if pl is not None:
-                info.update({"rotation_rad": pl.rotation_rad, "translation_nm": pl.translation_nm.tolist()})
-        asg = assign(self.atoms, self.sites, cost=cfg.cost, max_segment_nm=cfg.max_segment_nm, tolerance_nm=tol,
-                     park_cost=self._park_cost(self.atoms, self.sites))
-        info["moves_lower_bound"] = asg.moves_lower_bound
-        info["assignment_distance_nm"] = asg.distance_nm
-        info["parking_lower_bound"] = round(asg.park_cost)
-        self.placement_info = info
+        self.sites, self.ideal_sites, self.placement_info = place_design(
+            self.atoms, self.clusters, self.design, self.registry, self.center, self.cfg, self.a_nm)
 
     def check_design(self) -> None:
-        """Refuse, before anything is scanned or moved, a design that cannot be built: sites closer than a (a
-        dimer) or than the safety radius (unreachable once a neighbour is placed), or outside the tip's frame."""
-        cfg = self.cfg
-        try:
-            self.design.check()
-        except DesignError as exc:
-            raise BuildError(str(exc)) from None
-        spacing = self.design.min_spacing_nm()
-        if spacing < cfg.safety_radius_nm:
-            raise BuildError(
-                f"design {self.design.name!r}: sites only {spacing:.3f} nm apart, closer than the planner's safety "
-                f"radius {cfg.safety_radius_nm} nm: the second of two such sites could never be reached without "
-                f"risking a dimer (lower BuildConfig.safety_radius_nm, at least a = {self.a_nm} nm, or space the sites)"
-            )
-        lim = self.mic.limits
-        lo, hi = self.design.bounding_box_nm(self.center)
-        for corner in (lo - cfg.search_nm - 1, hi + cfg.search_nm + 1):
-            off = np.abs(corner - np.asarray(lim.frame_center_nm))
-            if np.any(off > lim.frame_half_width_nm):
-                raise BuildError(
-                    f"design {self.design.name!r} placed at {self.center.tolist()} nm reaches {corner.round(2).tolist()} nm, "
-                    f"outside the tip's allowed frame (centre {list(lim.frame_center_nm)} ± {lim.frame_half_width_nm} nm): "
-                    "those sites are unreachable"
-                )
-
-    def check_atoms(self, n_atoms_seen: int) -> None:
-        """Refuse, after the survey and before anything moves, a design with more sites than adatoms."""
-        if self.design.n_sites > n_atoms_seen:
-            raise BuildError(
-                f"design {self.design.name!r} has {self.design.n_sites} sites but the survey found only "
-                f"{n_atoms_seen} adatoms: deposit more or build a smaller design"
-            )
+        """Refuse, before anything is scanned or moved, a design that cannot be built (:func:`check_design`)."""
+        check_design(self.design, self.cfg, self.mic.limits, self.center, self.a_nm)
 
     # -- one iteration ----------------------------------------------------------------------------------
     def _filled(self) -> tuple[np.ndarray, np.ndarray]:
@@ -567,7 +490,7 @@ class Builder:
             self.before_scans = scans
             self.atoms = pos.copy()
             self.clusters = clus.copy()
-            self.check_atoms(len(pos))
+            check_atoms(self.design, len(pos))
             if cfg.registry != "none":
                 with self.clock:
                     self.registry = estimate_registry(self.atoms, a_nm=self.a_nm)

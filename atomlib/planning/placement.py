@@ -1,0 +1,124 @@
+"""Where the design goes: checks before a build, the site tolerance, the parking cost and the placement.
+
+All in the surface frame, nm (see :mod:`atomlib.planning.surface`).
+"""
+
+from __future__ import annotations
+
+import math
+from functools import partial
+from typing import Any
+
+import numpy as np
+
+from atomlib.drivers.base import SafetyLimits
+from atomlib.lattice import success_threshold_nm
+from atomlib.planning.assign import align_design, align_on_lattice, assign
+from atomlib.planning.designs import BuildError, Design, DesignError
+from atomlib.planning.records import BuildConfig
+from atomlib.planning.registry import RegistryEstimate
+
+__all__ = ["check_atoms", "check_design", "park_cost", "place_design", "site_tolerance_nm"]
+
+_SQRT3 = math.sqrt(3.0)  # geometry: adjacent fcc and hcp hollow sites are a/√3 apart
+
+
+def park_cost(atoms: np.ndarray, sites: np.ndarray, keep_clear_nm: float) -> np.ndarray:
+    """The cost of moving each adatom out of the keep-clear zone (closer than ``keep_clear_nm`` to a site), in
+    manipulations; 0 for adatoms outside it."""
+    if len(sites) == 0:
+        return np.zeros(len(atoms))
+    d = np.min(np.linalg.norm(atoms[:, None] - sites[None], axis=2), axis=1)
+    inside = d < keep_clear_nm
+    # One manipulation to leave the zone, plus a tie-break by how far it has to go.
+    return np.where(inside, 1.0 + 1e-3 * (keep_clear_nm - d), 0.0)
+
+
+def site_tolerance_nm(registry: str, a_nm: float) -> float:
+    """An adatom this close to its site is on it: half the hollow spacing a/√3 with a registry (it is on that
+    very site; vision errors are ~0.01 nm), else 97 % of the paper's success threshold a/√3 (margin for vision)."""
+    if registry != "none":
+        return a_nm / (2 * _SQRT3)
+    return 0.97 * success_threshold_nm(a_nm)
+
+
+def place_design(atoms: np.ndarray, clusters: np.ndarray, design: Design, registry: RegistryEstimate | None,
+                 center_nm: np.ndarray, cfg: BuildConfig, a_nm: float) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
+    """Choose where the design goes among the adatoms seen (surface frame) and, with a registry, put its sites on
+    adsorption sites; no site within reach of a cluster (a dimer cannot be moved).
+
+    Returns the sites, the ideal sites (before snapping to the lattice), nm, and the placement's record
+    (lower bounds on the manipulations, the paper's assignment for comparison, the alignment found).
+    """
+    nominal = design.nominal_positions_nm(center_nm)
+    tol = site_tolerance_nm(cfg.registry, a_nm)
+    # Clusters (dimers) cannot be moved: no site may lie within their obstacle radius.
+    kw = {"cost": cfg.cost, "max_segment_nm": cfg.max_segment_nm, "tolerance_nm": tol,
+          "park_cost_fn": partial(park_cost, keep_clear_nm=cfg.keep_clear_nm),
+          "forbidden_nm": clusters, "forbidden_radius_nm": cfg.safety_radius_nm + 0.4}
+    paper = assign(atoms, nominal, cost="distance", max_segment_nm=cfg.max_segment_nm, tolerance_nm=tol)
+    info: dict[str, Any] = {"paper_assignment_moves_lower_bound": paper.moves_lower_bound}
+    if cfg.registry == "lattice" and registry is not None:
+        if cfg.align:
+            pl = align_on_lattice(atoms, design, registry.lattice, center_nm=nominal.mean(axis=0),
+                                  search_nm=cfg.search_nm, **kw)
+        else:
+            pl = align_on_lattice(atoms, design, registry.lattice, center_nm=nominal.mean(axis=0),
+                                  search_nm=0.3, **kw)
+        sites = pl.sites_nm
+        ideal = pl.sites_nm.copy()
+        info.update(pl.info)
+    else:
+        if cfg.align:
+            pl = align_design(atoms, nominal, search_nm=cfg.search_nm, center_nm=nominal.mean(axis=0), **kw)
+            ideal = pl.sites_nm
+        else:
+            ideal = nominal
+            pl = None
+        if cfg.registry == "snap" and registry is not None:
+            sites, _ = registry.lattice.nearest_site(ideal)
+        else:
+            sites = ideal.copy()
+        if pl is not None:
+            info.update({"rotation_rad": pl.rotation_rad, "translation_nm": pl.translation_nm.tolist()})
+    asg = assign(atoms, sites, cost=cfg.cost, max_segment_nm=cfg.max_segment_nm, tolerance_nm=tol,
+                 park_cost=park_cost(atoms, sites, cfg.keep_clear_nm))
+    info["moves_lower_bound"] = asg.moves_lower_bound
+    info["assignment_distance_nm"] = asg.distance_nm
+    info["parking_lower_bound"] = round(asg.park_cost)
+    return sites, ideal, info
+
+
+def check_design(design: Design, cfg: BuildConfig, limits: SafetyLimits, center_nm: np.ndarray, a_nm: float) -> None:
+    """Refuse (:class:`BuildError`), before anything is scanned or moved, a design that cannot be built: sites
+    closer than a (a dimer) or than the safety radius (unreachable once a neighbour is placed), or outside the
+    tip's frame ``limits`` when centred at ``center_nm``."""
+    try:
+        design.check()
+    except DesignError as exc:
+        raise BuildError(str(exc)) from None
+    spacing = design.min_spacing_nm()
+    if spacing < cfg.safety_radius_nm:
+        raise BuildError(
+            f"design {design.name!r}: sites only {spacing:.3f} nm apart, closer than the planner's safety "
+            f"radius {cfg.safety_radius_nm} nm: the second of two such sites could never be reached without "
+            f"risking a dimer (lower BuildConfig.safety_radius_nm, at least a = {a_nm} nm, or space the sites)"
+        )
+    lo, hi = design.bounding_box_nm(center_nm)
+    for corner in (lo - cfg.search_nm - 1, hi + cfg.search_nm + 1):
+        off = np.abs(corner - np.asarray(limits.frame_center_nm))
+        if np.any(off > limits.frame_half_width_nm):
+            raise BuildError(
+                f"design {design.name!r} placed at {center_nm.tolist()} nm reaches {corner.round(2).tolist()} nm, "
+                f"outside the tip's allowed frame (centre {list(limits.frame_center_nm)} ± {limits.frame_half_width_nm} nm): "
+                "those sites are unreachable"
+            )
+
+
+def check_atoms(design: Design, n_atoms_seen: int) -> None:
+    """Refuse, after the survey and before anything moves, a design with more sites than adatoms."""
+    if design.n_sites > n_atoms_seen:
+        raise BuildError(
+            f"design {design.name!r} has {design.n_sites} sites but the survey found only "
+            f"{n_atoms_seen} adatoms: deposit more or build a smaller design"
+        )
