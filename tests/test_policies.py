@@ -43,3 +43,15 @@ def test_random_policy_is_worse_than_baseline_and_seeded():
 def test_evaluate_rejects_bad_episode_count():
     with pytest.raises(ValueError, match="positive integer"):
         evaluate_policy(baseline_policy(), AtomManipulationEnv(tip="tip1", sim_seed=0), 0)
+
+
+def test_tuned_policy_is_the_search_on_the_held_out_seed_stream():
+    from atomlib.policies import HELD_OUT_SEED_OFFSET, held_out_env, tune_fixed_policy, tuned_policy
+
+    def make():
+        return AtomManipulationEnv(tip="tip2", sim_seed=3 + HELD_OUT_SEED_OFFSET, fast=True)
+
+    expected = tune_fixed_policy(make, episodes=4, seed=3 + HELD_OUT_SEED_OFFSET, progress=False)
+    assert tuned_policy("tip2", 3, 4, progress=False) == expected
+    env = held_out_env("tip2", 3)
+    assert env.fast and env.backend.tip.name == "tip2"
