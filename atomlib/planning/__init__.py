@@ -8,7 +8,10 @@
   moves of at most 2 nm;
 * :mod:`~atomlib.planning.policy_adapter` — the policy a build uses (baseline, tuned, a checkpoint, any object),
   called in the env's convention;
-* :mod:`~atomlib.planning.builder` — the scan → assign → plan → move loop, resumable;
+* :mod:`~atomlib.planning.builder` — the scan → assign → plan → move loop, resumable, with
+  :mod:`~atomlib.planning.records` (its configuration, its state on disk, its result),
+  :mod:`~atomlib.planning.surface` (adatoms and drift from scans) and :mod:`~atomlib.planning.placement`
+  (checks before a build, where the design goes);
 * :mod:`~atomlib.planning.score` — a finished build against the simulator's truth;
 * :mod:`~atomlib.planning.sim_build` — ``run_build``, a build on the simulator from random deposits (the CLI's
   ``build`` command).

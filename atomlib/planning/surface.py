@@ -2,8 +2,8 @@
 
 Positions are kept in the *surface* frame: the instrument frame at the first survey, corrected for the drift
 (instrument = surface + drift) that is measured from adatoms that did not move and, once the registry is
-known, from the lattice itself. These are pure functions of that picture; the :class:`~atomlib.planning.builder.
-Builder` holds it and calls them after each scan.
+known, from the lattice itself. These are pure functions of that picture; the
+:class:`~atomlib.planning.builder.Builder` holds it and calls them after each scan.
 """
 
 from __future__ import annotations
