@@ -30,6 +30,7 @@ stages:
     - atomlib/sim/scan.py
     - atomlib/sim/trace.py
     - atomlib/stage.py
+    - atomlib/subpixel.py
     - atomlib/vision.py
     params:
     - base
@@ -70,6 +71,7 @@ stages:
     - atomlib/sim/scan.py
     - atomlib/sim/trace.py
     - atomlib/stage.py
+    - atomlib/subpixel.py
     - atomlib/vision.py
     params:
     - base
@@ -117,6 +119,7 @@ stages:
     - atomlib/sim/scan.py
     - atomlib/sim/trace.py
     - atomlib/stage.py
+    - atomlib/subpixel.py
     - atomlib/vision.py
     params:
     - base
@@ -185,6 +188,7 @@ stages:
     - atomlib/sim/scan.py
     - atomlib/sim/trace.py
     - atomlib/stage.py
+    - atomlib/subpixel.py
     - atomlib/vision.py
     params:
     - base
@@ -235,6 +239,7 @@ stages:
     - atomlib/sim/scan.py
     - atomlib/sim/trace.py
     - atomlib/stage.py
+    - atomlib/subpixel.py
     - atomlib/vision.py
     params:
     - base
@@ -281,6 +286,7 @@ stages:
     - atomlib/sim/scan.py
     - atomlib/sim/trace.py
     - atomlib/stage.py
+    - atomlib/subpixel.py
     - atomlib/vision.py
     params:
     - base
@@ -332,6 +338,7 @@ stages:
     - atomlib/sim/scan.py
     - atomlib/sim/trace.py
     - atomlib/stage.py
+    - atomlib/subpixel.py
     - atomlib/vision.py
     params:
     - base

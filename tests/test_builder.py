@@ -9,22 +9,17 @@ import matplotlib
 import numpy as np
 import pytest
 
+from atomlib.cli import add_build_parser
 from atomlib.data.store import EpisodeLog
 from atomlib.figures import fig3c_build, fig_s9_units
 from atomlib.instrument import SafetyError, SafetyLimits
-from atomlib.planning.builder import (
-    BuildConfig,
-    Builder,
-    BuildError,
-    SimulatedCrash,
-    add_build_parser,
-    blob_reference,
-    resolve_pairs,
-    run_build,
-)
-from atomlib.planning.designs import Design, get_design
+from atomlib.planning.builder import Builder
+from atomlib.planning.designs import BuildError, Design, get_design
+from atomlib.planning.records import BuildConfig
+from atomlib.planning.sim_build import SimulatedCrash, run_build
 from atomlib.sim.microscope import SimulatedMicroscope
 from atomlib.sim.presets import get_species
+from atomlib.vision import blob_reference, resolve_pairs
 
 A = 0.288
 
@@ -54,6 +49,14 @@ class Proxy:
 
     def true_nearest_site_nm(self, p):
         return self.mic.true_nearest_site_nm(p)
+
+    @property
+    def drift_offset_nm(self):
+        return self.mic.drift_offset_nm
+
+    @property
+    def lattice(self):
+        return self.mic.lattice
 
 
 def _deposited(design, n, seed, tip="tip2", limits=None):
