@@ -9,32 +9,16 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from atomlib import rewards
 from atomlib.drivers.base import GroundTruth, Microscope, ScanRegion
-from atomlib.lattice import A_AG111_NM
+from atomlib.lattice import success_threshold_nm
 from atomlib.sim.presets import SpeciesPreset, get_species
 from atomlib.vision import VisionError, locate_adatom
 
-__all__ = ["AtomManipulationEnv", "reward_eq1", "ENV_ID"]
+__all__ = ["ENV_ID", "AtomManipulationEnv"]
 
 ENV_ID = "atomlib/AtomManipulation-v0"
 OBS_BOUND_NM = 15.0
-
-
-def reward_eq1(prev_error_nm, error_nm, a_nm: float = A_AG111_NM):
-    """The paper's Eq. 1: −(ε_{t+1} − ε_t)/a + (+1 if ε_{t+1} < a/√3 else −1). Works on arrays."""
-    prev = np.asarray(prev_error_nm, dtype=float)
-    err = np.asarray(error_nm, dtype=float)
-    r = -(err - prev) / a_nm + np.where(err < a_nm / math.sqrt(3), 1.0, -1.0)
-    return r if r.ndim else float(r)
-
-
-def _prev_from_info(info: Any, n: int) -> np.ndarray:
-    """The previous achieved goals for a batch, from one info dict or a sequence of them."""
-    if isinstance(info, dict):
-        prev = np.asarray(info["prev_achieved_goal"], dtype=float)
-    else:
-        prev = np.asarray([i["prev_achieved_goal"] for i in info], dtype=float)
-    return prev.reshape(n, 2) if n else prev.reshape(0, 2)
 
 
 class AtomManipulationEnv(gym.Env):
@@ -147,6 +131,7 @@ class AtomManipulationEnv(gym.Env):
         fast: bool = False,
         fast_noise_nm: float = 0.01,
         scan_policy: Any | None = None,
+        directional_weight: float = 0.0,
     ) -> None:
         super().__init__()
         self.species = get_species(species)
@@ -181,7 +166,11 @@ class AtomManipulationEnv(gym.Env):
         self.fast_noise_nm = float(fast_noise_nm)
         if self.fast and not isinstance(backend, GroundTruth):
             raise ValueError("fast=True needs a backend that knows the truth (the simulator)")
-        self.threshold_nm = self.a_nm / math.sqrt(3)
+        self.threshold_nm = success_threshold_nm(self.a_nm)
+        if isinstance(directional_weight, bool) or not (
+                isinstance(directional_weight, (int, float)) and math.isfinite(directional_weight) and directional_weight >= 0):
+            raise ValueError(f"directional_weight must be a finite number >= 0, got {directional_weight!r}")
+        self.directional_weight = float(directional_weight)
         b = OBS_BOUND_NM
         box = spaces.Box(-b, b, shape=(2,), dtype=np.float64)
         self.observation_space = spaces.Dict({"observation": box, "achieved_goal": box, "desired_goal": box})
@@ -394,9 +383,10 @@ class AtomManipulationEnv(gym.Env):
             info["predicted_nm"] = self._atom.copy() if predicted else None
             p = getattr(decision, "p_success", None)
             info["p_success"] = None if p is None else float(p)
-        # Through compute_reward on the observed (relative) goals, so a replayed transition gets the very same
-        # float (SB3's check_env compares them exactly; absolute and relative coordinates differ by rounding).
-        reward = -2.0 if lost else float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
+        # Through compute_reward on the observed (relative) goals and this info (adatom_lost included), so a
+        # replayed transition gets the very same float (SB3's check_env compares them exactly; absolute and
+        # relative coordinates differ by rounding).
+        reward = float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))
         terminated = bool(info["is_success"])
         truncated = bool(not terminated and (self._steps >= self.max_steps or lost))
         self._fresh = do_scan and not lost
@@ -404,21 +394,15 @@ class AtomManipulationEnv(gym.Env):
         return obs, reward, terminated, truncated, info
 
     def compute_reward(self, achieved_goal, desired_goal, info):
-        """Eq. 1 for a batch (or one) of goals; ``info`` holds ``prev_achieved_goal`` (dict or list of dicts)."""
-        ach = np.asarray(achieved_goal, dtype=float)
-        des = np.asarray(desired_goal, dtype=float)
-        single = ach.ndim == 1
-        ach2, des2 = ach.reshape(-1, 2), des.reshape(-1, 2)
-        prev = _prev_from_info(info, len(ach2))
-        err = np.linalg.norm(ach2 - des2, axis=1)
-        prev_err = np.linalg.norm(prev - des2, axis=1)
-        r = reward_eq1(prev_err, err, self.a_nm)
-        return float(r[0]) if single else np.asarray(r, dtype=np.float64)
+        """The step reward (see "Rewards") for one or a batch of goals (:func:`atomlib.rewards.compute_reward`).
+
+        ``info``: one step's info, a list of them or a dict of arrays, with ``prev_achieved_goal`` and optionally
+        ``adatom_lost``. Returns a float for one transition, a float64 array for a batch.
+        """
+        return rewards.compute_reward(achieved_goal, desired_goal, info, a_nm=self.a_nm,
+                                      directional_weight=self.directional_weight)
 
     def close(self) -> None:
         if self._owns_backend:
             self.backend.close()
         super().close()
-
-    def __getstate__(self):
-        return self.__dict__.copy()

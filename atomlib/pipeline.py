@@ -281,13 +281,10 @@ def _train_one(spec: dict[str, Any]) -> dict[str, Any]:
     """One training run of :func:`train_many` (module level so that a worker process can run it)."""
     from atomlib.agent import SACConfig, Trainer
     from atomlib.env import AtomManipulationEnv
-    from atomlib.rewards import DirectionalRewardEnv
 
     spec = dict(spec)
     out, episodes, seed = spec.pop("out"), int(spec.pop("episodes")), int(spec.pop("seed", 0))
-    weight = spec.pop("directional_weight", None)
-    kw = {"sim_seed": seed, "fast": True, **spec}
-    env = DirectionalRewardEnv(weight=weight, **kw) if weight is not None else AtomManipulationEnv(**kw)
+    env = AtomManipulationEnv(**{"sim_seed": seed, "fast": True, **spec})
     trainer = Trainer(env, SACConfig.recommended(), seed=seed, out_dir=_fresh_dir(out), durable=False)
     summary = trainer.run(episodes, progress=False)
     env.close()
@@ -297,7 +294,7 @@ def _train_one(spec: dict[str, Any]) -> dict[str, Any]:
 def train_many(specs: Sequence[dict[str, Any]], workers: int | None = None, progress: bool = True) -> list[dict[str, Any]]:
     """Independent training runs side by side, one CPU core each (default: as many workers as cores, at most the
     number of runs). Each spec: ``out`` (run folder, emptied first), ``episodes``, ``seed``, optional
-    ``directional_weight`` (train with :class:`~atomlib.rewards.DirectionalRewardEnv`), the rest env keywords
+    ``directional_weight`` (train with the alternative reward, :mod:`atomlib.rewards`), the rest env keywords
     (``species``, ``tip``, ...; fast mode). Returns the runs' summaries in order; same seeds, same results,
     whatever the number of workers."""
     import multiprocessing

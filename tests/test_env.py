@@ -8,28 +8,17 @@ import numpy as np
 import pytest
 
 import atomlib  # noqa: F401  (registers the env)
-from atomlib.env import AtomManipulationEnv, reward_eq1
-from atomlib.lattice import A_AG111_NM
-
+from atomlib.env import AtomManipulationEnv
+from atomlib.lattice import A_AG111_NM, success_threshold_nm
+from atomlib.rewards import LOST_REWARD, directional_term
 
 A = A_AG111_NM
-THR = A / math.sqrt(3)
-
-
-def test_reward_eq1_matches_the_paper():
-    # success: +1 plus the shaping term −Δε/a
-    assert reward_eq1(0.5, 0.1) == pytest.approx(1 + 0.4 / A)
-    # failure that moved closer: −1 + a positive shaping term
-    assert reward_eq1(1.0, 0.5) == pytest.approx(-1 + 0.5 / A)
-    # the threshold itself is a failure (ε ≥ a/√3 → −1)
-    assert reward_eq1(THR, THR) == pytest.approx(-1.0)
-    r = reward_eq1(np.array([1.0, 1.0]), np.array([0.1, 0.9]))
-    assert r.shape == (2,) and r[0] > 0 > r[1]
+THR = success_threshold_nm(A)
 
 
 def test_registered_and_make_works():
     env = gym.make("atomlib/AtomManipulation-v0", tip="tip2", sim_seed=0)
-    obs, info = env.reset(seed=0)
+    obs, _info = env.reset(seed=0)
     assert set(obs) == {"observation", "achieved_goal", "desired_goal"}
     assert env.observation_space.contains(obs)
     d = np.linalg.norm(obs["desired_goal"] - obs["achieved_goal"])
@@ -107,11 +96,11 @@ def test_compute_reward_batched_equals_step_reward():
 
 def test_success_terminates_and_step_limit_truncates():
     env = AtomManipulationEnv(tip="tip2", sim_seed=5)
-    obs, _ = env.reset(seed=5, options={"target_rel_nm": [1.0, 0.0]})
+    env.reset(seed=5, options={"target_rel_nm": [1.0, 0.0]})
     # a useless action far from the adatom: tip path never touches it, so it cannot succeed
     a = np.array([1, 1, 1, 1, -1, -1], dtype=np.float32)
     for t in range(5):
-        obs, r, term, trunc, info = env.step(a)
+        _obs, r, term, trunc, info = env.step(a)
         assert not term
         assert trunc == (t == 4)
         assert r < 0
@@ -123,7 +112,7 @@ def test_baseline_action_succeeds_on_good_tip():
 
     env = AtomManipulationEnv(tip="tip2", sim_seed=6)
     obs, _ = env.reset(seed=6, options={"target_rel_nm": [0.9, 0.4]})
-    obs, r, term, trunc, info = env.step(baseline_policy().action(env, obs))
+    obs, r, term, _trunc, info = env.step(baseline_policy().action(env, obs))
     assert term and info["is_success"] and r > 0
     assert info["true_error_nm"] < THR
     assert abs(info["error_nm"] - info["true_error_nm"]) < 0.03  # vision, not truth, drives the env
@@ -189,5 +178,37 @@ def test_fast_mode_needs_truth_and_is_close_to_vision():
     with pytest.raises(ValueError, match="fast=True"):
         AtomManipulationEnv(backend=NoTruth(), fast=True)
     env = AtomManipulationEnv(tip="tip1", sim_seed=1, fast=True)
-    obs, info = env.reset(seed=1)
+    _obs, info = env.reset(seed=1)
     assert np.linalg.norm(info["adatom_nm"] - info["true_adatom_nm"]) < 0.06
+
+
+def test_lost_adatom_earns_the_lost_reward_and_compute_reward_agrees():
+    env = AtomManipulationEnv(tip="tip1", sim_seed=1, fast=True)
+    env.reset(seed=1)
+    env.backend.place_adatoms(np.zeros((0, 2)))  # the adatom is gone
+    obs, r, term, trunc, info = env.step(np.zeros(6, np.float32))
+    assert info["adatom_lost"] and trunc and not term
+    assert r == LOST_REWARD == -2.0
+    assert env.compute_reward(obs["achieved_goal"], obs["desired_goal"], info) == r
+    # a HER buffer that keeps only the goals relabels with Eq. 1 (no lost flag to honour)
+    goals_only = {"prev_achieved_goal": info["prev_achieved_goal"]}
+    assert env.compute_reward(obs["achieved_goal"], obs["desired_goal"], goals_only) == pytest.approx(-1.0)
+
+
+def test_directional_weight_adds_the_alternative_term():
+    base = AtomManipulationEnv(tip="tip1", sim_seed=0, fast=True)
+    alt = AtomManipulationEnv(tip="tip1", sim_seed=0, fast=True, directional_weight=2.0)
+    ach = np.array([[0.5, 0.1], [1.2, 0.0]])
+    des = np.array([[1.0, 0.0], [1.0, 0.0]])
+    info = [{"prev_achieved_goal": np.array([0.0, 0.0])}, {"prev_achieved_goal": np.array([0.8, 0.0])}]
+    expect = base.compute_reward(ach, des, info) + 2.0 * directional_term([[0, 0], [0.8, 0]], ach, des, base.a_nm)
+    np.testing.assert_array_equal(alt.compute_reward(ach, des, info), expect)
+    assert isinstance(alt.compute_reward(ach[0], des[0], info[0]), float)
+    lost = [{**i, "adatom_lost": True} for i in info]
+    np.testing.assert_array_equal(alt.compute_reward(ach, des, lost), [LOST_REWARD, LOST_REWARD])
+
+
+@pytest.mark.parametrize("weight", [-1, math.nan, math.inf, "1", True])
+def test_bad_directional_weight_raises(weight):
+    with pytest.raises(ValueError, match="directional_weight"):
+        AtomManipulationEnv(tip="tip1", sim_seed=0, fast=True, directional_weight=weight)

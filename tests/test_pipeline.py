@@ -1,4 +1,4 @@
-"""The pipeline's stage helpers (atomlib.pipeline), the alternative reward (atomlib.rewards), stage params."""
+"""The pipeline's stage helpers (atomlib.pipeline) and the stage params."""
 
 import json
 
@@ -9,9 +9,7 @@ import yaml
 
 from atomlib import pipeline
 from atomlib.classifier import TraceDataset
-from atomlib.env import AtomManipulationEnv
 from atomlib.params import ParamsError, validate
-from atomlib.rewards import DirectionalRewardEnv, directional_term
 
 
 def _dataset():
@@ -107,30 +105,6 @@ def test_tip_change_scans_pair_each_change():
     assert pairs[0][1].forward_nm.shape == (32, 32)
     assert not np.array_equal(pairs[0][1].forward_nm, pairs[0][2].forward_nm)
     assert pipeline.tip_change_scans("0:tip1") == []
-
-
-# -- the alternative reward ---------------------------------------------------------------------------------
-def test_directional_term_sign_and_scale():
-    a = 0.288
-    # moving 0.1 nm along the target direction pays 0.1/a; sideways 0; backwards negative
-    t = directional_term([[0, 0], [0, 0], [0, 0]], [[0.1, 0], [0, 0.1], [-0.1, 0]], [[1.0, 0], [1.0, 0], [1.0, 0]], a)
-    assert t == pytest.approx([0.1 / a, 0.0, -0.1 / a])
-    # it keeps paying past the target: the overshoot the paper saw
-    assert directional_term([[0.9, 0]], [[1.4, 0]], [[1.0, 0]], a)[0] > 0
-    assert directional_term([[0, 0]], [[0.1, 0]], [[0.0, 0]], a)[0] == 0.0
-
-
-def test_directional_reward_env_adds_the_term():
-    base = AtomManipulationEnv(tip="tip1", sim_seed=0, fast=True)
-    alt = DirectionalRewardEnv(tip="tip1", sim_seed=0, fast=True, weight=2.0)
-    ach = np.array([[0.5, 0.1], [1.2, 0.0]])
-    des = np.array([[1.0, 0.0], [1.0, 0.0]])
-    info = [{"prev_achieved_goal": np.array([0.0, 0.0])}, {"prev_achieved_goal": np.array([0.8, 0.0])}]
-    expect = base.compute_reward(ach, des, info) + 2.0 * directional_term([[0, 0], [0.8, 0]], ach, des, base.a_nm)
-    assert alt.compute_reward(ach, des, info) == pytest.approx(expect)
-    assert isinstance(alt.compute_reward(ach[0], des[0], info[0]), float)
-    with pytest.raises(ValueError, match="weight"):
-        DirectionalRewardEnv(tip="tip1", sim_seed=0, fast=True, weight=-1)
 
 
 # -- the stage sections of params.yaml ------------------------------------------------------------------------

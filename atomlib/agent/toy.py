@@ -14,6 +14,9 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from atomlib.lattice import A_AG111_NM
+from atomlib.rewards import compute_reward
+
 __all__ = ["PointReachEnv"]
 
 
@@ -34,7 +37,7 @@ class PointReachEnv(gym.Env):
         self.threshold_nm = float(threshold_nm)
         self.noise_nm = float(noise_nm)
         self.max_steps = int(max_steps)
-        self.a_nm = 0.288
+        self.a_nm = A_AG111_NM
         box = spaces.Box(-15.0, 15.0, shape=(2,), dtype=np.float64)
         self.observation_space = spaces.Dict({"observation": box, "achieved_goal": box, "desired_goal": box})
         self.action_space = spaces.Box(-1.0, 1.0, shape=(6,), dtype=np.float32)
@@ -71,11 +74,5 @@ class PointReachEnv(gym.Env):
         return self._obs(), r, ok, (not ok) and self._t >= self.max_steps, info
 
     def compute_reward(self, achieved_goal, desired_goal, info):
-        """Eq. 1 shaping plus ±1 at this env's success radius; batched like the real env's."""
-        ach = np.asarray(achieved_goal, float).reshape(-1, 2)
-        des = np.asarray(desired_goal, float).reshape(-1, 2)
-        prev = np.asarray(info["prev_achieved_goal"], float).reshape(-1, 2)
-        err = np.linalg.norm(ach - des, axis=1)
-        prev_err = np.linalg.norm(prev - des, axis=1)
-        r = -(err - prev_err) / self.a_nm + np.where(err < self.threshold_nm, 1.0, -1.0)  # Eq. 1
-        return float(r[0]) if np.ndim(achieved_goal) == 1 else r
+        """Eq. 1 with this env's success radius (:func:`atomlib.rewards.compute_reward`); batched like the real env's."""
+        return compute_reward(achieved_goal, desired_goal, info, a_nm=self.a_nm, threshold_nm=self.threshold_nm)
