@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import gymnasium as gym
 import numpy as np
@@ -12,13 +12,25 @@ from gymnasium import spaces
 from atomlib import rewards
 from atomlib.drivers.base import GroundTruth, Microscope, ScanRegion
 from atomlib.lattice import success_threshold_nm
+from atomlib.sim.microscope import SimulatedMicroscope
 from atomlib.sim.presets import SpeciesPreset, get_species
 from atomlib.vision import VisionError, locate_adatom
 
-__all__ = ["ENV_ID", "AtomManipulationEnv"]
+__all__ = ["ENV_ID", "AtomManipulationEnv", "SeedableBackend"]
 
 ENV_ID = "atomlib/AtomManipulation-v0"
 OBS_BOUND_NM = 15.0
+
+
+@runtime_checkable
+class SeedableBackend(Protocol):
+    """A backend with randomness of its own (a simulator's noise, physics and tip changes) that can be seeded.
+
+    The env seeds such a backend on ``reset(seed=...)``; an instrument without one does not implement ``seed``.
+    """
+
+    def seed(self, seed: int | None) -> None:
+        """Re-seed the backend's random generator (its sample: adatoms, tip, lattice, stays as it is)."""
 
 
 class AtomManipulationEnv(gym.Env):
@@ -135,13 +147,10 @@ class AtomManipulationEnv(gym.Env):
     ) -> None:
         super().__init__()
         self.species = get_species(species)
+        self._tip, self._sim_seed = tip, sim_seed
+        self._owns_backend = backend is None
         if backend is None:
-            from atomlib.sim.microscope import SimulatedMicroscope
-
-            backend = SimulatedMicroscope(species=self.species, tip=tip, seed=sim_seed)
-            self._owns_backend = True
-        else:
-            self._owns_backend = False
+            backend = self._new_simulator(sim_seed)
         if not isinstance(backend, Microscope):
             raise TypeError(f"backend must implement the Microscope protocol (scan, lateral_manipulation, close), got {type(backend).__name__}")
         self.backend = backend
@@ -187,6 +196,29 @@ class AtomManipulationEnv(gym.Env):
         self._end_scanned = False  # the last episode ended with a scan that found the adatom
 
     # -- helpers ------------------------------------------------------------------------------------------
+    def _new_simulator(self, seed: int | None) -> SimulatedMicroscope:
+        return SimulatedMicroscope(species=self.species, tip=self._tip, seed=seed)
+
+    def _seed_backend(self) -> bool:
+        """Seed the backend from the env's generator on a seeded reset; True when it restarted (adatom unknown).
+
+        A simulator the env built restarts from its state after construction (rebuilt from the seed when no
+        ``sim_seed`` fixed its sample); a seedable backend the caller passed keeps its sample and is re-seeded.
+        An unseedable backend (an instrument) draws nothing, so the env's own stream is as without a backend seed.
+        """
+        if not isinstance(self.backend, SeedableBackend):
+            return False
+        backend_seed = int(self.np_random.integers(2**63))
+        if not self._owns_backend:
+            self.backend.seed(backend_seed)
+            return False
+        if self._sim_seed is None:
+            self.backend.close()
+            self.backend = self._new_simulator(backend_seed)
+        else:
+            self.backend.restart(backend_seed)
+        return True
+
     def action_to_physical(self, action) -> dict[str, Any]:
         """Map a normalised action to tip start/end (relative to the adatom, nm), bias (mV), conductance (µA/V)."""
         a = np.asarray(action, dtype=float)
@@ -265,9 +297,8 @@ class AtomManipulationEnv(gym.Env):
         reuse = bool(self.scan_policy is not None and getattr(self.scan_policy, "reuse_end_scan", False)
                      and self._end_scanned and self._atom is not None)
         self._end_scanned = False
-        if seed is not None and self._owns_backend:
-            # The env built this simulator: a seeded reset restarts it, so the same seed gives the same episode.
-            self.backend.restart(int(self.np_random.integers(2**63)))
+        if seed is not None and self._seed_backend():
+            # The env restarted its simulator, so the same seed gives the same episode: the adatom is unknown again.
             self._atom = None
             reuse = False
         if seed is not None and callable(getattr(self.scan_policy, "reseed", None)):
