@@ -12,6 +12,7 @@ from gymnasium import spaces
 from atomlib import rewards
 from atomlib.drivers.base import GroundTruth, Microscope, ScanRegion
 from atomlib.lattice import success_threshold_nm
+from atomlib.render import scan_frame_rgb
 from atomlib.sim.microscope import SimulatedMicroscope
 from atomlib.sim.presets import SpeciesPreset, get_species
 from atomlib.vision import VisionError, locate_adatom
@@ -20,6 +21,8 @@ __all__ = ["ENV_ID", "AtomManipulationEnv", "SeedableBackend"]
 
 ENV_ID = "atomlib/AtomManipulation-v0"
 OBS_BOUND_NM = 15.0
+RENDER_UPSCALE = 3
+"""Rendered frames have RENDER_UPSCALE × RENDER_UPSCALE screen pixels per scan pixel."""
 
 
 @runtime_checkable
@@ -122,7 +125,7 @@ class AtomManipulationEnv(gym.Env):
     scan by a predicted site and declare a predicted success.
     """
 
-    metadata = {"render_modes": []}
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 4}  # noqa: RUF012 - gymnasium's convention
 
     def __init__(
         self,
@@ -144,8 +147,12 @@ class AtomManipulationEnv(gym.Env):
         fast_noise_nm: float = 0.01,
         scan_policy: Any | None = None,
         directional_weight: float = 0.0,
+        render_mode: str | None = None,
     ) -> None:
         super().__init__()
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+        self.render_mode = render_mode
         self.species = get_species(species)
         self._tip, self._sim_seed = tip, sim_seed
         self._owns_backend = backend is None
@@ -189,6 +196,7 @@ class AtomManipulationEnv(gym.Env):
         self._target = None
         self._frame_center = None
         self._steps = 0
+        self._last_scan = None  # the last scan taken, for render()
         if scan_policy is not None and not callable(getattr(scan_policy, "decide", None)):
             raise TypeError(f"scan_policy needs a decide(current_A, episode_end=...) method, got {type(scan_policy).__name__}")
         self.scan_policy = scan_policy
@@ -259,6 +267,7 @@ class AtomManipulationEnv(gym.Env):
         for center in [self._frame_center, *extra_centers]:
             region = ScanRegion(tuple(center), self.scan_size_nm, self.scan_pixels)
             scan = self.backend.scan(region, self.scan_bias_mV)
+            self._last_scan = scan
             n_scans += 1
             try:
                 pos = locate_adatom(scan, near_nm, max_distance_nm=self.scan_size_nm)
@@ -432,6 +441,22 @@ class AtomManipulationEnv(gym.Env):
         """
         return rewards.compute_reward(achieved_goal, desired_goal, info, a_nm=self.a_nm,
                                       directional_weight=self.directional_weight)
+
+    def render(self):
+        """The last scan with the adatom and the target drawn, an RGB uint8 array (see "Rendering"); None
+        without a render mode."""
+        if self.render_mode is None:
+            gym.logger.warn("render() called without a render_mode; make the env with render_mode='rgb_array'")
+            return None
+        scan = self._last_scan
+        if scan is None:
+            # fast mode (no scans) or before the first one: a black frame where the adatom is thought to be
+            center = next(c for c in (self._atom, self._frame_center, self.initial_frame_nm) if c is not None)
+            region, image = ScanRegion(tuple(center), self.scan_size_nm, self.scan_pixels), None
+        else:
+            region, image = scan.region, scan.forward_nm
+        return scan_frame_rgb(image, region.origin_nm, region.size_nm, region.pixels, adatom_nm=self._atom,
+                              target_nm=self._target, threshold_nm=self.threshold_nm, upscale=RENDER_UPSCALE)
 
     def close(self) -> None:
         if self._owns_backend:

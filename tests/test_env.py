@@ -2,13 +2,14 @@
 
 import math
 import pickle
+import warnings
 
 import gymnasium as gym
 import numpy as np
 import pytest
 
 import atomlib  # noqa: F401  (registers the env)
-from atomlib.env import AtomManipulationEnv
+from atomlib.env import ENV_ID, AtomManipulationEnv
 from atomlib.lattice import A_AG111_NM, success_threshold_nm
 from atomlib.rewards import LOST_REWARD, directional_term
 
@@ -26,15 +27,22 @@ def test_registered_and_make_works():
     env.close()
 
 
-def test_gymnasium_check_env_passes():
+def test_gymnasium_check_env_passes_with_rendering():
     from gymnasium.utils.env_checker import check_env
 
-    check_env(AtomManipulationEnv(tip="tip1", sim_seed=1), skip_render_check=True)
+    # through gym.make, so the checker also makes the env in every declared render mode from its spec
+    env = gym.make(ENV_ID, tip="tip1", sim_seed=1, render_mode="rgb_array")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # any checker warning fails the test
+        check_env(env.unwrapped, skip_render_check=False)
+    env.close()
 
 
 def test_sb3_check_env_passes():
     sb3 = pytest.importorskip("stable_baselines3.common.env_checker")
-    sb3.check_env(AtomManipulationEnv(tip="tip1", sim_seed=2), warn=True)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sb3.check_env(AtomManipulationEnv(tip="tip1", sim_seed=2, render_mode="rgb_array"), warn=True)
 
 
 def _rollout(seed: int, n_episodes: int = 3):
