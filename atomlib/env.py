@@ -29,7 +29,7 @@ RENDER_UPSCALE = 3
 class SeedableBackend(Protocol):
     """A backend with randomness of its own (a simulator's noise, physics and tip changes) that can be seeded.
 
-    The env seeds such a backend on ``reset(seed=...)``; an instrument without one does not implement ``seed``.
+    The env seeds such a backend on ``reset(seed=...)``; an instrument has no randomness and no ``seed``.
     """
 
     def seed(self, seed: int | None) -> None:
@@ -46,35 +46,45 @@ class AtomManipulationEnv(gym.Env):
 
     ## Observation space (``Dict``, all nm, relative to the adatom's position at reset)
 
-    | key | shape | meaning |
-    | --- | --- | --- |
-    | ``observation`` | (2,) | adatom position seen in the last scan |
-    | ``achieved_goal`` | (2,) | the same (the goal is a position) |
-    | ``desired_goal`` | (2,) | target position |
+    | key | shape | meaning | min | max |
+    | --- | --- | --- | --- | --- |
+    | ``observation`` | (2,) | adatom position seen in the last scan | −15 | 15 |
+    | ``achieved_goal`` | (2,) | the same (the goal is a position) | −15 | 15 |
+    | ``desired_goal`` | (2,) | target position | −15 | 15 |
 
-    Bounds ±15 nm.
-
-    ## Action space (``Box(-1, 1, (6,))``, normalised; physical values in ``info``)
+    ## Action space (``Box(-1, 1, (6,), float32)``, normalised; physical values in ``info``)
 
     | index | meaning | physical range |
     | --- | --- | --- |
-    | 0, 1 | tip start x, y relative to the observed adatom | ±0.4 nm |
-    | 2, 3 | tip end x, y relative to the observed adatom | ±2 nm |
-    | 4 | bias | the species preset's range (Ag: 5–15 mV), linear |
-    | 5 | conductance | the preset's range (Ag: 3–6 µA/V), linear |
+    | 0, 1 | tip start x, y relative to the observed adatom, nm | ±``start_range_nm`` (0.4 nm) |
+    | 2, 3 | tip end x, y relative to the observed adatom, nm | ±``end_range_nm`` (2 nm) |
+    | 4 | bias, mV | the species preset's range (Ag: 5–15 mV), linear |
+    | 5 | conductance, µA/V | the preset's range (Ag: 3–6 µA/V), linear |
 
     Actions outside [−1, 1] (or non-finite) raise ``ValueError``: clipping would hide a policy bug.
 
-    ## Reward (the paper's Eq. 1)
+    ## Rewards (:mod:`atomlib.rewards`)
 
-    r = −(ε_{t+1} − ε_t)/a + (+1 if ε_{t+1} < a/√3 else −1), ε = |adatom − target| in nm, a = 0.288 nm.
-    ``compute_reward(achieved_goal, desired_goal, info)`` works on batches; it needs
-    ``info["prev_achieved_goal"]`` (each step's info carries it) for the shaping term.
+    With ε = |adatom − target| in nm and a the species' lattice constant (Ag: 0.288 nm):
+
+    - after a manipulation whose outcome was observed: the paper's Eq. 1,
+      r = −(ε_{t+1} − ε_t)/a + (+1 if ε_{t+1} < a/√3 else −1);
+    - with ``directional_weight`` w > 0 (the alternative reward of the paper's Fig. S10) Eq. 1 + w·r',
+      r' = (x_{t+1} − x_t)·x̂_target/a, x̂_target the direction from the episode's start to the target;
+    - after a manipulation without a scan (a ``scan_policy`` said none): the adatom is taken to be where it
+      was, so Eq. 1 on the unchanged ε: no shaping, −1;
+    - when the adatom is not found any more (``info["adatom_lost"]``): ``rewards.LOST_REWARD`` = −2, whatever
+      the goal (no ε to measure).
+
+    ``compute_reward(achieved_goal, desired_goal, info)`` gives the same reward for batches (HER relabelling);
+    it needs ``info["prev_achieved_goal"]`` (each step's info carries it) for the shaping term and honours
+    ``info["adatom_lost"]`` where present, so ``compute_reward`` of a step's goals and info is its reward.
 
     ## Episode end
 
-    ``terminated`` when ε < a/√3 (success); ``truncated`` after ``max_steps`` manipulations (N = 5) or when
-    the adatom cannot be found in the scan any more (``info["adatom_lost"]``).
+    ``terminated`` on success: ε < a/√3 in a scan (or a success a landing predictor declares, see "Scans").
+    ``truncated`` after ``max_steps`` manipulations (N = 5) or when the adatom cannot be found in the scan any
+    more (``info["adatom_lost"]``).
 
     ## Scans
 
@@ -100,29 +110,60 @@ class AtomManipulationEnv(gym.Env):
     ## Start state
 
     At reset the env scans a frame centred on the adatom's last known position, locates it and draws a target
-    at a distance uniform in [a, 2 nm) in a uniformly random direction.
+    at a distance uniform in [``min_target_nm``, ``max_target_nm``) = [a, 2 nm) in a uniformly random
+    direction.
+
+    ## Seeding
+
+    ``reset(seed=s)`` seeds everything random in the episode: the env's own generator (targets, the fast
+    mode's noise), the backend's (through :class:`SeedableBackend`) and the scan policy's. A simulator the env
+    built restarts from its state after construction, so the same seed gives the same episode: on the sample
+    that ``sim_seed`` fixed, or, with ``sim_seed=None``, on a sample drawn from ``s``. A seedable backend the
+    caller passed keeps its sample (adatoms, tip) and gets only its random stream re-seeded; a real instrument
+    has no randomness to seed. ``reset()`` without a seed continues all the streams.
+
+    ## Rendering
+
+    ``render_mode="rgb_array"``: ``render()`` returns the last scan (forward image, ``afmhot``-like colours,
+    +y up) as an ``(RENDER_UPSCALE·scan_pixels, RENDER_UPSCALE·scan_pixels, 3)`` uint8 array, with the adatom
+    seen (a cyan cross) and the target with its success circle of radius a/√3 (green) drawn on it
+    (:func:`atomlib.render.scan_frame_rgb`). In fast mode, or before the first scan, the background is black.
 
     ## Arguments
 
     backend : a Microscope, or ``None`` for a new :class:`~atomlib.sim.microscope.SimulatedMicroscope`
         (``species``/``tip``/``sim_seed`` go to it).
     species : species/regime preset key (``ag``, ``co_close``, ``co_highbias``) or a SpeciesPreset: the action
-        ranges come from it.
+        ranges, lattice constant and scan bias come from it.
     tip : simulator tip (``tip1``, ``tip2``, ``tip3``, ``random``), only when ``backend`` is None.
+    sim_seed : seed of the simulator the env builds (its sample: lattice, drift, tip; and its first stream);
+        None: drawn from the first ``reset(seed=...)``, or from fresh entropy until then.
     max_steps : N, manipulations per episode.
-    min_target_nm, max_target_nm : target distance range, nm.
+    min_target_nm, max_target_nm : target distance range, nm (default [a, 2 nm)).
+    start_range_nm, end_range_nm : half-widths of the tip start and end boxes around the adatom, nm.
     scan_size_nm, scan_pixels : the scan frame (the paper's: 7 nm, 128 px).
+    scan_bias_mV : imaging bias, mV; default the species preset's.
     initial_frame_nm : centre of the first scan (where the adatom is), nm; later frames follow the adatom.
-    fast : skip rendering and vision and observe the true position plus Gaussian noise (``fast_noise_nm``);
-        only for sweeps on a backend that knows the truth. Off by default.
+    fast : skip rendering and vision and observe the true position plus Gaussian noise; only for sweeps on a
+        backend that knows the truth. Off by default.
+    fast_noise_nm : standard deviation of that noise per axis, nm (the default is about vision's error).
     scan_policy : when to scan after a manipulation (:class:`~atomlib.classifier.ScanPolicy`); None (default):
         after every one.
+    directional_weight : weight w of the alternative reward's term r' (see "Rewards"); 0 (default): Eq. 1.
+    render_mode : None (default) or ``"rgb_array"`` (see "Rendering").
 
     ## Version history
 
-    v0: the paper's task (Eq. 1 reward, 6-D action, N = 5); the optional ``scan_policy`` leaves the default
-    (scan after every manipulation) as it was; a scan policy with a landing predictor (issue 4) may replace a
-    scan by a predicted site and declare a predicted success.
+    * v0: the paper's task (Eq. 1 reward, 6-D action, N = 5). Additions under the same id, each leaving the
+      episodes of an env with a ``sim_seed`` as they were:
+
+      - the optional ``scan_policy`` (without one, a scan after every manipulation as before); a scan policy
+        with a landing predictor may replace a scan by a predicted site and declare a predicted success;
+      - ``directional_weight`` replaces the former ``DirectionalRewardEnv`` subclass (same rewards);
+      - seeding: with ``sim_seed=None``, ``reset(seed=s)`` draws the simulator's sample from ``s`` (before:
+        from fresh entropy at construction, so two envs made alike gave different episodes for one seed), and
+        it re-seeds a seedable backend the caller passed (before: not at all);
+      - ``render_mode="rgb_array"``.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}  # noqa: RUF012 - gymnasium's convention
@@ -151,7 +192,8 @@ class AtomManipulationEnv(gym.Env):
     ) -> None:
         super().__init__()
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
+            raise ValueError(
+                f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
         self.render_mode = render_mode
         self.species = get_species(species)
         self._tip, self._sim_seed = tip, sim_seed
@@ -183,8 +225,8 @@ class AtomManipulationEnv(gym.Env):
         if self.fast and not isinstance(backend, GroundTruth):
             raise ValueError("fast=True needs a backend that knows the truth (the simulator)")
         self.threshold_nm = success_threshold_nm(self.a_nm)
-        if isinstance(directional_weight, bool) or not (
-                isinstance(directional_weight, (int, float)) and math.isfinite(directional_weight) and directional_weight >= 0):
+        w = directional_weight
+        if isinstance(w, bool) or not (isinstance(w, (int, float)) and math.isfinite(w) and w >= 0):
             raise ValueError(f"directional_weight must be a finite number >= 0, got {directional_weight!r}")
         self.directional_weight = float(directional_weight)
         b = OBS_BOUND_NM
@@ -208,11 +250,11 @@ class AtomManipulationEnv(gym.Env):
         return SimulatedMicroscope(species=self.species, tip=self._tip, seed=seed)
 
     def _seed_backend(self) -> bool:
-        """Seed the backend from the env's generator on a seeded reset; True when it restarted (adatom unknown).
+        """Seed the backend from the env's generator on a seeded reset; True if it restarted (adatom unknown).
 
         A simulator the env built restarts from its state after construction (rebuilt from the seed when no
-        ``sim_seed`` fixed its sample); a seedable backend the caller passed keeps its sample and is re-seeded.
-        An unseedable backend (an instrument) draws nothing, so the env's own stream is as without a backend seed.
+        ``sim_seed`` fixed its sample); a seedable backend the caller passed keeps its sample and is
+        re-seeded. An unseedable backend (an instrument) takes no draw from the env's stream.
         """
         if not isinstance(self.backend, SeedableBackend):
             return False
@@ -307,7 +349,7 @@ class AtomManipulationEnv(gym.Env):
                      and self._end_scanned and self._atom is not None)
         self._end_scanned = False
         if seed is not None and self._seed_backend():
-            # The env restarted its simulator, so the same seed gives the same episode: the adatom is unknown again.
+            # The env restarted its simulator (same seed, same episode): the adatom is unknown again.
             self._atom = None
             reuse = False
         if seed is not None and callable(getattr(self.scan_policy, "reseed", None)):
@@ -434,10 +476,10 @@ class AtomManipulationEnv(gym.Env):
         return obs, reward, terminated, truncated, info
 
     def compute_reward(self, achieved_goal, desired_goal, info):
-        """The step reward (see "Rewards") for one or a batch of goals (:func:`atomlib.rewards.compute_reward`).
+        """The step reward of one or a batch of goals (:func:`~atomlib.rewards.compute_reward`).
 
-        ``info``: one step's info, a list of them or a dict of arrays, with ``prev_achieved_goal`` and optionally
-        ``adatom_lost``. Returns a float for one transition, a float64 array for a batch.
+        ``info``: one step's info, a list of them or a dict of arrays, with ``prev_achieved_goal`` and
+        optionally ``adatom_lost``. Returns a float for one transition, a float64 array for a batch.
         """
         return rewards.compute_reward(achieved_goal, desired_goal, info, a_nm=self.a_nm,
                                       directional_weight=self.directional_weight)
@@ -446,7 +488,8 @@ class AtomManipulationEnv(gym.Env):
         """The last scan with the adatom and the target drawn, an RGB uint8 array (see "Rendering"); None
         without a render mode."""
         if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; make the env with render_mode='rgb_array'")
+            gym.logger.warn("render() called without a render_mode; make the env with "
+                            "render_mode='rgb_array'")
             return None
         scan = self._last_scan
         if scan is None:

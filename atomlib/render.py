@@ -1,4 +1,4 @@
-"""A scan as an RGB picture with the adatom and the target drawn: the env's ``render()`` and a live view's frame.
+"""A scan as an RGB picture with the adatom and the target drawn: the env's ``render()``, a live view's frame.
 
 Pure numpy: takes an image and its frame geometry, returns an ``(H, W, 3)`` uint8 array with +y up (row 0 at
 the frame's high-y edge, as a screen or a video shows it).

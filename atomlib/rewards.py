@@ -1,4 +1,4 @@
-"""Rewards of the manipulation task, in one place: the paper's Eq. 1, the lost-adatom penalty, the alternative reward.
+"""The manipulation task's rewards in one place: the paper's Eq. 1, the lost-adatom penalty, the alternative.
 
 The paper's Eq. 1 depends only on the error ε = |adatom − target|:
 r = −(ε_{t+1} − ε_t)/a + (+1 if ε_{t+1} < a/√3 else −1). A manipulation after which the adatom is not found
@@ -23,13 +23,14 @@ from atomlib.lattice import A_AG111_NM, success_threshold_nm
 __all__ = ["LOST_REWARD", "compute_reward", "directional_term", "reward_eq1", "step_reward"]
 
 LOST_REWARD = -2.0
-"""Reward of a manipulation after which the adatom is not found any more (no ε to measure; ends the episode)."""
+"""Reward of a manipulation that loses the adatom (not found any more, no ε to measure); the episode ends."""
 
 
 def reward_eq1(prev_error_nm, error_nm, a_nm: float = A_AG111_NM, threshold_nm: float | None = None):
     """The paper's Eq. 1: −(ε_{t+1} − ε_t)/a + (+1 if ε_{t+1} < threshold else −1). Works on arrays.
 
-    ``threshold_nm`` is the success radius, nm (default the paper's a/√3, :func:`~atomlib.lattice.success_threshold_nm`).
+    ``threshold_nm`` is the success radius, nm (default: the paper's a/√3,
+    :func:`~atomlib.lattice.success_threshold_nm`).
     """
     thr = success_threshold_nm(a_nm) if threshold_nm is None else threshold_nm
     prev = np.asarray(prev_error_nm, dtype=float)
@@ -58,8 +59,8 @@ def step_reward(prev_achieved_nm, achieved_nm, desired_nm, *, a_nm: float = A_AG
 
     Parameters
     ----------
-    prev_achieved_nm, achieved_nm, desired_nm : adatom before, adatom after and target, (2,) or (n, 2), nm (for
-        the directional term relative to the episode's start).
+    prev_achieved_nm, achieved_nm, desired_nm : adatom before, adatom after and target, (2,) or (n, 2), nm
+        (for the directional term relative to the episode's start).
     a_nm : lattice constant, nm (the shaping term's scale).
     lost : bool or (n,) bools: the adatom was not found after the manipulation.
     threshold_nm : success radius, nm; default a/√3.
@@ -80,8 +81,11 @@ def step_reward(prev_achieved_nm, achieved_nm, desired_nm, *, a_nm: float = A_AG
     return np.where(np.asarray(lost, dtype=bool), LOST_REWARD, r).astype(np.float64, copy=False)
 
 
-def _from_info(info: Mapping[str, Any] | Sequence[Mapping[str, Any]], n: int) -> tuple[np.ndarray, np.ndarray]:
-    """(previous achieved goals (n, 2), lost flags (n,)) from one info dict (possibly of arrays) or a list of them."""
+Info = Mapping[str, Any] | Sequence[Mapping[str, Any]]
+
+
+def _from_info(info: Info, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(previous achieved goals (n, 2), lost flags (n,)) from one info dict (maybe of arrays) or a list."""
     if isinstance(info, Mapping):
         prev = np.asarray(info["prev_achieved_goal"], dtype=float)
         lost = np.broadcast_to(np.asarray(info.get("adatom_lost", False), dtype=bool).reshape(-1), (n,))
@@ -91,8 +95,8 @@ def _from_info(info: Mapping[str, Any] | Sequence[Mapping[str, Any]], n: int) ->
     return prev.reshape(n, 2), lost
 
 
-def compute_reward(achieved_goal, desired_goal, info, *, a_nm: float = A_AG111_NM, threshold_nm: float | None = None,
-                   directional_weight: float = 0.0):
+def compute_reward(achieved_goal, desired_goal, info, *, a_nm: float = A_AG111_NM,
+                   threshold_nm: float | None = None, directional_weight: float = 0.0):
     """:func:`step_reward` in the goal-env form: a float for one transition, a float64 array for a batch.
 
     ``info`` is one step's info dict, a list of them, or a dict of arrays; it must hold ``prev_achieved_goal``

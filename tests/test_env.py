@@ -209,7 +209,8 @@ def test_directional_weight_adds_the_alternative_term():
     ach = np.array([[0.5, 0.1], [1.2, 0.0]])
     des = np.array([[1.0, 0.0], [1.0, 0.0]])
     info = [{"prev_achieved_goal": np.array([0.0, 0.0])}, {"prev_achieved_goal": np.array([0.8, 0.0])}]
-    expect = base.compute_reward(ach, des, info) + 2.0 * directional_term([[0, 0], [0.8, 0]], ach, des, base.a_nm)
+    term = directional_term([[0, 0], [0.8, 0]], ach, des, base.a_nm)
+    expect = base.compute_reward(ach, des, info) + 2.0 * term
     np.testing.assert_array_equal(alt.compute_reward(ach, des, info), expect)
     assert isinstance(alt.compute_reward(ach[0], des[0], info[0]), float)
     lost = [{**i, "adatom_lost": True} for i in info]
@@ -220,3 +221,13 @@ def test_directional_weight_adds_the_alternative_term():
 def test_bad_directional_weight_raises(weight):
     with pytest.raises(ValueError, match="directional_weight"):
         AtomManipulationEnv(tip="tip1", sim_seed=0, fast=True, directional_weight=weight)
+
+
+def test_every_argument_is_documented_in_the_docstring():
+    import inspect
+
+    doc = AtomManipulationEnv.__doc__
+    arguments = doc[doc.index("## Arguments"):doc.index("## Version history")]
+    for name in inspect.signature(AtomManipulationEnv.__init__).parameters:
+        if name != "self":
+            assert f"{name} :" in arguments or f"{name}," in arguments, name

@@ -20,8 +20,8 @@ def test_frame_is_plus_y_up_and_markers_sit_where_they_belong():
     f = scan_frame_rgb(img, (0.0, 0.0), 4.0, 16, upscale=2)
     assert f.shape == (32, 32, 3) and f.dtype == np.uint8
     assert tuple(f[0, 0]) == (255, 255, 255) and tuple(f[-1, 0]) == (0, 0, 0)  # high y at the top
-    f = scan_frame_rgb(None, (0.0, 0.0), 4.0, 16, adatom_nm=(1.0, 3.0), target_nm=(3.0, 1.0), threshold_nm=0.5,
-                       upscale=4)
+    f = scan_frame_rgb(None, (0.0, 0.0), 4.0, 16, adatom_nm=(1.0, 3.0), target_nm=(3.0, 1.0),
+                       threshold_nm=0.5, upscale=4)
     assert _pixel(f, (1.0, 3.0), (0, 0), 4.0) == ADATOM_RGB
     assert _pixel(f, (3.0, 1.0), (0, 0), 4.0) == TARGET_RGB
     assert _pixel(f, (3.5, 1.0), (0, 0), 4.0) == TARGET_RGB  # on the success circle

@@ -31,7 +31,8 @@ def test_reward_eq1_takes_another_success_radius():
 
 def test_directional_term_sign_and_scale():
     # moving 0.1 nm along the target direction pays 0.1/a; sideways 0; backwards negative
-    t = directional_term([[0, 0], [0, 0], [0, 0]], [[0.1, 0], [0, 0.1], [-0.1, 0]], [[1.0, 0], [1.0, 0], [1.0, 0]], A)
+    start, target = np.zeros((3, 2)), np.tile([1.0, 0.0], (3, 1))
+    t = directional_term(start, [[0.1, 0], [0, 0.1], [-0.1, 0]], target, A)
     assert t == pytest.approx([0.1 / A, 0.0, -0.1 / A])
     # it keeps paying past the target: the overshoot the paper saw
     assert directional_term([[0.9, 0]], [[1.4, 0]], [[1.0, 0]], A)[0] > 0

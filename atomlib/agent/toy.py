@@ -74,5 +74,6 @@ class PointReachEnv(gym.Env):
         return self._obs(), r, ok, (not ok) and self._t >= self.max_steps, info
 
     def compute_reward(self, achieved_goal, desired_goal, info):
-        """Eq. 1 with this env's success radius (:func:`atomlib.rewards.compute_reward`); batched like the real env's."""
-        return compute_reward(achieved_goal, desired_goal, info, a_nm=self.a_nm, threshold_nm=self.threshold_nm)
+        """Eq. 1 at this env's success radius, batched (:func:`atomlib.rewards.compute_reward`)."""
+        return compute_reward(achieved_goal, desired_goal, info, a_nm=self.a_nm,
+                              threshold_nm=self.threshold_nm)
