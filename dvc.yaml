@@ -23,6 +23,8 @@ stages:
     - atomlib/pipeline/__init__.py
     - atomlib/pipeline/ingest.py
     - atomlib/pipeline/outputs.py
+    - atomlib/render.py
+    - atomlib/rewards.py
     - atomlib/sim/__init__.py
     - atomlib/sim/microscope.py
     - atomlib/sim/physics.py
@@ -64,6 +66,8 @@ stages:
     - atomlib/pipeline/__init__.py
     - atomlib/pipeline/ingest.py
     - atomlib/pipeline/outputs.py
+    - atomlib/render.py
+    - atomlib/rewards.py
     - atomlib/sim/__init__.py
     - atomlib/sim/microscope.py
     - atomlib/sim/physics.py
@@ -111,6 +115,7 @@ stages:
     - atomlib/params.py
     - atomlib/pipeline
     - atomlib/policies.py
+    - atomlib/render.py
     - atomlib/rewards.py
     - atomlib/sim/__init__.py
     - atomlib/sim/microscope.py
@@ -180,6 +185,7 @@ stages:
     - atomlib/pipeline/outputs.py
     - atomlib/pipeline/training.py
     - atomlib/policies.py
+    - atomlib/render.py
     - atomlib/rewards.py
     - atomlib/sim/__init__.py
     - atomlib/sim/microscope.py
@@ -232,6 +238,8 @@ stages:
     - atomlib/pipeline/outputs.py
     - atomlib/planning
     - atomlib/policies.py
+    - atomlib/render.py
+    - atomlib/rewards.py
     - atomlib/sim/__init__.py
     - atomlib/sim/microscope.py
     - atomlib/sim/physics.py
@@ -279,6 +287,8 @@ stages:
     - atomlib/params.py
     - atomlib/planning
     - atomlib/policies.py
+    - atomlib/render.py
+    - atomlib/rewards.py
     - atomlib/sim/__init__.py
     - atomlib/sim/microscope.py
     - atomlib/sim/physics.py
@@ -330,6 +340,7 @@ stages:
     - atomlib/pipeline/outputs.py
     - atomlib/pipeline/training.py
     - atomlib/policies.py
+    - atomlib/render.py
     - atomlib/rewards.py
     - atomlib/sim/__init__.py
     - atomlib/sim/microscope.py

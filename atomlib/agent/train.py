@@ -45,6 +45,7 @@ from atomlib.agent.checkpoint import (
 from atomlib.agent.reexplore import Reexploration
 from atomlib.agent.replay import ReplayBuffer, ere_window_sizes
 from atomlib.agent.sac import SACAgent, SACConfig
+from atomlib.data.schema import row_from_step
 from atomlib.data.store import EpisodeLog, atomic_write_bytes
 from atomlib.sim.presets import parse_tip_schedule
 
@@ -134,13 +135,6 @@ def _diff(a: Any, b: Any, prefix: str = "") -> list[tuple[str, Any, Any]]:
 def _tip_name(backend: Any) -> str:
     tip = getattr(backend, "tip", None)
     return str(getattr(tip, "name", "unknown")) if tip is not None else "unknown"
-
-
-def _xy(v: Any) -> tuple[float, float]:
-    if v is None:
-        return math.nan, math.nan
-    a = np.asarray(v, dtype=float).reshape(2)
-    return float(a[0]), float(a[1])
 
 
 class Trainer:
@@ -330,31 +324,18 @@ class Trainer:
         return EpisodeResult(e, steps, success, self.history["error_nm"][-1], ret, tip, n_upd)
 
     def _row(self, e, t, tip, source, a, r, term, trunc, info, before_obs, before_true) -> dict[str, Any]:
-        tx, ty = _xy(info.get("target_nm"))
-        bx, by = _xy(before_obs)
-        ax, ay = _xy(info.get("adatom_nm"))
-        tbx, tby = _xy(before_true)
-        tax, tay = _xy(info.get("true_adatom_nm"))
-        sx, sy = _xy(info.get("tip_start_nm"))
-        ex, ey = _xy(info.get("tip_end_nm"))
         meta = info.get("manipulation_metadata") or {}
-        row = {
-            "source": source, "episode": e, "step": t, "tip": tip,
-            "target_x_nm": tx, "target_y_nm": ty, "atom_before_x_nm": bx, "atom_before_y_nm": by,
-            "atom_after_x_nm": ax, "atom_after_y_nm": ay,
-            "true_atom_before_x_nm": tbx, "true_atom_before_y_nm": tby,
-            "true_atom_after_x_nm": tax, "true_atom_after_y_nm": tay,
-            "tip_start_x_nm": sx, "tip_start_y_nm": sy, "tip_end_x_nm": ex, "tip_end_y_nm": ey,
-            "bias_mV": info.get("bias_mV", math.nan), "conductance_uA_per_V": info.get("conductance_uA_per_V", math.nan),
-            "reward": float(r), "success": bool(info.get("is_success", False)),
-            "error_nm": info.get("error_nm", math.nan), "true_error_nm": info.get("true_error_nm", math.nan),
-            "terminated": bool(term), "truncated": bool(trunc), "adatom_lost": bool(info.get("adatom_lost", False)),
-            "scanned": bool(info.get("scanned", True)), "n_scans": int(info.get("scans", -1)),
-            "classifier_prob": info.get("classifier_prob", math.nan),
-            "true_n_hops": int(meta.get("n_hops", -1)), "timestamp_s": time.time(),
-        }
-        row.update({f"action_{i}": float(v) for i, v in enumerate(np.asarray(a, float))})
-        return row
+        return row_from_step(
+            source, e, t, tip=tip, target_nm=info.get("target_nm"), atom_before_nm=before_obs,
+            atom_after_nm=info.get("adatom_nm"), true_atom_before_nm=before_true,
+            true_atom_after_nm=info.get("true_adatom_nm"), tip_start_nm=info.get("tip_start_nm"),
+            tip_end_nm=info.get("tip_end_nm"), bias_mV=info.get("bias_mV", math.nan),
+            conductance_uA_per_V=info.get("conductance_uA_per_V", math.nan), action=a, reward=float(r),
+            success=bool(info.get("is_success", False)), error_nm=info.get("error_nm", math.nan),
+            true_error_nm=info.get("true_error_nm", math.nan), terminated=bool(term), truncated=bool(trunc),
+            adatom_lost=bool(info.get("adatom_lost", False)), scanned=bool(info.get("scanned", True)),
+            n_scans=int(info.get("scans", -1)), classifier_prob=info.get("classifier_prob", math.nan),
+            true_n_hops=int(meta.get("n_hops", -1)), timestamp_s=time.time())
 
     def _learn(self, episode_length: int) -> int:
         """K = updates_per_step × episode length SAC updates after an episode, each from an ERE window.

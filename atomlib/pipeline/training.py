@@ -21,7 +21,6 @@ from atomlib.instrument import ScanRegion
 from atomlib.params import scaled
 from atomlib.pipeline.outputs import fresh_dir
 from atomlib.policies import evaluate_policy
-from atomlib.rewards import DirectionalRewardEnv
 from atomlib.sim.microscope import SimulatedMicroscope
 from atomlib.sim.presets import parse_tip_schedule
 
@@ -116,9 +115,7 @@ def _train_one(spec: dict[str, Any]) -> dict[str, Any]:
 
     spec = dict(spec)
     out, episodes, seed = spec.pop("out"), int(spec.pop("episodes")), int(spec.pop("seed", 0))
-    weight = spec.pop("directional_weight", None)
-    kw = {"sim_seed": seed, "fast": True, **spec}
-    env = DirectionalRewardEnv(weight=weight, **kw) if weight is not None else AtomManipulationEnv(**kw)
+    env = AtomManipulationEnv(**{"sim_seed": seed, "fast": True, **spec})
     trainer = Trainer(env, SACConfig.recommended(), seed=seed, out_dir=fresh_dir(out), durable=False)
     summary = trainer.run(episodes, progress=False)
     env.close()
@@ -128,7 +125,7 @@ def _train_one(spec: dict[str, Any]) -> dict[str, Any]:
 def train_many(specs: Sequence[dict[str, Any]], workers: int | None = None, progress: bool = True) -> list[dict[str, Any]]:
     """Independent training runs side by side, one CPU core each (default: as many workers as cores, at most the
     number of runs). Each spec: ``out`` (run folder, emptied first), ``episodes``, ``seed``, optional
-    ``directional_weight`` (train with :class:`~atomlib.rewards.DirectionalRewardEnv`), the rest env keywords
+    ``directional_weight`` (train with the alternative reward, :mod:`atomlib.rewards`), the rest env keywords
     (``species``, ``tip``, ...; fast mode). Returns the runs' summaries in order; same seeds, same results,
     whatever the number of workers."""
     import multiprocessing

@@ -38,7 +38,6 @@ from tqdm.auto import tqdm
 
 from atomlib.data.schema import row_from_step
 from atomlib.data.store import EpisodeLog, write_json
-from atomlib.env import reward_eq1
 from atomlib.instrument import Microscope, SafetyError, ScanRegion
 from atomlib.lattice import A_AG111_NM, success_threshold_nm
 from atomlib.planning.assign import assign
@@ -54,6 +53,7 @@ from atomlib.planning.registry import (
 )
 from atomlib.planning.score import BuildTruth, orientation_error_mrad, score_against_truth
 from atomlib.planning.surface import dedupe, enclosing_frame, merge_local_scan, survey_drift, tile_frames
+from atomlib.rewards import reward_eq1
 from atomlib.vision import BlobReference, VisionError, blob_reference, locate_adatoms, resolve_pairs
 
 __all__ = ["Builder"]
