@@ -3,37 +3,26 @@
 from __future__ import annotations
 
 import math
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
 from atomlib import rewards
-from atomlib.instrument import GroundTruth, Microscope, ScanRegion
+from atomlib.instrument import GroundTruth, Microscope, ScanRegion, SeedableBackend
 from atomlib.lattice import success_threshold_nm
 from atomlib.render import scan_frame_rgb
 from atomlib.sim.microscope import SimulatedMicroscope
 from atomlib.sim.presets import SpeciesPreset, get_species
 from atomlib.vision import VisionError, locate_adatom
 
-__all__ = ["ENV_ID", "AtomManipulationEnv", "SeedableBackend"]
+__all__ = ["ENV_ID", "AtomManipulationEnv"]
 
 ENV_ID = "atomlib/AtomManipulation-v0"
 OBS_BOUND_NM = 15.0
 RENDER_UPSCALE = 3
 """Rendered frames have RENDER_UPSCALE × RENDER_UPSCALE screen pixels per scan pixel."""
-
-
-@runtime_checkable
-class SeedableBackend(Protocol):
-    """A backend with randomness of its own (a simulator's noise, physics and tip changes) that can be seeded.
-
-    The env seeds such a backend on ``reset(seed=...)``; an instrument has no randomness and no ``seed``.
-    """
-
-    def seed(self, seed: int | None) -> None:
-        """Re-seed the backend's random generator (its sample: adatoms, tip, lattice, stays as it is)."""
 
 
 class AtomManipulationEnv(gym.Env):

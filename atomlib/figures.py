@@ -89,7 +89,7 @@ def fig1b_adsorption_sites(lattice=None, target_nm=(0.05, 0.03), extent_nm: floa
         pos, _ = lat.sites_near((0.0, 0.0), extent_nm * 1.5, kinds)
         ax.scatter(pos[:, 0], pos[:, 1], zorder=2 if code != TOP else 1, **style)
     t = np.asarray(target_nm, float)
-    r = lat.a_nm / np.sqrt(3)
+    r = success_threshold_nm(lat.a_nm)
     ax.add_patch(plt.Circle(t, r, fill=False, ls="--", color="k", label=f"a/√3 = {r:.3f} nm"))
     ax.scatter(*t, marker="x", c="k", s=60, zorder=3, label="target")
     site, _ = lat.nearest_site(t)
@@ -139,10 +139,11 @@ def fig2c_error_histogram(errors_nm, a_nm: float | None = None) -> plt.Figure:
     e = np.asarray(errors_nm, dtype=float).ravel()
     if not np.all(np.isfinite(e)):
         raise ValueError(f"fig2c_error_histogram: {int(np.sum(~np.isfinite(e)))} errors are not finite")
-    eps = np.linspace(0, a / np.sqrt(3) * 1.05, 400)
+    thr = success_threshold_nm(a)
+    eps = np.linspace(0, thr * 1.05, 400)
     fig, ax = plt.subplots(figsize=(4.6, 3.4), constrained_layout=True)
     if e.size:
-        ax.hist(e, bins=np.linspace(0, a / np.sqrt(3) * 1.05, 22), density=True, color="0.7",
+        ax.hist(e, bins=np.linspace(0, thr * 1.05, 22), density=True, color="0.7",
                 label=f"errors (n={e.size}, mean {e.mean():.3f} nm)")
     else:
         ax.set_title("no successful episode to histogram", fontsize=9)
@@ -351,13 +352,14 @@ def fig3a_displacement_kde(displacements_nm, orientation_rad: float | None = Non
                                   gridspec_kw={"width_ratios": [1.1, 1]})
     im = ax.imshow(z, origin="lower", extent=[-window_nm, window_nm, -window_nm, window_nm], cmap="viridis")
     fig.colorbar(im, ax=ax, label="density (1/nm²)")
-    ax.add_patch(plt.Circle((0, 0), a / np.sqrt(3), fill=False, ls=":", color="w", label="a/√3"))
+    thr = success_threshold_nm(a)
+    ax.add_patch(plt.Circle((0, 0), thr, fill=False, ls=":", color="w", label="a/√3"))
     r = np.linspace(-window_nm, window_nm, 241)
     cuts = []
     if orientation_rad is not None:
         for k in range(6):
             ang = orientation_rad + np.pi / 6 + k * np.pi / 3
-            ax.plot([0, 1.3 * a / np.sqrt(3) * np.cos(ang)], [0, 1.3 * a / np.sqrt(3) * np.sin(ang)], "w-", lw=0.6)
+            ax.plot([0, 1.3 * thr * np.cos(ang)], [0, 1.3 * thr * np.sin(ang)], "w-", lw=0.6)
         cuts = [(orientation_rad + np.pi / 6, "through peaks ⟨11-2⟩", "tab:red"), (orientation_rad, "along row ⟨1-10⟩", "tab:blue")]
         title = f"orientation {np.degrees(orientation_rad) % 60:.1f}° (mod 60°)"
     else:
@@ -367,7 +369,7 @@ def fig3a_displacement_kde(displacements_nm, orientation_rad: float | None = Non
         ax.plot(r * np.cos(ang), r * np.sin(ang), "--", c=c, lw=1)
         axc.plot(r, kde(np.vstack([r * np.cos(ang), r * np.sin(ang)])), c=c, label=label)
     for s in (-1, 1):
-        axc.axvline(s * a / np.sqrt(3), c="0.5", ls=":", lw=1)
+        axc.axvline(s * thr, c="0.5", ls=":", lw=1)
     ax.set_xlabel("Δx (nm)")
     ax.set_ylabel("Δy (nm)")
     ax.set_title(title, fontsize=9)

@@ -21,7 +21,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from atomlib.lattice import A_AG111_NM
+from atomlib.lattice import A_AG111_NM, Lattice
 
 __all__ = [
     "SPECIES",
@@ -153,11 +153,34 @@ class Microscope(Protocol):
 
 @runtime_checkable
 class GroundTruth(Protocol):
-    """Optional: backends that know the truth (the simulator). Used for evaluation only, never by the agent."""
+    """Optional: backends that know the truth (the simulator). Used for evaluation and scoring only, never by
+    the agent. Positions are in the instrument frame, nm, except ``lattice`` (the surface frame: instrument =
+    surface + ``drift_offset_nm``)."""
+
+    lattice: Lattice
+    """The true adsorption lattice, surface frame."""
+
+    @property
+    def drift_offset_nm(self) -> np.ndarray:
+        """Where the surface origin appears in the instrument frame now, nm."""
+        ...
 
     def true_adatom_positions_nm(self) -> np.ndarray:
         """``(n, 2)`` true adatom positions in the instrument frame, nm."""
         ...
+
+    def true_nearest_site_nm(self, point_nm: np.ndarray) -> np.ndarray:
+        """The adsorption site nearest to ``point_nm``, nm."""
+        ...
+
+
+@runtime_checkable
+class SeedableBackend(Protocol):
+    """Optional: a backend with randomness of its own (a simulator's noise, physics and tip changes) that can be
+    seeded. The env seeds such a backend on ``reset(seed=...)``; an instrument has no randomness and no ``seed``."""
+
+    def seed(self, seed: int | None) -> None:
+        """Re-seed the backend's random generator (its sample: adatoms, tip, lattice, stays as it is)."""
 
 
 def _check_range(name: str, lo: float, hi: float) -> None:

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 import atomlib  # noqa: F401  (registers the env)
-from atomlib.env import ENV_ID, AtomManipulationEnv, SeedableBackend
+from atomlib.env import ENV_ID, AtomManipulationEnv
+from atomlib.instrument import SeedableBackend
 from atomlib.sim.microscope import SimulatedMicroscope
 
 ACTIONS = np.random.default_rng(123).uniform(-1, 1, (5, 6)).astype(np.float32)

@@ -5,8 +5,9 @@ import math
 import numpy as np
 import pytest
 
+from atomlib.instrument import GroundTruth
 from atomlib.lattice import Lattice
-from atomlib.planning.score import BuildTruth, orientation_error_mrad, score_against_truth
+from atomlib.planning.score import orientation_error_mrad, score_against_truth
 from atomlib.sim.microscope import SimulatedMicroscope
 
 A = 0.288
@@ -29,8 +30,8 @@ class Truth:
 
 
 def test_the_simulator_is_a_build_truth():
-    assert isinstance(SimulatedMicroscope(seed=0), BuildTruth)
-    assert not isinstance(object(), BuildTruth)
+    assert isinstance(SimulatedMicroscope(seed=0), GroundTruth)
+    assert not isinstance(object(), GroundTruth)
 
 
 def test_sites_on_their_true_adatoms_score_fully_one_to_one():

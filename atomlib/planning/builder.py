@@ -38,7 +38,7 @@ from tqdm.auto import tqdm
 
 from atomlib.data.schema import row_from_step
 from atomlib.data.store import EpisodeLog, write_json
-from atomlib.instrument import Microscope, SafetyError, ScanRegion
+from atomlib.instrument import GroundTruth, Microscope, SafetyError, ScanRegion
 from atomlib.lattice import A_AG111_NM, success_threshold_nm
 from atomlib.planning.assign import assign
 from atomlib.planning.designs import BuildError, Design, get_design
@@ -51,7 +51,7 @@ from atomlib.planning.registry import (
     estimate_registry,
     orientation_from_displacements,
 )
-from atomlib.planning.score import BuildTruth, orientation_error_mrad, score_against_truth
+from atomlib.planning.score import orientation_error_mrad, score_against_truth
 from atomlib.planning.surface import dedupe, enclosing_frame, merge_local_scan, survey_drift, tile_frames
 from atomlib.rewards import reward_eq1
 from atomlib.vision import BlobReference, VisionError, blob_reference, locate_adatoms, resolve_pairs
@@ -579,7 +579,7 @@ class Builder:
         out["moves_final"] = int(sum(1 for m in self.moves if m.get("final")))
         if self.registry is not None:
             out["registry"] = {k: v for k, v in self.registry.to_dict().items()}
-        truth = self.mic if isinstance(self.mic, BuildTruth) else None
+        truth = self.mic if isinstance(self.mic, GroundTruth) else None
         if truth is not None and len(self.sites):
             out.update(score_against_truth(truth, self.sites, self.ideal_sites, self.drift, self.moves, self.registry,
                                            self.a_nm))

@@ -9,40 +9,19 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Any, Protocol, runtime_checkable
+from typing import Any
 
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from atomlib.instrument import GroundTruth
 from atomlib.lattice import Lattice, success_threshold_nm
 from atomlib.planning.registry import RegistryEstimate, compare_lattices
 
-__all__ = ["BuildTruth", "orientation_error_mrad", "score_against_truth"]
+__all__ = ["orientation_error_mrad", "score_against_truth"]
 
 
-@runtime_checkable
-class BuildTruth(Protocol):
-    """What scoring reads from a backend that knows the truth (the simulator). All in the instrument frame, nm,
-    except ``lattice`` (the surface frame: instrument = surface + ``drift_offset_nm``)."""
-
-    lattice: Lattice
-    """The true adsorption lattice, surface frame."""
-
-    @property
-    def drift_offset_nm(self) -> np.ndarray:
-        """Where the surface origin appears in the instrument frame now, nm."""
-        ...
-
-    def true_adatom_positions_nm(self) -> np.ndarray:
-        """``(n, 2)`` true adatom positions, nm."""
-        ...
-
-    def true_nearest_site_nm(self, point_nm: np.ndarray) -> np.ndarray:
-        """The adsorption site nearest to ``point_nm``, nm."""
-        ...
-
-
-def score_against_truth(truth: BuildTruth, sites_nm: np.ndarray, ideal_sites_nm: np.ndarray, drift_nm: np.ndarray,
+def score_against_truth(truth: GroundTruth, sites_nm: np.ndarray, ideal_sites_nm: np.ndarray, drift_nm: np.ndarray,
                         moves: Sequence[dict[str, Any]], registry: RegistryEstimate | None,
                         a_nm: float) -> dict[str, Any]:
     """The truth half of a build's summary.
