@@ -11,11 +11,13 @@ stages:
     - notebooks/01_ingest.ipynb
     - data/raw
     - atomlib/__init__.py
-    - atomlib/analysis.py
     - atomlib/classifier.py
     - atomlib/data
     - atomlib/env.py
-    - atomlib/figures.py
+    - atomlib/figures/__init__.py
+    - atomlib/figures/scan_image.py
+    - atomlib/figures/sites.py
+    - atomlib/figures/style.py
     - atomlib/instrument.py
     - atomlib/landing.py
     - atomlib/lattice.py
@@ -54,11 +56,12 @@ stages:
     - notebooks/02_classifier.ipynb
     - data/ingest
     - atomlib/__init__.py
-    - atomlib/analysis.py
     - atomlib/classifier.py
     - atomlib/data
     - atomlib/env.py
-    - atomlib/figures.py
+    - atomlib/figures/__init__.py
+    - atomlib/figures/style.py
+    - atomlib/figures/traces.py
     - atomlib/instrument.py
     - atomlib/landing.py
     - atomlib/lattice.py
@@ -108,7 +111,11 @@ stages:
     - atomlib/classifier.py
     - atomlib/data
     - atomlib/env.py
-    - atomlib/figures.py
+    - atomlib/figures/__init__.py
+    - atomlib/figures/scan_image.py
+    - atomlib/figures/sites.py
+    - atomlib/figures/style.py
+    - atomlib/figures/training.py
     - atomlib/instrument.py
     - atomlib/landing.py
     - atomlib/lattice.py
@@ -176,7 +183,9 @@ stages:
     - atomlib/data/schema.py
     - atomlib/data/store.py
     - atomlib/env.py
-    - atomlib/figures.py
+    - atomlib/figures/__init__.py
+    - atomlib/figures/baseline.py
+    - atomlib/figures/style.py
     - atomlib/instrument.py
     - atomlib/landing.py
     - atomlib/lattice.py
@@ -224,11 +233,13 @@ stages:
     - atomlib/agent/replay.py
     - atomlib/agent/sac.py
     - atomlib/agent/train.py
-    - atomlib/analysis.py
     - atomlib/classifier.py
     - atomlib/data
     - atomlib/env.py
-    - atomlib/figures.py
+    - atomlib/figures/__init__.py
+    - atomlib/figures/scan_image.py
+    - atomlib/figures/sites.py
+    - atomlib/figures/style.py
     - atomlib/instrument.py
     - atomlib/landing.py
     - atomlib/lattice.py
@@ -274,15 +285,15 @@ stages:
     - atomlib/agent/replay.py
     - atomlib/agent/sac.py
     - atomlib/agent/train.py
-    - atomlib/analysis.py
-    - atomlib/classifier.py
     - atomlib/data/__init__.py
     - atomlib/data/schema.py
     - atomlib/data/store.py
     - atomlib/env.py
-    - atomlib/figures.py
+    - atomlib/figures/__init__.py
+    - atomlib/figures/build.py
+    - atomlib/figures/scan_image.py
+    - atomlib/figures/style.py
     - atomlib/instrument.py
-    - atomlib/landing.py
     - atomlib/lattice.py
     - atomlib/params.py
     - atomlib/planning
@@ -331,7 +342,11 @@ stages:
     - atomlib/data/schema.py
     - atomlib/data/store.py
     - atomlib/env.py
-    - atomlib/figures.py
+    - atomlib/figures/__init__.py
+    - atomlib/figures/scan_image.py
+    - atomlib/figures/style.py
+    - atomlib/figures/supplement.py
+    - atomlib/figures/training.py
     - atomlib/instrument.py
     - atomlib/landing.py
     - atomlib/lattice.py

@@ -11,7 +11,7 @@ import pytest
 
 from atomlib.cli import add_build_parser
 from atomlib.data.store import EpisodeLog
-from atomlib.figures import fig3c_build, fig_s9_units
+from atomlib.figures.build import fig3c_build, fig_s9_units
 from atomlib.instrument import SafetyError, SafetyLimits
 from atomlib.planning.builder import Builder
 from atomlib.planning.designs import BuildError, Design, get_design

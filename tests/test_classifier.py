@@ -350,7 +350,7 @@ def test_load_mismatch_and_garbage_raise(trained, tmp_path):
 def test_fig_s3_draws_traces_with_their_distances(data):
     import matplotlib.pyplot as plt
 
-    from atomlib.figures import fig_s3_current_traces
+    from atomlib.figures.traces import fig_s3_current_traces
 
     fig = fig_s3_current_traces(data.traces[:4], data.distances_nm[:4], probabilities=[0.1, 0.9, 0.5, 0.2])
     assert len(fig.axes) == 4

@@ -1,47 +1,48 @@
 """Figure functions return Figures built from data (smoke + content checks)."""
 
+import matplotlib.pyplot as plt
 import numpy as np
 import pandas as pd
 import pytest
 
-from atomlib import figures
+from atomlib.figures import baseline, sites, style, supplement, training
 
 
 @pytest.fixture(autouse=True)
 def _close_figures():
     yield
-    figures.plt.close("all")
+    plt.close("all")
 
 
 def test_fig1b_marks_the_precision_limit():
-    fig = figures.fig1b_adsorption_sites()
+    fig = sites.fig1b_adsorption_sites()
     labels = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
     assert any("0.166" in t for t in labels)
 
 
 def test_fig2c_reports_integrated_probabilities():
     e = np.full(50, 0.05)  # all errors below a/(2√3): both probabilities are 100 %
-    fig = figures.fig2c_error_histogram(e)
+    fig = training.fig2c_error_histogram(e)
     texts = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
     assert any("fcc: 100 %" in t for t in texts) and any("fcc+hcp: 100 %" in t for t in texts)
-    empty = figures.fig2c_error_histogram([])
+    empty = training.fig2c_error_histogram([])
     assert "no successful episode" in empty.axes[0].get_title()
     assert any("n/a" in t.get_text() for t in empty.axes[0].get_legend().get_texts())
     with pytest.raises(ValueError, match="not finite"):
-        figures.fig2c_error_histogram([0.05, np.nan])
+        training.fig2c_error_histogram([0.05, np.nan])
 
 
 def test_fig_baseline_success_needs_columns():
     df = pd.DataFrame({"tip": ["tip1", "tip1"], "policy": ["baseline", "tuned"], "success_rate": [0.9, 1.0],
                        "success_stderr": [0.01, 0.0]})
-    fig = figures.fig_baseline_success(df)
+    fig = baseline.fig_baseline_success(df)
     assert len(fig.axes[0].patches) == 2
     with pytest.raises(ValueError, match="lacks columns"):
-        figures.fig_baseline_success(df.drop(columns="policy"))
+        baseline.fig_baseline_success(df.drop(columns="policy"))
 
 
 def test_save_figure_writes_png_and_pdf(tmp_path):
-    paths = figures.save_figure(figures.fig1b_adsorption_sites(), str(tmp_path / "f"))
+    paths = style.save_figure(sites.fig1b_adsorption_sites(), str(tmp_path / "f"))
     assert [p.endswith(ext) for p, ext in zip(paths, ("png", "pdf"))] == [True, True]
     assert not list(tmp_path.glob(".*tmp"))
 
@@ -55,14 +56,14 @@ def test_fig3a_shows_six_peaks_at_a_over_sqrt3():
     rot = [np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]]) for t in np.arange(6) * np.pi / 3]
     d = np.array([rot[k] @ shift for k in rng.integers(0, 6, 300)]) + rng.normal(0, 0.005, (300, 2))
     d = np.vstack([d, np.zeros((500, 2))])  # non-moves are left out of the density
-    fig = figures.fig3a_displacement_kde(d, orientation_rad=0.2)
+    fig = sites.fig3a_displacement_kde(d, orientation_rad=0.2)
     cut = fig.axes[1].lines[0]  # the cut through the peaks (axes: density, cuts, colour bar)
     x, y = cut.get_xdata(), cut.get_ydata()
     peak = abs(x[np.argmax(y)])
     assert peak == pytest.approx(A_AG111_NM / np.sqrt(3), abs=0.01)
     assert y[np.argmin(abs(x))] < 0.05 * y.max()
     with pytest.raises(ValueError, match="at least 5"):
-        figures.fig3a_displacement_kde(np.zeros((10, 2)))
+        sites.fig3a_displacement_kde(np.zeros((10, 2)))
 
 
 def make_episodes(n=300, change_at=(120, 200)):
@@ -83,7 +84,7 @@ def _vlines_at(ax):
 
 def test_fig2ab_rolling_means_and_tip_changes():
     eps = make_episodes()
-    fig = figures.fig2ab_training_curves(eps, window=20)
+    fig = training.fig2ab_training_curves(eps, window=20)
     axes = fig.axes
     assert len(axes) == 4
     success_line = axes[1].lines[0]
@@ -93,37 +94,37 @@ def test_fig2ab_rolling_means_and_tip_changes():
         assert _vlines_at(ax) == [120.0, 200.0]  # episode 0 is not marked
     labels = [t.get_text() for t in axes[0].texts]
     assert labels == ["tip2", "tip3"]
-    explicit = figures.fig2ab_training_curves(eps, window=20, tip_changes=[(0, "tip1"), (150, "new")])
+    explicit = training.fig2ab_training_curves(eps, window=20, tip_changes=[(0, "tip1"), (150, "new")])
     assert _vlines_at(explicit.axes[0]) == [150.0]
     with pytest.raises(ValueError, match="error_nm"):
-        figures.fig2ab_training_curves(eps.drop(columns="error_nm"))
+        training.fig2ab_training_curves(eps.drop(columns="error_nm"))
 
 
 def test_fig_s6_and_s1s2():
     eps = make_episodes()
-    fig = figures.fig_s6_bias_conductance(eps, window=10)
+    fig = training.fig_s6_bias_conductance(eps, window=10)
     assert len(fig.axes) == 2 and _vlines_at(fig.axes[0]) == [120.0, 200.0]
     assert fig.axes[0].lines[0].get_ydata()[-1] == pytest.approx(np.mean(eps["bias_mV"].iloc[-10:]))
-    s2 = figures.fig_s1s2_co_training(eps.assign(tip="tip1"), "co_highbias", window=10)
+    s2 = training.fig_s1s2_co_training(eps.assign(tip="tip1"), "co_highbias", window=10)
     assert len(s2.axes) == 4 and _vlines_at(s2.axes[0]) == []
     title = s2._suptitle.get_text()
     assert "high bias" in title and "1.5–3 V" in title and "8–24 nA/V" in title
-    assert "5–15 mV" in figures.fig_s1s2_co_training(eps, "co_close")._suptitle.get_text()
+    assert "5–15 mV" in training.fig_s1s2_co_training(eps, "co_close")._suptitle.get_text()
     with pytest.raises(ValueError, match="unknown species"):
-        figures.fig_s1s2_co_training(eps, "xx")
+        training.fig_s1s2_co_training(eps, "xx")
 
 
 def test_fig_s4_sampled_targets_follow_closed_form():
     from atomlib.lattice import p_nearest_given_error, success_threshold_nm
 
-    fig = figures.fig_s4_site_probability(n_targets=6000, seed=1)
+    fig = sites.fig_s4_site_probability(n_targets=6000, seed=1)
     axr = fig.axes[1]
     assert success_threshold_nm() in _vlines_at(axr)
     for line, kind in ((axr.lines[1], "fcc"), (axr.lines[3], "fcc+hcp")):  # the sampled markers
         x, y = line.get_xdata(), line.get_ydata()
         np.testing.assert_allclose(y, p_nearest_given_error(x, kind), atol=0.12)
     with pytest.raises(ValueError, match="n_targets"):
-        figures.fig_s4_site_probability(n_targets=3)
+        sites.fig_s4_site_probability(n_targets=3)
 
 
 def make_samples(n=200, seed=0):
@@ -140,27 +141,27 @@ def make_samples(n=200, seed=0):
 
 def test_fig_s5_fits_and_labels_the_end_positions():
     s = make_samples()
-    fig = figures.fig_s5_agent_actions(s)
+    fig = training.fig_s5_agent_actions(s)
     texts = [t.get_text() for ax in fig.axes if ax.get_legend() for t in ax.get_legend().get_texts()]
     assert "x_end = 1.02 x_target + 0.08" in texts and "y_end = 1.04 y_target + 0.03" in texts
     assert len(fig.axes) == 6 + 6 + 2  # six action maps with their colour bars, (b), (c)
-    given = figures.fig_s5_agent_actions(s, fit_x={"slope": 2.0, "intercept": -1.0})
+    given = training.fig_s5_agent_actions(s, fit_x={"slope": 2.0, "intercept": -1.0})
     texts = [t.get_text() for ax in given.axes if ax.get_legend() for t in ax.get_legend().get_texts()]
     assert "x_end = 2.00 x_target − 1.00" in texts
     with pytest.raises(ValueError, match="sto_bias_mV"):
-        figures.fig_s5_agent_actions(s.drop(columns="sto_bias_mV"))
+        training.fig_s5_agent_actions(s.drop(columns="sto_bias_mV"))
 
 
 def test_fig_s8_rows_per_tip():
     s = make_samples()
-    fig = figures.fig_s8_actions_by_tip({"tip1": s, "tip2": s.assign(mean_bias_mV=s["mean_bias_mV"] - 3)})
+    fig = training.fig_s8_actions_by_tip({"tip1": s, "tip2": s.assign(mean_bias_mV=s["mean_bias_mV"] - 3)})
     assert len(fig.axes) == 6
     legend = [t.get_text() for t in fig.axes[3].get_legend().get_texts()]  # row tip2, bias
     assert legend == [f"mean {s['mean_bias_mV'].mean() - 3:.3g}"]
     with pytest.raises(ValueError, match="empty"):
-        figures.fig_s8_actions_by_tip({})
+        training.fig_s8_actions_by_tip({})
     with pytest.raises(ValueError, match="mean_end_x_nm"):
-        figures.fig_s8_actions_by_tip({"tip1": s.drop(columns="mean_end_x_nm")})
+        training.fig_s8_actions_by_tip({"tip1": s.drop(columns="mean_end_x_nm")})
 
 
 def _scan(height_nm, seed):
@@ -173,7 +174,7 @@ def _scan(height_nm, seed):
 
 
 def test_fig_s7_shares_the_colour_scale_per_pair():
-    fig = figures.fig_s7_tip_change_scans([("tip1 → tip2", _scan(0.1, 0), _scan(0.05, 1)),
+    fig = training.fig_s7_tip_change_scans([("tip1 → tip2", _scan(0.1, 0), _scan(0.05, 1)),
                                            ("tip2 → tip3", _scan(0.08, 2), _scan(0.02, 3))])
     images = [ax.images[0] for ax in fig.axes if ax.images]
     assert len(images) == 4
@@ -181,13 +182,13 @@ def test_fig_s7_shares_the_colour_scale_per_pair():
     assert images[0].get_extent() == [-1.0, 3.0, 0.0, 4.0]
     assert fig.axes[0].get_title().startswith("tip1 → tip2: before")
     with pytest.raises(ValueError, match="label, scan_before, scan_after"):
-        figures.fig_s7_tip_change_scans([])
+        training.fig_s7_tip_change_scans([])
 
 
 def test_fig2de_means_over_seeds_and_paper_baseline():
     res = pd.DataFrame({"tip": ["tip1"] * 4 + ["tip3"] * 2, "policy": ["baseline", "baseline", "rl", "rl", "baseline", "rl"],
                         "success_rate": [0.8, 1.0, 1.0, 1.0, 0.6, 0.9], "mean_error_nm": [0.1, 0.2, 0.08, 0.1, 0.3, 0.1]})
-    fig = figures.fig2de_baseline_vs_rl(res)
+    fig = baseline.fig2de_baseline_vs_rl(res)
     axd, axe = fig.axes
     heights = [p.get_height() for p in axd.patches]
     assert heights == pytest.approx([90.0, 60.0, 100.0, 90.0])  # baseline (tip1, tip3), then rl
@@ -195,12 +196,12 @@ def test_fig2de_means_over_seeds_and_paper_baseline():
     paper = next(c for c in axd.collections if c.get_label() == "paper baseline")
     assert paper.get_offsets()[:, 1].tolist() == pytest.approx([92.0, 68.0])
     with pytest.raises(ValueError, match="mean_error_nm"):
-        figures.fig2de_baseline_vs_rl(res.drop(columns="mean_error_nm"))
+        baseline.fig2de_baseline_vs_rl(res.drop(columns="mean_error_nm"))
 
 
 def test_fig2f_tip_path_is_extended():
     t = np.array([0.6, 0.3])
-    fig = figures.fig2f_baseline_tip_path(t + 0.1 * t / np.linalg.norm(t), t)
+    fig = baseline.fig2f_baseline_tip_path(t + 0.1 * t / np.linalg.norm(t), t)
     path = next(line for line in fig.axes[0].lines if line.get_label() == "tip path")
     end = np.array([path.get_xdata()[1], path.get_ydata()[1]])
     assert np.linalg.norm(end) == pytest.approx(np.hypot(0.6, 0.3) + 0.1)
@@ -208,10 +209,10 @@ def test_fig2f_tip_path_is_extended():
 
 
 def test_fig_s10_means_and_zero_line():
-    fig = figures.fig_s10_alternative_reward([-0.1, 0.0, 0.1, np.nan], [0.2, 0.4])
+    fig = supplement.fig_s10_alternative_reward([-0.1, 0.0, 0.1, np.nan], [0.2, 0.4])
     ax = fig.axes[0]
     labels = [t.get_text() for t in ax.get_legend().get_texts()]
     assert "mean +0.000 nm (n=3)" in labels[0] and "mean +0.300 nm (n=2)" in labels[1]
     assert _vlines_at(ax) == [0.0]
     with pytest.raises(ValueError, match="overshoot_alt_nm"):
-        figures.fig_s10_alternative_reward([0.1], [np.nan])
+        supplement.fig_s10_alternative_reward([0.1], [np.nan])
