@@ -15,6 +15,7 @@ import pandas as pd
 from atomlib import analysis
 from atomlib.analysis import require_columns
 from atomlib.data.store import atomic_write, write_json
+from atomlib.traces import validate_trace
 
 PAPER_BASELINE_SUCCESS = {"tip1": 0.92, "tip2": 1.00, "tip3": 0.68}
 """The paper's baseline success per tip condition (Fig. 2d,e)."""
@@ -189,8 +190,6 @@ def fig_s3_current_traces(
     moved_threshold_nm : d above which a trace is marked "moved" (the classifier's label), nm.
     max_traces : draw at most this many (the first ones), one panel each.
     """
-    from atomlib.classifier import validate_trace
-
     trs = list(traces)
     d = np.asarray(distances_nm, dtype=float).ravel()
     if len(trs) == 0:

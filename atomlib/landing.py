@@ -29,6 +29,7 @@ import numpy as np
 from scipy.ndimage import median_filter
 
 from atomlib.lattice import A_AG111_NM
+from atomlib.traces import validate_trace
 
 __all__ = ["HopTrace", "LandingPrediction", "LandingPredictor", "LatticeRegistry", "detect_hops"]
 
@@ -63,10 +64,8 @@ def detect_hops(current_A: Any, *, window: int = 101, k_sigma: float = 6.0, floo
     Raises
     ------
     TraceError
-        The trace cannot be read (see :func:`atomlib.classifier.validate_trace`).
+        The trace cannot be read (see :func:`atomlib.traces.validate_trace`).
     """
-    from atomlib.classifier import validate_trace
-
     x = validate_trace(current_A)
     if x.mean() < 0:
         x = -x

@@ -114,7 +114,8 @@ def traces_from_log(log_df, traces_by_row: Sequence[np.ndarray | None], moved_th
     """Labelled traces from an episode log (e.g. the converted published data): every manipulation with a
     current trace and scanned positions before and after; moved when the adatom went more than
     ``moved_threshold_nm`` (the paper's 0.1 nm)."""
-    from atomlib.classifier import TraceDataset, validate_trace
+    from atomlib.classifier import TraceDataset
+    from atomlib.traces import validate_trace
 
     before = log_df[["atom_before_x_nm", "atom_before_y_nm"]].to_numpy(float)
     after = log_df[["atom_after_x_nm", "atom_after_y_nm"]].to_numpy(float)

@@ -7,23 +7,25 @@ import pytest
 import torch
 
 from atomlib.classifier import (
-    INPUT_SAMPLES,
-    MIN_TRACE_SAMPLES,
     ClassifierConfig,
     EmpiricalFormula,
     MovementClassifier,
     MovementCNN,
     TraceDataset,
-    TraceError,
     classification_metrics,
     dataset_from_arrays,
     labels_from_positions,
     simulate_labelled_traces,
+)
+from atomlib.sim.trace import synth_current_trace
+from atomlib.traces import (
+    INPUT_SAMPLES,
+    MIN_TRACE_SAMPLES,
+    TraceError,
     standardise_trace,
     trace_windows,
     validate_trace,
 )
-from atomlib.sim.trace import synth_current_trace
 
 torch.set_num_threads(1)  # 2 shared cores: the constraint
 

@@ -16,14 +16,13 @@ from atomlib.classifier import (
     EmpiricalFormula,
     MovementClassifier,
     ScanPolicy,
-    TraceError,
     simulate_labelled_traces,
-    validate_trace,
 )
 from atomlib.env import AtomManipulationEnv
 from atomlib.lattice import A_AG111_NM
 from atomlib.policies import FixedPolicy, RandomPolicy, baseline_policy, tune_fixed_policy
 from atomlib.sim.trace import synth_current_trace
+from atomlib.traces import TraceError, validate_trace
 
 torch.set_num_threads(1)
 

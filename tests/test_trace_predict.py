@@ -7,11 +7,12 @@ import math
 import numpy as np
 import pytest
 
-from atomlib.classifier import ScanPolicy, TraceError
+from atomlib.classifier import ScanPolicy
 from atomlib.env import AtomManipulationEnv
 from atomlib.landing import HopTrace, LandingPrediction, LandingPredictor, LatticeRegistry, detect_hops
 from atomlib.lattice import A_AG111_NM, Lattice
 from atomlib.sim.trace import synth_current_trace
+from atomlib.traces import TraceError
 
 THR = A_AG111_NM / math.sqrt(3)
 

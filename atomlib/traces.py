@@ -1,0 +1,140 @@
+"""Current traces of a lateral manipulation: what a trace must be to be judged, and how it is shaped for the CNN.
+
+A leaf (numpy only) shared by the movement classifier (:mod:`atomlib.classifier`), the landing predictor
+(:mod:`atomlib.landing`), the scan policy (:mod:`atomlib.scan_policy`) and the labelled datasets
+(:mod:`atomlib.classifier_data`).
+
+Bad input (empty or too short traces, NaN/inf, integer or complex dtype, wrong shape, a flat trace) raises
+:class:`TraceError`; :class:`~atomlib.scan_policy.ScanPolicy` turns it into the documented decision "scan"
+(``reason="invalid_trace"``): when the trace cannot be read, look.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "INPUT_SAMPLES",
+    "MIN_TRACE_SAMPLES",
+    "MOVED_THRESHOLD_NM",
+    "TraceError",
+    "as_trace_list",
+    "standardise_trace",
+    "trace_windows",
+    "validate_trace",
+]
+
+INPUT_SAMPLES = 2048
+"""The CNN's input length (the paper's), samples."""
+MIN_TRACE_SAMPLES = 32
+"""Shortest trace accepted, samples. Repeating fewer samples to 2048 makes a periodic signal the CNN has never
+seen; every simulated trace has ≥ 64 samples (0.064 nm of tip travel) and a real one has hundreds."""
+MOVED_THRESHOLD_NM = 0.1
+"""An adatom displaced by more than this between the scans before and after a manipulation moved, nm
+(below the 0.166 nm of one hop, above the 0.01–0.02 nm error of vision)."""
+
+
+class TraceError(ValueError):
+    """A current trace the classifier cannot judge (empty, too short, not finite, wrong dtype or shape, flat)."""
+
+
+def _from_torch(x: Any) -> Any:
+    """A torch tensor as a numpy array, anything else unchanged (a tensor exists only once torch is imported,
+    so this module need not import it)."""
+    torch = sys.modules.get("torch")
+    if torch is not None and isinstance(x, torch.Tensor):
+        return x.detach().cpu().numpy()
+    return x
+
+
+def validate_trace(trace: Any, *, min_samples: int = MIN_TRACE_SAMPLES) -> np.ndarray:
+    """Check one current trace and return it as a float64 1-D array (A).
+
+    Parameters
+    ----------
+    trace : 1-D array of floating-point current samples, A.
+    min_samples : fewest samples allowed.
+
+    Raises
+    ------
+    TraceError
+        Not a 1-D floating-point array, fewer than ``min_samples`` samples, any NaN or inf, or no variation at
+        all (a flat trace carries no information and cannot be standardised).
+    """
+    trace = _from_torch(trace)
+    try:
+        arr = np.asarray(trace)
+    except (ValueError, TypeError) as exc:  # ragged nested lists and the like
+        raise TraceError(f"current trace must be a 1-D float array (A); could not read {type(trace).__name__}: {exc}") from None
+    if arr.dtype.kind != "f":
+        raise TraceError(
+            f"current trace must have a floating-point dtype (current in A), got dtype {arr.dtype}; "
+            "convert ADC counts to amperes first"
+        )
+    if arr.ndim != 1:
+        raise TraceError(f"current trace must be 1-D (samples,), got shape {arr.shape}")
+    if arr.size < min_samples:
+        raise TraceError(f"current trace has {arr.size} samples; at least {min_samples} are needed")
+    bad = ~np.isfinite(arr)
+    if bad.any():
+        raise TraceError(
+            f"current trace has {int(bad.sum())} non-finite samples (NaN or inf), first at index {int(np.argmax(bad))}"
+        )
+    x = arr.astype(np.float64, copy=False)
+    # relative test: a constant trace has a rounding-level std of ~1e-16 of its mean, never a real noise floor
+    if not float(np.std(x)) > 1e-9 * abs(float(np.mean(x))):
+        raise TraceError(f"current trace is flat (every sample {x[0]!r} A): nothing to classify")
+    return x
+
+
+def standardise_trace(trace: Any, *, min_samples: int = MIN_TRACE_SAMPLES) -> np.ndarray:
+    """Zero mean, unit standard deviation (float32), spikes pointing up.
+
+    A trace recorded at negative bias has negative current; it is sign-flipped first so that a hop's spike is
+    a rise in |I| for either polarity.
+    """
+    x = validate_trace(trace, min_samples=min_samples)
+    if x.mean() < 0:
+        x = -x
+    return ((x - x.mean()) / x.std()).astype(np.float32)
+
+
+def trace_windows(z: np.ndarray, length: int = INPUT_SAMPLES, long_traces: str = "windows") -> np.ndarray:
+    """Fit a standardised trace to the CNN input: (n_windows, length) float32.
+
+    Shorter traces are repeated (numpy.resize) to ``length``, as in the paper. Longer ones are truncated to
+    the first ``length`` samples (``"truncate"``, the paper) or cut into ceil(n/length) evenly spaced,
+    overlapping windows that cover every sample (``"windows"``).
+    """
+    n = len(z)
+    if n <= length:
+        return np.resize(z, length)[None, :].astype(np.float32, copy=False)
+    if long_traces == "truncate":
+        return z[None, :length].astype(np.float32, copy=False)
+    if long_traces != "windows":
+        raise ValueError(f"long_traces must be 'windows' or 'truncate', got {long_traces!r}")
+    k = math.ceil(n / length)
+    starts = np.round(np.linspace(0, n - length, k)).astype(int)
+    return np.stack([z[s:s + length] for s in starts]).astype(np.float32, copy=False)
+
+
+def as_trace_list(traces: Any) -> tuple[list[Any], bool]:
+    """One trace (1-D) or a batch (sequence of 1-D traces, or a 2-D array of rows) → (list, was_single)."""
+    traces = _from_torch(traces)
+    if isinstance(traces, np.ndarray):
+        if traces.ndim == 1:
+            return [traces], True
+        if traces.ndim == 2:
+            return list(traces), False
+        raise TraceError(f"traces must be one 1-D trace or a batch (sequence or 2-D array), got shape {traces.shape}")
+    if isinstance(traces, (list, tuple)):
+        if len(traces) == 0:
+            raise TraceError("empty batch of traces (and an empty trace is not a trace either)")
+        if all(np.isscalar(t) for t in traces):
+            return [np.asarray(traces)], True  # a plain list of numbers: one trace
+        return list(traces), False
+    raise TraceError(f"traces must be a numpy array or a sequence of arrays, got {type(traces).__name__}")
