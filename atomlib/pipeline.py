@@ -57,7 +57,7 @@ def _write_atomic(path: Path, data: bytes) -> None:
 
 # -- labelled current traces on disk ------------------------------------------------------------------------
 def save_trace_dataset(ds, path: str | os.PathLike) -> Path:
-    """Write a :class:`~atomlib.classifier.TraceDataset` as one compressed ``.npz`` (atomically)."""
+    """Write a :class:`~atomlib.classifier_data.TraceDataset` as one compressed ``.npz`` (atomically)."""
     lengths = np.array([len(t) for t in ds.traces], dtype=np.int64)
     flat = np.concatenate([np.asarray(t, dtype=np.float64) for t in ds.traces]) if len(ds) else np.zeros(0)
     arrays = {"lengths": lengths, "flat": flat, "labels": np.asarray(ds.labels, dtype=bool),
@@ -75,7 +75,7 @@ def save_trace_dataset(ds, path: str | os.PathLike) -> Path:
 
 def load_trace_dataset(path: str | os.PathLike):
     """Read a file written by :func:`save_trace_dataset`; ``ValueError`` naming the file when it is not one."""
-    from atomlib.classifier import TraceDataset
+    from atomlib.classifier_data import TraceDataset
 
     p = Path(path)
     try:
@@ -114,7 +114,7 @@ def traces_from_log(log_df, traces_by_row: Sequence[np.ndarray | None], moved_th
     """Labelled traces from an episode log (e.g. the converted published data): every manipulation with a
     current trace and scanned positions before and after; moved when the adatom went more than
     ``moved_threshold_nm`` (the paper's 0.1 nm)."""
-    from atomlib.classifier import TraceDataset
+    from atomlib.classifier_data import TraceDataset
     from atomlib.traces import validate_trace
 
     before = log_df[["atom_before_x_nm", "atom_before_y_nm"]].to_numpy(float)
@@ -141,10 +141,10 @@ def ingest(out_dir: str | os.PathLike, *, published_path: str | None = "data/raw
     With the published dataset under ``published_path`` it is converted into the episode log
     (``out_dir/episodes``) and the traces with scans before and after become the labelled set; otherwise
     ``n_traces`` manipulations of a simulated "earlier experiment" over ``tips`` are (see
-    :func:`atomlib.classifier.simulate_labelled_traces`). Writes ``traces.npz`` and ``ingest.json`` (the summary
+    :func:`atomlib.classifier_data.simulate_labelled_traces`). Writes ``traces.npz`` and ``ingest.json`` (the summary
     returned, whose ``source`` says which).
     """
-    from atomlib.classifier import simulate_labelled_traces
+    from atomlib.classifier_data import simulate_labelled_traces
 
     out = _fresh_dir(out_dir)
     folder = published_folder(published_path)

@@ -46,8 +46,8 @@ def main() -> None:
         EmpiricalFormula,
         MovementClassifier,
         classification_metrics,
-        simulate_labelled_traces,
     )
+    from atomlib.classifier_data import simulate_labelled_traces
     from atomlib.sim.presets import random_tip
 
     t0 = time.perf_counter()

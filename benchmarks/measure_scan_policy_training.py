@@ -94,7 +94,7 @@ def main() -> None:
 
     t0 = time.perf_counter()
     clf, _ = load_or_pretrain(args.weights)
-    from atomlib.classifier import simulate_labelled_traces
+    from atomlib.classifier_data import simulate_labelled_traces
 
     # the classifier on fresh traces of this tip before and after its continued training during RL
     held_out = simulate_labelled_traces(1000, tips=(args.tip,), seed=4242)

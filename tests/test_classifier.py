@@ -11,8 +11,10 @@ from atomlib.classifier import (
     EmpiricalFormula,
     MovementClassifier,
     MovementCNN,
-    TraceDataset,
     classification_metrics,
+)
+from atomlib.classifier_data import (
+    TraceDataset,
     dataset_from_arrays,
     labels_from_positions,
     simulate_labelled_traces,
@@ -399,5 +401,5 @@ def test_load_or_pretrain_saves_then_loads(tmp_path, monkeypatch):
     assert note["n_traces"] == 40 and path.is_file() and len(calls) == 1
     again, note2 = C.load_or_pretrain(path)
     assert note2 == {"loaded": str(path)} and len(calls) == 1
-    tr = C.simulate_labelled_traces(3, seed=5).traces
+    tr = simulate_labelled_traces(3, seed=5).traces
     assert [clf.predict_proba(t) for t in tr] == pytest.approx([again.predict_proba(t) for t in tr])

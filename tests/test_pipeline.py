@@ -8,7 +8,7 @@ import pytest
 import yaml
 
 from atomlib import pipeline
-from atomlib.classifier import TraceDataset
+from atomlib.classifier_data import TraceDataset
 from atomlib.env import AtomManipulationEnv
 from atomlib.params import ParamsError, validate
 from atomlib.rewards import DirectionalRewardEnv, directional_term

@@ -16,8 +16,8 @@ from atomlib.classifier import (
     EmpiricalFormula,
     MovementClassifier,
     ScanPolicy,
-    simulate_labelled_traces,
 )
+from atomlib.classifier_data import simulate_labelled_traces
 from atomlib.env import AtomManipulationEnv
 from atomlib.lattice import A_AG111_NM
 from atomlib.policies import FixedPolicy, RandomPolicy, baseline_policy, tune_fixed_policy
