@@ -1,20 +1,14 @@
-"""Did the adatom move? The current-trace classifier and the scan decision (the paper's Methods).
+"""Did the adatom move? The paper's current-trace CNN (Methods), its training and its checkpoints.
 
-STM scans are the slowest part of an experiment. The paper skips the scan after a manipulation when the
-tunnelling current recorded during it says the adatom probably stayed put. Three pieces, as in the paper:
-
-* :class:`MovementClassifier` — the 1-D CNN: the trace is standardised and repeated/truncated to 2048 samples;
-  two convolutions (kernel 64, stride 2), each followed by max-pooling (kernel 4, stride 2) and dropout 0.1;
-  a fully connected layer with a sigmoid; Adam, learning rate 10⁻³, minibatch 64. Pretrained on ~10 000
-  labelled traces of an earlier experiment (simulated here by :func:`simulate_labelled_traces`, or the
-  published traces through :func:`dataset_from_arrays`), then trained on with new traces during RL
+* :class:`MovementClassifier` — the 1-D CNN (:class:`MovementCNN`): the trace is standardised and
+  repeated/truncated to 2048 samples; two convolutions (kernel 64, stride 2), each followed by max-pooling
+  (kernel 4, stride 2) and dropout 0.1; a fully connected layer with a sigmoid; Adam, learning rate 10⁻³,
+  minibatch 64. Pretrained (:func:`pretrain_classifier`) on ~10 000 labelled traces of an earlier experiment
+  (:mod:`atomlib.classifier_data`: simulated, or the published ones), then trained on with new traces during RL
   (:meth:`MovementClassifier.update`).
-* :class:`EmpiricalFormula` — movement when max dI/dτ ≥ c·σ(I), c in 2–5.
-* :class:`ScanPolicy` — scan when the CNN says moved, when the formula says moved, at random with probability
-  p (20–40 % in the paper), and when the episode ends; otherwise the state is taken as unchanged.
-  :class:`~atomlib.env.AtomManipulationEnv` takes one as ``scan_policy=``. With a landing predictor
-  (:mod:`atomlib.landing`, ``ScanPolicy(predictor=...)``) a detected move is not scanned either when the
-  predicted site is confident (issue 4; a departure from the paper, which scanned after every detected move).
+
+The empirical formula (:class:`~atomlib.traces.EmpiricalFormula`) and the trace checks live in
+:mod:`atomlib.traces`; the scan rule that uses both detectors in :mod:`atomlib.scan_policy`.
 
 Departures from the paper, each on purpose:
 
@@ -24,15 +18,10 @@ Departures from the paper, each on purpose:
   uses the same max over windows (a multiple-instance loss), so training and inference agree.
 * The network outputs a logit; the sigmoid is applied in :meth:`MovementClassifier.predict_proba` and inside
   the loss (``BCEWithLogitsLoss``), which is the same model and numerically safer.
-* The formula's derivative is the central difference (``numpy.gradient``). The one-sided difference doubles
-  the noise variance of dI/dτ, and with 1–3 % white noise it then fires on most traces without any hop at
-  c = 4 (measured in ``benchmarks/measure_classifier.py``).
 * The paper's published code used stride 4 and one channel; the channel count here is a parameter
   (:class:`ClassifierConfig`), and inference always runs in eval mode (dropout off).
 
-Bad input (empty or too short traces, NaN/inf, integer or complex dtype, wrong shape, a flat trace) raises
-:class:`TraceError` in the classifier and the formula; :class:`ScanPolicy` turns it into the documented
-decision "scan" (``reason="invalid_trace"``): when the trace cannot be read, look.
+Bad input raises :class:`~atomlib.traces.TraceError` (see :func:`~atomlib.traces.validate_trace`).
 """
 
 from __future__ import annotations
@@ -50,24 +39,18 @@ from scipy.special import expit
 from torch import nn
 
 from atomlib.classifier_data import TraceDataset, check_labels, simulate_labelled_traces
-from atomlib.landing import detect_hops
 from atomlib.traces import (
     INPUT_SAMPLES,
-    MOVED_THRESHOLD_NM,
     TraceError,
     as_trace_list,
     standardise_trace,
     trace_windows,
-    validate_trace,
 )
 
 __all__ = [
     "ClassifierConfig",
-    "EmpiricalFormula",
     "MovementCNN",
     "MovementClassifier",
-    "ScanDecision",
-    "ScanPolicy",
     "classification_metrics",
     "load_or_pretrain",
     "pretrain_classifier",
@@ -342,7 +325,7 @@ class MovementClassifier:
                     self._mem_x[j], self._mem_y[j] = w, bool(y)
 
     def fit(self, traces: Any, labels: Any | None = None, *, epochs: int | None = None) -> dict[str, Any]:
-        """Pretrain on labelled traces (a :class:`TraceDataset`, or traces and labels).
+        """Pretrain on labelled traces (a :class:`~atomlib.classifier_data.TraceDataset`, or traces and labels).
 
         Returns ``{"loss_per_epoch": [...], "n_traces": n}``. The traces also seed the memory of
         :meth:`update`.
@@ -476,284 +459,6 @@ class MovementClassifier:
         return f"MovementClassifier(channels={self.config.channels}, trained on {self.n_trained} traces)"
 
 
-# -- the empirical formula ------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class EmpiricalFormula:
-    """The paper's empirical rule: the adatom moved when max dI/dτ ≥ c·σ(I).
-
-    dI/dτ is the central difference per sample (``numpy.gradient``), σ(I) the standard deviation of the whole
-    trace. With the simulated traces it catches many traces with a few hops and few with long hop chains (a
-    long chain's spikes raise σ(I) themselves), and almost never fires without a hop at c ≥ 4; measured
-    numbers in ``benchmarks/measure_classifier.py``.
-    """
-
-    c: float = 4.0
-    """Threshold in units of the trace's standard deviation; the paper's range is 2–5."""
-
-    def __post_init__(self) -> None:
-        if not (isinstance(self.c, (int, float)) and 2.0 <= self.c <= 5.0):
-            raise ValueError(f"EmpiricalFormula.c must be in [2, 5] (the paper's range), got {self.c!r}")
-
-    def score(self, trace: Any) -> float:
-        """max dI/dτ / σ(I), dimensionless (sign-flipped for negative currents like the CNN's input)."""
-        x = validate_trace(trace)
-        if x.mean() < 0:
-            x = -x
-        return float(np.gradient(x).max() / x.std())
-
-    def predict(self, trace: Any) -> bool:
-        """Whether the formula says the adatom moved."""
-        return self.score(trace) >= self.c
-
-    __call__ = predict
-
-
-# -- the scan policy ------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class ScanDecision:
-    """Whether to scan after one manipulation, and why."""
-
-    scan: bool
-    """Take a scan (else the state is taken as unchanged)."""
-    reason: str
-    """First rule that asked for the scan: ``episode_end``, ``invalid_trace``, ``cnn``, ``formula``, ``random``;
-    ``none`` when no scan is taken."""
-    probability: float | None
-    """The CNN's P(moved), or None (no CNN, or the trace could not be read)."""
-    cnn_moved: bool | None
-    """The CNN's verdict (P ≥ threshold), or None."""
-    formula_moved: bool | None
-    """The empirical formula's verdict, or None (no formula, or unreadable trace)."""
-    random_scan: bool
-    """The random verification draw came up (whatever the other rules said)."""
-    predicted_nm: np.ndarray | None = None
-    """With a landing predictor and no scan: where the adatom is predicted to be (the env observes this), nm;
-    None when the state is taken as unchanged or a scan is taken."""
-    p_success: float | None = None
-    """The predictor's P(success) for this manipulation, or None."""
-    predicted_success: bool = False
-    """No scan, and the prediction is confident the adatom is within the success threshold: the env ends the
-    episode as a success (only with ``ScanPolicy(confirm_success=False)``)."""
-    hops: Any = None
-    """The hop spikes found (:class:`~atomlib.landing.HopTrace`), or None (no predictor / unreadable trace)."""
-
-
-class ScanPolicy:
-    """The paper's rule for when to scan after a manipulation.
-
-    Scan when the CNN says moved, when the empirical formula says moved, at random with probability
-    ``random_scan_prob``, and when the episode ends (the env passes ``episode_end=True`` on its last step, so
-    success is only ever declared from a scan). Otherwise no scan: the adatom is taken to be where it was.
-
-    Parameters
-    ----------
-    classifier : a :class:`MovementClassifier` (anything with ``predict_proba(trace) -> float`` works), or
-        None for no CNN.
-    formula : an :class:`EmpiricalFormula`, or None for no formula.
-    random_scan_prob : p of the random verification scans; the paper used 0.2–0.4. They catch the moves both
-        detectors miss and give the continued training unbiased "stayed" labels.
-    cnn_threshold : P(moved) at or above which the CNN says moved.
-    seed : seed of the policy's own generator for the random scans (one draw per decision, whatever the
-        outcome, so the stream does not depend on the classifier). A seeded env reset re-seeds it from the
-        env's seed (:meth:`reseed`), so the same env seed gives the same scans.
-    learn : continue training the classifier on the traces whose scans gave a label (``record``).
-    update_every : labelled traces collected before each :meth:`MovementClassifier.update`.
-    reuse_end_scan : let the env take the episode-end scan as the next reset's scan when nothing happened in
-        between (saves one scan per episode; only safe when nothing but the env touches the sample).
-    moved_threshold_nm : displacement between two scans above which a trace is labelled moved, nm.
-    predictor : a :class:`~atomlib.landing.LandingPredictor`, or None (the paper's rule). With one, a move
-        (CNN, formula or hop spikes) is not scanned when the predictor is ``ready`` and confident: P(success)
-        ≥ ``confidence`` (a predicted success: the env ends the episode; with ``confirm_success`` a scan
-        confirms it instead, reason ``confirm``) or ≤ 1 − ``confidence`` (the env observes the predicted site).
-        Otherwise it scans (reason ``uncertain``). The random scans and the episode-end scan stay, except that
-        a confident predicted success on the last step needs no scan. The env feeds every scanned position and
-        every scan-to-scan outcome back (:meth:`observe_position`, :meth:`record_outcome`), so the predictor
-        learns the tip's lag, scale and landing spread and the lattice registry online.
-    confidence : see ``predictor``. 0.97 (measured with ``benchmarks/measure_scans_predicted.py``, 5 seeds × 500
-        episodes per arm): a trained agent on tip1 0.53 scans per manipulation at −0.04 ± 0.48 points of true
-        success, the tuned policy 0.40 at −0.5 ± 0.2; 0.99 scanned 0.60 for the agent.
-    confirm_success : scan to confirm a predicted success instead of declaring it.
-    min_site_prob : a prediction that does not end the episode is used only when its most probable site has at
-        least this probability (the next manipulation starts from it), else a scan (``uncertain``).
-
-    With a predictor, a manipulation that shows no move while the adatom's position is a prediction (not a
-    scan) is scanned (reason ``lost_track``): the tip was aimed at the predicted site and did not catch it.
-    """
-
-    def __init__(
-        self,
-        classifier: Any | None = None,
-        *,
-        formula: EmpiricalFormula | None = EmpiricalFormula(),
-        random_scan_prob: float = 0.2,
-        cnn_threshold: float = 0.5,
-        seed: int | None = None,
-        learn: bool = False,
-        update_every: int = 64,
-        reuse_end_scan: bool = False,
-        moved_threshold_nm: float = MOVED_THRESHOLD_NM,
-        predictor: Any | None = None,
-        confidence: float = 0.97,
-        confirm_success: bool = False,
-        min_site_prob: float = 0.7,
-    ) -> None:
-        if classifier is not None and not callable(getattr(classifier, "predict_proba", None)):
-            raise TypeError(f"classifier needs a predict_proba(trace) method, got {type(classifier).__name__}")
-        if formula is not None and not callable(getattr(formula, "predict", None)):
-            raise TypeError(f"formula needs a predict(trace) method, got {type(formula).__name__}")
-        if not (isinstance(random_scan_prob, (int, float)) and 0.0 <= random_scan_prob <= 1.0):
-            raise ValueError(f"random_scan_prob must be in [0, 1] (the paper: 0.2–0.4), got {random_scan_prob!r}")
-        if not 0.0 < cnn_threshold < 1.0:
-            raise ValueError(f"cnn_threshold must be in (0, 1), got {cnn_threshold!r}")
-        if int(update_every) != update_every or update_every < 1:
-            raise ValueError(f"update_every must be a positive integer, got {update_every!r}")
-        if learn and not callable(getattr(classifier, "update", None)):
-            raise ValueError("learn=True needs a classifier with an update(traces, labels) method")
-        if not (math.isfinite(moved_threshold_nm) and moved_threshold_nm > 0):
-            raise ValueError(f"moved_threshold_nm must be > 0, got {moved_threshold_nm!r}")
-        self.classifier = classifier
-        self.formula = formula
-        self.random_scan_prob = float(random_scan_prob)
-        self.cnn_threshold = float(cnn_threshold)
-        self.rng = np.random.default_rng(seed)
-        self.learn = bool(learn)
-        self.update_every = int(update_every)
-        self.reuse_end_scan = bool(reuse_end_scan)
-        self.moved_threshold_nm = float(moved_threshold_nm)
-        if predictor is not None and not callable(getattr(predictor, "predict", None)):
-            raise TypeError(f"predictor needs a predict(hops, start, end, target, threshold) method, got {type(predictor).__name__}")
-        if not 0.5 < confidence < 1.0:
-            raise ValueError(f"confidence must be in (0.5, 1), got {confidence!r}")
-        self.predictor = predictor
-        self.confidence = float(confidence)
-        self.confirm_success = bool(confirm_success)
-        if not 0.0 <= min_site_prob <= 1.0:
-            raise ValueError(f"min_site_prob must be in [0, 1], got {min_site_prob!r}")
-        self.min_site_prob = float(min_site_prob)
-        self._on_prediction = False  # the env's adatom position comes from a prediction, not a scan
-        self.counts: dict[str, int] = {"decisions": 0, "scans": 0, "episode_end": 0, "invalid_trace": 0, "cnn": 0,
-                                       "formula": 0, "random": 0, "updates": 0, "labelled": 0, "uncertain": 0,
-                                       "confirm": 0, "predicted": 0, "predicted_success": 0, "lost_track": 0}
-        self._buf_x: list[np.ndarray] = []
-        self._buf_y: list[bool] = []
-
-    def reseed(self, seed: Any) -> None:
-        """Restart the random-scan generator (the env calls this on ``reset(seed=...)``)."""
-        self.rng = np.random.default_rng(seed)
-
-    @property
-    def predicts(self) -> bool:
-        """Whether :meth:`decide` wants the manipulation's tip path and target (a landing predictor is set)."""
-        return self.predictor is not None
-
-    def decide(self, current_A: Any, *, episode_end: bool = False, start_nm: Any = None, end_nm: Any = None,
-               target_nm: Any = None, threshold_nm: float | None = None) -> ScanDecision:
-        """Decide whether to scan after a manipulation that recorded ``current_A`` (A).
-
-        ``start_nm``/``end_nm`` (the commanded tip path), ``target_nm`` and ``threshold_nm`` (the success radius)
-        are used only with a ``predictor``; without them it cannot predict and scans after every move.
-        """
-        random_scan = bool(self.rng.random() < self.random_scan_prob)
-        prob = cnn = form = hops = None
-        invalid = False
-        try:
-            if self.classifier is not None:
-                prob = float(self.classifier.predict_proba(current_A))
-                cnn = prob >= self.cnn_threshold
-            if self.formula is not None:
-                form = bool(self.formula.predict(current_A))
-            if self.predictor is not None:
-                hops = detect_hops(current_A)
-        except TraceError:
-            invalid, prob, cnn, form, hops = True, None, None, None, None
-        moved = bool(cnn or form)
-        pred = None
-        if hops is not None and hops.indices.size:
-            moved = True  # a hop spike is a move even where CNN and formula missed it
-            if start_nm is not None and end_nm is not None and getattr(self.predictor, "ready", True):
-                pred = self.predictor.predict(hops, start_nm, end_nm, target_nm, threshold_nm)
-        p_succ = None if pred is None else pred.p_success
-        success = p_succ is not None and p_succ >= self.confidence
-        # a prediction that does not end the episode must also be sure of the site the next move starts from
-        confident = success or (p_succ is not None and p_succ <= 1.0 - self.confidence
-                                and (pred.p_site or 0.0) >= self.min_site_prob)
-        if episode_end and not (success and not self.confirm_success):
-            reason = "episode_end"
-        elif invalid:
-            reason = "invalid_trace"  # cannot read the trace: look instead of guessing "unchanged"
-        elif self.predictor is not None and moved:
-            if random_scan:
-                reason = "random"  # first: the verification scans must not depend on the prediction
-            elif not confident:
-                reason = "uncertain"
-            elif success:
-                reason = "confirm" if self.confirm_success else "predicted_success"
-            else:
-                reason = "predicted"
-        elif cnn:
-            reason = "cnn"
-        elif form:
-            reason = "formula"
-        elif random_scan:
-            reason = "random"
-        elif self.predictor is not None and self._on_prediction:
-            reason = "lost_track"  # aimed at a predicted site and nothing moved: the prediction may be wrong
-        else:
-            reason = "none"
-        scan = reason not in ("none", "predicted", "predicted_success")
-        self.counts["decisions"] += 1
-        if scan:
-            self.counts["scans"] += 1
-            self.counts[reason] += 1
-        elif reason != "none":
-            self.counts[reason] += 1
-        use = pred is not None and not scan and reason != "none"
-        if scan:
-            self._on_prediction = False
-        elif use:
-            self._on_prediction = True
-        return ScanDecision(scan, reason, prob, cnn, form, random_scan,
-                            predicted_nm=pred.position_nm.copy() if use else None, p_success=p_succ,
-                            predicted_success=bool(use and reason == "predicted_success"), hops=hops)
-
-    def observe_position(self, position_nm: Any) -> None:
-        """An adatom position found in a scan (the env calls this after every scan); feeds the predictor."""
-        self._on_prediction = False
-        if self.predictor is not None:
-            self.predictor.observe_position(position_nm)
-
-    def record_outcome(self, decision: ScanDecision, start_nm: Any, end_nm: Any, before_nm: Any,
-                       after_nm: Any) -> None:
-        """A scanned outcome of a manipulation that started from a scanned position; teaches the predictor."""
-        if self.predictor is not None and decision.hops is not None:
-            self.predictor.record(decision.hops, start_nm, end_nm, before_nm, after_nm)
-
-    def record(self, current_A: Any, moved: bool) -> dict[str, Any] | None:
-        """Keep a trace whose scans gave a label; with ``learn``, update the classifier every ``update_every``.
-
-        Returns the update's report when one ran, else None. Unreadable traces are skipped.
-        """
-        if not self.learn:
-            return None
-        try:
-            x = validate_trace(current_A)
-        except TraceError:
-            return None
-        self._buf_x.append(x.copy())
-        self._buf_y.append(bool(moved))
-        self.counts["labelled"] += 1
-        if len(self._buf_x) < self.update_every:
-            return None
-        xs, ys = self._buf_x, np.array(self._buf_y)
-        self._buf_x, self._buf_y = [], []
-        self.counts["updates"] += 1
-        return self.classifier.update(xs, ys)
-
-    def __repr__(self) -> str:
-        return (f"ScanPolicy(classifier={self.classifier!r}, formula={self.formula!r}, "
-                f"random_scan_prob={self.random_scan_prob}, learn={self.learn})")
-
-
 # -- pretraining ---------------------------------------------------------------------------------------------
 def pretrain_classifier(
     dataset: TraceDataset | None = None,
@@ -765,7 +470,7 @@ def pretrain_classifier(
     test_fraction: float = 0.1,
 ) -> tuple[MovementClassifier, dict[str, Any]]:
     """Pretrain the CNN on an earlier experiment's traces: ``dataset`` (e.g. the published ones) or, by
-    default, ``n_traces`` simulated by :func:`simulate_labelled_traces` over ``tips``.
+    default, ``n_traces`` simulated by :func:`~atomlib.classifier_data.simulate_labelled_traces` over ``tips``.
 
     Holds out ``test_fraction`` of the traces and returns the classifier with a report: training losses and
     the held-out accuracy/TPR/TNR, overall and per tip condition.

@@ -11,6 +11,7 @@ from gymnasium import spaces
 
 from atomlib.drivers.base import GroundTruth, Microscope, ScanRegion
 from atomlib.lattice import A_AG111_NM
+from atomlib.scan_policy import ScanDecision, ScanPolicyProtocol
 from atomlib.sim.presets import SpeciesPreset, get_species
 from atomlib.vision import VisionError, locate_adatom
 
@@ -79,8 +80,9 @@ class AtomManipulationEnv(gym.Env):
 
     ## Scans
 
-    Without a ``scan_policy`` the env scans after every manipulation. With one (an
-    :class:`~atomlib.classifier.ScanPolicy`, the paper's rule) it asks the policy after each manipulation,
+    Without a ``scan_policy`` the env scans after every manipulation. With one (a
+    :class:`~atomlib.scan_policy.ScanPolicyProtocol`, e.g. :class:`~atomlib.scan_policy.ScanPolicy`, the paper's
+    rule) it asks the policy after each manipulation,
     passing the recorded current trace and ``episode_end=True`` on the N-th step; when the policy says no
     scan, the adatom is taken to be where it was (observation unchanged, reward −1 + 0, never a success:
     success is only declared from a scan), unless the policy predicts its new site (below). ``info`` then carries ``scanned``, ``classifier_prob``,
@@ -89,8 +91,8 @@ class AtomManipulationEnv(gym.Env):
     training. With its ``reuse_end_scan``, an unseeded reset right after an episode that ended with a scan
     takes the adatom position from that scan instead of scanning again.
 
-    A policy with a landing predictor (``scan_policy.predicts``, :mod:`atomlib.landing`) also gets the
-    commanded tip path, the target and the success threshold, and may answer "no scan, the adatom is at this
+    The policy also gets the commanded tip path, the target and the success threshold; one with a landing
+    predictor (:mod:`atomlib.landing`) may answer "no scan, the adatom is at this
     site": the env then observes the predicted site (``info["predicted"]`` True, ``info["predicted_nm"]``, and
     the predictor's ``info["p_success"]``, None where it gave none) and, when the policy declares a predicted
     success within the threshold, ends the episode as a success without a scan. Every adatom position found in a
@@ -116,8 +118,8 @@ class AtomManipulationEnv(gym.Env):
     initial_frame_nm : centre of the first scan (where the adatom is), nm; later frames follow the adatom.
     fast : skip rendering and vision and observe the true position plus Gaussian noise (``fast_noise_nm``);
         only for sweeps on a backend that knows the truth. Off by default.
-    scan_policy : when to scan after a manipulation (:class:`~atomlib.classifier.ScanPolicy`); None (default):
-        after every one.
+    scan_policy : when to scan after a manipulation (:class:`~atomlib.scan_policy.ScanPolicyProtocol`); None
+        (default): after every one.
 
     ## Version history
 
@@ -146,7 +148,7 @@ class AtomManipulationEnv(gym.Env):
         initial_frame_nm=(0.0, 0.0),
         fast: bool = False,
         fast_noise_nm: float = 0.01,
-        scan_policy: Any | None = None,
+        scan_policy: ScanPolicyProtocol | None = None,
     ) -> None:
         super().__init__()
         self.species = get_species(species)
@@ -191,8 +193,11 @@ class AtomManipulationEnv(gym.Env):
         self._target = None
         self._frame_center = None
         self._steps = 0
-        if scan_policy is not None and not callable(getattr(scan_policy, "decide", None)):
-            raise TypeError(f"scan_policy needs a decide(current_A, episode_end=...) method, got {type(scan_policy).__name__}")
+        if scan_policy is not None and not isinstance(scan_policy, ScanPolicyProtocol):
+            raise TypeError(
+                "scan_policy must implement ScanPolicyProtocol (decide, reseed, observe_position, record_outcome, "
+                f"reuse_end_scan; ScanPolicyBase has no-op defaults for all but decide), got {type(scan_policy).__name__}"
+            )
         self.scan_policy = scan_policy
         self._fresh = False  # the current observation comes from a scan after the last manipulation (or reset)
         self._end_scanned = False  # the last episode ended with a scan that found the adatom
@@ -273,7 +278,7 @@ class AtomManipulationEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         """Scan, locate the adatom, draw a new target. ``options``: ``target_rel_nm`` fixes the target."""
         super().reset(seed=seed)
-        reuse = bool(self.scan_policy is not None and getattr(self.scan_policy, "reuse_end_scan", False)
+        reuse = bool(self.scan_policy is not None and self.scan_policy.reuse_end_scan
                      and self._end_scanned and self._atom is not None)
         self._end_scanned = False
         if seed is not None and self._owns_backend:
@@ -281,7 +286,7 @@ class AtomManipulationEnv(gym.Env):
             self.backend.restart(int(self.np_random.integers(2**63)))
             self._atom = None
             reuse = False
-        if seed is not None and callable(getattr(self.scan_policy, "reseed", None)):
+        if seed is not None and self.scan_policy is not None:
             # Same seed, same random verification scans; derived from the seed itself, so the env's own
             # stream (targets, restarts) is consumed exactly as without a scan policy.
             self.scan_policy.reseed(np.random.SeedSequence([int(seed), 0x5CA9]))
@@ -295,7 +300,7 @@ class AtomManipulationEnv(gym.Env):
             atom, n_scans = self._atom.copy(), 0
         else:
             atom, n_scans = self._observe(near, [])
-            if atom is not None and callable(getattr(self.scan_policy, "observe_position", None)):
+            if atom is not None and self.scan_policy is not None:
                 self.scan_policy.observe_position(atom)
         if atom is None:
             raise RuntimeError(
@@ -333,16 +338,15 @@ class AtomManipulationEnv(gym.Env):
         prev_achieved = self._rel(self._atom)
         manip = self.backend.lateral_manipulation(start, end, phys["bias_mV"], phys["conductance_uA_per_V"])
         self._steps += 1
-        decision = None
+        decision: ScanDecision | None = None
         if self.scan_policy is None:
             do_scan = True
         else:
-            # The N-th step ends the episode whatever the trace says: scan, so the outcome is measured.
-            ctx = {}
-            if getattr(self.scan_policy, "predicts", False):
-                # a landing predictor needs the commanded tip path and the target
-                ctx = {"start_nm": start, "end_nm": end, "target_nm": self._target, "threshold_nm": self.threshold_nm}
-            decision = self.scan_policy.decide(manip.current_A, episode_end=self._steps >= self.max_steps, **ctx)
+            # The N-th step ends the episode whatever the trace says: scan, so the outcome is measured. The tip
+            # path and the target are for a landing predictor.
+            decision = self.scan_policy.decide(manip.current_A, episode_end=self._steps >= self.max_steps,
+                                               start_nm=start, end_nm=end, target_nm=self._target,
+                                               threshold_nm=self.threshold_nm)
             do_scan = bool(decision.scan)
         before = self._atom.copy()
         predicted = False
@@ -351,16 +355,13 @@ class AtomManipulationEnv(gym.Env):
             lost = atom is None
             if not lost:
                 self._atom = atom
-                if decision is not None and callable(getattr(self.scan_policy, "observe_position", None)):
+                if decision is not None:
                     self.scan_policy.observe_position(atom)
                     if self._fresh:
-                        self.scan_policy.record_outcome(decision, start, end, before, atom)
-                if decision is not None and self._fresh and getattr(self.scan_policy, "learn", False):
-                    # A label only when the position before came from a scan too: after a skipped scan the
-                    # displacement may belong to an earlier manipulation.
-                    thr = getattr(self.scan_policy, "moved_threshold_nm", 0.1)
-                    self.scan_policy.record(manip.current_A, bool(np.linalg.norm(atom - before) > thr))
-        elif getattr(decision, "predicted_nm", None) is not None:
+                        # An outcome (and a movement label) only when the position before came from a scan
+                        # too: after a skipped scan the displacement may belong to an earlier manipulation.
+                        self.scan_policy.record_outcome(decision, manip.current_A, start, end, before, atom)
+        elif decision is not None and decision.predicted_nm is not None:
             # the policy predicted where the move left the adatom: observe the prediction
             self._atom = np.asarray(decision.predicted_nm, dtype=float).copy()
             atom, n_scans, lost, predicted = self._atom, 0, False, True
@@ -368,7 +369,7 @@ class AtomManipulationEnv(gym.Env):
             atom, n_scans, lost = before, 0, False  # the paper's rule: the state is taken as unchanged
         self._error = float(np.linalg.norm(self._atom - self._target))
         obs = self._obs()
-        declared = bool(predicted and getattr(decision, "predicted_success", False) and self._error < self.threshold_nm)
+        declared = bool(predicted and decision.predicted_success and self._error < self.threshold_nm)
         info = {
             "prev_achieved_goal": prev_achieved,
             "error_nm": self._error,
@@ -392,8 +393,7 @@ class AtomManipulationEnv(gym.Env):
             # the observation is the landing predictor's site, not a scan (is_success then rests on it)
             info["predicted"] = predicted
             info["predicted_nm"] = self._atom.copy() if predicted else None
-            p = getattr(decision, "p_success", None)
-            info["p_success"] = None if p is None else float(p)
+            info["p_success"] = None if decision.p_success is None else float(decision.p_success)
         # Through compute_reward on the observed (relative) goals, so a replayed transition gets the very same
         # float (SB3's check_env compares them exactly; absolute and relative coordinates differ by rounding).
         reward = -2.0 if lost else float(self.compute_reward(obs["achieved_goal"], obs["desired_goal"], info))

@@ -1,4 +1,4 @@
-"""Where did the adatom go? Predicting its landing site from the current trace (issue 4).
+"""Where did the adatom go? Predicting its landing site from the current trace.
 
 The paper's scan rule scans after every manipulation that moved the adatom, which for a good policy is nearly
 all of them. But a move is not an unknown: the tip path is commanded, each hop leaves a spike in the current
@@ -15,7 +15,7 @@ only what a real microscope gives (the trace, the commanded path, the positions 
   its width fitted by maximum likelihood to the scanned landings), giving the predicted site and
   P(success) = P(|site − target| < threshold − margin).
 
-:class:`~atomlib.classifier.ScanPolicy` takes a predictor (``predictor=``) and then skips the scan after a
+:class:`~atomlib.scan_policy.ScanPolicy` takes a predictor (``predictor=``) and then skips the scan after a
 move whose prediction is confident either way. Nothing here reads the simulator's hidden state.
 """
 

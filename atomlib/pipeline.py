@@ -227,7 +227,7 @@ def train_continued(out_dir: str | os.PathLike, *, tip_schedule: str, episodes: 
 
     The run (episode log, checkpoint) is in ``out_dir/run``; after each constant-tip stretch the agent is saved
     as ``out_dir/agent_<tip>.pt`` (the "continued RL" agent of Fig. 2d–f for that tip). With
-    ``classifier_path`` the env scans by the paper's rule (:class:`~atomlib.classifier.ScanPolicy` with the
+    ``classifier_path`` the env scans by the paper's rule (:class:`~atomlib.scan_policy.ScanPolicy` with the
     pretrained CNN, the empirical formula and random scans), otherwise after every manipulation.
     Returns a summary with the rolling-100 success and error at the end of each stretch.
     """
@@ -241,7 +241,8 @@ def train_continued(out_dir: str | os.PathLike, *, tip_schedule: str, episodes: 
     segs = _segments(schedule, int(episodes), first)
     scan_policy = None
     if classifier_path is not None:
-        from atomlib.classifier import MovementClassifier, ScanPolicy
+        from atomlib.classifier import MovementClassifier
+        from atomlib.scan_policy import ScanPolicy
 
         scan_policy = ScanPolicy(MovementClassifier.load(classifier_path), random_scan_prob=random_scan_prob,
                                  seed=seed, learn=True)

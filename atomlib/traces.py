@@ -1,8 +1,9 @@
-"""Current traces of a lateral manipulation: what a trace must be to be judged, and how it is shaped for the CNN.
+"""Current traces of a lateral manipulation: what a trace must be to be judged, how it is shaped for the CNN,
+and the paper's empirical movement formula.
 
-A leaf (numpy only) shared by the movement classifier (:mod:`atomlib.classifier`), the landing predictor
-(:mod:`atomlib.landing`), the scan policy (:mod:`atomlib.scan_policy`) and the labelled datasets
-(:mod:`atomlib.classifier_data`).
+A leaf (numpy only, so that the env and the scan policy need not import torch) shared by the movement
+classifier (:mod:`atomlib.classifier`), the landing predictor (:mod:`atomlib.landing`), the scan policy
+(:mod:`atomlib.scan_policy`) and the labelled datasets (:mod:`atomlib.classifier_data`).
 
 Bad input (empty or too short traces, NaN/inf, integer or complex dtype, wrong shape, a flat trace) raises
 :class:`TraceError`; :class:`~atomlib.scan_policy.ScanPolicy` turns it into the documented decision "scan"
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 import math
 import sys
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -21,6 +23,7 @@ __all__ = [
     "INPUT_SAMPLES",
     "MIN_TRACE_SAMPLES",
     "MOVED_THRESHOLD_NM",
+    "EmpiricalFormula",
     "TraceError",
     "as_trace_list",
     "standardise_trace",
@@ -138,3 +141,36 @@ def as_trace_list(traces: Any) -> tuple[list[Any], bool]:
             return [np.asarray(traces)], True  # a plain list of numbers: one trace
         return list(traces), False
     raise TraceError(f"traces must be a numpy array or a sequence of arrays, got {type(traces).__name__}")
+
+
+# -- the empirical formula ------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class EmpiricalFormula:
+    """The paper's empirical rule: the adatom moved when max dI/dτ ≥ c·σ(I).
+
+    dI/dτ is the central difference per sample (``numpy.gradient``), σ(I) the standard deviation of the
+    whole trace. A departure from the paper on purpose: the one-sided difference doubles the noise variance of
+    dI/dτ, and with 1–3 % white noise it then fires on most traces without any hop at c = 4. It catches many
+    traces with a few hops and few with long hop chains (their spikes raise σ(I) themselves); measured in
+    ``benchmarks/measure_classifier.py``.
+    """
+
+    c: float = 4.0
+    """Threshold in units of the trace's standard deviation; the paper's range is 2–5."""
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.c, (int, float)) and 2.0 <= self.c <= 5.0):
+            raise ValueError(f"EmpiricalFormula.c must be in [2, 5] (the paper's range), got {self.c!r}")
+
+    def score(self, trace: Any) -> float:
+        """max dI/dτ / σ(I), dimensionless (sign-flipped for negative currents like the CNN's input)."""
+        x = validate_trace(trace)
+        if x.mean() < 0:
+            x = -x
+        return float(np.gradient(x).max() / x.std())
+
+    def predict(self, trace: Any) -> bool:
+        """Whether the formula says the adatom moved."""
+        return self.score(trace) >= self.c
+
+    __call__ = predict

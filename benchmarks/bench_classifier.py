@@ -46,8 +46,10 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
-    from atomlib.classifier import ClassifierConfig, EmpiricalFormula, MovementClassifier, ScanPolicy
+    from atomlib.classifier import ClassifierConfig, MovementClassifier
+    from atomlib.scan_policy import ScanPolicy
     from atomlib.sim.trace import synth_current_trace
+    from atomlib.traces import EmpiricalFormula
 
     clf = MovementClassifier(ClassifierConfig(channels=args.channels), seed=0)
     rng = np.random.default_rng(0)

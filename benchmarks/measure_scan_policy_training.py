@@ -89,8 +89,10 @@ def main() -> None:
     torch.set_num_threads(1)
     from atomlib.agent.sac import SACConfig
     from atomlib.agent.train import Trainer
-    from atomlib.classifier import EmpiricalFormula, ScanPolicy, load_or_pretrain
+    from atomlib.classifier import load_or_pretrain
     from atomlib.env import AtomManipulationEnv
+    from atomlib.scan_policy import ScanPolicy
+    from atomlib.traces import EmpiricalFormula
 
     t0 = time.perf_counter()
     clf, _ = load_or_pretrain(args.weights)

@@ -100,10 +100,12 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
-    from atomlib.classifier import EmpiricalFormula, ScanPolicy, load_or_pretrain
+    from atomlib.classifier import load_or_pretrain
     from atomlib.env import AtomManipulationEnv
     from atomlib.landing import LandingPredictor
     from atomlib.policies import tune_fixed_policy
+    from atomlib.scan_policy import ScanPolicy
+    from atomlib.traces import EmpiricalFormula
 
     t0 = time.perf_counter()
     clf, _ = load_or_pretrain(args.weights, n_traces=args.n_train)

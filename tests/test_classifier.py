@@ -8,7 +8,6 @@ import torch
 
 from atomlib.classifier import (
     ClassifierConfig,
-    EmpiricalFormula,
     MovementClassifier,
     MovementCNN,
     classification_metrics,
@@ -23,13 +22,14 @@ from atomlib.sim.trace import synth_current_trace
 from atomlib.traces import (
     INPUT_SAMPLES,
     MIN_TRACE_SAMPLES,
+    EmpiricalFormula,
     TraceError,
     standardise_trace,
     trace_windows,
     validate_trace,
 )
 
-torch.set_num_threads(1)  # 2 shared cores: the constraint
+torch.set_num_threads(1)  # a test machine of 2 shared cores
 
 SMALL = ClassifierConfig(channels=4, epochs=3)
 

@@ -1,4 +1,4 @@
-"""Tests of the scan policy (atomlib.classifier.ScanPolicy) and of the env's use of it (issue 4)."""
+"""Tests of the scan policy (atomlib.scan_policy) and of the env's use of it."""
 
 from __future__ import annotations
 
@@ -13,16 +13,15 @@ import torch
 import atomlib  # noqa: F401  (registers the env)
 from atomlib.classifier import (
     ClassifierConfig,
-    EmpiricalFormula,
     MovementClassifier,
-    ScanPolicy,
 )
 from atomlib.classifier_data import simulate_labelled_traces
 from atomlib.env import AtomManipulationEnv
 from atomlib.lattice import A_AG111_NM
 from atomlib.policies import FixedPolicy, RandomPolicy, baseline_policy, tune_fixed_policy
+from atomlib.scan_policy import ScanDecision, ScanPolicy, ScanPolicyBase, ScanPolicyProtocol
 from atomlib.sim.trace import synth_current_trace
-from atomlib.traces import TraceError, validate_trace
+from atomlib.traces import EmpiricalFormula, TraceError, validate_trace
 
 torch.set_num_threads(1)
 
@@ -112,6 +111,34 @@ def test_bad_policy_arguments_raise():
         ScanPolicy(FixedProb(0.5), learn=True, update_every=0)
     with pytest.raises(TypeError, match="decide"):
         AtomManipulationEnv(tip="tip1", sim_seed=0, scan_policy=object())
+
+
+def test_the_env_drives_any_scan_policy_protocol_and_refuses_other_objects():
+    class EveryOther(ScanPolicyBase):
+        """Decides only; the base class's no-op defaults cover the rest of the protocol."""
+
+        def __init__(self):
+            self.n = 0
+
+        def decide(self, current_A, *, episode_end=False, **path):
+            self.n += 1
+            scan = episode_end or self.n % 2 == 0
+            return ScanDecision(scan, "every_other" if scan else "none", None, None, None, False)
+
+    assert isinstance(never_scan(), ScanPolicyProtocol) and isinstance(EveryOther(), ScanPolicyProtocol)
+    env = AtomManipulationEnv(tip="tip1", sim_seed=2, scan_policy=EveryOther())
+    env.reset(seed=2)
+    scanned = [env.step(np.zeros(6, np.float32))[4]["scanned"] for _ in range(4)]
+    assert scanned == [False, True, False, True]
+
+    class DecideOnly:
+        def decide(self, current_A, **kw):
+            return ScanDecision(True, "always", None, None, None, False)
+
+    with pytest.raises(TypeError, match="ScanPolicyProtocol"):
+        AtomManipulationEnv(tip="tip1", sim_seed=0, scan_policy=DecideOnly())
+    with pytest.raises(NotImplementedError, match="decide"):
+        ScanPolicyBase().decide(np.zeros(64))
 
 
 # -- the env with a scan policy -------------------------------------------------------------------------------
@@ -277,7 +304,7 @@ def small_classifier():
 
 @pytest.fixture(scope="module")
 def pretrained():
-    """The issue's classifier at a test-sized budget: 4 000 simulated traces of tip1–3."""
+    """The classifier at a test-sized budget: 4 000 simulated traces of tip1–3."""
     clf = MovementClassifier(ClassifierConfig(channels=8, epochs=6), seed=0)
     clf.fit(simulate_labelled_traces(4000, tips=("tip1", "tip2", "tip3"), seed=0))
     return clf

@@ -1,4 +1,4 @@
-"""Tests of the landing predictor (atomlib.landing) and of the scan policy / env using it (issue 4)."""
+"""Tests of the landing predictor (atomlib.landing) and of the scan policy / env using it."""
 
 from __future__ import annotations
 
@@ -7,10 +7,10 @@ import math
 import numpy as np
 import pytest
 
-from atomlib.classifier import ScanPolicy
 from atomlib.env import AtomManipulationEnv
 from atomlib.landing import HopTrace, LandingPrediction, LandingPredictor, LatticeRegistry, detect_hops
 from atomlib.lattice import A_AG111_NM, Lattice
+from atomlib.scan_policy import ScanDecision, ScanPolicy
 from atomlib.sim.trace import synth_current_trace
 from atomlib.traces import TraceError
 
@@ -245,8 +245,6 @@ class ScriptedPolicy(ScanPolicy):
         self.calls: list[dict] = []
 
     def decide(self, current_A, *, episode_end=False, **ctx):
-        from atomlib.classifier import ScanDecision
-
         self.calls.append(ctx)
         kind, pos = self.script.pop(0)
         if kind == "scan":
