@@ -41,14 +41,10 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
-    from atomlib.classifier import (
-        ClassifierConfig,
-        EmpiricalFormula,
-        MovementClassifier,
-        classification_metrics,
-    )
+    from atomlib.classifier import ClassifierConfig, MovementClassifier, classification_metrics
     from atomlib.classifier_data import simulate_labelled_traces
     from atomlib.sim.presets import random_tip
+    from atomlib.traces import EmpiricalFormula
 
     t0 = time.perf_counter()
     train = simulate_labelled_traces(args.n_train, tips=("tip1", "tip2", "tip3"), seed=args.seed)
