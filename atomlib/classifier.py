@@ -39,6 +39,7 @@ from scipy.special import expit
 from torch import nn
 
 from atomlib.classifier_data import TraceDataset, check_labels, simulate_labelled_traces
+from atomlib.data.store import atomic_write
 from atomlib.traces import (
     INPUT_SAMPLES,
     TraceError,
@@ -369,12 +370,12 @@ class MovementClassifier:
     def save(self, path: str | os.PathLike, *, include_memory: bool = True) -> Path:
         """Write config, weights, optimizer state and (by default) the replay memory to ``path``.
 
-        A torch file without pickled code, written to a temp file and renamed. The memory (float16, ~4 MB for
-        1024 traces) lets a loaded classifier continue training without forgetting its pretraining.
+        A torch file without pickled code, written atomically (:func:`~atomlib.data.store.atomic_write`). The
+        memory (float16, ~4 MB for 1024 traces) lets a loaded classifier continue training without forgetting its
+        pretraining.
         """
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.tmp")
         blob: dict[str, Any] = {"format": _FORMAT, "version": _FORMAT_VERSION, "config": asdict(self.config),
                                 "state_dict": self.model.state_dict(), "n_trained": self.n_trained,
                                 "n_updates": self.n_updates,
@@ -388,8 +389,7 @@ class MovementClassifier:
                 "labels": torch.tensor(self._mem_y),
                 "seen": self._mem_seen,
             }
-        torch.save(blob, tmp)
-        os.replace(tmp, path)
+        atomic_write(path, lambda f: torch.save(blob, f), durable=False)
         return path
 
     @staticmethod

@@ -330,6 +330,22 @@ def test_save_load_round_trip(trained, tmp_path):
     same = MovementClassifier(clf.config, seed=9)
     same.load_weights(path)
     np.testing.assert_allclose(same.predict_proba(test.traces[:5]), clf.predict_proba(test.traces[:5]), atol=1e-6)
+    assert sorted(p.name for p in path.parent.iterdir()) == ["clf.pt"]  # no temporary file left behind
+
+
+def test_a_failed_save_keeps_the_previous_file(trained, tmp_path, monkeypatch):
+    clf, _ = trained
+    path = clf.save(tmp_path / "clf.pt")
+    before = path.read_bytes()
+
+    def broken(obj, f):
+        f.write(b"half a file")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", broken)
+    with pytest.raises(OSError, match="disk full"):
+        clf.save(path)
+    assert path.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["clf.pt"]
 
 
 def test_load_mismatch_and_garbage_raise(trained, tmp_path):
