@@ -91,8 +91,8 @@ class ClassifierConfig:
     learning_rate: float = 1e-3
     """Adam learning rate of pretraining (the paper's)."""
     update_learning_rate: float = 1e-4
-    """Adam learning rate of continued training. A converged network fine-tuned at 1e-3 on an RL run's skewed
-    labelled traces loses ~2 points of held-out TPR; 1e-4 keeps it (measured with the saved pretraining)."""
+    """Adam learning rate of continued training, a tenth of pretraining's so that fine-tuning on an RL run's
+    skewed labelled traces keeps the held-out TPR (``benchmarks/measure_scan_policy_training.py`` reports it)."""
     batch_size: int = 64
     """Minibatch size, traces."""
     epochs: int = 8

@@ -392,7 +392,7 @@ def test_checkpoint_keeps_memory_and_optimizer_for_continued_training(trained, t
     back = MovementClassifier.load(path)
     assert len(back._mem_x) == len(clf._mem_x) > 0 and back._mem_y == clf._mem_y
     np.testing.assert_allclose(back._mem_x[0], clf._mem_x[0], atol=2e-3)  # stored as float16
-    step = lambda o: [int(s["step"]) for s in o.state_dict()["state"].values()]  # noqa: E731
+    step = lambda o: [int(s["step"]) for s in o.state_dict()["state"].values()]
     assert step(back.optimizer) == step(clf.optimizer) and step(clf.optimizer)[0] > 0
     rep = back.update(test.traces[:20], test.labels[:20])
     assert rep["n_replayed"] == 60  # replay_ratio × new, from the restored memory
