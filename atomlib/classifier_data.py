@@ -19,11 +19,17 @@ from atomlib.sim.microscope import SimulatedMicroscope
 from atomlib.sim.presets import get_species
 from atomlib.traces import MOVED_THRESHOLD_NM, TraceError, validate_trace
 
-__all__ = ["TraceDataset", "check_labels", "dataset_from_arrays", "labels_from_positions", "simulate_labelled_traces"]
+__all__ = [
+    "TraceDataset",
+    "check_labels",
+    "dataset_from_arrays",
+    "labels_from_positions",
+    "simulate_labelled_traces",
+]
 
 
 def check_labels(labels: Any, n: int) -> np.ndarray:
-    """``n`` moved labels (booleans or 0/1, 1 = moved) as a boolean array; ``ValueError`` naming what is wrong."""
+    """``n`` moved labels (booleans or 0/1, 1 = moved) as a boolean array; ValueError naming what is wrong."""
     y = np.asarray(labels)
     if y.shape != (n,):
         raise ValueError(f"need one label per trace: {n} traces, labels of shape {y.shape}")

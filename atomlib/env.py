@@ -195,8 +195,9 @@ class AtomManipulationEnv(gym.Env):
         self._steps = 0
         if scan_policy is not None and not isinstance(scan_policy, ScanPolicyProtocol):
             raise TypeError(
-                "scan_policy must implement ScanPolicyProtocol (decide, reseed, observe_position, record_outcome, "
-                f"reuse_end_scan; ScanPolicyBase has no-op defaults for all but decide), got {type(scan_policy).__name__}"
+                "scan_policy must implement ScanPolicyProtocol (decide, reseed, observe_position, "
+                "record_outcome, reuse_end_scan; ScanPolicyBase has no-op defaults for all but decide), "
+                f"got {type(scan_policy).__name__}"
             )
         self.scan_policy = scan_policy
         self._fresh = False  # the current observation comes from a scan after the last manipulation (or reset)
@@ -342,8 +343,8 @@ class AtomManipulationEnv(gym.Env):
         if self.scan_policy is None:
             do_scan = True
         else:
-            # The N-th step ends the episode whatever the trace says: scan, so the outcome is measured. The tip
-            # path and the target are for a landing predictor.
+            # The N-th step ends the episode whatever the trace says: scan, so the outcome is measured.
+            # The tip path and the target are for a landing predictor.
             decision = self.scan_policy.decide(manip.current_A, episode_end=self._steps >= self.max_steps,
                                                start_nm=start, end_nm=end, target_nm=self._target,
                                                threshold_nm=self.threshold_nm)

@@ -92,7 +92,7 @@ class ScanPolicyProtocol(Protocol):
 
 
 class ScanPolicyBase:
-    """No-op defaults for every :class:`ScanPolicyProtocol` member but :meth:`decide`: subclass and write that."""
+    """No-op defaults for every :class:`ScanPolicyProtocol` member but :meth:`decide` (subclass, write that)."""
 
     reuse_end_scan: bool = False
 
@@ -120,8 +120,8 @@ class ScanPolicy(ScanPolicyBase):
 
     Parameters
     ----------
-    classifier : a :class:`~atomlib.classifier.MovementClassifier` (anything with ``predict_proba(trace) -> float`` works), or
-        None for no CNN.
+    classifier : a :class:`~atomlib.classifier.MovementClassifier` (anything with
+        ``predict_proba(trace) -> float`` works), or None for no CNN.
     formula : an :class:`~atomlib.traces.EmpiricalFormula`, or None for no formula.
     random_scan_prob : p of the random verification scans; the paper used 0.2–0.4. They catch the moves both
         detectors miss and give the continued training unbiased "stayed" labels.
@@ -129,8 +129,10 @@ class ScanPolicy(ScanPolicyBase):
     seed : seed of the policy's own generator for the random scans (one draw per decision, whatever the
         outcome, so the stream does not depend on the classifier). A seeded env reset re-seeds it from the
         env's seed (:meth:`reseed`), so the same env seed gives the same scans.
-    learn : continue training the classifier on the traces whose scans gave a label (``record``).
-    update_every : labelled traces collected before each :meth:`~atomlib.classifier.MovementClassifier.update`.
+    learn : continue training the classifier on the traces whose scans gave a label (:meth:`record_outcome`
+        labels them, :meth:`record` keeps them).
+    update_every : labelled traces collected before each classifier update
+        (:meth:`~atomlib.classifier.MovementClassifier.update`).
     reuse_end_scan : let the env take the episode-end scan as the next reset's scan when nothing happened in
         between (saves one scan per episode; only safe when nothing but the env touches the sample).
     moved_threshold_nm : displacement between two scans above which a trace is labelled moved, nm.
@@ -288,8 +290,8 @@ class ScanPolicy(ScanPolicyBase):
         if self.predictor is not None:
             self.predictor.observe_position(position_nm)
 
-    def record_outcome(self, decision: ScanDecision, current_A: Any, start_nm: Any, end_nm: Any, before_nm: Any,
-                       after_nm: Any) -> None:
+    def record_outcome(self, decision: ScanDecision, current_A: Any, start_nm: Any, end_nm: Any,
+                       before_nm: Any, after_nm: Any) -> None:
         """A scanned outcome of a manipulation that started from a scanned position: teaches the predictor, and
         labels the trace (moved: the scans differ by more than ``moved_threshold_nm``) for :meth:`record`."""
         if self.predictor is not None and decision.hops is not None:

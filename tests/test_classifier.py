@@ -1,4 +1,4 @@
-"""Tests of atomlib.classifier: the paper's current-trace CNN, the empirical formula, data, checkpoints, bad input."""
+"""Tests of atomlib.classifier, atomlib.classifier_data and atomlib.traces: the CNN, the empirical formula, data, checkpoints, bad input."""
 
 from __future__ import annotations
 
