@@ -11,7 +11,7 @@ stages:
     - notebooks/01_ingest.ipynb
     - data/raw
     - atomlib/__init__.py
-    - atomlib/classifier.py
+    - atomlib/classifier_data.py
     - atomlib/data
     - atomlib/env.py
     - atomlib/figures/__init__.py
@@ -27,6 +27,7 @@ stages:
     - atomlib/pipeline/outputs.py
     - atomlib/render.py
     - atomlib/rewards.py
+    - atomlib/scan_policy.py
     - atomlib/sim/__init__.py
     - atomlib/sim/microscope.py
     - atomlib/sim/physics.py
@@ -35,6 +36,7 @@ stages:
     - atomlib/sim/trace.py
     - atomlib/stage.py
     - atomlib/subpixel.py
+    - atomlib/traces.py
     - atomlib/vision.py
     params:
     - base
@@ -57,6 +59,7 @@ stages:
     - data/ingest
     - atomlib/__init__.py
     - atomlib/classifier.py
+    - atomlib/classifier_data.py
     - atomlib/data
     - atomlib/env.py
     - atomlib/figures/__init__.py
@@ -71,6 +74,7 @@ stages:
     - atomlib/pipeline/outputs.py
     - atomlib/render.py
     - atomlib/rewards.py
+    - atomlib/scan_policy.py
     - atomlib/sim/__init__.py
     - atomlib/sim/microscope.py
     - atomlib/sim/physics.py
@@ -79,6 +83,7 @@ stages:
     - atomlib/sim/trace.py
     - atomlib/stage.py
     - atomlib/subpixel.py
+    - atomlib/traces.py
     - atomlib/vision.py
     params:
     - base
@@ -109,6 +114,7 @@ stages:
     - atomlib/agent/train.py
     - atomlib/analysis.py
     - atomlib/classifier.py
+    - atomlib/classifier_data.py
     - atomlib/data
     - atomlib/env.py
     - atomlib/figures/__init__.py
@@ -124,6 +130,7 @@ stages:
     - atomlib/policies.py
     - atomlib/render.py
     - atomlib/rewards.py
+    - atomlib/scan_policy.py
     - atomlib/sim/__init__.py
     - atomlib/sim/microscope.py
     - atomlib/sim/physics.py
@@ -132,6 +139,7 @@ stages:
     - atomlib/sim/trace.py
     - atomlib/stage.py
     - atomlib/subpixel.py
+    - atomlib/traces.py
     - atomlib/vision.py
     params:
     - base
@@ -179,6 +187,7 @@ stages:
     - atomlib/agent/train.py
     - atomlib/analysis.py
     - atomlib/classifier.py
+    - atomlib/classifier_data.py
     - atomlib/data/__init__.py
     - atomlib/data/schema.py
     - atomlib/data/store.py
@@ -196,6 +205,7 @@ stages:
     - atomlib/policies.py
     - atomlib/render.py
     - atomlib/rewards.py
+    - atomlib/scan_policy.py
     - atomlib/sim/__init__.py
     - atomlib/sim/microscope.py
     - atomlib/sim/physics.py
@@ -204,6 +214,7 @@ stages:
     - atomlib/sim/trace.py
     - atomlib/stage.py
     - atomlib/subpixel.py
+    - atomlib/traces.py
     - atomlib/vision.py
     params:
     - base
@@ -233,7 +244,7 @@ stages:
     - atomlib/agent/replay.py
     - atomlib/agent/sac.py
     - atomlib/agent/train.py
-    - atomlib/classifier.py
+    - atomlib/classifier_data.py
     - atomlib/data
     - atomlib/env.py
     - atomlib/figures/__init__.py
@@ -251,6 +262,7 @@ stages:
     - atomlib/policies.py
     - atomlib/render.py
     - atomlib/rewards.py
+    - atomlib/scan_policy.py
     - atomlib/sim/__init__.py
     - atomlib/sim/microscope.py
     - atomlib/sim/physics.py
@@ -259,6 +271,7 @@ stages:
     - atomlib/sim/trace.py
     - atomlib/stage.py
     - atomlib/subpixel.py
+    - atomlib/traces.py
     - atomlib/vision.py
     params:
     - base
@@ -294,12 +307,14 @@ stages:
     - atomlib/figures/scan_image.py
     - atomlib/figures/style.py
     - atomlib/instrument.py
+    - atomlib/landing.py
     - atomlib/lattice.py
     - atomlib/params.py
     - atomlib/planning
     - atomlib/policies.py
     - atomlib/render.py
     - atomlib/rewards.py
+    - atomlib/scan_policy.py
     - atomlib/sim/__init__.py
     - atomlib/sim/microscope.py
     - atomlib/sim/physics.py
@@ -308,6 +323,7 @@ stages:
     - atomlib/sim/trace.py
     - atomlib/stage.py
     - atomlib/subpixel.py
+    - atomlib/traces.py
     - atomlib/vision.py
     params:
     - base
@@ -338,6 +354,7 @@ stages:
     - atomlib/agent/train.py
     - atomlib/analysis.py
     - atomlib/classifier.py
+    - atomlib/classifier_data.py
     - atomlib/data/__init__.py
     - atomlib/data/schema.py
     - atomlib/data/store.py
@@ -357,6 +374,7 @@ stages:
     - atomlib/policies.py
     - atomlib/render.py
     - atomlib/rewards.py
+    - atomlib/scan_policy.py
     - atomlib/sim/__init__.py
     - atomlib/sim/microscope.py
     - atomlib/sim/physics.py
@@ -365,6 +383,7 @@ stages:
     - atomlib/sim/trace.py
     - atomlib/stage.py
     - atomlib/subpixel.py
+    - atomlib/traces.py
     - atomlib/vision.py
     params:
     - base

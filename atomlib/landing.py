@@ -1,4 +1,4 @@
-"""Where did the adatom go? Predicting its landing site from the current trace (issue 4).
+"""Where did the adatom go? Predicting its landing site from the current trace.
 
 The paper's scan rule scans after every manipulation that moved the adatom, which for a good policy is nearly
 all of them. But a move is not an unknown: the tip path is commanded, each hop leaves a spike in the current
@@ -15,7 +15,7 @@ only what a real microscope gives (the trace, the commanded path, the positions 
   its width fitted by maximum likelihood to the scanned landings), giving the predicted site and
   P(success) = P(|site − target| < threshold − margin).
 
-:class:`~atomlib.classifier.ScanPolicy` takes a predictor (``predictor=``) and then skips the scan after a
+:class:`~atomlib.scan_policy.ScanPolicy` takes a predictor (``predictor=``) and then skips the scan after a
 move whose prediction is confident either way. Nothing here reads the simulator's hidden state.
 """
 
@@ -29,6 +29,7 @@ import numpy as np
 from scipy.ndimage import median_filter
 
 from atomlib.lattice import A_AG111_NM
+from atomlib.traces import validate_trace
 
 __all__ = ["HopTrace", "LandingPrediction", "LandingPredictor", "LatticeRegistry", "detect_hops"]
 
@@ -63,10 +64,8 @@ def detect_hops(current_A: Any, *, window: int = 101, k_sigma: float = 6.0, floo
     Raises
     ------
     TraceError
-        The trace cannot be read (see :func:`atomlib.classifier.validate_trace`).
+        The trace cannot be read (see :func:`atomlib.traces.validate_trace`).
     """
-    from atomlib.classifier import validate_trace
-
     x = validate_trace(current_A)
     if x.mean() < 0:
         x = -x

@@ -1,4 +1,4 @@
-"""Tests of atomlib.classifier: the paper's current-trace CNN, the empirical formula, data, checkpoints, bad input."""
+"""Tests of atomlib.classifier and atomlib.classifier_data: the CNN, labelled data, checkpoints, bad input."""
 
 from __future__ import annotations
 
@@ -7,25 +7,27 @@ import pytest
 import torch
 
 from atomlib.classifier import (
-    INPUT_SAMPLES,
-    MIN_TRACE_SAMPLES,
     ClassifierConfig,
-    EmpiricalFormula,
     MovementClassifier,
     MovementCNN,
-    TraceDataset,
-    TraceError,
     classification_metrics,
+)
+from atomlib.classifier_data import (
+    TraceDataset,
     dataset_from_arrays,
     labels_from_positions,
     simulate_labelled_traces,
-    standardise_trace,
-    trace_windows,
-    validate_trace,
 )
 from atomlib.sim.trace import synth_current_trace
+from atomlib.traces import (
+    INPUT_SAMPLES,
+    MIN_TRACE_SAMPLES,
+    EmpiricalFormula,
+    TraceError,
+    standardise_trace,
+)
 
-torch.set_num_threads(1)  # 2 shared cores: the issue's constraint
+torch.set_num_threads(1)  # a test machine of 2 shared cores
 
 SMALL = ClassifierConfig(channels=4, epochs=3)
 
@@ -89,23 +91,6 @@ def test_bad_config_raises(bad):
 
 
 # -- preprocessing --------------------------------------------------------------------------------------------
-def test_standardised_then_repeated_or_cut():
-    tr = _trace(700, hops=[0.5])
-    z = standardise_trace(tr)
-    assert z.dtype == np.float32 and abs(z.mean()) < 1e-5 and abs(z.std() - 1) < 1e-4
-    w = trace_windows(z)
-    assert w.shape == (1, INPUT_SAMPLES)
-    np.testing.assert_array_equal(w[0, :700], z)
-    np.testing.assert_array_equal(w[0, 700:1400], z)  # repeated, as in the paper
-    long = standardise_trace(_trace(3000))
-    assert trace_windows(long, long_traces="truncate").shape == (1, INPUT_SAMPLES)
-    np.testing.assert_array_equal(trace_windows(long, long_traces="truncate")[0], long[:INPUT_SAMPLES])
-    ws = trace_windows(long)
-    assert ws.shape == (2, INPUT_SAMPLES)
-    np.testing.assert_array_equal(ws[0], long[:INPUT_SAMPLES])
-    np.testing.assert_array_equal(ws[-1], long[-INPUT_SAMPLES:])  # the windows cover the end of the path
-
-
 def test_negative_bias_trace_is_classified_like_its_mirror(trained):
     clf, _ = trained
     tr = _trace(1500, hops=[0.4], seed=5)
@@ -191,31 +176,6 @@ def test_update_continues_training_and_learns_a_new_shape():
     assert after > before + 0.2 and after >= 0.85, (before, after)
 
 
-# -- the empirical formula ------------------------------------------------------------------------------------
-def test_formula_flags_a_spike_and_not_noise():
-    f = EmpiricalFormula(4.0)
-    assert sum(f.predict(_trace(1500, seed=s)) for s in range(50)) <= 1
-    # a clean, tall single spike is caught
-    tr = _trace(1500, seed=1)
-    tr[700:706] += tr.mean() * np.array([0.0, 0.8, 0.6, 0.4, 0.2, 0.1])
-    assert f(tr) and f.score(tr) >= 4.0
-
-
-def test_formula_c_must_be_in_the_papers_range():
-    for c in (2, 3.5, 5):
-        EmpiricalFormula(c)
-    for c in (1.9, 5.1, float("nan")):
-        with pytest.raises(ValueError, match=r"\[2, 5\]"):
-            EmpiricalFormula(c)
-
-
-def test_lower_c_flags_more():
-    rng = np.random.default_rng(2)
-    trs = [synth_current_trace(1500, np.sort(rng.uniform(0, 1, 2)), 10.0, 6.0, rng) for _ in range(60)]
-    rates = [np.mean([EmpiricalFormula(c).predict(t) for t in trs]) for c in (2, 3, 4, 5)]
-    assert rates == sorted(rates, reverse=True) and rates[0] > rates[-1]
-
-
 # -- bad input ------------------------------------------------------------------------------------------------
 BAD = {
     "empty": (np.array([], dtype=float), "0 samples"),
@@ -253,12 +213,6 @@ def test_a_bad_trace_in_a_batch_is_named(trained):
         clf.predict_proba([])
     with pytest.raises(TraceError, match="numpy array or a sequence"):
         clf.predict_proba("trace.npy")
-
-
-def test_validate_accepts_float32_and_lists():
-    assert validate_trace(_trace(100).astype(np.float32)).dtype == np.float64
-    assert validate_trace(list(_trace(100))).shape == (100,)
-    assert validate_trace(torch.tensor(_trace(100))).shape == (100,)
 
 
 # -- data -----------------------------------------------------------------------------------------------------
@@ -326,6 +280,22 @@ def test_save_load_round_trip(trained, tmp_path):
     same = MovementClassifier(clf.config, seed=9)
     same.load_weights(path)
     np.testing.assert_allclose(same.predict_proba(test.traces[:5]), clf.predict_proba(test.traces[:5]), atol=1e-6)
+    assert sorted(p.name for p in path.parent.iterdir()) == ["clf.pt"]  # no temporary file left behind
+
+
+def test_a_failed_save_keeps_the_previous_file(trained, tmp_path, monkeypatch):
+    clf, _ = trained
+    path = clf.save(tmp_path / "clf.pt")
+    before = path.read_bytes()
+
+    def broken(obj, f):
+        f.write(b"half a file")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", broken)
+    with pytest.raises(OSError, match="disk full"):
+        clf.save(path)
+    assert path.read_bytes() == before and sorted(p.name for p in tmp_path.iterdir()) == ["clf.pt"]
 
 
 def test_load_mismatch_and_garbage_raise(trained, tmp_path):
@@ -372,7 +342,7 @@ def test_checkpoint_keeps_memory_and_optimizer_for_continued_training(trained, t
     back = MovementClassifier.load(path)
     assert len(back._mem_x) == len(clf._mem_x) > 0 and back._mem_y == clf._mem_y
     np.testing.assert_allclose(back._mem_x[0], clf._mem_x[0], atol=2e-3)  # stored as float16
-    step = lambda o: [int(s["step"]) for s in o.state_dict()["state"].values()]  # noqa: E731
+    step = lambda o: [int(s["step"]) for s in o.state_dict()["state"].values()]
     assert step(back.optimizer) == step(clf.optimizer) and step(clf.optimizer)[0] > 0
     rep = back.update(test.traces[:20], test.labels[:20])
     assert rep["n_replayed"] == 60  # replay_ratio × new, from the restored memory
@@ -397,5 +367,5 @@ def test_load_or_pretrain_saves_then_loads(tmp_path, monkeypatch):
     assert note["n_traces"] == 40 and path.is_file() and len(calls) == 1
     again, note2 = C.load_or_pretrain(path)
     assert note2 == {"loaded": str(path)} and len(calls) == 1
-    tr = C.simulate_labelled_traces(3, seed=5).traces
+    tr = simulate_labelled_traces(3, seed=5).traces
     assert [clf.predict_proba(t) for t in tr] == pytest.approx([again.predict_proba(t) for t in tr])

@@ -7,10 +7,10 @@ import pandas as pd
 import pytest
 import yaml
 
+from atomlib.classifier_data import TraceDataset
+from atomlib.params import ParamsError, validate
 from atomlib.pipeline import ingest as ingest_stage
 from atomlib.pipeline import training
-from atomlib.classifier import TraceDataset
-from atomlib.params import ParamsError, validate
 
 
 def _dataset():

@@ -5,7 +5,7 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 
-from atomlib.classifier import validate_trace
+from atomlib.traces import validate_trace
 
 
 def fig_s3_current_traces(

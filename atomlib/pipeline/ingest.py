@@ -13,17 +13,18 @@ from typing import Any
 
 import numpy as np
 
-from atomlib.classifier import TraceDataset, simulate_labelled_traces, validate_trace
+from atomlib.classifier_data import TraceDataset, simulate_labelled_traces
 from atomlib.data.published import PublishedDataError, convert_published, find_episode_files
 from atomlib.data.store import EpisodeLog, atomic_write_bytes
 from atomlib.pipeline.outputs import fresh_dir
+from atomlib.traces import validate_trace
 
 __all__ = ["ingest", "load_trace_dataset", "published_folder", "read_ingest", "save_trace_dataset", "traces_from_log"]
 
 
 # -- labelled current traces on disk ------------------------------------------------------------------------
 def save_trace_dataset(ds, path: str | os.PathLike) -> Path:
-    """Write a :class:`~atomlib.classifier.TraceDataset` as one compressed ``.npz`` (atomically)."""
+    """Write a :class:`~atomlib.classifier_data.TraceDataset` as one compressed ``.npz`` (atomically)."""
     lengths = np.array([len(t) for t in ds.traces], dtype=np.int64)
     flat = np.concatenate([np.asarray(t, dtype=np.float64) for t in ds.traces]) if len(ds) else np.zeros(0)
     arrays = {"lengths": lengths, "flat": flat, "labels": np.asarray(ds.labels, dtype=bool),
@@ -103,7 +104,7 @@ def ingest(out_dir: str | os.PathLike, *, published_path: str | None = "data/raw
     With the published dataset under ``published_path`` it is converted into the episode log
     (``out_dir/episodes``) and the traces with scans before and after become the labelled set; otherwise
     ``n_traces`` manipulations of a simulated "earlier experiment" over ``tips`` are (see
-    :func:`atomlib.classifier.simulate_labelled_traces`). Writes ``traces.npz`` and ``ingest.json`` (the summary
+    :func:`atomlib.classifier_data.simulate_labelled_traces`). Writes ``traces.npz`` and ``ingest.json`` (the summary
     returned, whose ``source`` says which).
     """
 

@@ -14,13 +14,14 @@ from typing import Any
 from atomlib.agent import SACConfig, Trainer, load_agent
 from atomlib.agent.checkpoint import save_checkpoint
 from atomlib.agent.train import rolling_metrics
-from atomlib.classifier import MovementClassifier, ScanPolicy
+from atomlib.classifier import MovementClassifier
 from atomlib.data.store import atomic_write_bytes
 from atomlib.env import AtomManipulationEnv
 from atomlib.instrument import ScanRegion
 from atomlib.params import scaled
 from atomlib.pipeline.outputs import fresh_dir
 from atomlib.policies import evaluate_policy
+from atomlib.scan_policy import ScanPolicy
 from atomlib.sim.microscope import SimulatedMicroscope
 from atomlib.sim.presets import parse_tip_schedule
 
@@ -67,7 +68,7 @@ def train_continued(out_dir: str | os.PathLike, *, tip_schedule: str, episodes: 
 
     The run (episode log, checkpoint) is in ``out_dir/run``; after each constant-tip stretch the agent is saved
     as ``out_dir/agent_<tip>.pt`` (the "continued RL" agent of Fig. 2d–f for that tip). With
-    ``classifier_path`` the env scans by the paper's rule (:class:`~atomlib.classifier.ScanPolicy` with the
+    ``classifier_path`` the env scans by the paper's rule (:class:`~atomlib.scan_policy.ScanPolicy` with the
     pretrained CNN, the empirical formula and random scans), otherwise after every manipulation.
     Returns a summary with the rolling-100 success and error at the end of each stretch.
     """

@@ -14,7 +14,7 @@ import numpy as np
 from atomlib.lattice import FCC, HCP, Lattice
 from atomlib.sim.presets import SpeciesPreset, TipCondition
 
-__all__ = ["PhysicsConstants", "ManipulationOutcome", "drive", "hop_probability", "simulate_manipulation"]
+__all__ = ["ManipulationOutcome", "PhysicsConstants", "drive", "hop_probability", "simulate_manipulation"]
 
 
 @dataclass(frozen=True)
