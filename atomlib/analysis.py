@@ -13,6 +13,8 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
+from atomlib.lattice import integrated_p_nearest
+
 __all__ = [
     "ACTION_FIELDS",
     "agent_action_samples",
@@ -111,8 +113,6 @@ def best_window(episodes: pd.DataFrame, window: int = 100, by: str = "success") 
 
 def nearest_site_probabilities(errors_nm) -> dict[str, float]:
     """The paper's Eq. 2 for both site geometries: ``fcc`` and ``fcc_hcp`` (fractions), ``mean_error_nm``, ``n``."""
-    from atomlib.lattice import integrated_p_nearest
-
     e = np.asarray(errors_nm, dtype=float).ravel()
     if e.size == 0 or not np.all(np.isfinite(e)):
         raise ValueError(f"errors_nm must be a non-empty array of finite errors, got {e.size} values "

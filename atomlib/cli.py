@@ -1,4 +1,9 @@
-"""Command line: ``python -m atomlib {evaluate,train}``; JSON on stdout, progress on stderr."""
+"""Command line: ``python -m atomlib {evaluate,train,build,ingest}``; JSON on stdout, progress on stderr.
+
+Each subcommand imports what it runs inside its function, so ``--help`` and a usage error answer at once and
+``evaluate`` of a fixed policy never loads torch; these imports only point down the layers (cli is the top layer,
+import-linter checks it).
+"""
 
 from __future__ import annotations
 

@@ -25,6 +25,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 from atomlib import params as params_mod
+from atomlib.data.store import atomic_write_bytes
 
 __all__ = ["OUTPUT_DIRS", "StageError", "atomlib_closure", "notebook_imports", "run_stage", "stage_deps"]
 
@@ -207,8 +208,6 @@ def check(root: Path = Path(".")) -> list[str]:
 def write(root: Path = Path(".")) -> None:
     """Rewrite the atomlib entries of every stage's ``deps`` in dvc.yaml with the derived ones (in place,
     keeping everything else of the file as it is)."""
-    from atomlib.data.store import atomic_write_bytes
-
     path = root / "dvc.yaml"
     lines = path.read_text().splitlines(keepends=True)
     out, stage, in_deps = [], None, False

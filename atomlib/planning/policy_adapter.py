@@ -39,7 +39,7 @@ def make_policy(spec: Any, tip: str | None = None, seed: int = 0) -> Any:
     path = Path(spec)
     if not path.exists():
         raise BuildError(f"policy {spec!r} is neither 'baseline', 'tuned' nor an existing checkpoint path")
-    from atomlib.agent import load_agent
+    from atomlib.agent import load_agent  # torch is loaded only when a checkpoint is asked for
 
     agent, _ = load_agent(path)
     return agent.policy(deterministic=True)
