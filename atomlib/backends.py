@@ -41,7 +41,7 @@ Adding a backend
    wire-format module, never the driver).
 3. Add one opener below — a function taking keyword arguments and returning the opened Microscope, checking
    its keywords with :func:`_check` — and its entry in :data:`BACKENDS` (and in :data:`DRY_RUNS` if it has a
-   dry run). The CLI's ``--backend`` choices and the contract tests (``tests/test_drivers_e2e.py``, over
+   dry run). The CLI's ``--backend`` choices and the contract tests (``tests/test_backends.py``, over
    every entry of :data:`BACKENDS`) pick it up from there.
 """
 

@@ -72,3 +72,18 @@ def test_dvc_yaml_is_valid_and_lists_the_design_stages():
     out = subprocess.run([dvc, "stage", "list", "--names-only"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["ingest", "classifier", "train", "baseline", "sites", "kagome", "supplement"]
+
+
+@pytest.mark.parametrize("section,key,value,match", [
+    ("train", "tip_schedule", "0:tip1,10:tip9", "train.tip_schedule.*unknown tips"),
+    ("train", "tip_schedule", "0:tip1,5", "train.tip_schedule.*EPISODE:TIP"),
+    ("train", "scan_policy", "sometimes", "train.scan_policy='sometimes' is not one of"),
+    ("ingest", "tips", "tip1,tipX", "ingest.tips='tip1,tipX' must list tips"),
+    ("kagome", "agent_tip", "tip7", "kagome.agent_tip='tip7' is not one of"),
+    ("classifier", "test_fraction", 0.95, r"classifier.test_fraction=0.95 is outside"),
+])
+def test_stage_params_are_checked(section, key, value, match):
+    p = yaml.safe_load((ROOT / "params.yaml").read_text())
+    p[section][key] = value
+    with pytest.raises(ParamsError, match=match):
+        validate(p)

@@ -81,7 +81,7 @@ class TipCondition:
 
 TIP_PRESETS: dict[str, TipCondition] = {
     # G50 and A_dir calibrated against the paper's baseline success (Fig. 2d,e: 92 / 100 / 68 %) with
-    # `python -m atomlib evaluate --policy baseline` (tests/test_calibration.py holds it). Imaging: tip 1 ≈
+    # `python -m atomlib evaluate --policy baseline` (tests/sim/test_calibration.py holds it). Imaging: tip 1 ≈
     # the ImagingParams defaults, tip 2 sharper and quieter, tip 3 blunt and noisy; drift is zero here (the
     # simulator sets it per session, up to 1 nm/h in any direction).
     "tip1": TipCondition(

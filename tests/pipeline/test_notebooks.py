@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 pm = pytest.importorskip("papermill")
 
 # Tiny runs: the CI budget with a scale that leaves every count at its minimum.
