@@ -8,7 +8,8 @@ episodes and whether one is on).
 
 The container is read with ``torch.load(weights_only=True)`` (tensors, numbers, strings, bytes, lists, dicts),
 so a damaged or foreign file cannot run code while it is being opened. The simulator's state inside it is a
-pickle, unpickled only after the container checked out; load checkpoints you (or your lab) wrote.
+pickle, read with :func:`atomlib.data.safeload.restricted_loads` (the simulator's own classes, numpy and plain
+data only) after the container checked out. Only a regular file of at most :data:`CHECKPOINT_MAX_BYTES` is read.
 """
 
 from __future__ import annotations
@@ -21,15 +22,18 @@ from typing import Any
 import numpy as np
 import torch
 
+from atomlib.data.safeload import SIMULATOR_MODULES, UnsafeFileError, read_regular_file, restricted_loads
 from atomlib.data.store import atomic_write_bytes
 
 __all__ = [
     "CHECKPOINT_FORMAT",
+    "CHECKPOINT_MAX_BYTES",
     "CHECKPOINT_VERSION",
     "CheckpointError",
     "arrays_to_tensors",
     "checkpoint_path",
     "load_checkpoint",
+    "load_env_state",
     "save_checkpoint",
     "tensors_to_arrays",
 ]
@@ -37,6 +41,8 @@ __all__ = [
 CHECKPOINT_FORMAT = "atomlib.sac-checkpoint"
 CHECKPOINT_VERSION = 1
 CHECKPOINT_NAME = "checkpoint.pt"
+CHECKPOINT_MAX_BYTES = 4 * 2**30
+"""Largest checkpoint file read (bytes): a paper-size replay buffer is well below it."""
 
 
 class CheckpointError(ValueError):
@@ -74,7 +80,10 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     if not p.exists():
         raise CheckpointError(f"no checkpoint at {p}")
     try:
-        data = p.read_bytes()
+        data = read_regular_file(p, CHECKPOINT_MAX_BYTES, "checkpoint")
+    except (UnsafeFileError, OSError) as exc:
+        raise CheckpointError(str(exc)) from None
+    try:
         ck = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as exc:  # noqa: BLE001 - any failure to parse means the file is unusable
         raise CheckpointError(f"checkpoint {p} is corrupt or not an atomlib checkpoint "
@@ -86,4 +95,21 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     for key in ("config", "agent", "episodes_done"):
         if key not in ck:
             raise CheckpointError(f"checkpoint {p} lacks '{key}'")
+    if "history" in ck and not (isinstance(ck["history"], dict)
+                                and all(isinstance(v, list) for v in ck["history"].values())):
+        raise CheckpointError(f"checkpoint {p}: 'history' must be a dict of lists, got {type(ck['history']).__name__}")
+    if type(ck["episodes_done"]) is not int or ck["episodes_done"] < 0:
+        raise CheckpointError(f"checkpoint {p}: 'episodes_done' must be a non-negative integer")
     return ck
+
+
+def load_env_state(ck: dict[str, Any], where: str) -> Any:
+    """The env pickled into checkpoint ``ck`` (None when it holds none), unpickled admitting only the
+    simulator's classes, numpy and plain data; ``CheckpointError`` naming ``where`` otherwise."""
+    blob = ck.get("env_pickle")
+    if blob is None:
+        return None
+    try:
+        return restricted_loads(blob, f"checkpoint {where}: env_pickle", SIMULATOR_MODULES)
+    except UnsafeFileError as exc:
+        raise CheckpointError(str(exc)) from None

@@ -39,12 +39,14 @@ from atomlib.agent.checkpoint import (
     arrays_to_tensors,
     checkpoint_path,
     load_checkpoint,
+    load_env_state,
     save_checkpoint,
     tensors_to_arrays,
 )
 from atomlib.agent.reexplore import Reexploration
 from atomlib.agent.replay import ReplayBuffer, ere_window_sizes
 from atomlib.agent.sac import SACAgent, SACConfig
+from atomlib.data.safeload import read_regular_file
 from atomlib.data.schema import row_from_step
 from atomlib.data.store import EpisodeLog, atomic_write_bytes
 from atomlib.sim.presets import parse_tip_schedule
@@ -59,6 +61,8 @@ __all__ = [
 ]
 
 RUN_FILE = "run.json"
+RUN_FILE_MAX_BYTES = 2**20
+"""Largest run.json read (bytes)."""
 LOG_DIR = "log"
 ROLLING_WINDOW = 100
 
@@ -238,11 +242,16 @@ class Trainer:
         has_log = (d / LOG_DIR / "rows").is_dir() and any((d / LOG_DIR / "rows").glob("ep-*.parquet"))
         if not resume and (ck.exists() or has_log or run_file.exists()):
             raise ValueError(f"{d} already holds a training run; pass resume=True (--resume) or choose another folder")
+        # A checkpoint write killed before its rename leaves a partial temporary: never read, removed here.
+        for tmp in d.glob(f".{ck.name}.tmp-*"):
+            tmp.unlink(missing_ok=True)
         if run_file.exists():
             try:
-                saved = json.loads(run_file.read_text())
-            except (OSError, json.JSONDecodeError) as exc:
-                raise CheckpointError(f"{run_file} is unreadable: {exc}") from None
+                saved = json.loads(read_regular_file(run_file, RUN_FILE_MAX_BYTES, "run file").decode())
+            except (OSError, ValueError) as exc:  # UnsafeFileError, JSONDecodeError, UnicodeDecodeError
+                raise CheckpointError(f"{run_file} is unreadable: {str(exc)[:300]}") from None
+            if not isinstance(saved, dict):
+                raise CheckpointError(f"{run_file} must hold a JSON object, got {type(saved).__name__}")
             self._check_run_matches(saved, str(run_file))
         else:
             atomic_write_bytes(run_file, (json.dumps(self.run_info, indent=1) + "\n").encode(), self.durable)
@@ -455,11 +464,8 @@ class Trainer:
             self.buffer.load_state_dict(tensors_to_arrays(ck["replay"]))
         except (KeyError, ValueError, RuntimeError) as exc:
             raise CheckpointError(f"checkpoint {where} does not fit this agent: {exc}") from None
-        if ck.get("env_pickle") is not None:
-            try:
-                restored = pickle.loads(ck["env_pickle"])
-            except Exception as exc:  # noqa: BLE001
-                raise CheckpointError(f"checkpoint {where}: the saved env state is unreadable ({exc})") from None
+        restored = load_env_state(ck, where)
+        if restored is not None:
             if type(restored) is not type(self.base):
                 raise CheckpointError(f"checkpoint {where} holds a {type(restored).__name__} env, this run has "
                                       f"{type(self.base).__name__}")

@@ -2,8 +2,10 @@
 
 The episodes are Python dicts saved with ``numpy.save`` (pickled object arrays). Unpickling runs code, so this
 reader never calls ``numpy.load(allow_pickle=True)``: it parses the ``.npy`` header itself and unpickles the
-payload with :class:`RestrictedUnpickler`, which admits numpy arrays/scalars/dtypes and plain Python
-containers and scalars only, and refuses anything else naming it. It reads only from a folder the user names.
+payload with :func:`atomlib.data.safeload.restricted_loads`, which admits numpy arrays/scalars/dtypes of plain
+dtypes and plain Python containers and scalars only, bounds nesting and size, and refuses anything else naming
+it. Every value is checked on the way in (finite, in range, of the documented shape); a file that fails is
+reported by name and skipped. It reads only from a folder the user names.
 
 Action units of that data: a ∈ [−1, 1]⁶; tip start = a[0:2]·0.4 nm, tip end = a[2:4]·2 nm (relative to the
 adatom), bias = a[4]·15 mV, conductance = a[5]·6 µA/V (current = a[5]·6000 pA/mV·bias).
@@ -12,7 +14,7 @@ adatom), bias = a[4]·15 mV, conductance = a[5]·6 µA/V (current = a[5]·6000 p
 from __future__ import annotations
 
 import io
-import pickle
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,82 +22,73 @@ from typing import Any
 
 import numpy as np
 
+from atomlib.data.safeload import UnsafeFileError, read_regular_file, restricted_loads
 from atomlib.data.schema import row_from_step
 from atomlib.lattice import A_AG111_NM, success_threshold_nm
 
 __all__ = [
+    "EPISODE_MAX_BYTES",
     "ConversionReport",
     "PublishedDataError",
-    "RestrictedUnpickler",
     "convert_published",
     "episode_to_rows",
     "find_episode_files",
     "load_episode_file",
 ]
 
-_EPISODE_RE = re.compile(r"^(\d{5})\.npy$")
+_EPISODE_RE = re.compile(r"([0-9]{5})\.npy")
+"""Episode file names: five ASCII digits (matched whole, so no trailing newline or non-ASCII digit)."""
 
-# (module, name) pairs a numpy.save'd dict of arrays and scalars needs, under numpy 1.x and 2.x names.
-_ALLOWED = {
-    ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
-    ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
-    ("numpy", "ndarray"), ("numpy", "dtype"), ("numpy.core.numeric", "_frombuffer"),
-    ("numpy._core.numeric", "_frombuffer"),
-    ("builtins", "dict"), ("builtins", "list"), ("builtins", "tuple"), ("builtins", "set"),
-    ("builtins", "frozenset"), ("builtins", "int"), ("builtins", "float"), ("builtins", "bool"),
-    ("builtins", "str"), ("builtins", "bytes"), ("builtins", "complex"), ("builtins", "bytearray"),
-    ("collections", "OrderedDict"),
-}
-# numpy scalar types are reached as dtype classes (numpy.float64, ...), allowed by name below.
-_NUMPY_SCALARS = {"float16", "float32", "float64", "longdouble", "int8", "int16", "int32", "int64", "uint8",
-                  "uint16", "uint32", "uint64", "bool_", "complex64", "complex128", "str_", "bytes_"}
+EPISODE_MAX_BYTES = 64 * 2**20
+"""Largest published episode file read (bytes); the paper's are well below 1 MiB."""
+MAX_TRACE_SAMPLES = 10**6
+"""Most samples in one published current trace."""
+MAX_COORD_NM = 1e4
+"""Largest |coordinate| accepted for a position (nm)."""
+MAX_ABS_REWARD = 1e3
+"""Largest |reward| accepted."""
 
 
 class PublishedDataError(ValueError):
     """A published-data file could not be read safely or does not have the documented layout."""
 
 
-class RestrictedUnpickler(pickle.Unpickler):
-    """Unpickler that admits only numpy arrays/scalars/dtypes and plain containers and scalars."""
-
-    def find_class(self, module: str, name: str):
-        if (module, name) in _ALLOWED or (module == "numpy" and name in _NUMPY_SCALARS):
-            return super().find_class(module, name)
-        raise PublishedDataError(
-            f"refusing to unpickle {module}.{name}: only numpy arrays and plain Python containers/scalars are allowed"
-        )
-
-
 def load_episode_file(path: str | Path) -> dict[str, Any]:
-    """Read one ``NNNNN.npy`` episode safely; raises :class:`PublishedDataError` naming the file and the problem."""
+    """Read one ``NNNNN.npy`` episode safely; raises :class:`PublishedDataError` naming the file and the problem.
+
+    Only a regular file of at most :data:`EPISODE_MAX_BYTES` is read; its payload is unpickled with
+    :func:`atomlib.data.safeload.restricted_loads` (numpy arrays of plain dtypes, plain containers and scalars).
+    """
     p = Path(path)
     try:
-        with p.open("rb") as f:
-            try:
-                version = np.lib.format.read_magic(f)
-                if version == (1, 0):
-                    _shape, _fortran, dtype = np.lib.format.read_array_header_1_0(f)
-                else:
-                    _shape, _fortran, dtype = np.lib.format.read_array_header_2_0(f)
-            except (ValueError, EOFError, SyntaxError) as exc:
-                raise PublishedDataError(f"{p}: not a valid .npy file ({exc})") from None
-            if dtype != np.dtype(object):
-                raise PublishedDataError(f"{p}: expected a pickled episode dict (object array), got dtype {dtype}")
-            try:
-                obj = RestrictedUnpickler(io.BytesIO(f.read())).load()
-            except PublishedDataError as exc:
-                raise PublishedDataError(f"{p}: {exc}") from None
-            except (EOFError, pickle.UnpicklingError, ValueError, TypeError, AttributeError, IndexError) as exc:
-                raise PublishedDataError(f"{p}: truncated or corrupt pickle ({type(exc).__name__}: {exc})") from None
+        raw = read_regular_file(p, EPISODE_MAX_BYTES, "published episode")
+    except UnsafeFileError as exc:
+        raise PublishedDataError(str(exc)) from None
     except OSError as exc:
         raise PublishedDataError(f"{p}: cannot read ({exc})") from None
+    f = io.BytesIO(raw)
+    try:
+        version = np.lib.format.read_magic(f)
+        if version == (1, 0):
+            _shape, _fortran, dtype = np.lib.format.read_array_header_1_0(f)
+        else:
+            _shape, _fortran, dtype = np.lib.format.read_array_header_2_0(f)
+    except (ValueError, EOFError, SyntaxError, TypeError, OverflowError, MemoryError, RecursionError) as exc:
+        raise PublishedDataError(f"{p}: not a valid .npy file ({str(exc)[:200]})") from None
+    if dtype != np.dtype(object):
+        raise PublishedDataError(f"{p}: expected a pickled episode dict (object array), got dtype {dtype}")
+    try:
+        obj = restricted_loads(raw[f.tell():], str(p))
+    except UnsafeFileError as exc:
+        raise PublishedDataError(str(exc)) from None
     if isinstance(obj, np.ndarray) and obj.dtype == object and obj.size == 1:
         obj = obj.reshape(()).item()
     if not isinstance(obj, dict):
         raise PublishedDataError(f"{p}: expected an episode dict, got {type(obj).__name__}")
     for key in ("episode_start_info", "transitions"):
         if key not in obj:
-            raise PublishedDataError(f"{p}: episode dict lacks {key!r} (has {sorted(obj)})")
+            keys = sorted(str(k)[:40] for k in list(obj)[:20])
+            raise PublishedDataError(f"{p}: episode dict lacks {key!r} (has {keys})")
     return obj
 
 
@@ -107,16 +100,36 @@ def find_episode_files(folder: str | Path) -> list[tuple[int, Path]]:
     base = root / "training_data" if (root / "training_data").is_dir() else root
     out = []
     for p in base.iterdir():
-        m = _EPISODE_RE.match(p.name)
-        if m and p.is_file():
+        m = _EPISODE_RE.fullmatch(p.name)
+        if m:  # a FIFO, device or folder of that name is reported by load_episode_file, never opened blocking
             out.append((int(m.group(1)), p))
     return sorted(out)
 
 
+def _short(x: Any) -> str:
+    """A bounded description of a value for an error message (never the repr of a huge object)."""
+    if isinstance(x, np.ndarray):
+        return f"array of shape {x.shape} dtype {x.dtype}"
+    text = repr(x) if isinstance(x, (int, float, str, bytes, bool, type(None))) else type(x).__name__
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+def _floats(x: Any, what: str) -> np.ndarray:
+    if isinstance(x, (np.ndarray, np.generic, int, float, bool, list, tuple)) and not (
+            isinstance(x, np.ndarray) and x.dtype == object and x.size > MAX_TRACE_SAMPLES):
+        try:
+            v = np.asarray(x, dtype=float)
+        except (TypeError, ValueError, OverflowError) as exc:
+            raise PublishedDataError(f"{what} is not numeric ({_short(x)}: {type(exc).__name__})") from None
+        if v.size <= MAX_TRACE_SAMPLES:
+            return v
+    raise PublishedDataError(f"{what} must be numbers, got {_short(x)}")
+
+
 def _vec(x: Any, what: str) -> np.ndarray:
-    v = np.asarray(x, dtype=float).reshape(-1)
-    if v.shape != (2,) or not np.all(np.isfinite(v)):
-        raise PublishedDataError(f"{what} must be a finite 2-vector, got {x!r}")
+    v = _floats(x, what).reshape(-1)
+    if v.shape != (2,) or not np.all(np.isfinite(v)) or np.any(np.abs(v) > MAX_COORD_NM):
+        raise PublishedDataError(f"{what} must be a finite 2-vector within ±{MAX_COORD_NM:g} nm, got {_short(x)}")
     return v
 
 
@@ -141,23 +154,37 @@ def episode_to_rows(episode: int, data: dict[str, Any], a_nm: float = A_AG111_NM
     rows, traces = [], []
     threshold = success_threshold_nm(a_nm)
     for t in range(n):
-        a = np.asarray(actions[t], dtype=float).reshape(-1)
+        a = _floats(actions[t], f"episode {episode} step {t}: action").reshape(-1)
         if a.shape != (6,):
             raise PublishedDataError(f"episode {episode} step {t}: action must have 6 components, got {a.shape}")
+        if not (np.all(np.isfinite(a)) and np.all(np.abs(a) <= 1.0)):
+            raise PublishedDataError(f"episode {episode} step {t}: action must be finite and within [-1, 1], got "
+                                     f"{np.array2string(a, precision=3)}")
+        r = _floats(rewards[t], f"episode {episode} step {t}: reward").reshape(-1)
+        reward = float(r[0]) if r.size == 1 else math.nan
+        if not (math.isfinite(reward) and abs(reward) <= MAX_ABS_REWARD):
+            raise PublishedDataError(f"episode {episode} step {t}: reward must be one finite number within "
+                                     f"±{MAX_ABS_REWARD:g}, got {_short(rewards[t])}")
         info = infos[t]
+        if not isinstance(info, dict):
+            raise PublishedDataError(f"episode {episode} step {t}: info must be a dict, got {type(info).__name__}")
         after = _vec(info["atom_absolute_nm"], f"episode {episode} step {t}: atom_absolute_nm")
         start_rel = _vec(info["start_nm"], f"episode {episode} step {t}: start_nm") if "start_nm" in info else a[0:2] * 0.4
         end_rel = _vec(info["end_nm"], f"episode {episode} step {t}: end_nm") if "end_nm" in info else a[2:4] * 2.0
         err = float(np.linalg.norm(after - target))
         last = t == n - 1
         success = err < threshold
-        trace = np.asarray(info.get("current_series", np.zeros(0)), dtype=np.float64).reshape(-1)
+        trace = _floats(info.get("current_series", np.zeros(0)), f"episode {episode} step {t}: current_series")
+        if trace.ndim > 1 or not np.all(np.isfinite(trace)):
+            raise PublishedDataError(f"episode {episode} step {t}: current_series must be a finite 1-D trace, "
+                                     f"got {_short(trace) if trace.ndim > 1 else 'non-finite samples'}")
+        trace = trace.astype(np.float64, copy=False).reshape(-1)
         traces.append(trace)
         rows.append(row_from_step(
             "published", int(episode), t, tip="unknown", target_nm=target, atom_before_nm=atom, atom_after_nm=after,
             tip_start_nm=atom + start_rel, tip_end_nm=atom + end_rel,
             bias_mV=float(a[4] * 15.0), conductance_uA_per_V=float(a[5] * 6.0), action=a,
-            reward=float(rewards[t]), success=bool(success), error_nm=err,
+            reward=reward, success=bool(success), error_nm=err,
             terminated=bool(success and (bool(dones[t]) or last)), truncated=bool(last and not success),
             # the published positions come from scans; whether a scan was skipped is not recorded
             scanned=True, n_scans=-1, trace_samples=int(trace.size)))
@@ -200,8 +227,11 @@ def convert_published(folder: str | Path, log, *, progress: bool = True) -> Conv
             if not rows:
                 raise PublishedDataError(f"{path}: episode has no transitions")
             log.append_episode(rows, traces)
-        except (PublishedDataError, KeyError, TypeError, ValueError) as exc:
-            report.problems.append((str(path), str(exc)))
+        except (PublishedDataError, KeyError, TypeError, ValueError, IndexError, AttributeError, OverflowError,
+                MemoryError, RecursionError) as exc:
+            # one bad file never stops the conversion of its neighbours: report it by name and go on
+            msg = str(exc) if isinstance(exc, PublishedDataError) else f"{type(exc).__name__}: {str(exc)[:200]}"
+            report.problems.append((str(path), msg if str(path) in msg else f"{path}: {msg}"))
             continue
         report.episodes_converted += 1
         report.rows += len(rows)

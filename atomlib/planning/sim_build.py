@@ -1,7 +1,7 @@
 """A build on the simulated microscope from randomly deposited adatoms: the CLI's ``build`` command.
 
 The simulator stands in for the physical sample: with an output folder it is pickled after every manipulation
-(``microscope.pkl``), as the sample on a real instrument survives a crash of the controlling process, so that
+(``microscope.pkl``, read back admitting only the simulator's classes), as the sample on a real instrument survives a crash of the controlling process, so that
 ``run_build(..., resume=True)`` continues from the episode log, the plan and the sample as they were.
 """
 
@@ -13,6 +13,7 @@ import pickle
 from pathlib import Path
 from typing import Any
 
+from atomlib.data.safeload import SIMULATOR_MODULES, UnsafeFileError, read_regular_file, restricted_loads
 from atomlib.data.store import EpisodeLog, atomic_write
 from atomlib.planning.builder import Builder
 from atomlib.planning.designs import BuildError, Design, get_design
@@ -44,9 +45,7 @@ def run_build(design: str | Design = "kagome42", policy: Any = "baseline", tip: 
     if resume:
         if sim_path is None or not sim_path.exists():
             raise BuildError(f"nothing to resume in {out_dir!r}: no microscope.pkl")
-        with open(sim_path, "rb") as f:
-            payload = pickle.load(f)
-        mic, done = payload["microscope"], int(payload["manipulations"])
+        mic, done = _read_sample(sim_path)
         log = EpisodeLog(out / "log")
         if len(log) > done:
             # The sample's pickle lags the log by the manipulation in flight: that row never happened for it.
@@ -77,6 +76,24 @@ def run_build(design: str | Design = "kagome42", policy: Any = "baseline", tip: 
     res.summary.update({"policy": policy if isinstance(policy, str) else type(policy).__name__, "tip": tip,
                         "seed": seed, "adatoms_deposited": int(n_atoms if n_atoms is not None else math.ceil(1.5 * d.n_sites))})
     return res if return_result else res.summary
+
+
+SAMPLE_MAX_BYTES = 256 * 2**20
+"""Largest ``microscope.pkl`` read (bytes)."""
+
+
+def _read_sample(path: Path) -> tuple[SimulatedMicroscope, int]:
+    """The saved simulator and manipulation count of a build folder, unpickled admitting only the simulator's
+    classes, numpy and plain data; ``BuildError`` naming the file otherwise."""
+    try:
+        payload = restricted_loads(read_regular_file(path, SAMPLE_MAX_BYTES, "saved sample"), str(path),
+                                   SIMULATOR_MODULES)
+    except (UnsafeFileError, OSError) as exc:
+        raise BuildError(f"cannot resume: {exc}") from None
+    if not (isinstance(payload, dict) and isinstance(payload.get("microscope"), SimulatedMicroscope)
+            and type(payload.get("manipulations")) is int and payload["manipulations"] >= 0):
+        raise BuildError(f"cannot resume: {path} does not hold a saved SimulatedMicroscope and a manipulation count")
+    return payload["microscope"], payload["manipulations"]
 
 
 class SimulatedCrash(BaseException):
