@@ -1,7 +1,9 @@
 """params.yaml: loading, validation (unknown keys, types, ranges) and the CI budget.
 
 Every pipeline notebook gets its parameters from its section of params.yaml; this module checks the whole
-file first so that a typo fails before any stage does work, naming the key.
+file first so that a typo fails before any stage does work, naming the key. The file is read strictly: a regular
+UTF-8 file of at most :data:`PARAMS_MAX_BYTES`, no duplicate keys (DVC refuses them too), at most
+:data:`MAX_ALIASES` YAML aliases (no "billion laughs"), no control characters in string values.
 """
 
 from __future__ import annotations
@@ -12,7 +14,13 @@ from typing import Any
 
 import yaml
 
+from atomlib.data.safeload import UnsafeFileError, read_regular_file
 from atomlib.sim.presets import TIP_PRESETS, parse_tip_schedule
+
+PARAMS_MAX_BYTES = 2**20
+"""Largest params file read (bytes)."""
+MAX_ALIASES = 100
+"""Most YAML alias references (``*name``) a params file may use."""
 
 # section -> key -> (type, low, high) ; low/high None = unbounded; for str the third item lists allowed values
 SCHEMA: dict[str, dict[str, tuple]] = {
@@ -71,23 +79,62 @@ def _check_text(name: str, value: str, kind: Any) -> None:
         return
     if kind == "tip":
         if value not in _TIPS:
-            raise ParamsError(f"params.yaml: {name}={value!r} is not one of {list(_TIPS)}")
+            raise ParamsError(f"params.yaml: {name}={_short(value)} is not one of {list(_TIPS)}")
     elif kind == "tips":
         items = [t.strip() for t in value.split(",") if t.strip()]
         bad = [t for t in items if t not in _TIPS]
         if not items or bad:
-            raise ParamsError(f"params.yaml: {name}={value!r} must list tips from {list(_TIPS)}, comma-separated")
+            raise ParamsError(f"params.yaml: {name}={_short(value)} must list tips from {list(_TIPS)}, comma-separated")
     elif kind == "schedule":
         try:
             parse_tip_schedule(value, allowed=_TIPS)
         except ValueError as exc:
-            raise ParamsError(f"params.yaml: {name}={value!r} is not a tip schedule 'EP:TIP,...': {exc}") from None
+            raise ParamsError(f"params.yaml: {name}={_short(value)} is not a tip schedule 'EP:TIP,...': {exc}") from None
     elif value not in kind:
-        raise ParamsError(f"params.yaml: {name}={value!r} is not one of {list(kind)}")
+        raise ParamsError(f"params.yaml: {name}={_short(value)} is not one of {list(kind)}")
 
 
 class ParamsError(ValueError):
     """params.yaml is malformed; the message names the key."""
+
+
+def _short(value: Any) -> str:
+    """``repr(value)`` cut to 80 characters, without building the repr of a large container."""
+    if isinstance(value, (list, dict, tuple, set)):
+        return f"a {type(value).__name__} of {len(value)} items"
+    text = repr(value)
+    return text if len(text) <= 80 else text[:77] + "..."
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """YAML's safe loader refusing duplicate mapping keys and more than :data:`MAX_ALIASES` aliases."""
+
+    def __init__(self, stream) -> None:
+        super().__init__(stream)
+        self.aliases = 0
+
+    def compose_node(self, parent, index):
+        if self.check_event(yaml.AliasEvent):
+            self.aliases += 1
+            if self.aliases > MAX_ALIASES:
+                mark = self.peek_event().start_mark
+                raise ParamsError(f"more than {MAX_ALIASES} YAML aliases (line {mark.line + 1}); "
+                                  "params files need none")
+        return super().compose_node(parent, index)
+
+    def construct_mapping(self, node, deep=False):
+        if isinstance(node, yaml.MappingNode):
+            seen = set()
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge":
+                    continue
+                key = self.construct_object(key_node, deep=True)
+                if isinstance(key, (str, int, float, bool)) or key is None:
+                    if key in seen:
+                        raise ParamsError(f"duplicate key {_short(key)} (line {key_node.start_mark.line + 1}); "
+                                          "each key may appear once (DVC refuses duplicates too)")
+                    seen.add(key)
+        return super().construct_mapping(node, deep)
 
 
 def validate(params: dict[str, Any]) -> dict[str, Any]:
@@ -96,27 +143,30 @@ def validate(params: dict[str, Any]) -> dict[str, Any]:
         raise ParamsError(f"params.yaml must be a mapping of sections, got {type(params).__name__}")
     for section, body in params.items():
         if section not in SCHEMA:
-            raise ParamsError(f"params.yaml: unknown section {section!r}; allowed: {sorted(SCHEMA)}")
+            raise ParamsError(f"params.yaml: unknown section {_short(section)}; allowed: {sorted(SCHEMA)}")
         if not isinstance(body, dict):
-            raise ParamsError(f"params.yaml: section {section!r} must be a mapping")
+            raise ParamsError(f"params.yaml: section {_short(section)} must be a mapping")
         for key, value in body.items():
             if key not in SCHEMA[section]:
-                raise ParamsError(f"params.yaml: unknown key {section}.{key}; allowed: {sorted(SCHEMA[section])}")
+                raise ParamsError(f"params.yaml: unknown key {section}.{str(key)[:80]}; allowed: {sorted(SCHEMA[section])}")
             spec = SCHEMA[section][key]
             typ = spec[0]
             name = f"{section}.{key}"
             if typ is int and (isinstance(value, bool) or not isinstance(value, int)):
-                raise ParamsError(f"params.yaml: {name} must be an integer, got {value!r}")
+                raise ParamsError(f"params.yaml: {name} must be an integer, got {_short(value)}")
             if typ is float and (isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value)):
-                raise ParamsError(f"params.yaml: {name} must be a number, got {value!r}")
+                raise ParamsError(f"params.yaml: {name} must be a number, got {_short(value)}")
             if typ is str:
                 if not isinstance(value, str):
-                    raise ParamsError(f"params.yaml: {name} must be a string, got {value!r}")
+                    raise ParamsError(f"params.yaml: {name} must be a string, got {_short(value)}")
+                if any(ord(c) < 32 or 127 <= ord(c) < 160 for c in value):
+                    raise ParamsError(f"params.yaml: {name} holds control characters ({_short(value)}); "
+                                      "allowed: printable text")
                 _check_text(name, value, spec[1])
             elif len(spec) == 3:
                 lo, hi = spec[1], spec[2]
                 if (lo is not None and value < lo) or (hi is not None and value > hi):
-                    raise ParamsError(f"params.yaml: {name}={value!r} is outside [{lo}, {hi}]")
+                    raise ParamsError(f"params.yaml: {name}={_short(value)} is outside [{lo}, {hi}]")
     for section, keys in SCHEMA.items():
         missing = sorted(set(keys) - set(params.get(section, {})))
         if section in params and missing:
@@ -128,11 +178,21 @@ def load(path: str | Path = "params.yaml") -> dict[str, Any]:
     """Read and validate params.yaml."""
     p = Path(path)
     try:
-        data = yaml.safe_load(p.read_text())
+        text = read_regular_file(p, PARAMS_MAX_BYTES, "params file").decode("utf-8")
     except FileNotFoundError:
         raise ParamsError(f"{p} not found") from None
+    except UnicodeDecodeError as exc:
+        raise ParamsError(f"{p} is not UTF-8 text (byte {exc.start}: {exc.reason})") from None
+    except (UnsafeFileError, OSError) as exc:
+        raise ParamsError(str(exc)) from None
+    try:
+        data = yaml.load(text, Loader=_StrictLoader)
+    except ParamsError as exc:
+        raise ParamsError(f"{p}: {exc}") from None
     except yaml.YAMLError as exc:
-        raise ParamsError(f"{p} is not valid YAML: {exc}") from None
+        raise ParamsError(f"{p} is not valid YAML: {str(exc)[:300]}") from None
+    except RecursionError:
+        raise ParamsError(f"{p} nests too deeply to be a params file") from None
     return validate(data)
 
 

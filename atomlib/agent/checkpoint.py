@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from atomlib.data.safeload import SIMULATOR_MODULES, UnsafeFileError, read_regular_file, restricted_loads
+from atomlib.data.safeload import UnsafeFileError, read_regular_file, restricted_loads
 from atomlib.data.store import atomic_write_bytes
 
 __all__ = [
@@ -43,6 +43,9 @@ CHECKPOINT_VERSION = 1
 CHECKPOINT_NAME = "checkpoint.pt"
 CHECKPOINT_MAX_BYTES = 4 * 2**30
 """Largest checkpoint file read (bytes): a paper-size replay buffer is well below it."""
+ENV_STATE_MODULES = ("atomlib.sim.", "atomlib.env", "atomlib.instrument", "atomlib.lattice", "gymnasium.spaces.")
+"""Where the classes of a checkpoint's pickled env live (a name ending in "." admits that package): the
+simulator, the env, their records and gymnasium's spaces (a run adds its own env's module)."""
 
 
 class CheckpointError(ValueError):
@@ -103,13 +106,15 @@ def load_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
     return ck
 
 
-def load_env_state(ck: dict[str, Any], where: str) -> Any:
+def load_env_state(ck: dict[str, Any], where: str, env_module: str | None = None) -> Any:
     """The env pickled into checkpoint ``ck`` (None when it holds none), unpickled admitting only the
-    simulator's classes, numpy and plain data; ``CheckpointError`` naming ``where`` otherwise."""
+    classes of :data:`ENV_STATE_MODULES` and of ``env_module`` (the running env's), numpy and plain data;
+    ``CheckpointError`` naming ``where`` otherwise."""
     blob = ck.get("env_pickle")
     if blob is None:
         return None
     try:
-        return restricted_loads(blob, f"checkpoint {where}: env_pickle", SIMULATOR_MODULES)
+        return restricted_loads(blob, f"checkpoint {where}: env_pickle",
+                                ENV_STATE_MODULES + ((env_module,) if env_module else ()))
     except UnsafeFileError as exc:
         raise CheckpointError(str(exc)) from None

@@ -464,7 +464,7 @@ class Trainer:
             self.buffer.load_state_dict(tensors_to_arrays(ck["replay"]))
         except (KeyError, ValueError, RuntimeError) as exc:
             raise CheckpointError(f"checkpoint {where} does not fit this agent: {exc}") from None
-        restored = load_env_state(ck, where)
+        restored = load_env_state(ck, where, type(self.base).__module__)
         if restored is not None:
             if type(restored) is not type(self.base):
                 raise CheckpointError(f"checkpoint {where} holds a {type(restored).__name__} env, this run has "

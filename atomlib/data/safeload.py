@@ -7,8 +7,8 @@ corrupt memory, exhaust memory or hang. Two pieces serve every reader of atomlib
   larger file is refused, naming the file and the limit, without opening it for reading first).
 * :func:`restricted_loads` unpickles with an allow-list: plain Python containers and scalars, numpy arrays,
   scalars and dtypes rebuilt from plain dtypes this module chose (never an object field from pickle state), numpy's
-  random generators, and, only where the caller names them, classes from module prefixes such as
-  ``atomlib.sim.`` (the simulator's own state). Before anything is built the opcode stream is scanned for the
+  random generators, and, only where the caller names them, classes from given modules or packages (the
+  simulator's own state, for checkpoints and builds; this module names none itself). Before anything is built the opcode stream is scanned for the
   nesting depth and the expanded size (shared references counted each time), so a deeply nested key or a
   "billion laughs" of memo references is refused instead of overflowing the C stack or the memory.
 """
@@ -28,16 +28,12 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-__all__ = ["MAX_DEPTH", "MAX_ITEMS", "SIMULATOR_MODULES", "UnsafeFileError", "read_regular_file", "restricted_loads"]
+__all__ = ["MAX_DEPTH", "MAX_ITEMS", "UnsafeFileError", "read_regular_file", "restricted_loads"]
 
 MAX_DEPTH = 100
 """Deepest container nesting a pickle may build (the simulator's state needs about 10)."""
 MAX_ITEMS = 10_000_000
 """Most objects a pickle may expand to, counting every reference to a shared object."""
-SIMULATOR_MODULES = ("atomlib.sim.", "atomlib.env", "atomlib.instrument", "atomlib.lattice", "atomlib.agent.toy",
-                     "gymnasium.spaces.")
-"""Where the classes of a pickled simulator or env live (a name ending in "." admits that package); the toy
-env of the agent tests is one of them."""
 
 
 class UnsafeFileError(ValueError):

@@ -13,7 +13,7 @@ import pickle
 from pathlib import Path
 from typing import Any
 
-from atomlib.data.safeload import SIMULATOR_MODULES, UnsafeFileError, read_regular_file, restricted_loads
+from atomlib.data.safeload import UnsafeFileError, read_regular_file, restricted_loads
 from atomlib.data.store import EpisodeLog, atomic_write
 from atomlib.planning.builder import Builder
 from atomlib.planning.designs import BuildError, Design, get_design
@@ -80,6 +80,8 @@ def run_build(design: str | Design = "kagome42", policy: Any = "baseline", tip: 
 
 SAMPLE_MAX_BYTES = 256 * 2**20
 """Largest ``microscope.pkl`` read (bytes)."""
+SAMPLE_MODULES = ("atomlib.sim.", "atomlib.instrument", "atomlib.lattice")
+"""Where the classes of a saved simulated microscope live (a name ending in "." admits that package)."""
 
 
 def _read_sample(path: Path) -> tuple[SimulatedMicroscope, int]:
@@ -87,7 +89,7 @@ def _read_sample(path: Path) -> tuple[SimulatedMicroscope, int]:
     classes, numpy and plain data; ``BuildError`` naming the file otherwise."""
     try:
         payload = restricted_loads(read_regular_file(path, SAMPLE_MAX_BYTES, "saved sample"), str(path),
-                                   SIMULATOR_MODULES)
+                                   SAMPLE_MODULES)
     except (UnsafeFileError, OSError) as exc:
         raise BuildError(f"cannot resume: {exc}") from None
     if not (isinstance(payload, dict) and isinstance(payload.get("microscope"), SimulatedMicroscope)
