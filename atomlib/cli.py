@@ -28,14 +28,41 @@ def _positive_int(text: str) -> int:
     return v
 
 
+def _bounded_int(lo: int, hi: int, what: str):
+    """An argparse type: an integer in [lo, hi]; the message states the range."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected {what} (an integer in [{lo}, {hi}]), got {text[:40]!r}") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"expected {what} (an integer in [{lo}, {hi}]), got {v}")
+        return v
+    return parse
+
+
+_seed = _bounded_int(0, 2**63 - 1, "a seed")
+_port = _bounded_int(1, 65535, "a TCP port")
+MAX_HIDDEN = 8192
+"""Widest hidden layer the CLI accepts (a 64-wide layer is the recommended one, 256 the paper's)."""
+POLICY_NAMES = ("baseline", "tuned", "random")
+
+
 def _int_list(text: str) -> tuple[int, ...]:
     try:
         out = tuple(int(x) for x in text.split(","))
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, got {text!r}") from None
-    if not out or min(out) < 1:
-        raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, got {text[:40]!r}") from None
+    if not out or min(out) < 1 or max(out) > MAX_HIDDEN:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers in [1, {MAX_HIDDEN}], got {text[:40]!r}")
     return out
+
+
+def _policy(text: str) -> str:
+    if text in POLICY_NAMES or _is_checkpoint(text):
+        return text
+    raise argparse.ArgumentTypeError(f"{text[:80]!r} is not one of {', '.join(POLICY_NAMES)}, "
+                                     "or a training run folder / checkpoint file")
 
 
 def _make_env_factory(args: argparse.Namespace):
@@ -92,7 +119,7 @@ def cmd_evaluate(args: argparse.Namespace) -> dict[str, Any]:
         policy = agent.policy(deterministic=True)
         extra["checkpoint_episodes"] = run["episodes_done"]
     else:
-        raise SystemExit(f"error: --policy {args.policy!r} is not one of baseline, tuned, random, "
+        raise ValueError(f"--policy {args.policy!r} is not one of {', '.join(POLICY_NAMES)}, "
                          "or a training run folder / checkpoint file")
     env = _make_env_factory(args)()
     res = evaluate_policy(policy, env, args.episodes, args.seed, progress=not args.quiet)
@@ -109,7 +136,7 @@ def _is_checkpoint(text: str) -> bool:
     from pathlib import Path
 
     p = Path(text)
-    return p.is_dir() or p.is_file()
+    return p.is_dir() or p.is_file()  # a FIFO or device is neither: refused, never opened
 
 
 def cmd_train(args: argparse.Namespace) -> dict[str, Any]:
@@ -165,12 +192,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m atomlib", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
     ev = sub.add_parser("evaluate", help="evaluate a policy on the simulated microscope; prints JSON")
-    ev.add_argument("--policy", required=True,
+    ev.add_argument("--policy", required=True, type=_policy,
                     help="baseline, tuned, random, or a training run folder / checkpoint file (deterministic action)")
     ev.add_argument("--tip", default="tip1", choices=TIP_CHOICES, help="simulated tip condition")
     ev.add_argument("--species", default="ag", choices=sorted(SPECIES_PRESETS), help="species/regime preset")
     ev.add_argument("--episodes", type=_positive_int, default=1000)
-    ev.add_argument("--seed", type=int, default=0)
+    ev.add_argument("--seed", type=_seed, default=0)
     ev.add_argument("--fast", action="store_true", help="skip scan rendering and vision (true position + noise)")
     ev.add_argument("--tune-episodes", type=_positive_int, default=300, help="episodes per candidate of the tuned search")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -178,7 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
                     choices=sorted(BACKENDS),
                     help="microscope backend (default: the simulator)")
     ev.add_argument("--host", default=None, help="Nanonis TCP host")
-    ev.add_argument("--port", type=int, default=None, help="Nanonis TCP port (the software's setting; often 6501)")
+    ev.add_argument("--port", type=_port, default=None, help="Nanonis TCP port (the software's setting; often 6501)")
     ev.add_argument("--dry-run", action="store_true", help="hardware backends: log every command, send none")
     ev.set_defaults(func=cmd_evaluate)
 
@@ -186,7 +213,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--tip", default="tip1", choices=TIP_CHOICES, help="simulated tip condition")
     tr.add_argument("--species", default="ag", choices=sorted(SPECIES_PRESETS), help="species/regime preset")
     tr.add_argument("--episodes", type=_positive_int, required=True, help="episodes in total (a resume counts earlier ones)")
-    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--seed", type=_seed, default=0)
     tr.add_argument("--out", required=True, help="run folder: run.json, checkpoint.pt, log/")
     tr.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     tr.add_argument("--tip-schedule", default=None, metavar="EP:TIP,...",
@@ -216,7 +243,7 @@ def build_parser() -> argparse.ArgumentParser:
                           "the simulator stands in")
     ing.add_argument("--n-traces", type=_positive_int, default=10_000, help="simulated traces (simulator source)")
     ing.add_argument("--tips", default="tip1,tip2,tip3", help="comma-separated tip conditions (simulator source)")
-    ing.add_argument("--seed", type=int, default=0)
+    ing.add_argument("--seed", type=_seed, default=0)
     ing.add_argument("--quiet", action="store_true", help="no progress bar")
     ing.set_defaults(func=cmd_ingest)
 
@@ -230,10 +257,10 @@ def add_build_parser(subparsers) -> Any:
     p.add_argument("--design", default="kagome42", help="design name (kagome42, kagome_unit, line10, ring12, honeycomb, lieb)")
     p.add_argument("--policy", default="baseline", help="baseline, tuned, or a trained agent's checkpoint folder")
     p.add_argument("--tip", default="tip1", choices=TIP_CHOICES, help="simulated tip condition")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--out", default=None, help="folder for the episode log and the plan (resumable)")
     p.add_argument("--resume", action="store_true", help="continue the build in --out")
-    p.add_argument("--n-atoms", type=int, default=None, help="adatoms to deposit (default 1.5 × the design)")
+    p.add_argument("--n-atoms", type=_positive_int, default=None, help="adatoms to deposit (default 1.5 × the design)")
     p.add_argument("--registry", default="lattice", choices=["lattice", "snap", "none"])
     p.add_argument("--planner", default="exact", choices=["exact", "rrt"])
     p.add_argument("--cost", default="manipulations", choices=["manipulations", "distance"])
@@ -244,6 +271,8 @@ def add_build_parser(subparsers) -> Any:
         from atomlib.planning.records import BuildConfig
         from atomlib.planning.sim_build import run_build
 
+        if args.resume and args.out is None:
+            raise ValueError("--resume needs --out: the folder of the build to continue")
         cfg = BuildConfig(registry=args.registry, planner=args.planner, cost=args.cost, align=not args.no_align)
         return run_build(args.design, args.policy, args.tip, args.seed, out_dir=args.out, resume=args.resume,
                          n_atoms=args.n_atoms, config=cfg, progress=not args.quiet)
@@ -276,13 +305,42 @@ def _jsonable(o: Any):
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text if len(text) <= 2000 else text[:1997] + "..."
+
+
+def strict_json(o: Any, _path: str = "", _nulls: dict[str, str] | None = None) -> Any:
+    """``o`` with every NaN/±inf float replaced by null, and at the top level a ``"non_finite"`` entry saying which
+    keys were and what they held, so that the output is strict JSON."""
+    top = _nulls is None
+    nulls: dict[str, str] = {} if top else _nulls
+    if isinstance(o, (float, np.floating)) and not np.isfinite(o):
+        nulls[_path or "."] = f"{float(o)} (not a finite number)"
+        out: Any = None
+    elif isinstance(o, dict):
+        out = {k: strict_json(v, f"{_path}.{k}" if _path else str(k), nulls) for k, v in o.items()}
+    elif isinstance(o, (list, tuple)):
+        out = [strict_json(v, f"{_path}[{i}]", nulls) for i, v in enumerate(o)]
+    elif isinstance(o, np.ndarray):
+        out = strict_json(o.tolist(), _path, nulls)
+    else:
+        out = o
+    if top and nulls and isinstance(out, dict):
+        out["non_finite"] = nulls
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         out = args.func(args)
     except (ValueError, RuntimeError, TypeError, OSError) as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {_one_line(exc)}", file=sys.stderr)
         return 2
-    json.dump(out, sys.stdout, default=_jsonable, indent=None)
+    except MemoryError:
+        print("error: not enough memory for these options (a buffer or network size too large?)", file=sys.stderr)
+        return 2
+    json.dump(strict_json(out), sys.stdout, default=_jsonable, indent=None, allow_nan=False)
     sys.stdout.write("\n")
     return 0
