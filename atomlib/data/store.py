@@ -19,6 +19,7 @@ import json
 import os
 import re
 import threading
+import zipfile
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -29,9 +30,10 @@ import pyarrow as pa
 import pyarrow.dataset as pads
 import pyarrow.parquet as pq
 
+from atomlib.data.safeload import UnsafeFileError, read_regular_file
 from atomlib.data.schema import column_names, episode_log_schema, validate_rows
 
-__all__ = ["EpisodeLog", "atomic_write", "atomic_write_bytes", "read_episode_log", "to_jsonable", "write_json"]
+__all__ = ["EpisodeLog", "atomic_write", "atomic_write_bytes", "read_episode_log", "read_trace_file", "to_jsonable", "write_json"]
 
 _ROW_RE = re.compile(r"^ep-(\d{8})\.parquet$")
 
@@ -216,8 +218,7 @@ class EpisodeLog:
         p = self.traces_dir / f"{self._name(episode)}.npz"
         if not p.exists():
             return {}
-        with np.load(p) as z:
-            return {int(k[1:]): z[k] for k in z.files}
+        return read_trace_file(p)
 
     def trace(self, episode: int, step: int) -> np.ndarray:
         """The current trace of one manipulation, A; ``KeyError`` when there is none."""
@@ -225,6 +226,38 @@ class EpisodeLog:
         if int(step) not in tr:
             raise KeyError(f"no current trace for episode {episode} step {step}")
         return tr[int(step)]
+
+
+TRACE_FILE_MAX_BYTES = 256 * 2**20
+"""Largest trace file of one episode read (bytes, on disk and decompressed alike)."""
+_TRACE_KEY = re.compile(r"s([0-9]{1,6})\.npy")
+
+
+def read_trace_file(path: str | os.PathLike) -> dict[int, np.ndarray]:
+    """The traces of one episode's trace file, {step: trace}; ``ValueError`` naming the file when it is not a
+    regular file of at most :data:`TRACE_FILE_MAX_BYTES` (decompressed too) holding finite 1-D float traces."""
+    p = Path(path)
+    data = read_regular_file(p, TRACE_FILE_MAX_BYTES, "trace file")
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as zf:
+            infos = zf.infolist()
+        if sum(i.file_size for i in infos) > TRACE_FILE_MAX_BYTES:
+            raise ValueError(f"decompresses to more than {TRACE_FILE_MAX_BYTES} bytes")
+        bad = [i.filename[:40] for i in infos if not _TRACE_KEY.fullmatch(i.filename)]
+        if bad:
+            raise ValueError(f"unexpected members {bad[:5]} (expected s<step>.npy)")
+        out = {}
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            for k in z.files:
+                a = z[k]
+                if a.ndim != 1 or a.dtype.kind != "f" or not np.all(np.isfinite(a)):
+                    raise ValueError(f"trace {k} must be a finite 1-D float array, got shape {a.shape} dtype {a.dtype}")
+                out[int(k[1:])] = a
+        return out
+    except (ValueError, OSError, zipfile.BadZipFile, EOFError, KeyError) as exc:
+        if isinstance(exc, UnsafeFileError):
+            raise
+        raise ValueError(f"trace file {p} is unreadable: {str(exc)[:300]}") from None
 
 
 def read_episode_log(root: str | os.PathLike, columns: Iterable[str] | None = None) -> pd.DataFrame:
