@@ -117,6 +117,10 @@ def _short(x: Any) -> str:
 def _floats(x: Any, what: str) -> np.ndarray:
     if isinstance(x, (np.ndarray, np.generic, int, float, bool, list, tuple)) and not (
             isinstance(x, np.ndarray) and x.dtype == object and x.size > MAX_TRACE_SAMPLES):
+        if isinstance(x, (complex, np.complexfloating)) or (isinstance(x, np.ndarray) and x.dtype.kind == "c") or (
+                isinstance(x, (list, tuple)) and any(isinstance(e, (complex, np.complexfloating)) or (
+                    isinstance(e, np.ndarray) and e.dtype.kind == "c") for e in x[:MAX_TRACE_SAMPLES])):
+            raise PublishedDataError(f"{what} must be real numbers, got complex values")
         try:
             v = np.asarray(x, dtype=float)
         except (TypeError, ValueError, OverflowError) as exc:
