@@ -60,7 +60,7 @@ def fresh_dir(path: str | os.PathLike) -> Path:
     An existing folder is emptied only when it carries the marker, is empty, or holds only what atomlib's stages
     write; otherwise :class:`OutputFolderError` names it and nothing is deleted.
     """
-    p = Path(path)
+    p = Path(path).expanduser()
     if p.is_symlink() or (p.exists() and not p.is_dir()):
         raise OutputFolderError(f"output folder {str(p)!r} exists and is not a folder (or is a symlink); "
                                 "nothing was deleted")
