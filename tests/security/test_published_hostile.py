@@ -45,6 +45,20 @@ class _Forge:
         return (_reconstruct, (np.ndarray, (0,), b"b"), (1, (1,), np.dtype(object), False, b"\x41" * 8))
 
 
+class _ForgeDtype:
+    """A void dtype given an object field through its BUILD state, then an array of it over raw bytes."""
+
+    def __reduce__(self):
+        return (np.dtype, ("V8", False, True), (3, "|", None, ("f",), {"f": (np.dtype(object), 0)}, 8, 1, 0x3F))
+
+
+class _ForgeStructured:
+    def __reduce__(self):
+        from numpy._core.multiarray import _reconstruct
+
+        return (_reconstruct, (np.ndarray, (0,), b"b"), (1, (), _ForgeDtype(), False, b"\x41" * 8))
+
+
 def _deep_key_pickle(depth=200_000):
     return b"\x80\x04}" + b")" + b"\x85" * depth + b"K\x01s."
 
@@ -66,20 +80,21 @@ def _folder(tmp_path):
     return d
 
 
-HOSTILE = {
+HOSTILE = {  # payloads of crafted .npy files
     "forged_object_array": lambda: pickle.dumps(_Forge(), protocol=4),
     "deep_tuple_key": _deep_key_pickle,
+    "forged_structured_dtype": lambda: pickle.dumps({"episode_start_info": {}, "transitions": _ForgeStructured()},
+                                                    protocol=4),
     "memo_bomb": _memo_bomb,
     "declared_terabyte": lambda: b"\x80\x04\x8e" + (10**12).to_bytes(8, "little") + b"abc",
-    "huge_int_reward": None,
-    "arrays_where_dicts_belong": None,
 }
 
 
 def test_crafted_pickles_never_crash_the_process(tmp_path):
     """Run in a child process so that a segfault or stack overflow shows as a return code, not a dead suite."""
     d = _folder(tmp_path)
-    for i, name in enumerate(["forged_object_array", "deep_tuple_key", "memo_bomb", "declared_terabyte"], start=10):
+    for i, name in enumerate(["forged_object_array", "deep_tuple_key", "memo_bomb", "declared_terabyte",
+                                  "forged_structured_dtype"], start=10):
         npy_with_payload(d / f"{i:05d}.npy", HOSTILE[name]())
     ep = _episode(1)
     ep["transitions"]["reward"] = [10**400]
@@ -108,7 +123,9 @@ def test_crafted_pickles_never_crash_the_process(tmp_path):
     out = json.loads(res.stdout.strip().splitlines()[-1])
     assert out["converted"] == 2
     bad = {os.path.basename(f): why for f, why in out["problems"]}
-    assert sorted(bad) == ["00010.npy", "00011.npy", "00012.npy", "00013.npy", "00020.npy", "00021.npy", "00022.npy"]
+    assert sorted(bad) == ["00010.npy", "00011.npy", "00012.npy", "00013.npy", "00014.npy", "00020.npy", "00021.npy",
+                           "00022.npy"]
+    assert "dtype 'V8' is refused" in bad["00014.npy"]
     assert "dtype" in bad["00010.npy"] or "object array" in bad["00010.npy"]
     assert "deeper than" in bad["00011.npy"]
     assert "more than" in bad["00012.npy"]
