@@ -189,6 +189,7 @@ stages:
     - atomlib/classifier.py
     - atomlib/classifier_data.py
     - atomlib/data/__init__.py
+    - atomlib/data/safeload.py
     - atomlib/data/schema.py
     - atomlib/data/store.py
     - atomlib/env.py
@@ -299,6 +300,7 @@ stages:
     - atomlib/agent/sac.py
     - atomlib/agent/train.py
     - atomlib/data/__init__.py
+    - atomlib/data/safeload.py
     - atomlib/data/schema.py
     - atomlib/data/store.py
     - atomlib/env.py
@@ -356,6 +358,7 @@ stages:
     - atomlib/classifier.py
     - atomlib/classifier_data.py
     - atomlib/data/__init__.py
+    - atomlib/data/safeload.py
     - atomlib/data/schema.py
     - atomlib/data/store.py
     - atomlib/env.py
