@@ -16,6 +16,7 @@ from __future__ import annotations
 import io
 import math
 import re
+import tokenize
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -73,7 +74,8 @@ def load_episode_file(path: str | Path) -> dict[str, Any]:
             _shape, _fortran, dtype = np.lib.format.read_array_header_1_0(f)
         else:
             _shape, _fortran, dtype = np.lib.format.read_array_header_2_0(f)
-    except (ValueError, EOFError, SyntaxError, TypeError, OverflowError, MemoryError, RecursionError) as exc:
+    except (ValueError, EOFError, SyntaxError, TypeError, OverflowError, MemoryError, RecursionError,
+            tokenize.TokenError) as exc:  # numpy's fallback header parser tokenizes what it cannot read
         raise PublishedDataError(f"{p}: not a valid .npy file ({str(exc)[:200]})") from None
     if dtype != np.dtype(object):
         raise PublishedDataError(f"{p}: expected a pickled episode dict (object array), got dtype {dtype}")

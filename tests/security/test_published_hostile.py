@@ -211,3 +211,14 @@ def test_episode_numbers_are_ascii_digits_only(tmp_path):
     _save(d / "\u0661\u0662\u0663\u0664\u0665.npy", _episode(1))  # Arabic-Indic digits
     _save(d / "00003.npy\n", _episode(1))
     assert [ep for ep, _ in find_episode_files(d)] == [0, 2]
+
+
+def test_a_header_numpy_cannot_tokenize_is_a_named_error(tmp_path):
+    """numpy falls back to tokenizing a header it cannot parse; an unbalanced one raises tokenize.TokenError,
+    which must be reported like any other damaged file (found by the property test below)."""
+    text = b"{'descr': '|O', 'fortran_order': F), }"
+    header = text + b" " * (63 - len(text) - 10) + b"\n"
+    p = tmp_path / "00000.npy"
+    p.write_bytes(b"\x93NUMPY\x01\x00" + len(header).to_bytes(2, "little") + header + b"\x80\x05\x00")
+    with pytest.raises(PublishedDataError, match="00000.npy: not a valid .npy file"):
+        load_episode_file(p)
