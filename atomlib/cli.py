@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from atomlib.backends import BACKENDS, DRY_RUNS, open_backend
+from atomlib.data.store import strict_json
 from atomlib.sim.presets import SPECIES_PRESETS, TIP_PRESETS
 
 TIP_CHOICES = sorted(TIP_PRESETS) + ["random"]
@@ -313,27 +314,6 @@ def _jsonable(o: Any):
 def _one_line(exc: BaseException) -> str:
     text = " ".join(str(exc).split())
     return text if len(text) <= 2000 else text[:1997] + "..."
-
-
-def strict_json(o: Any, _path: str = "", _nulls: dict[str, str] | None = None) -> Any:
-    """``o`` with every NaN/±inf float replaced by null, and at the top level a ``"non_finite"`` entry saying which
-    keys were and what they held, so that the output is strict JSON."""
-    top = _nulls is None
-    nulls: dict[str, str] = {} if top else _nulls
-    if isinstance(o, (float, np.floating)) and not np.isfinite(o):
-        nulls[_path or "."] = f"{float(o)} (not a finite number)"
-        out: Any = None
-    elif isinstance(o, dict):
-        out = {k: strict_json(v, f"{_path}.{k}" if _path else str(k), nulls) for k, v in o.items()}
-    elif isinstance(o, (list, tuple)):
-        out = [strict_json(v, f"{_path}[{i}]", nulls) for i, v in enumerate(o)]
-    elif isinstance(o, np.ndarray):
-        out = strict_json(o.tolist(), _path, nulls)
-    else:
-        out = o
-    if top and nulls and isinstance(out, dict):
-        out["non_finite"] = nulls
-    return out
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -33,7 +33,8 @@ import pyarrow.parquet as pq
 from atomlib.data.safeload import UnsafeFileError, read_regular_file
 from atomlib.data.schema import column_names, episode_log_schema, validate_rows
 
-__all__ = ["EpisodeLog", "atomic_write", "atomic_write_bytes", "read_episode_log", "read_trace_file", "to_jsonable", "write_json"]
+__all__ = ["EpisodeLog", "atomic_write", "atomic_write_bytes", "read_episode_log", "read_trace_file", "strict_json",
+           "to_jsonable", "write_json"]
 
 _ROW_RE = re.compile(r"^ep-(\d{8})\.parquet$")
 
@@ -87,12 +88,35 @@ def to_jsonable(o: Any) -> Any:
     raise TypeError(f"not JSON serialisable: {type(o).__name__}")
 
 
+def strict_json(o: Any, _path: str = "", _nulls: dict[str, str] | None = None) -> Any:
+    """``o`` with every NaN/±inf float replaced by null, and at the top level a ``"non_finite"`` entry saying which
+    keys were and what they held, so that the output is strict JSON."""
+    top = _nulls is None
+    nulls: dict[str, str] = {} if top else _nulls
+    if isinstance(o, (float, np.floating)) and not np.isfinite(o):
+        nulls[_path or "."] = f"{float(o)} (not a finite number)"
+        out: Any = None
+    elif isinstance(o, dict):
+        out = {k: strict_json(v, f"{_path}.{k}" if _path else str(k), nulls) for k, v in o.items()}
+    elif isinstance(o, (list, tuple)):
+        out = [strict_json(v, f"{_path}[{i}]", nulls) for i, v in enumerate(o)]
+    elif isinstance(o, np.ndarray):
+        out = strict_json(o.tolist(), _path, nulls)
+    else:
+        out = o
+    if top and nulls and isinstance(out, dict):
+        out["non_finite"] = nulls
+    return out
+
+
 def write_json(path: str | os.PathLike, obj: Any, *, indent: int | None = 2, sort_keys: bool = False,
                durable: bool = True) -> None:
-    """Write ``obj`` as JSON (with a final newline) to ``path`` atomically, creating the folder."""
+    """Write ``obj`` as strict JSON (with a final newline) to ``path`` atomically, creating the folder. A NaN or
+    ±inf becomes null and is named in a top-level ``"non_finite"`` entry (:func:`strict_json`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    text = json.dumps(obj, indent=indent, sort_keys=sort_keys, default=to_jsonable) + "\n"
+    text = json.dumps(strict_json(obj), indent=indent, sort_keys=sort_keys, default=to_jsonable,
+                      allow_nan=False) + "\n"
     atomic_write_bytes(path, text.encode(), durable)
 
 

@@ -15,7 +15,7 @@ import numpy as np
 
 from atomlib.classifier_data import TraceDataset, simulate_labelled_traces
 from atomlib.data.published import PublishedDataError, convert_published, find_episode_files
-from atomlib.data.store import EpisodeLog, atomic_write_bytes
+from atomlib.data.store import EpisodeLog, atomic_write_bytes, write_json
 from atomlib.pipeline.outputs import fresh_dir
 from atomlib.traces import validate_trace
 
@@ -114,6 +114,10 @@ def ingest(out_dir: str | os.PathLike, *, published_path: str | None = "data/raw
     if folder is not None:
         log = EpisodeLog(out / "episodes", durable=False)
         rep = convert_published(folder, log, progress=progress)
+        if rep.episodes_converted == 0:
+            shown = "; ".join(f"{name}: {why}" for name, why in rep.problems[:3])
+            raise PublishedDataError(f"{folder}: none of its {len(rep.problems)} episode files could be converted "
+                                     f"(first: {shown}); nothing was ingested")
         df = log.read()
         rows = []
         for ep in log.episodes():
@@ -129,7 +133,7 @@ def ingest(out_dir: str | os.PathLike, *, published_path: str | None = "data/raw
     summary.update({"n_traces": len(ds), "moved_fraction": float(np.mean(ds.labels)) if len(ds) else math.nan})
     if ds.tips is not None:
         summary["traces_per_tip"] = {str(t): int(np.sum(ds.tips == t)) for t in np.unique(ds.tips)}
-    atomic_write_bytes(out / "ingest.json", json.dumps(summary, indent=2).encode(), durable=False)
+    write_json(out / "ingest.json", summary, indent=2, durable=False)
     return summary
 
 

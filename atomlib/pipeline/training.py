@@ -15,7 +15,7 @@ from atomlib.agent import SACConfig, Trainer, load_agent
 from atomlib.agent.checkpoint import save_checkpoint
 from atomlib.agent.train import rolling_metrics
 from atomlib.classifier import MovementClassifier
-from atomlib.data.store import atomic_write_bytes
+from atomlib.data.store import write_json
 from atomlib.env import AtomManipulationEnv
 from atomlib.instrument import ScanRegion
 from atomlib.params import scaled
@@ -95,7 +95,7 @@ def train_continued(out_dir: str | os.PathLike, *, tip_schedule: str, episodes: 
     env.close()
     summary = {**trainer.summary(), "stretches": stretches, "agents": {s["tip"]: f"agent_{s['tip']}.pt" for s in stretches},
                "scan_policy": classifier_path is not None}
-    atomic_write_bytes(out / "train.json", json.dumps(summary, indent=2, default=str).encode(), durable=False)
+    write_json(out / "train.json", summary, indent=2, durable=False)
     return summary
 
 

@@ -8,6 +8,7 @@ import pandas as pd
 import pytest
 
 from atomlib.classifier_data import TraceDataset
+from atomlib.data.published import PublishedDataError
 from atomlib.pipeline import ingest as ingest_stage
 
 
@@ -71,3 +72,11 @@ def test_traces_from_log_labels_by_scanned_distance():
     ds = ingest_stage.traces_from_log(log, tr)
     assert ds.labels.tolist() == [True, False]  # NaN position and missing trace left out
     assert ds.distances_nm.tolist() == pytest.approx([0.3, 0.05])
+
+
+def test_a_published_folder_of_only_bad_files_is_an_error_not_an_empty_dataset(tmp_path):
+    raw = tmp_path / "raw" / "training_data"
+    raw.mkdir(parents=True)
+    (raw / "00000.npy").write_bytes(b"not a numpy file")
+    with pytest.raises(PublishedDataError, match="none of its 1 episode files could be converted.*00000.npy"):
+        ingest_stage.ingest(tmp_path / "ingest", published_path=str(tmp_path / "raw"), progress=False)

@@ -11,7 +11,8 @@ import pytest
 from atomlib import params
 from atomlib.agent import CheckpointError
 from atomlib.agent.checkpoint import load_checkpoint
-from atomlib.cli import main, strict_json
+from atomlib.cli import main
+from atomlib.data.store import strict_json
 from atomlib.pipeline.outputs import MARKER, OutputFolderError, fresh_dir
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
