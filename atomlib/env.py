@@ -266,7 +266,11 @@ class AtomManipulationEnv(gym.Env):
 
     def action_to_physical(self, action) -> dict[str, Any]:
         """Map a normalised action to tip start/end (relative to the adatom, nm), bias (mV), conductance (µA/V)."""
-        a = np.asarray(action, dtype=float)
+        raw = np.asarray(action)
+        if not (np.issubdtype(raw.dtype, np.floating) or np.issubdtype(raw.dtype, np.integer)):
+            raise ValueError(f"action must be real numbers, got dtype {raw.dtype} (a complex or object action "
+                             "would lose its imaginary part or fail later)")
+        a = raw.astype(float)
         if a.shape != (6,):
             raise ValueError(f"action must have shape (6,), got {a.shape}")
         if not np.all(np.isfinite(a)) or np.any(np.abs(a) > 1.0 + 1e-6):

@@ -231,3 +231,11 @@ def test_every_argument_is_documented_in_the_docstring():
     for name in inspect.signature(AtomManipulationEnv.__init__).parameters:
         if name != "self":
             assert f"{name} :" in arguments or f"{name}," in arguments, name
+
+
+@pytest.mark.parametrize("bad", [np.zeros(6, dtype=complex) + 0.5j, np.array(["0"] * 6), np.array([None] * 6)])
+def test_non_real_actions_are_refused_not_truncated(bad):
+    env = AtomManipulationEnv(tip="tip1", sim_seed=0, fast=True)
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="action must be real numbers"):
+        env.step(bad)

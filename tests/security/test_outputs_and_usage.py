@@ -111,6 +111,7 @@ def _params_text():
                                               for p, c in zip("abcdefgh", "bcdefghi")) + "baseline:\n  seeds: *i\n",
      "more than 100 YAML aliases"),
     ("[" * 100_000, "nests too deeply|not valid YAML"),
+    ("base: !!python/object/apply:os.system ['touch pwned']\n", "not valid YAML"),
 ])
 def test_malformed_params_files_are_refused_naming_the_problem(tmp_path, content, words):
     p = tmp_path / "params.yaml"
