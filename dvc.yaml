@@ -237,14 +237,6 @@ stages:
     - data/ingest
     - data/train
     - atomlib/__init__.py
-    - atomlib/agent/__init__.py
-    - atomlib/agent/checkpoint.py
-    - atomlib/agent/frame.py
-    - atomlib/agent/networks.py
-    - atomlib/agent/reexplore.py
-    - atomlib/agent/replay.py
-    - atomlib/agent/sac.py
-    - atomlib/agent/train.py
     - atomlib/classifier_data.py
     - atomlib/data
     - atomlib/env.py
@@ -259,8 +251,8 @@ stages:
     - atomlib/pipeline/__init__.py
     - atomlib/pipeline/ingest.py
     - atomlib/pipeline/outputs.py
-    - atomlib/planning
-    - atomlib/policies.py
+    - atomlib/planning/__init__.py
+    - atomlib/planning/registry.py
     - atomlib/render.py
     - atomlib/rewards.py
     - atomlib/scan_policy.py

@@ -15,53 +15,7 @@
 * :mod:`~atomlib.planning.score` — a finished build against the simulator's truth;
 * :mod:`~atomlib.planning.sim_build` — ``run_build``, a build on the simulator from random deposits (the CLI's
   ``build`` command).
+
+Import from the submodule you need: the package itself imports nothing, so code (and a pipeline stage) that
+reads the lattice registry does not load the builder, the planners or the agent.
 """
-
-from atomlib.planning.assign import Assignment, Placement, align_design, align_on_lattice, assign, cost_matrix
-from atomlib.planning.builder import Builder
-from atomlib.planning.designs import DESIGNS, BuildError, Design, DesignError, get_design, kagome, kagome42
-from atomlib.planning.paths import PlannedPath, plan_path, rrt_path, shortest_path, split_path
-from atomlib.planning.policy_adapter import make_policy
-from atomlib.planning.records import BuildConfig, BuildResult, BuildState
-from atomlib.planning.registry import (
-                                      RegistryEstimate,
-                                      compare_lattices,
-                                      estimate_registry,
-                                      fit_lattice,
-                                      orientation_from_displacements,
-                                      snap_to_sites,
-)
-from atomlib.planning.sim_build import run_build
-
-__all__ = [
-                                      "DESIGNS",
-                                      "Assignment",
-                                      "BuildConfig",
-                                      "BuildError",
-                                      "BuildResult",
-                                      "BuildState",
-                                      "Builder",
-                                      "Design",
-                                      "DesignError",
-                                      "Placement",
-                                      "PlannedPath",
-                                      "RegistryEstimate",
-                                      "align_design",
-                                      "align_on_lattice",
-                                      "assign",
-                                      "compare_lattices",
-                                      "cost_matrix",
-                                      "estimate_registry",
-                                      "fit_lattice",
-                                      "get_design",
-                                      "kagome",
-                                      "kagome42",
-                                      "make_policy",
-                                      "orientation_from_displacements",
-                                      "plan_path",
-                                      "rrt_path",
-                                      "run_build",
-                                      "shortest_path",
-                                      "snap_to_sites",
-                                      "split_path",
-]
