@@ -26,6 +26,7 @@ Bad input raises :class:`~atomlib.traces.TraceError` (see :func:`~atomlib.traces
 
 from __future__ import annotations
 
+import io
 import math
 import os
 from collections.abc import Sequence
@@ -39,6 +40,7 @@ from scipy.special import expit
 from torch import nn
 
 from atomlib.classifier_data import TraceDataset, check_labels, simulate_labelled_traces
+from atomlib.data.safeload import read_regular_file
 from atomlib.data.store import atomic_write
 from atomlib.traces import (
     INPUT_SAMPLES,
@@ -58,6 +60,8 @@ __all__ = [
 ]
 
 _FORMAT = "atomlib.classifier"
+CLASSIFIER_MAX_BYTES = 2**30
+"""Largest classifier file read (weights, optimiser and replay memory of the paper's CNN are a few MB)."""
 _FORMAT_VERSION = 1
 
 
@@ -395,10 +399,11 @@ class MovementClassifier:
     @staticmethod
     def _read(path: str | os.PathLike) -> dict[str, Any]:
         path = Path(path)
-        if not path.is_file():
+        if not path.exists():
             raise FileNotFoundError(f"no classifier file at {path}")
+        data = read_regular_file(path, CLASSIFIER_MAX_BYTES, "classifier file")  # no FIFO, device or huge file
         try:
-            blob = torch.load(path, map_location="cpu", weights_only=True)  # never unpickle code
+            blob = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)  # never unpickle code
         except Exception as exc:  # noqa: BLE001 - any failure to read (zip, pickle, EOF) means the same to the user
             raise ValueError(f"{path} is not a readable classifier file: {exc}") from None
         if not isinstance(blob, dict) or blob.get("format") != _FORMAT:

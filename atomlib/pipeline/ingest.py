@@ -7,6 +7,7 @@ import io
 import json
 import math
 import os
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -15,9 +16,15 @@ import numpy as np
 
 from atomlib.classifier_data import TraceDataset, simulate_labelled_traces
 from atomlib.data.published import PublishedDataError, convert_published, find_episode_files
+from atomlib.data.safeload import UnsafeFileError, read_regular_file
 from atomlib.data.store import EpisodeLog, atomic_write_bytes, write_json
 from atomlib.pipeline.outputs import fresh_dir
 from atomlib.traces import validate_trace
+
+LABELLED_TRACES_MAX_BYTES = 2 * 2**30
+"""Largest labelled-trace file read, on disk and decompressed (10 000 traces of the paper's scale are ~0.2 GB)."""
+SUMMARY_MAX_BYTES = 2**20
+"""Largest ingest summary (``ingest.json``) read."""
 
 __all__ = ["ingest", "load_trace_dataset", "published_folder", "read_ingest", "save_trace_dataset", "traces_from_log"]
 
@@ -45,7 +52,11 @@ def load_trace_dataset(path: str | os.PathLike):
 
     p = Path(path)
     try:
-        with np.load(p, allow_pickle=False) as z:
+        data = read_regular_file(p, LABELLED_TRACES_MAX_BYTES, "labelled-trace file")
+        with zipfile.ZipFile(io.BytesIO(data)) as zf:
+            if sum(i.file_size for i in zf.infolist()) > LABELLED_TRACES_MAX_BYTES:
+                raise ValueError(f"decompresses to more than {LABELLED_TRACES_MAX_BYTES} bytes")
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
             lengths, flat = z["lengths"], z["flat"]
             if lengths.sum() != len(flat):
                 raise ValueError(f"lengths sum to {int(lengths.sum())} samples, the file holds {len(flat)}")
@@ -55,8 +66,10 @@ def load_trace_dataset(path: str | os.PathLike):
             labels = z["labels"]
     except FileNotFoundError:
         raise FileNotFoundError(f"no labelled traces at {p} (run the ingest stage first)") from None
-    except (KeyError, ValueError, OSError) as exc:
-        raise ValueError(f"{p} is not a labelled-trace file: {exc}") from None
+    except UnsafeFileError:
+        raise
+    except (KeyError, ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
+        raise ValueError(f"{p} is not a labelled-trace file: {str(exc)[:300]}") from None
     return TraceDataset(list(traces), labels, opt["distances_nm"], opt["tips"], opt["n_hops"], meta)
 
 
@@ -141,6 +154,11 @@ def read_ingest(ingest_dir: str | os.PathLike = "data/ingest") -> dict[str, Any]
     """The ingest stage's summary (``ingest.json``)."""
     p = Path(ingest_dir) / "ingest.json"
     try:
-        return json.loads(p.read_text())
+        summary = json.loads(read_regular_file(p, SUMMARY_MAX_BYTES, "ingest summary").decode())
     except FileNotFoundError:
         raise FileNotFoundError(f"no {p}: run the ingest stage first (dvc repro ingest)") from None
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise ValueError(f"{p} is not an ingest summary: {str(exc)[:200]}") from None
+    if not isinstance(summary, dict):
+        raise ValueError(f"{p} must hold a JSON object, got {type(summary).__name__}")  # noqa: TRY004
+    return summary
