@@ -35,7 +35,10 @@ amplifier gain and ``Xpiezoconst`` the piezo constant in Å per (high) volt (lik
   three pixels (a sign that this assumption does not hold on an instrument);
 * manipulation current: ``Latmanlgi = I_pA · 1e-9 · 10**Latmangain`` with ``I = |V| · G``
   (``I_pA = |V|_mV · G_µA/V · 1000``); ``LatmanVolt`` is the bias in mV;
-* tip forming: ``TipForm_Z = −1000 · dip_Å / Zpiezoconst`` (piezo millivolts, negative = towards the sample).
+* tip forming: ``TipForm_Z = +1000 · approach_Å / Zpiezoconst``, a positive "Z approach" (towards the
+  sample) in the vendor's sense, as the paper's own instrument code sets it (``set_Z_approach``, approaches
+  of 20–55 Å); ``TipForm_Z`` is set back to the value it had once ``btn_tipform`` is done (also on errors).
+  The approach is bounded by ``SafetyLimits.max_tip_form_approach_nm``.
 
 Bias changes go through :func:`~atomlib.instrument.bias_ramp_mV` (log-spaced steps, ``waitms`` between
 them), never jumps.
@@ -153,8 +156,6 @@ class CreatecOptions:
     """How long a scan may take to report "scanning" after ``scanstart()``, s."""
     scan_timeout_factor: float = 3.0
     """A scan may take this many times ``Sec/Image:`` (+ 30 s) before it counts as hung."""
-    max_tip_form_dip_nm: float = 1.0
-    """Deepest allowed tip-forming dip, nm."""
     tip_form_wait_ms: int = 100
     """Wait after ``btn_tipform``, ms."""
 
@@ -165,7 +166,6 @@ class CreatecOptions:
         for name in ("poll_interval_s", "scan_start_grace_s"):
             check_real(name, getattr(self, name), 0, strict=False, unit=" s")
         check_real("scan_timeout_factor", self.scan_timeout_factor, 1, strict=False)
-        check_real("max_tip_form_dip_nm", self.max_tip_form_dip_nm, 0, strict=True)
 
 
 class CreatecMicroscope:
@@ -495,19 +495,22 @@ class CreatecMicroscope:
             raise CreatecError(f"latmandata({channel}, {unit}) holds non-finite values")
         return a
 
-    def tip_form(self, position_nm: Any, dip_nm: float) -> dict[str, Any]:
-        """Reshape the tip by dipping it ``dip_nm`` into the surface at ``position_nm`` (``btn_tipform``).
+    def tip_form(self, position_nm: Any, approach_nm: float) -> dict[str, Any]:
+        """Reshape the tip by approaching it ``approach_nm`` towards the sample at ``position_nm``.
 
-        ``0 < dip_nm <= max_tip_form_dip_nm``; the point must lie in the allowed frame. Returns what was sent.
+        Sets ``TipForm_Z`` to the positive Z approach ``+1000 · approach_Å / Zpiezoconst``, presses
+        ``btn_tipform`` at the whole pixel of the point, waits, and sets ``TipForm_Z`` back to its previous
+        value (also when ``btn_tipform`` fails). ``0 < approach_nm <= limits.max_tip_form_approach_nm``;
+        the point must lie in the allowed frame. Returns what was sent.
         """
         self._check_usable()
         p = np.asarray(position_nm, dtype=float)
         self.limits.check_point("tip-forming point", p)
-        d = float(dip_nm)
-        if not (math.isfinite(d) and 0 < d <= self.options.max_tip_form_dip_nm):
+        d = float(approach_nm)
+        if not (math.isfinite(d) and 0 < d <= self.limits.max_tip_form_approach_nm):
             raise SafetyError(
-                f"tip-forming dip {d!r} nm is outside the allowed range "
-                f"(0, {self.options.max_tip_form_dip_nm}] nm"
+                f"tip-forming approach {d!r} nm is outside the allowed range "
+                f"(0, {self.limits.max_tip_form_approach_nm}] nm (SafetyLimits.max_tip_form_approach_nm)"
             )
         frame, move_to = self._plan_points([p])
         if move_to is not None:
@@ -521,12 +524,21 @@ class CreatecMicroscope:
         z_piezo = self._get("Zpiezoconst")
         if not z_piezo > 0:
             raise CreatecError(f"Zpiezoconst = {z_piezo!r} must be > 0")
-        tipform_z = -1000.0 * d * 10.0 / z_piezo
+        previous = self._get("TipForm_Z")
+        tipform_z = 1000.0 * d * 10.0 / z_piezo
         self.com.setparam("TipForm_Z", tipform_z)
-        self.com.btn_tipform(int(px[0]), int(px[1]))
-        if self.options.tip_form_wait_ms:
-            self.com.waitms(self.options.tip_form_wait_ms)
-        return {"pixels": px.tolist(), "TipForm_Z": tipform_z, "position_nm": frame.from_pixels(px)}
+        try:
+            self.com.btn_tipform(int(px[0]), int(px[1]))
+            if self.options.tip_form_wait_ms:
+                self.com.waitms(self.options.tip_form_wait_ms)
+        finally:
+            self.com.setparam("TipForm_Z", previous)
+        return {
+            "pixels": px.tolist(),
+            "TipForm_Z": tipform_z,
+            "restored_TipForm_Z": previous,
+            "position_nm": frame.from_pixels(px),
+        }
 
     def save_image(self, path: str | Path | None = None) -> None:
         """Save the last image in STMAFM: ``filesave(path)``, or ``quicksave()`` without a path."""

@@ -202,26 +202,59 @@ def test_tip_form_exact_calls_and_units(fake):
     d = _driver(fake)
     sent = d.tip_form((0.5, -0.25), 0.3)
     # (0.5 + 3.125) / 0.048828125 = 74.24 → 74; (−0.25 + 3.125) / 0.048828125 = 58.88 → 59;
-    # TipForm_Z = −1000 · 3 Å / 2 Å/V = −1500 (piezo mV, towards the sample).
+    # TipForm_Z = +1000 · 3 Å / 2 Å/V = +1500, a positive Z approach (the paper's set_Z_approach), then back.
     _same(
         fake.calls,
         FRAME_READS
         + [
             ("getparam", ("Zpiezoconst",)),
-            ("setparam", ("TipForm_Z", -1500.0)),
+            ("getparam", ("TipForm_Z",)),
+            ("setparam", ("TipForm_Z", 1500.0)),
             ("btn_tipform", (74, 59)),
             ("waitms", (100,)),
+            ("setparam", ("TipForm_Z", 0.0)),
         ],
     )
-    assert sent["pixels"] == [74, 59] and sent["TipForm_Z"] == -1500.0
+    assert sent["pixels"] == [74, 59] and sent["TipForm_Z"] == 1500.0 and fake.params["TipForm_Z"] == 0.0
 
 
-@pytest.mark.parametrize("dip", [0.0, -0.1, 1.5, math.nan])
-def test_tip_form_refuses_bad_dips_before_sending(fake, dip):
+def test_tip_form_approaches_the_sample_and_changes_the_tip():
+    sim = SimulatedMicroscope(tip="tip2", seed=1, hazards=False, drift_nm_per_h=0.0)
+    fake = FakeCreatecCOM(sim, params=dict(CENTRED, TipForm_Z=10000.0))  # 20 Å, the paper's resting value
     d = _driver(fake)
-    with pytest.raises(SafetyError, match="dip"):
-        d.tip_form((0.0, 0.0), dip)
+    n = len(sim.tip_history)
+    d.tip_form((0.0, 0.0), 5.5)  # 55 Å: the deepest approach of the paper's code is allowed by default
+    assert len(sim.tip_history) == n + 1  # a positive approach reached the sample and reshaped the tip
+    assert fake.params["TipForm_Z"] == 10000.0  # back to what it was
+
+
+def test_tip_form_restores_tipform_z_when_btn_tipform_fails(fake):
+    d = _driver(fake)
+
+    def broken(*args):
+        raise FakeCOMError("btn_tipform failed")
+
+    fake.btn_tipform = broken
+    with pytest.raises(FakeCOMError):
+        d.tip_form((0.0, 0.0), 2.0)
+    assert fake.calls[-1] == ("setparam", ("TipForm_Z", 0.0))
+
+
+@pytest.mark.parametrize("approach", [0.0, -0.1, 5.6, math.nan])
+def test_tip_form_refuses_bad_approaches_before_sending(fake, approach):
+    d = _driver(fake)
+    with pytest.raises(SafetyError, match=r"approach .* nm is outside the allowed range \(0, 5.5\] nm"):
+        d.tip_form((0.0, 0.0), approach)
     assert fake.calls == []
+
+
+def test_tip_form_approach_ceiling_is_a_safety_limit(fake):
+    d = _driver(fake, limits=SafetyLimits(max_tip_form_approach_nm=0.5))
+    with pytest.raises(SafetyError, match=r"\(0, 0.5\] nm"):
+        d.tip_form((0.0, 0.0), 0.6)
+    assert fake.calls == []
+    with pytest.raises(SafetyError, match="max_tip_form_approach_nm"):
+        SafetyLimits(max_tip_form_approach_nm=0.0)
 
 
 def test_tip_form_refuses_points_outside_the_frame(fake):

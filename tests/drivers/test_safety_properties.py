@@ -64,6 +64,7 @@ def limits(draw):
         max_scan_size_nm=draw(st.floats(3.0, 20.0)),
         damage_bias_mV=draw(st.floats(30.0, 1500.0)),
         damage_conductance_uA_per_V=draw(st.floats(1e-4, 2.0)),
+        max_tip_form_approach_nm=draw(st.floats(0.2, 6.0)),
     )
     try:
         return SafetyLimits(**kw)
@@ -104,7 +105,7 @@ def command_for(lim: SafetyLimits, scan_pixels=(16, 24), tip_form=True):
         st.floats(-60.0, 60.0),
         st.floats(0.0, 20.0),
     )
-    tip = st.tuples(point, st.floats(-0.2, 1.3))
+    tip = st.tuples(point, st.floats(-0.2, lim.max_tip_form_approach_nm * 1.15))
     kinds = [
         st.tuples(st.just("manipulate"), manip),
         st.tuples(st.just("manipulate"), wild_manip),
@@ -181,8 +182,12 @@ def _scan_ok(lim: SafetyLimits, center, size_nm: float, bias_mV: float, tol: flo
 ACTUATING_COM = {"setparam", "setxyoffvolt", "scanstart", "latmanip", "btn_tipform", "filesave", "quicksave"}
 
 
-def check_createc_calls(calls, start_params, lim: SafetyLimits, max_dip_nm: float) -> list[str]:
-    """Violations among the calls that reached the COM object, replayed from ``start_params``."""
+def check_createc_calls(calls, start_params, lim: SafetyLimits) -> list[str]:
+    """Violations among the calls that reached the COM object, replayed from ``start_params``.
+
+    ``TipForm_Z`` may only be a positive Z approach of at most ``max_tip_form_approach_nm`` or its value at
+    the start (set back after forming); ``btn_tipform`` only with such an approach set.
+    """
     p = dict(start_params)
     bad: list[str] = []
     bias_cap = max(lim.bias_mV[1], lim.scan_bias_mV[1], abs(float(p["Biasvolt.[mV]"])))
@@ -207,8 +212,8 @@ def check_createc_calls(calls, start_params, lim: SafetyLimits, max_dip_nm: floa
                     bad.append(f"bias jump {p[key]} -> {value}")
                 if abs(value) > bias_cap * (1 + 1e-12):
                     bad.append(f"bias {value} beyond every limit")
-            if key == "TipForm_Z" and not (
-                -1000 * max_dip_nm * 10 / float(p["Zpiezoconst"]) * (1 + 1e-9) <= value < 0
+            if key == "TipForm_Z" and value != start_params["TipForm_Z"] and not (
+                0 < value <= 1000 * lim.max_tip_form_approach_nm * 10 / float(p["Zpiezoconst"]) * (1 + 1e-9)
             ):
                 bad.append(f"TipForm_Z {value}")
             p[key] = value
@@ -232,6 +237,8 @@ def check_createc_calls(calls, start_params, lim: SafetyLimits, max_dip_nm: floa
         elif name == "btn_tipform":
             if not _in_frame(lim, pixel(*args), 1e-9):
                 bad.append(f"tip form at {pixel(*args)}")
+            if not float(p["TipForm_Z"]) > 0:
+                bad.append(f"btn_tipform with TipForm_Z {p['TipForm_Z']} (not an approach)")
     return bad
 
 
@@ -251,7 +258,8 @@ def test_createc_never_sends_a_command_outside_the_limits(fake, lim, data):
         before = dict(fake.params)
         fake.calls.clear()
         refused = _run(driver, cmd)
-        bad = check_createc_calls(fake.calls, before, lim, driver.options.max_tip_form_dip_nm)
+        bad = check_createc_calls(fake.calls, before, lim)
+        assert fake.params["TipForm_Z"] == before["TipForm_Z"]  # set back after every tip forming
         assert not bad, (cmd, bad)
         if isinstance(refused, SafetyError):
             assert not [c for c in fake.calls if c[0] in ACTUATING_COM], (cmd, refused, fake.calls)
@@ -342,19 +350,22 @@ def test_the_checkers_catch_violations():
     lim = SafetyLimits()
     p = dict(FakeCreatecCOM(SimulatedMicroscope(seed=0)).params)
     assert check_createc_calls(
-        [("setparam", ("Biasvolt.[mV]", 10.0))], p, lim, 1.0
+        [("setparam", ("Biasvolt.[mV]", 10.0))], p, lim
     )  # 500 → 10 mV in one jump
-    assert not check_createc_calls([("setparam", ("Biasvolt.[mV]", 500.0 / STEP))], p, lim, 1.0)
+    assert not check_createc_calls([("setparam", ("Biasvolt.[mV]", 500.0 / STEP))], p, lim)
     # 50 mV is above the 20 mV manipulation limit, and latmanip at a bias other than LatmanVolt is a jump
     assert (
         len(
             check_createc_calls(
-                [("setparam", ("LatmanVolt", 50.0)), ("latmanip", (64, 64, 70, 64))], p, lim, 1.0
+                [("setparam", ("LatmanVolt", 50.0)), ("latmanip", (64, 64, 70, 64))], p, lim
             )
         )
         == 2
     )
-    assert check_createc_calls([("setparam", ("TipForm_Z", -20000.0))], p, lim, 1.0)  # a 4 nm dip
+    assert check_createc_calls([("setparam", ("TipForm_Z", -2000.0))], p, lim)  # a retraction, not an approach
+    assert check_createc_calls([("setparam", ("TipForm_Z", 30000.0))], p, lim)  # a 6 nm approach: too deep
+    assert not check_createc_calls([("setparam", ("TipForm_Z", 27500.0))], p, lim)  # 5.5 nm: allowed
+    assert check_createc_calls([("btn_tipform", (64, 64))], p, lim)  # TipForm_Z 0: no approach set
     start = (0.6, 100e-12, np.zeros(2))
     assert check_nanonis_log([("ZCtrl.SetpntSet", (80e-9,))], start, lim, 100e-12)  # 80 nA at 600 mV: damage
     assert check_nanonis_log([("FolMe.XYPosSet", (2e-6, 0.0, 1))], start, lim, 100e-12)  # outside the frame

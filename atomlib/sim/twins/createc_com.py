@@ -60,7 +60,8 @@ class FakeCreatecCOM:
     params : overrides of :data:`CREATEC_DEFAULT_PARAMS`.
     scan_polls : how many ``scanstatus`` reads report 2 (scanning) after ``scanstart()``.
     save_dir : where ``quicksave()`` writes ``.dat`` files (None: nowhere).
-    tip_form_changes_tip : ``btn_tipform`` gives the simulated tip a new random condition.
+    tip_form_changes_tip : ``btn_tipform`` with a positive ``TipForm_Z`` (an approach) gives the simulated tip
+        a new random condition.
 
     ``calls`` lists every method call and property read as ``(name, args)``, in order.
     """
@@ -238,7 +239,8 @@ class FakeCreatecCOM:
 
     def btn_tipform(self, x: int, y: int) -> None:
         self._record("btn_tipform", x, y)
-        if self.tip_form_changes_tip:
+        # TipForm_Z is a Z approach (positive = towards the sample): zero or negative only retracts the tip.
+        if self.tip_form_changes_tip and float(self.params["TipForm_Z"]) > 0:
             self.sim.set_tip("random")
 
     def waitms(self, ms: int) -> None:
