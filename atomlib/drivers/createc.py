@@ -21,12 +21,16 @@ amplifier gain and ``Xpiezoconst`` the piezo constant in Å per (high) volt (lik
   readers). The driver reads the offset back after setting it and raises :class:`CreatecError` when the two
   disagree, so a different convention on an instrument fails loudly at the first scan instead of misplacing
   the tip;
-* frame geometry: the offset is the centre of the *first* scan line, so the frame spans
-  ``x ∈ [x_off − L/2, x_off + L/2]``, ``y ∈ [y_off, y_off + L]``; row 0 of ``scandata`` is that first line,
-  the frame's low-y edge, which is the orientation of :class:`~atomlib.instrument.Scan`;
-* image pixels (``latmanip``, ``btn_tipform``): ``px = (x − (x_off − L/2)) / pitch``,
-  ``py = (y − y_off) / pitch`` with ``pitch = L / Num.X``, rounded to whole pixels (the software addresses
-  pixels; the rounded end points are checked against SafetyLimits again and reported in the record). The
+* frame geometry: the offset is the centre of the *first* scan line; row 0 of ``scandata`` is that first
+  line, the frame's low-y edge, which is the orientation of :class:`~atomlib.instrument.Scan`;
+* pixels, one convention for images and ``latmanip``/``btn_tipform`` (the paper's code's
+  ``pixel_to_nm``): pixel (i, j) lies at ``(x_off − L/2 + i · pitch, y_off + j · pitch)`` with
+  ``pitch = L / Num.X``, so the :class:`~atomlib.instrument.Scan`'s region (column i at its edge +
+  (i + ½) · pitch) starts half a pixel before ``x_off − L/2`` and an adatom seen in image pixel i is dragged
+  from ``latmanip`` pixel i. A point goes to ``px = (x − (x_off − L/2)) / pitch``,
+  ``py = (y − y_off) / pitch``, rounded to whole pixels (the software addresses pixels; the rounded end
+  points are checked against SafetyLimits again and reported in the record). A drag whose two ends round
+  to the same pixel is not sent (the record says ``skipped``). The
   rounding (±pitch/2, ±0.027 nm at 7 nm / 128 px) costs the paper's baseline about 1.5 points of success on
   the emulator (``benchmarks/e2e_drivers.py``; with sub-pixel coordinates the gap closes); a finer pitch
   reduces it;
@@ -327,8 +331,7 @@ class CreatecMicroscope:
                 f"frame size read-back mismatch: expected {size_nm * 10.0:.6g} Å from Delta X "
                 f"{delta_dac}, STMAFM reports Length x[A]={frame.length_x_A}"
             )
-        first_line = np.array([region.center_nm[0], region.center_nm[1] - frame.length_y_A / 20.0])
-        frame = self._set_offset(frame, first_line)
+        frame = self._set_offset(frame, frame.first_line_for(region.center_nm))
         self.com.scanstart()
         self._wait_scan()
         fwd = self._image(CH_FORWARD_TOPO, frame)
@@ -396,7 +399,7 @@ class CreatecMicroscope:
                 f"{frame.size_nm:.3f} nm frame; scan a larger frame first"
             )
         centre = (lo + hi) / 2
-        first_line = np.array([centre[0], centre[1] - frame.length_y_A / 20.0])
+        first_line = frame.first_line_for(centre)
         region = ScanRegion(tuple(centre), frame.size_nm, frame.num_x)
         half = frame.size_nm / 2
         for corner in (np.asarray(region.center_nm) - half, np.asarray(region.center_nm) + half):
@@ -412,6 +415,9 @@ class CreatecMicroscope:
         ``LatmanVolt``/``Latmanlgi`` carry the bias and the current |V|·G. If an end point lies outside the
         present frame, the frame is first moved (at imaging conditions) to centre on the path. The record has
         ``latmandata`` time (s), tip X/Y/Z (nm, instrument frame) and current (A).
+
+        A drag whose two ends round to the same whole pixel is not sent (no bias ramp, no ``latmanip``): the
+        record has empty traces and ``metadata["skipped"]`` says why.
         """
         self._check_usable()
         self.limits.check_manipulation(start_nm, end_nm, bias_mV, conductance_uA_per_V)
@@ -423,9 +429,13 @@ class CreatecMicroscope:
         if move_to is not None:
             # Check the whole-pixel end points in the frame as it will be before moving anything, then again
             # in the frame the instrument reports (its offset is quantised to DAC counts).
-            self._whole_pixels(moved_frame(frame, move_to), s, e, v, g)
+            px, s_sent, e_sent = self._whole_pixels(moved_frame(frame, move_to), s, e, v, g)
+            if np.array_equal(px[0], px[1]):
+                return self._skipped(s, e, v, g, px, s_sent)
             frame = self._set_offset(frame, move_to)
         px, s_sent, e_sent = self._whole_pixels(frame, s, e, v, g)
+        if np.array_equal(px[0], px[1]):
+            return self._skipped(s, e, v, g, px, s_sent, frame_moved=move_to is not None)
         current_pA = abs(v) * g * 1e3
         imaging_bias = self._get("Biasvolt.[mV]")
         try:
@@ -478,6 +488,32 @@ class CreatecMicroscope:
                 "sent_end_nm": e_sent,
                 "frame_moved": move_to is not None,
                 "imaging_bias_mV": imaging_bias,
+            },
+        )
+
+    @staticmethod
+    def _skipped(
+        s: np.ndarray, e: np.ndarray, v: float, g: float, px: np.ndarray, sent: np.ndarray, frame_moved=False
+    ) -> Manipulation:
+        """The record of a drag not sent because both ends round to the same pixel: empty traces."""
+        empty = np.zeros(0)
+        return Manipulation(
+            start_nm=s,
+            end_nm=e,
+            bias_mV=v,
+            conductance_uA_per_V=g,
+            current_A=empty,
+            tip_x_nm=empty.copy(),
+            tip_y_nm=empty.copy(),
+            tip_z_nm=empty.copy(),
+            time_s=empty.copy(),
+            metadata={
+                "backend": "createc",
+                "skipped": f"both ends round to pixel {px[0].tolist()}: latmanip not sent (a no-op drag)",
+                "pixels": px.tolist(),
+                "sent_start_nm": sent,
+                "sent_end_nm": sent,
+                "frame_moved": frame_moved,
             },
         )
 

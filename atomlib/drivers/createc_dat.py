@@ -97,11 +97,20 @@ class CreatecFrame:
 
     @property
     def region(self) -> ScanRegion:
-        """The frame as a ScanRegion (square pixels)."""
-        off = self.offset_nm
-        return ScanRegion(
-            (float(off[0]) + 0.0, float(off[1] + self.length_y_A / 20.0) + 0.0), self.size_nm, self.num_x
-        )
+        """The frame as a ScanRegion (square pixels) whose pixel centres are the image pixels.
+
+        One pixel convention for images and ``latmanip``: image pixel (i, j) is sampled where ``latmanip``
+        pixel (i, j) is, ``pixel_origin_nm + (i, j) · pitch`` (the paper's ``pixel_to_nm``/``nm_to_pixel``),
+        so the ScanRegion, whose column i lies at its low-x edge + (i + ½) · pitch, starts half a pixel
+        before the pixel origin.
+        """
+        c = self.pixel_origin_nm + (self.size_nm - self.pitch_nm) / 2
+        return ScanRegion((float(c[0]) + 0.0, float(c[1]) + 0.0), self.size_nm, self.num_x)
+
+    def first_line_for(self, center_nm: Any) -> np.ndarray:
+        """Where to put the first line's centre so that :attr:`region` is centred on ``center_nm``, nm."""
+        c = np.asarray(center_nm, dtype=float)
+        return np.array([c[0] + self.pitch_nm / 2, c[1] - (self.size_nm - self.pitch_nm) / 2])
 
     def to_pixels(self, p_nm: Any) -> np.ndarray:
         """Continuous image-pixel coordinates of an instrument-frame point (not rounded)."""

@@ -106,14 +106,16 @@ def test_scan_exact_calls_and_units(fake):
     fake.params["Biasvolt.[mV]"] = 100.0
     d = _driver(fake)
     scan = d.scan(ScanRegion((1.0, -0.5), 6.25, 64), 500.0)
-    # 62.5 Å / (64 px · A_PER_DAC) = 256 counts per pixel; first line at y = −0.5 − 3.125 nm;
-    # setxyoffvolt takes piezo volts: 10 Å / 20 Å/V = 0.5 V, −36.25 Å / 20 Å/V = −1.8125 V.
+    # 62.5 Å / (64 px · A_PER_DAC) = 256 counts per pixel, pitch 0.09765625 nm. Pixel (i, j) lies at the first
+    # line's low-x end + (i, j) · pitch, so the first line's centre is half a pixel off the region's edge:
+    # x = 1.0 + pitch/2 = 1.048828125 nm, y = −0.5 − 3.125 + pitch/2 = −3.576171875 nm; setxyoffvolt takes
+    # piezo volts: 10.48828125 Å / 20 Å/V = 0.5244140625 V, −35.76171875 Å / 20 Å/V = −1.7880859375 V.
     expected = (
         [("getparam", ("GainX",)), ("getparam", ("Xpiezoconst",)), ("getparam", ("Biasvolt.[mV]",))]
         + _ramp_calls([100.0 * 5**0.5, 500.0])
         + [("setparam", ("Num.X", 64)), ("setparam", ("Num.Y", 64)), ("setparam", ("Delta X [Dac]", 256))]
         + FRAME_READS
-        + [("setxyoffvolt", (0.5, -1.8125))]
+        + [("setxyoffvolt", (0.5244140625, -1.7880859375))]
         + FRAME_READS
         + [
             ("scanstart", ()),
@@ -126,11 +128,12 @@ def test_scan_exact_calls_and_units(fake):
         ]
     )
     _same(fake.calls, expected)
-    # The offset DACs are quantised: −round(0.5 V / (u · GainX)) = −2621 counts.
-    assert fake.params["OffsetX"] == -2621.0 and fake.params["OffsetY"] == 9503.0
+    # The offset DACs are quantised: −round(0.5244140625 V / (u · GainX)) = −round(2749.44) = −2749 counts.
+    assert fake.params["OffsetX"] == -2749.0 and fake.params["OffsetY"] == 9375.0
     assert scan.region.pixels == 64 and scan.region.size_nm == pytest.approx(6.25, abs=1e-12)
+    half_pitch = 6.25 / 64 / 2
     assert scan.region.center_nm == pytest.approx(
-        (2621 * A_PER_DAC / 10, -9503 * A_PER_DAC / 10 + 3.125), abs=1e-12
+        (2749 * A_PER_DAC / 10 - half_pitch, -9375 * A_PER_DAC / 10 + 3.125 - half_pitch), abs=1e-12
     )
     assert (
         abs(scan.region.center_nm[0] - 1.0) < A_PER_DAC / 10
@@ -262,6 +265,49 @@ def test_tip_form_refuses_points_outside_the_frame(fake):
     with pytest.raises(SafetyError, match="tip-forming point"):
         d.tip_form((11.0, 0.0), 0.2)
     assert fake.calls == []
+
+
+def test_an_adatom_imaged_at_pixel_i_is_dragged_from_pixel_i():
+    # One pixel convention for images and latmanip: an adatom imaged at pixel (i, j) is dragged from latmanip
+    # pixel (i, j), where the twin sampled that image pixel (before, the drag started from pixel i + ½, which
+    # rounded to pixel i + 1 about half the time).
+    pitch = 6.25 / 128
+    for atom_px in [(21, 33), (22, 34), (41, 90), (96, 17)]:
+        sim = SimulatedMicroscope(tip="tip2", seed=1, hazards=False, drift_nm_per_h=0.0, adatoms_nm=[[0.1, 0.4]])
+        atom = sim.true_adatom_positions_nm()[0]
+        centre = atom - (np.array(atom_px) + 0.5) * pitch + 6.25 / 2  # the adatom at pixel centre (i, j)
+        fake = FakeCreatecCOM(sim, params=dict(CENTRED))
+        d = _driver(fake)
+        scan = d.scan(ScanRegion(tuple(centre), 6.25, 128), 500.0)
+        j, i = np.unravel_index(np.argmax(scan.forward_nm), scan.forward_nm.shape)
+        assert abs(i - atom_px[0]) <= 1 and abs(j - atom_px[1]) <= 1  # the image shows the adatom there
+        xs, ys = scan.region.pixel_centers_nm()
+        fake.calls.clear()
+        d.lateral_manipulation((xs[i], ys[j]), (xs[i] + 0.5, ys[j]), 10.0, 6.0)
+        sent = [c[1] for c in fake.calls if c[0] == "latmanip"]
+        assert sent[0][:2] == (i, j), (sent, (i, j))
+        twin_xs, twin_ys = fake.last_scan.region.pixel_centers_nm()  # where the twin sampled pixel (i, j)
+        np.testing.assert_allclose(fake.last_manipulation.start_nm, [twin_xs[i], twin_ys[j]], atol=pitch / 4)
+
+
+def test_image_and_latmanip_pixels_coincide_in_the_twin(fake):
+    d = _driver(fake)
+    scan = d.scan(ScanRegion((0.3, -0.2), 6.25, 64), 500.0)
+    xs, ys = fake.last_scan.region.pixel_centers_nm()
+    for i in (0, 1, 17, 63):
+        np.testing.assert_allclose(fake.pixel_to_nm(i, i), [xs[i], ys[i]], atol=1e-12)
+    assert scan.region == fake.last_scan.region
+
+
+@pytest.mark.parametrize("end", [(0.0, 0.0), (0.02, -0.02)])
+def test_a_drag_within_one_pixel_is_skipped_and_reported(fake, end):
+    d = _driver(fake)
+    m = d.lateral_manipulation((0.0, 0.0), end, 10.0, 6.0)
+    # (0.02, −0.02) nm is (64.41, 63.59) px: both ends round to pixel (64, 64); nothing but reads is sent.
+    assert fake.calls == FRAME_READS
+    assert "latmanip not sent" in m.metadata["skipped"] and m.metadata["pixels"] == [[64, 64], [64, 64]]
+    assert m.current_A.shape == (0,) and m.time_s.shape == (0,)
+    assert fake.last_manipulation is None and fake.params["Biasvolt.[mV]"] == 500.0
 
 
 def test_manipulation_outside_the_present_frame_moves_the_frame_first(fake):

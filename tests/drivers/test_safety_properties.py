@@ -223,8 +223,10 @@ def check_createc_calls(calls, start_params, lim: SafetyLimits) -> list[str]:
             if not _in_frame(lim, frame()[0], 1e-9):
                 bad.append(f"offset {frame()[0]} outside the frame")
         elif name == "scanstart":
-            off, size, _ = frame()
-            bad += _scan_ok(lim, (off[0], off[1] + size / 2), size, float(p["Biasvolt.[mV]"]), 1e-12)
+            off, size, pitch = frame()
+            # image pixel (i, j) is sampled at latmanip pixel (i, j): the frame starts half a pixel before it
+            centre = (off[0] - pitch / 2, off[1] + (size - pitch) / 2)
+            bad += _scan_ok(lim, centre, size, float(p["Biasvolt.[mV]"]), 1e-12)
         elif name == "latmanip":
             v = float(p["LatmanVolt"])
             i_pA = float(p["Latmanlgi"]) / (1e-9 * 10 ** float(p["Latmangain"]))

@@ -174,7 +174,11 @@ class FakeCreatecCOM:
         if self.params["Num.X"] != self.params["Num.Y"]:
             raise FakeCOMError("the emulated instrument scans square frames only (Num.X == Num.Y)")
         off, size, n = self.frame_nm()
-        region = ScanRegion((float(off[0]), float(off[1] + size / 2)), size, n)
+        # Image pixel (i, j) is sampled where latmanip pixel (i, j) lies (pixel_to_nm): the region's pixel
+        # centres start at the first line's low-x end.
+        origin = self.pixel_to_nm(0, 0)
+        pitch = size / n
+        region = ScanRegion((float(origin[0] + (size - pitch) / 2), float(origin[1] + (size - pitch) / 2)), size, n)
         try:
             scan = self.sim.scan(region, float(self.params["Biasvolt.[mV]"]))
         except SafetyError as exc:
