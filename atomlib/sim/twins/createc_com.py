@@ -173,7 +173,7 @@ class FakeCreatecCOM:
         self._record("scanstart")
         if self.params["Num.X"] != self.params["Num.Y"]:
             raise FakeCOMError("the emulated instrument scans square frames only (Num.X == Num.Y)")
-        off, size, n = self.frame_nm()
+        _, size, n = self.frame_nm()
         # Image pixel (i, j) is sampled where latmanip pixel (i, j) lies (pixel_to_nm): the region's pixel
         # centres start at the first line's low-x end.
         origin = self.pixel_to_nm(0, 0)
