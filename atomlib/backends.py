@@ -28,7 +28,9 @@ Keyword arguments (each backend accepts only its own; an unknown one raises Type
 * ``sim``: the SimulatedMicroscope options; the emulators: ``sim=`` (an existing SimulatedMicroscope);
 * ``createc``: ``prog_id``; ``createc-emulator``: ``scan_polls``, ``params`` (of the fake STMAFM);
 * ``nanonis``: ``host``, ``port`` (6501), ``timeout_s``; ``nanonis-emulator``: ``host``/``port`` to bind
-  (127.0.0.1, 0 = a free port), ``timeout_s``, ``scan_pixels``, ``samples_per_manipulation``, ``keep_raw``;
+  (127.0.0.1, 0 = a free port), ``timeout_s``, ``scan_pixels``, ``samples_per_manipulation``, ``keep_raw``,
+  ``z_channel_index`` / ``signal_names`` (where the emulated software lists Z and what it answers to
+  ``Signals.NamesGet``);
 * driver options: the fields of :class:`~atomlib.drivers.createc.CreatecOptions` /
   :class:`~atomlib.drivers.nanonis.NanonisOptions` (``ramp_steps_per_decade``, ``imaging_current_A``, …).
 
@@ -69,7 +71,9 @@ Opener = Callable[..., Microscope]
 _SIM_OPTIONS = {"limits", "lattice", "adatoms_nm", "drift_nm_per_h", "tip_speed_nm_per_s", "hazards"}
 _CREATEC_OPTIONS = {"limits", *(f.name for f in fields(CreatecOptions))}
 _NANONIS_OPTIONS = {"limits", *(f.name for f in fields(NanonisOptions))}
-_NANONIS_EMULATOR_OPTIONS = {"sim", "host", "port", "scan_pixels", "samples_per_manipulation", "keep_raw"}
+_NANONIS_EMULATOR_OPTIONS = {
+    "sim", "host", "port", "scan_pixels", "samples_per_manipulation", "keep_raw", "z_channel_index", "signal_names",
+}
 
 
 def _check(name: str, kwargs: dict[str, Any], allowed: set[str]) -> None:
@@ -148,8 +152,6 @@ def _open_nanonis_emulator(
 ) -> Microscope:
     _check("nanonis-emulator", kw, _NANONIS_OPTIONS | _NANONIS_EMULATOR_OPTIONS | {"timeout_s"})
     emu_kw = {k: kw.pop(k) for k in list(kw) if k in _NANONIS_EMULATOR_OPTIONS}
-    if "z_channel_index" in kw:
-        emu_kw["z_channel_index"] = kw["z_channel_index"]
     timeout_s = kw.pop("timeout_s", 5.0)
     emu = NanonisEmulator(emu_kw.pop("sim", None), species=species, tip=tip, seed=seed, **emu_kw).start()
     try:

@@ -14,8 +14,11 @@ command. A reply with a non-zero error status raises :class:`NanonisError`; the 
 
 The Microscope protocol
 -----------------------
-* scan: ``ZCtrl.SetpntSet`` (imaging current) → bias ramp → ``Scan.FrameSet`` → ``Scan.Action`` (start, up)
-  → ``Scan.WaitEndOfScan`` → ``Scan.FrameDataGrab`` of the Z channel, forward and backward (m → nm). The
+* scan: ``Signals.NamesGet`` (the Z channel's index is its slot in the instrument's own signal list, found by
+  name, ``z_channel_name``; a list without it is refused before anything moves) → ``ZCtrl.SetpntSet``
+  (imaging current) → bias ramp → ``Scan.FrameSet`` → ``Scan.Action`` (start, up)
+  → ``Scan.WaitEndOfScan`` → ``Scan.FrameDataGrab`` of the Z channel, forward and backward (m → nm); an
+  image whose reply names another channel is refused (:class:`NanonisChannelError`). The
   images are taken to come as displayed, first row at the top of the frame (high y); the driver flips them to
   the :class:`~atomlib.instrument.Scan` orientation (row 0 at low y). Set ``rows_top_first=False`` if an
   instrument delivers them the other way up. The pixel count is the one set in the Nanonis scan module (the
@@ -70,11 +73,16 @@ from atomlib.instrument import (
 )
 
 __all__ = [
+    "NanonisChannelError",
     "NanonisClient",
     "NanonisMicroscope",
     "NanonisOptions",
     "SocketTransport",
 ]
+
+class NanonisChannelError(RuntimeError):
+    """The instrument's signal list or an image's channel name is not what the driver asked for."""
+
 
 # -- transport and client ------------------------------------------------------------------------------------
 
@@ -240,8 +248,9 @@ class NanonisOptions:
 
     imaging_current_A: float = 100e-12
     """The imaging set-point, set before each scan and restored after each manipulation, A."""
-    z_channel_index: int = 30
-    """The scan-buffer channel index of Z (check the Nanonis signals list)."""
+    z_channel_name: str = "Z (m)"
+    """The name of the topography signal in the instrument's signal list (``Signals.NamesGet``); its slot
+    there is the ``Scan.FrameDataGrab`` channel index, and the image's reply must carry this name."""
     ramp_steps_per_decade: int = 10
     """Bias ramp resolution (see :func:`~atomlib.instrument.bias_ramp_mV`)."""
     ramp_dwell_s: float = 0.01
@@ -269,7 +278,8 @@ class NanonisOptions:
             check_real(name, getattr(self, name), 0, strict=False, unit=" s")
         for name in ("scan_timeout_s", "tip_speed_nm_per_s", "position_tolerance_nm"):
             check_real(name, getattr(self, name), 0, strict=True)
-        check_int("z_channel_index", self.z_channel_index, 0)
+        if not isinstance(self.z_channel_name, str) or not self.z_channel_name:
+            raise ValueError(f"z_channel_name must be a non-empty signal name, got {self.z_channel_name!r}")
         check_int("max_samples", self.max_samples, 2)
 
 
@@ -357,6 +367,24 @@ class NanonisMicroscope:
             if self.options.ramp_dwell_s:
                 time.sleep(self.options.ramp_dwell_s)
 
+    def z_channel_index(self) -> int:
+        """The slot of ``z_channel_name`` in the instrument's signal list (``Signals.NamesGet``).
+
+        Raises :class:`NanonisChannelError` when the list lacks it (or holds it twice).
+        """
+        self._check_open()
+        (names,) = self.client.call("Signals.NamesGet")
+        want = self.options.z_channel_name
+        slots = [i for i, n in enumerate(names) if n == want]
+        if len(slots) != 1:
+            shown = ", ".join(repr(n) for n in names[:40]) + (" …" if len(names) > 40 else "")
+            raise NanonisChannelError(
+                f"the instrument's signal list (Signals.NamesGet) has {len(slots)} signals named {want!r} "
+                f"(need exactly one) among its {len(names)} signals: {shown}; set z_channel_name to the name "
+                "of the topography signal"
+            )
+        return slots[0]
+
     # -- Microscope protocol -----------------------------------------------------------------------------
     def scan(self, region: ScanRegion, bias_mV: float | None = None) -> Scan:
         """Forward and backward Z images of ``region`` at ``bias_mV`` (Scan.FrameSet … FrameDataGrab), nm."""
@@ -364,6 +392,7 @@ class NanonisMicroscope:
         bias = self.species.scan_bias_mV if bias_mV is None else float(bias_mV)
         self.limits.check_scan(region, bias)
         self._check_imaging(bias, "scan")
+        channel = self.z_channel_index()
         present = self.bias_mV()
         self._imaging_ramp(present, bias, "scan ramp")
         t0 = time.monotonic()
@@ -385,17 +414,23 @@ class NanonisMicroscope:
             )
         images = []
         for direction in (1, 0):
-            name, data, _ = self.client.call("Scan.FrameDataGrab", self.options.z_channel_index, direction)
+            name, data, _ = self.client.call("Scan.FrameDataGrab", channel, direction)
+            if name != self.options.z_channel_name:
+                raise NanonisChannelError(
+                    f"Scan.FrameDataGrab of channel {channel} (the slot of {self.options.z_channel_name!r} in "
+                    f"Signals.NamesGet) returned an image named {name!r}: the image channel indices are not "
+                    "the signal slots on this instrument; refusing it as topography"
+                )
             if data.shape != (region.pixels, region.pixels):
                 raise ValueError(
-                    f"Scan.FrameDataGrab of channel {self.options.z_channel_index} ({name!r}) gave a "
+                    f"Scan.FrameDataGrab of channel {channel} ({name!r}) gave a "
                     f"{data.shape[0]} × {data.shape[1]} image, the region asks for "
                     f"{region.pixels} × {region.pixels}: set the scan "
                     "module's pixels and lines to match"
                 )
             if not np.all(np.isfinite(data)):
                 raise ValueError(
-                    f"Scan.FrameDataGrab of channel {self.options.z_channel_index} holds non-finite values "
+                    f"Scan.FrameDataGrab of channel {channel} holds non-finite values "
                     "(an unfinished scan?)"
                 )
             img = data * 1e9
@@ -406,7 +441,12 @@ class NanonisMicroscope:
             region=region,
             bias_mV=bias,
             time_s=t0,
-            metadata={"backend": "nanonis", "file": path, "scan_duration_s": time.monotonic() - t0},
+            metadata={
+                "backend": "nanonis",
+                "file": path,
+                "z_channel": (channel, self.options.z_channel_name),
+                "scan_duration_s": time.monotonic() - t0,
+            },
         )
 
     def lateral_manipulation(

@@ -80,9 +80,10 @@ _SCALARS = {
     "f64": struct.Struct(">d"),
 }
 _INT_RANGES = {"i32": (-(2**31), 2**31 - 1), "u32": (0, 2**32 - 1), "u16": (0, 2**16 - 1)}
-TYPES = tuple(_SCALARS) + ("str", "str_u32", "f32_2d")
-"""Wire types: scalars; ``str`` (int32 length + bytes); ``str_u32`` (uint32 length + bytes); ``f32_2d``
-(int32 rows · int32 cols · float32 data, row-major)."""
+TYPES = tuple(_SCALARS) + ("str", "str_u32", "str_array", "f32_2d")
+"""Wire types: scalars; ``str`` (int32 length + bytes); ``str_u32`` (uint32 length + bytes); ``str_array``
+(int32 size in bytes of what follows the count · int32 count · that many ``str``, as ``Signals.NamesGet``
+returns the signal names); ``f32_2d`` (int32 rows · int32 cols · float32 data, row-major)."""
 
 
 @dataclass(frozen=True)
@@ -101,10 +102,15 @@ COMMANDS: dict[str, Command] = {
         Command("Bias.Get", (), ("f32",)),  # → bias, V
         Command("Current.Get", (), ("f32",)),  # → current, A
         Command("ZCtrl.SetpntSet", ("f32",), ()),  # set-point current, A
+        Command("ZCtrl.SetpntGet", (), ("f32",)),  # → set-point current, A
         Command("ZCtrl.OnOffSet", ("u32",), ()),  # 1 on, 0 off
+        Command("ZCtrl.OnOffGet", (), ("u32",)),  # → 1 on, 0 off
         Command("ZCtrl.ZPosGet", (), ("f32",)),  # → z, m
         Command("FolMe.XYPosSet", ("f64", "f64", "u32"), ()),  # x, y (m), wait for the end of the move
         Command("FolMe.XYPosGet", ("u32",), ("f64", "f64")),  # wait for newest data → x, y (m)
+        Command("FolMe.SpeedSet", ("f32", "u32"), ()),  # speed (m/s), 1 custom speed / 0 the scan speed
+        Command("FolMe.SpeedGet", (), ("f32", "u32")),  # → speed (m/s), custom-speed flag
+        Command("Signals.NamesGet", (), ("str_array",)),  # → the signal names, in slot order
         # centre x, y, width, height (m), angle (deg)
         Command("Scan.FrameSet", ("f32", "f32", "f32", "f32", "f32"), ()),
         Command("Scan.Action", ("u16", "u32"), ()),  # 0 start 1 stop 2 pause 3 resume; 0 down 1 up
@@ -156,6 +162,11 @@ def pack_values(types: tuple[str, ...], values: tuple[Any, ...], what: str = "va
         elif t in ("str", "str_u32"):
             raw = v.encode("utf-8") if isinstance(v, str) else bytes(v)
             out.append((_SCALARS["i32"] if t == "str" else _SCALARS["u32"]).pack(len(raw)) + raw)
+        elif t == "str_array":
+            if isinstance(v, (str, bytes)):
+                raise ValueError(f"{what}: str_array value must be a sequence of strings, got {v!r}")
+            items = pack_values(("str",) * len(v), tuple(v), what)
+            out.append(struct.pack(">ii", len(items), len(v)) + items)
         elif t == "f32_2d":
             a = np.asarray(v, dtype=float)
             if a.ndim != 2:
@@ -193,6 +204,17 @@ def unpack_values(
         elif t in ("str", "str_u32"):
             n = (_SCALARS["i32"] if t == "str" else _SCALARS["u32"]).unpack(take(4, f"{t} length"))[0]
             values.append(bytes(take(n, f"{t} of length {n}")).decode("utf-8", errors="replace"))
+        elif t == "str_array":
+            size, count = struct.unpack(">ii", take(8, "string array size and count"))
+            if size < 0 or count < 0:
+                raise NanonisProtocolError(f"{what}: string array of {size} bytes and {count} items")
+            block = bytes(take(size, f"string array of {size} bytes"))
+            names, end = unpack_values(("str",) * count, block, what=f"{what} string array")
+            if end != size:
+                raise NanonisProtocolError(
+                    f"{what}: string array declares {size} bytes, its {count} strings take {end}"
+                )
+            values.append(list(names))
         elif t == "f32_2d":
             rows, cols = struct.unpack(">ii", take(8, "array dimensions"))
             if rows < 0 or cols < 0:

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from atomlib.backends import dry_run_log, open_backend
-from atomlib.drivers.nanonis import NanonisClient, NanonisMicroscope, SocketTransport
+from atomlib.drivers.nanonis import NanonisChannelError, NanonisClient, NanonisMicroscope, SocketTransport
 from atomlib.drivers.nanonis_wire import (
     COMMANDS,
     NanonisError,
@@ -217,6 +217,7 @@ def test_image_split_into_packets_arrives_whole(emu, client):
     client.call("Scan.Action", 0, 1)
     emu.inject("split", command="Scan.FrameDataGrab", chunk_bytes=997, pause_s=0.0002)
     name, img, _ = client.call("Scan.FrameDataGrab", 30, 1)
+    assert name == "Z (m)"
     np.testing.assert_allclose(img[::-1] * 1e9, emu.core.images[0], rtol=1e-6, atol=1e-9)
 
 
@@ -340,6 +341,7 @@ def test_scan_command_sequence_orientation_and_units(scope, scope_emu):
     region = ScanRegion((1.0, -0.5), 7.0, 128)
     scan = scope.scan(region, 500.0)
     assert emu.received == [
+        ("Signals.NamesGet", ()),
         ("Bias.Get", ()),
         ("ZCtrl.SetpntSet", (_f32(100e-12),)),
         ("Scan.FrameSet", (_f32(1e-9), _f32(-0.5e-9), _f32(7e-9), _f32(7e-9), 0.0)),
@@ -352,7 +354,55 @@ def test_scan_command_sequence_orientation_and_units(scope, scope_emu):
     # m on the wire (float32), nm in the Scan, rows flipped back to row 0 = low y
     np.testing.assert_allclose(scan.forward_nm, fwd, rtol=1e-6, atol=1e-9)
     np.testing.assert_allclose(scan.backward_nm, bwd, rtol=1e-6, atol=1e-9)
-    assert scan.region == region
+    assert scan.region == region and scan.metadata["z_channel"] == (30, "Z (m)")
+
+
+def test_signals_namesget_byte_layout_and_the_emulator_names_its_channels():
+    # Signals.NamesGet returns int32 size of the names block · int32 count · count × (int32 length · bytes).
+    body = h("00000018 00000002") + h("0000000B") + b"Current (A)" + h("00000005") + b"Z (m)"
+    assert pack_values(COMMANDS["Signals.NamesGet"].returns, (["Current (A)", "Z (m)"],)) == body
+    with NanonisEmulator(SimulatedMicroscope(seed=0), keep_raw=True) as emu:
+        client = NanonisClient.connect(emu.host, emu.port, timeout_s=TIMEOUT_S)
+        (names,) = client.call("Signals.NamesGet")
+        client.close()
+        assert emu.raw_requests == [name32("Signals.NamesGet") + h("00000000 0001 0000")]
+    assert len(names) == 128 and names[0] == "Current (A)" and names[24] == "Bias (V)" and names[30] == "Z (m)"
+
+
+def test_z_channel_is_chosen_by_name_from_the_signal_list():
+    # An instrument that lists Z in slot 14 (as the public code's instruments do) and the current in 30:
+    # the driver grabs slot 14, not a fixed index.
+    from atomlib.sim.twins.nanonis_core import default_signal_names
+
+    names = default_signal_names(z_channel_index=14, current_index=30)
+    sim = SimulatedMicroscope(tip="tip2", seed=5, hazards=False, drift_nm_per_h=0.0)
+    with NanonisEmulator(sim, z_channel_index=14, signal_names=names) as emu:
+        d = NanonisMicroscope(NanonisClient.connect(emu.host, emu.port, timeout_s=TIMEOUT_S), ramp_dwell_s=0.0)
+        scan = d.scan(ScanRegion((0.0, 0.0), 7.0, 128), 500.0)
+        d.close()
+        grabs = [a for n, a in emu.received if n == "Scan.FrameDataGrab"]
+        assert grabs == [(14, 1), (14, 0)]
+        np.testing.assert_allclose(scan.forward_nm, emu.core.images[0], rtol=1e-6, atol=1e-9)
+
+
+def test_an_image_named_other_than_z_is_refused():
+    # The signal list says Z is slot 30, but this instrument's image channel 30 is the current.
+    sim = SimulatedMicroscope(tip="tip2", seed=5, hazards=False, drift_nm_per_h=0.0)
+    with NanonisEmulator(sim, recorded={30: "Current (A)", 14: "Z (m)"}) as emu:
+        d = NanonisMicroscope(NanonisClient.connect(emu.host, emu.port, timeout_s=TIMEOUT_S), ramp_dwell_s=0.0)
+        with pytest.raises(NanonisChannelError, match="returned an image named 'Current \\(A\\)'"):
+            d.scan(ScanRegion((0.0, 0.0), 7.0, 128), 500.0)
+        d.close()
+
+
+def test_a_signal_list_without_z_is_refused_before_anything_moves():
+    names = [f"Input {k} (V)" for k in range(128)]
+    with NanonisEmulator(SimulatedMicroscope(seed=0), signal_names=names) as emu:
+        d = NanonisMicroscope(NanonisClient.connect(emu.host, emu.port, timeout_s=TIMEOUT_S), ramp_dwell_s=0.0)
+        with pytest.raises(NanonisChannelError, match="0 signals named 'Z \\(m\\)'.*set z_channel_name"):
+            d.scan(ScanRegion((0.0, 0.0), 7.0, 128), 500.0)
+        d.close()
+        assert emu.received == [("Signals.NamesGet", ())]
 
 
 def test_scan_with_a_different_pixel_count_is_refused(scope):
@@ -421,7 +471,7 @@ def test_dry_run_opens_no_socket(monkeypatch):
     d.scan(ScanRegion((0.0, 0.0), 7.0, 128), 500.0)
     d.lateral_manipulation((0.0, 0.0), (1.0, 0.0), 10.0, 6.0)
     names = dry_run_log(d).names()
-    assert names[:3] == ["Bias.Get", "ZCtrl.SetpntSet", "Scan.FrameSet"]
+    assert names[:4] == ["Signals.NamesGet", "Bias.Get", "ZCtrl.SetpntSet", "Scan.FrameSet"]
     assert "FolMe.XYPosSet" in names and names.count("Current.Get") == 64
     d.close()
 
@@ -429,7 +479,7 @@ def test_dry_run_opens_no_socket(monkeypatch):
 def test_driver_rejects_bad_configuration():
     with pytest.raises(SafetyError, match="imaging_current_A"):
         NanonisMicroscope(NanonisClient(None), imaging_current_A=1e-6)
-    with pytest.raises(ValueError, match="z_channel_index"):
-        NanonisMicroscope(NanonisClient(None), z_channel_index=-1)
+    with pytest.raises(ValueError, match="z_channel_name"):
+        NanonisMicroscope(NanonisClient(None), z_channel_name="")
     with pytest.raises(ValueError, match="host"):
         NanonisMicroscope.connect()

@@ -269,7 +269,10 @@ def test_createc_never_sends_a_command_outside_the_limits(fake, lim, data):
 
 # -- Nanonis: replay the emulator's received-command log -----------------------------------------------------
 
-READS = {"Bias.Get", "Current.Get", "ZCtrl.ZPosGet", "FolMe.XYPosGet", "Scan.StatusGet", "Scan.FrameDataGrab"}
+READS = {
+    "Bias.Get", "Current.Get", "ZCtrl.ZPosGet", "FolMe.XYPosGet", "Scan.StatusGet", "Scan.FrameDataGrab",
+    "Signals.NamesGet", "ZCtrl.OnOffGet", "ZCtrl.SetpntGet", "FolMe.SpeedGet",
+}
 
 
 def check_nanonis_log(received, start, lim: SafetyLimits, imaging_A: float) -> list[str]:

@@ -23,7 +23,7 @@ from atomlib.drivers.nanonis_wire import (
 from atomlib.instrument import SafetyError, ScanRegion
 from atomlib.sim.twins.common import simulator, tidy
 
-__all__ = ["EmulatorCommandError", "NanonisEmulatorCore"]
+__all__ = ["CURRENT_NAME", "Z_NAME", "EmulatorCommandError", "NanonisEmulatorCore", "default_signal_names"]
 
 
 class EmulatorCommandError(Exception):
@@ -35,7 +35,20 @@ class EmulatorCommandError(Exception):
 
 
 def _zero(t: str) -> Any:
-    return {"str": "", "str_u32": "", "f32_2d": np.zeros((0, 0))}.get(t, 0)
+    return {"str": "", "str_u32": "", "str_array": [], "f32_2d": np.zeros((0, 0))}.get(t, 0)
+
+
+Z_NAME, CURRENT_NAME = "Z (m)", "Current (A)"
+
+
+def default_signal_names(z_channel_index: int = 30, current_index: int = 0) -> list[str]:
+    """The 128 signal names of the emulated software in slot order (``Signals.NamesGet``): the current,
+    the bias and Z where the Nanonis software names them (``"Current (A)"``, ``"Bias (V)"``, ``"Z (m)"``)."""
+    names = [f"Input {k + 1} (V)" for k in range(24)] + [f"Internal {k + 1} (V)" for k in range(104)]
+    names[24] = "Bias (V)"
+    names[current_index] = CURRENT_NAME
+    names[z_channel_index] = Z_NAME
+    return names
 
 
 class NanonisEmulatorCore:
@@ -46,7 +59,11 @@ class NanonisEmulatorCore:
     ----------
     sim : the simulated microscope (default: a new one from ``species``/``tip``/``seed``).
     scan_pixels : pixels and lines of the scan module (FrameDataGrab returns this size).
-    z_channel_index : the channel index under which Z is recorded.
+    z_channel_index : the channel index under which Z is recorded (its slot in ``signal_names``).
+    signal_names : what ``Signals.NamesGet`` answers (default :func:`default_signal_names`).
+    recorded : the channels ``Scan.FrameDataGrab`` can return, index → name (default: Z and the current under
+        their slots in ``signal_names``); a ``recorded`` that disagrees with ``signal_names`` emulates an
+        instrument whose image channel indices are not the signal slots.
     manipulation_threshold_A : a follow-me move with the set-point at or above this current drags adatoms
         (a lateral manipulation); below it the tip moves at imaging height.
     samples_per_manipulation : how many ``Current.Get`` polls a drag lasts (the simulated trace, decimated).
@@ -64,6 +81,8 @@ class NanonisEmulatorCore:
         seed: int | None = None,
         scan_pixels: int = 128,
         z_channel_index: int = 30,
+        signal_names: list[str] | None = None,
+        recorded: dict[int, str] | None = None,
         manipulation_threshold_A: float = 1e-9,
         samples_per_manipulation: int = 64,
         initial_bias_mV: float = 500.0,
@@ -72,6 +91,12 @@ class NanonisEmulatorCore:
         self.sim = simulator(sim, species, tip, seed)
         self.scan_pixels = int(scan_pixels)
         self.z_channel_index = int(z_channel_index)
+        self.signal_names = (
+            list(signal_names) if signal_names is not None else default_signal_names(self.z_channel_index)
+        )
+        if recorded is None:
+            recorded = {i: n for i, n in enumerate(self.signal_names) if n in (Z_NAME, CURRENT_NAME)}
+        self.recorded = {int(k): str(v) for k, v in recorded.items()}
         self.manipulation_threshold_A = float(manipulation_threshold_A)
         if int(samples_per_manipulation) < 2:
             raise ValueError(f"samples_per_manipulation must be >= 2, got {samples_per_manipulation!r}")
@@ -79,6 +104,8 @@ class NanonisEmulatorCore:
         self.bias_V = float(np.float32(initial_bias_mV * 1e-3))
         self.setpoint_A = float(np.float32(initial_setpoint_A))
         self.z_on = True
+        self.folme_speed_m_per_s = float(np.float32(2e-9))
+        self.folme_custom_speed = 0
         self.tip_m = np.zeros(2)
         self.frame = (0.0, 0.0, 7e-9, 7e-9, 0.0)
         self.images: tuple[np.ndarray, np.ndarray] | None = None
@@ -131,9 +158,27 @@ class NanonisEmulatorCore:
         self.setpoint_A = a
         return ()
 
+    def _cmd_ZCtrl_SetpntGet(self) -> tuple:
+        return (self.setpoint_A,)
+
     def _cmd_ZCtrl_OnOffSet(self, on: int) -> tuple:
         self.z_on = bool(on)
         return ()
+
+    def _cmd_ZCtrl_OnOffGet(self) -> tuple:
+        return (int(self.z_on),)
+
+    def _cmd_FolMe_SpeedSet(self, speed: float, custom: int) -> tuple:
+        if not speed > 0:
+            raise EmulatorCommandError(8, f"follow-me speed must be > 0 m/s, got {speed}")
+        self.folme_speed_m_per_s, self.folme_custom_speed = speed, int(custom)
+        return ()
+
+    def _cmd_FolMe_SpeedGet(self) -> tuple:
+        return (self.folme_speed_m_per_s, self.folme_custom_speed)
+
+    def _cmd_Signals_NamesGet(self) -> tuple:
+        return (list(self.signal_names),)
 
     def _cmd_ZCtrl_ZPosGet(self) -> tuple:
         if self._play is None:
@@ -198,12 +243,15 @@ class NanonisEmulatorCore:
     def _cmd_Scan_FrameDataGrab(self, channel: int, direction: int) -> tuple:
         if self.images is None:
             raise EmulatorCommandError(6, "no scan data yet")
-        if channel != self.z_channel_index:
+        name = self.recorded.get(channel)
+        if name is None:
             raise EmulatorCommandError(
-                6, f"channel {channel} is not recorded; Z is channel {self.z_channel_index}"
+                6, f"channel {channel} is not recorded; the recorded channels are {self.recorded}"
             )
         img = self.images[0 if direction == 1 else 1]
-        return ("Z (m)", img[::-1] * 1e-9, 1)  # as displayed: top row first
+        if name != Z_NAME:  # the current channel at constant-current imaging: the set-point
+            return (name, np.full(img.shape, self.setpoint_A), 1)
+        return (name, img[::-1] * 1e-9, 1)  # as displayed: top row first
 
     # -- bytes in, bytes out ------------------------------------------------------------------------------
     def decode_args(self, name: str, body: bytes) -> tuple:
