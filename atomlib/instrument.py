@@ -207,6 +207,8 @@ class SafetyLimits:
         G ≥ damage_conductance_uA_per_V damages tip and sample and is always refused.
     max_tip_form_approach_nm : deepest allowed tip-forming approach (the tip moved towards the sample), nm.
         The default, 5.5 nm, is the deepest approach the paper's own instrument code uses (20–55 Å).
+    max_tip_speed_nm_per_s : fastest allowed lateral tip speed of a manipulation (Nanonis follow-me), nm/s.
+        The default, 10 nm/s, is ten times the drivers' and the simulator's drag speed (1 nm/s).
     """
 
     bias_mV: tuple[float, float] = (1.0, 20.0)
@@ -220,6 +222,7 @@ class SafetyLimits:
     damage_bias_mV: float = 500.0
     damage_conductance_uA_per_V: float = 0.1
     max_tip_form_approach_nm: float = 5.5
+    max_tip_speed_nm_per_s: float = 10.0
 
     def __post_init__(self) -> None:
         _check_range("bias_mV", *self.bias_mV)
@@ -234,7 +237,8 @@ class SafetyLimits:
         if len(fc) != 2 or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in fc):
             raise SafetyError(f"SafetyLimits.frame_center_nm must be a finite (x, y) pair in nm, got {self.frame_center_nm!r}")
         for name in ("max_current_A", "max_travel_nm", "frame_half_width_nm", "max_scan_size_nm",
-                     "damage_bias_mV", "damage_conductance_uA_per_V", "max_tip_form_approach_nm"):
+                     "damage_bias_mV", "damage_conductance_uA_per_V", "max_tip_form_approach_nm",
+                     "max_tip_speed_nm_per_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise SafetyError(f"SafetyLimits.{name} must be a finite positive number, got {v!r}")

@@ -23,13 +23,19 @@ The Microscope protocol
   the :class:`~atomlib.instrument.Scan` orientation (row 0 at low y). Set ``rows_top_first=False`` if an
   instrument delivers them the other way up. The pixel count is the one set in the Nanonis scan module (the
   listed commands cannot set it); a frame of another size raises.
-* lateral manipulation: tip to the start at imaging conditions (``FolMe.XYPosSet``, wait) → bias ramp
-  (``Bias.Set`` in log steps) → ``ZCtrl.SetpntSet`` to I = |V|·G → ``FolMe.XYPosSet`` to the end *without*
+* lateral manipulation: read the Z controller state and the follow-me speed (``ZCtrl.OnOffGet``,
+  ``FolMe.SpeedGet``) → Z controller on (``ZCtrl.OnOffSet 1``) and the drag speed set explicitly
+  (``FolMe.SpeedSet``, ``tip_speed_nm_per_s``, custom speed; refused before anything moves above
+  ``SafetyLimits.max_tip_speed_nm_per_s``) → tip to the start at imaging conditions (``FolMe.XYPosSet``,
+  wait) → bias ramp (``Bias.Set`` in log steps) → at negative bias, a check that the controller regulates
+  the imaging set-point there (``Current.Get`` within a factor ``setpoint_check_factor`` of it; the sign
+  convention of the set-point at negative bias is not assumed: an instrument that regulates on a signed
+  set-point fails here, before the manipulation set-point is sent) → ``ZCtrl.SetpntSet`` to I = |V|·G → ``FolMe.XYPosSet`` to the end *without*
   waiting, so the follow-me module drags the tip along the straight path at its set speed, while the driver
   samples ``Current.Get``, ``FolMe.XYPosGet`` and ``ZCtrl.ZPosGet`` until the tip is at the end → imaging
-  set-point → bias ramp back. One straight move (rather than many stop-and-go steps) keeps the tip speed
+  set-point → bias ramp back → the follow-me speed and the Z controller state as they were. One straight move (rather than many stop-and-go steps) keeps the tip speed
   constant, so the current trace shows the adatom's hops and not the steps; the samples carry the measured
-  tip positions. The imaging set-point and bias are restored on every error path (reconnecting once if the
+  tip positions. The imaging set-point, bias, speed and Z controller state are restored on every error path (reconnecting once if the
   connection broke); the set-point is lowered *before* the bias goes up, so high bias never meets high
   conductance.
 """
@@ -75,13 +81,19 @@ from atomlib.instrument import (
 __all__ = [
     "NanonisChannelError",
     "NanonisClient",
+    "NanonisConventionError",
     "NanonisMicroscope",
     "NanonisOptions",
     "SocketTransport",
 ]
 
+
 class NanonisChannelError(RuntimeError):
     """The instrument's signal list or an image's channel name is not what the driver asked for."""
+
+
+class NanonisConventionError(RuntimeError):
+    """The instrument does not behave as a convention the driver relies on (e.g. the set-point sign)."""
 
 
 # -- transport and client ------------------------------------------------------------------------------------
@@ -258,7 +270,10 @@ class NanonisOptions:
     scan_timeout_s: float = 900.0
     """The longest a scan may take, s."""
     tip_speed_nm_per_s: float = 1.0
-    """The follow-me speed set in the software; used only for the move timeout, nm/s."""
+    """The follow-me speed set (``FolMe.SpeedSet``) for each drag and used for its timeout, nm/s (at most
+    ``SafetyLimits.max_tip_speed_nm_per_s``)."""
+    setpoint_check_factor: float = 3.0
+    """At negative bias the current measured at the imaging set-point must be within this factor of it."""
     move_timeout_margin_s: float = 5.0
     """Extra time a move may take beyond twice its expected duration, s."""
     position_tolerance_nm: float = 0.005
@@ -278,6 +293,7 @@ class NanonisOptions:
             check_real(name, getattr(self, name), 0, strict=False, unit=" s")
         for name in ("scan_timeout_s", "tip_speed_nm_per_s", "position_tolerance_nm"):
             check_real(name, getattr(self, name), 0, strict=True)
+        check_real("setpoint_check_factor", self.setpoint_check_factor, 1, strict=True)
         if not isinstance(self.z_channel_name, str) or not self.z_channel_name:
             raise ValueError(f"z_channel_name must be a non-empty signal name, got {self.z_channel_name!r}")
         check_int("max_samples", self.max_samples, 2)
@@ -459,6 +475,12 @@ class NanonisMicroscope:
         """
         self._check_open()
         self.limits.check_manipulation(start_nm, end_nm, bias_mV, conductance_uA_per_V)
+        speed = self.options.tip_speed_nm_per_s
+        if speed > self.limits.max_tip_speed_nm_per_s:
+            raise SafetyError(
+                f"tip speed {speed} nm/s (tip_speed_nm_per_s) exceeds "
+                f"max_tip_speed_nm_per_s={self.limits.max_tip_speed_nm_per_s} nm/s"
+            )
         s = np.asarray(start_nm, dtype=float)
         e = np.asarray(end_nm, dtype=float)
         v = float(bias_mV)
@@ -469,15 +491,22 @@ class NanonisMicroscope:
         # all before anything moves.
         self._imaging_ramp(present, v, "manipulation ramp")
         self._imaging_ramp(v, present, "restore ramp")
-        self.client.call("FolMe.XYPosSet", s[0] * 1e-9, s[1] * 1e-9, 1)
+        (z_on,) = self.client.call("ZCtrl.OnOffGet")
+        before = (int(z_on), *self.client.call("FolMe.SpeedGet"))
+        measured = None
         try:
+            self.client.call("ZCtrl.OnOffSet", 1)
+            self.client.call("FolMe.SpeedSet", speed * 1e-9, 1)
+            self.client.call("FolMe.XYPosSet", s[0] * 1e-9, s[1] * 1e-9, 1)
             self._ramp(present, v, "manipulation ramp")
+            if v < 0:
+                measured = self._check_setpoint_regulated(v)
             self.client.call("ZCtrl.SetpntSet", setpoint_A)
             record = self._drag(s, e)
         except BaseException as exc:
-            self._restore(v, present, exc)
+            self._restore(v, present, before, exc)
             raise
-        self._restore(v, present, None)
+        self._restore(v, present, before, None)
         t, i, x, y, z = record
         return Manipulation(
             start_nm=s,
@@ -493,9 +522,30 @@ class NanonisMicroscope:
                 "backend": "nanonis",
                 "setpoint_A": setpoint_A,
                 "imaging_bias_mV": present,
+                "tip_speed_nm_per_s": speed,
+                "imaging_current_at_bias_A": measured,
                 "samples": len(t),
             },
         )
+
+    def _check_setpoint_regulated(self, bias_mV: float) -> float:
+        """At ``bias_mV`` < 0: the measured current must be the imaging set-point in magnitude; returns it.
+
+        The set-point is sent as a magnitude (|V|·G) at either polarity. An instrument whose controller
+        regulates on a signed set-point cannot reach a positive one at negative bias (the current runs away
+        or vanishes): refuse before the manipulation set-point is sent.
+        """
+        (i,) = self.client.call("Current.Get")
+        want = self.options.imaging_current_A
+        k = self.options.setpoint_check_factor
+        if not (math.isfinite(i) and want / k <= abs(i) <= want * k):
+            raise NanonisConventionError(
+                f"at {bias_mV} mV the current is {i:.3g} A with the imaging set-point {want:.3g} A (allowed "
+                f"magnitude {want / k:.3g}–{want * k:.3g} A, setpoint_check_factor={k}): the Z controller does "
+                "not regulate a positive set-point at negative bias on this instrument (a signed set-point "
+                "convention?); nothing was dragged"
+            )
+        return float(i)
 
     def _drag(self, s: np.ndarray, e: np.ndarray) -> tuple[np.ndarray, ...]:
         travel = float(np.linalg.norm(e - s))
@@ -525,17 +575,24 @@ class NanonisMicroscope:
         a = np.asarray(rows, dtype=float)
         return a[:, 0], a[:, 1], a[:, 2], a[:, 3], a[:, 4]
 
-    def _restore(self, bias_mV: float, imaging_bias_mV: float, cause: BaseException | None) -> None:
-        """Imaging set-point first, then the bias back up; reconnect once if the connection is broken."""
+    def _restore(
+        self, bias_mV: float, imaging_bias_mV: float, before: tuple, cause: BaseException | None
+    ) -> None:
+        """Imaging set-point first, then the bias back up, then the follow-me speed and the Z controller
+        state as ``before`` = (Z on, speed m/s, custom flag) says; reconnect once if the connection is broken."""
+        z_on, speed_m_per_s, custom = before
         try:
             if self.client.broken and self.client.address is not None:
                 self.client.reopen()
             self.client.call("ZCtrl.SetpntSet", self.options.imaging_current_A)
             self._ramp(self.bias_mV(), imaging_bias_mV, "restore ramp")
+            self.client.call("FolMe.SpeedSet", speed_m_per_s, int(custom))
+            self.client.call("ZCtrl.OnOffSet", int(z_on))
         except Exception as exc:
             raise NanonisProtocolError(
-                f"could not restore the imaging set-point ({self.options.imaging_current_A:.3g} A) and bias "
-                f"({imaging_bias_mV} mV) after a manipulation at {bias_mV} mV"
+                f"could not restore the imaging set-point ({self.options.imaging_current_A:.3g} A), bias "
+                f"({imaging_bias_mV} mV), follow-me speed ({speed_m_per_s:.3g} m/s) and Z controller state "
+                f"({'on' if z_on else 'off'}) after a manipulation at {bias_mV} mV"
                 + (f" that failed with {cause!r}" if cause is not None else "")
                 + f": {exc}. CHECK THE INSTRUMENT: the tip may still be at the manipulation set-point"
             ) from exc

@@ -13,7 +13,13 @@ import numpy as np
 import pytest
 
 from atomlib.backends import dry_run_log, open_backend
-from atomlib.drivers.nanonis import NanonisChannelError, NanonisClient, NanonisMicroscope, SocketTransport
+from atomlib.drivers.nanonis import (
+    NanonisChannelError,
+    NanonisClient,
+    NanonisConventionError,
+    NanonisMicroscope,
+    SocketTransport,
+)
 from atomlib.drivers.nanonis_wire import (
     COMMANDS,
     NanonisError,
@@ -311,16 +317,20 @@ def test_manipulation_command_sequence_and_record_units(scope, scope_emu):
     up = [26.591479484724942, 70.71067811865476, 188.0301546543197, 500.0]
     n = len(m.current_A)
     expected = (
-        [("Bias.Get", ()), ("FolMe.XYPosSet", (0.0, 0.0, 1))]
+        [("Bias.Get", ()), ("ZCtrl.OnOffGet", ()), ("FolMe.SpeedGet", ())]
+        # Z controller on and the drag speed (1 nm/s, custom) set explicitly, then to the start
+        + [("ZCtrl.OnOffSet", (1,)), ("FolMe.SpeedSet", (_f32(1e-9), 1)), ("FolMe.XYPosSet", (0.0, 0.0, 1))]
         + [("Bias.Set", (_f32(v * 1e-3),)) for v in down]
         + [("ZCtrl.SetpntSet", (_f32(60e-9),)), ("FolMe.XYPosSet", (1.0 * 1e-9, 0.2 * 1e-9, 0))]
         + [("Current.Get", ()), ("FolMe.XYPosGet", (1,)), ("ZCtrl.ZPosGet", ())] * n
         + [("ZCtrl.SetpntSet", (_f32(100e-12),)), ("Bias.Get", ())]
         # the ramp back starts from the float32 read-back of 10 mV
         + [("Bias.Set", (_f32(v * 1e-3),)) for v in bias_ramp_from(_f32(0.01) * 1e3, 500.0)]
+        # and the follow-me speed and the Z controller state as they were
+        + [("FolMe.SpeedSet", (_f32(2e-9), 0)), ("ZCtrl.OnOffSet", (1,))]
     )
     assert emu.received == expected
-    assert [round(v * 1e3, 3) for (name, (v,)) in expected[-4:]] == pytest.approx(up, abs=1e-3)
+    assert [round(v * 1e3, 3) for (name, (v,)) in expected[-6:-2]] == pytest.approx(up, abs=1e-3)
     truth = emu.core.last_manipulation
     assert n == 64 and truth.bias_mV == pytest.approx(10.0, rel=1e-7)
     assert truth.conductance_uA_per_V == pytest.approx(6.0, rel=1e-6)
@@ -427,8 +437,49 @@ def test_error_mid_manipulation_restores_setpoint_then_bias(scope, scope_emu):
     names = [n for n, _ in emu.received]
     i = names.index("Current.Get")
     assert names[i + 1] == "ZCtrl.SetpntSet" and emu.received[i + 1][1] == (_f32(100e-12),)
-    assert names[i + 2 :] == ["Bias.Get"] + ["Bias.Set"] * 4
+    assert names[i + 2 :] == ["Bias.Get"] + ["Bias.Set"] * 4 + ["FolMe.SpeedSet", "ZCtrl.OnOffSet"]
     assert emu.core.setpoint_A == _f32(100e-12) and emu.core.bias_V == _f32(0.5)
+
+
+def test_z_controller_and_speed_are_set_for_the_drag_and_restored_also_on_error(scope, scope_emu):
+    emu = scope_emu
+    emu.core.z_on, emu.core.folme_speed_m_per_s, emu.core.folme_custom_speed = False, _f32(5e-9), 0
+    scope.options = replace(scope.options, tip_speed_nm_per_s=2.5)
+    scope.lateral_manipulation((0.0, 0.0), (1.0, 0.0), 10.0, 6.0)
+    names = [n for n, _ in emu.received]
+    assert emu.received[names.index("ZCtrl.OnOffSet")] == ("ZCtrl.OnOffSet", (1,))
+    assert emu.received[names.index("FolMe.SpeedSet")] == ("FolMe.SpeedSet", (_f32(2.5e-9), 1))
+    assert names.index("ZCtrl.OnOffSet") < names.index("FolMe.XYPosSet")  # feedback on before the tip moves
+    assert (emu.core.z_on, emu.core.folme_speed_m_per_s, emu.core.folme_custom_speed) == (False, _f32(5e-9), 0)
+    emu.inject("error", command="FolMe.XYPosGet", status=9, description="follow-me fault")
+    with pytest.raises(NanonisError, match="follow-me fault"):
+        scope.lateral_manipulation((1.0, 0.0), (2.0, 0.0), 10.0, 6.0)
+    assert (emu.core.z_on, emu.core.folme_speed_m_per_s, emu.core.folme_custom_speed) == (False, _f32(5e-9), 0)
+    assert emu.core.setpoint_A == _f32(100e-12) and emu.core.bias_V == _f32(0.5)
+
+
+def test_a_tip_speed_above_the_ceiling_is_refused_before_anything_moves(scope, scope_emu):
+    scope.options = replace(scope.options, tip_speed_nm_per_s=12.0)
+    with pytest.raises(SafetyError, match="tip speed 12.0 nm/s .* exceeds max_tip_speed_nm_per_s=10.0 nm/s"):
+        scope.lateral_manipulation((0.0, 0.0), (1.0, 0.0), 10.0, 6.0)
+    assert scope_emu.received == []
+    scope.limits = SafetyLimits(max_tip_speed_nm_per_s=20.0)
+    scope.lateral_manipulation((0.0, 0.0), (1.0, 0.0), 10.0, 6.0)  # allowed under a higher ceiling
+
+
+def test_set_point_at_negative_bias_is_checked_not_assumed(scope, scope_emu):
+    emu = scope_emu
+    m = scope.lateral_manipulation((0.0, 0.0), (1.0, 0.0), -10.0, 6.0)
+    # the controller regulates the set-point's magnitude: the measured current carries the bias' sign
+    assert m.metadata["imaging_current_at_bias_A"] == pytest.approx(-100e-12, rel=1e-6)
+    emu.core.signed_setpoint = True  # an instrument that regulates on a signed set-point
+    emu.clear_log()
+    with pytest.raises(NanonisConventionError, match="does not regulate a positive set-point at negative bias"):
+        scope.lateral_manipulation((1.0, 0.0), (0.0, 0.0), -10.0, 6.0)
+    setpoints = [a[0] for n, a in emu.received if n == "ZCtrl.SetpntSet"]
+    assert setpoints == [_f32(100e-12)]  # the manipulation set-point was never sent; imaging restored
+    assert emu.core.setpoint_A == _f32(100e-12) and emu.core.bias_V == _f32(0.5)
+    assert emu.core.last_manipulation.bias_mV == pytest.approx(-10.0, rel=1e-6)  # only the first drag ran
 
 
 def test_disconnect_mid_manipulation_reconnects_and_restores(scope, scope_emu):
@@ -446,6 +497,7 @@ def test_tip_that_never_arrives_times_out_and_restores(scope, scope_emu, monkeyp
     monkeypatch.setattr(emu.core, "_cmd_FolMe_XYPosGet", lambda wait: (0.0, 0.0))
     monkeypatch.setattr(emu.core, "samples_per_manipulation", 10**6)
     scope.options = replace(scope.options, move_timeout_margin_s=0.2, tip_speed_nm_per_s=100.0)
+    scope.limits = SafetyLimits(max_tip_speed_nm_per_s=100.0)
     t0 = time.monotonic()
     with pytest.raises(NanonisTimeout, match="did not reach the end"):
         scope.lateral_manipulation((0.0, 0.0), (1.0, 0.0), 10.0, 6.0)

@@ -65,6 +65,7 @@ def limits(draw):
         damage_bias_mV=draw(st.floats(30.0, 1500.0)),
         damage_conductance_uA_per_V=draw(st.floats(1e-4, 2.0)),
         max_tip_form_approach_nm=draw(st.floats(0.2, 6.0)),
+        max_tip_speed_nm_per_s=draw(st.floats(0.5, 3.0)),
     )
     try:
         return SafetyLimits(**kw)
@@ -275,12 +276,15 @@ READS = {
 }
 
 
-def check_nanonis_log(received, start, lim: SafetyLimits, imaging_A: float) -> list[str]:
+def check_nanonis_log(received, start, lim: SafetyLimits, imaging_A: float, start_speed=None) -> list[str]:
     """Violations among the commands the emulator received, replayed from ``start``.
 
-    ``start`` is (bias V, set-point A, tip position m) before the first command.
+    ``start`` is (bias V, set-point A, tip position m) before the first command; ``start_speed`` the
+    follow-me speed (m/s) then, the only speed above ``max_tip_speed_nm_per_s`` that may be set (restored).
+    A drag must run with the Z controller switched on.
     """
     bias_V, setpoint, tip = start
+    z_on = None  # unknown until the driver sets it
     frame = None
     bad: list[str] = []
     for name, args in received:
@@ -297,7 +301,14 @@ def check_nanonis_log(received, start, lim: SafetyLimits, imaging_A: float) -> l
             if not math.isclose(setpoint, imaging_A, rel_tol=REL):  # a drag at manipulation set-point
                 v = bias_V * 1e3
                 bad += _manipulation_ok(lim, tip * 1e9, target, v, setpoint / abs(v * 1e-3) * 1e6, REL)
+                if z_on != 1:
+                    bad.append("a drag without the Z controller switched on")
             tip = np.array(args[:2])
+        elif name == "ZCtrl.OnOffSet":
+            z_on = args[0]
+        elif name == "FolMe.SpeedSet":
+            if args[0] != start_speed and args[0] * 1e9 > lim.max_tip_speed_nm_per_s * (1 + REL):
+                bad.append(f"follow-me speed {args[0] * 1e9} nm/s")
         elif name == "Scan.FrameSet":
             frame = args
         elif name == "Scan.Action" and args[0] == 0:
@@ -334,6 +345,7 @@ def test_nanonis_never_sends_a_command_outside_the_limits(nanonis, lim, data):
         client,
         limits=lim,
         imaging_current_A=imaging,
+        tip_speed_nm_per_s=data.draw(st.floats(0.2, 3.5)),
         ramp_steps_per_decade=SPD,
         ramp_dwell_s=0.0,
         sample_z=False,
@@ -341,10 +353,12 @@ def test_nanonis_never_sends_a_command_outside_the_limits(nanonis, lim, data):
     for cmd in cmds:
         core = emu.core
         start = (core.bias_V, core.setpoint_A, core.tip_m.copy())
+        speed, z_on = core.folme_speed_m_per_s, core.z_on
         emu.clear_log()
         refused = _run(driver, cmd)
-        bad = check_nanonis_log(emu.received, start, lim, float(np.float32(imaging)))
+        bad = check_nanonis_log(emu.received, start, lim, float(np.float32(imaging)), speed)
         assert not bad, (cmd, bad)
+        assert (core.folme_speed_m_per_s, core.z_on) == (speed, z_on)  # restored after every drag
         if isinstance(refused, SafetyError):
             assert {n for n, _ in emu.received} <= READS, (cmd, refused, emu.received)
         assert not client.broken
@@ -375,6 +389,12 @@ def test_the_checkers_catch_violations():
     assert check_nanonis_log([("ZCtrl.SetpntSet", (80e-9,))], start, lim, 100e-12)  # 80 nA at 600 mV: damage
     assert check_nanonis_log([("FolMe.XYPosSet", (2e-6, 0.0, 1))], start, lim, 100e-12)  # outside the frame
     assert check_nanonis_log([("Bias.Set", (0.01,))], start, lim, 100e-12)  # 600 → 10 mV in one jump
+    assert check_nanonis_log([("FolMe.SpeedSet", (20e-9, 1))], start, lim, 100e-12, 2e-9)  # above 10 nm/s
+    assert not check_nanonis_log([("FolMe.SpeedSet", (20e-9, 1))], start, lim, 100e-12, 20e-9)  # a restore
+    drag = [("ZCtrl.SetpntSet", (6e-8,)), ("FolMe.XYPosSet", (1e-9, 0.0, 0))]
+    at_10_mV = (0.01, 100e-12, np.zeros(2))
+    assert check_nanonis_log(drag, at_10_mV, lim, 100e-12) == ["a drag without the Z controller switched on"]
+    assert not check_nanonis_log([("ZCtrl.OnOffSet", (1,)), *drag], at_10_mV, lim, 100e-12)
     assert not check_nanonis_log([("Bias.Set", (0.6 / STEP,))], start, lim, 100e-12)
 
 

@@ -68,6 +68,10 @@ class NanonisEmulatorCore:
         (a lateral manipulation); below it the tip moves at imaging height.
     samples_per_manipulation : how many ``Current.Get`` polls a drag lasts (the simulated trace, decimated).
     initial_bias_mV, initial_setpoint_A : state at start.
+    signed_setpoint : the emulated Z controller regulates on the signed set-point (the current carries the
+        bias' sign), so a positive set-point at negative bias is never reached: the tip approaches and the
+        current runs away (``Current.Get`` answers 100× the set-point). False (default): it regulates on
+        the set-point's magnitude, the convention the driver uses.
 
     State changes and answers are serialised by a lock (several connections may share one core).
     """
@@ -87,7 +91,9 @@ class NanonisEmulatorCore:
         samples_per_manipulation: int = 64,
         initial_bias_mV: float = 500.0,
         initial_setpoint_A: float = 100e-12,
+        signed_setpoint: bool = False,
     ) -> None:
+        self.signed_setpoint = bool(signed_setpoint)
         self.sim = simulator(sim, species, tip, seed)
         self.scan_pixels = int(scan_pixels)
         self.z_channel_index = int(z_channel_index)
@@ -144,7 +150,12 @@ class NanonisEmulatorCore:
     def _cmd_Current_Get(self) -> tuple:
         p = self._play
         if p is None:
-            return (self.setpoint_A if self.z_on else 0.0,)
+            if not self.z_on:
+                return (0.0,)
+            sign = -1.0 if self.bias_V < 0 else 1.0
+            if self.signed_setpoint and sign * self.setpoint_A < 0:
+                return (sign * 100 * abs(self.setpoint_A),)  # the set-point is out of reach: runaway
+            return (sign * abs(self.setpoint_A),)  # regulated: the current follows the bias' sign
         p["k"] += 1
         j = self._sample()
         value = float(p["m"].current_A[j])
@@ -153,7 +164,7 @@ class NanonisEmulatorCore:
         return (value,)
 
     def _cmd_ZCtrl_SetpntSet(self, a: float) -> tuple:
-        if a < self.manipulation_threshold_A:
+        if abs(a) < self.manipulation_threshold_A:
             self._finish_drag()  # the drag is interrupted; the simulator has already done the physics
         self.setpoint_A = a
         return ()
@@ -169,7 +180,7 @@ class NanonisEmulatorCore:
         return (int(self.z_on),)
 
     def _cmd_FolMe_SpeedSet(self, speed: float, custom: int) -> tuple:
-        if not speed > 0:
+        if custom and not speed > 0:
             raise EmulatorCommandError(8, f"follow-me speed must be > 0 m/s, got {speed}")
         self.folme_speed_m_per_s, self.folme_custom_speed = speed, int(custom)
         return ()
@@ -188,13 +199,13 @@ class NanonisEmulatorCore:
     def _cmd_FolMe_XYPosSet(self, x: float, y: float, wait: int) -> tuple:
         self._finish_drag()
         target = np.array([x, y])
-        if self.setpoint_A < self.manipulation_threshold_A:
+        if abs(self.setpoint_A) < self.manipulation_threshold_A:
             self.tip_m = target
             return ()
         v = self._bias_mV()
         if v == 0:
             raise EmulatorCommandError(2, "follow-me drag at 0 V bias")
-        g = tidy(tidy(self.setpoint_A, 7) * 1e9 / abs(v))
+        g = tidy(tidy(abs(self.setpoint_A), 7) * 1e9 / abs(v))
         try:
             m = self.sim.lateral_manipulation(self.tip_m * 1e9, target * 1e9, v, g)
         except SafetyError as exc:
