@@ -404,8 +404,14 @@ class AtomManipulationEnv(gym.Env):
         manip = self.backend.lateral_manipulation(start, end, phys["bias_mV"], phys["conductance_uA_per_V"])
         self._steps += 1
         decision: ScanDecision | None = None
+        # A driver may not send a drag whose ends fall on the same instrument pixel (metadata "skipped"): the
+        # tip did not move, the trace is empty, so there is nothing for the scan policy to judge; the adatom is
+        # where it was, unless the episode ends here (the outcome is then measured, as always).
+        skipped = bool(manip.metadata.get("skipped"))
         if self.scan_policy is None:
             do_scan = True
+        elif skipped:
+            do_scan = self._steps >= self.max_steps
         else:
             # The N-th step ends the episode whatever the trace says: scan, so the outcome is measured.
             # The tip path and the target are for a landing predictor.
@@ -447,7 +453,8 @@ class AtomManipulationEnv(gym.Env):
             "bias_mV": phys["bias_mV"], "conductance_uA_per_V": phys["conductance_uA_per_V"],
             "target_nm": self._target.copy(), "adatom_nm": self._atom.copy(),
             "current_A": manip.current_A,
-            "manipulation_metadata": {k: v for k, v in manip.metadata.items() if k in ("n_hops", "events", "tip")},
+            "manipulation_metadata": {k: v for k, v in manip.metadata.items()
+                                      if k in ("n_hops", "events", "tip", "skipped")},
             **self._truth_info(),
         }
         if decision is not None:

@@ -239,3 +239,37 @@ def test_non_real_actions_are_refused_not_truncated(bad):
     env.reset(seed=0)
     with pytest.raises(ValueError, match="action must be real numbers"):
         env.step(bad)
+
+
+def test_a_drag_the_driver_skipped_is_not_judged_by_the_scan_policy():
+    """A driver reports a drag it did not send (both ends on one instrument pixel) with an empty trace and
+    metadata "skipped": the scan policy, which cannot judge an empty trace, is not asked; the adatom stays where
+    it was; on the episode's last step the outcome is scanned as always."""
+    from dataclasses import replace
+
+    from atomlib.scan_policy import ScanDecision, ScanPolicyBase
+    from atomlib.sim.microscope import SimulatedMicroscope
+
+    class SkippingScope(SimulatedMicroscope):
+        def lateral_manipulation(self, start_nm, end_nm, bias_mV, conductance_uA_per_V):
+            m = super().lateral_manipulation(start_nm, start_nm, bias_mV, conductance_uA_per_V)
+            empty = np.zeros(0)
+            return replace(m, current_A=empty, tip_x_nm=empty, tip_y_nm=empty, tip_z_nm=empty, time_s=empty,
+                           metadata={"skipped": "both ends on pixel (3, 4)"})
+
+    class Judge(ScanPolicyBase):
+        calls = 0
+
+        def decide(self, current_A, **kw):
+            Judge.calls += 1
+            return ScanDecision(scan=True, reason="asked")
+
+    env = AtomManipulationEnv(backend=SkippingScope(tip="tip1", seed=0), scan_policy=Judge(), max_steps=2)
+    obs, _ = env.reset(seed=0)
+    before = obs["achieved_goal"].copy()
+    obs, _, term, trunc, info = env.step(np.zeros(6, dtype=np.float32))
+    assert Judge.calls == 0 and not info["scanned"] and not term and not trunc
+    assert info["manipulation_metadata"]["skipped"].startswith("both ends")
+    np.testing.assert_array_equal(obs["achieved_goal"], before)
+    _, _, _, trunc, info = env.step(np.zeros(6, dtype=np.float32))
+    assert trunc and info["scanned"] and Judge.calls == 0
