@@ -15,10 +15,8 @@ import time
 from collections.abc import Sequence
 from typing import Any
 
-import numpy as np
-
 from atomlib.backends import BACKENDS, DRY_RUNS, open_backend
-from atomlib.data.store import strict_json
+from atomlib.data.store import strict_json, to_jsonable
 from atomlib.sim.presets import SPECIES_PRESETS, TIP_PRESETS
 
 TIP_CHOICES = sorted(TIP_PRESETS) + ["random"]
@@ -303,14 +301,6 @@ def cmd_ingest(args: argparse.Namespace) -> dict[str, Any]:
                   progress=not args.quiet)
 
 
-def _jsonable(o: Any):
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
-
-
 def _one_line(exc: BaseException) -> str:
     text = " ".join(str(exc).split())
     return text if len(text) <= 2000 else text[:1997] + "..."
@@ -326,6 +316,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     except MemoryError:
         print("error: not enough memory for these options (a buffer or network size too large?)", file=sys.stderr)
         return 2
-    json.dump(strict_json(out), sys.stdout, default=_jsonable, indent=None, allow_nan=False)
+    json.dump(strict_json(out), sys.stdout, default=to_jsonable, indent=None, allow_nan=False)
     sys.stdout.write("\n")
     return 0
