@@ -37,7 +37,7 @@ repro-ci: $(STAMP) kernel
 lock:
 	$(BIN)/python -m pip install --quiet pip-tools
 	$(BIN)/pip-compile --quiet --strip-extras --no-emit-find-links --no-emit-index-url \
-	  --extra pipeline --extra planning --extra test --extra dev -o environment.lock pyproject.toml
+	  --extra pipeline --extra planning --extra test --extra live --extra sweeps --extra browser --extra dev -o environment.lock pyproject.toml
 	@# The CPU wheel on the build machine carries a local version (+cpu); the lock names the plain release so it
 	@# installs everywhere (pip picks the local CPU wheel where it is on disk).
 	sed -i -E 's/^torch==([0-9.]+)\+cpu/torch==\1/' environment.lock

@@ -63,7 +63,7 @@ from atomlib.sim.twins.dryrun import CommandLog, DryRunCOM, DryRunNanonisTranspo
 from atomlib.sim.twins.nanonis_core import NanonisEmulatorCore
 from atomlib.sim.twins.nanonis_server import NanonisEmulator
 
-__all__ = ["BACKENDS", "DRY_RUNS", "Opener", "dry_run_log", "open_backend"]
+__all__ = ["BACKENDS", "DRY_RUNS", "Opener", "command_mode", "dry_run_log", "open_backend"]
 
 Opener = Callable[..., Microscope]
 """Opens one backend from keyword arguments (see the module docstring)."""
@@ -207,3 +207,19 @@ def dry_run_log(scope: Microscope) -> CommandLog:
     if isinstance(scope, NanonisMicroscope) and isinstance(scope.client.transport, DryRunNanonisTransport):
         return scope.client.transport.log
     raise ValueError(f"{scope!r} is not a dry run; open one with open_backend(name, dry_run=True)")
+
+
+def command_mode(scope: Microscope) -> str:
+    """Where the commands of ``scope`` go, as the live view's indicator shows it.
+
+    ``"DRY-RUN"``: a hardware driver on a dry-run transport (logged, none sent); ``"ARMED"``: a hardware driver
+    whose commands reach an instrument (a real one or an emulator of one); ``"SIMULATOR"``: the simulated
+    microscope, which has no instrument to send to.
+    """
+    if isinstance(scope, CreatecMicroscope | NanonisMicroscope):
+        try:
+            dry_run_log(scope)
+        except ValueError:
+            return "ARMED"
+        return "DRY-RUN"
+    return "SIMULATOR"

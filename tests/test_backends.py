@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from atomlib.backends import BACKENDS, DRY_RUNS, dry_run_log, open_backend
+from atomlib.backends import BACKENDS, DRY_RUNS, command_mode, dry_run_log, open_backend
 from atomlib.drivers.createc import CreatecMicroscope
 from atomlib.drivers.nanonis import NanonisMicroscope
 from atomlib.env import AtomManipulationEnv
@@ -175,3 +175,14 @@ def test_microscope_notebook_runs(tmp_path, params):
     assert "success_rate" in text
     if params.get("backend", "createc") in ("createc", "nanonis"):
         assert "commands logged, none sent" in text and "dry run" in text
+
+
+def test_command_mode_tells_dry_run_from_armed_and_simulator():
+    dry = open_backend("createc", dry_run=True)
+    emulated = open_backend("createc-emulator")
+    sim = open_backend("sim")
+    try:
+        assert [command_mode(s) for s in (dry, emulated, sim)] == ["DRY-RUN", "ARMED", "SIMULATOR"]
+    finally:
+        for s in (dry, emulated, sim):
+            s.close()
