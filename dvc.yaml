@@ -337,6 +337,7 @@ stages:
     cmd: python -m atomlib.stage supplement
     deps:
     - notebooks/07_supplement.ipynb
+    - data/ingest
     - atomlib/__init__.py
     - atomlib/agent/__init__.py
     - atomlib/agent/checkpoint.py
@@ -349,12 +350,11 @@ stages:
     - atomlib/analysis.py
     - atomlib/classifier.py
     - atomlib/classifier_data.py
-    - atomlib/data/__init__.py
-    - atomlib/data/safeload.py
-    - atomlib/data/schema.py
-    - atomlib/data/store.py
+    - atomlib/data
     - atomlib/env.py
+    - atomlib/fidelity.py
     - atomlib/figures/__init__.py
+    - atomlib/figures/fidelity.py
     - atomlib/figures/scan_image.py
     - atomlib/figures/style.py
     - atomlib/figures/supplement.py
@@ -363,9 +363,7 @@ stages:
     - atomlib/landing.py
     - atomlib/lattice.py
     - atomlib/params.py
-    - atomlib/pipeline/__init__.py
-    - atomlib/pipeline/outputs.py
-    - atomlib/pipeline/training.py
+    - atomlib/pipeline
     - atomlib/policies.py
     - atomlib/render.py
     - atomlib/rewards.py
@@ -393,6 +391,10 @@ stages:
     - figures/figS2_co_highbias.pdf
     - figures/figS10_alternative_reward.png
     - figures/figS10_alternative_reward.pdf
+    - figures/fidelity_sim_vs_published.png
+    - figures/fidelity_sim_vs_published.pdf
     metrics:
     - metrics/supplement.json:
+        cache: false
+    - metrics/fidelity.json:
         cache: false

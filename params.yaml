@@ -45,3 +45,9 @@ supplement:
   alt_episodes: 1000       # agent trained with the alternative reward (Fig. S10)
   alt_weight: 1.0
   alt_tip: tip1
+  # The simulator beside the published dataset (when the ingest stage found it; else metrics/fidelity.json says
+  # skipped): its manipulations replayed on these simulated tips, at most fidelity_traces of them (x ci_scale under
+  # the CI budget), and the paper's CNN trained fidelity_epochs passes on each set, tested on both.
+  fidelity_tips: tip1,tip2,tip3
+  fidelity_traces: 2000
+  fidelity_epochs: 4

@@ -66,6 +66,9 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "alt_episodes": (int, 1, 10**7),
         "alt_weight": (float, 0.0, 100.0),
         "alt_tip": (str, "tip"),
+        "fidelity_tips": (str, "tips"),
+        "fidelity_traces": (int, 2, 10**7),
+        "fidelity_epochs": (int, 1, 1000),
     },
 }
 
