@@ -1,4 +1,5 @@
-"""Command line: ``python -m atomlib {evaluate,train,build,ingest}``; JSON on stdout, progress on stderr.
+"""Command line: ``python -m atomlib {evaluate,train,build,ingest,classifier-train}``; JSON on stdout, progress on
+stderr.
 
 Each subcommand imports what it runs inside its function, so ``--help`` and a usage error answer at once and
 ``evaluate`` of a fixed policy never loads torch; these imports only point down the layers (cli is the top layer,
@@ -69,13 +70,14 @@ def _policy(text: str) -> str:
                                      "or a training run folder / checkpoint file")
 
 
-def _make_env_factory(args: argparse.Namespace):
+def _make_env_factory(args: argparse.Namespace, scan_policy: Any = None):
     from atomlib.env import AtomManipulationEnv
 
     backend = getattr(args, "backend", "sim")
     if backend == "sim":
         def make():
-            return AtomManipulationEnv(species=args.species, tip=args.tip, sim_seed=args.seed, fast=args.fast)
+            return AtomManipulationEnv(species=args.species, tip=args.tip, sim_seed=args.seed, fast=args.fast,
+                                       scan_policy=scan_policy)
 
         return make
     if args.fast:
@@ -92,7 +94,7 @@ def _make_env_factory(args: argparse.Namespace):
         kw.update(tip=args.tip, seed=args.seed)
 
     def make_backend():
-        return AtomManipulationEnv(backend=open_backend(backend, **kw), species=args.species)
+        return AtomManipulationEnv(backend=open_backend(backend, **kw), species=args.species, scan_policy=scan_policy)
 
     return make_backend
 
@@ -107,7 +109,9 @@ def cmd_evaluate(args: argparse.Namespace) -> dict[str, Any]:
     from atomlib.policies import RandomPolicy, baseline_policy, evaluate_policy, fit_overshoot
 
     t0 = time.perf_counter()
-    extra: dict[str, Any] = {}
+    # first: a usage error or a bad classifier file answers before a tuned search or a checkpoint load runs
+    scan_policy, classifier_note = _scan_policy(args)
+    extra: dict[str, Any] = {} if classifier_note is None else {"classifier": classifier_note}
     if args.policy == "baseline":
         policy = baseline_policy()
     elif args.policy == "tuned":
@@ -125,15 +129,61 @@ def cmd_evaluate(args: argparse.Namespace) -> dict[str, Any]:
     else:
         raise ValueError(f"--policy {args.policy!r} is not one of {', '.join(POLICY_NAMES)}, "
                          "or a training run folder / checkpoint file")
-    env = _make_env_factory(args)()
+    env = _make_env_factory(args, scan_policy)()
     res = evaluate_policy(policy, env, args.episodes, args.seed, progress=not args.quiet)
     if args.policy == "tuned":
         extra["overshoot_fit"] = fit_overshoot(policy, env)
     res.update(extra)
     res.update({"policy": args.policy, "tip": args.tip, "species": args.species, "seed": args.seed,
-                "fast": args.fast, "wall_s": round(time.perf_counter() - t0, 3)})
+                "fast": args.fast, "scan_policy": args.scan_policy, "wall_s": round(time.perf_counter() - t0, 3)})
+    if scan_policy is not None:
+        res["scan_counts"] = dict(scan_policy.counts)
     env.close()
     return res
+
+
+SCAN_POLICIES = ("always", "paper", "classifier")
+"""``evaluate --scan-policy``: scan after every manipulation; the paper's rule (CNN, empirical formula, random
+scans, episode end); the CNN alone (no formula, no random scans; the episode end is still scanned)."""
+
+
+def _check_scan_policy_args(args: argparse.Namespace) -> None:
+    """Usage errors of ``--scan-policy`` / ``--classifier``, before anything runs."""
+    if args.classifier is not None:
+        if args.scan_policy == "always":
+            raise ValueError(f"--classifier {args.classifier!r} is only used with --scan-policy paper or classifier "
+                             "(--scan-policy always scans after every manipulation)")
+        from pathlib import Path
+
+        if not Path(args.classifier).is_file():
+            raise ValueError(f"--classifier {args.classifier!r}: no such file (a classifier saved by "
+                             "`python -m atomlib classifier-train`)")
+    elif args.scan_policy == "classifier":
+        raise ValueError("--scan-policy classifier needs --classifier FILE (a classifier saved by "
+                         "`python -m atomlib classifier-train`); --scan-policy paper pretrains one when none is given")
+
+
+def _scan_policy(args: argparse.Namespace) -> tuple[Any, dict[str, Any] | None]:
+    """The env's scan policy for ``--scan-policy`` (None: scan always) and a note of where its CNN came from."""
+    _check_scan_policy_args(args)
+    if args.scan_policy == "always":
+        return None, None
+    from atomlib.classifier import MovementClassifier, load_or_pretrain
+    from atomlib.scan_policy import ScanPolicy
+
+    if args.classifier is not None:
+        try:
+            clf, note = MovementClassifier.load(args.classifier), {"loaded": args.classifier}
+        except (ValueError, OSError) as exc:
+            raise ValueError(f"--classifier {args.classifier!r}: {exc}") from None
+    else:
+        if not args.quiet:
+            print(f"pretraining the movement classifier on {args.classifier_traces} simulated traces ...",
+                  file=sys.stderr)
+        clf, note = load_or_pretrain(None, n_traces=args.classifier_traces, seed=args.seed)
+    if args.scan_policy == "paper":
+        return ScanPolicy(clf, seed=args.seed), note
+    return ScanPolicy(clf, formula=None, random_scan_prob=0.0, seed=args.seed), note
 
 
 def _is_checkpoint(text: str) -> bool:
@@ -211,6 +261,14 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--host", default=None, help="Nanonis TCP host")
     ev.add_argument("--port", type=_port, default=None, help="Nanonis TCP port (the software's setting; often 6501)")
     ev.add_argument("--dry-run", action="store_true", help="hardware backends: log every command, send none")
+    ev.add_argument("--scan-policy", default="always", choices=SCAN_POLICIES,
+                    help="when to scan after a manipulation: always (default); paper (the paper's rule: CNN, "
+                         "empirical formula, 20%% random scans); classifier (the CNN alone)")
+    ev.add_argument("--classifier", default=None, metavar="FILE",
+                    help="the CNN of --scan-policy paper/classifier (from classifier-train); paper without it "
+                         "pretrains one on --classifier-traces simulated traces")
+    ev.add_argument("--classifier-traces", type=_positive_int, default=10_000,
+                    help="simulated traces the CNN is pretrained on when --classifier is not given")
     ev.set_defaults(func=cmd_evaluate)
 
     tr = sub.add_parser("train", help="train the SAC + HER + ERE agent on the simulated microscope; prints JSON")
@@ -250,6 +308,17 @@ def build_parser() -> argparse.ArgumentParser:
     ing.add_argument("--seed", type=_seed, default=0)
     ing.add_argument("--quiet", action="store_true", help="no progress bar")
     ing.set_defaults(func=cmd_ingest)
+
+    ct = sub.add_parser("classifier-train", help="train the paper's current-trace CNN on labelled traces (a traces.npz "
+                        "as ingest writes it); prints held-out accuracy, TPR and TNR as JSON")
+    ct.add_argument("--traces", required=True, metavar="NPZ", help="labelled traces, e.g. data/ingest/traces.npz")
+    ct.add_argument("--out", required=True, metavar="FILE", help="classifier file to write (atomically)")
+    ct.add_argument("--seed", type=_seed, default=0, help="seed of the weights, the shuffling and the held-out split")
+    ct.add_argument("--epochs", type=_positive_int, default=None, help="passes over the training traces "
+                    "(default: ClassifierConfig's, the paper's)")
+    ct.add_argument("--test-fraction", type=_fraction, default=0.1, help="share of the traces held out, in (0, 1)")
+    ct.add_argument("--quiet", action="store_true", help="no progress line")
+    ct.set_defaults(func=cmd_classifier_train)
 
     add_build_parser(sub)
     return p
@@ -299,6 +368,65 @@ def cmd_ingest(args: argparse.Namespace) -> dict[str, Any]:
             raise ValueError(f"--published {args.published!r} is not a folder")
     return ingest(args.out, published_path=args.published, n_traces=args.n_traces, tips=tips, seed=args.seed,
                   progress=not args.quiet)
+
+
+def _fraction(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {text[:40]!r}") from None
+    if not 0.0 < v < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {v}")
+    return v
+
+
+def _read_labelled_traces(path: str):
+    """The traces file of ``classifier-train``, every record checked; ValueError naming the file and record."""
+    from pathlib import Path
+
+    from atomlib.pipeline.ingest import load_trace_dataset
+    from atomlib.traces import TraceError, validate_trace
+
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"--traces {path!r}: no such file (a traces.npz as `python -m atomlib ingest` writes)")
+    try:
+        ds = load_trace_dataset(p)
+    except ValueError as exc:  # a count mismatch is raised by TraceDataset, which does not know the file
+        raise ValueError(f"--traces {path!r}: {exc}" if str(p) not in str(exc) else f"--traces: {exc}") from None
+    for i, t in enumerate(ds.traces):
+        try:
+            validate_trace(t)
+        except TraceError as exc:
+            raise ValueError(f"--traces {path!r}: record {i}: {exc}") from None
+    if len(ds) < 2:
+        raise ValueError(f"--traces {path!r} holds {len(ds)} record(s); at least 2 are needed (training and held-out)")
+    return ds
+
+
+def cmd_classifier_train(args: argparse.Namespace) -> dict[str, Any]:
+    from pathlib import Path
+
+    from atomlib.classifier import ClassifierConfig, pretrain_classifier
+
+    t0 = time.perf_counter()
+    if Path(args.out).is_dir():
+        raise ValueError(f"--out {args.out!r} is a folder; give the classifier file to write")
+    ds = _read_labelled_traces(args.traces)
+    n_test = round(args.test_fraction * len(ds))
+    if not 1 <= n_test < len(ds):
+        raise ValueError(f"--test-fraction {args.test_fraction} of {len(ds)} records holds out {n_test}; "
+                         "at least one must be held out and one trained on")
+    config = ClassifierConfig() if args.epochs is None else ClassifierConfig(epochs=args.epochs)
+    if not args.quiet:
+        print(f"training the movement classifier on {len(ds) - n_test} of {len(ds)} traces ({config.epochs} epochs)",
+              file=sys.stderr)
+    clf, rep = pretrain_classifier(ds, config=config, seed=args.seed, test_fraction=args.test_fraction)
+    clf.save(args.out)
+    return {**rep["test"], "per_tip": rep["per_tip"], "n_traces": len(ds), "n_train": len(ds) - n_test,
+            "n_test": n_test, "source": rep["source"], "traces": args.traces, "out": args.out, "seed": args.seed,
+            "epochs": config.epochs, "test_fraction": args.test_fraction,
+            "loss_per_epoch": rep["train"]["loss_per_epoch"], "wall_s": round(time.perf_counter() - t0, 3)}
 
 
 def _one_line(exc: BaseException) -> str:

@@ -99,13 +99,16 @@ def evaluate_policy(
 
     ``policy`` has ``.action(env, obs)`` (reference policies) or is a callable ``obs -> action``.
     Returns ``success_rate``, ``mean_error_nm`` (observed, successful episodes), ``mean_steps``,
-    ``nearest_site_rate`` (truth: fraction of successes on the site nearest the target), ``true_mean_error_nm``
-    and ``episodes``; with ``record=True`` also ``records`` (one dict per manipulation).
+    ``nearest_site_rate`` (truth: fraction of successes on the site nearest the target), ``true_mean_error_nm``,
+    ``scans_per_manipulation`` (share of the manipulations after which the env looked at the surface: every one
+    without a scan policy, those its scan policy chose with one) and ``episodes``; with ``record=True`` also
+    ``records`` (one dict per manipulation).
     """
     if int(episodes) != episodes or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     act = policy.action if hasattr(policy, "action") else (lambda _env, o: policy(o))
     succ, errs, steps, nearest, true_errs = [], [], [], [], []
+    looked = 0
     records: list[dict[str, Any]] = []
     bar = tqdm(range(int(episodes)), desc="evaluate", file=sys.stderr, disable=not progress or episodes < 50,
                mininterval=1.0)
@@ -114,6 +117,8 @@ def evaluate_policy(
         for t in range(env.max_steps):
             a = act(env, obs)
             obs, r, term, trunc, info = env.step(a)
+            # fast mode observes without a frame (info "scans" 0), and without a scan policy it looks every time
+            looked += bool(info["scanned"]) if env.scan_policy is not None or not env.fast else 1
             if record:
                 records.append({"episode": ep, "step": t, "action": np.asarray(a, float),
                                 "target_rel_nm": obs["desired_goal"] - (info["prev_achieved_goal"]),
@@ -137,6 +142,7 @@ def evaluate_policy(
         "mean_steps": float(np.mean(steps)),
         "nearest_site_rate": float(np.mean(nearest)) if nearest else None,
         "true_mean_error_nm": float(np.mean(true_errs)) if true_errs else None,
+        "scans_per_manipulation": looked / int(np.sum(steps)),
     }
     if record:
         out["records"] = records
