@@ -10,9 +10,8 @@ import pytest
 from atomlib import fidelity
 from atomlib.classifier_data import TraceDataset
 from atomlib.pipeline.ingest import ingest
+from tests.notebook_cells import run_notebook_code
 from tests.published_writer import write_published
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
@@ -128,25 +127,10 @@ def test_cross_train_needs_two_named_sets():
 
 
 # -- the supplement notebook's fidelity section ----------------------------------------------------------------
-def _fidelity_cells():
-    """The parameters, the imports and the fidelity section of the supplement notebook, as code."""
-    nb = json.loads((ROOT / "notebooks" / "07_supplement.ipynb").read_text())
-    code = lambda c: "".join(c["source"])
-    cells = nb["cells"]
-    start = next(i for i, c in enumerate(cells) if c["cell_type"] == "markdown"
-                 and code(c).startswith("## The simulator beside the published data"))
-    params = next(c for c in cells if "parameters" in c["metadata"].get("tags", []))
-    imports = next(c for c in cells if c["cell_type"] == "code" and "from atomlib import" in code(c))
-    return [code(params), code(imports)] + [code(c) for c in cells[start:] if c["cell_type"] == "code"]
-
-
 def _run_section(folder, monkeypatch):
     monkeypatch.chdir(folder)
-    ns = {}
-    for i, src in enumerate(_fidelity_cells()):
-        if i == 1:  # the parameters papermill passes under the CI budget
-            ns.update(budget="ci", ci_scale=0.01, fidelity_epochs=1)
-        exec(compile(src, f"07_supplement cell {i}", "exec"), ns)  # noqa: S102 - the notebook's own cells
+    run_notebook_code("07_supplement", {"budget": "ci", "ci_scale": 0.01, "fidelity_epochs": 1},
+                      from_heading="## The simulator beside the published data")
     assert (Path("figures") / "fidelity_sim_vs_published.png").stat().st_size > 1000
     assert (Path("figures") / "fidelity_sim_vs_published.pdf").exists()
     return json.loads((Path("metrics") / "fidelity.json").read_text())
