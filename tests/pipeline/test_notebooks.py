@@ -30,7 +30,8 @@ EXPECT = {
     "04_baseline": (["fig2de_baseline_vs_rl", "fig2f_baseline_tip_path"], "baseline.json"),
     "05_sites": (["fig3a_displacements"], "sites.json"),
     "06_kagome": (["fig3c_kagome", "figS9_units"], "kagome.json"),
-    "07_supplement": (["figS1_co_close", "figS2_co_highbias", "figS10_alternative_reward"], "supplement.json"),
+    "07_supplement": (["figS1_co_close", "figS2_co_highbias", "figS10_alternative_reward", "fidelity_sim_vs_published"],
+                      "supplement.json"),
 }
 
 
@@ -77,5 +78,7 @@ def test_pipeline_notebooks_run_in_order_with_tiny_parameters(tmp_path, monkeypa
     train = json.loads((tmp_path / "metrics" / "train.json").read_text())
     assert 0.0 <= train["best100_success"] <= 1.0 and [s["tip"] for s in train["stretches"]] == ["tip1", "tip2", "tip3"]
     assert json.loads((tmp_path / "metrics" / "kagome.json").read_text())["manipulations"] >= 1
+    fidelity = json.loads((tmp_path / "metrics" / "fidelity.json").read_text())
+    assert fidelity["skipped"] is True and "no published dataset" in fidelity["reason"]
     curve = (tmp_path / "plots" / "train_curve.csv").read_text().splitlines()
     assert curve[0].startswith("episode,") and len(curve) == 31
