@@ -60,6 +60,7 @@ from typing import Any
 
 import numpy as np
 
+from atomlib.drivers.commissioning_record import DEFAULT_MAX_AGE_DAYS, Commissioned, CommissioningError
 from atomlib.drivers.createc_dat import (
     CH_BACKWARD_TOPO,
     CH_FORWARD_TOPO,
@@ -76,6 +77,7 @@ from atomlib.drivers.createc_dat import (
     UNIT_NM,
     CreatecFrame,
     moved_frame,
+    skipped_drag,
 )
 from atomlib.instrument import (
     Manipulation,
@@ -112,6 +114,8 @@ FRAME_PARAMS = (
     "Ypiezoconst",
 )
 """The parameters read (in this order) to know the present frame."""
+CALIBRATION_PARAMS = ("GainX", "GainY", "Xpiezoconst", "Ypiezoconst", "Zpiezoconst", "Latmangain")
+"""The settings a commissioning record holds for: the XY/Z calibration and the manipulation current gain."""
 
 
 class CreatecError(RuntimeError):
@@ -172,7 +176,7 @@ class CreatecOptions:
         check_real("scan_timeout_factor", self.scan_timeout_factor, 1, strict=False)
 
 
-class CreatecMicroscope:
+class CreatecMicroscope(Commissioned):
     """A Createc STM (STMAFM 4.x) behind the Microscope protocol, in nm, mV, µA/V, A and s.
 
     Parameters
@@ -182,7 +186,11 @@ class CreatecMicroscope:
     species : species key or :class:`~atomlib.instrument.Species`; gives the default limits and scan bias.
     limits : SafetyLimits checked before every command; default: the species'.
     options : a :class:`CreatecOptions`; keyword arguments (its field names) override single fields.
+    record : a commissioning record to verify now (:meth:`verify_commissioning`, backend ``record_backend``,
+        at most ``max_record_age_days`` old); CommissioningError when it does not hold.
     """
+
+    DRIVER = "createc"
 
     def __init__(
         self,
@@ -191,6 +199,9 @@ class CreatecMicroscope:
         species: str | Species = "ag",
         limits: SafetyLimits | None = None,
         options: CreatecOptions | None = None,
+        record: Any = None,
+        record_backend: str = "createc",
+        max_record_age_days: float = DEFAULT_MAX_AGE_DAYS,
         **option_values: Any,
     ) -> None:
         if com is None:
@@ -206,12 +217,37 @@ class CreatecMicroscope:
         self._closed = False
         if not self.com.stmready():
             raise CreatecError("STMAFM reports stmready() false: is the software running and idle?")
+        if record is not None:
+            self.verify_commissioning(record, backend=record_backend, max_age_days=max_record_age_days)
 
     # -- construction ------------------------------------------------------------------------------------
     @classmethod
-    def connect(cls, *, prog_id: str = PROG_ID, **kwargs: Any) -> CreatecMicroscope:
-        """Open the STMAFM COM object (Windows, pywin32); ``kwargs`` go to the constructor."""
-        return cls(dispatch_stmafm(prog_id), **kwargs)
+    def connect(
+        cls, *, prog_id: str = PROG_ID, record: Any = None, commissioning: bool = False, **kwargs: Any
+    ) -> CreatecMicroscope:
+        """Open the STMAFM COM object (Windows, pywin32); ``kwargs`` go to the constructor.
+
+        A live instrument is armed only by a commissioning record (``record=``, verified with read-only
+        ``getparam`` queries before anything else is sent); ``commissioning=True`` connects without one, for
+        the commissioning notebook that writes it.
+        """
+        if record is None and not commissioning:
+            raise CommissioningError(
+                "refusing to arm a Createc instrument without a commissioning record: run "
+                "notebooks/commissioning.ipynb at it, then connect with record=<its JSON file>"
+            )
+        return cls(dispatch_stmafm(prog_id), record=record, **kwargs)
+
+    def instrument_settings(self) -> dict[str, Any]:
+        """The calibration (:data:`CALIBRATION_PARAMS`, read with ``getparam``) a commissioning holds for."""
+        self._check_usable()
+        return {name: self._get(name) for name in CALIBRATION_PARAMS}
+
+    def conventions(self) -> dict[str, Any]:
+        """What the driver assumes (module docstring): row 0 = the first line (low y), the backward image
+        unmirrored, ``latmanip`` pixels from the first line's low-x end, a positive ``TipForm_Z`` approaches."""
+        return {"rows": "first-line-first", "backward_mirrored": False, "pixel_origin": "first-line-start",
+                "tip_form_sign": 1}
 
     # -- small helpers -----------------------------------------------------------------------------------
     def _check_usable(self) -> None:
@@ -431,11 +467,11 @@ class CreatecMicroscope:
             # in the frame the instrument reports (its offset is quantised to DAC counts).
             px, s_sent, e_sent = self._whole_pixels(moved_frame(frame, move_to), s, e, v, g)
             if np.array_equal(px[0], px[1]):
-                return self._skipped(s, e, v, g, px, s_sent)
+                return skipped_drag(s, e, v, g, px, s_sent)
             frame = self._set_offset(frame, move_to)
         px, s_sent, e_sent = self._whole_pixels(frame, s, e, v, g)
         if np.array_equal(px[0], px[1]):
-            return self._skipped(s, e, v, g, px, s_sent, frame_moved=move_to is not None)
+            return skipped_drag(s, e, v, g, px, s_sent, frame_moved=move_to is not None)
         current_pA = abs(v) * g * 1e3
         imaging_bias = self._get("Biasvolt.[mV]")
         try:
@@ -464,7 +500,8 @@ class CreatecMicroscope:
             or math.hypot(tip_x[-1] - e_sent[0], tip_y[-1] - e_sent[1]) > tol
         ):
             warnings.warn(
-                f"latmandata X/Y run from {[tip_x[0], tip_y[0]]} to {[tip_x[-1], tip_y[-1]]} nm, "
+                f"latmandata X/Y run from {[float(tip_x[0]), float(tip_y[0])]} to "
+                f"{[float(tip_x[-1]), float(tip_y[-1])]} nm, "
                 "but the tip was sent "
                 f"from {s_sent.tolist()} to {e_sent.tolist()} nm: the X/Y convention assumed in "
                 "atomlib.drivers.createc may not hold on this instrument",
@@ -488,32 +525,6 @@ class CreatecMicroscope:
                 "sent_end_nm": e_sent,
                 "frame_moved": move_to is not None,
                 "imaging_bias_mV": imaging_bias,
-            },
-        )
-
-    @staticmethod
-    def _skipped(
-        s: np.ndarray, e: np.ndarray, v: float, g: float, px: np.ndarray, sent: np.ndarray, frame_moved=False
-    ) -> Manipulation:
-        """The record of a drag not sent because both ends round to the same pixel: empty traces."""
-        empty = np.zeros(0)
-        return Manipulation(
-            start_nm=s,
-            end_nm=e,
-            bias_mV=v,
-            conductance_uA_per_V=g,
-            current_A=empty,
-            tip_x_nm=empty.copy(),
-            tip_y_nm=empty.copy(),
-            tip_z_nm=empty.copy(),
-            time_s=empty.copy(),
-            metadata={
-                "backend": "createc",
-                "skipped": f"both ends round to pixel {px[0].tolist()}: latmanip not sent (a no-op drag)",
-                "pixels": px.tolist(),
-                "sent_start_nm": sent,
-                "sent_end_nm": sent,
-                "frame_moved": frame_moved,
             },
         )
 

@@ -1,5 +1,6 @@
 """Createc STMAFM file and interface facts: ``.dat`` image files, the DAC/channel numbers of the COM API and
-the scan frame in DAC counts (:class:`CreatecFrame`; the conventions are in :mod:`atomlib.drivers.createc`).
+the scan frame in DAC counts (:class:`CreatecFrame`; the conventions are in :mod:`atomlib.drivers.createc`),
+the record of a drag not sent (:func:`skipped_drag`).
 
 Shared by the driver (:mod:`atomlib.drivers.createc`) and the simulator's fake STMAFM
 (:mod:`atomlib.sim.twins`); nothing here talks to an instrument.
@@ -14,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from atomlib.instrument import ScanRegion
+from atomlib.instrument import Manipulation, ScanRegion
 
 __all__ = [
     "DAC_VOLT_PER_COUNT",
@@ -25,6 +26,7 @@ __all__ = [
     "DatImage",
     "moved_frame",
     "read_dat",
+    "skipped_drag",
     "write_dat",
 ]
 
@@ -127,6 +129,32 @@ def moved_frame(frame: CreatecFrame, first_line_centre_nm: np.ndarray) -> Create
         frame,
         offset_x_dac=-first_line_centre_nm[0] * 10.0 / frame.A_per_dac_x,
         offset_y_dac=-first_line_centre_nm[1] * 10.0 / frame.A_per_dac_y,
+    )
+
+
+def skipped_drag(
+    s: np.ndarray, e: np.ndarray, v: float, g: float, px: np.ndarray, sent: np.ndarray, frame_moved=False
+) -> Manipulation:
+    """The record of a drag not sent because both ends round to the same whole pixel ``px``: empty traces."""
+    empty = np.zeros(0)
+    return Manipulation(
+        start_nm=s,
+        end_nm=e,
+        bias_mV=v,
+        conductance_uA_per_V=g,
+        current_A=empty,
+        tip_x_nm=empty.copy(),
+        tip_y_nm=empty.copy(),
+        tip_z_nm=empty.copy(),
+        time_s=empty.copy(),
+        metadata={
+            "backend": "createc",
+            "skipped": f"both ends round to pixel {px[0].tolist()}: latmanip not sent (a no-op drag)",
+            "pixels": px.tolist(),
+            "sent_start_nm": sent,
+            "sent_end_nm": sent,
+            "frame_moved": frame_moved,
+        },
     )
 
 

@@ -1,16 +1,11 @@
 """The Nanonis driver: a small client of the Nanonis V5 TCP protocol and the Microscope protocol on top of it.
 
 The wire format (the vendor's "TCP Protocol", :data:`~atomlib.drivers.nanonis_wire.COMMANDS`) is in
-:mod:`atomlib.drivers.nanonis_wire`. The driver receives its transport,
+:mod:`atomlib.drivers.nanonis_wire`, the client that speaks it (:class:`NanonisClient`, :class:`SocketTransport`)
+in :mod:`atomlib.drivers.nanonis_client`. The driver receives its transport,
 ``NanonisMicroscope(NanonisClient(t))``: a :class:`SocketTransport` (:meth:`NanonisMicroscope.connect`) or
 any object with ``send``, ``recv_exact`` and ``close`` (the simulator's dry-run transport, composed in
 :mod:`atomlib.backends`).
-
-The client reads every reply by exact size (a loop until the declared body size is in hand) within a timeout,
-and checks that the reply names the command it answers. Any framing problem (wrong name, a connection that
-closes mid-body, a timeout) raises :class:`NanonisProtocolError` (:class:`NanonisTimeout` for timeouts) and
-closes the connection, because a late or partial reply would otherwise be read as the answer to the next
-command. A reply with a non-zero error status raises :class:`NanonisError`; the connection stays usable.
 
 The Microscope protocol
 -----------------------
@@ -43,8 +38,6 @@ The Microscope protocol
 from __future__ import annotations
 
 import math
-import socket
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, replace
@@ -52,19 +45,9 @@ from typing import Any
 
 import numpy as np
 
-from atomlib.drivers.nanonis_wire import (
-    COMMANDS,
-    DEFAULT_PORT,
-    HEADER_BYTES,
-    MAX_BODY_BYTES,
-    NanonisError,
-    NanonisProtocolError,
-    NanonisTimeout,
-    decode_reply_header,
-    encode_request,
-    pack_values,
-    unpack_values,
-)
+from atomlib.drivers.commissioning_record import DEFAULT_MAX_AGE_DAYS, Commissioned, CommissioningError
+from atomlib.drivers.nanonis_client import NanonisClient, SocketTransport
+from atomlib.drivers.nanonis_wire import DEFAULT_PORT, NanonisProtocolError, NanonisTimeout
 from atomlib.instrument import (
     Manipulation,
     SafetyError,
@@ -94,161 +77,6 @@ class NanonisChannelError(RuntimeError):
 
 class NanonisConventionError(RuntimeError):
     """The instrument does not behave as a convention the driver relies on (e.g. the set-point sign)."""
-
-
-# -- transport and client ------------------------------------------------------------------------------------
-
-
-class SocketTransport:
-    """A TCP connection: ``send`` and exact-size ``recv_exact`` against a deadline."""
-
-    def __init__(self, sock: socket.socket) -> None:
-        self.sock = sock
-        try:
-            # Small request/response messages: do not let Nagle's algorithm hold them back.
-            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-        except OSError:
-            pass  # not a TCP socket (e.g. a socketpair in tests)
-
-    def _remaining(self, deadline: float, what: str, got: int, n: int) -> float:
-        left = deadline - time.monotonic()
-        if left <= 0:
-            raise NanonisTimeout(f"timed out waiting for {what} ({got} of {n} bytes received)")
-        return left
-
-    def send(self, data: bytes, deadline: float) -> None:
-        self.sock.settimeout(self._remaining(deadline, "the request to be sent", 0, len(data)))
-        try:
-            self.sock.sendall(data)
-        except TimeoutError:
-            raise NanonisTimeout("timed out sending a request") from None
-        except OSError as exc:
-            raise NanonisProtocolError(f"sending a request failed: {exc}") from exc
-
-    def recv_exact(self, n: int, deadline: float, what: str) -> bytes:
-        buf = bytearray(n)
-        view = memoryview(buf)
-        got = 0
-        while got < n:
-            self.sock.settimeout(self._remaining(deadline, what, got, n))
-            try:
-                k = self.sock.recv_into(view[got:], n - got)
-            except TimeoutError:
-                raise NanonisTimeout(f"timed out waiting for {what} ({got} of {n} bytes received)") from None
-            except OSError as exc:
-                raise NanonisProtocolError(
-                    f"connection error while reading {what} ({got} of {n} bytes): {exc}"
-                ) from exc
-            if k == 0:
-                raise NanonisProtocolError(
-                    f"connection closed by the server after {got} of {n} bytes of {what}"
-                )
-            got += k
-        return bytes(buf)
-
-    def close(self) -> None:
-        try:
-            self.sock.close()
-        except OSError:
-            pass
-
-
-class NanonisClient:
-    """Typed calls to the Nanonis TCP server over one connection (commands are executed serially).
-
-    Parameters
-    ----------
-    transport : a :class:`SocketTransport` (see :meth:`connect`) or the dry-run transport.
-    timeout_s : default time allowed for a whole reply, s.
-    address : (host, port) to reconnect to (:meth:`reopen`); set by :meth:`connect`.
-    """
-
-    def __init__(
-        self, transport: Any, *, timeout_s: float = 5.0, address: tuple[str, int] | None = None
-    ) -> None:
-        if not (math.isfinite(timeout_s) and timeout_s > 0):
-            raise ValueError(f"timeout_s must be > 0, got {timeout_s!r}")
-        self.transport = transport
-        self.timeout_s = float(timeout_s)
-        self.address = address
-        self._broken: str | None = None
-        self._lock = threading.Lock()
-
-    @classmethod
-    def connect(cls, host: str, port: int = DEFAULT_PORT, *, timeout_s: float = 5.0) -> NanonisClient:
-        """Open a TCP connection to the Nanonis software (``host``:``port``)."""
-        try:
-            sock = socket.create_connection((host, int(port)), timeout=timeout_s)
-        except OSError as exc:
-            raise NanonisProtocolError(f"cannot connect to Nanonis at {host}:{port}: {exc}") from exc
-        return cls(SocketTransport(sock), timeout_s=timeout_s, address=(host, int(port)))
-
-    def reopen(self) -> None:
-        """Replace a broken connection by a new one to the same address."""
-        if self.address is None:
-            raise NanonisProtocolError("this client has no address to reconnect to")
-        self.transport.close()
-        fresh = NanonisClient.connect(*self.address, timeout_s=self.timeout_s)
-        self.transport, self._broken = fresh.transport, None
-
-    @property
-    def broken(self) -> bool:
-        """Whether an earlier framing error or timeout closed the connection."""
-        return self._broken is not None
-
-    def call(self, command: str, *args: Any, timeout_s: float | None = None) -> tuple[Any, ...]:
-        """Send ``command`` with ``args`` and return its return values (a tuple, empty for none).
-
-        Raises NanonisError for a non-zero error status, NanonisProtocolError / NanonisTimeout for framing
-        problems and timeouts (after which the connection is closed), ValueError for bad arguments.
-        """
-        try:
-            cmd = COMMANDS[command]
-        except KeyError:
-            raise ValueError(f"unknown Nanonis command {command!r}; known: {sorted(COMMANDS)}") from None
-        request = encode_request(cmd.name, pack_values(cmd.args, args, f"{command} arguments"))
-        timeout = self.timeout_s if timeout_s is None else float(timeout_s)
-        with self._lock:
-            if self._broken is not None:
-                raise NanonisProtocolError(
-                    f"the connection was closed after an earlier error ({self._broken}); "
-                    "reopen() or connect again"
-                )
-            try:
-                deadline = time.monotonic() + timeout
-                self.transport.send(request, deadline)
-                header = self.transport.recv_exact(HEADER_BYTES, deadline, f"the reply header of {command}")
-                name, size = decode_reply_header(header)
-                if size < 0 or size > MAX_BODY_BYTES:
-                    raise NanonisProtocolError(f"reply to {command} declares a body of {size} bytes")
-                body = self.transport.recv_exact(size, deadline, f"the {size}-byte reply body of {command}")
-                if name != command:
-                    raise NanonisProtocolError(f"sent {command!r} but the reply is for {name!r}")
-                values, end = unpack_values(cmd.returns, body, what=f"reply to {command}")
-                (status, n_desc), end = unpack_values(
-                    ("u32", "i32"), body, end, what=f"error status of {command}"
-                )
-                if n_desc < 0 or end + n_desc != len(body):
-                    raise NanonisProtocolError(
-                        f"reply to {command}: {len(body)}-byte body does not end with its "
-                        f"{n_desc}-byte description "
-                        f"at offset {end}"
-                    )
-            except NanonisProtocolError as exc:
-                self._broken = str(exc)
-                self.transport.close()
-                raise
-            description = body[end:].decode("utf-8", errors="replace")
-        if status != 0:
-            raise NanonisError(command, status, description)
-        return values
-
-    def close(self) -> None:
-        """Close the connection; idempotent."""
-        with self._lock:
-            if self._broken is None:
-                self._broken = "closed by the client"
-            self.transport.close()
 
 
 # -- the Microscope ------------------------------------------------------------------------------------------
@@ -299,7 +127,7 @@ class NanonisOptions:
         check_int("max_samples", self.max_samples, 2)
 
 
-class NanonisMicroscope:
+class NanonisMicroscope(Commissioned):
     """A Nanonis-controlled STM behind the Microscope protocol, in nm, mV, µA/V, A and s.
 
     Parameters
@@ -309,7 +137,11 @@ class NanonisMicroscope:
     limits : SafetyLimits checked before every command; default: the species'.
     options : a :class:`NanonisOptions`; keyword arguments (its field names) override single fields.
     on_close : called once by :meth:`close` (e.g. to stop an emulator started for this driver).
+    record : a commissioning record to verify now (:meth:`verify_commissioning`, backend ``record_backend``,
+        at most ``max_record_age_days`` old); CommissioningError (connection closed) when it does not hold.
     """
+
+    DRIVER = "nanonis"
 
     def __init__(
         self,
@@ -319,6 +151,9 @@ class NanonisMicroscope:
         limits: SafetyLimits | None = None,
         options: NanonisOptions | None = None,
         on_close: Callable[[], None] | None = None,
+        record: Any = None,
+        record_backend: str = "nanonis",
+        max_record_age_days: float = DEFAULT_MAX_AGE_DAYS,
         **option_values: Any,
     ) -> None:
         self.species = as_species(species)
@@ -332,15 +167,85 @@ class NanonisMicroscope:
         self.client = client
         self._on_close = on_close
         self._closed = False
+        if record is not None:
+            try:
+                self.verify_commissioning(record, backend=record_backend, max_age_days=max_record_age_days)
+            except BaseException:
+                self.close()
+                raise
 
     @classmethod
     def connect(
-        cls, host: str | None = None, port: int = DEFAULT_PORT, *, timeout_s: float = 5.0, **kwargs: Any
+        cls,
+        host: str | None = None,
+        port: int = DEFAULT_PORT,
+        *,
+        timeout_s: float = 5.0,
+        record: Any = None,
+        commissioning: bool = False,
+        **kwargs: Any,
     ) -> NanonisMicroscope:
-        """Connect to the Nanonis software at ``host``:``port``; ``kwargs`` go to the constructor."""
+        """Connect to the Nanonis software at ``host``:``port``; ``kwargs`` go to the constructor.
+
+        A live instrument is armed only by a commissioning record (``record=``, verified before any command
+        but read-only queries is sent); ``commissioning=True`` connects without one, for the commissioning
+        notebook that writes it.
+        """
         if not host:
             raise ValueError("NanonisMicroscope.connect needs host= (the PC running the Nanonis software)")
-        return cls(NanonisClient.connect(host, port, timeout_s=timeout_s), **kwargs)
+        if record is None and not commissioning:
+            raise CommissioningError(
+                "refusing to arm a Nanonis instrument without a commissioning record: run "
+                "notebooks/commissioning.ipynb at it, then connect with record=<its JSON file>"
+            )
+        return cls(NanonisClient.connect(host, port, timeout_s=timeout_s), record=record, **kwargs)
+
+    # -- commissioning -------------------------------------------------------------------------------------
+    def instrument_settings(self) -> dict[str, Any]:
+        """The signal list (``Signals.NamesGet``), which fixes the Z slot the images are grabbed from."""
+        self._check_open()
+        (names,) = self.client.call("Signals.NamesGet")
+        return {"signal_names": list(names)}
+
+    def read_state(self) -> dict[str, Any]:
+        """What the instrument is set to now: bias, set-point, Z controller, follow-me speed, scan frame."""
+        self._check_open()
+        speed, custom = self.client.call("FolMe.SpeedGet")
+        cx, cy, w, h, angle = self.client.call("Scan.FrameGet")
+        return {
+            "bias_mV": self.bias_mV(),
+            "setpoint_A": self.client.call("ZCtrl.SetpntGet")[0],
+            "z_controller_on": bool(self.client.call("ZCtrl.OnOffGet")[0]),
+            "follow_me_speed_nm_per_s": speed * 1e9 if custom else "the scan speed",
+            "frame_center_nm": (cx * 1e9, cy * 1e9),
+            "frame_size_nm": (w * 1e9, h * 1e9),
+            "frame_angle_deg": angle,
+        }
+
+    def conventions(self) -> dict[str, Any]:
+        """What the driver assumes: the Z signal's name, the row order, the backward image unmirrored, the
+        set-point sent as a magnitude at either polarity."""
+        return {
+            "z_channel_name": self.options.z_channel_name,
+            "rows_top_first": self.options.rows_top_first,
+            "backward_mirrored": False,
+            "setpoint": "magnitude",
+        }
+
+    def current_at_bias(self, bias_mV: float) -> float:
+        """The current (A) the Z controller regulates at the imaging set-point at ``bias_mV``; the bias is
+        ramped there and back (set-point first). The commissioning check of the set-point sign at negative
+        bias; raises NanonisConventionError when the magnitude is off (see ``setpoint_check_factor``)."""
+        self._check_open()
+        present = self.bias_mV()
+        self._imaging_ramp(present, bias_mV, "check ramp")
+        self._imaging_ramp(bias_mV, present, "restore ramp")
+        self.client.call("ZCtrl.SetpntSet", self.options.imaging_current_A)
+        try:
+            self._ramp(present, bias_mV, "check ramp")
+            return self._check_setpoint_regulated(bias_mV)
+        finally:
+            self._ramp(self.bias_mV(), present, "restore ramp")
 
     # -- helpers -----------------------------------------------------------------------------------------
     def _check_open(self) -> None:

@@ -113,6 +113,7 @@ COMMANDS: dict[str, Command] = {
         Command("Signals.NamesGet", (), ("str_array",)),  # → the signal names, in slot order
         # centre x, y, width, height (m), angle (deg)
         Command("Scan.FrameSet", ("f32", "f32", "f32", "f32", "f32"), ()),
+        Command("Scan.FrameGet", (), ("f32", "f32", "f32", "f32", "f32")),  # → the same
         Command("Scan.Action", ("u16", "u32"), ()),  # 0 start 1 stop 2 pause 3 resume; 0 down 1 up
         Command("Scan.StatusGet", (), ("u32",)),  # → 1 while scanning
         Command("Scan.WaitEndOfScan", ("i32",), ("u32", "str_u32")),  # timeout ms → timed out, file path

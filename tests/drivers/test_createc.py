@@ -13,6 +13,7 @@ import zlib
 import numpy as np
 import pytest
 
+from atomlib.drivers.commissioning_record import CommissioningError
 from atomlib.drivers.createc import FRAME_PARAMS, CreatecError, CreatecMicroscope
 from atomlib.drivers.createc_dat import DAC_VOLT_PER_COUNT, DatFormatError, read_dat, write_dat
 from atomlib.instrument import SafetyError, SafetyLimits, ScanRegion, bias_ramp_mV
@@ -422,6 +423,15 @@ def test_connect_without_pywin32_names_what_is_missing(monkeypatch):
     monkeypatch.setitem(sys.modules, "win32com", None)  # import fails like on Linux
     monkeypatch.setitem(sys.modules, "win32com.client", None)
     with pytest.raises(CreatecError, match="pywin32"):
+        CreatecMicroscope.connect(commissioning=True)
+
+
+def test_connect_without_a_commissioning_record_refuses_before_touching_com(monkeypatch):
+    def refuse(*a, **k):
+        raise AssertionError("connect() reached for the COM object without a record")
+
+    monkeypatch.setattr("atomlib.drivers.createc.dispatch_stmafm", refuse)
+    with pytest.raises(CommissioningError, match="without a commissioning record: run notebooks/commissioning"):
         CreatecMicroscope.connect()
 
 

@@ -415,7 +415,6 @@ def test_dry_run_sends_nothing(nanonis, monkeypatch, data, seed):
 
     monkeypatch.setattr(socket, "create_connection", refuse)
     monkeypatch.setattr("atomlib.drivers.createc.dispatch_stmafm", refuse)
-    monkeypatch.setattr("atomlib.backends.dispatch_stmafm", refuse)
     for backend, kw in (
         ("nanonis", {"host": emu.host, "port": emu.port, "ramp_dwell_s": 0.0}),
         ("createc", {"ramp_step_ms": 0, "poll_interval_s": 0.0}),

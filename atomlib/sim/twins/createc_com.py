@@ -18,7 +18,7 @@ from atomlib.drivers.createc_dat import DAC_VOLT_PER_COUNT, write_dat
 from atomlib.instrument import SafetyError, ScanRegion
 from atomlib.sim.twins.common import simulator, tidy
 
-__all__ = ["CREATEC_DEFAULT_PARAMS", "FakeCOMError", "FakeCreatecCOM"]
+__all__ = ["CREATEC_CONVENTIONS", "CREATEC_DEFAULT_PARAMS", "FakeCOMError", "FakeCreatecCOM"]
 
 
 class FakeCOMError(RuntimeError):
@@ -47,7 +47,21 @@ CREATEC_DEFAULT_PARAMS: dict[str, float] = {
     "TipForm_Z": 0.0,
 }
 """The fake STMAFM's parameters at start (``Length x[A]``/``Length y[A]`` are derived from them)."""
+CREATEC_CONVENTIONS: dict[str, tuple] = {
+    "rows": ("first-line-first", "last-line-first"),
+    "backward": ("as-forward", "mirrored"),
+    "pixel_origin": ("first-line-start", "top-left"),
+    "tip_form_sign": (1, -1),
+}
+"""How the emulated STMAFM may behave, each key's first value the default (the instrument's behaviour as the
+driver assumes it). ``rows``: ``scandata`` row 0 is the first scan line (low y) or the last; ``backward``: the
+backward image as the forward one or mirrored left-right; ``pixel_origin``: ``latmanip``/``btn_tipform`` pixel
+(0, 0) at the first line's low-x end or at the frame's top-left corner (rows counted down from the last line);
+``tip_form_sign``: +1 a positive ``TipForm_Z`` approaches the sample, −1 it retracts."""
 _DERIVED = ("Length x[A]", "Length y[A]")
+_TIP_FORM_MARK_NM = (0.08, 0.25)
+"""Height and σ of the cluster of tip material an approach leaves on the surface (what the emulated images
+show at the dip point afterwards), nm."""
 _DAC_LIMIT = 2**19
 
 
@@ -62,6 +76,12 @@ class FakeCreatecCOM:
     save_dir : where ``quicksave()`` writes ``.dat`` files (None: nowhere).
     tip_form_changes_tip : ``btn_tipform`` with a positive ``TipForm_Z`` (an approach) gives the simulated tip
         a new random condition.
+    convention : how the emulated STMAFM behaves where an instrument might differ from the driver's
+        assumptions (:data:`CREATEC_CONVENTIONS`; default: as the driver assumes), to emulate a mis-configured
+        or differently-behaving instrument that commissioning must catch.
+
+    An approach (``btn_tipform`` approaching the sample) also leaves a small mound of tip material at the dip
+    point in every later image, as a real dip does; a retraction leaves nothing.
 
     ``calls`` lists every method call and property read as ``(name, args)``, in order.
     """
@@ -77,7 +97,14 @@ class FakeCreatecCOM:
         scan_polls: int = 2,
         save_dir: str | Path | None = None,
         tip_form_changes_tip: bool = True,
+        convention: dict[str, Any] | None = None,
     ) -> None:
+        self.convention = {k: v[0] for k, v in CREATEC_CONVENTIONS.items()}
+        for k, v in (convention or {}).items():
+            if k not in CREATEC_CONVENTIONS or v not in CREATEC_CONVENTIONS[k]:
+                raise ValueError(f"unknown STMAFM convention {k}={v!r}; allowed: {CREATEC_CONVENTIONS}")
+            self.convention[k] = v
+        self._marks_nm: list[np.ndarray] = []
         self.sim = simulator(sim, species, tip, seed)
         self.params: dict[str, float] = dict(CREATEC_DEFAULT_PARAMS)
         for k, v in (params or {}).items():
@@ -121,9 +148,16 @@ class FakeCreatecCOM:
         return off, self._length_A("x") / 10.0, int(self.params["Num.X"])
 
     def pixel_to_nm(self, px: float, py: float) -> np.ndarray:
+        """Where image pixel (px, py) is sampled: the first line's low-x end + (px, py) · pitch."""
         off, size, n = self.frame_nm()
         pitch = size / n
         return np.array([off[0] - size / 2 + px * pitch, off[1] + py * pitch])
+
+    def _tip_pixel_to_nm(self, px: float, py: float) -> np.ndarray:
+        """Where ``latmanip``/``btn_tipform`` put pixel (px, py), as the ``pixel_origin`` convention says."""
+        if self.convention["pixel_origin"] == "top-left":
+            return self.pixel_to_nm(px, int(self.params["Num.Y"]) - 1 - py)
+        return self.pixel_to_nm(px, py)
 
     def _record(self, name: str, *args: Any) -> None:
         self.calls.append((name, args))
@@ -185,6 +219,12 @@ class FakeCreatecCOM:
             raise FakeCOMError(f"scanstart refused by the simulated instrument: {exc}") from exc
         self.last_scan = scan
         self._images = (scan.forward_nm, scan.backward_nm)
+        if self._marks_nm:
+            xs, ys = region.pixel_centers_nm()
+            height, sigma = _TIP_FORM_MARK_NM
+            marks = sum(height * np.exp(-((xs[None, :] - m[0]) ** 2 + (ys[:, None] - m[1]) ** 2) / (2 * sigma**2))
+                        for m in self._marks_nm)
+            self._images = (scan.forward_nm + marks, scan.backward_nm + marks)
         self._polls_left = self.scan_polls
 
     @property
@@ -204,6 +244,10 @@ class FakeCreatecCOM:
                 f"scandata({channel}, {unit}): the emulator has channels 1 and 257 in unit 4 (nm)"
             )
         img = self._images[0 if channel == 1 else 1]
+        if self.convention["rows"] == "last-line-first":
+            img = img[::-1]
+        if channel == 257 and self.convention["backward"] == "mirrored":
+            img = img[:, ::-1]
         return tuple(map(tuple, img.tolist()))  # a COM SAFEARRAY arrives as nested tuples
 
     def latmanip(self, x0: int, y0: int, x1: int, y1: int) -> None:
@@ -216,7 +260,7 @@ class FakeCreatecCOM:
         if v_mV == 0:
             raise FakeCOMError("latmanip with LatmanVolt = 0")
         g = tidy(current_pA / (abs(v_mV) * 1e3))
-        s, e = self.pixel_to_nm(x0, y0), self.pixel_to_nm(x1, y1)
+        s, e = self._tip_pixel_to_nm(x0, y0), self._tip_pixel_to_nm(x1, y1)
         try:
             m = self.sim.lateral_manipulation(s, e, v_mV, g)
         except SafetyError as exc:
@@ -244,8 +288,10 @@ class FakeCreatecCOM:
     def btn_tipform(self, x: int, y: int) -> None:
         self._record("btn_tipform", x, y)
         # TipForm_Z is a Z approach (positive = towards the sample): zero or negative only retracts the tip.
-        if self.tip_form_changes_tip and float(self.params["TipForm_Z"]) > 0:
-            self.sim.set_tip("random")
+        if self.convention["tip_form_sign"] * float(self.params["TipForm_Z"]) > 0:
+            self._marks_nm.append(self._tip_pixel_to_nm(x, y))
+            if self.tip_form_changes_tip:
+                self.sim.set_tip("random")
 
     def waitms(self, ms: int) -> None:
         self._record("waitms", ms)  # instrument-side wait: nothing to wait for in the emulator

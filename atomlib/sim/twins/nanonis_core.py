@@ -23,7 +23,7 @@ from atomlib.drivers.nanonis_wire import (
 from atomlib.instrument import SafetyError, ScanRegion
 from atomlib.sim.twins.common import simulator, tidy
 
-__all__ = ["CURRENT_NAME", "Z_NAME", "EmulatorCommandError", "NanonisEmulatorCore", "default_signal_names"]
+__all__ = ["CURRENT_NAME", "NANONIS_CONVENTIONS", "Z_NAME", "EmulatorCommandError", "NanonisEmulatorCore", "default_signal_names"]
 
 
 class EmulatorCommandError(Exception):
@@ -39,6 +39,13 @@ def _zero(t: str) -> Any:
 
 
 Z_NAME, CURRENT_NAME = "Z (m)", "Current (A)"
+NANONIS_CONVENTIONS: dict[str, tuple[str, ...]] = {
+    "rows": ("top-first", "bottom-first"),
+    "backward": ("as-forward", "mirrored"),
+}
+"""How the emulated software may deliver ``Scan.FrameDataGrab`` images, each key's first value the default (as
+the driver assumes): ``rows``: the top (high-y) row first, as displayed, or the bottom row first;
+``backward``: the backward image in the forward one's orientation or mirrored left-right."""
 
 
 def default_signal_names(z_channel_index: int = 30, current_index: int = 0) -> list[str]:
@@ -72,6 +79,9 @@ class NanonisEmulatorCore:
         bias' sign), so a positive set-point at negative bias is never reached: the tip approaches and the
         current runs away (``Current.Get`` answers 100× the set-point). False (default): it regulates on
         the set-point's magnitude, the convention the driver uses.
+    convention : how images are delivered (:data:`NANONIS_CONVENTIONS`; default: as the driver assumes), to
+        emulate an instrument that commissioning must catch. (The Z channel's name and slot are set with
+        ``signal_names`` / ``recorded``, the set-point sign with ``signed_setpoint``.)
 
     State changes and answers are serialised by a lock (several connections may share one core).
     """
@@ -92,7 +102,13 @@ class NanonisEmulatorCore:
         initial_bias_mV: float = 500.0,
         initial_setpoint_A: float = 100e-12,
         signed_setpoint: bool = False,
+        convention: dict[str, str] | None = None,
     ) -> None:
+        self.convention = {k: v[0] for k, v in NANONIS_CONVENTIONS.items()}
+        for k, v in (convention or {}).items():
+            if k not in NANONIS_CONVENTIONS or v not in NANONIS_CONVENTIONS[k]:
+                raise ValueError(f"unknown Nanonis image convention {k}={v!r}; allowed: {NANONIS_CONVENTIONS}")
+            self.convention[k] = v
         self.signed_setpoint = bool(signed_setpoint)
         self.sim = simulator(sim, species, tip, seed)
         self.scan_pixels = int(scan_pixels)
@@ -232,6 +248,9 @@ class NanonisEmulatorCore:
         self.frame = (cx, cy, w, h, angle)
         return ()
 
+    def _cmd_Scan_FrameGet(self) -> tuple:
+        return self.frame
+
     def _cmd_Scan_Action(self, action: int, direction: int) -> tuple:
         if action != 0:
             return ()  # stop / pause / resume: the emulated scan is already complete
@@ -262,7 +281,11 @@ class NanonisEmulatorCore:
         img = self.images[0 if direction == 1 else 1]
         if name != Z_NAME:  # the current channel at constant-current imaging: the set-point
             return (name, np.full(img.shape, self.setpoint_A), 1)
-        return (name, img[::-1] * 1e-9, 1)  # as displayed: top row first
+        if direction == 0 and self.convention["backward"] == "mirrored":
+            img = img[:, ::-1]
+        if self.convention["rows"] == "top-first":
+            img = img[::-1]  # as displayed: top row first
+        return (name, img * 1e-9, 1)
 
     # -- bytes in, bytes out ------------------------------------------------------------------------------
     def decode_args(self, name: str, body: bytes) -> tuple:
