@@ -221,8 +221,10 @@ def open_backend(name: str, *, dry_run: bool = False, **kwargs: Any) -> Microsco
     Examples
     --------
     >>> scope = open_backend("nanonis-emulator", tip="tip1", seed=0)   # doctest: +SKIP
-    >>> scope = open_backend("nanonis", host="192.168.1.20", port=6501)  # doctest: +SKIP
     >>> scope = open_backend("createc", dry_run=True)                    # doctest: +SKIP
+    >>> scope = arm(scope, "commissioning.json")                         # doctest: +SKIP
+    >>> scope = open_backend("nanonis", host="192.168.1.20", port=6501,
+    ...                      record="commissioning.json")                # doctest: +SKIP
     """
     if name not in BACKENDS:
         raise ValueError(f"unknown backend {name!r}; allowed: {', '.join(BACKENDS)}")

@@ -305,3 +305,13 @@ def test_the_instrument_settings_are_read_and_shown(backend, shows):
             assert s in text, text
     finally:
         scope.close()
+
+
+def test_rows_bottom_first_pass_once_the_driver_is_told_and_the_record_holds_that(tmp_path):
+    path = tmp_path / "rec.json"
+    scope, c, rec = _commission("nanonis-emulator", path, convention={"rows": "bottom-first"}, rows_top_first=False)
+    try:
+        assert rec["passed"] is True and rec["conventions"]["rows_top_first"] is False
+        assert arm(scope, path) is scope
+    finally:
+        scope.close()
