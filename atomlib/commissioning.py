@@ -293,12 +293,13 @@ class Commissioning:
 
     def driver_verdict(self, path: str | Path) -> str:
         """What the driver says of the record at ``path`` when asked to arm with it (nothing is armed here)."""
+        armed = self.scope.commissioning
         try:
             rec = self.scope.verify_commissioning(path, backend=self.backend)
         except CommissioningError as exc:
             return f"REFUSED by the driver: {exc}"
         finally:
-            self.scope.commissioning = None  # a verdict, not an arming: the notebook's scope stays as opened
+            self.scope.commissioning = armed  # a verdict, not an arming: the scope stays as it was
         return f"VERIFIED by the driver: record of {rec['created_utc']} matches the instrument"
 
     def run_all(self) -> list[CheckResult]:

@@ -309,9 +309,18 @@ def test_the_instrument_settings_are_read_and_shown(backend, shows):
 
 def test_rows_bottom_first_pass_once_the_driver_is_told_and_the_record_holds_that(tmp_path):
     path = tmp_path / "rec.json"
-    scope, c, rec = _commission("nanonis-emulator", path, convention={"rows": "bottom-first"}, rows_top_first=False)
+    scope, _, rec = _commission("nanonis-emulator", path, convention={"rows": "bottom-first"}, rows_top_first=False)
     try:
         assert rec["passed"] is True and rec["conventions"]["rows_top_first"] is False
         assert arm(scope, path) is scope
+    finally:
+        scope.close()
+
+
+def test_z_listed_under_another_slot_is_found_by_name_and_the_record_holds_the_list(tmp_path):
+    scope, c, rec = _commission("nanonis-emulator", tmp_path / "rec.json", z_channel_index=14)
+    try:
+        assert c.results["z_channel"].saw.startswith("image from (14, 'Z (m)')")
+        assert rec["passed"] is True and rec["settings"]["signal_names"][14] == "Z (m)"
     finally:
         scope.close()

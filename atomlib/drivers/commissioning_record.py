@@ -15,6 +15,10 @@ is armed (:meth:`Commissioned.verify_commissioning`, called by the drivers' ``co
   a changed calibration or another instrument/software setup behind the same address);
 * in disagreement with the driver's own configuration (``conventions``, e.g. the Nanonis Z channel name).
 
+Neither vendor interface as used here (HARDWARE.md) has a command for a serial number or a software version, so
+the identity of an instrument is what it reports of itself: its calibration (Createc) or its signal list
+(Nanonis), compared exactly; a different instrument or software set-up shows up there.
+
 This module lives in :mod:`atomlib.drivers` and imports only the standard library, so both drivers can read
 the record without depending on the commissioning code above them; the record is written (atomically) by
 :mod:`atomlib.commissioning`.
