@@ -142,17 +142,18 @@ def _same(a: Any, b: Any) -> bool:
     return a == b
 
 
-def _differences(recorded: Mapping[str, Any], now: Mapping[str, Any]) -> list[str]:
-    out = []
-    for key in sorted(set(recorded) | set(now)):
-        if key not in now or key not in recorded or not _same(recorded[key], now[key]):
-            def show(v):
-                text = repr(v)
-                return text if len(text) <= 80 else text[:77] + "…"
+def _show(v: Any) -> str:
+    text = repr(v)
+    return text if len(text) <= 80 else text[:77] + "…"
 
-            out.append(f"{key}: {show(now.get(key, '(absent)'))} now, {show(recorded.get(key, '(absent)'))} "
-                       "in the record")
-    return out
+
+def _differences(recorded: Mapping[str, Any], now: Mapping[str, Any]) -> list[str]:
+    """``"key: <now> now, <recorded> in the record"`` for each key that differs (or is on one side only)."""
+    return [
+        f"{key}: {_show(now.get(key, '(absent)'))} now, {_show(recorded.get(key, '(absent)'))} in the record"
+        for key in sorted(set(recorded) | set(now))
+        if key not in now or key not in recorded or not _same(recorded[key], now[key])
+    ]
 
 
 def verify_record(
