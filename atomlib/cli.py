@@ -74,6 +74,10 @@ def _make_env_factory(args: argparse.Namespace, scan_policy: Any = None):
     from atomlib.env import AtomManipulationEnv
 
     backend = getattr(args, "backend", "sim")
+    record = getattr(args, "record", None)
+    if record is not None and (backend not in DRY_RUNS or args.dry_run):
+        raise ValueError(f"--record arms a hardware backend ({', '.join(DRY_RUNS)}) without --dry-run; "
+                         f"it has nothing to arm with --backend {backend}{' --dry-run' if args.dry_run else ''}")
     if backend == "sim":
         def make():
             return AtomManipulationEnv(species=args.species, tip=args.tip, sim_seed=args.seed, fast=args.fast,
@@ -85,6 +89,11 @@ def _make_env_factory(args: argparse.Namespace, scan_policy: Any = None):
     kw: dict[str, Any] = {"species": args.species}
     if backend in DRY_RUNS:
         kw["dry_run"] = args.dry_run
+        if not args.dry_run and record is None:
+            raise ValueError(f"--backend {backend} sends commands to the instrument: give --record PATH (the "
+                             "commissioning record notebooks/commissioning.ipynb wrote at it), or --dry-run")
+    if record is not None:
+        kw["record"] = record
     if backend in ("nanonis", "nanonis-emulator"):
         if args.host is not None:
             kw["host"] = args.host
@@ -261,6 +270,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--host", default=None, help="Nanonis TCP host")
     ev.add_argument("--port", type=_port, default=None, help="Nanonis TCP port (the software's setting; often 6501)")
     ev.add_argument("--dry-run", action="store_true", help="hardware backends: log every command, send none")
+    ev.add_argument("--record", default=None, metavar="PATH",
+                    help="hardware backends: the commissioning record that arms the instrument (written by "
+                         "notebooks/commissioning.ipynb; verified against the instrument before anything moves)")
     ev.add_argument("--scan-policy", default="always", choices=SCAN_POLICIES,
                     help="when to scan after a manipulation: always (default); paper (the paper's rule: CNN, "
                          "empirical formula, 20%% random scans); classifier (the CNN alone)")

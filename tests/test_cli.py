@@ -60,7 +60,13 @@ def test_evaluate_through_a_driver_and_its_emulator(backend, capsys):
 
 def test_backend_errors_are_clear(capsys):
     assert main(["evaluate", "--policy", "baseline", "--backend", "nanonis", "--episodes", "2", "--quiet"]) == 2
+    assert "give --record PATH" in capsys.readouterr().err  # live hardware is armed only by a commissioning record
+    assert main(["evaluate", "--policy", "baseline", "--backend", "nanonis", "--record", "rec.json",
+                 "--episodes", "2", "--quiet"]) == 2
     assert "host" in capsys.readouterr().err
+    for extra in (["--backend", "sim"], ["--backend", "createc", "--dry-run"]):
+        assert main(["evaluate", "--policy", "baseline", "--record", "rec.json", "--episodes", "2", *extra]) == 2
+        assert "--record arms a hardware backend" in capsys.readouterr().err
     assert main(["evaluate", "--policy", "baseline", "--backend", "nanonis-emulator", "--fast", "--episodes", "2"]) == 2
     assert "--fast" in capsys.readouterr().err
 
