@@ -42,9 +42,13 @@ def _missing(what: str) -> None:
 @pytest.fixture(scope="session")
 def chromium_path() -> str:
     """The system Chromium (``$ATOMLIB_CHROMIUM`` or ``chromium`` on PATH); fails naming the install line."""
-    path = os.environ.get(CHROMIUM_ENV) or shutil.which("chromium") or shutil.which("chromium-browser")
-    if not path or not os.access(path, os.X_OK):
-        _missing(f"no system Chromium ({CHROMIUM_ENV}={os.environ.get(CHROMIUM_ENV)!r}, none on PATH)")
+    if given := os.environ.get(CHROMIUM_ENV):
+        if not os.access(given, os.X_OK):
+            _missing(f"{CHROMIUM_ENV}={given!r} is not an executable Chromium")
+        return given
+    path = shutil.which("chromium") or shutil.which("chromium-browser")
+    if not path:
+        _missing("no system Chromium: neither `chromium` nor `chromium-browser` is on PATH")
     return path
 
 

@@ -121,9 +121,12 @@ def test_live_view_shows_frames_while_running_and_stop_ends_the_run(tmp_path, br
     shots.mkdir()
     with start_lab(folder, tmp_path) as lab:
         try:
+            started = time.monotonic()
             _open_and_run_all(page, lab, LIVE_NOTEBOOK.path.name)
+            kernel_ready_s = time.monotonic() - started
             view = page.locator(".atomlib-live").first
             view.wait_for(timeout=VIEW_APPEARS_S * 1000)
+            view_shown_s = time.monotonic() - started
             frame, status = view.locator(".atomlib-live-frame"), view.locator(".atomlib-live-status")
             mode, stop = view.locator(".atomlib-live-mode"), view.locator("button.atomlib-live-stop")
             assert mode.inner_text().strip() == LIVE_NOTEBOOK.mode
@@ -153,7 +156,8 @@ def test_live_view_shows_frames_while_running_and_stop_ends_the_run(tmp_path, br
             page.screenshot(path=shots / "failure.png")
             print(f"screenshots in {shots}; JupyterLab's log ends:\n{lab.log_tail()}")
             raise
-    print(f"frames seen while running: {seen}, stopped at frame {last}; screenshots in {shots}")
+    print(f"kernel idle after {kernel_ready_s:.1f} s, live view after {view_shown_s:.1f} s, frames seen while "
+          f"running: {seen}, stopped at frame {last}; screenshots in {shots}")
 
     if target := os.environ.get(SCREENSHOTS_ENV):
         target = Path(target) if Path(target).is_absolute() else ROOT / target
