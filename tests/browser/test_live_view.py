@@ -105,6 +105,12 @@ def _open_and_run_all(page, lab, name: str) -> None:
     page.locator(".lm-Menu .lm-Menu-itemLabel", has_text=re.compile(r"^Run All Cells$")).click()
 
 
+def _tracebacks(page) -> list[str]:
+    """The error outputs of the notebook's cells (JupyterLab renders them as stderr text, like warnings)."""
+    texts = page.locator('.jp-OutputArea-output[data-mime-type="application/vnd.jupyter.stderr"]').all_inner_texts()
+    return [text for text in texts if "Traceback (most recent call last)" in text]
+
+
 def _frame_number(text: str) -> int:
     match = re.fullmatch(r"frame (\d+)", text.strip())
     if not match:
@@ -125,7 +131,9 @@ def test_live_view_shows_frames_while_running_and_stop_ends_the_run(tmp_path, br
             _open_and_run_all(page, lab, LIVE_NOTEBOOK.path.name)
             kernel_ready_s = time.monotonic() - started
             view = page.locator(".atomlib-live").first
-            view.wait_for(timeout=VIEW_APPEARS_S * 1000)
+            _wait_until(lambda: (view.is_visible(), _tracebacks(page)), lambda vt: vt[0] or vt[1], VIEW_APPEARS_S,
+                        "the live view after Run All Cells")
+            assert not _tracebacks(page), f"a cell raised before the live view showed:\n{_tracebacks(page)[0]}"
             view_shown_s = time.monotonic() - started
             frame, status = view.locator(".atomlib-live-frame"), view.locator(".atomlib-live-status")
             mode, stop = view.locator(".atomlib-live-mode"), view.locator("button.atomlib-live-stop")
@@ -154,7 +162,8 @@ def test_live_view_shows_frames_while_running_and_stop_ends_the_run(tmp_path, br
             view.screenshot(path=shots / "live_view_stopped.png")
         except BaseException:
             page.screenshot(path=shots / "failure.png")
-            print(f"screenshots in {shots}; JupyterLab's log ends:\n{lab.log_tail()}")
+            print(f"screenshots in {shots}; cell errors: {_tracebacks(page)}")
+            print(f"JupyterLab's log ends:\n{lab.log_tail()}")
             raise
     print(f"kernel idle after {kernel_ready_s:.1f} s, live view after {view_shown_s:.1f} s, frames seen while "
           f"running: {seen}, stopped at frame {last}; screenshots in {shots}")
