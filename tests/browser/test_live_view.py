@@ -30,6 +30,8 @@ class NotebookUnderTest:
     """Overrides injected after the notebook's `parameters` cell (papermill's way), in the scratch copy only."""
     mode: str = "SIMULATOR"
     """What the view's mode indicator must say."""
+    view_index: int = 0
+    """Which live view of the notebook's outputs runs (0: the first shown)."""
 
 
 # The notebook the test drives: the stand-in with the live view's DOM contract, or the microscope notebook.
@@ -40,6 +42,7 @@ FRAME_INCREASES = 2  # the frame counter must go up at least this often while th
 KERNEL_IDLE_S = 120.0  # page load and kernel start
 KERNEL_SETTLES_S = 1.0  # the kernel must stay idle this long before Run All Cells
 VIEW_APPEARS_S = 180.0  # Run All Cells until the live view is shown: imports, connecting, the first scan
+RUN_STARTS_S = 60.0  # the view shown until the status says `running`
 NEXT_FRAME_S = 60.0  # between two frames
 STOP_TAKES_S = 30.0  # Stop until the status says `stopped`: the scan in progress may finish first
 AFTER_STOP_S = 1.5  # no frame may arrive in this long after `stopped`
@@ -130,7 +133,7 @@ def test_live_view_shows_frames_while_running_and_stop_ends_the_run(tmp_path, br
             started = time.monotonic()
             _open_and_run_all(page, lab, LIVE_NOTEBOOK.path.name)
             kernel_ready_s = time.monotonic() - started
-            view = page.locator(".atomlib-live").first
+            view = page.locator(".atomlib-live").nth(LIVE_NOTEBOOK.view_index)
             _wait_until(lambda: (view.is_visible(), _tracebacks(page)), lambda vt: vt[0] or vt[1], VIEW_APPEARS_S,
                         "the live view after Run All Cells")
             assert not _tracebacks(page), f"a cell raised before the live view showed:\n{_tracebacks(page)[0]}"
@@ -140,7 +143,10 @@ def test_live_view_shows_frames_while_running_and_stop_ends_the_run(tmp_path, br
             assert mode.inner_text().strip() == LIVE_NOTEBOOK.mode
             assert stop.inner_text().strip() == "Stop"
 
-            # Each new frame must arrive while the status says `running`.
+            # The status may say `idle` until the notebook starts the run; each new frame must then arrive while
+            # it says `running`.
+            _wait_until(lambda: status.inner_text().strip(), lambda s: s == "running", RUN_STARTS_S,
+                        "the status saying 'running'")
             seen = [_frame_number(frame.inner_text())]
             for _ in range(FRAME_INCREASES):
                 text, state = _wait_until(
