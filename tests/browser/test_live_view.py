@@ -1,5 +1,6 @@
 """The live view as a user meets it: JupyterLab serving the notebook, opened in headless Chromium, Run All Cells
-from the menu, the scan frames arriving while the status says `running`, and Stop ending the run.
+from the menu, the frame count rising and the scan image changing while the status says `running`, and Stop
+ending the run.
 
 The notebook runs in a scratch copy of its folder (with its parameter overrides injected after its
 `parameters` cell), so nothing it or JupyterLab writes lands in git-tracked files. ``ATOMLIB_SCREENSHOTS=DIR``
@@ -44,6 +45,7 @@ KERNEL_SETTLES_S = 1.0  # the kernel must stay idle this long before Run All Cel
 VIEW_APPEARS_S = 180.0  # Run All Cells until the live view is shown: imports, connecting, the first scan
 RUN_STARTS_S = 60.0  # the view shown until the status says `running`
 NEXT_FRAME_S = 60.0  # between two frames
+IMAGE_CHANGES_S = 60.0  # the scan image's first change since the run started
 STOP_TAKES_S = 30.0  # Stop until the status says `stopped`: the scan in progress may finish first
 AFTER_STOP_S = 1.5  # no frame may arrive in this long after `stopped`
 SCREENSHOTS_ENV = "ATOMLIB_SCREENSHOTS"
@@ -140,6 +142,8 @@ def test_live_view_shows_frames_while_running_and_stop_ends_the_run(tmp_path, br
             view_shown_s = time.monotonic() - started
             frame, status = view.locator(".atomlib-live-frame"), view.locator(".atomlib-live-status")
             mode, stop = view.locator(".atomlib-live-mode"), view.locator("button.atomlib-live-stop")
+            image = view.locator(".atomlib-live-image").first
+            assert image.count(), "the live view has no element with class atomlib-live-image (the scan image)"
             assert mode.inner_text().strip() == LIVE_NOTEBOOK.mode
             assert stop.inner_text().strip() == "Stop"
 
@@ -147,6 +151,7 @@ def test_live_view_shows_frames_while_running_and_stop_ends_the_run(tmp_path, br
             # it says `running`.
             _wait_until(lambda: status.inner_text().strip(), lambda s: s == "running", RUN_STARTS_S,
                         "the status saying 'running'")
+            first_image = image.screenshot()
             seen = [_frame_number(frame.inner_text())]
             for _ in range(FRAME_INCREASES):
                 text, state = _wait_until(
@@ -156,6 +161,11 @@ def test_live_view_shows_frames_while_running_and_stop_ends_the_run(tmp_path, br
                 )
                 assert state == "running", f"status {state!r} after frames {seen}, before {FRAME_INCREASES} more"
                 seen.append(_frame_number(text))
+            # The scan image must change as well (a view may redraw its figure less often than the counter).
+            state = _wait_until(lambda: (image.screenshot() != first_image, status.inner_text().strip()),
+                                lambda cs: cs[0] or cs[1] != "running", IMAGE_CHANGES_S,
+                                f"the scan image changing from the one shown at frame {seen[0]}")
+            assert state == (True, "running"), f"the scan image did not change while running (status {state[1]!r})"
             view.screenshot(path=shots / "live_view.png")
             page.screenshot(path=shots / "live_view_page.png")
 
