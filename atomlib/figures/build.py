@@ -5,7 +5,9 @@ from __future__ import annotations
 import matplotlib.pyplot as plt
 import numpy as np
 
+from atomlib.figures import style
 from atomlib.figures.scan_image import scan_image_pm
+from atomlib.vision import locate_adatoms
 
 
 def _build_draw_scans(ax, scans, shift_nm=(0.0, 0.0), vmax_pm=None):
@@ -13,9 +15,36 @@ def _build_draw_scans(ax, scans, shift_nm=(0.0, 0.0), vmax_pm=None):
     im = None
     for scan in scans:
         img, ext = scan_image_pm(scan, shift_nm)
-        im = ax.imshow(img, origin="lower", extent=ext, cmap="afmhot",
+        im = ax.imshow(img, origin="lower", extent=ext, cmap=style.TOPOGRAPH_CMAP,
                        vmin=-10, vmax=vmax_pm or float(np.percentile(img, 99.9)), interpolation="nearest")
     return im
+
+
+def _scanned_box(scans, shift_nm=(0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """The (low, high) corners of the area the scan tiles cover, shifted by ``-shift_nm``, nm."""
+    ext = np.array([scan_image_pm(s, shift_nm)[1] for s in scans])
+    return np.array([ext[:, 0].min(), ext[:, 2].min()]), np.array([ext[:, 1].max(), ext[:, 3].max()])
+
+
+def _design_bonds(sites: np.ndarray, tol: float = 0.15) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Pairs of design sites at the nearest-neighbour distance (within ``tol`` of it): the lattice's bonds."""
+    if len(sites) < 2:
+        return []
+    d = np.linalg.norm(sites[:, None] - sites[None], axis=-1)
+    nn = np.min(d[d > 1e-9])
+    i, j = np.nonzero(np.triu(np.abs(d - nn) <= tol * nn, 1))
+    return [(sites[a], sites[b]) for a, b in zip(i, j)]
+
+
+def _adatoms_found(scans, shift_nm=(0.0, 0.0)) -> np.ndarray:
+    """Adatom positions vision finds in the scan tiles, shifted by ``-shift_nm`` (duplicates of overlaps merged)."""
+    found = [np.asarray(locate_adatoms(s), float).reshape(-1, 2) - np.asarray(shift_nm, float) for s in scans]
+    pts = np.concatenate(found) if found else np.empty((0, 2))
+    keep: list[np.ndarray] = []
+    for p in pts:
+        if all(np.linalg.norm(p - q) > 0.3 for q in keep):
+            keep.append(p)
+    return np.array(keep).reshape(-1, 2)
 
 
 def _build_move_paths(moves, sites=None):
@@ -30,9 +59,11 @@ def _build_move_paths(moves, sites=None):
     return paths
 
 
+@style.paper_style
 def fig3c_build(before_scans, after_scans, sites_nm, moves=None, drift_nm=(0.0, 0.0), a_nm: float = 0.288,
                 title: str | None = None) -> plt.Figure:
-    """Fig. 3c: the build area before (with every manipulation's path) and after (with the design sites).
+    """Fig. 3c: the build area before (with every manipulation's path) and after (the design's lattice drawn over
+    the image, its sites circled and the spare adatoms, those vision finds away from every site, crossed out).
 
     Parameters
     ----------
@@ -46,20 +77,35 @@ def fig3c_build(before_scans, after_scans, sites_nm, moves=None, drift_nm=(0.0, 
     fig, axes = plt.subplots(1, 2, figsize=(10.5, 4.8), constrained_layout=True, sharex=True, sharey=True)
     _build_draw_scans(axes[0], before_scans)
     im = _build_draw_scans(axes[1], after_scans, drift_nm)
-    cmap = plt.get_cmap("tab20")
+    colors = style.CYCLE[:-1]  # black would vanish on the dark substrate
     for key, segs in sorted(_build_move_paths(moves).items()):
-        color = "w" if key < 0 else cmap(key % 20)
+        color = "w" if key < 0 else colors[key % len(colors)]
         for a, b in segs:
             if np.linalg.norm(b - a) > 1e-3:
                 axes[0].annotate("", xy=b, xytext=a, arrowprops={"arrowstyle": "->", "color": color, "lw": 1.0})
     for ax in axes:
-        ax.scatter(sites[:, 0], sites[:, 1], s=40, facecolors="none", edgecolors="c", linewidths=0.8)
         ax.set_aspect("equal")
         ax.set_xlabel("x (nm)")
+    axes[0].scatter(sites[:, 0], sites[:, 1], s=40, facecolors="none", edgecolors=style.COLORS["marker"],
+                    linewidths=0.8, label="design sites")
+    # After: the lattice drawn over the image (its bonds), its sites, and the spare adatoms crossed out, so the
+    # kagome stands out from the adatoms that were deposited but not needed.
+    for k, (p, q) in enumerate(_design_bonds(sites)):
+        axes[1].plot([p[0], q[0]], [p[1], q[1]], "-", color=style.COLORS["marker"], lw=1.0, alpha=0.9,
+                     label="design lattice" if k == 0 else None)
+    axes[1].scatter(sites[:, 0], sites[:, 1], s=40, facecolors="none", edgecolors=style.COLORS["marker"],
+                    linewidths=0.8)
+    found = _adatoms_found(after_scans, drift_nm)
+    spare = found[np.min(np.linalg.norm(found[:, None] - sites[None], axis=-1), axis=1) > 2 * a_nm] \
+        if len(found) and len(sites) else found
+    axes[1].scatter(spare[:, 0], spare[:, 1], marker="x", s=25, c="0.6", linewidths=1.0,
+                    label=f"{len(spare)} spare adatoms (not in the design)")
     axes[0].set_ylabel("y (nm)")
     n = len(moves or [])
-    axes[0].set_title(f"before, with the paths of {n} manipulations")
-    axes[1].set_title(f"after: {len(sites)} design sites (circles)")
+    style.panel_label(axes[0], "c", f"before, with the paths of {n} manipulations")
+    axes[1].set_title(f"after: the {len(sites)}-site design")
+    style.legend_outside(axes[1], ncol=2)
+    style.legend_outside(axes[0])
     if im is not None:
         fig.colorbar(im, ax=axes, label="apparent height (pm)", shrink=0.8)
     if title:
@@ -67,6 +113,7 @@ def fig3c_build(before_scans, after_scans, sites_nm, moves=None, drift_nm=(0.0, 
     return fig
 
 
+@style.paper_style
 def fig_s9_units(before_scans, after_scans, sites_nm, units, moves=None, drift_nm=(0.0, 0.0), max_units: int = 3,
                  margin_nm: float = 2.0) -> plt.Figure:
     """Fig. S9: building 8-atom units — per unit, the area before (with the manipulation paths, coloured per
@@ -79,15 +126,19 @@ def fig_s9_units(before_scans, after_scans, sites_nm, units, moves=None, drift_n
     if not units:
         raise ValueError("fig_s9_units needs at least one unit (a tuple of site indices)")
     fig, axes = plt.subplots(len(units), 2, figsize=(7.0, 3.3 * len(units)), constrained_layout=True, squeeze=False)
-    cmap = plt.get_cmap("tab10")
+    # the view stops at the edge of the scanned area: no empty strip beside a unit near the edge
+    (b_lo, b_hi), (a_lo, a_hi) = _scanned_box(before_scans), _scanned_box(after_scans, drift_nm)
+    box_lo, box_hi = np.maximum(b_lo, a_lo), np.minimum(b_hi, a_hi)
     for row, unit in enumerate(units):
         us = sites[list(unit)]
-        lo, hi = us.min(axis=0) - margin_nm, us.max(axis=0) + margin_nm
+        lo = np.maximum(us.min(axis=0) - margin_nm, box_lo)
+        hi = np.minimum(us.max(axis=0) + margin_nm, box_hi)
         _build_draw_scans(axes[row, 0], before_scans)
         _build_draw_scans(axes[row, 1], after_scans, drift_nm)
         for k, (key, segs) in enumerate(sorted(_build_move_paths(moves, set(unit)).items())):
             for a, b in segs:
-                axes[row, 0].plot([a[0], b[0]], [a[1], b[1]], "-", color=cmap(k % 10), lw=1.5)
+                axes[row, 0].plot([a[0], b[0]], [a[1], b[1]], "-", color=style.CYCLE[k % (len(style.CYCLE) - 1)],
+                                  lw=1.5)
         axes[row, 1].scatter(us[:, 0], us[:, 1], s=90, facecolors="none", edgecolors="w", linewidths=1.2)
         for ax in axes[row]:
             ax.set_xlim(lo[0], hi[0])

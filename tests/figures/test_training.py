@@ -44,7 +44,7 @@ def test_fig2c_reports_integrated_probabilities():
     texts = [t.get_text() for t in fig.axes[0].get_legend().get_texts()]
     assert any("fcc: 100 %" in t for t in texts) and any("fcc+hcp: 100 %" in t for t in texts)
     empty = training.fig2c_error_histogram([])
-    assert "no successful episode" in empty.axes[0].get_title()
+    assert any("no successful episode" in t.get_text() for t in empty.axes[0].texts)
     assert any("n/a" in t.get_text() for t in empty.axes[0].get_legend().get_texts())
     with pytest.raises(ValueError, match="not finite"):
         training.fig2c_error_histogram([0.05, np.nan])
@@ -57,7 +57,7 @@ def test_fig2ab_rolling_means_and_tip_changes(vlines_at):
     assert len(axes) == 4
     success_line = axes[1].lines[0]
     y = success_line.get_ydata()
-    assert y[59] == 0.0 and y[79] == pytest.approx(1.0) and y[69] == pytest.approx(0.5)  # trailing window of 20
+    assert y[59] == 0.0 and y[79] == pytest.approx(100.0) and y[69] == pytest.approx(50.0)  # trailing 20, in %
     for ax in axes:
         assert vlines_at(ax) == [120.0, 200.0]  # episode 0 is not marked
     labels = [t.get_text() for t in axes[0].texts]
@@ -86,11 +86,12 @@ def test_fig_s5_fits_and_labels_the_end_positions():
     s = make_samples()
     fig = training.fig_s5_agent_actions(s)
     texts = [t.get_text() for ax in fig.axes if ax.get_legend() for t in ax.get_legend().get_texts()]
-    assert "x_end = 1.02 x_target + 0.08" in texts and "y_end = 1.04 y_target + 0.03" in texts
+    assert "fit to the mean: x_end = 1.02 x_target + 0.08 nm" in texts
+    assert "fit to the mean: y_end = 1.04 y_target + 0.03 nm" in texts
     assert len(fig.axes) == 6 + 6 + 2  # six action maps with their colour bars, (b), (c)
     given = training.fig_s5_agent_actions(s, fit_x={"slope": 2.0, "intercept": -1.0})
     texts = [t.get_text() for ax in given.axes if ax.get_legend() for t in ax.get_legend().get_texts()]
-    assert "x_end = 2.00 x_target − 1.00" in texts
+    assert "fit to the mean: x_end = 2.00 x_target − 1.00 nm" in texts
     with pytest.raises(ValueError, match="sto_bias_mV"):
         training.fig_s5_agent_actions(s.drop(columns="sto_bias_mV"))
 
@@ -99,8 +100,9 @@ def test_fig_s8_rows_per_tip():
     s = make_samples()
     fig = training.fig_s8_actions_by_tip({"tip1": s, "tip2": s.assign(mean_bias_mV=s["mean_bias_mV"] - 3)})
     assert len(fig.axes) == 6
-    legend = [t.get_text() for t in fig.axes[3].get_legend().get_texts()]  # row tip2, bias
-    assert legend == [f"mean {s['mean_bias_mV'].mean() - 3:.3g}"]
+    notes = [t.get_text() for t in fig.axes[3].texts]  # row tip2, bias
+    assert notes == [f"mean {s['mean_bias_mV'].mean() - 3:.3g} mV"]
+    assert fig.axes[3].get_xlim()[0] <= 5.0 and fig.axes[3].get_xlim()[1] >= 15.0  # the whole action range
     with pytest.raises(ValueError, match="empty"):
         training.fig_s8_actions_by_tip({})
     with pytest.raises(ValueError, match="mean_end_x_nm"):
@@ -117,3 +119,25 @@ def test_fig_s7_shares_the_colour_scale_per_pair():
     assert fig.axes[0].get_title().startswith("tip1 → tip2: before")
     with pytest.raises(ValueError, match="label, scan_before, scan_after"):
         training.fig_s7_tip_change_scans([])
+
+
+def test_fig_s8_says_why_a_distribution_is_one_bar():
+    s = make_samples().assign(mean_bias_mV=15.0, mean_conductance_uA_per_V=4.5)
+    fig = training.fig_s8_actions_by_tip({"tip1": s})
+    bias_note, cond_note = (fig.axes[k].texts[0].get_text() for k in (0, 1))
+    assert "all 200 mean actions" in bias_note and "maximum of" in bias_note and "5–15 mV" in bias_note
+    assert "one value" in cond_note and "maximum" not in cond_note
+
+
+def test_training_spreads_stay_inside_the_data_range():
+    rng = np.random.default_rng(1)
+    eps = make_episodes().assign(error_nm=rng.exponential(0.05, 300), bias_mV=np.minimum(15.0, rng.normal(14.5, 1, 300)))
+    for fig, col in ((training.fig2ab_training_curves(eps, window=30), 2), (training.fig_s6_bias_conductance(eps, 30), 0)):
+        band = fig.axes[col].collections[0].get_paths()[0].vertices[:, 1]
+        assert band.min() >= 0.0 and band.max() <= (15.0 if col == 0 else eps["error_nm"].max()) + 1e-12
+
+
+def test_success_panel_names_the_best_and_the_last_window():
+    eps = make_episodes(300).assign(success=lambda d: (d["episode"] >= 60) & (d["episode"] < 250))
+    note = " ".join(t.get_text() for t in training.fig2ab_training_curves(eps, window=40).axes[1].texts)
+    assert "best 40: 100 %" in note and "last 40: 0 %" in note and "fell" in note
