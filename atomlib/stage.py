@@ -27,7 +27,8 @@ from pathlib import Path
 from atomlib import params as params_mod
 from atomlib.data.store import atomic_write_bytes
 
-__all__ = ["OUTPUT_DIRS", "StageError", "atomlib_closure", "notebook_imports", "run_stage", "stage_deps"]
+__all__ = ["OUTPUT_DIRS", "StageError", "atomlib_closure", "notebook_imports", "run_stage", "stage_deps",
+           "strip_progress_bars"]
 
 OUTPUT_DIRS = ("reports", "figures", "metrics", "plots", "data")
 """Folders the stages write into (a clean clone has none)."""
@@ -74,9 +75,67 @@ def run_stage(name: str, params_file: str | Path = "params.yaml", root: Path = P
     for d in OUTPUT_DIRS:
         (root / d).mkdir(parents=True, exist_ok=True)
     report = root / "reports" / nb.name
-    papermill.execute_notebook(str(nb), str(report), parameters=stage_parameters(params, name),
-                               kernel_name=kernel_name, progress_bar=progress_bar)
+    try:
+        # the kernel's stderr (where the progress bars of training, evaluation and builds go) is echoed live to
+        # this process's stderr, the terminal of `make repro`; the bars are then taken out of the report
+        papermill.execute_notebook(str(nb), str(report), parameters=stage_parameters(params, name),
+                                   kernel_name=kernel_name, progress_bar=progress_bar, stderr_file=sys.stderr,
+                                   extra_arguments=[f"--IPKernelApp.exec_lines={_TEXT_BARS}"])
+    finally:
+        if report.exists():
+            text = report.read_text(encoding="utf-8")
+            clean = strip_progress_bars(json.loads(text))
+            out = json.dumps(clean, indent=1, ensure_ascii=False) + "\n"
+            if out != text:
+                atomic_write_bytes(report, out.encode("utf-8"))
     return report
+
+
+_TEXT_BARS = "import tqdm.auto, tqdm.std; tqdm.auto.tqdm = tqdm.std.tqdm"
+"""Run in the stage's kernel before the notebook: ``tqdm.auto`` bars are text bars on stderr (which reaches the
+terminal), not widgets (which would not, and whose state would fill the report's metadata)."""
+
+_PROGRESS_BAR = re.compile(r"^[^\n]*(\d+%\|[^\n]*\|\s*\S+/\S+|: *\d+\S* \[\d+:\d+)[^\n]*$")
+"""A tqdm line: ``desc:  42%|████      | 42/100 [00:01<00:02, 30.1it/s]`` (or ``desc: 12it [00:01, …]``)."""
+
+
+def _without_bars(text: str) -> str:
+    """``text`` without its progress-bar lines (a bar redraws itself after a carriage return)."""
+    keep = []
+    for line in text.split("\n"):
+        pieces = [p for p in line.split("\r") if p.strip()]
+        rest = [p for p in pieces if not _PROGRESS_BAR.match(p)]
+        if rest or not pieces:
+            keep.append(rest[-1] if rest else line)
+    return "\n".join(keep)
+
+
+def strip_progress_bars(nb: dict) -> dict:
+    """A notebook (as JSON) without progress-bar output: tqdm's text bars in stream outputs, and its widget
+    bars (a widget view whose text form is a bar); other output is kept as it was."""
+    cells = []
+    for cell in nb.get("cells", []):
+        if cell.get("cell_type") != "code":
+            cells.append(cell)
+            continue
+        outputs = []
+        for o in cell.get("outputs", []):
+            if o.get("output_type") == "stream":
+                text = _without_bars("".join(o.get("text", "")))
+                if text.strip():
+                    outputs.append({**o, "text": text})
+                continue
+            data = o.get("data", {})
+            plain = "".join(data.get("text/plain", ""))
+            if "application/vnd.jupyter.widget-view+json" in data and _PROGRESS_BAR.match(plain.strip()):
+                continue
+            outputs.append(o)
+        cells.append({**cell, "outputs": outputs})
+    meta = dict(nb.get("metadata", {}))
+    if not any("application/vnd.jupyter.widget-view+json" in o.get("data", {}) for c in cells
+               for o in c.get("outputs", [])):
+        meta.pop("widgets", None)  # the state of the widgets taken out with their views
+    return {**nb, "cells": cells, **({"metadata": meta} if "metadata" in nb else {})}
 
 
 # ---------------------------------------------------------------------------------------------- dependencies

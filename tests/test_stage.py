@@ -96,3 +96,22 @@ def test_unknown_stage_is_named(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(ROOT)
     assert stage.main(["nope"]) == 2
     assert "error:" in capsys.readouterr().err
+
+
+def test_progress_bars_are_taken_out_of_a_report():
+    bar = "".join(f"\rtrain: {k:3d}%|{'█' * (k // 10):<10}| {k}/100 [00:0{k // 50}<00:01, 99.0it/s]" for k in (0, 50, 100))
+    nb = {"cells": [
+        {"cell_type": "markdown", "source": "text"},
+        {"cell_type": "code", "source": "", "outputs": [
+            {"output_type": "stream", "name": "stderr", "text": bar},
+            {"output_type": "stream", "name": "stderr", "text": "runs: 3it [00:02,  1.2it/s]\n"},
+            {"output_type": "stream", "name": "stdout", "text": "budget=full: 2400 episodes\n"},
+            {"output_type": "display_data", "data": {"application/vnd.jupyter.widget-view+json": {},
+                                                     "text/plain": "evaluate:  10%|█ | 10/100 [00:01<00:09]"}},
+            {"output_type": "execute_result", "data": {"text/plain": "{'n': 100}"}}]}]}
+    out = stage.strip_progress_bars({**nb, "metadata": {"widgets": {"state": {}}, "papermill": {}}})
+    assert out["metadata"] == {"papermill": {}}  # the state of the bars removed with their views
+    assert out["cells"][0] == nb["cells"][0]
+    kept = out["cells"][1]["outputs"]
+    assert [o.get("text", o.get("data", {}).get("text/plain")) for o in kept] == ["budget=full: 2400 episodes\n",
+                                                                                  "{'n': 100}"]
