@@ -17,9 +17,21 @@ from typing import Any
 
 from atomlib.backends import BACKENDS, DRY_RUNS, open_backend
 from atomlib.data.store import strict_json, to_jsonable
-from atomlib.sim.presets import SPECIES_PRESETS, TIP_PRESETS
+from atomlib.sim.presets import SPECIES_PRESETS, TIP_NAMES_HELP, TIP_PRESETS, check_tip_name
 
 TIP_CHOICES = sorted(TIP_PRESETS) + ["random"]
+"""The named tips of ``--tip`` (it also takes ``prior:K``, :func:`tip_name`)."""
+
+
+def tip_name(text: str) -> str:
+    """The argparse type of ``--tip``: a preset, ``random``, or ``prior:K`` (K ≥ 0), canonical."""
+    try:
+        return check_tip_name(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+TIP_HELP = f"simulated tip condition: {TIP_NAMES_HELP}"
 
 
 def _positive_int(text: str) -> int:
@@ -155,7 +167,7 @@ def cmd_train(args: argparse.Namespace) -> dict[str, Any]:
     # uninterrupted one exactly (and one core is polite on a shared machine).
     torch.set_num_threads(1)
     torch.use_deterministic_algorithms(True)
-    schedule = parse_tip_schedule(args.tip_schedule, allowed=TIP_CHOICES)
+    schedule = [(ep, check_tip_name(t)) for ep, t in parse_tip_schedule(args.tip_schedule)]
     tip = schedule[0][1] if schedule and schedule[0][0] == 0 else args.tip
     overrides: dict[str, Any] = {}
     if args.no_her:
@@ -198,7 +210,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("evaluate", help="evaluate a policy on the simulated microscope; prints JSON")
     ev.add_argument("--policy", required=True, type=_policy,
                     help="baseline, tuned, random, or a training run folder / checkpoint file (deterministic action)")
-    ev.add_argument("--tip", default="tip1", choices=TIP_CHOICES, help="simulated tip condition")
+    ev.add_argument("--tip", default="tip1", type=tip_name, metavar="TIP", help=TIP_HELP)
     ev.add_argument("--species", default="ag", choices=sorted(SPECIES_PRESETS), help="species/regime preset")
     ev.add_argument("--episodes", type=_positive_int, default=1000)
     ev.add_argument("--seed", type=_seed, default=0)
@@ -214,7 +226,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.set_defaults(func=cmd_evaluate)
 
     tr = sub.add_parser("train", help="train the SAC + HER + ERE agent on the simulated microscope; prints JSON")
-    tr.add_argument("--tip", default="tip1", choices=TIP_CHOICES, help="simulated tip condition")
+    tr.add_argument("--tip", default="tip1", type=tip_name, metavar="TIP", help=TIP_HELP)
     tr.add_argument("--species", default="ag", choices=sorted(SPECIES_PRESETS), help="species/regime preset")
     tr.add_argument("--episodes", type=_positive_int, required=True, help="episodes in total (a resume counts earlier ones)")
     tr.add_argument("--seed", type=_seed, default=0)
@@ -260,7 +272,7 @@ def add_build_parser(subparsers) -> Any:
     p = subparsers.add_parser("build", help="build a design from randomly deposited adatoms on the simulator; prints JSON")
     p.add_argument("--design", default="kagome42", help="design name (kagome42, kagome_unit, line10, ring12, honeycomb, lieb)")
     p.add_argument("--policy", default="baseline", help="baseline, tuned, or a trained agent's checkpoint folder")
-    p.add_argument("--tip", default="tip1", choices=TIP_CHOICES, help="simulated tip condition")
+    p.add_argument("--tip", default="tip1", type=tip_name, metavar="TIP", help=TIP_HELP)
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--out", default=None, help="folder for the episode log and the plan (resumable)")
     p.add_argument("--resume", action="store_true", help="continue the build in --out")

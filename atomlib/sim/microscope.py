@@ -29,7 +29,8 @@ class SimulatedMicroscope:
     Parameters
     ----------
     species : species/regime preset key (``ag``, ``co_close``, ``co_highbias``) or a SpeciesPreset.
-    tip : tip preset name (``tip1``, ``tip2``, ``tip3``), ``random`` (a draw from the prior), or a TipCondition.
+    tip : tip preset name (``tip1``, ``tip2``, ``tip3``), ``random`` (a draw from the prior), ``prior:K`` (the K-th
+        condition of the prior's fixed sequence, :func:`~atomlib.sim.presets.prior_tip`), or a TipCondition.
     seed : seed of the microscope's random generator (physics, noise, hidden lattice).
     lattice : the hidden surface lattice; default: random orientation and offset drawn from ``seed``.
     adatoms_nm : initial adatom positions (snapped to the nearest sites); default: one adatom near (0, 0).

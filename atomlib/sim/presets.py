@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
@@ -26,8 +27,10 @@ __all__ = [
     "TIP_PRESETS",
     "SpeciesPreset",
     "TipCondition",
+    "check_tip_name",
     "get_species",
     "get_tip",
+    "prior_tip",
     "random_tip",
 ]
 
@@ -100,13 +103,17 @@ TIP_PRESETS: dict[str, TipCondition] = {
 
 
 def get_tip(name: str | TipCondition) -> TipCondition:
-    """A tip preset by name (``tip1``, ``tip2``, ``tip3``); a TipCondition passes through."""
+    """A tip preset by name (``tip1``, ``tip2``, ``tip3``) or the prior's ``prior:K`` (:func:`prior_tip`); a
+    TipCondition passes through."""
     if isinstance(name, TipCondition):
         return name
+    if isinstance(name, str) and name.startswith(PRIOR_PREFIX):
+        return prior_tip(prior_index(name))
     try:
         return TIP_PRESETS[name]
     except KeyError:
-        raise ValueError(f"unknown tip {name!r}; allowed: {sorted(TIP_PRESETS)} (or 'random' where a draw is meant)") from None
+        raise ValueError(f"unknown tip {name!r}; allowed: {sorted(TIP_PRESETS)}, 'prior:K' (K >= 0), "
+                         "or 'random' where a draw is meant") from None
 
 
 def random_tip(rng: np.random.Generator, name: str = "random") -> TipCondition:
@@ -221,3 +228,49 @@ def parse_tip_schedule(text: str | Sequence[tuple[int, str]] | None, allowed: Se
         if bad:
             raise ValueError(f"unknown tips {bad} in the tip schedule; allowed: {sorted(allowed)}")
     return items
+
+
+# -- the tip prior's fixed sequence: ``prior:K`` ------------------------------------------------------------
+PRIOR_PREFIX = "prior:"
+"""Prefix of the names of the tip prior's fixed sequence (``prior:0``, ``prior:1``, …)."""
+PRIOR_MASTER_SEED = 20_211_119
+"""Master seed of that sequence (fixed for good: changing it changes every ``prior:K``)."""
+MAX_PRIOR_INDEX = 2**63 - 1
+"""Largest K of ``prior:K``."""
+TIP_NAMES_HELP = (f"{', '.join(TIP_PRESETS)}, random (a draw from the seed), or prior:K with K an integer >= 0 "
+                  "(the K-th condition of the tip prior's fixed sequence)")
+"""What a tip name may be, for error messages and ``--help``."""
+_PRIOR_INDEX = re.compile(r"[0-9]+")
+
+
+def prior_tip(k: int) -> TipCondition:
+    """The ``k``-th tip condition of the prior's fixed, seeded sequence, named ``prior:k``.
+
+    A draw of :func:`random_tip` from ``SeedSequence(PRIOR_MASTER_SEED, spawn_key=(k,))``: the same for every
+    ``k`` on every call, in any order and under any run seed, so several policies can meet the same unseen tip.
+    """
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 0 <= k <= MAX_PRIOR_INDEX:
+        raise ValueError(f"prior tip index must be an integer in [0, {MAX_PRIOR_INDEX}], got {k!r}")
+    rng = np.random.default_rng(np.random.SeedSequence(PRIOR_MASTER_SEED, spawn_key=(int(k),)))
+    return random_tip(rng, name=f"{PRIOR_PREFIX}{int(k)}")
+
+
+def prior_index(name: str) -> int:
+    """K of a tip name ``prior:K``; ``ValueError`` naming the text and what is allowed otherwise."""
+    if not (isinstance(name, str) and name.startswith(PRIOR_PREFIX)):
+        raise ValueError(f"tip {name!r} is not of the form prior:K; allowed: {TIP_NAMES_HELP}")
+    digits = name[len(PRIOR_PREFIX):]
+    if len(digits) > 19 or not _PRIOR_INDEX.fullmatch(digits) or int(digits) > MAX_PRIOR_INDEX:
+        raise ValueError(f"tip {name[:60]!r}: K of prior:K must be an integer >= 0 (at most 2**63 - 1), got "
+                         f"{digits[:40]!r}; allowed: {TIP_NAMES_HELP}")
+    return int(digits)
+
+
+def check_tip_name(name: str) -> str:
+    """``name`` in its canonical form if it names a tip (a preset, ``random`` or ``prior:K``; ``prior:007`` →
+    ``prior:7``); ``ValueError`` naming it and what is allowed otherwise. For command lines and configs."""
+    if isinstance(name, str) and (name in TIP_PRESETS or name == "random"):
+        return name
+    if isinstance(name, str) and name.startswith(PRIOR_PREFIX):
+        return f"{PRIOR_PREFIX}{prior_index(name)}"
+    raise ValueError(f"unknown tip {str(name)[:60]!r}; allowed: {TIP_NAMES_HELP}")
