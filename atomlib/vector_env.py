@@ -174,9 +174,8 @@ class AtomManipulationVectorEnv(VectorEnv):
         self._done[idx] = False
 
     def _state_info(self) -> dict[str, np.ndarray]:
-        every = np.arange(self.num_envs)
         truth = self.sim.true_adatom_positions_nm()
-        nearest = self.sim.true_nearest_site_nm(every, self._target)
+        nearest = self.sim.true_nearest_site_nm(None, self._target)
         return {"error_nm": np.linalg.norm(self._atom - self._target, axis=1), "target_nm": self._target.copy(),
                 "adatom_nm": self._atom.copy(), "true_adatom_nm": truth,
                 "true_error_nm": np.linalg.norm(truth - self._target, axis=1),
@@ -311,8 +310,9 @@ class AtomManipulationVectorEnv(VectorEnv):
         if self.autoreset_mode == AutoresetMode.SAME_STEP and ended.any():
             idx = np.flatnonzero(ended)
             final_obs = np.full(n, None, dtype=object)
-            for i in idx:
-                final_obs[i] = {k: v[i].copy() for k, v in obs.items()}
+            last = {k: v[idx].copy() for k, v in obs.items()}
+            for j, i in enumerate(idx):
+                final_obs[i] = {k: v[j] for k, v in last.items()}
             final_info = self._with_masks({k: v.copy() for k, v in info.items()},
                                           {k: masks[k] & ended for k in info})
             self._reset_envs(idx)

@@ -1,9 +1,12 @@
-"""Simulator speed, printed as JSON: env steps/s (manipulation + rendered scan + vision) and bare physics.
+"""Simulator speed, printed as JSON: env steps/s (manipulation + rendered scan + vision) and bare physics, and
+under ``vector`` the batched fast mode (atomlib.vector_env) for several batch sizes beside the single fast env.
 
-Pinned to one CPU core with single-threaded numerical libraries. Aims: ≥ 300 env steps/s and
-≥ 5 000 manipulations/s.
+Pinned to one CPU core with single-threaded numerical libraries (as ``OMP_NUM_THREADS=1 taskset -c 0``). Aims:
+≥ 300 env steps/s, ≥ 5 000 manipulations/s, and ≥ 30 000 vector manipulations/s. Numbers taken on a machine
+other processes share are lower bounds.
 
-    python benchmarks/bench_sim.py [--steps 2000] [--manipulations 20000]
+    python benchmarks/bench_sim.py [--steps 2000] [--manipulations 20000] [--vector-manipulations 100000]
+    python benchmarks/bench_sim.py --only-vector
 """
 
 from __future__ import annotations
@@ -26,9 +29,17 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=2000)
     ap.add_argument("--manipulations", type=int, default=20000)
     ap.add_argument("--tip", default="tip1")
+    ap.add_argument("--vector-manipulations", type=int, default=100_000, help="manipulations per batch size")
+    ap.add_argument("--vector-sizes", default="64,256,1024", help="comma-separated numbers of sub-envs")
+    ap.add_argument("--only-vector", action="store_true", help="skip the single-env sections")
     args = ap.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+    sizes = tuple(int(x) for x in args.vector_sizes.split(","))
+    if args.only_vector:
+        print(json.dumps({"vector": vector_rates(args.tip, sizes, args.vector_manipulations), "cores": 1,
+                          "python": platform.python_version(), "machine": platform.machine()}))
+        return
     import cv2
 
     cv2.setNumThreads(1)
@@ -78,10 +89,77 @@ def main() -> None:
         "env_resets": resets,
         "physics_manipulations_per_s": round(args.manipulations / phys_s, 1),
         "microscope_manipulations_per_s_with_trace": round(n3 / micro_s, 1),
+        "vector": vector_rates(args.tip, sizes, args.vector_manipulations),
         "cores": 1,
         "python": platform.python_version(),
         "machine": platform.machine(),
     }))
+
+
+def vector_rates(tip: str, sizes: tuple[int, ...], manipulations: int) -> dict:
+    """The batched fast mode: manipulations/s through the vector env (baseline actions, observation, reward,
+    next-step autoreset; a sub-env that resets in a step does not manipulate in it and is not counted) and
+    through the bare batched physics (1.2 nm drags from the adatom), per number of sub-envs; and, to compare,
+    the single env in its fast mode (one manipulation per step, with the current trace it simulates).
+
+    Each rate is given per wall-clock second and per CPU second of this process (``*_per_cpu_s``): on a machine
+    other processes share, the second is close to what an idle core gives."""
+    from atomlib.env import AtomManipulationEnv
+    from atomlib.policies import baseline_policy
+    from atomlib.sim.vector import simulate_manipulations
+    from atomlib.vector_env import AtomManipulationVectorEnv, fixed_actions
+
+    def timed(run) -> tuple[float, float]:
+        w0, c0 = time.perf_counter(), time.process_time()
+        count = run()
+        return count / (time.perf_counter() - w0), count / (time.process_time() - c0)
+
+    env = AtomManipulationEnv(tip=tip, sim_seed=0, fast=True)
+    pol = baseline_policy()
+
+    def single() -> int:
+        obs, _ = env.reset(seed=0)
+        steps = max(manipulations // 20, 100)
+        for _ in range(steps):
+            obs, _, term, trunc, _ = env.step(pol.action(env, obs))
+            if term or trunc:
+                obs, _ = env.reset()
+        return steps
+
+    wall, cpu = timed(single)
+    out: dict = {"single_fast_env_steps_per_s": round(wall, 1), "single_fast_env_steps_per_cpu_s": round(cpu, 1),
+                 "per_num_envs": {}}
+    rng = np.random.default_rng(0)
+    for n in sizes:
+        venv = AtomManipulationVectorEnv(n, tip=tip, sim_seed=0)
+
+        def stepped(venv=venv) -> int:
+            obs, _ = venv.reset(seed=0)
+            done = 0
+            while done < manipulations:
+                obs, _, _, _, info = venv.step(fixed_actions(venv, obs))
+                done += int(info["_is_success"].sum())
+            return done
+
+        def physics(venv=venv, n=n) -> int:
+            sim = venv.sim
+            pos = sim.true_adatom_positions_nm()
+            bias, cond = np.full(n, 10.0), np.full(n, 6.0)
+            batches = max(manipulations // n, 1)
+            th = rng.uniform(0, 2 * np.pi, (batches, n))
+            for b in range(batches):
+                u = np.stack([np.cos(th[b]), np.sin(th[b])], axis=1)
+                pos = simulate_manipulations(pos, pos, pos + 1.2 * u, bias, cond, sim.tips, sim.species,
+                                             sim.lattices, rng).positions_nm
+            return batches * n
+
+        (ew, ec), (pw, pc) = timed(stepped), timed(physics)
+        out["per_num_envs"][str(n)] = {"env_manipulations_per_s": round(ew, 1),
+                                       "env_manipulations_per_cpu_s": round(ec, 1),
+                                       "physics_manipulations_per_s": round(pw, 1),
+                                       "physics_manipulations_per_cpu_s": round(pc, 1)}
+    out["load_average_1min"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    return out
 
 
 if __name__ == "__main__":

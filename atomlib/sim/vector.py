@@ -94,7 +94,19 @@ class LatticeBatch:
         flat = self.a_nm * (ijk[:, :1] * e1 + ijk[:, 1:2] * e2 + ijk[:, 2:3] * (e1 + e2) / 3)
         ijk = ijk[np.hypot(flat[:, 0], flat[:, 1]) <= reach]
         self.site_kinds = ijk[:, 2].astype(int)
-        self._site_ijk = ijk
+        # Components, for the look-ups: at these sizes a reduction over a length-2 axis costs more than the
+        # arithmetic, so x and y stay apart. Offsets (n, 13) of the nearest-site candidates from the corner of a
+        # point's cell, and (n, M) of the landing candidates from an fcc site.
+        (v1x, v1y), (v2x, v2y) = self.v1.T, self.v2.T
+        hx, hy = self.hcp_shift.T
+        self._o = (self.origin[:, 0].copy(), self.origin[:, 1].copy())
+        self._v = (v1x, v1y, v2x, v2y)
+        self._inv = (self.inv[:, 0, 0], self.inv[:, 0, 1], self.inv[:, 1, 0], self.inv[:, 1, 1])
+        f, g = _SNAP_FRAC[None, :, 0], _SNAP_FRAC[None, :, 1]
+        self._snap_d = (f * v1x[:, None] + g * v2x[:, None], f * v1y[:, None] + g * v2y[:, None])
+        i, j, k = (ijk[None, :, c] for c in range(3))
+        self._site_d = (i * v1x[:, None] + j * v2x[:, None] + k * hx[:, None],
+                        i * v1y[:, None] + j * v2y[:, None] + k * hy[:, None])
 
     @classmethod
     def of(cls, lattices: Sequence[Lattice], landing_radius_nm: float) -> LatticeBatch:
@@ -105,29 +117,47 @@ class LatticeBatch:
         return cls(a.pop(), [lat.orientation_rad for lat in lattices], [lat.offset_nm for lat in lattices],
                    landing_radius_nm)
 
-    def site_offsets(self, idx: np.ndarray) -> np.ndarray:
-        """Landing candidate offsets of the samples ``idx`` from an fcc site, (m, M, 2) nm."""
-        i, j, k = (self._site_ijk[None, :, c:c + 1] for c in range(3))
-        return i * self.v1[idx, None] + j * self.v2[idx, None] + k * self.hcp_shift[idx, None]
+    # In the look-ups ``idx`` (m,) picks the samples the points belong to; None: all, in order.
+    def _frac(self, idx, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        i00, i01, i10, i11 = _pick(idx, *self._inv)
+        ox, oy = _pick(idx, *self._o)
+        dx, dy = p[:, 0] - ox, p[:, 1] - oy
+        return i00 * dx + i01 * dy, i10 * dx + i11 * dy
 
-    def _frac(self, idx: np.ndarray, p: np.ndarray) -> np.ndarray:
-        return np.einsum("mij,mj->mi", self.inv[idx], p - self.origin[idx])
+    def _at(self, idx, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        v1x, v1y, v2x, v2y = _pick(idx, *self._v)
+        ox, oy = _pick(idx, *self._o)
+        return ox + u * v1x + v * v2x, oy + u * v1y + v * v2y
 
-    def _point(self, idx: np.ndarray, frac: np.ndarray) -> np.ndarray:
-        """Positions of lattice coordinates ``frac`` (m, ..., 2) of the samples ``idx``, nm."""
-        shape = (len(idx),) + (1,) * (frac.ndim - 2) + (2,)
-        o, v1, v2 = (x[idx].reshape(shape) for x in (self.origin, self.v1, self.v2))
-        return o + frac[..., :1] * v1 + frac[..., 1:] * v2
+    def snap(self, idx, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The fcc or hcp site nearest to each point ``p`` (m, 2) nm, and its kind (the 13 candidates of the
+        single simulator's snap)."""
+        bx, by = self._at(idx, *(np.floor(c) for c in self._frac(idx, p)))
+        sdx, sdy = _pick(idx, *self._snap_d)
+        cx, cy = bx[:, None] + sdx, by[:, None] + sdy
+        dx, dy = cx - p[:, :1], cy - p[:, 1:]
+        best = np.argmin(dx * dx + dy * dy, axis=1)
+        r = np.arange(len(p))
+        return np.stack([cx[r, best], cy[r, best]], axis=1), _SNAP_KIND[best]
 
-    def snap(self, idx: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The fcc or hcp site nearest to each point ``p`` (m, 2) of the samples ``idx``, and its kind."""
-        cand = self._point(idx, np.floor(self._frac(idx, p))[:, None, :] + _SNAP_FRAC)
-        best = np.argmin(((cand - p[:, None, :]) ** 2).sum(axis=2), axis=1)
-        return cand[np.arange(len(idx)), best], _SNAP_KIND[best]
-
-    def nearest_fcc(self, idx: np.ndarray, p: np.ndarray) -> np.ndarray:
+    def nearest_fcc(self, idx, p: np.ndarray) -> np.ndarray:
         """An fcc site near each point (rounding in lattice coordinates; within one lattice constant), nm."""
-        return self._point(idx, np.round(self._frac(idx, p)))
+        return np.stack(self._at(idx, *(np.round(c) for c in self._frac(idx, p))), axis=1)
+
+    def landing_candidates(self, idx, aim_nm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """x and y (m, M) of the landing candidates around each aim point: the sites near its nearest fcc site."""
+        fx, fy = self._at(idx, *(np.round(c) for c in self._frac(idx, aim_nm)))
+        sdx, sdy = _pick(idx, *self._site_d)
+        return fx[:, None] + sdx, fy[:, None] + sdy
+
+    def site_offsets(self, idx) -> np.ndarray:
+        """Landing candidate offsets of the samples ``idx`` from an fcc site, (m, M, 2) nm."""
+        return np.stack(_pick(idx, *self._site_d), axis=2)
+
+
+def _pick(idx, *arrays: np.ndarray) -> tuple[np.ndarray, ...]:
+    """The rows ``idx`` of each array (all of them for None)."""
+    return arrays if idx is None else tuple(a[idx] for a in arrays)
 
 
 @dataclass
@@ -155,7 +185,8 @@ def _logistic(x: np.ndarray) -> np.ndarray:
 
 
 def _norm(v: np.ndarray) -> np.ndarray:
-    return np.sqrt((v * v).sum(axis=-1))
+    """Lengths of (..., 2) vectors."""
+    return np.hypot(v[..., 0], v[..., 1])
 
 
 def simulate_manipulations(
@@ -198,7 +229,7 @@ def simulate_manipulations(
     u = np.divide(t, length[:, None], out=np.zeros_like(t), where=moving[:, None])
     # Capture: the distance of the adatom from the tip path.
     rel = pos - s
-    along = np.clip((rel * u).sum(axis=1), 0.0, length)
+    along = np.clip(rel[:, 0] * u[:, 0] + rel[:, 1] * u[:, 1], 0.0, length)
     d_min = _norm(rel - along[:, None] * u)
     p_cap = _logistic((constants.capture_radius_nm - d_min) / constants.capture_width_nm)
     captured = moving & (p_cap > 1e-6) & (rng.random(n) < p_cap)
@@ -215,40 +246,19 @@ def simulate_manipulations(
     p_f = hop_probability(bias[idx], g[idx], theta, tips_c, species, lat_view, constants)
     p_side = tips_c.side_jump * (1.0 + 2.0 * h)
     aim = e[idx] - tips_c.lag_nm[:, None] * u_c  # the adatom lags the tip end
-    c, kind = lattices.snap(idx, pos[idx])
+    whole = idx.size == n  # every sample captured: the look-ups need no gather
+    c, kind = lattices.snap(None if whole else idx, pos[idx])
     max_hops = (4 * length[idx] / 0.125).astype(int) + 10
-    nbrs = lattices.nbrs[idx]
     m = len(idx)
-    n_hops = np.zeros(m, dtype=int)
-    broken = np.zeros(m, dtype=bool)
-    act = np.arange(m)
-    # The hop chain, one hop of every still-moving adatom per pass: to the neighbour nearest the aim point,
-    # while that brings it closer; each hop succeeds with p_f, else the chain breaks where it is.
-    while act.size:
-        sign = (1 - 2 * kind[act]).astype(float)  # fcc → hcp along +nbrs, hcp → fcc along −nbrs
-        cands = c[act, None, :] + sign[:, None, None] * nbrs[act]
-        dist = _norm(cands - aim[act, None, :])
-        best = np.argmin(dist, axis=1)
-        closer = dist[np.arange(act.size), best] < _norm(c[act] - aim[act]) - 1e-9
-        act, best, cands = act[closer], best[closer], cands[closer]
-        fail = rng.random(act.size) >= p_f[act]
-        broken[act[fail]] = True
-        act, best, cands = act[~fail], best[~fail], cands[~fail]
-        side = rng.random(act.size) < p_side[act]
-        if side.any():  # one of the two other neighbours, equally likely
-            best[side] = (best[side] + 1 + (rng.random(int(side.sum())) * 2).astype(int)) % 3
-        c[act] = cands[np.arange(act.size), best]
-        kind[act] ^= 1
-        n_hops[act] += 1
-        act = act[n_hops[act] < max_hops[act]]
+    c, kind, n_hops, broken = _hop_chain(c, kind, aim, lattices.nbrs[idx], p_f, p_side, max_hops, rng)
 
     # Landing: the adatom settles on a site near the aim point, weight exp(−d²/2σ²) × (1 fcc, w_hcp hcp).
     land = np.flatnonzero(~broken)
     if land.size:
-        li = idx[land]
-        a_l = aim[land]
-        cand = lattices.site_offsets(li) + lattices.nearest_fcc(li, a_l)[:, None, :]
-        d2 = ((cand - a_l[:, None, :]) ** 2).sum(axis=2)
+        li = None if whole and land.size == n else idx[land]
+        cx, cy = lattices.landing_candidates(li, aim[land])
+        dx, dy = cx - aim[land, :1], cy - aim[land, 1:]
+        d2 = dx * dx + dy * dy
         sigma = tips_c.landing_sigma_nm[land, None]
         w = np.exp(-d2 / (2 * sigma**2)) * np.where(lattices.site_kinds == FCC, 1.0, tips_c.w_hcp[land, None])
         w = np.where(d2 <= constants.landing_radius_nm**2, w, 0.0)
@@ -258,7 +268,7 @@ def simulate_manipulations(
         last = w.shape[1] - 1 - np.argmax(w[:, ::-1] > 0, axis=1)  # rounding at the top end: the last candidate
         pick = np.minimum(pick, last)
         r = np.arange(land.size)
-        new = cand[r, pick]
+        new = np.stack([cx[r, pick], cy[r, pick]], axis=1)
         moved = (total > 0) & (_norm(new - c[land]) > 1e-6)
         c[land[moved]] = new[moved]
         kind[land[moved]] = lattices.site_kinds[pick[moved]]
@@ -277,6 +287,63 @@ def simulate_manipulations(
     return out
 
 
+def _hop_chain(c, kind, aim, nbrs, p_f, p_side, max_hops, rng):
+    """The hop chain of m captured adatoms: one hop of every still-moving adatom per pass, to the neighbour
+    nearest the aim point while that brings it closer; each hop succeeds with p_f, else the chain breaks where
+    it is; a side jump (p_side) takes one of the two other neighbours. Returns the sites reached (m, 2), their
+    kinds, the hops made and which chains broke.
+
+    Coordinates are kept as separate x and y arrays (reductions over a length-2 axis cost more than the
+    arithmetic at these sizes), and the pass runs on masks over a working set that is compacted to the moving
+    adatoms whenever they are fewer than half of it.
+    """
+    m = len(c)
+    x, y, kind = c[:, 0].copy(), c[:, 1].copy(), kind.copy()
+    n_hops = np.zeros(m, dtype=int)
+    broken = np.zeros(m, dtype=bool)
+    w = np.arange(m)  # the working set, indices into the m adatoms
+    wx, wy, wk, wn = x, y, kind, n_hops
+    ax, ay, nbx, nby = aim[:, 0], aim[:, 1], nbrs[..., 0], nbrs[..., 1]
+    pf, ps, mh = p_f, p_side, max_hops
+    wd = np.hypot(wx - ax, wy - ay)  # distance to the aim point
+    alive = np.ones(m, dtype=bool)  # still hopping (a broken or finished chain stays in the set until compacted)
+    rows = np.arange(m)
+    while True:
+        sign = (1 - 2 * wk)[:, None]  # fcc → hcp along +nbrs, hcp → fcc along −nbrs
+        px = wx[:, None] + sign * nbx
+        py = wy[:, None] + sign * nby
+        dx, dy = px - ax[:, None], py - ay[:, None]
+        d2 = dx * dx + dy * dy
+        best = np.argmin(d2, axis=1)
+        bd = np.sqrt(d2[rows, best])
+        moving = alive & (bd < wd - 1e-9)
+        draw = rng.random((2, wx.size))  # hop success, side jump
+        fail = moving & (draw[0] >= pf)
+        if fail.any():
+            broken[w[fail]] = True
+            moving &= ~fail
+        side = moving & (draw[1] < ps)
+        if side.any():
+            best = np.where(side, (best + 1 + (rng.random(wx.size) * 2).astype(int)) % 3, best)
+            bd = np.where(side, np.sqrt(d2[rows, best]), bd)
+        wx = np.where(moving, px[rows, best], wx)
+        wy = np.where(moving, py[rows, best], wy)
+        wd = np.where(moving, bd, wd)
+        wk = wk ^ moving
+        wn = wn + moving
+        alive = moving & (wn < mh)
+        k = int(np.count_nonzero(alive))
+        if k == 0 or 2 * k < wx.size:
+            x[w], y[w], kind[w], n_hops[w] = wx, wy, wk, wn
+            if k == 0:
+                break
+            w, wx, wy, wk, wn, wd = w[alive], wx[alive], wy[alive], wk[alive], wn[alive], wd[alive]
+            ax, ay, nbx, nby = ax[alive], ay[alive], nbx[alive], nby[alive]
+            pf, ps, mh, alive = pf[alive], ps[alive], mh[alive], alive[alive]
+            rows = np.arange(k)
+    return np.stack([x, y], axis=1), kind, n_hops, broken
+
+
 @dataclass(frozen=True)
 class _OrientationView:
     """What :func:`~atomlib.sim.physics.direction_hardness` reads of a lattice, for a batch."""
@@ -288,23 +355,25 @@ def check_manipulations(limits: SafetyLimits, start_nm, end_nm, bias_mV, conduct
     """:meth:`SafetyLimits.check_manipulation` for a batch (raises :class:`SafetyError` naming the first sample
     that breaks a limit; nothing is sent then)."""
     s, e = np.asarray(start_nm, float), np.asarray(end_nm, float)
-    v, g = np.asarray(bias_mV, float), np.asarray(conductance_uA_per_V, float)
+    v, g = np.abs(np.asarray(bias_mV, float)), np.asarray(conductance_uA_per_V, float)
     centre = np.asarray(limits.frame_center_nm, float)
-    ok = (np.isfinite(s).all(1) & np.isfinite(e).all(1) & np.isfinite(v) & np.isfinite(g)
-          & (np.abs(s - centre).max(1) <= limits.frame_half_width_nm)
-          & (np.abs(e - centre).max(1) <= limits.frame_half_width_nm)
-          & (limits.bias_mV[0] <= np.abs(v)) & (np.abs(v) <= limits.bias_mV[1])
-          & (limits.conductance_uA_per_V[0] <= g) & (g <= limits.conductance_uA_per_V[1])
-          & (np.abs(v) * 1e-3 * g * 1e-6 <= limits.max_current_A)
-          & ~((np.abs(v) >= limits.damage_bias_mV) & (g >= limits.damage_conductance_uA_per_V))
-          & (_norm(e - s) <= limits.max_travel_nm))
-    if not ok.all():
-        i = int(np.flatnonzero(~ok)[0])
+    # whole-batch tests first (one reduction each); the per-sample search only when one fails
+    with np.errstate(invalid="ignore"):
+        fine = (np.isfinite(s).all() and np.isfinite(e).all() and np.isfinite(v).all() and np.isfinite(g).all()
+                and np.abs(s - centre).max() <= limits.frame_half_width_nm
+                and np.abs(e - centre).max() <= limits.frame_half_width_nm
+                and limits.bias_mV[0] <= v.min() and v.max() <= limits.bias_mV[1]
+                and limits.conductance_uA_per_V[0] <= g.min() and g.max() <= limits.conductance_uA_per_V[1]
+                and (v * g).max() * 1e-9 <= limits.max_current_A
+                and not ((v >= limits.damage_bias_mV) & (g >= limits.damage_conductance_uA_per_V)).any()
+                and _norm(e - s).max() <= limits.max_travel_nm)
+    if fine:
+        return
+    for i in range(len(s)):
         try:
             limits.check_manipulation(s[i], e[i], float(v[i]), float(g[i]))
         except SafetyError as exc:
             raise SafetyError(f"sample {i}: {exc}") from None
-        raise SafetyError(f"sample {i}: the manipulation breaks the SafetyLimits")  # pragma: no cover
 
 
 TipSpec = str | TipCondition
@@ -381,8 +450,8 @@ class SimulatedMicroscopeBatch:
         sel = slice(None) if idx is None else idx
         return self._positions[sel] + self.drift_offset_nm(idx)
 
-    def true_nearest_site_nm(self, idx: np.ndarray, points_nm: np.ndarray) -> np.ndarray:
-        """The adsorption site nearest to each point of the samples ``idx`` (instrument frame), nm."""
+    def true_nearest_site_nm(self, idx: np.ndarray | None, points_nm: np.ndarray) -> np.ndarray:
+        """The adsorption site nearest to each point of the samples ``idx`` (None: all; instrument frame), nm."""
         off = self.drift_offset_nm(idx)
         site, _ = self.lattices.snap(idx, np.asarray(points_nm, float) - off)
         return site + off
@@ -418,10 +487,7 @@ class _LatticeSubset:
         self.site_kinds = lattices.site_kinds
 
     def snap(self, i, p):
-        return self._lat.snap(self._idx[i], p)
+        return self._lat.snap(self._idx if i is None else self._idx[i], p)
 
-    def nearest_fcc(self, i, p):
-        return self._lat.nearest_fcc(self._idx[i], p)
-
-    def site_offsets(self, i):
-        return self._lat.site_offsets(self._idx[i])
+    def landing_candidates(self, i, aim_nm):
+        return self._lat.landing_candidates(self._idx if i is None else self._idx[i], aim_nm)

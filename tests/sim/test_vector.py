@@ -55,25 +55,26 @@ def test_landing_candidates_are_the_single_simulators():
 
 def test_a_deterministic_chain_ends_where_the_single_simulators_does():
     # every hop succeeds, no side jumps, a landing spread so narrow that the nearest site wins: no randomness
-    tip = replace(TIP_PRESETS["tip1"], g50_uA_per_V=0.01, side_jump=0.0, landing_sigma_nm=0.004)
+    # left but a capture miss (p ≈ 2e-5) and aim points all but equidistant from two sites (rare: a few in 1000)
+    tip = replace(TIP_PRESETS["tip1"], g50_uA_per_V=0.01, side_jump=0.0, landing_sigma_nm=0.002, w_hcp=1.0)
     n = 300
+    rng = np.random.default_rng(11)
     lat_single = [LATTICES[i % 6] for i in range(n)]
     lat = _batch(lat_single)
     start = np.array([s.nearest_site(np.zeros(2))[0] for s in lat_single])
-    th = RNG.uniform(0, 2 * math.pi, n)
-    end = start + RNG.uniform(0.3, 2.0, n)[:, None] * np.stack([np.cos(th), np.sin(th)], 1)
+    th = rng.uniform(0, 2 * math.pi, n)
+    end = start + rng.uniform(0.3, 2.0, n)[:, None] * np.stack([np.cos(th), np.sin(th)], 1)
     out = simulate_manipulations(start, start, end, np.full(n, 10.0), np.full(n, 6.0), TipBatch.of([tip] * n), AG,
                                  lat, np.random.default_rng(0), QUIET)
     same = 0
     for i in range(n):
         one = simulate_manipulation(start[i], start[i], end[i], 10.0, 6.0, tip, AG, lat_single[i],
                                     np.random.default_rng(i), QUIET)
-        if one.moved_index is None or not out.captured[i]:
-            continue  # a capture miss (p ≈ 2e-5) in one of the two
-        np.testing.assert_allclose(out.positions_nm[i], one.positions_nm[0], atol=1e-9)
-        assert out.n_hops[i] == one.n_hops
-        same += 1
-    assert same >= n - 3
+        if one.moved_index is not None and out.captured[i]:
+            same += bool(np.allclose(out.positions_nm[i], one.positions_nm[0], atol=1e-9)
+                         and out.n_hops[i] == one.n_hops)
+    assert same >= n - 3, same
+    assert out.n_hops.mean() > 5  # long chains: the comparison covers the hop chain, not only the landing
 
 
 def _two_proportion_z(k1, n1, k2, n2):
@@ -82,31 +83,43 @@ def _two_proportion_z(k1, n1, k2, n2):
     return (k1 / n1 - k2 / n2) / se
 
 
-def test_one_drag_has_the_single_simulators_outcome_distribution():
-    # tip3 along the hard direction, short of capture at times: broken chains, captures, hops all vary
+def test_drags_have_the_single_simulators_outcome_distribution():
+    # tip3 (weak: many broken chains) on 3000 drags of random direction and length, the tip start off the adatom
+    # by up to the capture radius: captures, broken chains, hops and where the adatom ends all vary
     tip, single = TIP_PRESETS["tip3"], LATTICES[0]
     n = 3000
-    theta = single.orientation_rad + math.pi / 6
-    u = np.array([math.cos(theta), math.sin(theta)])
-    a = single.nearest_site(np.zeros(2))[0]
-    s, e = a + 0.2 * np.array([-u[1], u[0]]), a + 1.4 * u
     rng = np.random.default_rng(1)
-    singles = [simulate_manipulation(a, s, e, 8.0, 4.0, tip, AG, single, rng) for _ in range(n)]
-    out = simulate_manipulations(np.tile(a, (n, 1)), np.tile(s, (n, 1)), np.tile(e, (n, 1)), np.full(n, 8.0),
-                                 np.full(n, 4.0), TipBatch.of([tip] * n), AG, _batch([single] * n),
-                                 np.random.default_rng(2))
+    a = single.nearest_site(np.zeros(2))[0]
+    th = rng.uniform(0, 2 * math.pi, n)
+    u = np.stack([np.cos(th), np.sin(th)], 1)
+    s = a + rng.uniform(-0.25, 0.25, (n, 1)) * np.stack([-u[:, 1], u[:, 0]], 1)
+    e = a + rng.uniform(0.3, 2.0, (n, 1)) * u
+    singles = [simulate_manipulation(a, s[i], e[i], 8.0, 4.0, tip, AG, single, rng) for i in range(n)]
+    out = simulate_manipulations(np.tile(a, (n, 1)), s, e, np.full(n, 8.0), np.full(n, 4.0), TipBatch.of([tip] * n),
+                                 AG, _batch([single] * n), np.random.default_rng(2))
     for name, k_single in (("captured", sum(o.moved_index is not None for o in singles)),
                            ("chain_broken", sum(o.chain_broken for o in singles))):
         k_vec = int(getattr(out, name).sum())
-        assert 0.02 * n < k_single < 0.98 * n, (name, k_single)  # the comparison means something
+        assert 0.05 * n < k_single < 0.95 * n, (name, k_single)  # the comparison means something
         assert abs(_two_proportion_z(k_vec, n, k_single, n)) < 3.5, (name, k_vec, k_single)
-    hops_single = np.array([o.n_hops for o in singles], float)
-    se = math.sqrt(hops_single.var() / n + out.n_hops.var() / n)
-    assert abs(out.n_hops.mean() - hops_single.mean()) < 3.5 * se
-    d_single = np.linalg.norm(np.array([o.positions_nm[0] for o in singles]) - a, axis=1)
-    d_vec = np.linalg.norm(out.positions_nm - a, axis=1)
-    se = math.sqrt(d_single.var() / n + d_vec.var() / n)
-    assert abs(d_vec.mean() - d_single.mean()) < 3.5 * se
+    # where the adatom ends, as its distance from the tip end, and the hops it made: means within 3.5 SE
+    for single_v, vec_v in ((np.linalg.norm(np.array([o.positions_nm[0] for o in singles]) - e, axis=1),
+                             np.linalg.norm(out.positions_nm - e, axis=1)),
+                            (np.array([o.n_hops for o in singles], float), out.n_hops.astype(float))):
+        se = math.sqrt(single_v.var() / n + vec_v.var() / n)
+        assert abs(vec_v.mean() - single_v.mean()) < 3.5 * se, (vec_v.mean(), single_v.mean(), se)
+
+
+def test_baseline_episodes_match_the_single_env_roughly():
+    # the quick version of the slow equivalence test: 400 episodes of tip3 each
+    from atomlib.policies import baseline_policy, evaluate_policy
+
+    single = evaluate_policy(baseline_policy(), AtomManipulationEnv(tip="tip3", sim_seed=5, fast=True), 400, 5,
+                             progress=False)
+    vec = evaluate_vector(fixed_actions, AtomManipulationVectorEnv(400, tip="tip3", sim_seed=6), 400, 6)
+    se = math.sqrt(2 * 0.68 * 0.32 / 400)
+    assert abs(vec["success_rate"] - single["success_rate"]) < 3.5 * se, (vec["success_rate"], single["success_rate"])
+    assert abs(vec["mean_steps"] - single["mean_steps"]) < 0.35, (vec["mean_steps"], single["mean_steps"])
 
 
 def test_spaces_are_the_single_envs():
