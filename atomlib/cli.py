@@ -264,6 +264,65 @@ def build_parser() -> argparse.ArgumentParser:
     ing.set_defaults(func=cmd_ingest)
 
     add_build_parser(sub)
+    add_sweep_parser(sub)
+    return p
+
+
+def _json_list(text: str) -> tuple[str, list[Any]]:
+    """``FIELD=[v1, v2, ...]`` (JSON) of ``--grid``."""
+    key, sep, value = text.partition("=")
+    try:
+        values = json.loads(value) if sep else None
+    except json.JSONDecodeError:
+        values = None
+    if not key.strip() or not isinstance(values, list) or not values:
+        raise argparse.ArgumentTypeError(f"--grid {text[:80]!r}: expected FIELD=[JSON values], e.g. "
+                                         "learning_rate=[0.001,0.0003]")
+    return key.strip(), values
+
+
+def _names(parse):
+    """An argparse type: comma-separated items, each through ``parse``."""
+    def items(text: str) -> list:
+        out = [parse(x.strip()) for x in text.split(",") if x.strip()]
+        if not out:
+            raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {text[:40]!r}")
+        return out
+    return items
+
+
+def add_sweep_parser(subparsers) -> Any:
+    """Register ``sweep`` on the CLI's subparsers; the handler returns the sweep's summary."""
+    p = subparsers.add_parser("sweep", help="train a grid of runs (tips × seeds × SACConfig values), each a run "
+                              "folder, one by one or in parallel on Ray; prints JSON")
+    p.add_argument("--out", required=True, help="sweep folder: sweep.json and one run folder per trial")
+    p.add_argument("--tips", type=_names(tip_name), default=["tip1"], metavar="TIP,...", help=TIP_HELP)
+    p.add_argument("--seeds", type=_names(_seed), default=[0], metavar="SEED,...")
+    p.add_argument("--episodes", type=_positive_int, required=True, help="episodes per trial")
+    p.add_argument("--config", choices=["recommended", "paper"], default="recommended")
+    p.add_argument("--grid", type=_json_list, action="append", metavar="FIELD=[JSON,...]",
+                   help="a SACConfig field and its values, e.g. --grid learning_rate=[0.001,0.0003] (repeatable)")
+    p.add_argument("--species", default="ag", choices=sorted(SPECIES_PRESETS), help="species/regime preset")
+    p.add_argument("--no-fast", action="store_true", help="train with rendered scans and vision (slow)")
+    p.add_argument("--backend", choices=["ray", "sequential"], default="ray")
+    p.add_argument("--workers", type=_positive_int, default=None, help="Ray: CPUs of the local instance")
+    p.add_argument("--address", default=None, help="Ray: join this cluster (e.g. 'auto') instead of a local one")
+    p.add_argument("--no-fsync", action="store_true", help="skip fsync of logs and checkpoints")
+
+    def handler(args) -> dict[str, Any]:
+        from atomlib.sweep import grid, run_sweep
+
+        axes: dict[str, list[Any]] = {"tip": args.tips, "seed": args.seeds}
+        for key, values in args.grid or []:
+            if key in axes:
+                raise ValueError(f"--grid {key}: given twice (tips and seeds have their own options)")
+            axes[key] = values
+        trials = grid({"episodes": args.episodes, "config": args.config, "species": args.species,
+                       "fast": not args.no_fast}, **axes)
+        return run_sweep(trials, args.out, backend=args.backend, workers=args.workers, address=args.address,
+                         durable=not args.no_fsync)
+
+    p.set_defaults(func=handler)
     return p
 
 
