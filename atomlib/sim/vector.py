@@ -27,7 +27,8 @@ from atomlib.lattice import FCC, HCP, Lattice
 from atomlib.sim.physics import DEFAULT_CONSTANTS, PhysicsConstants, direction_hardness, hop_probability
 from atomlib.sim.presets import SpeciesPreset, TipCondition, get_species, get_tip, random_tip
 
-__all__ = ["BatchOutcome", "LatticeBatch", "SimulatedMicroscopeBatch", "TipBatch", "simulate_manipulations"]
+__all__ = ["BatchOutcome", "LatticeBatch", "SimulatedMicroscopeBatch", "TipBatch", "check_manipulations",
+           "simulate_manipulations"]
 
 # The 13 candidates of the nearest site, in lattice coordinates from the floor of a point's: the four fcc
 # corners of its cell and the nine hcp sites around (the same candidates as the single simulator's snap).
@@ -248,7 +249,7 @@ def simulate_manipulations(
     aim = e[idx] - tips_c.lag_nm[:, None] * u_c  # the adatom lags the tip end
     whole = idx.size == n  # every sample captured: the look-ups need no gather
     c, kind = lattices.snap(None if whole else idx, pos[idx])
-    max_hops = (4 * length[idx] / 0.125).astype(int) + 10
+    max_hops = (4 * length[idx] / 0.125).astype(int) + 10  # the single simulator's cap on a chain
     m = len(idx)
     c, kind, n_hops, broken = _hop_chain(c, kind, aim, lattices.nbrs[idx], p_f, p_side, max_hops, rng)
 
@@ -279,6 +280,7 @@ def simulate_manipulations(
         up = rng.random(m) < constants.pickup_rate * (g[idx] / 6.0) ** 4
         if up.any():
             j = np.flatnonzero(up)
+            # released within ~0.3 nm of the tip end, as in the single simulator
             c[j], kind[j] = lattices.snap(idx[j], e[idx[j]] + rng.normal(0.0, 0.3, size=(j.size, 2)))
             out.picked_up[idx[j]] = True
     pos[idx] = c
