@@ -97,8 +97,9 @@ def main() -> None:
 
 
 def vector_rates(tip: str, sizes: tuple[int, ...], manipulations: int) -> dict:
-    """The batched fast mode: manipulations/s through the vector env (baseline actions, observation, reward,
-    next-step autoreset; a sub-env that resets in a step does not manipulate in it and is not counted) and
+    """The batched fast mode: manipulations/s through the vector env (baseline actions, observation, reward;
+    next-step autoreset, where a sub-env that resets in a step does not manipulate in it and is not counted, and
+    same-step autoreset) and
     through the bare batched physics (1.2 nm drags from the adatom), per number of sub-envs; and, to compare,
     the single env in its fast mode (one manipulation per step, with the current trace it simulates).
 
@@ -154,8 +155,13 @@ def vector_rates(tip: str, sizes: tuple[int, ...], manipulations: int) -> dict:
             return batches * n
 
         (ew, ec), (pw, pc) = timed(stepped), timed(physics)
+        # same-step autoreset: every sub-env manipulates in every step (a next-step reset takes a step of its own)
+        sw, sc = timed(lambda n=n: stepped(AtomManipulationVectorEnv(n, tip=tip, sim_seed=0,
+                                                                     autoreset_mode="same_step")))
         out["per_num_envs"][str(n)] = {"env_manipulations_per_s": round(ew, 1),
                                        "env_manipulations_per_cpu_s": round(ec, 1),
+                                       "env_same_step_manipulations_per_s": round(sw, 1),
+                                       "env_same_step_manipulations_per_cpu_s": round(sc, 1),
                                        "physics_manipulations_per_s": round(pw, 1),
                                        "physics_manipulations_per_cpu_s": round(pc, 1)}
     out["load_average_1min"] = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
