@@ -18,9 +18,21 @@ from typing import Any
 
 from atomlib.backends import BACKENDS, DRY_RUNS, open_backend
 from atomlib.data.store import strict_json, to_jsonable
-from atomlib.sim.presets import SPECIES_PRESETS, TIP_PRESETS
+from atomlib.sim.presets import SPECIES_PRESETS, TIP_NAMES_HELP, TIP_PRESETS, check_tip_name
 
 TIP_CHOICES = sorted(TIP_PRESETS) + ["random"]
+"""The named tips of ``--tip`` (it also takes ``prior:K``, :func:`tip_name`)."""
+
+
+def tip_name(text: str) -> str:
+    """The argparse type of ``--tip``: a preset, ``random``, or ``prior:K`` (K ≥ 0), canonical."""
+    try:
+        return check_tip_name(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+TIP_HELP = f"simulated tip condition: {TIP_NAMES_HELP}"
 
 
 def _positive_int(text: str) -> int:
@@ -214,7 +226,7 @@ def cmd_train(args: argparse.Namespace) -> dict[str, Any]:
     # uninterrupted one exactly (and one core is polite on a shared machine).
     torch.set_num_threads(1)
     torch.use_deterministic_algorithms(True)
-    schedule = parse_tip_schedule(args.tip_schedule, allowed=TIP_CHOICES)
+    schedule = [(ep, check_tip_name(t)) for ep, t in parse_tip_schedule(args.tip_schedule)]
     tip = schedule[0][1] if schedule and schedule[0][0] == 0 else args.tip
     overrides: dict[str, Any] = {}
     if args.no_her:
@@ -257,7 +269,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev = sub.add_parser("evaluate", help="evaluate a policy on the simulated microscope; prints JSON")
     ev.add_argument("--policy", required=True, type=_policy,
                     help="baseline, tuned, random, or a training run folder / checkpoint file (deterministic action)")
-    ev.add_argument("--tip", default="tip1", choices=TIP_CHOICES, help="simulated tip condition")
+    ev.add_argument("--tip", default="tip1", type=tip_name, metavar="TIP", help=TIP_HELP)
     ev.add_argument("--species", default="ag", choices=sorted(SPECIES_PRESETS), help="species/regime preset")
     ev.add_argument("--episodes", type=_positive_int, default=1000)
     ev.add_argument("--seed", type=_seed, default=0)
@@ -284,7 +296,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.set_defaults(func=cmd_evaluate)
 
     tr = sub.add_parser("train", help="train the SAC + HER + ERE agent on the simulated microscope; prints JSON")
-    tr.add_argument("--tip", default="tip1", choices=TIP_CHOICES, help="simulated tip condition")
+    tr.add_argument("--tip", default="tip1", type=tip_name, metavar="TIP", help=TIP_HELP)
     tr.add_argument("--species", default="ag", choices=sorted(SPECIES_PRESETS), help="species/regime preset")
     tr.add_argument("--episodes", type=_positive_int, required=True, help="episodes in total (a resume counts earlier ones)")
     tr.add_argument("--seed", type=_seed, default=0)
@@ -333,6 +345,65 @@ def build_parser() -> argparse.ArgumentParser:
     ct.set_defaults(func=cmd_classifier_train)
 
     add_build_parser(sub)
+    add_sweep_parser(sub)
+    return p
+
+
+def _json_list(text: str) -> tuple[str, list[Any]]:
+    """``FIELD=[v1, v2, ...]`` (JSON) of ``--grid``."""
+    key, sep, value = text.partition("=")
+    try:
+        values = json.loads(value) if sep else None
+    except json.JSONDecodeError:
+        values = None
+    if not key.strip() or not isinstance(values, list) or not values:
+        raise argparse.ArgumentTypeError(f"--grid {text[:80]!r}: expected FIELD=[JSON values], e.g. "
+                                         "learning_rate=[0.001,0.0003]")
+    return key.strip(), values
+
+
+def _names(parse):
+    """An argparse type: comma-separated items, each through ``parse``."""
+    def items(text: str) -> list:
+        out = [parse(x.strip()) for x in text.split(",") if x.strip()]
+        if not out:
+            raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {text[:40]!r}")
+        return out
+    return items
+
+
+def add_sweep_parser(subparsers) -> Any:
+    """Register ``sweep`` on the CLI's subparsers; the handler returns the sweep's summary."""
+    p = subparsers.add_parser("sweep", help="train a grid of runs (tips × seeds × SACConfig values), each a run "
+                              "folder, one by one or in parallel on Ray; prints JSON")
+    p.add_argument("--out", required=True, help="sweep folder: sweep.json and one run folder per trial")
+    p.add_argument("--tips", type=_names(tip_name), default=["tip1"], metavar="TIP,...", help=TIP_HELP)
+    p.add_argument("--seeds", type=_names(_seed), default=[0], metavar="SEED,...")
+    p.add_argument("--episodes", type=_positive_int, required=True, help="episodes per trial")
+    p.add_argument("--config", choices=["recommended", "paper"], default="recommended")
+    p.add_argument("--grid", type=_json_list, action="append", metavar="FIELD=[JSON,...]",
+                   help="a SACConfig field and its values, e.g. --grid learning_rate=[0.001,0.0003] (repeatable)")
+    p.add_argument("--species", default="ag", choices=sorted(SPECIES_PRESETS), help="species/regime preset")
+    p.add_argument("--no-fast", action="store_true", help="train with rendered scans and vision (slow)")
+    p.add_argument("--backend", choices=["ray", "sequential"], default="ray")
+    p.add_argument("--workers", type=_positive_int, default=None, help="Ray: CPUs of the local instance")
+    p.add_argument("--address", default=None, help="Ray: join this cluster (e.g. 'auto') instead of a local one")
+    p.add_argument("--no-fsync", action="store_true", help="skip fsync of logs and checkpoints")
+
+    def handler(args) -> dict[str, Any]:
+        from atomlib.sweep import grid, run_sweep
+
+        axes: dict[str, list[Any]] = {"tip": args.tips, "seed": args.seeds}
+        for key, values in args.grid or []:
+            if key in axes:
+                raise ValueError(f"--grid {key}: given twice (tips and seeds have their own options)")
+            axes[key] = values
+        trials = grid({"episodes": args.episodes, "config": args.config, "species": args.species,
+                       "fast": not args.no_fast}, **axes)
+        return run_sweep(trials, args.out, backend=args.backend, workers=args.workers, address=args.address,
+                         durable=not args.no_fsync)
+
+    p.set_defaults(func=handler)
     return p
 
 
@@ -341,7 +412,7 @@ def add_build_parser(subparsers) -> Any:
     p = subparsers.add_parser("build", help="build a design from randomly deposited adatoms on the simulator; prints JSON")
     p.add_argument("--design", default="kagome42", help="design name (kagome42, kagome_unit, line10, ring12, honeycomb, lieb)")
     p.add_argument("--policy", default="baseline", help="baseline, tuned, or a trained agent's checkpoint folder")
-    p.add_argument("--tip", default="tip1", choices=TIP_CHOICES, help="simulated tip condition")
+    p.add_argument("--tip", default="tip1", type=tip_name, metavar="TIP", help=TIP_HELP)
     p.add_argument("--seed", type=_seed, default=0)
     p.add_argument("--out", default=None, help="folder for the episode log and the plan (resumable)")
     p.add_argument("--resume", action="store_true", help="continue the build in --out")
