@@ -10,6 +10,7 @@ import numpy as np
 from gymnasium import spaces
 
 from atomlib import rewards
+from atomlib.events import ManipulationDone, RunObserver, ScanTaken, TargetSet, emit, observers_of
 from atomlib.instrument import GroundTruth, Microscope, ScanRegion, SeedableBackend
 from atomlib.lattice import success_threshold_nm
 from atomlib.render import scan_frame_rgb
@@ -142,6 +143,9 @@ class AtomManipulationEnv(gym.Env):
         (default): after every one.
     directional_weight : weight w of the alternative reward's term r' (see "Rewards"); 0 (default): Eq. 1.
     render_mode : None (default) or ``"rgb_array"`` (see "Rendering").
+    observers : callables given every scan, target and manipulation as :mod:`atomlib.events` events (the
+        attribute ``observers`` may be changed between calls; the loops add theirs for a run). They are left
+        out of a pickle of the env (a checkpoint) and change no number of an episode.
 
     ## Version history
 
@@ -154,7 +158,8 @@ class AtomManipulationEnv(gym.Env):
       - seeding: with ``sim_seed=None``, ``reset(seed=s)`` draws the simulator's sample from ``s`` (before:
         from fresh entropy at construction, so two envs made alike gave different episodes for one seed), and
         it re-seeds a seedable backend the caller passed (before: not at all);
-      - ``render_mode="rgb_array"``.
+      - ``render_mode="rgb_array"``;
+      - ``observers`` (:mod:`atomlib.events`).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 4}  # noqa: RUF012 - gymnasium's convention
@@ -180,8 +185,10 @@ class AtomManipulationEnv(gym.Env):
         scan_policy: ScanPolicyProtocol | None = None,
         directional_weight: float = 0.0,
         render_mode: str | None = None,
+        observers: RunObserver | tuple[RunObserver, ...] | None = None,
     ) -> None:
         super().__init__()
+        self.observers = observers_of(observers)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}")
@@ -313,7 +320,9 @@ class AtomManipulationEnv(gym.Env):
             try:
                 pos = locate_adatom(scan, near_nm, max_distance_nm=self.scan_size_nm)
             except VisionError:
+                emit(self.observers, ScanTaken(scan, np.zeros((0, 2)), "env"))
                 continue
+            emit(self.observers, ScanTaken(scan, pos.reshape(1, 2), "env"))
             if region.contains(pos, margin_nm=0.8):
                 return pos, n_scans
             self._frame_center = pos.copy()  # adatom near the edge: re-centre and look again
@@ -392,6 +401,7 @@ class AtomManipulationEnv(gym.Env):
         if self.scan_policy is not None:
             info["reused_end_scan"] = reuse
         self._fresh = True
+        emit(self.observers, TargetSet(self._target.copy(), self._atom.copy()))
         return self._obs(), info
 
     def step(self, action):
@@ -403,6 +413,7 @@ class AtomManipulationEnv(gym.Env):
         prev_achieved = self._rel(self._atom)
         manip = self.backend.lateral_manipulation(start, end, phys["bias_mV"], phys["conductance_uA_per_V"])
         self._steps += 1
+        emit(self.observers, ManipulationDone(manip, self._steps - 1))
         decision: ScanDecision | None = None
         # A driver may not send a drag whose ends fall on the same instrument pixel (metadata "skipped"): the
         # tip did not move, the trace is empty, so there is nothing for the scan policy to judge; the adatom is
@@ -501,6 +512,11 @@ class AtomManipulationEnv(gym.Env):
             region, image = scan.region, scan.forward_nm
         return scan_frame_rgb(image, region.origin_nm, region.size_nm, region.pixels, adatom_nm=self._atom,
                               target_nm=self._target, threshold_nm=self.threshold_nm, upscale=RENDER_UPSCALE)
+
+    def __getstate__(self) -> dict[str, Any]:
+        # Observers (a live view's widgets, a notebook's callbacks) are not the env's state: a checkpoint
+        # leaves them out, and a restored env keeps those of the env it is restored into.
+        return {**self.__dict__, "observers": ()}
 
     def close(self) -> None:
         if self._owns_backend:

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from atomlib import events
 from atomlib.env import AtomManipulationEnv
 
 __all__ = [
@@ -94,6 +95,8 @@ def evaluate_policy(
     *,
     progress: bool = True,
     record: bool = False,
+    observer: events.RunObserver | tuple[events.RunObserver, ...] | None = None,
+    stop: events.StopToken | None = None,
 ) -> dict[str, Any]:
     """Run ``episodes`` episodes and summarise them.
 
@@ -101,26 +104,52 @@ def evaluate_policy(
     Returns ``success_rate``, ``mean_error_nm`` (observed, successful episodes), ``mean_steps``,
     ``nearest_site_rate`` (truth: fraction of successes on the site nearest the target), ``true_mean_error_nm``
     and ``episodes``; with ``record=True`` also ``records`` (one dict per manipulation).
+
+    ``observer``: callables given the :mod:`atomlib.events` of the evaluation (the env's, each episode's end).
+    ``stop``: a :class:`~atomlib.events.StopToken` that ends the evaluation after the manipulation in flight;
+    the summary then covers the episodes that ended before it (``episodes`` says how many; an episode cut short
+    is left out) and says ``stopped``.
     """
     if int(episodes) != episodes or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+    observers, stop = events.observers_of(observer), events.check_stop(stop)
+    with events.attached(env, observers):
+        out = _evaluate(policy, env, int(episodes), seed, progress, record, observers, stop)
+    events.emit(observers, events.RunEnded("stopped" if out.get("stopped") else "finished", "evaluate", out))
+    return out
+
+
+def _evaluate(policy, env, episodes, seed, progress, record, observers, stop) -> dict[str, Any]:
     act = policy.action if hasattr(policy, "action") else (lambda _env, o: policy(o))
     succ, errs, steps, nearest, true_errs = [], [], [], [], []
     records: list[dict[str, Any]] = []
     bar = tqdm(range(int(episodes)), desc="evaluate", file=sys.stderr, disable=not progress or episodes < 50,
                mininterval=1.0)
+    stopped = False
     for ep in bar:
+        if stop is not None and stop.requested:
+            stopped = True
+            break
         obs, info = env.reset(seed=seed if ep == 0 else None)
+        scans = int(info.get("scans", 0))
         for t in range(env.max_steps):
             a = act(env, obs)
             obs, r, term, trunc, info = env.step(a)
+            scans += int(info.get("scans", 0))
             if record:
                 records.append({"episode": ep, "step": t, "action": np.asarray(a, float),
                                 "target_rel_nm": obs["desired_goal"] - (info["prev_achieved_goal"]),
                                 "reward": r, "error_nm": info["error_nm"], "success": info["is_success"]})
             if term or trunc:
                 break
+            if stop is not None and stop.requested:
+                stopped = True
+                break
+        if stopped:  # cut short: not an episode of the evaluation
+            records = [rec for rec in records if rec["episode"] != ep]
+            break
         ok = bool(info.get("is_success", False))
+        events.emit(observers, events.EpisodeEnded(ep, ok, float(info.get("error_nm", math.nan)), t + 1, scans))
         succ.append(ok)
         steps.append(t + 1)
         if ok:
@@ -129,17 +158,22 @@ def evaluate_policy(
                 nearest.append(info["true_on_nearest_site"])
             if "true_error_nm" in info:
                 true_errs.append(info["true_error_nm"])
+    bar.close()
+    episodes = len(succ)
+    rate = float(np.mean(succ)) if succ else math.nan
     out = {
-        "episodes": int(episodes),
-        "success_rate": float(np.mean(succ)),
-        "success_stderr": float(np.sqrt(np.mean(succ) * (1 - np.mean(succ)) / episodes)),
+        "episodes": episodes,
+        "success_rate": rate,
+        "success_stderr": float(np.sqrt(rate * (1 - rate) / episodes)) if succ else math.nan,
         "mean_error_nm": float(np.mean(errs)) if errs else None,
-        "mean_steps": float(np.mean(steps)),
+        "mean_steps": float(np.mean(steps)) if steps else math.nan,
         "nearest_site_rate": float(np.mean(nearest)) if nearest else None,
         "true_mean_error_nm": float(np.mean(true_errs)) if true_errs else None,
     }
     if record:
         out["records"] = records
+    if stop is not None:
+        out["stopped"] = stopped
     return out
 
 

@@ -15,6 +15,13 @@ One episode (the paper's Methods):
 ``Trainer(..., out_dir=D, resume=True)`` continues from ``D/checkpoint.pt``: the episodes logged after it are
 moved aside (``log/superseded/``) and run again; on the simulator they come out exactly as in an uninterrupted
 run, since every random state and the simulator itself are in the checkpoint.
+
+``run(..., stop=token)`` (an :class:`~atomlib.events.StopToken`, e.g. a live view's Stop button) ends the run
+after the manipulation in flight: an episode it cuts short is neither logged nor learnt from, and the
+checkpoint written then holds the state from before that episode (the env, the sample of a simulator and every
+random state as they were when it began), so a resume runs it again: every episode is logged exactly once,
+and on the simulator the resumed run repeats the uninterrupted one. ``run(..., observer=f)`` hands ``f`` the
+run's :mod:`atomlib.events` (the env's scans, targets and manipulations, and each episode's end).
 """
 
 from __future__ import annotations
@@ -49,6 +56,16 @@ from atomlib.agent.sac import SACAgent, SACConfig
 from atomlib.data.safeload import read_regular_file
 from atomlib.data.schema import row_from_step
 from atomlib.data.store import EpisodeLog, atomic_write_bytes
+from atomlib.events import (
+    EpisodeEnded,
+    RunEnded,
+    RunObserver,
+    StopToken,
+    attached,
+    check_stop,
+    emit,
+    observers_of,
+)
 from atomlib.sim.presets import parse_tip_schedule
 
 __all__ = [
@@ -216,6 +233,7 @@ class Trainer:
         self.reexploration = Reexploration.from_config(self.config)
         self.log: EpisodeLog | None = None
         self.resumed_from: int | None = None
+        self._episode_start: dict[str, Any] | None = None
         if self.out_dir is not None:
             self._open_run_dir(resume)
 
@@ -283,12 +301,21 @@ class Trainer:
             if ep == episode:
                 self.backend.set_tip(tip)
 
-    def run_episode(self) -> EpisodeResult:
-        """Run one episode, log it, learn from it, checkpoint if due."""
+    def run_episode(self, *, observers: tuple[RunObserver, ...] = (),
+                    stop: StopToken | None = None) -> EpisodeResult | None:
+        """Run one episode, log it, learn from it, checkpoint if due.
+
+        With ``stop``: None when a stop came before the episode ended (it is then dropped, see the module
+        docstring). ``observers`` get the episode's end (:class:`~atomlib.events.EpisodeEnded`).
+        """
         e = self.episode
+        if stop is not None:
+            # The state a checkpoint must hold if this episode is cut short; cheap (< 1 ms on the simulator).
+            self._episode_start = self._start_state()
         if e > 0:
             self._apply_schedule(e)
         obs, info = self.env.reset(seed=self.seed if e == 0 else None)
+        scans = int(info.get("scans", 0))
         if e == 0:
             # Episode 0's entry applies after the seeded reset, which restarts a simulator the env owns.
             self._apply_schedule(0)
@@ -312,8 +339,11 @@ class Trainer:
                 traces.append(info.get("current_A"))
             before_obs, before_true = info.get("adatom_nm"), info.get("true_adatom_nm")
             obs = nobs
+            scans += int(info.get("scans", 0))
             if term or trunc:
                 break
+            if stop is not None and stop.requested:
+                return None
         steps = t + 1
         success = bool(info.get("is_success", False))
         if self.log is not None:
@@ -330,6 +360,7 @@ class Trainer:
             self.agent.reexplore()
         if self.out_dir is not None and self.episode % self.checkpoint_every == 0:
             self.save()
+        emit(observers, EpisodeEnded(e, success, self.history["error_nm"][-1], steps, scans))
         return EpisodeResult(e, steps, success, self.history["error_nm"][-1], ret, tip, n_upd)
 
     def _row(self, e, t, tip, source, a, r, term, trunc, info, before_obs, before_true) -> dict[str, Any]:
@@ -372,32 +403,77 @@ class Trainer:
         return len(windows)
 
     # -- running ------------------------------------------------------------------------------------------
-    def run(self, episodes: int, *, progress: bool = True, callback: Callable[[EpisodeResult], Any] | None = None) -> dict[str, Any]:
-        """Train until ``episodes`` episodes in total are done (counting those before a resume); returns the summary."""
+    def run(self, episodes: int, *, progress: bool = True, callback: Callable[[EpisodeResult], Any] | None = None,
+            observer: RunObserver | Sequence[RunObserver] | None = None, stop: StopToken | None = None) -> dict[str, Any]:
+        """Train until ``episodes`` episodes in total are done (counting those before a resume); returns the summary.
+
+        ``observer``: one or more callables given the run's :mod:`atomlib.events` (attached to the env for the
+        run). ``stop``: a :class:`~atomlib.events.StopToken` ending the run after the manipulation in flight;
+        the summary then says ``stopped`` (True or False).
+        """
         if int(episodes) != episodes or episodes < 1:
             raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
+        observers, stop = observers_of(observer), check_stop(stop)
         t0 = time.perf_counter()
         start = self.episode
         bar = tqdm(total=int(episodes), initial=start, desc="train", file=sys.stderr, disable=not progress,
                    mininterval=1.0, dynamic_ncols=True)
+        cut_short = stopped = False
         try:
-            while self.episode < episodes:
-                res = self.run_episode()
-                bar.update()
-                if progress and self.episode % 20 == 0:
-                    s = self.summary()
-                    bar.set_postfix(success=f"{s['rolling100_success']:.2f}",
-                                    err=f"{s['rolling100_mean_error_nm'] or float('nan'):.3f}", tip=res.tip, refresh=False)
-                if callback is not None:
-                    callback(res)
+            with attached(self.base, observers):
+                while self.episode < episodes:
+                    if stop is not None and stop.requested:
+                        stopped = True
+                        break
+                    res = self.run_episode(observers=observers, stop=stop)
+                    if res is None:
+                        stopped = cut_short = True
+                        break
+                    bar.update()
+                    if progress and self.episode % 20 == 0:
+                        s = self.summary()
+                        bar.set_postfix(success=f"{s['rolling100_success']:.2f}",
+                                        err=f"{s['rolling100_mean_error_nm'] or float('nan'):.3f}", tip=res.tip,
+                                        refresh=False)
+                    if callback is not None:
+                        callback(res)
         finally:
             bar.close()
-        if self.out_dir is not None and self.episode % self.checkpoint_every != 0:
+        if self.out_dir is not None and cut_short:
+            self._save_episode_start()
+        elif self.out_dir is not None and self.episode % self.checkpoint_every != 0:
             self.save()
         out = self.summary()
         out["episodes_this_run"] = self.episode - start
         out["wall_s"] = round(time.perf_counter() - t0, 3)
+        if stop is not None:
+            out["stopped"] = stopped
+        emit(observers, RunEnded("stopped" if stopped else "finished", "train", out))
         return out
+
+    def _env_blob(self) -> bytes | None:
+        """The env pickled (a simulator's sample with it), or None where it holds sockets or handles."""
+        try:
+            return pickle.dumps(self.base, protocol=pickle.HIGHEST_PROTOCOL)
+        except Exception:  # noqa: BLE001 - a hardware backend holds sockets/handles: keep only its env's RNG
+            return None
+
+    def _start_state(self) -> dict[str, Any]:
+        """What an episode changes before it ends: the env (with a simulator's sample) and the random states."""
+        return {"env_pickle": self._env_blob(), "env_np_random": self.base.np_random.bit_generator.state,
+                "torch_global_rng": torch.get_rng_state(), "agent_np_rng": self.agent.rng.bit_generator.state}
+
+    def _save_episode_start(self) -> Path:
+        """The checkpoint of a run stopped inside an episode: this trainer's state as the episode began.
+
+        The agent, the replay buffer and the history change only at an episode's end, so they are the
+        current ones; the env and the random states come from :meth:`_start_state`.
+        """
+        snap = self._episode_start
+        state = self.state_dict()
+        state["agent"]["np_rng"] = snap["agent_np_rng"]
+        state.update({k: snap[k] for k in ("env_pickle", "env_np_random", "torch_global_rng")})
+        return save_checkpoint(self.out_dir, state, self.durable)
 
     def summary(self) -> dict[str, Any]:
         """Episodes so far, final rolling-100 success and mean error (nm), updates, α, the run folder."""
@@ -420,10 +496,6 @@ class Trainer:
     # -- checkpoints --------------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
         """Everything needed to continue exactly (see :mod:`atomlib.agent.checkpoint`)."""
-        try:
-            env_blob = pickle.dumps(self.base, protocol=pickle.HIGHEST_PROTOCOL)
-        except Exception:  # noqa: BLE001 - a hardware backend holds sockets/handles: keep only its env's RNG
-            env_blob = None
         return {
             "config": self.config.to_dict(),
             "run": json.loads(json.dumps(self.run_info)),
@@ -432,7 +504,7 @@ class Trainer:
             "replay": arrays_to_tensors(self.buffer.state_dict()),
             "history": {k: list(v) for k, v in self.history.items()},
             "reexplore": self.reexploration.state_dict(),
-            "env_pickle": env_blob,
+            "env_pickle": self._env_blob(),
             "env_np_random": self.base.np_random.bit_generator.state,
             "torch_global_rng": torch.get_rng_state(),
         }
@@ -469,8 +541,8 @@ class Trainer:
             if type(restored) is not type(self.base):
                 raise CheckpointError(f"checkpoint {where} holds a {type(restored).__name__} env, this run has "
                                       f"{type(self.base).__name__}")
-            # Restore in place: callers (and wrappers) keep their reference to this env object.
-            self.base.__dict__.update(restored.__dict__)
+            # Restore in place: callers (and wrappers) keep their reference to this env object, and its observers.
+            self.base.__dict__.update({k: v for k, v in restored.__dict__.items() if k != "observers"})
             self.backend = getattr(self.base, "backend", None)
         else:
             self.base.np_random.bit_generator.state = ck["env_np_random"]
@@ -494,15 +566,18 @@ def train(
     run_info: dict[str, Any] | None = None,
     durable: bool = True,
     checkpoint_every: int = 50,
+    observer: RunObserver | Sequence[RunObserver] | None = None,
+    stop: StopToken | None = None,
 ) -> dict[str, Any]:
     """Train a SAC + HER + ERE agent for ``episodes`` episodes in total and return the summary dict.
 
-    See :class:`Trainer` for the arguments; the summary holds ``episodes``, ``rolling100_success``,
-    ``rolling100_mean_error_nm``, ``wall_s``, ``updates``, ``alpha`` and ``out``.
+    See :class:`Trainer` for the arguments and :meth:`Trainer.run` for ``observer`` and ``stop``; the summary
+    holds ``episodes``, ``rolling100_success``, ``rolling100_mean_error_nm``, ``wall_s``, ``updates``,
+    ``alpha`` and ``out`` (and ``stopped`` when given a ``stop``).
     """
     tr = Trainer(env, config, seed=seed, out_dir=out_dir, resume=resume, tip_schedule=tip_schedule,
                  run_info=run_info, durable=durable, checkpoint_every=checkpoint_every)
-    return tr.run(episodes, progress=progress)
+    return tr.run(episodes, progress=progress, observer=observer, stop=stop)
 
 
 def load_agent(path: str | os.PathLike) -> tuple[SACAgent, dict[str, Any]]:

@@ -19,7 +19,10 @@ One iteration:
 Positions are kept in the *surface* frame (the instrument frame at the survey, corrected for the drift that
 the builder measures from adatoms that did not move and, once the registry is known, from the lattice itself).
 Everything a restart needs is written after every manipulation (:class:`~atomlib.data.store.EpisodeLog` for the
-manipulations, ``build_state.json`` for the plan), so a crashed build resumes where it stopped.
+manipulations, ``build_state.json`` for the plan), so a crashed build resumes where it stopped, and so does one
+ended by a :class:`~atomlib.events.StopToken` (status ``stopped``: after the manipulation in flight, without the
+final survey). Observers get the build's :mod:`atomlib.events`: every scan with the adatoms found in it, each
+planned move, each segment's target and manipulation.
 """
 
 from __future__ import annotations
@@ -36,11 +39,12 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from atomlib.data.schema import row_from_step
+from atomlib import events as run_events
 from atomlib.data.store import EpisodeLog, write_json
 from atomlib.instrument import GroundTruth, Microscope, SafetyError, ScanRegion
-from atomlib.lattice import A_AG111_NM, success_threshold_nm
+from atomlib.lattice import A_AG111_NM
 from atomlib.planning.assign import assign
+from atomlib.planning.build_log import log_row
 from atomlib.planning.designs import BuildError, Design, get_design
 from atomlib.planning.paths import plan_path, segment_clearance_nm, split_path
 from atomlib.planning.placement import check_atoms, check_design, park_cost, place_design, site_tolerance_nm
@@ -53,7 +57,6 @@ from atomlib.planning.registry import (
 )
 from atomlib.planning.score import orientation_error_mrad, score_against_truth
 from atomlib.planning.surface import dedupe, enclosing_frame, merge_local_scan, survey_drift, tile_frames
-from atomlib.rewards import reward_eq1
 from atomlib.vision import BlobReference, VisionError, blob_reference, locate_adatoms, resolve_pairs
 
 __all__ = ["Builder"]
@@ -74,12 +77,16 @@ class Builder:
     progress : tqdm progress bar on stderr.
     checkpoint_fn : called after every manipulation with the number done (the CLI pickles the simulator here,
         standing in for the physical sample that survives a crash).
+    observer : callables given the build's :mod:`atomlib.events`.
+    stop : a :class:`~atomlib.events.StopToken`: the build ends after the manipulation in flight, resumable.
     """
 
     def __init__(self, microscope: Microscope, design: Design | str, policy: Any = "baseline",
                  config: BuildConfig | None = None, *, center_nm=(0.0, 0.0), out_dir: str | os.PathLike | None = None,
                  resume: bool = False, progress: bool = True, checkpoint_fn: Callable[[int], None] | None = None,
-                 tip: str | None = None, seed: int = 0) -> None:
+                 tip: str | None = None, seed: int = 0,
+                 observer: run_events.RunObserver | tuple[run_events.RunObserver, ...] | None = None,
+                 stop: run_events.StopToken | None = None) -> None:
         if not isinstance(microscope, Microscope):
             raise TypeError(f"microscope must implement the Microscope protocol, got {type(microscope).__name__}")
         self.mic = microscope
@@ -94,6 +101,7 @@ class Builder:
             getattr(getattr(microscope, "species", None), "scan_bias_mV", 500.0))
         self.progress = progress
         self.checkpoint_fn = checkpoint_fn
+        self.observers, self.stop = run_events.observers_of(observer), run_events.check_stop(stop)
         self.out_dir = Path(out_dir) if out_dir is not None else None
         self.resume = bool(resume)
         self.log = None
@@ -152,6 +160,7 @@ class Builder:
         clusters = np.zeros((0, 2))
         if ref is not None:
             pos, clusters = resolve_pairs(scan, pos, ref)
+        run_events.emit(self.observers, run_events.ScanTaken(scan, pos, "build"))
         half = region.size_nm / 2 - self.cfg.edge_margin_nm
         c = np.asarray(region.center_nm)
         keep = np.all(np.abs(pos - c) <= half, axis=1) if len(pos) else np.zeros(0, bool)
@@ -345,8 +354,10 @@ class Builder:
         if (len(others) and np.linalg.norm(phys["start_rel_nm"]) > 1e-9
                 and segment_clearance_nm(start, atom_instr, others + self.drift).min() < 0.32):
             start = atom_instr.copy()
+        run_events.emit(self.observers, run_events.TargetSet(target_instr, atom_instr))
         manip = self.mic.lateral_manipulation(start, end, phys["bias_mV"], phys["conductance_uA_per_V"])
         self.n_manip += 1
+        run_events.emit(self.observers, run_events.ManipulationDone(manip, self.n_manip - 1))
         rec = {
             "n": self.n_manip - 1, "kind": move.kind, "site": int(move.site), "final": bool(final),
             "atom_before_nm": x0.tolist(), "target_nm": target.tolist(),
@@ -398,28 +409,8 @@ class Builder:
         return rec
 
     def _log_row(self, rec, action, manip, atom_instr, target_instr, after_instr) -> None:
-        if self.log is None:
-            return
-        md = manip.metadata or {}
-        prev_err = float(np.linalg.norm(atom_instr - target_instr))
-        err = float(np.linalg.norm(after_instr - target_instr))
-        reward, success = _reward_and_success(prev_err, err, self.a_nm)
-        tb, ta = md.get("true_before_nm"), md.get("true_after_nm")
-        true_before = true_after = true_err = None
-        if tb is not None and ta is not None and len(tb):
-            j = md.get("moved_index")
-            if j is None:
-                j = int(np.argmin(np.linalg.norm(np.asarray(tb) - atom_instr, axis=1)))
-            true_before, true_after = tb[j], ta[j]
-            true_err = float(np.linalg.norm(np.asarray(ta[j]) - target_instr))
-        row = row_from_step(
-            str(md.get("backend", "unknown")), rec["n"], 0, tip=str(md.get("tip", "unknown")), target_nm=target_instr,
-            atom_before_nm=atom_instr, atom_after_nm=after_instr, true_atom_before_nm=true_before,
-            true_atom_after_nm=true_after, tip_start_nm=rec["tip_start_nm"], tip_end_nm=rec["tip_end_nm"],
-            bias_mV=rec["bias_mV"], conductance_uA_per_V=rec["conductance_uA_per_V"], action=action, reward=reward,
-            success=success, error_nm=err, true_error_nm=true_err, terminated=success, truncated=not success,
-            adatom_lost=rec["lost"], scanned=True, n_scans=1, true_n_hops=md.get("n_hops"), timestamp_s=time.time())
-        self.log.append_episode([row], [manip.current_A])
+        if self.log is not None:
+            log_row(self.log, rec, action, manip, atom_instr, target_instr, after_instr, self.a_nm)
 
     def _resurvey(self) -> None:
         lo, hi = self._work_box()
@@ -513,6 +504,10 @@ class Builder:
                     self.status = "partial"
                     self.events.append(f"budget of {budget} manipulations spent")
                     break
+                if self.stop is not None and self.stop.requested:
+                    self.status = "stopped"
+                    self.events.append(f"stopped after {self.n_manip} manipulations")
+                    break
                 move = self.step_plan()
                 if move is None:
                     stuck += 1
@@ -527,6 +522,8 @@ class Builder:
                     self._resurvey()
                     continue
                 stuck = 0
+                run_events.emit(self.observers, run_events.PlanUpdated(move.path.points_nm, self.sites, self.atoms,
+                                                                       self.drift, move.kind))
                 self.execute(move)
                 if self.checkpoint_fn is not None:
                     self.checkpoint_fn(self.n_manip)
@@ -546,17 +543,20 @@ class Builder:
             self.events.append(f"aborted: {self.error}")
             self.error_traceback = traceback.format_exc(limit=-4)
         bar.close()
-        try:
-            lo2, hi2 = self._work_box()
-            pos, clus, scans = self.survey(lo2 + self.drift, hi2 + self.drift)
-            self.after_scans = scans
-            self._update_from_local(pos, self._everything(pos), None, clus)
-        except (SafetyError, VisionError, RuntimeError, ValueError) as exc:
-            self.events.append(f"final survey failed: {exc}")
+        if self.status != "stopped":  # a stop ends the build now: no final survey (a resume surveys anyway)
+            try:
+                lo2, hi2 = self._work_box()
+                pos, clus, scans = self.survey(lo2 + self.drift, hi2 + self.drift)
+                self.after_scans = scans
+                self._update_from_local(pos, self._everything(pos), None, clus)
+            except (SafetyError, VisionError, RuntimeError, ValueError) as exc:
+                self.events.append(f"final survey failed: {exc}")
         self.save()
         summary = self.summary(time.perf_counter() - t_wall)
         if self.out_dir is not None:
             write_json(self.out_dir / "build_result.json", summary, indent=1)
+        ended = "stopped" if self.status == "stopped" else "finished"
+        run_events.emit(self.observers, run_events.RunEnded(ended, "build", summary))
         return BuildResult(summary, self.before_scans, self.after_scans, self.moves, self.sites.copy(), self.drift.copy(),
                            self.design)
 
@@ -595,9 +595,3 @@ class Builder:
                 pass
         return out
 
-
-def _reward_and_success(prev_error_nm: float, error_nm: float, a_nm: float) -> tuple[float, bool]:
-    """A one-step episode's reward (Eq. 1; NaN when the adatom's position is unknown) and success (error below
-    a/√3), as the episode log records a build's manipulation."""
-    reward = float(reward_eq1(prev_error_nm, error_nm, a_nm)) if math.isfinite(error_nm) else math.nan
-    return reward, bool(error_nm < success_threshold_nm(a_nm))

@@ -26,7 +26,8 @@ __all__ = ["SimulatedCrash", "run_build"]
 def run_build(design: str | Design = "kagome42", policy: Any = "baseline", tip: str = "tip1", seed: int = 0, *,
               out_dir: str | os.PathLike | None = None, resume: bool = False, n_atoms: int | None = None,
               config: BuildConfig | None = None, progress: bool = True, deposit_margin_nm: float = 2.0,
-              return_result: bool = False, crash_after: int | None = None) -> dict[str, Any] | BuildResult:
+              return_result: bool = False, crash_after: int | None = None, observer: Any = None,
+              stop: Any = None) -> dict[str, Any] | BuildResult:
     """Build a design on the simulated microscope from randomly deposited adatoms; the CLI's ``build`` command.
 
     ``n_atoms`` adatoms (default 1.5 × the design's sites) are deposited uniformly over the design's bounding box
@@ -35,6 +36,7 @@ def run_build(design: str | Design = "kagome42", policy: Any = "baseline", tip: 
     With ``out_dir`` the episode log, the plan and a pickle of the simulator (standing in for the physical
     sample, which survives a crash) are written after every manipulation; ``resume=True`` continues from them.
     ``crash_after`` raises :class:`SimulatedCrash` after that many manipulations, to test resuming.
+    ``observer`` and ``stop`` go to the :class:`Builder` (:mod:`atomlib.events`; a stopped build resumes too).
 
     Returns the JSON summary (or the :class:`BuildResult` with ``return_result``).
     """
@@ -69,7 +71,7 @@ def run_build(design: str | Design = "kagome42", policy: Any = "baseline", tip: 
     if out is not None and not resume:
         out.mkdir(parents=True, exist_ok=True)
     b = Builder(mic, d, policy, cfg, out_dir=out, resume=resume, progress=progress, checkpoint_fn=checkpoint,
-                tip=tip, seed=seed)
+                tip=tip, seed=seed, observer=observer, stop=stop)
     if out is not None and not resume:
         checkpoint(0)
     res = b.run()
