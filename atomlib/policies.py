@@ -113,7 +113,7 @@ def evaluate_policy(
     if int(episodes) != episodes or episodes < 1:
         raise ValueError(f"episodes must be a positive integer, got {episodes!r}")
     observers, stop = events.observers_of(observer), events.check_stop(stop)
-    with events.attached(env, observers):
+    with events.attached(getattr(env, "unwrapped", env), observers):
         out = _evaluate(policy, env, int(episodes), seed, progress, record, observers, stop)
     events.emit(observers, events.RunEnded("stopped" if out.get("stopped") else "finished", "evaluate", out))
     return out
