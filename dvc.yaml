@@ -14,6 +14,7 @@ stages:
     - atomlib/classifier_data.py
     - atomlib/data
     - atomlib/env.py
+    - atomlib/events.py
     - atomlib/figures/__init__.py
     - atomlib/figures/scan_image.py
     - atomlib/figures/sites.py
@@ -62,6 +63,7 @@ stages:
     - atomlib/classifier_data.py
     - atomlib/data
     - atomlib/env.py
+    - atomlib/events.py
     - atomlib/figures/__init__.py
     - atomlib/figures/style.py
     - atomlib/figures/traces.py
@@ -117,6 +119,7 @@ stages:
     - atomlib/classifier_data.py
     - atomlib/data
     - atomlib/env.py
+    - atomlib/events.py
     - atomlib/figures/__init__.py
     - atomlib/figures/scan_image.py
     - atomlib/figures/sites.py
@@ -193,6 +196,7 @@ stages:
     - atomlib/data/schema.py
     - atomlib/data/store.py
     - atomlib/env.py
+    - atomlib/events.py
     - atomlib/figures/__init__.py
     - atomlib/figures/baseline.py
     - atomlib/figures/style.py
@@ -240,6 +244,7 @@ stages:
     - atomlib/classifier_data.py
     - atomlib/data
     - atomlib/env.py
+    - atomlib/events.py
     - atomlib/figures/__init__.py
     - atomlib/figures/scan_image.py
     - atomlib/figures/sites.py
@@ -296,6 +301,7 @@ stages:
     - atomlib/data/schema.py
     - atomlib/data/store.py
     - atomlib/env.py
+    - atomlib/events.py
     - atomlib/figures/__init__.py
     - atomlib/figures/build.py
     - atomlib/figures/scan_image.py
@@ -354,6 +360,7 @@ stages:
     - atomlib/data/schema.py
     - atomlib/data/store.py
     - atomlib/env.py
+    - atomlib/events.py
     - atomlib/figures/__init__.py
     - atomlib/figures/scan_image.py
     - atomlib/figures/style.py
