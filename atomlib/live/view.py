@@ -23,7 +23,8 @@ blocks the kernel: Stop clicks are then handled only after it returns (it can pr
 DOM (the classes a browser test finds): the view's box ``atomlib-live``; the label ``atomlib-live-frame``
 (``frame N``: scans shown so far); the button ``atomlib-live-stop`` (description ``Stop``); the label
 ``atomlib-live-mode`` (``DRY-RUN``, ``ARMED`` or ``SIMULATOR``); the label ``atomlib-live-status``
-(``idle`` before any run, ``running``, then ``stopped``, ``finished`` or ``failed``).
+(``idle`` before any run, ``running``, then ``stopped``, ``finished`` or ``failed``); the figure's image
+``atomlib-live-image``.
 
 The mode indicator is set when the view is made and changes only through :meth:`LiveView.update_mode`, the call
 that belongs to an explicit arm step; nothing polls it.
@@ -51,6 +52,9 @@ from atomlib.planning.builder import Builder
 from atomlib.policies import evaluate_policy
 
 __all__ = ["LiveView"]
+
+MODE_COLOURS = {"ARMED": "#f4a3a3", "DRY-RUN": "#fde39a", "SIMULATOR": "#d7e3f4"}
+"""The indicator's background: red where commands reach an instrument."""
 
 RunFn = Callable[..., Any]
 """A run: called with ``observer=`` (the view's model) and ``stop=`` (the run's StopToken) keyword arguments."""
@@ -117,10 +121,14 @@ class LiveView:
         self.stop_button.on_click(lambda _button: self.stop())
         self.metrics_label = widgets.Label("")
         self.image = widgets.Image(format="png")
+        self.image.add_class("atomlib-live-image")
         for label in (self.mode_label, self.status_label, self.frame_label, self.metrics_label):
             label.layout.margin = "0 1.5em 0 0"
+            label.layout.flex = "0 0 auto"  # never squeezed: the bar wraps instead
+        self.mode_label.style.font_weight = "bold"
+        self.mode_label.layout.padding = "0 0.5em"
         bar = widgets.HBox([self.mode_label, self.status_label, self.frame_label, self.metrics_label,
-                            self.stop_button], layout=widgets.Layout(align_items="center"))
+                            self.stop_button], layout=widgets.Layout(align_items="center", flex_flow="row wrap"))
         self.widget = widgets.VBox([bar, self.image])
         self.widget.add_class("atomlib-live")
 
@@ -276,7 +284,8 @@ class LiveView:
                 time.sleep(pause)  # throttle: what arrives meanwhile is shown in one go
             now = time.perf_counter()
             last_labels = now
-            draw = self._figure_pending() and now >= figure_due
+            # The figure of a run that has ended is drawn at once: it is the one that stays.
+            draw = self._figure_pending() and (now >= figure_due or self.model.snapshot().status != "running")
             if draw:
                 last_figure = now
             try:
@@ -309,6 +318,7 @@ class LiveView:
                 self._figure_version = s.figure_version
             self.frame_label.value = f"frame {s.frames}"
             self.mode_label.value = s.mode
+            self.mode_label.style.background = MODE_COLOURS.get(s.mode, "")
             self.status_label.value = s.status
             self.metrics_label.value = _metrics_text(s)
             self.stop_button.disabled = self._stop_disabled()
