@@ -102,8 +102,10 @@ def evaluate_policy(
 
     ``policy`` has ``.action(env, obs)`` (reference policies) or is a callable ``obs -> action``.
     Returns ``success_rate``, ``mean_error_nm`` (observed, successful episodes), ``mean_steps``,
-    ``nearest_site_rate`` (truth: fraction of successes on the site nearest the target), ``true_mean_error_nm``
-    and ``episodes``; with ``record=True`` also ``records`` (one dict per manipulation).
+    ``nearest_site_rate`` (truth: fraction of successes on the site nearest the target), ``true_mean_error_nm``,
+    ``scans_per_manipulation`` (share of the manipulations after which the env looked at the surface: every one
+    without a scan policy, those its scan policy chose with one) and ``episodes``; with ``record=True`` also
+    ``records`` (one dict per manipulation).
 
     ``observer``: callables given the :mod:`atomlib.events` of the evaluation (the env's, each episode's end).
     ``stop``: a :class:`~atomlib.events.StopToken` that ends the evaluation after the manipulation in flight;
@@ -122,6 +124,7 @@ def evaluate_policy(
 def _evaluate(policy, env, episodes, seed, progress, record, observers, stop) -> dict[str, Any]:
     act = policy.action if hasattr(policy, "action") else (lambda _env, o: policy(o))
     succ, errs, steps, nearest, true_errs = [], [], [], [], []
+    looked = 0
     records: list[dict[str, Any]] = []
     bar = tqdm(range(int(episodes)), desc="evaluate", file=sys.stderr, disable=not progress or episodes < 50,
                mininterval=1.0)
@@ -131,11 +134,13 @@ def _evaluate(policy, env, episodes, seed, progress, record, observers, stop) ->
             stopped = True
             break
         obs, info = env.reset(seed=seed if ep == 0 else None)
-        scans = int(info.get("scans", 0))
+        scans, looked_now = int(info.get("scans", 0)), 0
         for t in range(env.max_steps):
             a = act(env, obs)
             obs, r, term, trunc, info = env.step(a)
             scans += int(info.get("scans", 0))
+            # fast mode observes without a frame (info "scans" 0), and without a scan policy it looks every time
+            looked_now += bool(info["scanned"]) if env.scan_policy is not None or not env.fast else 1
             if record:
                 records.append({"episode": ep, "step": t, "action": np.asarray(a, float),
                                 "target_rel_nm": obs["desired_goal"] - (info["prev_achieved_goal"]),
@@ -148,6 +153,7 @@ def _evaluate(policy, env, episodes, seed, progress, record, observers, stop) ->
         if stopped:  # cut short: not an episode of the evaluation
             records = [rec for rec in records if rec["episode"] != ep]
             break
+        looked += looked_now
         ok = bool(info.get("is_success", False))
         events.emit(observers, events.EpisodeEnded(ep, ok, float(info.get("error_nm", math.nan)), t + 1, scans))
         succ.append(ok)
@@ -169,6 +175,7 @@ def _evaluate(policy, env, episodes, seed, progress, record, observers, stop) ->
         "mean_steps": float(np.mean(steps)) if steps else math.nan,
         "nearest_site_rate": float(np.mean(nearest)) if nearest else None,
         "true_mean_error_nm": float(np.mean(true_errs)) if true_errs else None,
+        "scans_per_manipulation": looked / int(np.sum(steps)) if steps else math.nan,
     }
     if record:
         out["records"] = records
