@@ -35,8 +35,14 @@ class NotebookUnderTest:
     """Which live view of the notebook's outputs runs (0: the first shown)."""
 
 
-# The notebook the test drives: the stand-in with the live view's DOM contract, or the microscope notebook.
-LIVE_NOTEBOOK = NotebookUnderTest(HERE / "live_standin.ipynb", {"frame_interval_s": 0.3})
+# The notebook the test drives: the microscope notebook on the simulator, its evaluation skipped and its training
+# left going (the kernel free for the Stop click); the view that runs is the second shown, at the notebook's end.
+# The stand-in (live_standin.ipynb, {"frame_interval_s": 0.3}) proves the harness alone.
+LIVE_NOTEBOOK = NotebookUnderTest(
+    ROOT / "notebooks" / "microscope.ipynb",
+    {"backend": "sim", "episodes": 0, "train_episodes": 5000, "wait_for_training": False, "scan_pixels": 64},
+    view_index=1,
+)
 
 MODES = ("DRY-RUN", "ARMED", "SIMULATOR")
 FRAME_INCREASES = 2  # the frame counter must go up at least this often while the status says `running`
