@@ -177,6 +177,18 @@ def test_microscope_notebook_runs(tmp_path, params):
         assert "commands logged, none sent" in text and "dry run" in text
 
 
+@pytest.mark.slow
+def test_microscope_notebook_refuses_to_arm_without_its_commissioning_record(tmp_path):
+    pm = pytest.importorskip("papermill")
+    src = ROOT / "notebooks" / "microscope.ipynb"
+    shutil.copy(src, tmp_path / src.name)
+    with pytest.raises(pm.PapermillExecutionError, match="no commissioning record at"):
+        pm.execute_notebook(str(tmp_path / src.name), str(tmp_path / "out.ipynb"),
+                            parameters={"backend": "nanonis", "record": "missing.json"}, kernel_name=_kernel(),
+                            progress_bar=False, cwd=str(tmp_path))
+    assert "ARMED" not in (tmp_path / "out.ipynb").read_text().replace("**ARMED**", "")  # never armed
+
+
 def test_command_mode_tells_dry_run_from_armed_and_simulator():
     dry = open_backend("createc", dry_run=True)
     emulated = open_backend("createc-emulator")

@@ -324,3 +324,15 @@ def test_z_listed_under_another_slot_is_found_by_name_and_the_record_holds_the_l
         assert rec["passed"] is True and rec["settings"]["signal_names"][14] == "Z (m)"
     finally:
         scope.close()
+
+
+def test_a_missing_record_is_refused_before_the_instrument_is_touched(tmp_path):
+    from atomlib.drivers.createc import CreatecMicroscope
+    from atomlib.drivers.nanonis import NanonisMicroscope
+
+    missing = tmp_path / "none.json"
+    # Nothing listens on port 1 and there is no STMAFM here: the record is read before either is tried.
+    with pytest.raises(CommissioningError, match="no commissioning record at"):
+        NanonisMicroscope.connect("127.0.0.1", 1, record=missing)
+    with pytest.raises(CommissioningError, match="no commissioning record at"):
+        CreatecMicroscope.connect(record=missing)

@@ -60,7 +60,12 @@ from typing import Any
 
 import numpy as np
 
-from atomlib.drivers.commissioning_record import DEFAULT_MAX_AGE_DAYS, Commissioned, CommissioningError
+from atomlib.drivers.commissioning_record import (
+    DEFAULT_MAX_AGE_DAYS,
+    Commissioned,
+    CommissioningError,
+    read_record,
+)
 from atomlib.drivers.createc_dat import (
     CH_BACKWARD_TOPO,
     CH_FORWARD_TOPO,
@@ -236,6 +241,8 @@ class CreatecMicroscope(Commissioned):
                 "refusing to arm a Createc instrument without a commissioning record: run "
                 "notebooks/commissioning.ipynb at it, then connect with record=<its JSON file>"
             )
+        if record is not None:
+            read_record(record)  # a missing or malformed record is refused before the instrument is touched
         return cls(dispatch_stmafm(prog_id), record=record, **kwargs)
 
     def instrument_settings(self) -> dict[str, Any]:

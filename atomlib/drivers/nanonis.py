@@ -45,7 +45,12 @@ from typing import Any
 
 import numpy as np
 
-from atomlib.drivers.commissioning_record import DEFAULT_MAX_AGE_DAYS, Commissioned, CommissioningError
+from atomlib.drivers.commissioning_record import (
+    DEFAULT_MAX_AGE_DAYS,
+    Commissioned,
+    CommissioningError,
+    read_record,
+)
 from atomlib.drivers.nanonis_client import NanonisClient, SocketTransport
 from atomlib.drivers.nanonis_wire import DEFAULT_PORT, NanonisProtocolError, NanonisTimeout
 from atomlib.instrument import (
@@ -198,6 +203,8 @@ class NanonisMicroscope(Commissioned):
                 "refusing to arm a Nanonis instrument without a commissioning record: run "
                 "notebooks/commissioning.ipynb at it, then connect with record=<its JSON file>"
             )
+        if record is not None:
+            read_record(record)  # a missing or malformed record is refused before the instrument is touched
         return cls(NanonisClient.connect(host, port, timeout_s=timeout_s), record=record, **kwargs)
 
     # -- commissioning -------------------------------------------------------------------------------------
