@@ -223,6 +223,7 @@ stages:
     outs:
     - reports/04_baseline.ipynb:
         cache: false
+    - data/baseline
     - figures/fig2de_baseline_vs_rl.png
     - figures/fig2de_baseline_vs_rl.pdf
     - figures/fig2f_baseline_tip_path.png
@@ -397,4 +398,54 @@ stages:
     - metrics/supplement.json:
         cache: false
     - metrics/fidelity.json:
+        cache: false
+  report:
+    cmd: python -m atomlib.stage report
+    deps:
+    - notebooks/08_report.ipynb
+    - metrics/ingest.json
+    - metrics/classifier.json
+    - metrics/train.json
+    - metrics/baseline.json
+    - metrics/sites.json
+    - metrics/kagome.json
+    - metrics/supplement.json
+    - metrics/fidelity.json
+    - plots/train_curve.csv
+    - atomlib/__init__.py
+    - atomlib/data/__init__.py
+    - atomlib/data/safeload.py
+    - atomlib/data/schema.py
+    - atomlib/data/store.py
+    - atomlib/env.py
+    - atomlib/instrument.py
+    - atomlib/landing.py
+    - atomlib/lattice.py
+    - atomlib/params.py
+    - atomlib/render.py
+    - atomlib/report.py
+    - atomlib/rewards.py
+    - atomlib/scan_policy.py
+    - atomlib/sim/__init__.py
+    - atomlib/sim/microscope.py
+    - atomlib/sim/physics.py
+    - atomlib/sim/presets.py
+    - atomlib/sim/scan.py
+    - atomlib/sim/trace.py
+    - atomlib/stage.py
+    - atomlib/subpixel.py
+    - atomlib/traces.py
+    - atomlib/vision.py
+    params:
+    - base
+    - report
+    outs:
+    - reports/08_report.ipynb:
+        cache: false
+    - reports/reproduction.md:
+        cache: false
+    - reports/reproduction.html:
+        cache: false
+    metrics:
+    - metrics/report.json:
         cache: false

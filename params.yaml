@@ -51,3 +51,7 @@ supplement:
   fidelity_tips: tip1,tip2,tip3
   fidelity_traces: 2000
   fidelity_epochs: 4
+
+report:
+  # The fresh run's metrics are compared with those committed at this git revision (what moved is listed).
+  committed_ref: HEAD

@@ -70,6 +70,9 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "fidelity_traces": (int, 2, 10**7),
         "fidelity_epochs": (int, 1, 1000),
     },
+    "report": {
+        "committed_ref": (str, None),
+    },
 }
 
 _TIPS = tuple(TIP_PRESETS)

@@ -71,7 +71,8 @@ def test_dvc_yaml_is_valid_and_lists_the_design_stages():
     assert dvc is not None, "dvc (in environment.lock) is not installed"
     out = subprocess.run([dvc, "stage", "list", "--names-only"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["ingest", "classifier", "train", "baseline", "sites", "kagome", "supplement"]
+    assert out.stdout.split() == ["ingest", "classifier", "train", "baseline", "sites", "kagome", "supplement",
+                                 "report"]
 
 
 @pytest.mark.parametrize("section,key,value,match", [

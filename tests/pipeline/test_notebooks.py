@@ -21,6 +21,7 @@ TINY = {
     "05_sites": {},
     "06_kagome": {"seeds": 1, "agent_tip": "tip2"},
     "07_supplement": {"co_episodes": 20, "alt_episodes": 20},
+    "08_report": {},
 }
 EXPECT = {
     "01_ingest": (["fig1b_sites", "fig1c_scan"], "ingest.json"),
@@ -32,6 +33,7 @@ EXPECT = {
     "06_kagome": (["fig3c_kagome", "figS9_units"], "kagome.json"),
     "07_supplement": (["figS1_co_close", "figS2_co_highbias", "figS10_alternative_reward", "fidelity_sim_vs_published"],
                       "supplement.json"),
+    "08_report": ([], "report.json"),
 }
 
 
@@ -82,3 +84,13 @@ def test_pipeline_notebooks_run_in_order_with_tiny_parameters(tmp_path, monkeypa
     assert fidelity["skipped"] is True and "no published dataset" in fidelity["reason"]
     curve = (tmp_path / "plots" / "train_curve.csv").read_text().splitlines()
     assert curve[0].startswith("episode,") and len(curve) == 31
+    # timings and long lists live beside the metrics, not in them (metrics are the same on every run)
+    assert "wall_s" not in train and all("wall_s" not in s for s in train["stretches"])
+    assert json.loads((tmp_path / "data" / "train" / "timings.json").read_text())["wall_s"] > 0
+    assert "builds" not in json.loads((tmp_path / "metrics" / "kagome.json").read_text())
+    assert base["per_seed"]["baseline_success"]["tip2"] == [base["baseline_success"]["tip2"]]
+    # the report: every claim a row, the counts in metrics/report.json, no git repository here to compare with
+    md = (tmp_path / "reports" / "reproduction.md").read_text()
+    verdicts = json.loads((tmp_path / "metrics" / "report.json").read_text())["verdicts"]
+    assert md.count("\n| ") == 2 + verdicts["claims"] + verdicts["beyond_paper"]
+    assert "no committed metrics to compare with" in md and (tmp_path / "reports" / "reproduction.html").exists()

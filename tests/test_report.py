@@ -1,0 +1,142 @@
+"""The reproduction report (atomlib.report): claims judged against small metrics dicts, missing metrics, seeds,
+what moved since the committed metrics, and the files it writes."""
+
+import json
+import subprocess
+
+import pandas as pd
+import pytest
+
+from atomlib import report
+from atomlib.report import CLAIMS, Claim
+
+SUCCESS = Claim("baseline success, tip 1", 0.92, "%", "baseline.baseline_success.tip1", 0.06, "fig2de",
+                seeds="baseline.per_seed.baseline_success.tip1", reason="tip_presets")
+
+
+def one(metrics, claim=SUCCESS):
+    (row,) = report.evaluate(metrics, [claim])
+    return row
+
+
+def test_a_value_within_tolerance_agrees_and_one_outside_differs_with_its_reason():
+    assert one({"baseline": {"baseline_success": {"tip1": 0.95}}}).verdict == "agrees"
+    row = one({"baseline": {"baseline_success": {"tip1": 0.80}}})
+    assert row.verdict == "differs" and row.why == report.REASONS["tip_presets"]
+    assert "differs: the simulator's tip presets" in report.render_markdown([row])
+
+
+def test_a_missing_metric_is_not_measured_not_an_error():
+    for metrics in ({}, {"baseline": {}}, {"baseline": {"baseline_success": "n/a"}},
+                    {"baseline": {"baseline_success": {"tip1": None}}}):
+        row = one(metrics)
+        assert row.verdict == "not measured" and row.value is None and "baseline.baseline_success.tip1" in row.why
+    rows = report.evaluate({})  # the whole table on no metrics at all
+    assert len(rows) == len(CLAIMS) and {r.verdict for r in rows} == {"not measured"}
+    assert "not measured" in report.render_html(rows)
+
+
+def test_several_seeds_give_their_mean_and_a_95_percent_interval():
+    row = one({"baseline": {"baseline_success": {"tip1": 0.5},  # the mean of the seeds wins over the scalar
+                            "per_seed": {"baseline_success": {"tip1": [0.90, 0.92, 0.94]}}}})
+    assert row.value == pytest.approx(0.92) and row.n_seeds == 3 and row.verdict == "agrees"
+    lo, hi = row.interval
+    # t(0.975, 2) = 4.303; std 0.02; half width 4.303 * 0.02 / sqrt(3)
+    assert hi - row.value == pytest.approx(4.303 * 0.02 / 3**0.5, rel=1e-3) and lo < row.value < hi
+    assert "3 seeds" in report.render_markdown([row])
+    single = one({"baseline": {"baseline_success": {"tip1": 0.92}}})
+    assert single.interval is None and single.n_seeds == 1 and "(1 seed)" in report.render_markdown([single])
+
+
+def test_bounds_differences_and_claims_without_a_paper_number():
+    at_least = Claim("rl", 0.95, "%", "b.rl", 0.0, "", kind="at_least")
+    assert one({"b": {"rl": 0.95}}, at_least).verdict == "agrees"
+    assert one({"b": {"rl": 0.94}}, at_least).verdict == "differs"
+    at_most = Claim("adapt", 300, "episodes", "r.adapt", 200, "", kind="at_most")
+    assert [one({"r": {"adapt": v}}, at_most).verdict for v in (500, 501)] == ["agrees", "differs"]
+    diff = Claim("overshoot", 0.0, "nm", "s.alt", 0.0, "", kind="at_least", minus="s.eq1")
+    assert one({"s": {"alt": 0.01, "eq1": -0.02}}, diff).value == pytest.approx(0.03)
+    assert one({"s": {"alt": 0.01}}, diff).verdict == "not measured"
+    info = Claim("extra", None, "%", "k.x", 0.0, "", kind="no_paper_value", beyond_paper=True)
+    assert one({"k": {"x": 0.5}}, info).verdict == "no paper value"
+    with pytest.raises(ValueError, match="kind 'roughly'"):
+        report.evaluate({}, [Claim("bad", 1.0, "", "a.b", 0.1, "", kind="roughly")])
+
+
+def test_rows_say_whether_the_published_dataset_stood_behind_them():
+    from_ingest = Claim("best", 1.0, "%", "train.best100_success", 0.02, "", source="ingest")
+    train = {"best100_success": 1.0}
+    assert one({"ingest": {"source": "published"}, "train": train}, from_ingest).data == "published dataset"
+    assert one({"ingest": {"source": "simulator"}, "train": train}, from_ingest).data == "simulator"
+    assert one({"ingest": {"source": "published"}, "baseline": {"baseline_success": {"tip1": 0.9}}}).data == "simulator"
+
+
+def test_the_summary_counts_the_paper_claims_apart_from_the_rows_beyond_it():
+    extra = Claim("zero-shot", None, "%", "zero_shot.success", 0.0, "", kind="no_paper_value", beyond_paper=True)
+    rows = report.evaluate({"baseline": {"baseline_success": {"tip1": 0.92}}}, [SUCCESS, SUCCESS, extra])
+    assert report.verdict_counts(rows) == {"claims": 2, "agrees": 2, "differs": 0, "not_measured": 0,
+                                           "no_paper_value": 0, "beyond_paper": 1}
+    assert report.summary_line(rows).startswith("Claims: 2 of the paper — 2 agree, 0 differ, 0 not measured;")
+    assert "not yet measured" in report.render_markdown(rows)
+
+
+def test_every_claim_names_a_known_kind_reason_and_source():
+    for c in CLAIMS:
+        assert c.kind in report.KINDS and (not c.reason or c.reason in report.REASONS), c.name
+        assert c.source in ("ingest", "simulator") and (c.paper is None) == (c.kind == "no_paper_value"), c.name
+    assert len({c.name for c in CLAIMS}) == len(CLAIMS)
+
+
+def test_learning_episodes_from_the_training_curve():
+    # 300 episodes: tip1 until 200, tip2 after; success 0 for the first 50 episodes, then all successes
+    success = [0.0] * 50 + [1.0] * 250
+    curve = pd.DataFrame({"episode": range(300), "rolling_success": pd.Series(success).rolling(100, 1).mean()})
+    out = report.learning_episodes(curve, "0:tip1,200:tip2")
+    assert out["episodes_to_learn"] == 150  # the first full window of successes ends at episode 149
+    assert out["episodes_to_adapt"] == {"tip2": 100}  # a window wholly on tip2
+    never = report.learning_episodes(curve.assign(rolling_success=0.5), "0:tip1,200:tip2")
+    assert never["episodes_to_learn"] is None and never["episodes_to_adapt"] == {"tip2": None}
+
+
+def test_compare_metrics_lists_what_moved_beyond_the_tolerance():
+    old = {"train": {"a": 1.0, "b": {"c": 2.0}, "gone": 3, "s": "x", "l": [1, 2]}}
+    new = {"train": {"a": 1.0 + 1e-9, "b": {"c": 2.1}, "s": "x", "l": [1, 2], "added": 4}}
+    assert report.compare_metrics(new, old) == ["train.added: new (4)", "train.b.c: 2.0 → 2.1",
+                                                "train.gone: gone (was 3)"]
+    assert report.compare_metrics(new, None) is None
+    assert report.compare_metrics(old, old) == []
+
+
+def test_committed_metrics_read_from_git(tmp_path):
+    def git(*args):
+        subprocess.run(["git", *args], cwd=tmp_path, check=True, capture_output=True)
+
+    git("init", "-q")
+    (tmp_path / "metrics").mkdir()
+    (tmp_path / "metrics" / "train.json").write_text(json.dumps({"best100_success": 0.9}))
+    git("add", "metrics/train.json")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-q", "-m", "metrics")
+    got = report.committed_metrics(["train", "baseline"], root=tmp_path)
+    assert got == {"train": {"best100_success": 0.9}}  # baseline was never committed
+    assert report.committed_metrics(["train"], ref="no-such-ref", root=tmp_path) is None
+    with pytest.raises(ValueError, match="not a git revision"):
+        report.committed_metrics(["train"], ref="--output=/tmp/x", root=tmp_path)
+
+
+def test_write_report_writes_markdown_and_html_with_figure_links(tmp_path):
+    rows = report.evaluate({"baseline": {"baseline_success": {"tip1": 0.5}}}, [SUCCESS])
+    md, page = report.write_report(rows, ["baseline.baseline_success.tip1: 0.9 → 0.5"], tmp_path, "budget ci")
+    text = md.read_text()
+    assert "| baseline success, tip 1 | 92.0 % | 50.0 % (1 seed) | ± 6 pp | differs:" in text
+    assert "[fig2de](../figures/fig2de.png)" in text and "- baseline.baseline_success.tip1: 0.9 → 0.5" in text
+    body = page.read_text()
+    assert "<img src='../figures/fig2de.png'" in body and "class='differs'" in body and "budget ci" in body
+
+
+def test_a_shorter_run_than_the_papers_is_named_as_the_reason_only_when_it_was_shorter():
+    co = Claim("co", 1.0, "%", "s.co.success", 0.05, "", reason="short_budget", episodes="s.co.episodes",
+               paper_episodes=2000)
+    short = one({"s": {"co": {"success": 0.9, "episodes": 1000}}}, co)
+    assert short.verdict == "differs" and "trained 1000 episodes where the paper trained 2000" in short.why
+    full = one({"s": {"co": {"success": 0.9, "episodes": 2000}}}, co)
+    assert full.verdict == "differs" and full.why == "no known reason: worth a look"
