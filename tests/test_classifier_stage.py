@@ -21,7 +21,9 @@ def test_classifier_stage_trains_on_the_published_traces(tmp_path, monkeypatch):
     run_notebook_code("02_classifier", {"budget": "ci", "ci_scale": 0.01, "epochs": 1})
     m = json.loads((tmp_path / "metrics" / "classifier.json").read_text())
     assert m["source"] == "published" and m["n_traces"] == len(flags) == 40
-    assert m["held_out"]["n"] == 4 and set(m["per_tip"]) == {"unknown"}  # the published data names no tip
+    assert m["held_out"]["n"] == 4 and "per_tip" not in m  # the breakdown is a data file, not a metric
+    per_tip = json.loads((tmp_path / "data" / "classifier" / "per_tip.json").read_text())
+    assert set(per_tip) == {"unknown"}  # the published data names no tip
     # the saved classifier was trained on the 36 published traces of the training split (one epoch)
     assert MovementClassifier.load(tmp_path / "data" / "classifier" / "classifier.pt").n_trained == 36
     assert (tmp_path / "figures" / "figS3_current_traces.png").stat().st_size > 1000
