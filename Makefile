@@ -6,7 +6,7 @@ BIN := $(VENV)/bin
 KERNEL := atomlib
 STAMP := $(VENV)/.installed
 
-.PHONY: test test-fast repro repro-ci lock bench kernel clean-venv
+.PHONY: test test-fast repro repro-ci metrics lock bench kernel clean-venv
 
 # The environment: created from the exact lock when missing (or when the lock changed), atomlib installed into it.
 $(STAMP): environment.lock pyproject.toml
@@ -25,14 +25,21 @@ test: $(STAMP) kernel
 test-fast: $(STAMP) kernel
 	$(BIN)/python -m pytest -q -m "not slow"
 
+# Ends with where the reproduction report is and its summary line (how many claims agree / differ).
 repro: $(STAMP) kernel
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc repro
+	@echo "reproduction report: reports/reproduction.md (reports/reproduction.html with the figures)"
+	@grep -m1 '^Claims:' reports/reproduction.md
 
 # The reduced pipeline that CI runs: the same stages with base.budget=ci, in a temporary copy of the project
 # (dvc exp run --temp), so params.yaml, dvc.lock and the full run's outputs stay as they were and a later
 # `make repro` is the full run. Needs a git commit (a clone has one).
 repro-ci: $(STAMP) kernel
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --temp --set-param base.budget=ci
+
+# The committed metrics, one short table per file (dvc's one table over all files is as wide as all their keys).
+metrics: $(STAMP)
+	@for f in metrics/*.json; do $(BIN)/dvc metrics show "$$f"; echo; done
 
 lock:
 	$(BIN)/python -m pip install --quiet pip-tools

@@ -18,7 +18,7 @@ from typing import Any
 
 from atomlib.backends import BACKENDS, DRY_RUNS, open_backend
 from atomlib.data.store import strict_json, to_jsonable
-from atomlib.sim.presets import SPECIES_PRESETS, TIP_NAMES_HELP, TIP_PRESETS, check_tip_name
+from atomlib.sim.presets import SPECIES_PRESETS, TIP_NAMES_HELP, TIP_PRESETS, TipCondition, check_tip_name
 
 TIP_CHOICES = sorted(TIP_PRESETS) + ["random"]
 """The named tips of ``--tip`` (it also takes ``prior:K``, :func:`tip_name`)."""
@@ -159,6 +159,8 @@ def cmd_evaluate(args: argparse.Namespace) -> dict[str, Any]:
                 "fast": args.fast, "scan_policy": args.scan_policy, "wall_s": round(time.perf_counter() - t0, 3)})
     if scan_policy is not None:
         res["scan_counts"] = dict(scan_policy.counts)
+    if args.tip not in TIP_PRESETS and isinstance(getattr(env.backend, "tip", None), TipCondition):
+        res["tip_drawn"] = dataclasses.asdict(env.backend.tip)  # random or prior:K: the condition it stands for
     env.close()
     return res
 

@@ -28,6 +28,23 @@ def test_evaluate_is_deterministic(capsys):
     assert a == b
 
 
+def test_evaluate_on_a_random_tip_reports_the_tip_it_drew(capsys):
+    import numpy as np
+
+    from atomlib.sim.presets import random_tip
+
+    base = ["evaluate", "--policy", "baseline", "--episodes", "1", "--quiet", "--fast"]
+    main(base + ["--tip", "random", "--seed", "5"])
+    drawn = json.loads(capsys.readouterr().out)["tip_drawn"]
+    assert drawn["g50_uA_per_V"] == random_tip(np.random.default_rng(5)).g50_uA_per_V  # the simulator's first draw
+    main(base + ["--tip", "random", "--seed", "6"])
+    assert json.loads(capsys.readouterr().out)["tip_drawn"] != drawn
+    main(base + ["--tip", "tip1", "--seed", "5"])
+    assert "tip_drawn" not in json.loads(capsys.readouterr().out)  # a preset is named by "tip"
+    main(base + ["--tip", "prior:3", "--seed", "5"])
+    assert set(json.loads(capsys.readouterr().out)["tip_drawn"]) == set(drawn)  # a prior draw is spelled out too
+
+
 def test_unknown_policy_and_tip_fail_clearly(capsys):
     with pytest.raises(SystemExit):
         main(["evaluate", "--policy", "genius", "--episodes", "2"])
