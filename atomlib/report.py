@@ -90,8 +90,11 @@ REASONS: dict[str, str] = {
                     "step well above the noise), so the CNN separates moved from stayed almost perfectly",
     "sim_learns_fast": "the simulated manipulation has fewer failure modes than the real tip (no drift between "
                        "scans, no tip crash), so the agent learns in fewer episodes than the paper's",
-    "tip_presets": "the simulator's tip presets are fitted to the paper's baseline rates, not to the agent's "
-                   "actions; the agent's tip-end geometry follows the simulated piezo scale and lag",
+    "calibration": "the simulated tips are calibrated to these baseline rates (tests/sim/test_calibration.py holds "
+                   "them), so a difference means the simulator or the baseline changed since that calibration",
+    "tip_presets": "the simulated tips' piezo scale and lag were chosen to reproduce the baseline's success rates, "
+                   "not the paper's Fig. S5 fit, so the tip end the agent learns (fitted on the schedule's last "
+                   "tip) follows the simulator's geometry rather than the paper's tip",
     "one_build": "one simulated build; the number of manipulations depends on where the adatoms were deposited "
                  "and on the path planner, which differ from the paper's",
     "short_budget": "this run trained {episodes} episodes where the paper trained {paper_episodes} (params.yaml "
@@ -108,7 +111,7 @@ _END_FIT_PAPER = {"x": (1.02, 0.08), "y": (1.04, 0.03)}  # Fig. S5: x_end = 1.02
 
 CLAIMS: tuple[Claim, ...] = (
     *(Claim(f"baseline success, {tip}", paper, "%", f"baseline.baseline_success.{tip}", tol, _FIG2DE,
-            seeds=f"baseline.per_seed.baseline_success.{tip}", reason="tip_presets")
+            seeds=f"baseline.per_seed.baseline_success.{tip}", reason="calibration")
       for tip, (paper, tol) in _BASELINE_PAPER.items()),
     *(Claim(f"continued RL success after the tip change, {tip}", 0.95, "%", f"baseline.rl_success.{tip}", 0.0,
             _FIG2DE, kind="at_least", seeds=f"baseline.per_seed.rl_success.{tip}") for tip in ("tip2", "tip3")),

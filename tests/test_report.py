@@ -11,7 +11,7 @@ from atomlib import report
 from atomlib.report import CLAIMS, Claim
 
 SUCCESS = Claim("baseline success, tip 1", 0.92, "%", "baseline.baseline_success.tip1", 0.06, "fig2de",
-                seeds="baseline.per_seed.baseline_success.tip1", reason="tip_presets")
+                seeds="baseline.per_seed.baseline_success.tip1", reason="calibration")
 
 
 def one(metrics, claim=SUCCESS):
@@ -22,8 +22,8 @@ def one(metrics, claim=SUCCESS):
 def test_a_value_within_tolerance_agrees_and_one_outside_differs_with_its_reason():
     assert one({"baseline": {"baseline_success": {"tip1": 0.95}}}).verdict == "agrees"
     row = one({"baseline": {"baseline_success": {"tip1": 0.80}}})
-    assert row.verdict == "differs" and row.why == report.REASONS["tip_presets"]
-    assert "differs: the simulator's tip presets" in report.render_markdown([row])
+    assert row.verdict == "differs" and row.why == report.REASONS["calibration"]
+    assert "differs: the simulated tips are calibrated" in report.render_markdown([row])
 
 
 def test_a_missing_metric_is_not_measured_not_an_error():
