@@ -90,6 +90,8 @@ REASONS: dict[str, str] = {
                     "step well above the noise), so the CNN separates moved from stayed almost perfectly",
     "sim_learns_fast": "the simulated manipulation has fewer failure modes than the real tip (no drift between "
                        "scans, no tip crash), so the agent learns in fewer episodes than the paper's",
+    "ci_budget": "a CI-budget run (base.budget: ci): every episode and trace count is scaled down and the build is "
+                 "the 8-atom unit, so no number is expected to match the paper's",
     "calibration": "the simulated tips are calibrated to these baseline rates (tests/sim/test_calibration.py holds "
                    "them), so a difference means the simulator or the baseline changed since that calibration",
     "tip_presets": "the simulated tips' piezo scale and lag were chosen to reproduce the baseline's success rates, "
@@ -229,6 +231,9 @@ def _data_source(metrics: Mapping[str, Any], claim: Claim) -> str:
 
 
 def _why(metrics: Mapping[str, Any], c: Claim) -> str:
+    budget = lookup(metrics, c.metric.split(".", 1)[0] + ".budget") or lookup(metrics, "train.budget")
+    if budget == "ci":
+        return REASONS["ci_budget"]
     unknown = "no known reason: worth a look"
     if c.episodes is None:
         return REASONS.get(c.reason, unknown)

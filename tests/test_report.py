@@ -140,3 +140,10 @@ def test_a_shorter_run_than_the_papers_is_named_as_the_reason_only_when_it_was_s
     assert short.verdict == "differs" and "trained 1000 episodes where the paper trained 2000" in short.why
     full = one({"s": {"co": {"success": 0.9, "episodes": 2000}}}, co)
     assert full.verdict == "differs" and full.why == "no known reason: worth a look"
+
+
+def test_a_ci_budget_run_names_its_budget_as_the_reason():
+    row = one({"baseline": {"budget": "ci", "baseline_success": {"tip1": 0.5}}})
+    assert row.verdict == "differs" and row.why == report.REASONS["ci_budget"]
+    derived = Claim("learn", 2000, "episodes", "report.episodes_to_learn", 500, "", reason="sim_learns_fast")
+    assert one({"train": {"budget": "ci"}, "report": {"episodes_to_learn": 30}}, derived).why.startswith("a CI-budget")
