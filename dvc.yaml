@@ -425,6 +425,7 @@ stages:
     - atomlib/data/schema.py
     - atomlib/data/store.py
     - atomlib/env.py
+    - atomlib/events.py
     - atomlib/instrument.py
     - atomlib/landing.py
     - atomlib/lattice.py
