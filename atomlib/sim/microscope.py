@@ -18,9 +18,37 @@ from atomlib.lattice import Lattice
 from atomlib.sim.physics import DEFAULT_CONSTANTS, PhysicsConstants, simulate_manipulation
 from atomlib.sim.presets import SpeciesPreset, TipCondition, get_species, get_tip, perturb_tip, random_tip
 from atomlib.sim.scan import render_scan
-from atomlib.sim.trace import DEFAULT_TRACE, TraceParams, samples_for_travel, synth_current_trace
+from atomlib.sim.trace import (
+    DEFAULT_TRACE,
+    TraceGeometry,
+    TraceParams,
+    advance_like_idealised,
+    physical_current_trace,
+    samples_for_travel,
+)
 
-__all__ = ["SimulatedMicroscope"]
+__all__ = ["SimulatedMicroscope", "trace_generator"]
+
+_TRACE_STREAM = 0x7472  # spawn key of the current traces' generator ("tr")
+
+
+def trace_generator(seed) -> np.random.Generator:
+    """The current traces' own generator, derived from the microscope's ``seed`` (an int, a SeedSequence or
+    None for fresh entropy): drawing the traces from it leaves the physics generator's stream alone."""
+    if isinstance(seed, np.random.SeedSequence):
+        ss = np.random.SeedSequence(seed.entropy, spawn_key=(*seed.spawn_key, _TRACE_STREAM))
+    elif seed is None or isinstance(seed, (int, np.integer)):
+        ss = np.random.SeedSequence(None if seed is None else int(seed), spawn_key=(_TRACE_STREAM,))
+    else:
+        raise TypeError(f"seed must be an int, a SeedSequence or None, got {type(seed).__name__}")
+    return np.random.default_rng(ss)
+
+
+def _reciprocal_nm(lattice: Lattice) -> np.ndarray:
+    """The three shortest reciprocal-lattice vectors (rows, rad/nm) of the surface lattice."""
+    b = 2 * math.pi * np.linalg.inv(np.asarray(lattice.vectors_nm, dtype=float)).T
+    third = min((b[0] + b[1], b[0] - b[1]), key=lambda v: float(np.hypot(*v)))
+    return np.vstack([b, third[None]])
 
 
 class SimulatedMicroscope:
@@ -30,7 +58,8 @@ class SimulatedMicroscope:
     ----------
     species : species/regime preset key (``ag``, ``co_close``, ``co_highbias``) or a SpeciesPreset.
     tip : tip preset name (``tip1``, ``tip2``, ``tip3``), ``random`` (a draw from the prior), or a TipCondition.
-    seed : seed of the microscope's random generator (physics, noise, hidden lattice).
+    seed : seed of the microscope's random generators (physics, scans, hidden lattice; the current traces draw
+        from a generator of their own derived from it, :func:`trace_generator`).
     lattice : the hidden surface lattice; default: random orientation and offset drawn from ``seed``.
     adatoms_nm : initial adatom positions (snapped to the nearest sites); default: one adatom near (0, 0).
     drift_nm_per_h : sample drift speed; default: random 0.1–1 nm/h in a random direction.
@@ -57,6 +86,7 @@ class SimulatedMicroscope:
         self.species = get_species(species)
         self.limits = limits if limits is not None else self.species.limits
         self.rng = np.random.default_rng(seed)
+        self.trace_rng = trace_generator(seed)
         self.constants = constants
         self.trace_params = trace
         self.hazards = bool(hazards)
@@ -69,6 +99,7 @@ class SimulatedMicroscope:
             orientation_rad=float(self.rng.uniform(0, math.pi / 3)),
             offset_nm=tuple(self.rng.uniform(-0.5, 0.5, size=2)),
         )
+        self._reciprocal = _reciprocal_nm(self.lattice)
         if drift_nm_per_h is None:
             drift_nm_per_h = float(self.rng.uniform(0.1, 1.0))
         ang = self.rng.uniform(0, 2 * math.pi)
@@ -93,8 +124,9 @@ class SimulatedMicroscope:
 
     # -- sim-only controls ------------------------------------------------------------------------------
     def seed(self, seed: int | None) -> None:
-        """Re-seed the microscope's random generator (the env does this on ``reset(seed=...)``)."""
+        """Re-seed the microscope's random generators (the env does this on ``reset(seed=...)``)."""
         self.rng = np.random.default_rng(seed)
+        self.trace_rng = trace_generator(seed)
 
     def restart(self, seed: int | None) -> None:
         """Back to the state after construction (same sample, lattice, drift, first tip and adatoms), re-seeded.
@@ -104,6 +136,7 @@ class SimulatedMicroscope:
         """
         self._check_open()
         self.rng = np.random.default_rng(seed)
+        self.trace_rng = trace_generator(seed)
         self.tip, positions = self._initial
         self._positions = positions.copy()
         self.time_s = 0.0
@@ -177,8 +210,10 @@ class SimulatedMicroscope:
         s = np.asarray(start_nm, dtype=float)
         e = np.asarray(end_nm, dtype=float)
         before = self.true_adatom_positions_nm()
+        s_surf = self._to_surface(s)
+        positions_before = self._positions.copy()
         out = simulate_manipulation(
-            self._positions, self._to_surface(s), self._to_surface(e), float(bias_mV), float(conductance_uA_per_V),
+            self._positions, s_surf, self._to_surface(e), float(bias_mV), float(conductance_uA_per_V),
             self.tip, self.species, self.lattice, self.rng, self.constants,
         )
         travel = float(np.linalg.norm(e - s))
@@ -186,8 +221,17 @@ class SimulatedMicroscope:
         tip_change_at = None
         if self.hazards and (out.tip_change or out.tip_crash):
             tip_change_at = float(self.rng.uniform(0, 1))
-        current = synth_current_trace(n, out.hop_fractions, bias_mV, conductance_uA_per_V, self.rng,
-                                      tip_change_at=tip_change_at, params=self.trace_params)
+        advance_like_idealised(self.rng, n, out.n_hops, tip_change_at is not None)
+        geom = TraceGeometry(
+            start_nm=s_surf, end_nm=out.path_end_nm, adatoms_nm=positions_before, captured=out.moved_index,
+            hop_sites_nm=out.hop_sites_nm, hop_fractions=out.hop_fractions,
+            reciprocal_nm=self._reciprocal, lattice_offset_nm=np.asarray(self.lattice.offset_nm, dtype=float),
+        )
+        current = physical_current_trace(
+            n, geom, bias_mV, conductance_uA_per_V, self.tip.trace, self.trace_rng,
+            sample_rate_Hz=self.trace_params.samples_per_nm * self.tip_speed_nm_per_s,
+            tip_change_at=tip_change_at, step_range=self.trace_params.step_range,
+        )
         frac = np.linspace(0.0, 1.0, n)
         duration = travel / self.tip_speed_nm_per_s
         if self.hazards:

@@ -86,6 +86,10 @@ class ManipulationOutcome:
     """Index of the captured adatom, or None."""
     hop_fractions: np.ndarray
     """Fraction (0–1) of the tip path at which each hop happened (for the current trace)."""
+    hop_sites_nm: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    """Site the captured adatom reached at each hop, (n_hops, 2) nm (for the current trace)."""
+    path_end_nm: np.ndarray | None = None
+    """Where the tip really stopped (the commanded end scaled by the piezo), nm (for the current trace)."""
     n_hops: int = 0
     chain_broken: bool = False
     dimer_with: int | None = None
@@ -187,7 +191,8 @@ def simulate_manipulation(
     tx, ty = (float(end_nm[0]) - sx) / k, (float(end_nm[1]) - sy) / k
     ex, ey = sx + tx, sy + ty
     length = math.hypot(tx, ty)
-    out = ManipulationOutcome(positions_nm=pos.copy(), moved_index=None, hop_fractions=np.zeros(0))
+    out = ManipulationOutcome(positions_nm=pos.copy(), moved_index=None, hop_fractions=np.zeros(0),
+                              path_end_nm=np.array([ex, ey]))
     g = float(conductance_uA_per_V)
     current_A = abs(bias_mV) * 1e-3 * g * 1e-6
 
@@ -227,6 +232,7 @@ def simulate_manipulation(
     cx, cy, kind = geo.snap(float(pos[captured, 0]), float(pos[captured, 1]))
     a_dimer = lattice.a_nm - 1e-6
     fracs: list[float] = []
+    sites: list[tuple[float, float]] = []
     max_hops = int(4 * length / 0.125) + 10
     lag = tip.lag_nm
 
@@ -256,6 +262,7 @@ def simulate_manipulation(
         cx, cy = cands[best]
         kind = HCP if kind == FCC else FCC
         fracs.append(frac_of(cx, cy))
+        sites.append((cx, cy))
         j = blocked(cx, cy)
         if j is not None:
             out.dimer_with = j
@@ -278,6 +285,7 @@ def simulate_manipulation(
                 if math.hypot(nx - cx, ny - cy) > 1e-6:
                     cx, cy, kind = float(nx), float(ny), int(geo.site_kinds[near][pick])
                     fracs.append(1.0)
+                    sites.append((cx, cy))
                     j = blocked(cx, cy)
                     if j is not None:
                         out.dimer_with = j
@@ -294,4 +302,5 @@ def simulate_manipulation(
     out.positions_nm = pos
     out.n_hops = len(fracs)
     out.hop_fractions = np.asarray(fracs, dtype=float)
+    out.hop_sites_nm = np.asarray(sites, dtype=float).reshape(-1, 2)
     return out

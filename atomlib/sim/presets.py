@@ -20,6 +20,7 @@ import numpy as np
 
 from atomlib.instrument import SPECIES, Species
 from atomlib.sim.scan import ImagingParams
+from atomlib.sim.trace import DEFAULT_TIP_TRACE, TipTraceParams
 
 __all__ = [
     "SPECIES_PRESETS",
@@ -29,6 +30,7 @@ __all__ = [
     "get_species",
     "get_tip",
     "random_tip",
+    "random_tip_trace",
 ]
 
 
@@ -66,6 +68,8 @@ class TipCondition:
     """Chance per hop of a jump to a side site (easy direction; 3× along the hard one)."""
     imaging: ImagingParams = field(default_factory=ImagingParams)
     """How this tip images adatoms."""
+    trace: TipTraceParams = DEFAULT_TIP_TRACE
+    """How this tip shows up in the current trace of a drag (docs/TRACES.md)."""
 
     def __post_init__(self) -> None:
         o = "TipCondition"
@@ -77,6 +81,8 @@ class TipCondition:
         _positive(o, "landing_sigma_nm", self.landing_sigma_nm)
         _in_range(o, "w_hcp", self.w_hcp, 0.0, 10.0)
         _in_range(o, "side_jump", self.side_jump, 0.0, 0.3)
+        if not isinstance(self.trace, TipTraceParams):
+            raise TypeError(f"{o}.trace must be a TipTraceParams, got {type(self.trace).__name__}")
 
 
 TIP_PRESETS: dict[str, TipCondition] = {
@@ -87,14 +93,23 @@ TIP_PRESETS: dict[str, TipCondition] = {
     "tip1": TipCondition(
         name="tip1", g50_uA_per_V=3.2, lag_nm=0.08, piezo_scale=1.02, a_dir=0.5,
         imaging=ImagingParams(fwhm_nm=0.8, bump_height_nm=0.10, noise_nm=0.002),
+        trace=TipTraceParams(contrast=0.36, width_nm=0.12, white_rel=0.075, pink_rel=0.035, bandwidth_Hz=600.0,
+                             instability_per_nm=1.2, slide_conductance_uA_per_V=7.0, hop_back_prob=0.3,
+                             feedback_time_s=0.05),
     ),
     "tip2": TipCondition(
         name="tip2", g50_uA_per_V=1.0, lag_nm=0.07, piezo_scale=1.01, a_dir=0.3,
         imaging=ImagingParams(fwhm_nm=0.7, bump_height_nm=0.11, noise_nm=0.0015),
+        trace=TipTraceParams(contrast=0.42, width_nm=0.10, white_rel=0.075, pink_rel=0.03, bandwidth_Hz=800.0,
+                             instability_per_nm=0.8, slide_conductance_uA_per_V=8.0, hop_back_prob=0.25,
+                             feedback_time_s=0.08),
     ),
     "tip3": TipCondition(
         name="tip3", g50_uA_per_V=4.35, lag_nm=0.10, piezo_scale=1.03, a_dir=0.3,
         imaging=ImagingParams(fwhm_nm=1.0, bump_height_nm=0.08, noise_nm=0.003),
+        trace=TipTraceParams(contrast=0.3, width_nm=0.16, white_rel=0.08, pink_rel=0.045, bandwidth_Hz=500.0,
+                             instability_per_nm=1.4, slide_conductance_uA_per_V=6.5, hop_back_prob=0.35,
+                             feedback_time_s=0.03),
     ),
 }
 
@@ -113,9 +128,11 @@ def random_tip(rng: np.random.Generator, name: str = "random") -> TipCondition:
     """Draw a tip condition from the prior of SIMULATOR.md.
 
     G₅₀ log-uniform in 0.7–8 µA/V, lag 0.05–0.11 nm, piezo scale 1.00–1.04, A_dir 0–0.8, imaging FWHM
-    0.65–1.1 nm, height 0.07–0.12 nm, noise 1–3 pm.
+    0.65–1.1 nm, height 0.07–0.12 nm, noise 1–3 pm; and its current-trace parameters
+    (:func:`random_tip_trace`), drawn from a generator seeded by those values, so the draws from ``rng`` — and
+    every tip drawn before trace parameters existed — are what they were.
     """
-    return TipCondition(
+    tip = TipCondition(
         name=name,
         g50_uA_per_V=float(math.exp(rng.uniform(math.log(0.7), math.log(8.0)))),
         lag_nm=float(rng.uniform(0.05, 0.11)),
@@ -130,6 +147,33 @@ def random_tip(rng: np.random.Generator, name: str = "random") -> TipCondition:
             fwhm_nm=float(rng.uniform(0.65, 1.1)),
             noise_nm=float(rng.uniform(0.001, 0.003)),
         ),
+    )
+    drawn = np.array([tip.g50_uA_per_V, tip.lag_nm, tip.piezo_scale, tip.a_dir, tip.dir_axis_offset_rad,
+                      tip.landing_sigma_nm, tip.w_hcp, tip.side_jump, tip.imaging.bump_height_nm,
+                      tip.imaging.fwhm_nm, tip.imaging.noise_nm])
+    trace_rng = np.random.default_rng(np.frombuffer(drawn.tobytes(), dtype=np.uint32))
+    return replace(tip, trace=random_tip_trace(trace_rng))
+
+
+def random_tip_trace(rng: np.random.Generator) -> TipTraceParams:
+    """Draw a tip's current-trace parameters from the prior of docs/TRACES.md.
+
+    Contrast log-uniform 0.2–0.6, profile σ 0.09–0.18 nm, white noise 4–10 %, 1/f noise 1–5 %, preamplifier
+    bandwidth 400–1000 Hz, 0.3–1.5 instabilities per nm of up to 20–50 %, sliding from 6–9 µA/V,
+    hop-and-back chance 10–40 %, corrugation 0.5–2 %, feedback time constant 20–100 ms.
+    """
+    return TipTraceParams(
+        contrast=float(math.exp(rng.uniform(math.log(0.2), math.log(0.6)))),
+        width_nm=float(rng.uniform(0.09, 0.18)),
+        white_rel=float(rng.uniform(0.04, 0.1)),
+        pink_rel=float(rng.uniform(0.01, 0.05)),
+        bandwidth_Hz=float(rng.uniform(400.0, 1000.0)),
+        instability_per_nm=float(rng.uniform(0.3, 1.5)),
+        instability_rel=(0.05, float(rng.uniform(0.2, 0.5))),
+        slide_conductance_uA_per_V=float(rng.uniform(6.0, 9.0)),
+        hop_back_prob=float(rng.uniform(0.1, 0.4)),
+        corrugation_rel=float(rng.uniform(0.005, 0.02)),
+        feedback_time_s=float(rng.uniform(0.02, 0.1)),
     )
 
 

@@ -1,16 +1,32 @@
-"""Tunnelling-current traces recorded during a simulated lateral manipulation (SIMULATOR.md).
+"""Tunnelling-current traces recorded during a simulated lateral manipulation (SIMULATOR.md, docs/TRACES.md).
 
-Baseline I₀ = G·V with white noise and a slow wander; each hop adds a spike (+20…80 % of I₀, rising over a
-few samples after a small sag, decaying over 5–10 samples); a tip change adds a permanent step.
+:func:`physical_current_trace` is what the simulated microscope records: the tip's path over the lattice and
+over the adatoms (the current rises wherever the tip passes over one, moved or not), the pulling-mode sawtooth
+with a jump at each hop, sliding at high conductance, tip instabilities, 1/f and amplifier noise through the
+preamplifier's bandwidth, each tip with its own :class:`TipTraceParams`.
+
+:func:`synth_current_trace` is an idealised trace kept for unit tests of the trace readers: I₀ = G·V with white
+noise and a slow wander, one clean spike per hop (+20…80 % of I₀), a permanent step after a tip change.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.signal import lfilter
 
-__all__ = ["TraceParams", "samples_for_travel", "synth_current_trace"]
+__all__ = [
+    "DEFAULT_TIP_TRACE",
+    "TipTraceParams",
+    "TraceGeometry",
+    "TraceParams",
+    "advance_like_idealised",
+    "physical_current_trace",
+    "samples_for_travel",
+    "synth_current_trace",
+]
 
 
 @dataclass(frozen=True)
@@ -55,7 +71,7 @@ def synth_current_trace(
     tip_change_at: float | None = None,
     params: TraceParams = DEFAULT_TRACE,
 ) -> np.ndarray:
-    """Current (A) at ``n_samples`` points along the path; hops at the given path fractions (0–1)."""
+    """Idealised current (A) at ``n_samples`` points along the path; a clean spike at each hop's path fraction."""
     n = int(n_samples)
     i0 = abs(bias_mV) * 1e-3 * conductance_uA_per_V * 1e-6
     noise = rng.uniform(*params.noise_rel)
@@ -87,3 +103,226 @@ def synth_current_trace(
         j = int(np.clip(tip_change_at, 0, 1) * (n - 1))
         rel[j:] *= rng.uniform(*params.step_range)
     return (i0 * rel).astype(np.float64)
+
+
+# -- the physical trace model (docs/TRACES.md) ---------------------------------------------------------------
+@dataclass(frozen=True)
+class TipTraceParams:
+    """How one tip apex shows up in the current trace (docs/TRACES.md gives the physics and the sources).
+
+    Every tip condition carries its own (``TipCondition.trace``): ``tip1``–``tip3`` fixed values, each draw
+    of the prior its own.
+    """
+
+    contrast: float = 0.36
+    """Relative current rise with an adatom straight under the tip during the drag (feedback on, so only part
+    of the exp(2κ·0.1 nm) ≈ 9× of constant height survives), dimensionless."""
+    width_nm: float = 0.12
+    """Gaussian σ of the tip–adatom current profile at manipulation height, nm."""
+    corrugation_rel: float = 0.01
+    """Amplitude of the Ag(111) lattice corrugation sampled along the path, relative to I₀."""
+    white_rel: float = 0.075
+    """rms of the amplifier's white noise (before the preamplifier's low-pass), relative to I₀."""
+    pink_rel: float = 0.035
+    """rms of the 1/f noise of the junction, relative to I₀."""
+    bandwidth_Hz: float = 600.0
+    """−3 dB bandwidth of the current preamplifier (one pole)."""
+    instability_per_nm: float = 1.2
+    """Mean number of tip instabilities (the apex switching and mostly back, no adatom movement) per nm."""
+    instability_rel: tuple[float, float] = (0.05, 0.4)
+    """Range of an instability's current step, relative to I₀."""
+    slide_conductance_uA_per_V: float = 7.0
+    """At and above this conductance the tip is so close that the adatom slides under it (sliding mode: a
+    flat top with small teeth) instead of being pulled behind it (sawtooth), µA/V."""
+    slide_shrink: float = 0.05
+    """Sliding mode: the tip–adatom distance the current sees is shrunk by this factor."""
+    hop_back_prob: float = 0.3
+    """Chance that an adatom the tip passes over without taking it hops to the next site and back (the trace
+    shows a hop; the scans before and after show no movement)."""
+    feedback_time_s: float = 0.05
+    """Time constant of the z feedback during the drag: it pulls the current back to the setpoint, so slow
+    changes (the pass over an adatom, the slow part of the sawtooth) are partly compensated and a sudden hop
+    shows as a spike that decays over this time, s (the loop gain scales with the tip's apparent barrier)."""
+
+    def __post_init__(self) -> None:
+        o = "TipTraceParams"
+        for name in ("contrast", "width_nm", "bandwidth_Hz", "slide_conductance_uA_per_V", "slide_shrink",
+                     "feedback_time_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{o}.{name} must be a finite number > 0, got {v!r}")
+        for name in ("corrugation_rel", "white_rel", "pink_rel", "instability_per_nm", "hop_back_prob"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{o}.{name} must be a finite number >= 0, got {v!r}")
+        lo, hi = self.instability_rel
+        if not (0 <= lo <= hi and math.isfinite(hi)):
+            raise ValueError(f"{o}.instability_rel must be (low, high) with 0 <= low <= high, got {self.instability_rel!r}")
+        if self.hop_back_prob > 1 or self.slide_shrink > 1:
+            raise ValueError(f"{o}.hop_back_prob and slide_shrink must be <= 1, got {self.hop_back_prob!r}, "
+                             f"{self.slide_shrink!r}")
+
+
+DEFAULT_TIP_TRACE = TipTraceParams()
+
+
+@dataclass(frozen=True)
+class TraceGeometry:
+    """What the physics knows about one drag, for the current trace (surface frame, nm)."""
+
+    start_nm: np.ndarray
+    """Where the tip really starts, (2,)."""
+    end_nm: np.ndarray
+    """Where the tip really stops (the commanded end scaled by the piezo), (2,)."""
+    adatoms_nm: np.ndarray
+    """Every adatom before the drag, (m, 2)."""
+    captured: int | None = None
+    """Index of the adatom the tip took along, or None."""
+    hop_sites_nm: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    """Site the captured adatom reached at each hop, (h, 2)."""
+    hop_fractions: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """Fraction (0–1) of the path at which each hop happened, (h,)."""
+    reciprocal_nm: np.ndarray | None = None
+    """The three shortest reciprocal-lattice vectors of the surface (rows, rad/nm), for the corrugation."""
+    lattice_offset_nm: np.ndarray = field(default_factory=lambda: np.zeros(2))
+    """A lattice site (the corrugation's phase)."""
+
+
+# A 3-pole/3-zero filter whose response falls as 1/√f (−3 dB per octave) over three decades of frequency
+# (P. Kellet's economy pink-noise filter, a standard in audio synthesis); white noise through it is 1/f noise.
+_PINK_B = np.array([0.049922035, -0.095993537, 0.050612699, -0.004408786])
+_PINK_A = np.array([1.0, -2.494956002, 2.017265875, -0.522189400])
+_PINK_RMS = float(np.sqrt(np.sum(lfilter(_PINK_B, _PINK_A, np.r_[1.0, np.zeros(20_000)]) ** 2)))
+
+
+def _pink(n: int, rng: np.random.Generator) -> np.ndarray:
+    """Unit-rms (stationary) 1/f noise of ``n`` samples."""
+    return lfilter(_PINK_B, _PINK_A, rng.standard_normal(n)) * (1.0 / _PINK_RMS)
+
+
+def physical_current_trace(
+    n_samples: int,
+    geom: TraceGeometry,
+    bias_mV: float,
+    conductance_uA_per_V: float,
+    tip: TipTraceParams,
+    rng: np.random.Generator,
+    *,
+    sample_rate_Hz: float = 1000.0,
+    tip_change_at: float | None = None,
+    step_range: tuple[float, float] = DEFAULT_TRACE.step_range,
+) -> np.ndarray:
+    """Current (A) at ``n_samples`` points along the tip path of one drag (docs/TRACES.md).
+
+    I(τ) = I₀·(1 + FB[Σ_adatoms contrast·exp(−r²/2σ²) + corrugation + instability spikes] + 1/f + white noise),
+    low-passed by the preamplifier, times a permanent step after a tip change; FB is the z feedback's
+    high-pass (it compensates slow changes over ``feedback_time_s``).
+    r is the distance from the tip to each adatom at that sample: an adatom the tip passes over but does not
+    take gives one bump (the main confounder); the one it pulls stays behind until it hops to the next site, so
+    the current falls and jumps back at each hop — the pulling-mode sawtooth with the hop length as period; at
+    high conductance it slides under the tip instead (a flat top with small teeth). A pure function of its
+    arguments; all randomness from ``rng``.
+    """
+    n = int(n_samples)
+    if n < 2:
+        raise ValueError(f"n_samples must be >= 2, got {n_samples!r}")
+    if not (math.isfinite(sample_rate_Hz) and sample_rate_Hz > 0):
+        raise ValueError(f"sample_rate_Hz must be > 0, got {sample_rate_Hz!r}")
+    i0 = abs(bias_mV) * 1e-3 * conductance_uA_per_V * 1e-6
+    sx, sy = float(geom.start_nm[0]), float(geom.start_nm[1])
+    dx, dy = float(geom.end_nm[0]) - sx, float(geom.end_nm[1]) - sy
+    travel_nm = math.hypot(dx, dy)
+    frac = np.arange(n) * (1.0 / (n - 1))
+    x = sx + frac * dx
+    y = sy + frac * dy
+    inv2s2 = 0.5 / tip.width_nm**2
+    rel = np.ones(n)
+    ads = np.asarray(geom.adatoms_nm, dtype=float).reshape(-1, 2)
+    ux, uy = (dx / travel_nm, dy / travel_nm) if travel_nm > 0 else (0.0, 0.0)
+    for j in range(len(ads)):
+        ax, ay = float(ads[j, 0]), float(ads[j, 1])
+        along = min(max((ax - sx) * ux + (ay - sy) * uy, 0.0), travel_nm)
+        if j != geom.captured and math.hypot(ax - sx - along * ux, ay - sy - along * uy) > 5 * tip.width_nm:
+            continue  # the tip never comes near it
+        if j == geom.captured and len(geom.hop_fractions):
+            # the captured adatom sits on each site from its hop's sample on (np.repeat over the segments)
+            hop_idx = np.round(np.clip(np.asarray(geom.hop_fractions, float), 0, 1) * (n - 1)).astype(int)
+            hop_idx = np.maximum.accumulate(hop_idx)  # a side jump can land a hop a little behind the last
+            sites = np.vstack([ads[j][None], np.asarray(geom.hop_sites_nm, dtype=float).reshape(-1, 2)])
+            bounds = np.concatenate([[0], hop_idx, [n]])
+            counts = np.diff(bounds)
+            r2 = np.square(x - np.repeat(sites[:, 0], counts))
+            r2 += np.square(y - np.repeat(sites[:, 1], counts))
+            if conductance_uA_per_V >= tip.slide_conductance_uA_per_V:
+                r2[hop_idx[0]:hop_idx[-1] + 1] *= tip.slide_shrink**2
+        else:
+            r2 = np.square(x - ax)
+            r2 += np.square(y - ay)
+            if rng.random() < tip.hop_back_prob:
+                # it hops to the next site along the path while the tip is just ahead, and back a little later
+                k0 = min(round((along + 0.08) / max(travel_nm, 1e-9) * (n - 1)), n - 1)
+                k1 = min(n, k0 + int(rng.integers(20, 120)))
+                hx, hy = ax + 0.1667 * ux, ay + 0.1667 * uy
+                r2[k0:k1] = (x[k0:k1] - hx) ** 2 + (y[k0:k1] - hy) ** 2
+        r2 *= -inv2s2
+        np.exp(r2, out=r2)
+        r2 *= tip.contrast
+        rel += r2
+    # Slow parts on a grid of every 8th sample, interpolated: the lattice corrugation along the path (periods
+    # ≥ 0.25 nm, 250 samples) and the 1/f noise (above ~60 Hz the white noise dominates it), which the
+    # feedback does not remove (it is noise of the junction current itself).
+    nc = max(16, n // 8 + 1)
+    fc = np.arange(nc) * (1.0 / (nc - 1))
+    slow = tip.pink_rel * _pink(nc, rng) if tip.pink_rel > 0 else np.zeros(nc)
+    if geom.reciprocal_nm is not None and tip.corrugation_rel > 0:
+        g = np.asarray(geom.reciprocal_nm, dtype=float)
+        ox, oy = float(geom.lattice_offset_nm[0]), float(geom.lattice_offset_nm[1])
+        ph0 = g[:, 0] * (sx - ox) + g[:, 1] * (sy - oy)
+        dph = g[:, 0] * dx + g[:, 1] * dy
+        rel += np.interp(frac, fc, (tip.corrugation_rel / 3.0) * np.cos(ph0[:, None] + dph[:, None] * fc[None]).sum(axis=0))
+    # Tip instabilities: the apex switches to another configuration and (mostly) back — a step in the current
+    # of random sign and duration that the feedback then answers exactly as it answers a hop.
+    n_flips = int(rng.poisson(tip.instability_per_nm * travel_nm))
+    if n_flips:
+        at = rng.integers(0, n, size=n_flips)
+        h = rng.uniform(*tip.instability_rel, size=n_flips) * np.where(rng.random(n_flips) < 0.7, 1.0, -1.0)
+        stop = np.minimum(n, at + rng.geometric(1.0 / 400.0, size=n_flips))
+        step = np.zeros(n + 1)
+        np.add.at(step, at, h)
+        np.add.at(step, stop, -h)
+        rel += np.cumsum(step[:n])
+    # the z feedback: the signal minus its low-passed self (a high-pass), settled at the start of the drag
+    beta = 1.0 - math.exp(-1.0 / (tip.feedback_time_s * sample_rate_Hz))
+    sig = rel - 1.0
+    rel = 1.0 + sig - lfilter([beta], [1.0, beta - 1.0], sig, zi=[(1.0 - beta) * sig[0]])[0]
+    rel += np.interp(frac, fc, slow)
+    if tip.white_rel > 0:
+        w = rng.standard_normal(n)
+        w *= tip.white_rel
+        rel += w
+    # the preamplifier's one-pole low-pass, y[k] = y[k−1] + α(x[k] − y[k−1]), started at the first sample
+    alpha = 1.0 - math.exp(-2 * math.pi * tip.bandwidth_Hz / sample_rate_Hz)
+    if alpha < 1.0:
+        rel = lfilter([alpha], [1.0, alpha - 1.0], rel, zi=[(1.0 - alpha) * rel[0]])[0]
+    if tip_change_at is not None:
+        j = int(np.clip(tip_change_at, 0, 1) * (n - 1))
+        rel[j:] *= rng.uniform(*step_range)
+    rel *= i0
+    return rel
+
+
+def advance_like_idealised(rng: np.random.Generator, n_samples: int, n_hops: int, tip_change: bool) -> None:
+    """Draw from ``rng`` exactly what :func:`synth_current_trace` draws, and discard it.
+
+    The microscope once drew its trace from the physics generator; it draws it from a generator of its own
+    now, and calls this so that the physics generator's stream — and so every adatom motion, scan and
+    calibrated baseline number for a given seed — stays as it was.
+    """
+    # consecutive draws of one kind consume the stream as one longer draw does
+    rng.random()
+    rng.integers(1, 4, size=3)
+    rng.random(3)
+    rng.standard_normal(3 + int(n_samples))
+    k = 2 * int(n_hops) + bool(tip_change)
+    if k:
+        rng.random(k)
