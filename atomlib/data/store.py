@@ -176,10 +176,10 @@ class EpisodeLog:
         rows = [dict(r) for r in rows]
         arrays: dict[str, np.ndarray] = {}
         for r, tr in zip(rows, traces):
-            if tr is None:
+            a = None if tr is None else np.asarray(tr, dtype=np.float32).reshape(-1)
+            if a is None or a.size == 0:  # no trace (e.g. a drag the driver skipped): nothing stored
                 r["trace_samples"] = 0
                 continue
-            a = np.asarray(tr, dtype=np.float32).reshape(-1)
             arrays[f"s{int(r['step'])}"] = a
             r["trace_samples"] = len(a)
         table = validate_rows(rows)
@@ -274,8 +274,15 @@ def read_trace_file(path: str | os.PathLike) -> dict[int, np.ndarray]:
         with np.load(io.BytesIO(data), allow_pickle=False) as z:
             for k in z.files:
                 a = z[k]
-                if a.ndim != 1 or a.dtype.kind != "f" or not np.all(np.isfinite(a)):
-                    raise ValueError(f"trace {k} must be a finite 1-D float array, got shape {a.shape} dtype {a.dtype}")
+                if a.ndim != 1 or a.dtype.kind != "f":
+                    raise ValueError(f"trace {k} must be a 1-D float array, got shape {a.shape} dtype {a.dtype}")
+                if a.size == 0:
+                    raise ValueError(f"trace {k} (step {int(k[1:])}) has zero length (a step without a trace "
+                                     "is left out of the file, not stored empty)")
+                bad = ~np.isfinite(a)
+                if bad.any():
+                    raise ValueError(f"trace {k} (step {int(k[1:])}) has {int(bad.sum())} non-finite samples "
+                                     f"(NaN or inf), first at sample {int(np.argmax(bad))}")
                 out[int(k[1:])] = a
         return out
     except (ValueError, OSError, zipfile.BadZipFile, EOFError, KeyError) as exc:

@@ -47,6 +47,22 @@ def save_trace_dataset(ds, path: str | os.PathLike) -> Path:
     return p
 
 
+def _check_records(traces, labels, optional) -> None:
+    """ValueError naming the first bad record of a labelled-trace file: one label (and distance, tip, hop count)
+    per trace, no empty trace, no NaN or inf sample."""
+    n = len(traces)
+    for name, v in (("labels", labels), *optional.items()):
+        if v is not None and len(v) != n:
+            raise ValueError(f"{name} has {len(v)} entries for {n} traces (one per trace needed)")
+    for i, tr in enumerate(traces):
+        if len(tr) == 0:
+            raise ValueError(f"record {i} has a zero-length trace")
+        bad = ~np.isfinite(tr)
+        if bad.any():
+            raise ValueError(f"record {i} has {int(bad.sum())} non-finite samples (NaN or inf), "
+                             f"first at sample {int(np.argmax(bad))}")
+
+
 def load_trace_dataset(path: str | os.PathLike):
     """Read a file written by :func:`save_trace_dataset`; ``ValueError`` naming the file when it is not one."""
 
@@ -64,6 +80,7 @@ def load_trace_dataset(path: str | os.PathLike):
             opt = {k: (z[k] if k in z.files else None) for k in ("distances_nm", "tips", "n_hops")}
             meta = json.loads(bytes(z["meta"]).decode())
             labels = z["labels"]
+            _check_records(traces, labels, opt)
     except FileNotFoundError:
         raise FileNotFoundError(f"no labelled traces at {p} (run the ingest stage first)") from None
     except UnsafeFileError:
