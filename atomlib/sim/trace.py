@@ -127,7 +127,7 @@ class TipTraceParams:
     """rms of the 1/f noise of the junction, relative to I₀."""
     bandwidth_Hz: float = 600.0
     """−3 dB bandwidth of the current preamplifier (one pole)."""
-    instability_per_nm: float = 1.2
+    instability_per_nm: float = 1.0
     """Mean number of tip instabilities (the apex switching and mostly back, no adatom movement) per nm."""
     instability_rel: tuple[float, float] = (0.05, 0.4)
     """Range of an instability's current step, relative to I₀."""
@@ -188,16 +188,32 @@ class TraceGeometry:
     """A lattice site (the corrugation's phase)."""
 
 
-# A 3-pole/3-zero filter whose response falls as 1/√f (−3 dB per octave) over three decades of frequency
-# (P. Kellet's economy pink-noise filter, a standard in audio synthesis); white noise through it is 1/f noise.
-_PINK_B = np.array([0.049922035, -0.095993537, 0.050612699, -0.004408786])
-_PINK_A = np.array([1.0, -2.494956002, 2.017265875, -0.522189400])
-_PINK_RMS = float(np.sqrt(np.sum(lfilter(_PINK_B, _PINK_A, np.r_[1.0, np.zeros(20_000)]) ** 2)))
-
-
 def _pink(n: int, rng: np.random.Generator) -> np.ndarray:
-    """Unit-rms (stationary) 1/f noise of ``n`` samples."""
-    return lfilter(_PINK_B, _PINK_A, rng.standard_normal(n)) * (1.0 / _PINK_RMS)
+    """Unit-rms 1/f noise of ``n`` samples: a white Gaussian spectrum shaped by 1/√f."""
+    m = n // 2 + 1
+    k = np.arange(1, m)
+    spec = np.zeros(m, dtype=np.complex128)
+    spec[1:] = rng.standard_normal(2 * (m - 1)).view(np.complex128) / np.sqrt(k)
+    # each bin k adds Re(X_k e^{iθ}) of variance 1/k, twice: var = (4/n²)·Σ 1/k
+    return np.fft.irfft(spec, n) * (n / (2.0 * math.sqrt(float(np.sum(1.0 / k)))))
+
+
+def _one_pole(x: np.ndarray, alpha: float) -> np.ndarray:
+    """The one-pole low-pass y[k] = y[k−1] + α(x[k] − y[k−1]), settled on x[0] before the start.
+
+    A short memory ((1 − α)^k < 1e-9 within 64 samples, the preamplifier's) is applied as its truncated impulse
+    response, a short convolution cheaper than the recursion and exact to ~1e-8; a long one (the feedback's) as
+    the recursion.
+    """
+    r = 1.0 - alpha
+    if r <= 0.0:
+        return x
+    taps = math.ceil(math.log(1e-9) / math.log(r))
+    if taps <= 64:
+        h = alpha * r ** np.arange(taps)
+        h[-1] /= alpha  # the tail's weight: Σ h = 1, so a constant passes unchanged
+        return np.convolve(np.concatenate([np.full(taps - 1, x[0]), x]), h, mode="valid")
+    return lfilter([alpha], [1.0, -r], x, zi=[r * x[0]])[0]
 
 
 def physical_current_trace(
@@ -275,11 +291,12 @@ def physical_current_trace(
     fc = np.arange(nc) * (1.0 / (nc - 1))
     slow = tip.pink_rel * _pink(nc, rng) if tip.pink_rel > 0 else np.zeros(nc)
     if geom.reciprocal_nm is not None and tip.corrugation_rel > 0:
+        # what the feedback leaves of the corrugation (it follows the slow topography)
         g = np.asarray(geom.reciprocal_nm, dtype=float)
         ox, oy = float(geom.lattice_offset_nm[0]), float(geom.lattice_offset_nm[1])
         ph0 = g[:, 0] * (sx - ox) + g[:, 1] * (sy - oy)
         dph = g[:, 0] * dx + g[:, 1] * dy
-        rel += np.interp(frac, fc, (tip.corrugation_rel / 3.0) * np.cos(ph0[:, None] + dph[:, None] * fc[None]).sum(axis=0))
+        slow += (tip.corrugation_rel / 3.0) * np.cos(ph0[:, None] + dph[:, None] * fc[None]).sum(axis=0)
     # Tip instabilities: the apex switches to another configuration and (mostly) back — a step in the current
     # of random sign and duration that the feedback then answers exactly as it answers a hop.
     n_flips = int(rng.poisson(tip.instability_per_nm * travel_nm))
@@ -288,22 +305,20 @@ def physical_current_trace(
         h = rng.uniform(*tip.instability_rel, size=n_flips) * np.where(rng.random(n_flips) < 0.7, 1.0, -1.0)
         stop = np.minimum(n, at + rng.geometric(1.0 / 400.0, size=n_flips))
         step = np.zeros(n + 1)
-        np.add.at(step, at, h)
-        np.add.at(step, stop, -h)
+        for a_k, s_k, h_k in zip(at.tolist(), stop.tolist(), h.tolist()):
+            step[a_k] += h_k
+            step[s_k] -= h_k
         rel += np.cumsum(step[:n])
     # the z feedback: the signal minus its low-passed self (a high-pass), settled at the start of the drag
     beta = 1.0 - math.exp(-1.0 / (tip.feedback_time_s * sample_rate_Hz))
     sig = rel - 1.0
-    rel = 1.0 + sig - lfilter([beta], [1.0, beta - 1.0], sig, zi=[(1.0 - beta) * sig[0]])[0]
+    rel -= _one_pole(sig, beta)
     rel += np.interp(frac, fc, slow)
     if tip.white_rel > 0:
         w = rng.standard_normal(n)
         w *= tip.white_rel
         rel += w
-    # the preamplifier's one-pole low-pass, y[k] = y[k−1] + α(x[k] − y[k−1]), started at the first sample
-    alpha = 1.0 - math.exp(-2 * math.pi * tip.bandwidth_Hz / sample_rate_Hz)
-    if alpha < 1.0:
-        rel = lfilter([alpha], [1.0, alpha - 1.0], rel, zi=[(1.0 - alpha) * rel[0]])[0]
+    rel = _one_pole(rel, 1.0 - math.exp(-2 * math.pi * tip.bandwidth_Hz / sample_rate_Hz))
     if tip_change_at is not None:
         j = int(np.clip(tip_change_at, 0, 1) * (n - 1))
         rel[j:] *= rng.uniform(*step_range)
