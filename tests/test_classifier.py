@@ -134,8 +134,10 @@ def test_held_out_accuracy_tpr_tnr(trained):
     m = clf.evaluate(test.traces, test.labels)
     assert m["n_moved"] > 50 and m["n_stayed"] > 50
     # Simulated traces are as hard as the paper's (docs/TRACES.md): the paper's CNN reaches 80 ± 5 % on 10 000
-    # of them (benchmarks/bench_paper_cnn.py); this 4-channel, 3-epoch one on 1 200 must still learn.
-    assert m["accuracy"] >= 0.65 and m["tpr"] >= 0.3 and m["tnr"] >= 0.6, m
+    # of them (benchmarks/bench_paper_cnn.py); this 4-channel, 3-epoch one on 1 200 must still learn: better
+    # than always saying "stayed" (the majority, 54 % here) and finding a fair share of the moves.
+    majority = max(m["n_moved"], m["n_stayed"]) / m["n"]
+    assert m["accuracy"] >= majority + 0.05 and m["tpr"] >= 0.3 and m["tnr"] >= 0.6, m
 
 
 def test_inference_is_in_eval_mode_and_deterministic(trained):

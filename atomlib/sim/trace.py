@@ -11,6 +11,7 @@ noise and a slow wander, one clean spike per hop (+20…80 % of I₀), a permane
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass, field
 
@@ -188,32 +189,73 @@ class TraceGeometry:
     """A lattice site (the corrugation's phase)."""
 
 
+_CACHE: dict[tuple, tuple] = {}
+
+
+def _cached(key: tuple, make):
+    """A small cache of per-length / per-filter constants (cleared when it grows past 512 entries)."""
+    v = _CACHE.get(key)
+    if v is None:
+        if len(_CACHE) > 512:
+            _CACHE.clear()
+        v = _CACHE[key] = make()
+    return v
+
+
 def _pink(n: int, rng: np.random.Generator) -> np.ndarray:
     """Unit-rms 1/f noise of ``n`` samples: a white Gaussian spectrum shaped by 1/√f."""
     m = n // 2 + 1
-    k = np.arange(1, m)
+
+    def make():
+        k = np.arange(1, m)
+        # each bin k adds Re(X_k e^{iθ}) of variance 1/k, twice: var = (4/n²)·Σ 1/k
+        return 1.0 / np.sqrt(k), n / (2.0 * math.sqrt(float(np.sum(1.0 / k))))
+
+    weight, scale = _cached(("pink", n), make)
     spec = np.zeros(m, dtype=np.complex128)
-    spec[1:] = rng.standard_normal(2 * (m - 1)).view(np.complex128) / np.sqrt(k)
-    # each bin k adds Re(X_k e^{iθ}) of variance 1/k, twice: var = (4/n²)·Σ 1/k
-    return np.fft.irfft(spec, n) * (n / (2.0 * math.sqrt(float(np.sum(1.0 / k)))))
+    spec[1:] = rng.standard_normal(2 * (m - 1)).view(np.complex128) * weight
+    return np.fft.irfft(spec, n) * scale
 
 
 def _one_pole(x: np.ndarray, alpha: float) -> np.ndarray:
     """The one-pole low-pass y[k] = y[k−1] + α(x[k] − y[k−1]), settled on x[0] before the start.
 
     A short memory ((1 − α)^k < 1e-9 within 64 samples, the preamplifier's) is applied as its truncated impulse
-    response, a short convolution cheaper than the recursion and exact to ~1e-8; a long one (the feedback's) as
-    the recursion.
+    response, a short convolution exact to ~1e-8; a long one (the feedback's) in blocks,
+    y = r^k·(y₀ + Σ α x_j r^−j), each block short enough that r^−j stays below 1e6 (exact to ~1e-9). Both are far
+    cheaper than a general IIR filter call.
     """
     r = 1.0 - alpha
     if r <= 0.0:
         return x
     taps = math.ceil(math.log(1e-9) / math.log(r))
     if taps <= 64:
-        h = alpha * r ** np.arange(taps)
-        h[-1] /= alpha  # the tail's weight: Σ h = 1, so a constant passes unchanged
-        return np.convolve(np.concatenate([np.full(taps - 1, x[0]), x]), h, mode="valid")
-    return lfilter([alpha], [1.0, -r], x, zi=[r * x[0]])[0]
+        def fir():
+            h = alpha * r ** np.arange(taps)
+            h[-1] /= alpha  # the tail's weight: Σ h = 1, so a constant passes unchanged
+            return h
+        h = _cached(("fir", alpha), fir)
+        return np.convolve(np.concatenate((np.full(taps - 1, x[0]), x)), h, mode="valid")
+    n = len(x)
+    block = max(1, min(n, int(math.log(1e6) / -math.log(r))))
+
+    def powers():
+        j = np.arange(1, block + 1, dtype=float)
+        return alpha * r**-j, r**j
+
+    up, down = _cached(("iir", alpha, block), powers)
+    if n <= block:
+        return (np.cumsum(x * up[:n]) + x[0]) * down[:n]
+    out = np.empty(n)
+    y = float(x[0])
+    for s0 in range(0, n, block):
+        m = min(block, n - s0)
+        seg = np.cumsum(x[s0:s0 + m] * up[:m])
+        seg += y
+        seg *= down[:m]
+        out[s0:s0 + m] = seg
+        y = float(seg[-1])
+    return out
 
 
 def physical_current_trace(
@@ -249,37 +291,43 @@ def physical_current_trace(
     dx, dy = float(geom.end_nm[0]) - sx, float(geom.end_nm[1]) - sy
     travel_nm = math.hypot(dx, dy)
     frac = np.arange(n) * (1.0 / (n - 1))
-    x = sx + frac * dx
-    y = sy + frac * dy
     inv2s2 = 0.5 / tip.width_nm**2
     rel = np.ones(n)
-    ads = np.asarray(geom.adatoms_nm, dtype=float).reshape(-1, 2)
-    ux, uy = (dx / travel_nm, dy / travel_nm) if travel_nm > 0 else (0.0, 0.0)
-    for j in range(len(ads)):
-        ax, ay = float(ads[j, 0]), float(ads[j, 1])
-        along = min(max((ax - sx) * ux + (ay - sy) * uy, 0.0), travel_nm)
-        if j != geom.captured and math.hypot(ax - sx - along * ux, ay - sy - along * uy) > 5 * tip.width_nm:
+    ads = np.asarray(geom.adatoms_nm, dtype=float).reshape(-1, 2).tolist()
+    ux, uy = (dx / travel_nm, dy / travel_nm) if travel_nm > 0 else (1.0, 0.0)
+    along_nm = None  # the tip's distance along the path at each sample (made when an adatom is near)
+    for j, (ax, ay) in enumerate(ads):
+        # the adatom in path coordinates: along the path from the start, and across it
+        par, perp = (ax - sx) * ux + (ay - sy) * uy, -(ax - sx) * uy + (ay - sy) * ux
+        nearest = min(max(par, 0.0), travel_nm)
+        if j != geom.captured and math.hypot(par - nearest, perp) > 5 * tip.width_nm:
             continue  # the tip never comes near it
+        if along_nm is None:
+            along_nm = frac * travel_nm
         if j == geom.captured and len(geom.hop_fractions):
             # the captured adatom sits on each site from its hop's sample on (np.repeat over the segments)
-            hop_idx = np.round(np.clip(np.asarray(geom.hop_fractions, float), 0, 1) * (n - 1)).astype(int)
-            hop_idx = np.maximum.accumulate(hop_idx)  # a side jump can land a hop a little behind the last
-            sites = np.vstack([ads[j][None], np.asarray(geom.hop_sites_nm, dtype=float).reshape(-1, 2)])
-            bounds = np.concatenate([[0], hop_idx, [n]])
-            counts = np.diff(bounds)
-            r2 = np.square(x - np.repeat(sites[:, 0], counts))
-            r2 += np.square(y - np.repeat(sites[:, 1], counts))
+            hop_idx, last = [], 0
+            for f in np.asarray(geom.hop_fractions, dtype=float).tolist():
+                last = max(last, round(min(max(f, 0.0), 1.0) * (n - 1)))  # a side jump can land a hop behind
+                hop_idx.append(last)
+            counts = [b - a for a, b in itertools.pairwise([0, *hop_idx, n])]
+            pars, perps2 = [par], [perp * perp]
+            for hx, hy in np.asarray(geom.hop_sites_nm, dtype=float).reshape(-1, 2).tolist():
+                pars.append((hx - sx) * ux + (hy - sy) * uy)
+                q = -(hx - sx) * uy + (hy - sy) * ux
+                perps2.append(q * q)
+            r2 = np.square(along_nm - np.repeat(pars, counts))
+            r2 += np.repeat(perps2, counts)
             if conductance_uA_per_V >= tip.slide_conductance_uA_per_V:
                 r2[hop_idx[0]:hop_idx[-1] + 1] *= tip.slide_shrink**2
         else:
-            r2 = np.square(x - ax)
-            r2 += np.square(y - ay)
+            r2 = np.square(along_nm - par)
+            r2 += perp * perp
             if rng.random() < tip.hop_back_prob:
                 # it hops to the next site along the path while the tip is just ahead, and back a little later
-                k0 = min(round((along + 0.08) / max(travel_nm, 1e-9) * (n - 1)), n - 1)
+                k0 = min(round((nearest + 0.08) / max(travel_nm, 1e-9) * (n - 1)), n - 1)
                 k1 = min(n, k0 + int(rng.integers(20, 120)))
-                hx, hy = ax + 0.1667 * ux, ay + 0.1667 * uy
-                r2[k0:k1] = (x[k0:k1] - hx) ** 2 + (y[k0:k1] - hy) ** 2
+                r2[k0:k1] = np.square(along_nm[k0:k1] - (par + 0.1667)) + perp * perp
         r2 *= -inv2s2
         np.exp(r2, out=r2)
         r2 *= tip.contrast
@@ -292,11 +340,9 @@ def physical_current_trace(
     slow = tip.pink_rel * _pink(nc, rng) if tip.pink_rel > 0 else np.zeros(nc)
     if geom.reciprocal_nm is not None and tip.corrugation_rel > 0:
         # what the feedback leaves of the corrugation (it follows the slow topography)
-        g = np.asarray(geom.reciprocal_nm, dtype=float)
         ox, oy = float(geom.lattice_offset_nm[0]), float(geom.lattice_offset_nm[1])
-        ph0 = g[:, 0] * (sx - ox) + g[:, 1] * (sy - oy)
-        dph = g[:, 0] * dx + g[:, 1] * dy
-        slow += (tip.corrugation_rel / 3.0) * np.cos(ph0[:, None] + dph[:, None] * fc[None]).sum(axis=0)
+        for gx, gy in np.asarray(geom.reciprocal_nm, dtype=float).tolist():
+            slow += (tip.corrugation_rel / 3.0) * np.cos(gx * (sx - ox) + gy * (sy - oy) + (gx * dx + gy * dy) * fc)
     # Tip instabilities: the apex switches to another configuration and (mostly) back — a step in the current
     # of random sign and duration that the feedback then answers exactly as it answers a hop.
     n_flips = int(rng.poisson(tip.instability_per_nm * travel_nm))
