@@ -21,6 +21,29 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 
+def bench_trace(n_traces: int, tip: str) -> dict:
+    """The current trace alone: the physical model (what the microscope records) and the idealised one, per
+    1.2 nm drag with a captured adatom and six hops."""
+    from atomlib.sim.presets import get_tip
+    from atomlib.sim.trace import TraceGeometry, physical_current_trace, synth_current_trace
+
+    fr = np.array([0.2, 0.3, 0.45, 0.6, 0.75, 1.0])
+    geom = TraceGeometry(start_nm=np.zeros(2), end_nm=np.array([1.2, 0.0]), adatoms_nm=np.zeros((1, 2)), captured=0,
+                         hop_sites_nm=np.array([[0.167 * (i + 1), 0.0] for i in range(6)]), hop_fractions=fr,
+                         reciprocal_nm=np.array([[25.1, 0.0], [12.6, 21.8], [12.6, -21.8]]))
+    params = get_tip(tip).trace
+    rng = np.random.default_rng(0)
+    t0 = time.perf_counter()
+    for _ in range(n_traces):
+        physical_current_trace(1200, geom, 10.0, 6.0, params, rng)
+    phys = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(n_traces):
+        synth_current_trace(1200, fr, 10.0, 6.0, rng)
+    ideal = time.perf_counter() - t0
+    return {"physical_traces_per_s": round(n_traces / phys, 1), "idealised_traces_per_s": round(n_traces / ideal, 1)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--steps", type=int, default=2000)
@@ -72,12 +95,15 @@ def main() -> None:
         m.lateral_manipulation(a, a + 1.2 * u, 10.0, 6.0)
     micro_s = time.perf_counter() - t0
 
+    traces = bench_trace(max(args.manipulations // 4, 1), args.tip)
+
     print(json.dumps({
         "env_steps_per_s": round(steps / env_s, 1),
         "env_steps": steps,
         "env_resets": resets,
         "physics_manipulations_per_s": round(args.manipulations / phys_s, 1),
         "microscope_manipulations_per_s_with_trace": round(n3 / micro_s, 1),
+        "trace_1200_samples": traces,
         "cores": 1,
         "python": platform.python_version(),
         "machine": platform.machine(),
