@@ -76,8 +76,8 @@ def _npz(path, traces, labels):
 
 
 @pytest.mark.parametrize("case, expect", [
-    ("nan", r"record 2: current trace has 1 non-finite"),
-    ("empty", r"record 1: current trace has 0 samples"),
+    ("nan", r"record 2 has 1 non-finite samples"),
+    ("empty", r"record 1 has a zero-length trace"),
     ("labels", r"labels has 3 entries for 4 traces"),
     ("one", r"holds 1 record"),
 ])

@@ -437,9 +437,10 @@ class SimulatedMicroscopeBatch:
         self.n_manipulations = np.zeros(self.n, dtype=int)
 
     def tip(self, i: int) -> TipCondition:
-        """Sample ``i``'s current tip condition (pulling parameters; the imaging of its first tip)."""
+        """Sample ``i``'s current tip condition: its pulling parameters, with the imaging and current-trace
+        parameters of its first tip (the fast vector mode renders neither)."""
         first = self._initial[0][i]
-        return TipCondition(name=self.tip_names[i], imaging=first.imaging,
+        return TipCondition(name=self.tip_names[i], imaging=first.imaging, trace=first.trace,
                             **{f.name: float(getattr(self.tips, f.name)[i]) for f in fields(TipBatch)})
 
     def drift_offset_nm(self, idx: np.ndarray | None = None) -> np.ndarray:
