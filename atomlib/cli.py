@@ -142,22 +142,27 @@ def cmd_evaluate(args: argparse.Namespace) -> dict[str, Any]:
     return res
 
 
-SCAN_POLICIES = ("always", "paper", "classifier")
+SCAN_POLICIES = ("always", "paper", "classifier", "context")
 """``evaluate --scan-policy``: scan after every manipulation; the paper's rule (CNN, empirical formula, random
-scans, episode end); the CNN alone (no formula, no random scans; the episode end is still scanned)."""
+scans, episode end); the CNN alone (no formula, no random scans; the episode end is still scanned); the context
+classifier with the landing predictor (:class:`~atomlib.scan_policy.ContextScanPolicy`: scans when unsure or
+when a detected move's landing is uncertain)."""
 
 
 def _check_scan_policy_args(args: argparse.Namespace) -> None:
     """Usage errors of ``--scan-policy`` / ``--classifier``, before anything runs."""
     if args.classifier is not None:
         if args.scan_policy == "always":
-            raise ValueError(f"--classifier {args.classifier!r} is only used with --scan-policy paper or classifier "
+            raise ValueError(f"--classifier {args.classifier!r} is only used with --scan-policy paper, classifier or context "
                              "(--scan-policy always scans after every manipulation)")
         from pathlib import Path
 
         if not Path(args.classifier).is_file():
             raise ValueError(f"--classifier {args.classifier!r}: no such file (a classifier saved by "
                              "`python -m atomlib classifier-train`)")
+    elif args.scan_policy == "context":
+        raise ValueError("--scan-policy context needs --classifier FILE (a context classifier saved by "
+                         "`python -m atomlib classifier-train --model context`)")
     elif args.scan_policy == "classifier":
         raise ValueError("--scan-policy classifier needs --classifier FILE (a classifier saved by "
                          "`python -m atomlib classifier-train`); --scan-policy paper pretrains one when none is given")
@@ -168,6 +173,16 @@ def _scan_policy(args: argparse.Namespace) -> tuple[Any, dict[str, Any] | None]:
     _check_scan_policy_args(args)
     if args.scan_policy == "always":
         return None, None
+    if args.scan_policy == "context":
+        from atomlib.classifier_context import ContextClassifier
+        from atomlib.landing import LandingPredictor
+        from atomlib.scan_policy import ContextScanPolicy
+
+        try:
+            ctx = ContextClassifier.load(args.classifier)
+        except (ValueError, OSError) as exc:
+            raise ValueError(f"--classifier {args.classifier!r}: {exc}") from None
+        return ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed), {"loaded": args.classifier}
     from atomlib.classifier import MovementClassifier, load_or_pretrain
     from atomlib.scan_policy import ScanPolicy
 
@@ -263,10 +278,12 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--dry-run", action="store_true", help="hardware backends: log every command, send none")
     ev.add_argument("--scan-policy", default="always", choices=SCAN_POLICIES,
                     help="when to scan after a manipulation: always (default); paper (the paper's rule: CNN, "
-                         "empirical formula, 20%% random scans); classifier (the CNN alone)")
+                         "empirical formula, 20%% random scans); classifier (the CNN alone); context (the context "
+                         "classifier and the landing predictor; needs --classifier)")
     ev.add_argument("--classifier", default=None, metavar="FILE",
                     help="the CNN of --scan-policy paper/classifier (from classifier-train); paper without it "
-                         "pretrains one on --classifier-traces simulated traces")
+                         "pretrains one on --classifier-traces simulated traces; the context classifier of "
+                         "--scan-policy context (from classifier-train --model context)")
     ev.add_argument("--classifier-traces", type=_positive_int, default=10_000,
                     help="simulated traces the CNN is pretrained on when --classifier is not given")
     ev.set_defaults(func=cmd_evaluate)
@@ -311,7 +328,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     ct = sub.add_parser("classifier-train", help="train the paper's current-trace CNN on labelled traces (a traces.npz "
                         "as ingest writes it); prints held-out accuracy, TPR and TNR as JSON")
-    ct.add_argument("--traces", required=True, metavar="NPZ", help="labelled traces, e.g. data/ingest/traces.npz")
+    ct.add_argument("--model", default="paper", choices=("paper", "context"),
+                    help="paper: the paper's CNN on --traces; context: the context classifier (trace read against "
+                         "the tip path and the adatom position) on --n-traces simulated manipulations")
+    ct.add_argument("--traces", default=None, metavar="NPZ", help="labelled traces, e.g. data/ingest/traces.npz "
+                    "(--model paper)")
+    ct.add_argument("--n-traces", type=_positive_int, default=6000,
+                    help="simulated manipulations of --model context (a traces.npz holds no tip paths)")
+    ct.add_argument("--tips", default="tip1,tip2,tip3", help="comma-separated tip presets of --model context")
+    ct.add_argument("--prior-tips", type=_bounded_int(0, 1000, "a tip count"), default=0,
+                    help="tips drawn from the simulator's prior added to --tips (--model context)")
     ct.add_argument("--out", required=True, metavar="FILE", help="classifier file to write (atomically)")
     ct.add_argument("--seed", type=_seed, default=0, help="seed of the weights, the shuffling and the held-out split")
     ct.add_argument("--epochs", type=_positive_int, default=None, help="passes over the training traces "
@@ -404,6 +430,46 @@ def _read_labelled_traces(path: str):
     return ds
 
 
+def _held_out_count(fraction: float, n: int, what: str, min_train: int) -> int:
+    """Entries ``--test-fraction`` holds out of ``n``; ValueError unless ≥ 1 is held out and ``min_train`` remain."""
+    n_test = round(fraction * n)
+    if not 1 <= n_test <= n - min_train:
+        raise ValueError(f"--test-fraction {fraction} of {n} {what} holds out {n_test}; at least one must be held out "
+                         f"and {'one' if min_train == 1 else min_train} trained on")
+    return n_test
+
+
+def _train_context(args: argparse.Namespace, t0: float) -> dict[str, Any]:
+    """``classifier-train --model context``: simulated manipulations, a seeded held-out split, the file."""
+    import numpy as np
+
+    from atomlib.classifier_context import ContextClassifier, ContextConfig
+    from atomlib.context_data import prior_tips, simulate_context_traces
+
+    if args.traces is not None:
+        raise ValueError(f"--traces {args.traces!r}: --model context trains on simulated manipulations (a traces.npz "
+                         "holds no tip paths or adatom positions); leave --traces out")
+    tips: list[Any] = [t.strip() for t in args.tips.split(",") if t.strip()]
+    bad = [t for t in tips if t not in TIP_PRESETS]
+    if not tips or bad:
+        raise ValueError(f"--tips {args.tips!r}: each must be one of {sorted(TIP_PRESETS)}")
+    tips += prior_tips(range(args.prior_tips), args.seed)
+    n_test = _held_out_count(args.test_fraction, args.n_traces, "manipulations", 2)
+    config = ContextConfig() if args.epochs is None else ContextConfig(epochs=args.epochs)
+    if not args.quiet:
+        print(f"simulating {args.n_traces} manipulations, training the context classifier ({config.epochs} epochs)",
+              file=sys.stderr)
+    data = simulate_context_traces(args.n_traces, tips=tips, seed=args.seed)
+    order = np.random.default_rng(args.seed).permutation(len(data))
+    test, train = data.subset(np.sort(order[:n_test])), data.subset(np.sort(order[n_test:]))
+    clf = ContextClassifier(config, seed=args.seed).fit(train)
+    clf.save(args.out)
+    return {**clf.evaluate(test), "model": "context", "n_traces": len(data), "n_train": len(train),
+            "n_test": len(test), "tips": [t if isinstance(t, str) else t.name for t in tips], "out": args.out,
+            "seed": args.seed, "epochs": config.epochs, "test_fraction": args.test_fraction,
+            "wall_s": round(time.perf_counter() - t0, 3)}
+
+
 def cmd_classifier_train(args: argparse.Namespace) -> dict[str, Any]:
     from pathlib import Path
 
@@ -412,11 +478,12 @@ def cmd_classifier_train(args: argparse.Namespace) -> dict[str, Any]:
     t0 = time.perf_counter()
     if Path(args.out).is_dir():
         raise ValueError(f"--out {args.out!r} is a folder; give the classifier file to write")
+    if args.model == "context":
+        return _train_context(args, t0)
+    if args.traces is None:
+        raise ValueError("--model paper needs --traces NPZ (labelled traces, e.g. data/ingest/traces.npz)")
     ds = _read_labelled_traces(args.traces)
-    n_test = round(args.test_fraction * len(ds))
-    if not 1 <= n_test < len(ds):
-        raise ValueError(f"--test-fraction {args.test_fraction} of {len(ds)} records holds out {n_test}; "
-                         "at least one must be held out and one trained on")
+    n_test = _held_out_count(args.test_fraction, len(ds), "records", 1)
     config = ClassifierConfig() if args.epochs is None else ClassifierConfig(epochs=args.epochs)
     if not args.quiet:
         print(f"training the movement classifier on {len(ds) - n_test} of {len(ds)} traces ({config.epochs} epochs)",

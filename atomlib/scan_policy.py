@@ -27,7 +27,7 @@ import numpy as np
 from atomlib.landing import HopTrace, detect_hops
 from atomlib.traces import MOVED_THRESHOLD_NM, EmpiricalFormula, TraceError, validate_trace
 
-__all__ = ["ScanDecision", "ScanPolicy", "ScanPolicyBase", "ScanPolicyProtocol"]
+__all__ = ["ContextScanPolicy", "ScanDecision", "ScanPolicy", "ScanPolicyBase", "ScanPolicyProtocol"]
 
 _PAPER_FORMULA = EmpiricalFormula()  # c = 4; frozen, so one shared default instance is safe
 
@@ -240,11 +240,7 @@ class ScanPolicy(ScanPolicyBase):
             moved = True  # a hop spike is a move even where CNN and formula missed it
             if start_nm is not None and end_nm is not None and getattr(self.predictor, "ready", True):
                 pred = self.predictor.predict(hops, start_nm, end_nm, target_nm, threshold_nm)
-        p_succ = None if pred is None else pred.p_success
-        success = p_succ is not None and p_succ >= self.confidence
-        # a prediction that does not end the episode must also be sure of the site the next move starts from
-        confident = success or (p_succ is not None and p_succ <= 1.0 - self.confidence
-                                and (pred.p_site or 0.0) >= self.min_site_prob)
+        p_succ, success, confident = self._confidence(pred)
         if episode_end and not (success and not self.confirm_success):
             reason = "episode_end"
         elif invalid:
@@ -252,12 +248,8 @@ class ScanPolicy(ScanPolicyBase):
         elif self.predictor is not None and moved:
             if random_scan:
                 reason = "random"  # first: the verification scans must not depend on the prediction
-            elif not confident:
-                reason = "uncertain"
-            elif success:
-                reason = "confirm" if self.confirm_success else "predicted_success"
             else:
-                reason = "predicted"
+                reason = self._landing_reason(confident, success)
         elif cnn:
             reason = "cnn"
         elif form:
@@ -268,6 +260,29 @@ class ScanPolicy(ScanPolicyBase):
             reason = "lost_track"  # aimed at a predicted site and nothing moved: the prediction may be wrong
         else:
             reason = "none"
+        return self._conclude(reason, prob, cnn, form, random_scan, pred, p_succ, hops)
+
+    def _confidence(self, pred: Any) -> tuple[float | None, bool, bool]:
+        """(P(success), a confident success, confident either way) of a landing prediction (None: no prediction).
+
+        A prediction that does not end the episode must also be sure of the site the next move starts from."""
+        p_succ = None if pred is None else pred.p_success
+        success = p_succ is not None and p_succ >= self.confidence
+        confident = success or (p_succ is not None and p_succ <= 1.0 - self.confidence
+                                and (pred.p_site or 0.0) >= self.min_site_prob)
+        return p_succ, success, confident
+
+    def _landing_reason(self, confident: bool, success: bool) -> str:
+        """The decision after a detected move with a landing predictor: scan unless the landing is confident."""
+        if not confident:
+            return "uncertain"
+        if success:
+            return "confirm" if self.confirm_success else "predicted_success"
+        return "predicted"
+
+    def _conclude(self, reason: str, prob: float | None, moved: bool | None, form: bool | None, random_scan: bool,
+                  pred: Any, p_succ: float | None, hops: HopTrace | None) -> ScanDecision:
+        """Count the decision, track whether the env's position is now a prediction, and build it."""
         scan = reason not in ("none", "predicted", "predicted_success")
         self.counts["decisions"] += 1
         if scan:
@@ -280,7 +295,7 @@ class ScanPolicy(ScanPolicyBase):
             self._on_prediction = False
         elif use:
             self._on_prediction = True
-        return ScanDecision(scan, reason, prob, cnn, form, random_scan,
+        return ScanDecision(scan, reason, prob, moved, form, random_scan,
                             predicted_nm=pred.position_nm.copy() if use else None, p_success=p_succ,
                             predicted_success=bool(use and reason == "predicted_success"), hops=hops)
 
@@ -323,3 +338,97 @@ class ScanPolicy(ScanPolicyBase):
     def __repr__(self) -> str:
         return (f"ScanPolicy(classifier={self.classifier!r}, formula={self.formula!r}, "
                 f"random_scan_prob={self.random_scan_prob}, learn={self.learn})")
+
+
+class ContextScanPolicy(ScanPolicy):
+    """Scan when the context classifier says moved and the landing is uncertain, or when it is unsure.
+
+    The classifier (:class:`~atomlib.classifier_context.ContextClassifier`, or anything with
+    ``predict_uncertainty(trace, start_nm, end_nm, adatom_nm) -> (P(moved), spread)``) reads the trace against
+    the commanded tip path and the adatom position the env works from, which this policy tracks: the last
+    scanned position (:meth:`observe_position`) or the site it predicted itself. After each manipulation:
+
+    * P(moved) ≥ ``moved_threshold`` and spread ≤ ``max_spread``: moved. Without a ``predictor`` a scan
+      (reason ``cnn``); with one, as :class:`ScanPolicy`'s predictor rule: no scan when the predicted landing
+      is confident (``predicted``/``predicted_success``), else a scan (``uncertain``).
+    * P(moved) ≤ ``stayed_threshold`` and spread ≤ ``max_spread``: stayed, no scan (``none``), unless the
+      position is a prediction (``lost_track``, as in :class:`ScanPolicy`).
+    * anything else (between the thresholds, members disagreeing, no known position or tip path): a scan
+      (``uncertain``): when unsure, look.
+
+    The episode-end scan, unreadable traces and the random verification scans (``random_scan_prob``, default
+    0: the uncertain scans and episode ends already teach the predictor) work as in :class:`ScanPolicy`.
+    Other keyword arguments (``predictor``, ``confidence``, ``confirm_success``, ``min_site_prob``, ``seed``,
+    ``reuse_end_scan``) are :class:`ScanPolicy`'s.
+    """
+
+    def __init__(self, classifier: Any, *, moved_threshold: float = 0.5, stayed_threshold: float = 0.1,
+                 max_spread: float = 0.2, random_scan_prob: float = 0.0, **kwargs: Any) -> None:
+        if not callable(getattr(classifier, "predict_uncertainty", None)):
+            raise TypeError("classifier needs a predict_uncertainty(trace, start_nm, end_nm, adatom_nm) method "
+                            f"(a ContextClassifier), got {type(classifier).__name__}")
+        if not 0.0 < stayed_threshold <= moved_threshold < 1.0:
+            raise ValueError(f"need 0 < stayed_threshold <= moved_threshold < 1, got {stayed_threshold!r}, "
+                             f"{moved_threshold!r}")
+        if not (isinstance(max_spread, (int, float)) and 0.0 < max_spread <= 0.5):
+            raise ValueError(f"max_spread must be in (0, 0.5] (a spread of probabilities), got {max_spread!r}")
+        for bad in ("formula", "learn", "cnn_threshold"):
+            if bad in kwargs:
+                raise TypeError(f"ContextScanPolicy takes no {bad!r} (the context classifier decides alone)")
+        super().__init__(None, formula=None, random_scan_prob=random_scan_prob, **kwargs)
+        self.context = classifier
+        self.moved_threshold = float(moved_threshold)
+        self.stayed_threshold = float(stayed_threshold)
+        self.max_spread = float(max_spread)
+        self.adatom_nm: np.ndarray | None = None
+        """Where the env takes the adatom to be (last scan or this policy's prediction), nm; None before any."""
+
+    def observe_position(self, position_nm: Any) -> None:
+        """A scanned adatom position: the next manipulation's reference (and the predictor's registry)."""
+        super().observe_position(position_nm)
+        self.adatom_nm = np.asarray(position_nm, dtype=float).reshape(2).copy()
+
+    def decide(self, current_A: Any, *, episode_end: bool = False, start_nm: Any = None, end_nm: Any = None,
+               target_nm: Any = None, threshold_nm: float | None = None) -> ScanDecision:
+        """Scan or not after a manipulation that recorded ``current_A`` along ``start_nm`` → ``end_nm``."""
+        random_scan = bool(self.rng.random() < self.random_scan_prob)
+        prob = spread = hops = None
+        invalid = False
+        known = self.adatom_nm is not None and start_nm is not None and end_nm is not None
+        try:
+            if known:
+                prob, spread = self.context.predict_uncertainty(np.asarray(current_A), start_nm, end_nm,
+                                                                self.adatom_nm)
+            if self.predictor is not None:
+                hops = detect_hops(current_A)
+        except (TraceError, ValueError):
+            invalid, prob, spread, hops = True, None, None, None
+        sure = spread is not None and spread <= self.max_spread
+        moved = bool(prob is not None and sure and prob >= self.moved_threshold)
+        stayed = bool(prob is not None and sure and prob <= self.stayed_threshold)
+        pred = None
+        if (moved and hops is not None and hops.indices.size and start_nm is not None
+                and getattr(self.predictor, "ready", True)):
+            pred = self.predictor.predict(hops, start_nm, end_nm, target_nm, threshold_nm)
+        p_succ, success, confident = self._confidence(pred)
+        if episode_end and not (success and not self.confirm_success):
+            reason = "episode_end"
+        elif invalid:
+            reason = "invalid_trace"
+        elif random_scan:
+            reason = "random"
+        elif moved:
+            reason = "cnn" if self.predictor is None else self._landing_reason(confident, success)
+        elif stayed:
+            reason = "lost_track" if self.predictor is not None and self._on_prediction else "none"
+        else:
+            reason = "uncertain"
+        decision = self._conclude(reason, prob, None if prob is None else prob >= self.moved_threshold, None,
+                                  random_scan, pred, p_succ, hops)
+        if decision.predicted_nm is not None:
+            self.adatom_nm = decision.predicted_nm.copy()  # the env now works from the predicted site
+        return decision
+
+    def __repr__(self) -> str:
+        return (f"ContextScanPolicy(classifier={self.context!r}, moved_threshold={self.moved_threshold}, "
+                f"stayed_threshold={self.stayed_threshold}, predictor={self.predictor!r})")

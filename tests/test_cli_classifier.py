@@ -157,7 +157,7 @@ def test_evaluate_scan_policy_usage_errors(tmp_path, classifier_file, capsys):
     assert main(base + ["--scan-policy", "paper", "--classifier", str(tmp_path / "no.pt")]) == 2
     assert "--classifier" in capsys.readouterr().err
     assert main(base + ["--classifier", str(classifier_file)]) == 2
-    assert "only used with --scan-policy paper or classifier" in capsys.readouterr().err
+    assert "only used with --scan-policy paper, classifier or context" in capsys.readouterr().err
     (tmp_path / "junk.pt").write_bytes(b"junk")
     assert main(base + ["--scan-policy", "classifier", "--classifier", str(tmp_path / "junk.pt")]) == 2
     err = capsys.readouterr().err

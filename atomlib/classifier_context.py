@@ -1,0 +1,346 @@
+"""Did the adatom move? A classifier that reads the current trace *together with what the agent knows*.
+
+The paper's CNN (:mod:`atomlib.classifier`) sees a standardised trace and nothing else. The main confounder
+of a real trace is the tip passing over an adatom that does not move: the current rises there as it does at a
+hop. Whoever commanded the manipulation knows where along the path that crossing is (the tip path is
+commanded, the adatom's position is the last scan's), so the trace can be read against it:
+
+* :func:`context_inputs` — per manipulation, ``CONTEXT_CHANNELS`` channels over ``bins`` equal stretches of
+  the tip path (the trace relative to its median; the high-pass residual's max and min, which keep a
+  one-sample jump; the tip's signed distance along the path past the adatom; its proximity to the adatom) and
+  ``N_GLOBALS`` numbers (setpoint current G·V, path length, where the path starts/ends/passes relative to the
+  adatom, the hop spikes :func:`~atomlib.landing.detect_hops` finds before and after the crossing, the
+  baseline step, the noise, the empirical formula's score).
+* :class:`ContextNet` — a small 1-D CNN over the channels (global max and mean pooling), an MLP over the
+  numbers, a joint head; one logit.
+* :class:`ContextClassifier` — an ensemble of ``members`` such nets (different seeds): P(moved) is their mean,
+  the spread of their probabilities its uncertainty (:meth:`~ContextClassifier.predict_uncertainty`), which
+  :class:`~atomlib.scan_policy.ContextScanPolicy` scans on. Inputs are normalised with the training
+  set's statistics (saved with the weights).
+
+Bias and conductance enter only as the setpoint current the trace itself shows (the env hands a scan policy
+the trace and the tip path, not the bias and conductance). Bad input raises
+:class:`~atomlib.traces.TraceError` naming the manipulation.
+"""
+
+from __future__ import annotations
+
+import io
+import math
+import os
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from scipy.ndimage import median_filter
+from scipy.special import expit
+from torch import nn
+
+from atomlib.classifier import classification_metrics
+from atomlib.context_data import ContextDataset
+from atomlib.data.safeload import read_regular_file
+from atomlib.data.store import atomic_write
+from atomlib.landing import detect_hops
+from atomlib.traces import EmpiricalFormula, TraceError, validate_trace
+
+__all__ = ["CONTEXT_CHANNELS", "N_GLOBALS", "ContextClassifier", "ContextConfig", "ContextNet",
+           "balanced_metrics", "context_inputs"]
+
+CONTEXT_CHANNELS = 5
+N_GLOBALS = 16
+_FORMAT = "atomlib.classifier_context"
+_FORMAT_VERSION = 1
+_MAX_BYTES = 2**28
+_FORMULA = EmpiricalFormula()
+_PROXIMITY_NM = 0.2
+"""Width of the proximity channel (about an adatom's apparent radius in the current), nm."""
+
+
+def balanced_metrics(predicted: Any, labels: Any) -> dict[str, Any]:
+    """:func:`~atomlib.classifier.classification_metrics` plus ``balanced_accuracy`` = (TPR + TNR)/2 (None when
+    a class is absent)."""
+    m = classification_metrics(predicted, labels)
+    m["balanced_accuracy"] = None if m["tpr"] is None or m["tnr"] is None else (m["tpr"] + m["tnr"]) / 2
+    return m
+
+
+def context_inputs(current_A: Any, start_nm: Any, end_nm: Any, adatom_nm: Any, *, bins: int = 128
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """The classifier's input for one manipulation: ((CONTEXT_CHANNELS, bins), (N_GLOBALS,)) float32.
+
+    Parameters
+    ----------
+    current_A : the current trace, A (sign-flipped when negative).
+    start_nm, end_nm : the commanded tip path, nm.
+    adatom_nm : where the adatom was believed to be before the manipulation (the last scan), nm.
+    bins : stretches of the path the trace is pooled over.
+
+    Raises
+    ------
+    TraceError
+        The trace cannot be read; ValueError for a position that is not two finite numbers.
+    """
+    x = validate_trace(current_A)
+    if x.mean() < 0:
+        x = -x
+    s, e, a = (np.asarray(v, dtype=float).reshape(2) for v in (start_nm, end_nm, adatom_nm))
+    if not (np.all(np.isfinite(s)) and np.all(np.isfinite(e)) and np.all(np.isfinite(a))):
+        raise ValueError(f"tip path and adatom position must be finite, got {s}, {e}, {a}")
+    n = len(x)
+    i0 = float(np.median(x))
+    if not i0 > 0:
+        i0 = float(np.mean(np.abs(x)))
+    r = x / i0 - 1.0
+    w = int(min(101, n // 2 * 2 - 1))
+    base = median_filter(x, size=max(w, 3), mode="mirror")
+    base = np.where(base > 0, base, i0)
+    hp = x / base - 1.0
+    starts = (np.arange(bins) * n) // bins
+    counts = np.maximum(np.diff(np.append(starts, n)), 1)
+    mean = np.add.reduceat(r, starts) / counts
+    mx, mn = np.maximum.reduceat(hp, starts), np.minimum.reduceat(hp, starts)
+    v = e - s
+    length = float(np.linalg.norm(v))
+    u = v / length if length > 1e-9 else np.array([1.0, 0.0])
+    nrm = np.array([-u[1], u[0]])
+    fb = (np.arange(bins) + 0.5) / bins
+    along = (s - a) @ u + fb * length  # tip's distance past the adatom along the path, nm
+    perp = float((s - a) @ nrm)
+    dist = np.hypot(along, perp)
+    channels = np.stack([mean, mx, mn, np.clip(along, -2.5, 2.5), np.exp(-dist**2 / (2 * _PROXIMITY_NM**2))])
+    # the crossing: where along the path the tip is nearest the adatom
+    f_cross = float(np.clip(-((s - a) @ u) / length, 0.0, 1.0)) if length > 1e-9 else 0.0
+    d_min = float(np.linalg.norm(s + f_cross * v - a))
+    hops = detect_hops(x)
+    fr = hops.indices / max(n - 1, 1)
+    past = (fr - f_cross) * length  # nm past the crossing of each spike
+    after = int(np.sum(past > 0.15))
+    far = np.abs(along) > 0.3
+    g = np.array([
+        math.log10(i0 / 1e-9), length, float((s - a) @ u), abs(perp), float((e - a) @ u), d_min, f_cross,
+        math.log1p(hops.indices.size), math.log1p(after), float(hops.last_fraction or 0.0),
+        float(hops.indices.size > 0), float(mx.max()), float(mx[far].max()) if far.any() else 0.0,
+        hops.step_rel, math.log10(max(hops.noise_rel, 1e-6)), _FORMULA.score(x),
+    ])
+    return channels.astype(np.float32), g.astype(np.float32)
+
+
+@dataclass(frozen=True)
+class ContextConfig:
+    """Architecture and training of the context classifier."""
+
+    bins: int = 128
+    """Stretches of the tip path the trace is pooled over."""
+    channels: int = 16
+    """Feature maps of the convolutions."""
+    hidden: int = 32
+    """Width of the MLP layers."""
+    members: int = 3
+    """Nets in the ensemble (their spread is the uncertainty)."""
+    epochs: int = 15
+    learning_rate: float = 3e-3
+    weight_decay: float = 1e-4
+    batch_size: int = 128
+    threshold: float = 0.5
+    """P(moved) at or above which :meth:`ContextClassifier.predict` says moved."""
+
+    def __post_init__(self) -> None:
+        for name in ("bins", "channels", "hidden", "members", "epochs", "batch_size"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, np.integer)) and v >= (0 if name == "epochs" else 1)):
+                raise ValueError(f"ContextConfig.{name} must be a positive integer, got {v!r}")
+        if self.bins < 8:
+            raise ValueError(f"ContextConfig.bins must be >= 8, got {self.bins}")
+        for name in ("learning_rate", "weight_decay"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"ContextConfig.{name} must be >= 0, got {v!r}")
+        if not 0.0 < self.threshold < 1.0:
+            raise ValueError(f"ContextConfig.threshold must be in (0, 1), got {self.threshold!r}")
+
+
+class ContextNet(nn.Module):
+    """Channels (batch, CONTEXT_CHANNELS, bins) and numbers (batch, N_GLOBALS) → (batch,) logits of P(moved)."""
+
+    def __init__(self, c: ContextConfig) -> None:
+        super().__init__()
+        k = c.channels
+        self.conv = nn.Sequential(
+            nn.Conv1d(CONTEXT_CHANNELS, k, 5, padding=2), nn.ReLU(), nn.MaxPool1d(2),
+            nn.Conv1d(k, k, 5, padding=2), nn.ReLU(), nn.MaxPool1d(2),
+            nn.Conv1d(k, k, 5, padding=2), nn.ReLU(),
+        )
+        self.glob = nn.Sequential(nn.Linear(N_GLOBALS, c.hidden), nn.ReLU())
+        self.head = nn.Sequential(nn.Linear(2 * k + c.hidden, c.hidden), nn.ReLU(), nn.Linear(c.hidden, 1))
+
+    def forward(self, x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        h = self.conv(x)
+        z = torch.cat([h.amax(dim=2), h.mean(dim=2), self.glob(g)], dim=1)
+        return self.head(z).squeeze(1)
+
+
+class ContextClassifier:
+    """An ensemble of :class:`ContextNet` with its input normalisation, training and checkpoints.
+
+    Parameters
+    ----------
+    config : architecture and training (:class:`ContextConfig`).
+    seed : seed of the weights and the shuffling (the global torch and numpy generators are left alone).
+
+    Examples
+    --------
+    >>> clf = ContextClassifier().fit(simulate_context_traces(4000))                     # doctest: +SKIP
+    >>> p, spread = clf.predict_uncertainty(trace, start_nm, end_nm, adatom_nm)          # doctest: +SKIP
+    """
+
+    def __init__(self, config: ContextConfig | None = None, *, seed: int = 0) -> None:
+        self.config = config if config is not None else ContextConfig()
+        self.seed = int(seed)
+        self._rng = np.random.default_rng(seed)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(self._rng.integers(2**62)))
+            self.members = [ContextNet(self.config) for _ in range(self.config.members)]
+        for m in self.members:
+            m.eval()
+        self._norm = {"x_mean": np.zeros((CONTEXT_CHANNELS, 1), np.float32), "x_std": np.ones((CONTEXT_CHANNELS, 1), np.float32),
+                      "g_mean": np.zeros(N_GLOBALS, np.float32), "g_std": np.ones(N_GLOBALS, np.float32)}
+        self.n_trained = 0
+
+    # -- inputs -------------------------------------------------------------------------------------------
+    def prepare(self, traces: Any, start_nm: Any, end_nm: Any, adatom_nm: Any) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`context_inputs` of a batch (lists/arrays of equal length), stacked; errors name the entry."""
+        if isinstance(traces, np.ndarray) and traces.ndim == 1:
+            raise TraceError("prepare takes a batch of traces; use predict_proba for one manipulation")
+        s, e, a = (np.asarray(v, dtype=float).reshape(-1, 2) for v in (start_nm, end_nm, adatom_nm))
+        n = len(traces)
+        if not (len(s) == len(e) == len(a) == n):
+            raise ValueError(f"{n} traces need as many tip starts, ends and adatom positions, got {len(s)}, "
+                             f"{len(e)}, {len(a)}")
+        xs, gs = [], []
+        for i in range(n):
+            try:
+                x, g = context_inputs(traces[i], s[i], e[i], a[i], bins=self.config.bins)
+            except (TraceError, ValueError) as exc:
+                raise type(exc)(f"manipulation {i}: {exc}") from None
+            xs.append(x)
+            gs.append(g)
+        return np.stack(xs), np.stack(gs)
+
+    def _normalise(self, x: np.ndarray, g: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        nm = self._norm
+        return (torch.from_numpy(((x - nm["x_mean"]) / nm["x_std"]).astype(np.float32)),
+                torch.from_numpy(((g - nm["g_mean"]) / nm["g_std"]).astype(np.float32)))
+
+    # -- inference ----------------------------------------------------------------------------------------
+    def _member_probs(self, x: np.ndarray, g: np.ndarray) -> np.ndarray:
+        xt, gt = self._normalise(x, g)
+        with torch.inference_mode():
+            logits = np.stack([m(xt, gt).numpy() for m in self.members])
+        return expit(logits.astype(np.float64))  # (members, n)
+
+    def predict_uncertainty(self, traces: Any, start_nm: Any, end_nm: Any, adatom_nm: Any
+                            ) -> tuple[Any, Any]:
+        """(P(moved), spread): the ensemble's mean probability and the standard deviation of its members'.
+
+        One manipulation (a 1-D trace and three points) gives two floats; a batch gives two arrays.
+        """
+        single = isinstance(traces, np.ndarray) and traces.ndim == 1
+        if single:
+            traces, start_nm, end_nm, adatom_nm = [traces], [start_nm], [end_nm], [adatom_nm]
+        p = self._member_probs(*self.prepare(traces, start_nm, end_nm, adatom_nm))
+        mean, spread = p.mean(axis=0), p.std(axis=0)
+        return (float(mean[0]), float(spread[0])) if single else (mean, spread)
+
+    def predict_proba(self, traces: Any, start_nm: Any, end_nm: Any, adatom_nm: Any) -> Any:
+        """P(the adatom moved), one float or an array (see :meth:`predict_uncertainty`)."""
+        return self.predict_uncertainty(traces, start_nm, end_nm, adatom_nm)[0]
+
+    def predict_dataset(self, data: ContextDataset) -> np.ndarray:
+        """P(moved) of every manipulation of ``data``."""
+        return np.asarray(self.predict_proba(data.traces, data.start_nm, data.end_nm, data.adatom_nm))
+
+    def evaluate(self, data: ContextDataset) -> dict[str, Any]:
+        """:func:`balanced_metrics` of P ≥ threshold against the labels of ``data``."""
+        return balanced_metrics(self.predict_dataset(data) >= self.config.threshold, data.labels)
+
+    # -- training -----------------------------------------------------------------------------------------
+    def fit(self, data: ContextDataset, *, epochs: int | None = None) -> ContextClassifier:
+        """Train every member on ``data`` (class-balanced BCE, Adam); the normalisation comes from ``data``."""
+        if not isinstance(data, ContextDataset):
+            raise TypeError(f"fit takes a ContextDataset, got {type(data).__name__}")
+        if len(data) < 2:
+            raise ValueError(f"need at least 2 labelled manipulations to train on, got {len(data)}")
+        c = self.config
+        x, g = self.prepare(data.traces, data.start_nm, data.end_nm, data.adatom_nm)
+        self._norm = {"x_mean": x.mean(axis=(0, 2))[:, None], "x_std": x.std(axis=(0, 2))[:, None] + 1e-6,
+                      "g_mean": g.mean(axis=0), "g_std": g.std(axis=0) + 1e-6}
+        xt, gt = self._normalise(x, g)
+        y = torch.from_numpy(data.labels.astype(np.float32))
+        frac = float(data.labels.mean())
+        w_pos, w_neg = (min(0.5 / frac, 10.0), min(0.5 / (1 - frac), 10.0)) if 0 < frac < 1 else (1.0, 1.0)
+        weight = torch.where(y > 0.5, torch.tensor(w_pos), torch.tensor(w_neg))
+        n = len(data)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(self._rng.integers(2**62)))
+            for m in self.members:
+                opt = torch.optim.Adam(m.parameters(), lr=c.learning_rate, weight_decay=c.weight_decay)
+                m.train()
+                for _ in range(c.epochs if epochs is None else int(epochs)):
+                    order = torch.from_numpy(self._rng.permutation(n))
+                    for b in range(0, n, c.batch_size):
+                        idx = order[b:b + c.batch_size]
+                        loss = nn.functional.binary_cross_entropy_with_logits(m(xt[idx], gt[idx]), y[idx],
+                                                                              weight=weight[idx])
+                        opt.zero_grad(set_to_none=True)
+                        loss.backward()
+                        opt.step()
+                        self.n_trained += len(idx)
+                m.eval()
+        return self
+
+    # -- checkpoints --------------------------------------------------------------------------------------
+    def save(self, path: str | os.PathLike) -> Path:
+        """Config, member weights and normalisation to ``path`` (a torch file without pickled code, atomic)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        blob = {"format": _FORMAT, "version": _FORMAT_VERSION, "config": asdict(self.config), "seed": self.seed,
+                "members": [m.state_dict() for m in self.members], "n_trained": self.n_trained,
+                "norm": {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in self._norm.items()}}
+        atomic_write(path, lambda f: torch.save(blob, f), durable=False)
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> ContextClassifier:
+        """A classifier saved by :meth:`save`; ValueError naming the file when it is not one."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no context classifier file at {path}")
+        data = read_regular_file(path, _MAX_BYTES, "context classifier file")
+        try:
+            blob = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+        except Exception as exc:  # noqa: BLE001 - any failure to read means the same to the user
+            raise ValueError(f"{path} is not a readable context classifier file: {exc}") from None
+        if not isinstance(blob, dict) or blob.get("format") != _FORMAT:
+            kind = (" (it is the paper's CNN: use it with --scan-policy paper/classifier)"
+                    if isinstance(blob, dict) and blob.get("format") == "atomlib.classifier" else "")
+            raise ValueError(f"{path} is not an atomlib context classifier file (no format tag {_FORMAT!r}){kind}")
+        if blob.get("version") != _FORMAT_VERSION:
+            raise ValueError(f"{path} has context classifier version {blob.get('version')!r}; this atomlib reads "
+                             f"{_FORMAT_VERSION}")
+        known = {f.name for f in fields(ContextConfig)}
+        if set(blob["config"]) - known:
+            raise ValueError(f"{path}: unknown config fields {sorted(set(blob['config']) - known)}")
+        clf = cls(ContextConfig(**blob["config"]), seed=int(blob.get("seed", 0)))
+        try:
+            for m, sd in zip(clf.members, blob["members"], strict=True):
+                m.load_state_dict(sd)
+        except (RuntimeError, ValueError) as exc:
+            raise ValueError(f"{path}: weights do not fit the architecture: {exc}") from None
+        clf._norm = {k: v.numpy() for k, v in blob["norm"].items()}
+        clf.n_trained = int(blob.get("n_trained", 0))
+        return clf
+
+    def __repr__(self) -> str:
+        return f"ContextClassifier(members={self.config.members}, trained on {self.n_trained} manipulations)"

@@ -1,0 +1,241 @@
+"""The context classifier and its scan policy against the paper's, on tips never trained on; JSON on stdout.
+
+Part 1, ``classifiers``: the paper's CNN (:class:`~atomlib.classifier.MovementClassifier`, the Methods'
+architecture), ours (:class:`~atomlib.classifier_context.ContextClassifier`: the trace read against the tip path
+and the adatom position, an ensemble) and the empirical formula alone (c = 4). The CNN and ours train on the same
+simulated manipulations (:func:`~atomlib.context_data.simulate_context_traces`) of tip1–3 and ``--train-prior``
+tips drawn from the simulator's prior; all three are tested on manipulations of ``--test-prior`` other prior
+tips (never trained on), and on fresh tip1–3 manipulations. Reported: balanced accuracy (TPR + TNR)/2, TPR,
+TNR, overall and per tip, and ours − paper in points (the goal: ≥ 8).
+
+Part 2, ``scan_policies``: per tip (tip1–3 and ``--policy-prior`` of the held-out prior tips) and reference
+policy (the tuned fixed policy of that tip; an agent trained here on that tip for ``--agent-episodes``), the arms on the same per-episode
+seeds (a seeded reset restarts the simulator, so every arm sees the same targets and first manipulation):
+
+* ``always`` — a scan after every manipulation;
+* ``paper`` — :class:`~atomlib.scan_policy.ScanPolicy`: the CNN, the formula, 20 % random scans;
+* ``formula`` — the formula alone with 20 % random scans;
+* ``paper_predicted`` — ``paper`` with the landing predictor (:class:`~atomlib.landing.LandingPredictor`);
+* ``ours`` — :class:`~atomlib.scan_policy.ContextScanPolicy`: the context classifier, scans when unsure, the
+  landing predictor skips confident landings;
+* ``ours_no_predictor`` — the same without the predictor (a scan after every detected move).
+
+Success is the TRUE one (the simulator's adatom within a/√3 of the target at the episode's end, whatever the env
+believed). Per arm: ``scans_per_manipulation`` (post-manipulation scans / manipulations), ``true_success``,
+the paired difference to ``always`` in points with its standard error, and ``within_1_point``. The goal for
+``ours``: ≤ 0.5 scans per manipulation and within 1 point of ``always`` on every tip.
+
+The env runs in fast mode (true position + 10 pm noise instead of rendered scans and vision): what is measured
+is which manipulations get looked at, not vision. Timings under a shared CPU are indicative only.
+
+    python benchmarks/bench_scan_policy.py [--quick] [--n-train 6000] [--n-test 3000] [--episodes 600]
+        [--agent-episodes 300] [--classifier-out FILE]
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse
+import json
+import math
+import time
+
+import numpy as np
+
+PRIOR_SEED = 7
+"""Seed of the prior tips (``prior_tips(indices, PRIOR_SEED)``); training uses indices 0…, testing 100…."""
+TEST_PRIOR_START = 100
+THR_NM = 0.288 / math.sqrt(3)
+
+
+def _r(x, nd=4):
+    return None if x is None else round(float(x), nd)
+
+
+def _metrics_block(pred, data) -> dict:
+    from atomlib.classifier_context import balanced_metrics
+
+    pred = np.asarray(pred, dtype=bool)
+    out = {k: _r(v) if isinstance(v, float) else v for k, v in balanced_metrics(pred, data.labels).items()}
+    out["per_tip"] = {}
+    for t in np.unique(data.tips):
+        m = data.tips == t
+        out["per_tip"][str(t)] = {k: _r(v) if isinstance(v, float) else v
+                                  for k, v in balanced_metrics(pred[m], data.labels[m]).items()}
+    return out
+
+
+def compare_classifiers(cnn, ctx, formula, test_sets: dict) -> dict:
+    """Balanced accuracy, TPR, TNR of the three detectors on each test set."""
+    out = {}
+    for name, data in test_sets.items():
+        blocks = {"paper_cnn": _metrics_block(cnn.predict(data.traces), data),
+                  "ours": _metrics_block(ctx.predict_dataset(data) >= ctx.config.threshold, data),
+                  "formula": _metrics_block([formula.predict(x) for x in data.traces], data)}
+        ba = {k: v["balanced_accuracy"] for k, v in blocks.items()}
+        gain = None if None in (ba["ours"], ba["paper_cnn"]) else _r(100 * (ba["ours"] - ba["paper_cnn"]), 2)
+        out[name] = {**blocks, "ours_minus_paper_points": gain,
+                     "goal_8_points_met": bool(gain is not None and gain >= 8.0)}
+    return out
+
+
+def run_arm(act, tip, episodes: int, seed: int, scan_policy=None) -> dict:
+    """Episodes with per-episode seeds (fast env): true successes per episode and the scan bookkeeping."""
+    from atomlib.env import AtomManipulationEnv
+
+    env = AtomManipulationEnv(tip=tip, sim_seed=seed, scan_policy=scan_policy, fast=True)
+    ok, n_manip, n_scan, reasons, wrong = [], 0, 0, {}, 0
+    for ep in range(episodes):
+        obs, info = env.reset(seed=seed + ep)
+        for _ in range(env.max_steps):
+            obs, _reward, term, trunc, info = env.step(act(env, obs))
+            n_manip += 1
+            n_scan += bool(info["scanned"]) if scan_policy is not None else 1  # fast: "scanned" is the decision
+            rs = info.get("scan_reason", "always")
+            reasons[rs] = reasons.get(rs, 0) + 1
+            if info.get("predicted") and np.linalg.norm(info["predicted_nm"] - info["true_adatom_nm"]) > 0.1:
+                wrong += 1
+            if term or trunc:
+                break
+        ok.append(info.get("true_error_nm") is not None and info["true_error_nm"] < THR_NM)
+    env.close()
+    return {"true_success": _r(np.mean(ok)), "scans_per_manipulation": _r(n_scan / n_manip),
+            "manipulations_per_episode": _r(n_manip / episodes), "wrong_predictions": int(wrong),
+            "decisions": reasons, "_ok": np.asarray(ok, dtype=float)}
+
+
+def train_agent(tip, episodes: int, seed: int):
+    """A short SAC run (recommended config, fast env on the held-out seed stream) on ``tip``: its deterministic
+    policy as ``act(env, obs)`` and a note of its training."""
+    from atomlib.agent.train import Trainer
+    from atomlib.env import AtomManipulationEnv
+    from atomlib.policies import HELD_OUT_SEED_OFFSET
+
+    t = time.perf_counter()
+    env = AtomManipulationEnv(tip=tip, sim_seed=seed + HELD_OUT_SEED_OFFSET, fast=True)
+    trainer = Trainer(env, seed=seed, out_dir=None, durable=False)
+    summary = trainer.run(episodes, progress=False)
+    env.close()
+    fn = trainer.agent.policy(deterministic=True)
+    return (lambda _e, o: fn(o)), {"episodes_trained": episodes,
+                                   "rolling100_success": _r(summary.get("rolling100_success")),
+                                   "train_s": round(time.perf_counter() - t, 1)}
+
+
+def paired(base: np.ndarray, arm: np.ndarray) -> dict:
+    d = arm - base
+    se = float(d.std(ddof=1) / math.sqrt(len(d))) if len(d) > 1 else float("nan")
+    return {"success_diff_points": _r(100 * d.mean(), 2), "paired_stderr_points": _r(100 * se, 2),
+            "episodes_differing": int((d != 0).sum()), "within_1_point": bool(abs(d.mean()) <= 0.01 + 1e-12)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="tiny sizes (a smoke test, numbers meaningless)")
+    ap.add_argument("--n-train", type=int, default=6000)
+    ap.add_argument("--n-test", type=int, default=3000)
+    ap.add_argument("--train-prior", type=int, default=6, help="prior tips in the training set (besides tip1-3)")
+    ap.add_argument("--test-prior", type=int, default=6, help="held-out prior tips of the classifier test")
+    ap.add_argument("--policy-prior", type=int, default=2, help="held-out prior tips of the scan-policy part")
+    ap.add_argument("--episodes", type=int, default=600, help="episodes per tip and arm")
+    ap.add_argument("--tune-episodes", type=int, default=150, help="episodes per candidate of the tuned policy")
+    ap.add_argument("--paper-epochs", type=int, default=8, help="epochs of the paper's CNN (its Methods: 8 here)")
+    ap.add_argument("--agent-episodes", type=int, default=300,
+                    help="train an agent (recommended SAC config, fast env) on each tip for this many episodes and "
+                         "run its deterministic policy too (0: tuned policy only)")
+    ap.add_argument("--classifier-out", default=None, help="save the context classifier here")
+    ap.add_argument("--part", default="all", choices=("all", "classifiers"),
+                    help="classifiers: part 1 only (the scan policies take most of the time)")
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args()
+    if args.quick:
+        args.n_train, args.n_test, args.train_prior, args.test_prior = 300, 150, 1, 2
+        args.policy_prior, args.episodes, args.tune_episodes, args.paper_epochs = 1, 12, 10, 1
+        args.agent_episodes = min(args.agent_episodes, 5)
+    import torch
+
+    torch.set_num_threads(1)
+    from atomlib.classifier import ClassifierConfig, MovementClassifier
+    from atomlib.classifier_context import ContextClassifier, ContextConfig
+    from atomlib.context_data import prior_tips, simulate_context_traces
+    from atomlib.landing import LandingPredictor
+    from atomlib.policies import tuned_policy
+    from atomlib.scan_policy import ContextScanPolicy, ScanPolicy
+    from atomlib.traces import EmpiricalFormula
+
+    t0 = time.perf_counter()
+    timings = {}
+    presets = ["tip1", "tip2", "tip3"]
+    train_tips = presets + prior_tips(range(args.train_prior), PRIOR_SEED)
+    test_tips = prior_tips(range(TEST_PRIOR_START, TEST_PRIOR_START + args.test_prior), PRIOR_SEED)
+    train = simulate_context_traces(args.n_train, tips=train_tips, seed=args.seed)
+    tests = {"held_out_prior_tips": simulate_context_traces(args.n_test, tips=test_tips, seed=args.seed + 1),
+             "tip1_3_fresh": simulate_context_traces(max(args.n_test // 2, 3), tips=presets, seed=args.seed + 2)}
+    timings["simulate_s"] = round(time.perf_counter() - t0, 1)
+    t1 = time.perf_counter()
+    cnn = MovementClassifier(ClassifierConfig(epochs=args.paper_epochs), seed=args.seed)
+    cnn.fit(train.traces, train.labels)
+    timings["paper_cnn_fit_s"] = round(time.perf_counter() - t1, 1)
+    t1 = time.perf_counter()
+    ctx = ContextClassifier(ContextConfig(epochs=3 if args.quick else ContextConfig().epochs), seed=args.seed)
+    ctx.fit(train)
+    timings["ours_fit_s"] = round(time.perf_counter() - t1, 1)
+    if args.classifier_out:
+        ctx.save(args.classifier_out)
+    formula = EmpiricalFormula()
+    classifiers = compare_classifiers(cnn, ctx, formula, tests)
+
+    def arms() -> dict:
+        return {
+            "paper": ScanPolicy(cnn, formula=formula, random_scan_prob=0.2, seed=args.seed),
+            "formula": ScanPolicy(None, formula=formula, random_scan_prob=0.2, seed=args.seed),
+            "paper_predicted": ScanPolicy(cnn, formula=formula, random_scan_prob=0.2, seed=args.seed,
+                                          predictor=LandingPredictor()),
+            "ours": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed),
+            "ours_no_predictor": ContextScanPolicy(ctx, seed=args.seed),
+        }
+
+    t1 = time.perf_counter()
+    scan = {}
+    for tip in (presets + test_tips[: args.policy_prior]) if args.part == "all" else []:
+        name = tip if isinstance(tip, str) else tip.name
+        pol, search = tuned_policy(tip, args.seed, args.tune_episodes, progress=False)
+        policies = {"tuned": (pol.action, {"params": search["best"]})}
+        if args.agent_episodes > 0:
+            policies["agent"] = train_agent(tip, args.agent_episodes, args.seed)
+        for pname, (act, extra) in policies.items():
+            base = run_arm(act, tip, args.episodes, args.seed)
+            base_ok = base.pop("_ok")
+            row = {**extra, "always": base}
+            for arm_name, sp in arms().items():
+                res = run_arm(act, tip, args.episodes, args.seed, sp)
+                res.update(paired(base_ok, res.pop("_ok")))
+                res["scan_counts"] = dict(sp.counts)
+                row[arm_name] = res
+            ours = row["ours"]
+            row["ours_goal_met"] = bool(ours["scans_per_manipulation"] <= 0.5 and ours["within_1_point"])
+            scan[f"{pname}/{name}"] = row
+    timings["scan_policies_s"] = round(time.perf_counter() - t1, 1)
+    summary = {
+        "classifier_goal_met": classifiers["held_out_prior_tips"]["goal_8_points_met"],
+        "ours_minus_paper_points_held_out": classifiers["held_out_prior_tips"]["ours_minus_paper_points"],
+        "scan_goal_met_every_tip": bool(scan) and all(r["ours_goal_met"] for r in scan.values()),
+        "ours_scans_per_manipulation": {k: r["ours"]["scans_per_manipulation"] for k, r in scan.items()},
+        "ours_success_diff_points": {k: r["ours"]["success_diff_points"] for k, r in scan.items()},
+    }
+    out = {"benchmark": "scan_policy_context", "quick": args.quick,
+           "config": {k: v for k, v in vars(args).items() if k != "quick"},
+           "train": {"n": len(train), "moved_fraction": _r(train.labels.mean()),
+                     "tips": [t if isinstance(t, str) else t.name for t in train_tips]},
+           "test_tips": [t.name for t in test_tips],
+           "summary": summary, "classifiers": classifiers, "scan_policies": scan,
+           "timings": {**timings, "total_s": round(time.perf_counter() - t0, 1)}}
+    print(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()

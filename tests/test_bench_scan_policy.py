@@ -1,0 +1,29 @@
+"""benchmarks/bench_scan_policy.py --quick runs end to end and prints every number the benchmark promises."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_quick_run_prints_classifiers_and_scan_policies_per_tip():
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bench_scan_policy.py"), "--quick"], cwd=ROOT,
+                         env=env, capture_output=True, text=True, timeout=600, check=True).stdout
+    res = json.loads(out)
+    held = res["classifiers"]["held_out_prior_tips"]
+    for name in ("paper_cnn", "ours", "formula"):
+        assert {"balanced_accuracy", "tpr", "tnr", "per_tip"} <= set(held[name])
+        assert set(held[name]["per_tip"]) == set(res["test_tips"])
+    assert not set(res["test_tips"]) & set(res["train"]["tips"])  # held-out tips were never trained on
+    assert set(res["scan_policies"]) == {f"{p}/{t}" for p in ("tuned", "agent")
+                                         for t in ("tip1", "tip2", "tip3", res["test_tips"][0])}
+    for row in res["scan_policies"].values():
+        assert row["always"]["scans_per_manipulation"] == 1.0
+        for arm in ("paper", "formula", "paper_predicted", "ours", "ours_no_predictor"):
+            assert 0.0 <= row[arm]["scans_per_manipulation"] <= 1.0
+            assert {"true_success", "success_diff_points", "paired_stderr_points", "within_1_point"} <= set(row[arm])
+    assert set(res["summary"]["ours_scans_per_manipulation"]) == set(res["scan_policies"])

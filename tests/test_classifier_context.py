@@ -1,0 +1,199 @@
+"""The context classifier (atomlib.classifier_context), its data (atomlib.context_data) and its scan policy
+(atomlib.scan_policy.ContextScanPolicy)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from atomlib.classifier import MovementClassifier
+from atomlib.classifier_context import (
+    CONTEXT_CHANNELS,
+    N_GLOBALS,
+    ContextClassifier,
+    ContextConfig,
+    balanced_metrics,
+    context_inputs,
+)
+from atomlib.context_data import ContextDataset, prior_tips, simulate_context_traces
+from atomlib.env import AtomManipulationEnv
+from atomlib.policies import baseline_policy
+from atomlib.scan_policy import ContextScanPolicy, ScanPolicyProtocol
+from atomlib.traces import TraceError, validate_trace
+
+torch.set_num_threads(1)
+
+
+def _bump_trace(n: int, at: float, rng: np.random.Generator) -> np.ndarray:
+    """1 nA-scale current with 2 % noise and one smooth bump (+30 %) centred at path fraction ``at``."""
+    x = np.arange(n)
+    bump = 0.3 * np.exp(-0.5 * ((x - at * (n - 1)) / (0.04 * n)) ** 2)
+    return 5e-8 * (1 + bump + rng.normal(0, 0.02, n))
+
+
+def _synthetic(n: int, seed: int) -> ContextDataset:
+    """A rule only the context decides: each trace has one bump; the adatom sat where the bump is (the tip
+    crossed a still adatom: stayed) or somewhere else on the path (the bump is a hop: moved). The traces of
+    both classes look alike."""
+    rng = np.random.default_rng(seed)
+    traces, starts, ends, atoms, labels = [], [], [], [], []
+    for _ in range(n):
+        at = rng.uniform(0.15, 0.85)
+        moved = bool(rng.random() < 0.5)
+        cross = rng.uniform(0.05, 0.95) if moved else at
+        if moved and abs(cross - at) < 0.25:
+            cross = (at + 0.5) % 1.0
+        length = 1.5
+        traces.append(_bump_trace(600, at, rng))
+        starts.append([0.0, 0.0])
+        ends.append([length, 0.0])
+        atoms.append([cross * length, rng.normal(0, 0.02)])
+        labels.append(moved)
+    return ContextDataset(traces, np.array(starts), np.array(ends), np.array(atoms), np.array(labels))
+
+
+def test_context_inputs_shapes_and_what_they_encode():
+    rng = np.random.default_rng(0)
+    x, g = context_inputs(_bump_trace(800, 0.5, rng), [0, 0], [1, 0], [0.5, 0.0], bins=64)
+    assert x.shape == (CONTEXT_CHANNELS, 64) and g.shape == (N_GLOBALS,) and x.dtype == np.float32
+    # the proximity channel peaks where the tip passes the adatom, the along channel crosses zero there
+    assert abs(int(np.argmax(x[4])) - 32) <= 1 and x[3, 0] < 0 < x[3, -1]
+    # the trace's bump sits in the same bins
+    assert abs(int(np.argmax(x[0])) - 32) <= 2
+    # a trace shorter than the bins still fills every bin
+    x2, _ = context_inputs(_bump_trace(40, 0.5, rng), [0, 0], [1, 0], [0.5, 0], bins=128)
+    assert np.all(np.isfinite(x2))
+
+
+def test_context_inputs_refuse_bad_input():
+    rng = np.random.default_rng(1)
+    with pytest.raises(TraceError, match="samples"):
+        context_inputs(np.ones(5), [0, 0], [1, 0], [0, 0])
+    with pytest.raises(ValueError, match="finite"):
+        context_inputs(_bump_trace(100, 0.5, rng), [0, np.nan], [1, 0], [0, 0])
+    clf = ContextClassifier(ContextConfig(members=1))
+    with pytest.raises(TraceError, match="manipulation 1"):
+        clf.predict_proba([_bump_trace(100, 0.5, rng), np.zeros(3)], [[0, 0]] * 2, [[1, 0]] * 2, [[0, 0]] * 2)
+    with pytest.raises(ValueError, match="as many"):
+        clf.predict_proba([_bump_trace(100, 0.5, rng)] * 2, [[0, 0]], [[1, 0]] * 2, [[0, 0]] * 2)
+    for bad in ({"members": 0}, {"bins": 4}, {"threshold": 1.0}, {"learning_rate": -1.0}):
+        with pytest.raises(ValueError, match="ContextConfig"):
+            ContextConfig(**bad)
+
+
+def test_balanced_accuracy_is_the_mean_of_tpr_and_tnr():
+    m = balanced_metrics([1, 1, 0, 0, 1], [1, 0, 0, 0, 0])
+    assert m["tpr"] == 1.0 and m["tnr"] == 0.5 and m["balanced_accuracy"] == 0.75
+    assert balanced_metrics([1, 1], [1, 1])["balanced_accuracy"] is None
+
+
+@pytest.fixture(scope="module")
+def synthetic_clf():
+    cfg = ContextConfig(members=2, epochs=25, bins=64)
+    return ContextClassifier(cfg, seed=0).fit(_synthetic(500, 0))
+
+
+def test_learns_a_rule_only_the_context_decides(synthetic_clf):
+    test = _synthetic(300, 1)
+    m = synthetic_clf.evaluate(test)
+    assert m["balanced_accuracy"] >= 0.9, m
+    # the same traces with the adatom moved to the bump flip to "stayed": the context, not the trace, decides
+    p = synthetic_clf.predict_dataset(test)
+    moved = test.labels
+    at_bump = test.subset(moved)
+    bump_at = np.array([np.argmax(np.convolve(t, np.ones(25) / 25, "same")) / (len(t) - 1) for t in at_bump.traces])
+    at_bump.adatom_nm[:, 0] = bump_at * 1.5
+    assert np.mean(synthetic_clf.predict_dataset(at_bump) < 0.5) >= 0.8
+    assert np.mean(p[moved] >= 0.5) >= 0.85
+
+
+def test_save_load_gives_the_same_predictions_and_refuses_other_files(synthetic_clf, tmp_path):
+    test = _synthetic(20, 2)
+    path = synthetic_clf.save(tmp_path / "sub" / "ctx.pt")
+    back = ContextClassifier.load(path)
+    np.testing.assert_allclose(back.predict_dataset(test), synthetic_clf.predict_dataset(test), rtol=1e-6)
+    paper = MovementClassifier().save(tmp_path / "paper.pt")
+    with pytest.raises(ValueError, match="paper's CNN"):
+        ContextClassifier.load(paper)
+    (tmp_path / "junk.pt").write_bytes(b"not a torch file")
+    with pytest.raises(ValueError, match="not a readable"):
+        ContextClassifier.load(tmp_path / "junk.pt")
+    with pytest.raises(FileNotFoundError):
+        ContextClassifier.load(tmp_path / "missing.pt")
+
+
+def test_simulated_manipulations_carry_their_context_and_both_labels():
+    tips = prior_tips([3], seed=5)
+    assert tips[0] == prior_tips([3], seed=5)[0] and tips[0].name == "prior3"
+    assert prior_tips([4], seed=5)[0] != tips[0]
+    d = simulate_context_traces(60, tips=["tip1", tips[0]], seed=0)
+    assert len(d) == 60 and d.start_nm.shape == (60, 2) and set(d.tips) == {"tip1", "prior3"}
+    assert 0 < d.labels.mean() < 1 and set(d.kinds) <= {"aimed", "random", "passing"}
+    # every tip start lies in the env's box around the adatom position the agent had
+    assert np.all(np.abs(d.start_nm - d.adatom_nm) <= 0.4 + 1e-9)
+    again = simulate_context_traces(60, tips=["tip1", tips[0]], seed=0)
+    np.testing.assert_array_equal(again.labels, d.labels)
+    assert len(ContextDataset.concat([d, d.subset(d.labels)])) == 60 + int(d.labels.sum())
+    with pytest.raises(ValueError, match="kind_weights"):
+        simulate_context_traces(5, kind_weights=(1, 0))
+
+
+class StubContext:
+    """P(moved) and spread fixed; records the adatom position each call was given."""
+
+    def __init__(self, p: float, spread: float = 0.0) -> None:
+        self.p, self.spread, self.adatoms = p, spread, []
+
+    def predict_uncertainty(self, trace, start_nm, end_nm, adatom_nm):
+        validate_trace(trace)
+        self.adatoms.append(np.asarray(adatom_nm, float).copy())
+        return self.p, self.spread
+
+
+def _trace():
+    return _bump_trace(300, 0.5, np.random.default_rng(0))
+
+
+@pytest.mark.parametrize("p, spread, reason, scan", [
+    (0.9, 0.0, "cnn", True), (0.02, 0.0, "none", False), (0.3, 0.0, "uncertain", True),
+    (0.02, 0.3, "uncertain", True), (0.9, 0.3, "uncertain", True)])
+def test_context_policy_decisions(p, spread, reason, scan):
+    sp = ContextScanPolicy(StubContext(p, spread), max_spread=0.2)
+    assert isinstance(sp, ScanPolicyProtocol)
+    d = sp.decide(_trace(), start_nm=[0, 0], end_nm=[1, 0])
+    assert (d.reason, d.scan) == ("uncertain", True)  # no adatom position yet: look
+    sp.observe_position(np.array([0.1, 0.0]))
+    d = sp.decide(_trace(), start_nm=[0, 0], end_nm=[1, 0])
+    assert (d.reason, d.scan, d.probability) == (reason, scan, p)
+    assert sp.decide(_trace(), start_nm=[0, 0], end_nm=[1, 0], episode_end=True).reason == "episode_end"
+    assert sp.decide(np.zeros(3), start_nm=[0, 0], end_nm=[1, 0]).reason == "invalid_trace"
+    assert sp.counts["decisions"] == 4
+
+
+def test_context_policy_arguments_are_checked():
+    with pytest.raises(TypeError, match="predict_uncertainty"):
+        ContextScanPolicy(MovementClassifier())
+    with pytest.raises(ValueError, match="stayed_threshold"):
+        ContextScanPolicy(StubContext(0.5), stayed_threshold=0.6, moved_threshold=0.5)
+    with pytest.raises(ValueError, match="max_spread"):
+        ContextScanPolicy(StubContext(0.5), max_spread=0.0)
+    with pytest.raises(TypeError, match="formula"):
+        ContextScanPolicy(StubContext(0.5), formula=None)
+
+
+def test_the_env_hands_the_policy_the_position_it_works_from():
+    """The policy's adatom position is the env's: the reset scan, then unchanged after an unscanned step."""
+    stub = StubContext(0.01)
+    env = AtomManipulationEnv(tip="tip1", sim_seed=0, fast=True, scan_policy=ContextScanPolicy(stub))
+    obs, info = env.reset(seed=0)
+    seen = info["adatom_nm"].copy()
+    pol = baseline_policy()
+    for _ in range(3):
+        obs, _r, _term, _trunc, info = env.step(pol.action(env, obs))
+        assert info["scan_reason"] == "none" and not info["scanned"]
+    assert all(np.allclose(a, seen) for a in stub.adatoms)
+    obs, _r, _term, _trunc, info = env.step(pol.action(env, obs))
+    obs, _r, _term, _trunc, info = env.step(pol.action(env, obs))
+    assert info["scan_reason"] == "episode_end" and info["scanned"]
+    np.testing.assert_allclose(env.scan_policy.adatom_nm, info["adatom_nm"])
