@@ -7,10 +7,13 @@ commanded, the adatom's position is the last scan's), so the trace can be read a
 
 * :func:`context_inputs` — per manipulation, ``CONTEXT_CHANNELS`` channels over ``bins`` equal stretches of
   the tip path (the trace relative to its median; the high-pass residual's max and min, which keep a
-  one-sample jump; the tip's signed distance along the path past the adatom; its proximity to the adatom) and
-  ``N_GLOBALS`` numbers (setpoint current G·V, path length, where the path starts/ends/passes relative to the
-  adatom, the hop spikes :func:`~atomlib.landing.detect_hops` finds before and after the crossing, the
-  baseline step, the noise, the empirical formula's score).
+  one-sample spike; the largest rise and fall between samples in noise units, the pulling sawtooth's teeth;
+  the tip's signed distance along the path past the adatom; its proximity to the adatom) and ``N_GLOBALS``
+  numbers (setpoint current G·V, path length, where the path starts/ends/passes relative to the adatom, the
+  hop spikes :func:`~atomlib.landing.detect_hops` finds before and after the crossing, the baseline step, the
+  noise, the empirical formula's score, and how the current past the crossing differs from before it: its
+  level, its roughness, its share of stretches with a sharp fall — a pulled adatom stays under the tip, a
+  still one is left behind).
 * :class:`ContextNet` — a small 1-D CNN over the channels (global max and mean pooling), an MLP over the
   numbers, a joint head; one logit.
 * :class:`ContextClassifier` — an ensemble of ``members`` such nets (different seeds): P(moved) is their mean,
@@ -48,8 +51,8 @@ from atomlib.traces import EmpiricalFormula, TraceError, validate_trace
 __all__ = ["CONTEXT_CHANNELS", "N_GLOBALS", "ContextClassifier", "ContextConfig", "ContextNet",
            "balanced_metrics", "context_inputs"]
 
-CONTEXT_CHANNELS = 5
-N_GLOBALS = 16
+CONTEXT_CHANNELS = 7
+N_GLOBALS = 19
 _FORMAT = "atomlib.classifier_context"
 _FORMAT_VERSION = 1
 _MAX_BYTES = 2**28
@@ -101,6 +104,11 @@ def context_inputs(current_A: Any, start_nm: Any, end_nm: Any, adatom_nm: Any, *
     counts = np.maximum(np.diff(np.append(starts, n)), 1)
     mean = np.add.reduceat(r, starts) / counts
     mx, mn = np.maximum.reduceat(hp, starts), np.minimum.reduceat(hp, starts)
+    # sample-to-sample jumps in units of the robust noise: the pulling sawtooth's drop and rise at each hop
+    d = np.diff(r, append=r[-1])
+    noise = max(float(1.4826 * np.median(np.abs(d - np.median(d)))), 1e-6)
+    dz = d / noise
+    jmax, jmin = np.maximum.reduceat(dz, starts), np.minimum.reduceat(dz, starts)
     v = e - s
     length = float(np.linalg.norm(v))
     u = v / length if length > 1e-9 else np.array([1.0, 0.0])
@@ -109,7 +117,8 @@ def context_inputs(current_A: Any, start_nm: Any, end_nm: Any, adatom_nm: Any, *
     along = (s - a) @ u + fb * length  # tip's distance past the adatom along the path, nm
     perp = float((s - a) @ nrm)
     dist = np.hypot(along, perp)
-    channels = np.stack([mean, mx, mn, np.clip(along, -2.5, 2.5), np.exp(-dist**2 / (2 * _PROXIMITY_NM**2))])
+    channels = np.stack([mean, mx, mn, np.clip(jmax, -50, 50), np.clip(jmin, -50, 50), np.clip(along, -2.5, 2.5),
+                         np.exp(-dist**2 / (2 * _PROXIMITY_NM**2))])
     # the crossing: where along the path the tip is nearest the adatom
     f_cross = float(np.clip(-((s - a) @ u) / length, 0.0, 1.0)) if length > 1e-9 else 0.0
     d_min = float(np.linalg.norm(s + f_cross * v - a))
@@ -118,11 +127,18 @@ def context_inputs(current_A: Any, start_nm: Any, end_nm: Any, adatom_nm: Any, *
     past = (fr - f_cross) * length  # nm past the crossing of each spike
     after = int(np.sum(past > 0.15))
     far = np.abs(along) > 0.3
+    before, beyond = along < -0.25, along > 0.3  # before the tip reaches the adatom; well past it
+    # a pulled adatom stays under the tip after the crossing (raised current, a sawtooth); a still one is left
+    # behind (the current falls back to the baseline)
+    lift = float(mean[beyond].mean() - (mean[before].mean() if before.any() else 0.0)) if beyond.any() else 0.0
+    past_s = (s - a) @ u + np.arange(n) / max(n - 1, 1) * length > 0.3  # per sample
+    rough = float(np.sqrt(np.mean(dz[past_s] ** 2))) if past_s.any() else 0.0
+    jumps = float(np.mean(np.abs(jmin[beyond]) > 5)) if beyond.any() else 0.0
     g = np.array([
         math.log10(i0 / 1e-9), length, float((s - a) @ u), abs(perp), float((e - a) @ u), d_min, f_cross,
         math.log1p(hops.indices.size), math.log1p(after), float(hops.last_fraction or 0.0),
         float(hops.indices.size > 0), float(mx.max()), float(mx[far].max()) if far.any() else 0.0,
-        hops.step_rel, math.log10(max(hops.noise_rel, 1e-6)), _FORMULA.score(x),
+        hops.step_rel, math.log10(max(hops.noise_rel, 1e-6)), _FORMULA.score(x), lift, rough, jumps,
     ])
     return channels.astype(np.float32), g.astype(np.float32)
 

@@ -9,6 +9,11 @@ when the episode ends; otherwise the state is taken as unchanged. With a landing
 site is confident (a departure from the paper, which scanned after every detected move). A trace that cannot
 be read (:class:`~atomlib.traces.TraceError`) is scanned (``reason="invalid_trace"``): when in doubt, look.
 
+:class:`ContextScanPolicy` replaces the CNN and the formula by the context classifier
+(:mod:`atomlib.classifier_context`: the trace read against the commanded tip path and the adatom position the
+env works from, which the policy tracks) and scans whenever that classifier is unsure; with a landing predictor
+it skips the scans of confident landings like :class:`ScanPolicy`.
+
 :class:`~atomlib.env.AtomManipulationEnv` takes any :class:`ScanPolicyProtocol` as ``scan_policy=`` and calls
 every member of it unconditionally; :class:`ScanPolicyBase` gives no-op defaults for all but
 :meth:`~ScanPolicyProtocol.decide`, so a policy that only decides needs to write only that. (Optional

@@ -58,7 +58,7 @@ def test_context_inputs_shapes_and_what_they_encode():
     x, g = context_inputs(_bump_trace(800, 0.5, rng), [0, 0], [1, 0], [0.5, 0.0], bins=64)
     assert x.shape == (CONTEXT_CHANNELS, 64) and g.shape == (N_GLOBALS,) and x.dtype == np.float32
     # the proximity channel peaks where the tip passes the adatom, the along channel crosses zero there
-    assert abs(int(np.argmax(x[4])) - 32) <= 1 and x[3, 0] < 0 < x[3, -1]
+    assert abs(int(np.argmax(x[6])) - 32) <= 1 and x[5, 0] < 0 < x[5, -1]
     # the trace's bump sits in the same bins
     assert abs(int(np.argmax(x[0])) - 32) <= 2
     # a trace shorter than the bins still fills every bin
