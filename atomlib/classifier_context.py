@@ -13,7 +13,8 @@ commanded, the adatom's position is the last scan's), so the trace can be read a
   hop spikes :func:`~atomlib.landing.detect_hops` finds before and after the crossing, the baseline step, the
   noise, the empirical formula's score, and how the current past the crossing differs from before it: its
   level, its roughness, its share of stretches with a sharp fall — a pulled adatom stays under the tip, a
-  still one is left behind).
+  still one is left behind — and where the bump near the crossing peaks, its centroid and width relative to
+  the adatom's position: a single hop cuts the bump and shifts it by one site).
 * :class:`ContextNet` — a small 1-D CNN over the channels (global max and mean pooling), an MLP over the
   numbers, a joint head; one logit.
 * :class:`ContextClassifier` — an ensemble of ``members`` such nets (different seeds): P(moved) is their mean,
@@ -52,7 +53,7 @@ __all__ = ["CONTEXT_CHANNELS", "N_GLOBALS", "ContextClassifier", "ContextConfig"
            "balanced_metrics", "context_inputs"]
 
 CONTEXT_CHANNELS = 7
-N_GLOBALS = 19
+N_GLOBALS = 22
 _FORMAT = "atomlib.classifier_context"
 _FORMAT_VERSION = 1
 _MAX_BYTES = 2**28
@@ -131,7 +132,9 @@ def context_inputs(current_A: Any, start_nm: Any, end_nm: Any, adatom_nm: Any, *
     # a pulled adatom stays under the tip after the crossing (raised current, a sawtooth); a still one is left
     # behind (the current falls back to the baseline)
     lift = float(mean[beyond].mean() - (mean[before].mean() if before.any() else 0.0)) if beyond.any() else 0.0
-    past_s = (s - a) @ u + np.arange(n) / max(n - 1, 1) * length > 0.3  # per sample
+    along_s = (s - a) @ u + np.arange(n) / max(n - 1, 1) * length  # per sample, nm
+    past_s = along_s > 0.3
+    peak, centroid, width = _bump_shape(r, along_s)
     rough = float(np.sqrt(np.mean(dz[past_s] ** 2))) if past_s.any() else 0.0
     jumps = float(np.mean(np.abs(jmin[beyond]) > 5)) if beyond.any() else 0.0
     g = np.array([
@@ -139,8 +142,30 @@ def context_inputs(current_A: Any, start_nm: Any, end_nm: Any, adatom_nm: Any, *
         math.log1p(hops.indices.size), math.log1p(after), float(hops.last_fraction or 0.0),
         float(hops.indices.size > 0), float(mx.max()), float(mx[far].max()) if far.any() else 0.0,
         hops.step_rel, math.log10(max(hops.noise_rel, 1e-6)), _FORMULA.score(x), lift, rough, jumps,
+        peak, centroid, width,
     ])
     return channels.astype(np.float32), g.astype(np.float32)
+
+
+def _bump_shape(r: np.ndarray, along_nm: np.ndarray, half_nm: float = 0.6) -> tuple[float, float, float]:
+    """Where the current's bump near the crossing peaks and its centroid, relative to the adatom's believed
+    position, and its rms width, nm (0, 0, 0 when the path does not come within ``half_nm``).
+
+    A still adatom gives a bump centred on it; one that hopped once (the moves that barely show) gives a bump
+    cut at the hop and continued one site (~0.17 nm) further, so shifted and wider.
+    """
+    near = np.abs(along_nm) < half_nm
+    if near.sum() < 5:
+        return 0.0, 0.0, 0.0
+    k = max(3, int(near.sum()) // 40)
+    sm = np.convolve(r, np.ones(k) / k, mode="same")[near]
+    al = along_nm[near]
+    w = np.clip(sm - np.quantile(sm, 0.2), 0.0, None)
+    tot = float(w.sum())
+    if not tot > 0:
+        return 0.0, 0.0, 0.0
+    c = float((w * al).sum() / tot)
+    return float(al[int(np.argmax(sm))]), c, float(np.sqrt((w * (al - c) ** 2).sum() / tot))
 
 
 @dataclass(frozen=True)

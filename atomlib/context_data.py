@@ -58,9 +58,12 @@ class ContextDataset:
     """Tip condition of each manipulation (names)."""
     kinds: np.ndarray | None = None
     """Action kind of each manipulation (:data:`ACTION_KINDS`), simulated data only."""
+    distances_nm: np.ndarray | None = None
+    """True displacement of the adatom, nm (simulated data only)."""
     meta: dict[str, Any] = field(default_factory=dict)
 
-    _ARRAYS = ("start_nm", "end_nm", "adatom_nm", "labels", "bias_mV", "conductance_uA_per_V", "tips", "kinds")
+    _ARRAYS = ("start_nm", "end_nm", "adatom_nm", "labels", "bias_mV", "conductance_uA_per_V", "tips", "kinds",
+               "distances_nm")
 
     def __post_init__(self) -> None:
         n = len(self.traces)
@@ -154,7 +157,7 @@ def simulate_context_traces(
     counts = np.full(len(tips), n // len(tips))
     counts[: n % len(tips)] += 1
     rows: dict[str, list] = {k: [] for k in ("traces", "start", "end", "adatom", "bias", "cond", "label", "tip",
-                                             "kind")}
+                                             "kind", "dist")}
     for tip, k, child in zip(tips, counts, np.random.SeedSequence(seed).spawn(len(tips))):
         s_mic, s_act = child.spawn(2)
         mic = SimulatedMicroscope(species=sp, tip=tip, seed=int(s_mic.generate_state(1)[0]))
@@ -174,12 +177,13 @@ def simulate_context_traces(
             before, after = m.metadata["true_before_nm"], m.metadata["true_after_nm"]
             if len(after) != len(before):  # adatom gone: no label
                 continue
+            dist = float(np.max(np.linalg.norm(after - before, axis=1)))
             for key, v in (("traces", m.current_A), ("start", start), ("end", end), ("adatom", seen),
-                           ("bias", bias), ("cond", cond), ("tip", name), ("kind", kind),
-                           ("label", float(np.max(np.linalg.norm(after - before, axis=1))) > moved_threshold_nm)):
+                           ("bias", bias), ("cond", cond), ("tip", name), ("kind", kind), ("dist", dist),
+                           ("label", dist > moved_threshold_nm)):
                 rows[key].append(v)
     return ContextDataset(rows["traces"], np.array(rows["start"]), np.array(rows["end"]), np.array(rows["adatom"]),
                           np.array(rows["label"]), np.array(rows["bias"]), np.array(rows["cond"]),
-                          np.array(rows["tip"]), np.array(rows["kind"]),
+                          np.array(rows["tip"]), np.array(rows["kind"]), np.array(rows["dist"]),
                           {"source": "simulated", "seed": seed, "species": sp.key,
                            "tips": [t if isinstance(t, str) else t.name for t in tips]})

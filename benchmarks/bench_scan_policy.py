@@ -28,7 +28,7 @@ the paired difference to ``always`` in points with its standard error, and ``wit
 The env runs in fast mode (true position + 10 pm noise instead of rendered scans and vision): what is measured
 is which manipulations get looked at, not vision. Timings under a shared CPU are indicative only.
 
-    python benchmarks/bench_scan_policy.py [--quick] [--n-train 6000] [--n-test 3000] [--episodes 600]
+    python benchmarks/bench_scan_policy.py [--quick] [--n-train 6000] [--n-test 3000] [--episodes 500]
         [--agent-episodes 300] [--classifier-out FILE]
 """
 
@@ -141,7 +141,7 @@ def main() -> None:
     ap.add_argument("--train-prior", type=int, default=6, help="prior tips in the training set (besides tip1-3)")
     ap.add_argument("--test-prior", type=int, default=6, help="held-out prior tips of the classifier test")
     ap.add_argument("--policy-prior", type=int, default=2, help="held-out prior tips of the scan-policy part")
-    ap.add_argument("--episodes", type=int, default=600, help="episodes per tip and arm")
+    ap.add_argument("--episodes", type=int, default=500, help="episodes per tip and arm")
     ap.add_argument("--tune-episodes", type=int, default=150, help="episodes per candidate of the tuned policy")
     ap.add_argument("--paper-epochs", type=int, default=8, help="epochs of the paper's CNN (its Methods: 8 here)")
     ap.add_argument("--agent-episodes", type=int, default=300,

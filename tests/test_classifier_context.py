@@ -61,6 +61,9 @@ def test_context_inputs_shapes_and_what_they_encode():
     assert abs(int(np.argmax(x[6])) - 32) <= 1 and x[5, 0] < 0 < x[5, -1]
     # the trace's bump sits in the same bins
     assert abs(int(np.argmax(x[0])) - 32) <= 2
+    # the bump's peak and centroid are read relative to the adatom: 0.17 nm past it when it sat 0.17 nm earlier
+    _, g2 = context_inputs(_bump_trace(800, 0.5, rng), [0, 0], [1, 0], [0.33, 0.0], bins=64)
+    assert abs(g2[-3] - 0.17) < 0.02 and abs(g2[-2] - 0.17) < 0.05 and abs(g[-2]) < 0.05
     # a trace shorter than the bins still fills every bin
     x2, _ = context_inputs(_bump_trace(40, 0.5, rng), [0, 0], [1, 0], [0.5, 0], bins=128)
     assert np.all(np.isfinite(x2))
