@@ -21,7 +21,10 @@ seeds (a seeded reset restarts the simulator, so every arm sees the same targets
 * ``ours_no_predictor`` — the same without the predictor (a scan after every detected move).
 
 Success is the TRUE one (the simulator's adatom within a/√3 of the target at the episode's end, whatever the env
-believed). Per arm: ``scans_per_manipulation`` (post-manipulation scans / manipulations), ``true_success``,
+believed). Per arm: ``scans_per_manipulation`` (post-manipulation scans / manipulations), ``scans_per_episode``
+(the same per episode: a rule that misses moves needs more manipulations, which lowers scans per manipulation
+without saving any scan), ``manipulations_per_episode``, ``wrong_predictions`` (an unscanned predicted site
+> 0.1 nm from the truth), ``true_success``,
 the paired difference to ``always`` in points with its standard error, and ``within_1_point``. The goal for
 ``ours``: ≤ 0.5 scans per manipulation and within 1 point of ``always`` on every tip.
 
@@ -104,7 +107,8 @@ def run_arm(act, tip, episodes: int, seed: int, scan_policy=None) -> dict:
         ok.append(info.get("true_error_nm") is not None and info["true_error_nm"] < THR_NM)
     env.close()
     return {"true_success": _r(np.mean(ok)), "scans_per_manipulation": _r(n_scan / n_manip),
-            "manipulations_per_episode": _r(n_manip / episodes), "wrong_predictions": int(wrong),
+            "manipulations_per_episode": _r(n_manip / episodes), "scans_per_episode": _r(n_scan / episodes),
+            "wrong_predictions": int(wrong),
             "decisions": reasons, "_ok": np.asarray(ok, dtype=float)}
 
 

@@ -18,8 +18,10 @@ from atomlib.classifier_context import (
 )
 from atomlib.context_data import ContextDataset, prior_tips, simulate_context_traces
 from atomlib.env import AtomManipulationEnv
+from atomlib.landing import LandingPrediction
 from atomlib.policies import baseline_policy
 from atomlib.scan_policy import ContextScanPolicy, ScanPolicyProtocol
+from atomlib.sim.trace import synth_current_trace
 from atomlib.traces import TraceError, validate_trace
 
 torch.set_num_threads(1)
@@ -200,3 +202,41 @@ def test_the_env_hands_the_policy_the_position_it_works_from():
     obs, _r, _term, _trunc, info = env.step(pol.action(env, obs))
     assert info["scan_reason"] == "episode_end" and info["scanned"]
     np.testing.assert_allclose(env.scan_policy.adatom_nm, info["adatom_nm"])
+
+
+class StubPredictor:
+    """A landing predictor that is always ready and predicts a fixed site with a fixed P(success)."""
+
+    ready = True
+
+    def __init__(self, p_success: float) -> None:
+        self.p_success = p_success
+
+    def predict(self, hops, start_nm, end_nm, target_nm, threshold_nm):
+        site = np.array([1.0, 0.0])
+        return LandingPrediction(site, self.p_success, "end", site, int(hops.indices.size), 0.95)
+
+    def observe_position(self, position_nm):
+        pass
+
+    def record(self, *args):
+        pass
+
+
+def test_context_policy_with_a_predictor_skips_confident_landings_and_tracks_the_site():
+    hop = synth_current_trace(1000, [0.3, 0.5, 0.7], 10.0, 5.0, np.random.default_rng(0))
+    sp = ContextScanPolicy(StubContext(0.95), predictor=StubPredictor(0.99))
+    sp.observe_position(np.zeros(2))
+    d = sp.decide(hop, start_nm=[0, 0], end_nm=[1.1, 0], target_nm=[1, 0], threshold_nm=0.166)
+    assert (d.reason, d.scan, d.predicted_success) == ("predicted_success", False, True)
+    sp = ContextScanPolicy(StubContext(0.95), predictor=StubPredictor(0.0))
+    sp.observe_position(np.zeros(2))
+    d = sp.decide(hop, start_nm=[0, 0], end_nm=[1.1, 0], target_nm=[-1, 0], threshold_nm=0.166)
+    assert (d.reason, d.scan) == ("predicted", False)
+    np.testing.assert_allclose(sp.adatom_nm, [1.0, 0.0])  # the next manipulation is read against the site
+    sp.context.p = 0.01
+    d = sp.decide(hop, start_nm=[1, 0], end_nm=[0, 0], target_nm=[-1, 0], threshold_nm=0.166)
+    assert (d.reason, d.scan) == ("lost_track", True)  # aimed at a predicted site, nothing moved: look
+    sp = ContextScanPolicy(StubContext(0.95), predictor=StubPredictor(0.6))
+    sp.observe_position(np.zeros(2))
+    assert sp.decide(hop, start_nm=[0, 0], end_nm=[1.1, 0], target_nm=[1, 0], threshold_nm=0.166).reason == "uncertain"
