@@ -345,6 +345,12 @@ class ScanPolicy(ScanPolicyBase):
                 f"random_scan_prob={self.random_scan_prob}, learn={self.learn})")
 
 
+def _followed_to_end(current_A: Any) -> HopTrace:
+    """A :class:`~atomlib.landing.HopTrace` that says: one hop, at the path's end (no baseline step)."""
+    n = len(validate_trace(current_A))
+    return HopTrace(np.array([n - 1]), n, 0.0, 0.0)
+
+
 class ContextScanPolicy(ScanPolicy):
     """Scan when the context classifier says moved and the landing is uncertain, or when it is unsure.
 
@@ -361,6 +367,12 @@ class ContextScanPolicy(ScanPolicy):
     * anything else (between the thresholds, members disagreeing, no known position or tip path): a scan
       (``uncertain``): when unsure, look.
 
+    ``landing``: what the predictor is told about a move: ``hops`` (the hop spikes
+    :func:`~atomlib.landing.detect_hops` finds, whose last one marks where the chain stopped) or ``end`` (the
+    adatom followed the tip to the path's end: for traces whose hops do not show as clean spikes — a sawtooth,
+    noise through the preamplifier — the predictor then learns one landing spread around the end from the
+    scanned outcomes, broken chains included, and is confident only when that spread is small).
+
     The episode-end scan, unreadable traces and the random verification scans (``random_scan_prob``, default
     0: the uncertain scans and episode ends already teach the predictor) work as in :class:`ScanPolicy`.
     Other keyword arguments (``predictor``, ``confidence``, ``confirm_success``, ``min_site_prob``, ``seed``,
@@ -368,7 +380,8 @@ class ContextScanPolicy(ScanPolicy):
     """
 
     def __init__(self, classifier: Any, *, moved_threshold: float = 0.5, stayed_threshold: float = 0.1,
-                 max_spread: float = 0.2, random_scan_prob: float = 0.0, **kwargs: Any) -> None:
+                 max_spread: float = 0.2, random_scan_prob: float = 0.0, landing: str = "hops",
+                 **kwargs: Any) -> None:
         if not callable(getattr(classifier, "predict_uncertainty", None)):
             raise TypeError("classifier needs a predict_uncertainty(trace, start_nm, end_nm, adatom_nm) method "
                             f"(a ContextClassifier), got {type(classifier).__name__}")
@@ -377,6 +390,8 @@ class ContextScanPolicy(ScanPolicy):
                              f"{moved_threshold!r}")
         if not (isinstance(max_spread, (int, float)) and 0.0 < max_spread <= 0.5):
             raise ValueError(f"max_spread must be in (0, 0.5] (a spread of probabilities), got {max_spread!r}")
+        if landing not in ("hops", "end"):
+            raise ValueError(f"landing must be 'hops' or 'end', got {landing!r}")
         for bad in ("formula", "learn", "cnn_threshold"):
             if bad in kwargs:
                 raise TypeError(f"ContextScanPolicy takes no {bad!r} (the context classifier decides alone)")
@@ -385,6 +400,7 @@ class ContextScanPolicy(ScanPolicy):
         self.moved_threshold = float(moved_threshold)
         self.stayed_threshold = float(stayed_threshold)
         self.max_spread = float(max_spread)
+        self.landing = landing
         self.adatom_nm: np.ndarray | None = None
         """Where the env takes the adatom to be (last scan or this policy's prediction), nm; None before any."""
 
@@ -405,7 +421,7 @@ class ContextScanPolicy(ScanPolicy):
                 prob, spread = self.context.predict_uncertainty(np.asarray(current_A), start_nm, end_nm,
                                                                 self.adatom_nm)
             if self.predictor is not None:
-                hops = detect_hops(current_A)
+                hops = detect_hops(current_A) if self.landing == "hops" else _followed_to_end(current_A)
         except (TraceError, ValueError):
             invalid, prob, spread, hops = True, None, None, None
         sure = spread is not None and spread <= self.max_spread

@@ -18,7 +18,9 @@ seeds (a seeded reset restarts the simulator, so every arm sees the same targets
 * ``paper_predicted`` — ``paper`` with the landing predictor (:class:`~atomlib.landing.LandingPredictor`);
 * ``ours`` — :class:`~atomlib.scan_policy.ContextScanPolicy`: the context classifier, scans when unsure, the
   landing predictor skips confident landings;
-* ``ours_no_predictor`` — the same without the predictor (a scan after every detected move).
+* ``ours_no_predictor`` — the same without the predictor (a scan after every detected move);
+* ``ours_end_landing`` — ``ours`` with the predictor told that a move followed the tip to the path's end (for
+  traces whose hops are no clean spikes).
 
 Success is the TRUE one (the simulator's adatom within a/√3 of the target at the episode's end, whatever the env
 believed). Per arm: ``scans_per_manipulation`` (post-manipulation scans / manipulations), ``scans_per_episode``
@@ -201,6 +203,7 @@ def main() -> None:
                                           predictor=LandingPredictor()),
             "ours": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed),
             "ours_no_predictor": ContextScanPolicy(ctx, seed=args.seed),
+            "ours_end_landing": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed, landing="end"),
         }
 
     t1 = time.perf_counter()
@@ -220,14 +223,17 @@ def main() -> None:
                 res.update(paired(base_ok, res.pop("_ok")))
                 res["scan_counts"] = dict(sp.counts)
                 row[arm_name] = res
-            ours = row["ours"]
-            row["ours_goal_met"] = bool(ours["scans_per_manipulation"] <= 0.5 and ours["within_1_point"])
+            met = {a: bool(row[a]["scans_per_manipulation"] <= 0.5 and row[a]["within_1_point"])
+                   for a in ("ours", "ours_end_landing")}
+            row["ours_goal_met"] = met["ours"]
+            row["ours_end_landing_goal_met"] = met["ours_end_landing"]
             scan[f"{pname}/{name}"] = row
     timings["scan_policies_s"] = round(time.perf_counter() - t1, 1)
     summary = {
         "classifier_goal_met": classifiers["held_out_prior_tips"]["goal_8_points_met"],
         "ours_minus_paper_points_held_out": classifiers["held_out_prior_tips"]["ours_minus_paper_points"],
         "scan_goal_met_every_tip": bool(scan) and all(r["ours_goal_met"] for r in scan.values()),
+        "scan_goal_met_every_tip_end_landing": bool(scan) and all(r["ours_end_landing_goal_met"] for r in scan.values()),
         "ours_scans_per_manipulation": {k: r["ours"]["scans_per_manipulation"] for k, r in scan.items()},
         "ours_success_diff_points": {k: r["ours"]["success_diff_points"] for k, r in scan.items()},
     }

@@ -23,7 +23,7 @@ def test_quick_run_prints_classifiers_and_scan_policies_per_tip():
                                          for t in ("tip1", "tip2", "tip3", res["test_tips"][0])}
     for row in res["scan_policies"].values():
         assert row["always"]["scans_per_manipulation"] == 1.0
-        for arm in ("paper", "formula", "paper_predicted", "ours", "ours_no_predictor"):
+        for arm in ("paper", "formula", "paper_predicted", "ours", "ours_no_predictor", "ours_end_landing"):
             assert 0.0 <= row[arm]["scans_per_manipulation"] <= 1.0
             assert {"true_success", "success_diff_points", "paired_stderr_points", "within_1_point"} <= set(row[arm])
     assert set(res["summary"]["ours_scans_per_manipulation"]) == set(res["scan_policies"])

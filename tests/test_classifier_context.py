@@ -240,3 +240,13 @@ def test_context_policy_with_a_predictor_skips_confident_landings_and_tracks_the
     sp = ContextScanPolicy(StubContext(0.95), predictor=StubPredictor(0.6))
     sp.observe_position(np.zeros(2))
     assert sp.decide(hop, start_nm=[0, 0], end_nm=[1.1, 0], target_nm=[1, 0], threshold_nm=0.166).reason == "uncertain"
+
+
+def test_end_landing_tells_the_predictor_the_adatom_followed_to_the_end():
+    hop = synth_current_trace(800, [0.3], 10.0, 5.0, np.random.default_rng(1))
+    sp = ContextScanPolicy(StubContext(0.95), predictor=StubPredictor(0.99), landing="end")
+    sp.observe_position(np.zeros(2))
+    d = sp.decide(hop, start_nm=[0, 0], end_nm=[1.1, 0], target_nm=[1, 0], threshold_nm=0.166)
+    assert d.hops.last_fraction == 1.0 and d.hops.indices.tolist() == [799] and d.reason == "predicted_success"
+    with pytest.raises(ValueError, match="landing"):
+        ContextScanPolicy(StubContext(0.5), landing="spikes")
