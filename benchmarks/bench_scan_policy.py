@@ -31,7 +31,9 @@ the paired difference to ``always`` in points with its standard error, and ``wit
 ``ours``: ≤ 0.5 scans per manipulation and within 1 point of ``always`` on every tip.
 
 The env runs in fast mode (true position + 10 pm noise instead of rendered scans and vision): what is measured
-is which manipulations get looked at, not vision. Timings under a shared CPU are indicative only.
+is which manipulations get looked at, not vision. Timings under a shared CPU are indicative only: the default
+run took about 25 min on a 2-core machine shared with other jobs (most of it the scan policies: 5 tips × 2
+policies × 7 arms × 500 episodes); ``--part classifiers`` about 3 min; ``--quick`` under a minute.
 
     python benchmarks/bench_scan_policy.py [--quick] [--n-train 6000] [--n-test 3000] [--episodes 500]
         [--agent-episodes 300] [--classifier-out FILE]
