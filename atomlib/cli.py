@@ -1,5 +1,5 @@
-"""Command line: ``python -m atomlib {evaluate,train,build,ingest,classifier-train}``; JSON on stdout, progress on
-stderr.
+"""Command line: ``python -m atomlib {evaluate,train,pretrain,build,ingest,classifier-train,sweep}``; JSON on
+stdout, progress on stderr.
 
 Each subcommand imports what it runs inside its function, so ``--help`` and a usage error answer at once and
 ``evaluate`` of a fixed policy never loads torch; these imports only point down the layers (cli is the top layer,
@@ -215,6 +215,8 @@ def _is_checkpoint(text: str) -> bool:
 
 
 def cmd_train(args: argparse.Namespace) -> dict[str, Any]:
+    if args.init is not None:
+        return cmd_finetune(args)
     import torch
 
     from atomlib.agent.sac import SACConfig
@@ -319,6 +321,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--no-fsync", action="store_true", help="skip fsync of log files and checkpoints (faster, "
                     "still safe against a killed process, not against a power cut)")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
+    tr.add_argument("--init", default=None, metavar="DIR",
+                    help="start from the pretrained agent in DIR (a `pretrain` run folder or checkpoint): few-shot "
+                         "fine-tuning with its configuration and context (config options are then refused)")
     tr.set_defaults(func=cmd_train)
 
     ing = sub.add_parser("ingest", help="labelled current traces (and the episode log) from the published dataset "
@@ -346,6 +351,79 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_build_parser(sub)
     add_sweep_parser(sub)
+    add_pretrain_parser(sub)
+    return p
+
+
+def _deterministic_torch() -> None:
+    import torch
+
+    # as ``train``: the same seed gives the same run, and a resumed run repeats the uninterrupted one
+    torch.set_num_threads(1)
+    torch.use_deterministic_algorithms(True)
+
+
+def cmd_finetune(args: argparse.Namespace) -> dict[str, Any]:
+    """``train --init DIR``: few-shot fine-tuning of a pretrained agent (:func:`atomlib.agent.pretrain.finetune`)."""
+    from atomlib.agent.pretrain import finetune
+    from atomlib.sim.presets import parse_tip_schedule
+
+    given = [name for name, on in (("--no-her", args.no_her), ("--no-ere", args.no_ere),
+                                   ("--updates-per-step", args.updates_per_step is not None),
+                                   ("--hidden-sizes", args.hidden_sizes is not None), ("--set", bool(args.set)),
+                                   ("--paper", args.paper), ("--config", args.config != "recommended")) if on]
+    if given:
+        raise ValueError(f"--init {args.init!r} fine-tunes the pretrained agent with its own configuration; "
+                         f"{', '.join(given)} cannot change it")
+    if not _is_checkpoint(args.init):
+        raise ValueError(f"--init {args.init!r}: no such run folder or checkpoint file (one written by "
+                         "`python -m atomlib pretrain`)")
+    _deterministic_torch()
+    schedule = [(ep, check_tip_name(t)) for ep, t in parse_tip_schedule(args.tip_schedule)]
+    tip = schedule[0][1] if schedule and schedule[0][0] == 0 else args.tip
+    return finetune(args.init, args.out, tip=tip, episodes=args.episodes, seed=args.seed, species=args.species,
+                    fast=args.fast, tip_schedule=schedule, resume=args.resume, progress=not args.quiet,
+                    durable=not args.no_fsync, checkpoint_every=args.checkpoint_every)
+
+
+def _pretrain_tip(text: str) -> str:
+    tip = tip_name(text)
+    if tip != "random" and not tip.startswith("prior:"):
+        raise argparse.ArgumentTypeError(f"--tip {text!r}: pretraining runs over a sequence of tips, so prior:K "
+                                         "(prior:K, prior:K+1, ...) or random (fresh draws from the seed)")
+    return tip
+
+
+def add_pretrain_parser(subparsers) -> Any:
+    """Register ``pretrain`` on the CLI's subparsers; the handler returns the trainer's summary."""
+    p = subparsers.add_parser("pretrain", help="pretrain one agent across tip conditions of the prior (fast "
+                              "simulator, hazards on, a context of recent manipulations); prints JSON")
+    p.add_argument("--out", required=True, help="run folder: run.json, checkpoint.pt, log/")
+    p.add_argument("--seed", type=_seed, default=0)
+    # defaults: atomlib.agent.pretrain.PRETRAIN (not imported here: it loads torch, and --help answers at once)
+    p.add_argument("--episodes", type=_positive_int, default=None,
+                   help="episodes in total (a resume counts earlier ones); default: the pretraining's budget")
+    p.add_argument("--tip", type=_pretrain_tip, default=None, metavar="prior:K|random",
+                   help="the tips: prior:K, prior:K+1, ... (default prior:0) or random draws from the seed")
+    p.add_argument("--tip-every", type=_positive_int, default=None, help="episodes per tip condition")
+    p.add_argument("--context", type=_bounded_int(1, 64, "a context length"), default=None,
+                   help="manipulations in the agent's context")
+    p.add_argument("--species", default="ag", choices=sorted(SPECIES_PRESETS), help="species/regime preset")
+    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
+    p.add_argument("--checkpoint-every", type=_positive_int, default=None, help="episodes between checkpoints")
+    p.add_argument("--no-fsync", action="store_true", help="skip fsync of log files and checkpoints")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    def handler(args) -> dict[str, Any]:
+        from atomlib.agent.pretrain import pretrain
+
+        _deterministic_torch()
+        given = {k: getattr(args, k) for k in ("episodes", "tip", "tip_every", "context")
+                 if getattr(args, k) is not None}
+        return pretrain(args.out, seed=args.seed, species=args.species, resume=args.resume, progress=not args.quiet,
+                        durable=not args.no_fsync, checkpoint_every=args.checkpoint_every, **given)
+
+    p.set_defaults(func=handler)
     return p
 
 

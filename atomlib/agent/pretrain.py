@@ -1,0 +1,215 @@
+"""Pretraining one agent across the tip prior, and few-shot fine-tuning from it.
+
+:func:`pretrain` trains one SAC + HER agent (the :class:`~atomlib.agent.train.Trainer`, unchanged) on the fast
+simulator while the tip condition changes every ``tip_every`` episodes to the next draw of the prior (domain
+randomisation over every parameter of :func:`~atomlib.sim.presets.random_tip`: G₅₀, lag, piezo scale,
+direction dependence and its axis, landing spread, hcp weight, side jumps), with the simulator's hazards on
+(tip crashes draw a new random tip, pick-ups, spontaneous changes). The agent adapts from recent experience
+through :class:`~atomlib.agent.context.ContextWrapper`: the last ``context`` manipulations are part of its
+observation. The tips are ``prior:K``, ``prior:K+1``, … (``tip="prior:K"``, default ``prior:0``: a fixed
+sequence, so the evaluation's ``prior:1000`` on are never seen by a default run) or fresh draws from the run's
+seed (``tip="random"``).
+
+:func:`finetune` continues such an agent on one tip (few-shot, online), with its context and its
+configuration; :func:`load_pretrained` loads one for evaluation. Both refuse a per-tip agent of ``train`` (its
+observation has no context) with an error naming the path.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from atomlib.agent.checkpoint import CheckpointError, load_checkpoint
+from atomlib.agent.context import ContextWrapper, adapt_agent, check_context_length, context_width
+from atomlib.agent.sac import SACAgent, SACConfig
+from atomlib.agent.train import Trainer, load_agent
+from atomlib.env import AtomManipulationEnv
+from atomlib.sim.presets import PRIOR_PREFIX, check_tip_name, prior_index
+
+__all__ = [
+    "PRETRAIN",
+    "finetune",
+    "load_pretrained",
+    "make_context_env",
+    "pretrain",
+    "pretrain_config",
+    "pretrain_schedule",
+    "tips_seen",
+]
+
+PRETRAIN: dict[str, Any] = {
+    "episodes": 6000,
+    "tip_every": 20,
+    "context": 8,
+    "tip": "prior:0",
+}
+"""Defaults of :func:`pretrain` (and of ``python -m atomlib pretrain``): episodes in total, episodes per tip
+condition, manipulations in the context, the first tip of the sequence."""
+
+PRETRAIN_CONFIG: dict[str, Any] = {
+    # the network input is (position, context, goal): ``relative`` (goal − position) has no room for a context
+    "state_features": "paper",
+    # a tip switch every few episodes is the point here, not a drop to react to: no re-exploration, no forgetting
+    "reexplore_drop": 0.0,
+    "reexplore_forget": False,
+}
+"""What pretraining changes in :meth:`SACConfig.recommended`, and why."""
+
+
+def pretrain_config(**overrides: Any) -> SACConfig:
+    """The pretraining configuration: :meth:`SACConfig.recommended` with :data:`PRETRAIN_CONFIG`, then
+    ``overrides``."""
+    return SACConfig.recommended(**{**PRETRAIN_CONFIG, **overrides})
+
+
+SCHEDULE_TIPS = 1000
+"""Tip conditions in a pretraining schedule: a run covers at most ``SCHEDULE_TIPS × tip_every`` episodes. The
+schedule does not depend on the episodes asked for, so a run can be resumed with more (``prior:0`` … ``prior:999``
+from the default start: the evaluation's ``prior:1000`` on stay unseen)."""
+
+
+def pretrain_schedule(tip: str, episodes: int, tip_every: int) -> list[tuple[int, str]]:
+    """[(0, tip₀), (tip_every, tip₁), …], :data:`SCHEDULE_TIPS` entries: ``prior:K``, ``prior:K+1``, … for
+    ``tip="prior:K"``, ``random`` (a new draw from the simulator's stream) each time for ``tip="random"``;
+    ``ValueError`` when ``episodes`` runs past the schedule's end."""
+    tip = check_tip_name(tip)
+    if not (tip == "random" or tip.startswith(PRIOR_PREFIX)):
+        raise ValueError(f"pretraining tip {tip!r}: expected prior:K (the sequence prior:K, prior:K+1, ...) or "
+                         "random (fresh draws from the seed)")
+    for name, v in (("episodes", episodes), ("tip_every", tip_every)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ValueError(f"{name} must be a positive integer, got {v!r}")
+    if episodes > SCHEDULE_TIPS * tip_every:
+        raise ValueError(f"episodes {episodes} run past the pretraining schedule ({SCHEDULE_TIPS} tips of "
+                         f"{tip_every} episodes); raise tip_every or pretrain for at most {SCHEDULE_TIPS * tip_every}")
+    starts = range(0, SCHEDULE_TIPS * tip_every, tip_every)
+    if tip == "random":
+        return [(e, "random") for e in starts]
+    k0 = prior_index(tip)
+    return [(e, f"{PRIOR_PREFIX}{k0 + i}") for i, e in enumerate(starts)]
+
+
+def make_context_env(tip: str, seed: int, context: int, *, species: str = "ag", fast: bool = True,
+                     sim_seed: int | None = None) -> ContextWrapper:
+    """A simulated env on ``tip`` (``sim_seed``, default ``seed``) with a ``context``-manipulation context."""
+    env = AtomManipulationEnv(species=species, tip=tip, sim_seed=seed if sim_seed is None else sim_seed, fast=fast)
+    return ContextWrapper(env, context)
+
+
+def _trainer(env: ContextWrapper, config: SACConfig, seed: int, out_dir, resume: bool, schedule, run_info,
+             durable: bool, checkpoint_every: int | None) -> Trainer:
+    tr = Trainer(env, config, seed=seed, out_dir=out_dir, resume=resume, tip_schedule=schedule, run_info=run_info,
+                 durable=durable, **({} if checkpoint_every is None else {"checkpoint_every": checkpoint_every}))
+    adapt_agent(tr.agent)
+    return tr
+
+
+def pretrain(
+    out_dir: str | os.PathLike | None,
+    *,
+    episodes: int = PRETRAIN["episodes"],
+    seed: int = 0,
+    tip: str = PRETRAIN["tip"],
+    tip_every: int = PRETRAIN["tip_every"],
+    context: int = PRETRAIN["context"],
+    species: str = "ag",
+    config: SACConfig | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    durable: bool = True,
+    checkpoint_every: int | None = None,
+) -> dict[str, Any]:
+    """Pretrain one agent across tip conditions of the prior (see the module); returns the trainer's summary
+    with the tips it saw.
+
+    ``out_dir`` is a normal run folder (``run.json``, ``checkpoint.pt``, ``log/``): crash-safe, and
+    ``resume=True`` continues it exactly (the context is part of the checkpointed env).
+    """
+    k = check_context_length(context)
+    schedule = pretrain_schedule(tip, int(episodes), tip_every)
+    config = config if config is not None else pretrain_config()
+    env = make_context_env(schedule[0][1], seed, k, species=species)
+    info = {"tip": schedule[0][1], "species": species, "fast": True,
+            "pretrain": {"tip": check_tip_name(tip), "tip_every": int(tip_every)},
+            "context": {"k": k, "obs_dim": context_width(k)}}
+    tr = _trainer(env, config, seed, out_dir, resume, schedule, info, durable, checkpoint_every)
+    out = tr.run(int(episodes), progress=progress)
+    env.close()
+    out.update({"seed": seed, "species": species, "context": k, "tip_every": int(tip_every),
+                "tips_seen": tips_seen(schedule, tr.episode), "config": config.to_dict()})
+    return out
+
+
+def tips_seen(schedule: Sequence[Sequence[Any]], episodes_done: int) -> list[str]:
+    """The tips of a schedule [(episode, tip), …] that started within the first ``episodes_done`` episodes, in
+    order (``prior:K`` by K)."""
+    names = {str(t) for e, t in schedule if int(e) < episodes_done}
+    return sorted(names, key=lambda n: (prior_index(n), "") if n.startswith(PRIOR_PREFIX) else (-1, n))
+
+
+def pretrained_run(path: str | os.PathLike, what: str = "--init") -> dict[str, Any]:
+    """The run parameters of a pretrained agent's checkpoint (file or run folder), its ``context`` checked;
+    ``CheckpointError`` naming ``path`` for a missing checkpoint or a per-tip agent (no context)."""
+    ck = load_checkpoint(path)
+    run = ck.get("run", {}) if isinstance(ck.get("run"), dict) else {}
+    dims = ck.get("agent", {}).get("dims")
+    ctx = run.get("context")
+    if not isinstance(ctx, dict) or "k" not in ctx:
+        raise CheckpointError(f"{what} {str(path)!r}: its agent sees (observation, goal, action) widths {dims}, "
+                              "without a context of recent manipulations (a per-tip agent of `train`?); give a "
+                              "run folder or checkpoint written by `python -m atomlib pretrain`")
+    k = check_context_length(ctx["k"])
+    if dims is None or int(dims[0]) != context_width(k):
+        raise CheckpointError(f"{what} {str(path)!r}: its agent's observation width {dims and dims[0]} does not "
+                              f"match its context of {k} manipulations (expected {context_width(k)})")
+    return {**run, "context_k": k, "episodes_done": int(ck["episodes_done"])}
+
+
+def load_pretrained(path: str | os.PathLike) -> tuple[SACAgent, dict[str, Any]]:
+    """The pretrained agent of ``path`` (adapted to its context, :func:`~atomlib.agent.context.adapt_agent`)
+    and its run parameters (``context_k`` among them)."""
+    run = pretrained_run(path, "pretrained agent")
+    agent, _ = load_agent(path)
+    return adapt_agent(agent), run
+
+
+def finetune(
+    init: str | os.PathLike,
+    out_dir: str | os.PathLike | None,
+    *,
+    tip: str,
+    episodes: int,
+    seed: int = 0,
+    species: str = "ag",
+    fast: bool = True,
+    tip_schedule: str | Sequence[tuple[int, str]] | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    durable: bool = True,
+    checkpoint_every: int | None = None,
+) -> dict[str, Any]:
+    """Train the pretrained agent of ``init`` on ``tip`` for ``episodes`` episodes in total (few-shot
+    fine-tuning): its configuration and context length, its weights, optimiser state and α; a fresh replay
+    buffer. ``resume=True`` continues ``out_dir`` from its own checkpoint (``init`` must be the same)."""
+    run = pretrained_run(init)
+    k = run["context_k"]
+    ck = load_checkpoint(init)
+    config = SACConfig.from_dict(ck["config"])
+    env = make_context_env(check_tip_name(tip), seed, k, species=species, fast=fast)
+    info = {"tip": tip, "species": species, "fast": bool(fast),
+            "init": {"path": str(Path(init).resolve()), "episodes_done": run["episodes_done"]},
+            "context": {"k": k, "obs_dim": context_width(k)}}
+    tr = _trainer(env, config, seed, out_dir, resume, tip_schedule, info, durable, checkpoint_every)
+    if tr.episode == 0:  # a fresh run (not a resumed one): start from the pretrained agent
+        try:
+            tr.agent.load_state_dict(ck["agent"])
+        except (KeyError, ValueError) as exc:
+            raise CheckpointError(f"--init {str(init)!r} does not fit this env's agent: {exc}") from None
+    out = tr.run(int(episodes), progress=progress)
+    env.close()
+    out.update({"seed": seed, "species": species, "fast": bool(fast), "init": str(init), "context": k,
+                "init_episodes": run["episodes_done"]})
+    return out

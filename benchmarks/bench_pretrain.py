@@ -1,0 +1,133 @@
+"""A pretrained agent on tips it never saw, against the tuned policy on each tip, printed as JSON.
+
+For every tip (default: prior:1000 … prior:1019, which a default pretraining run on prior:0 … never meets,
+plus tip1–3): the tuned four-parameter policy (:func:`atomlib.policies.tuned_policy`, tuned on the held-out
+stream) and the pretrained agent's deterministic policy, zero-shot (its context fills from its own
+manipulations on that tip, no weight update), each evaluated on the same fast-mode episodes (same sim seed and
+episode seed); optionally the agent again after ``--finetune`` online episodes on that tip (few-shot, on another
+seed's stream). Per tip: success, mean error (nm, observed) and the nearest-site rate (truth); the differences
+to the tuned policy; the worst tip named; the issue's bars as booleans (zero-shot success within 3 pts; after
+fine-tuning within 1 pt and mean error ≤ tuned + 0.002 nm).
+
+    python benchmarks/bench_pretrain.py --agent RUN_DIR [--episodes 300] [--tune-episodes 150] [--finetune 50]
+    python benchmarks/bench_pretrain.py --quick      # pretrains a tiny agent itself: a smoke test, not a result
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+
+DEFAULT_TIPS = [f"prior:{k}" for k in range(1000, 1020)] + ["tip1", "tip2", "tip3"]
+METRICS = ("success_rate", "mean_error_nm", "nearest_site_rate")
+
+
+def _metrics(res: dict) -> dict:
+    return {k: res[k] for k in METRICS}
+
+
+def _gap(a: dict, ref: dict) -> dict:
+    def d(k):
+        return None if a[k] is None or ref[k] is None else round(a[k] - ref[k], 4)
+    return {"success_pts": None if d("success_rate") is None else round(100 * d("success_rate"), 2),
+            "error_nm": d("mean_error_nm"), "nearest_pts": None if d("nearest_site_rate") is None
+            else round(100 * d("nearest_site_rate"), 2)}
+
+
+def bench_tip(agent_dir: str, tip: str, args, k: int) -> dict:
+    from atomlib.agent.pretrain import finetune, load_pretrained, make_context_env
+    from atomlib.env import AtomManipulationEnv
+    from atomlib.policies import evaluate_policy, tuned_policy
+
+    t0 = time.perf_counter()
+    tuned, search = tuned_policy(tip, args.seed, args.tune_episodes, progress=False)
+    env = AtomManipulationEnv(tip=tip, sim_seed=args.seed, fast=True)
+    ref = _metrics(evaluate_policy(tuned, env, args.episodes, args.seed, progress=False))
+    env.close()
+    agent, _ = load_pretrained(agent_dir)
+    env = make_context_env(tip, args.seed, k)
+    zero = _metrics(evaluate_policy(agent.policy(deterministic=True), env, args.episodes, args.seed, progress=False))
+    env.close()
+    row = {"tip": tip, "tuned": ref, "tuned_params": search["best"], "zero_shot": zero, "zero_shot_gap": _gap(zero, ref)}
+    if args.finetune:
+        with tempfile.TemporaryDirectory() as tmp:
+            # few-shot online episodes on another stream of the same tip, then the same evaluation episodes
+            finetune(agent_dir, os.path.join(tmp, "ft"), tip=tip, episodes=args.finetune, seed=args.seed + 1,
+                     progress=False, durable=False)
+            tuned_agent, _ = load_pretrained(os.path.join(tmp, "ft"))
+        env = make_context_env(tip, args.seed, k)
+        ft = _metrics(evaluate_policy(tuned_agent.policy(deterministic=True), env, args.episodes, args.seed,
+                                      progress=False))
+        env.close()
+        row.update({"finetuned": ft, "finetuned_gap": _gap(ft, ref)})
+    row["wall_s"] = round(time.perf_counter() - t0, 2)
+    return row
+
+
+def _bars(rows: list[dict], finetune: int) -> dict:
+    out = {"zero_shot_within_3pts": [r["tip"] for r in rows if r["zero_shot_gap"]["success_pts"] < -3.0]}
+    if finetune:
+        out["finetuned_within_1pt"] = [r["tip"] for r in rows if r["finetuned_gap"]["success_pts"] < -1.0]
+        out["finetuned_error_within_2pm"] = [r["tip"] for r in rows if r["finetuned_gap"]["error_nm"] is None
+                                             or r["finetuned_gap"]["error_nm"] > 0.002]
+    # lists of the tips that miss each bar; the bar holds where the list is empty
+    return {k: {"met": not v, "missed_on": v} for k, v in out.items()}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--agent", default=None, help="a pretrain run folder (or checkpoint)")
+    ap.add_argument("--tips", default=",".join(DEFAULT_TIPS))
+    ap.add_argument("--episodes", type=int, default=300, help="evaluation episodes per policy and tip")
+    ap.add_argument("--tune-episodes", type=int, default=150, help="episodes per candidate of the tuned search")
+    ap.add_argument("--finetune", type=int, default=0, help="online fine-tuning episodes per tip (0: none)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--quick", action="store_true", help="pretrain a tiny agent here and bench two tips briefly")
+    args = ap.parse_args()
+    import torch
+
+    torch.set_num_threads(1)
+    from atomlib.agent.pretrain import pretrain, pretrain_config, pretrained_run, tips_seen
+
+    t0 = time.perf_counter()
+    tips = [t.strip() for t in args.tips.split(",") if t.strip()]
+    with tempfile.TemporaryDirectory() as tmp:
+        agent_dir = args.agent
+        if args.quick:
+            agent_dir = os.path.join(tmp, "pre")
+            pretrain(agent_dir, episodes=40, tip_every=10, context=2, progress=False, durable=False,
+                     config=pretrain_config(hidden_sizes=(16, 16)))
+            tips, args.episodes, args.tune_episodes, args.finetune = ["prior:1000", "tip1"], 20, 10, 3
+        if agent_dir is None:
+            sys.exit("give --agent RUN_DIR (a pretrain run) or --quick")
+        run = pretrained_run(agent_dir, "--agent")
+        seen = set(tips_seen(run.get("tip_schedule", []), run["episodes_done"]))
+        overlap = sorted(set(tips) & seen)
+        rows = [bench_tip(agent_dir, tip, args, run["context_k"]) for tip in tips]
+    worst = min(rows, key=lambda r: r["zero_shot_gap"]["success_pts"])
+    out = {
+        "agent": args.agent if not args.quick else "quick (tiny, pretrained here)",
+        "agent_episodes": run["episodes_done"], "context": run["context_k"],
+        "pretraining_tips": len(seen), "eval_tips_seen_in_pretraining": overlap,
+        "episodes": args.episodes, "tune_episodes": args.tune_episodes, "finetune_episodes": args.finetune,
+        "seed": args.seed, "per_tip": rows,
+        "worst_zero_shot": {"tip": worst["tip"], **worst["zero_shot_gap"]},
+        "mean_zero_shot_gap_pts": round(sum(r["zero_shot_gap"]["success_pts"] for r in rows) / len(rows), 2),
+        "bars": _bars(rows, args.finetune),
+    }
+    if args.finetune:
+        wf = min(rows, key=lambda r: r["finetuned_gap"]["success_pts"])
+        out["worst_finetuned"] = {"tip": wf["tip"], **wf["finetuned_gap"]}
+        out["mean_finetuned_gap_pts"] = round(sum(r["finetuned_gap"]["success_pts"] for r in rows) / len(rows), 2)
+    out.update({"wall_s": round(time.perf_counter() - t0, 2), "cpus": os.cpu_count(),
+                "load_average_1min": os.getloadavg()[0], "python": platform.python_version()})
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
