@@ -22,7 +22,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from atomlib.agent.checkpoint import CheckpointError, load_checkpoint
+from atomlib.agent.checkpoint import CheckpointError, load_checkpoint, tensors_to_arrays
 from atomlib.agent.context import ContextWrapper, adapt_agent, check_context_length, context_width
 from atomlib.agent.sac import SACAgent, SACConfig
 from atomlib.agent.train import Trainer, load_agent
@@ -30,6 +30,7 @@ from atomlib.env import AtomManipulationEnv
 from atomlib.sim.presets import PRIOR_PREFIX, check_tip_name, prior_index
 
 __all__ = [
+    "FINETUNE",
     "PRETRAIN",
     "finetune",
     "load_pretrained",
@@ -57,6 +58,15 @@ PRETRAIN_CONFIG: dict[str, Any] = {
     "reexplore_forget": False,
 }
 """What pretraining changes in :meth:`SACConfig.recommended`, and why."""
+
+
+FINETUNE: dict[str, Any] = {
+    # the pretraining's transitions stay in the buffer (updates on a few new ones alone overfit them: measured,
+    # fine-tuning from an empty buffer lost up to 70 pts of success within 50 episodes)
+    "keep_replay": True,
+    "config": {},
+}
+"""Defaults of :func:`finetune`: keep the pretrained replay buffer, and what changes in the pretrained config."""
 
 
 def pretrain_config(**overrides: Any) -> SACConfig:
@@ -190,22 +200,32 @@ def finetune(
     progress: bool = True,
     durable: bool = True,
     checkpoint_every: int | None = None,
+    keep_replay: bool = FINETUNE["keep_replay"],
+    config_overrides: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Train the pretrained agent of ``init`` on ``tip`` for ``episodes`` episodes in total (few-shot
-    fine-tuning): its configuration and context length, its weights, optimiser state and α; a fresh replay
-    buffer. ``resume=True`` continues ``out_dir`` from its own checkpoint (``init`` must be the same)."""
+    fine-tuning): its context length, its weights, optimiser state (learning rate included) and α, its
+    configuration with :data:`FINETUNE` ``["config"]`` and ``config_overrides`` applied, and (``keep_replay``)
+    its replay buffer, to which the new tip's transitions are added. ``resume=True`` continues ``out_dir`` from
+    its own checkpoint (``init`` must be the same)."""
     run = pretrained_run(init)
     k = run["context_k"]
     ck = load_checkpoint(init)
-    config = SACConfig.from_dict(ck["config"])
+    try:
+        config = SACConfig.from_dict({**ck["config"], **FINETUNE["config"], **(config_overrides or {})})
+    except (TypeError, ValueError) as exc:
+        raise CheckpointError(f"--init {str(init)!r}: its config cannot be fine-tuned: {exc}") from None
     env = make_context_env(check_tip_name(tip), seed, k, species=species, fast=fast)
     info = {"tip": tip, "species": species, "fast": bool(fast),
-            "init": {"path": str(Path(init).resolve()), "episodes_done": run["episodes_done"]},
+            "init": {"path": str(Path(init).resolve()), "episodes_done": run["episodes_done"],
+                     "keep_replay": bool(keep_replay)},
             "context": {"k": k, "obs_dim": context_width(k)}}
     tr = _trainer(env, config, seed, out_dir, resume, tip_schedule, info, durable, checkpoint_every)
     if tr.episode == 0:  # a fresh run (not a resumed one): start from the pretrained agent
         try:
             tr.agent.load_state_dict(ck["agent"])
+            if keep_replay:
+                tr.buffer.load_state_dict(tensors_to_arrays(ck["replay"]))
         except (KeyError, ValueError) as exc:
             raise CheckpointError(f"--init {str(init)!r} does not fit this env's agent: {exc}") from None
     out = tr.run(int(episodes), progress=progress)

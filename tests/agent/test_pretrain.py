@@ -106,10 +106,14 @@ def test_pretraining_resumes_exactly_and_switches_tips(tmp_path):
 
 
 def test_finetune_starts_from_the_pretrained_agent_and_refuses_a_per_tip_one(tmp_path, capsys):
-    _pretrain(tmp_path / "pre", 4)
+    before = _pretrain(tmp_path / "pre", 4)
     pre, _ = load_pretrained(tmp_path / "pre")
     out = finetune(tmp_path / "pre", tmp_path / "ft", tip="tip2", episodes=2, seed=0, progress=False, durable=False)
     assert out["episodes"] == 2 and out["init_episodes"] == 4 and out["context"] == 2
+    # the pretraining's transitions stay in the buffer, the new tip's are added (or, without, only those)
+    assert out["transitions"] > before["transitions"]
+    fresh = finetune(tmp_path / "pre", None, tip="tip2", episodes=2, seed=0, progress=False, keep_replay=False)
+    assert fresh["transitions"] < before["transitions"]
     ft, _ = load_pretrained(tmp_path / "ft")
     assert ft.n_updates > pre.n_updates  # it went on from the pretrained agent's updates
     # a per-tip agent of `train`: other observation shapes, a clear error naming the path (exit 2)
