@@ -5,11 +5,13 @@ plus tip1–3): the tuned four-parameter policy (:func:`atomlib.policies.tuned_p
 stream) and the pretrained agent's deterministic policy, zero-shot (its context fills from its own
 manipulations on that tip, no weight update), each evaluated on the same fast-mode episodes (same sim seed and
 episode seed); optionally the agent again after ``--finetune`` online episodes on that tip (few-shot, on another
-seed's stream). Per tip: success, mean error (nm, observed) and the nearest-site rate (truth); the differences
+seed's stream, the pretraining's replay buffer kept); with ``--ablate-context`` the agent zero-shot with its
+context kept empty. Per tip: success, mean error (nm, observed) and the nearest-site rate (truth); the differences
 to the tuned policy; the worst tip named; the issue's bars as booleans (zero-shot success within 3 pts; after
 fine-tuning within 1 pt and mean error ≤ tuned + 0.002 nm).
 
     python benchmarks/bench_pretrain.py --agent RUN_DIR [--episodes 300] [--tune-episodes 150] [--finetune 50]
+        [--ablate-context]
     python benchmarks/bench_pretrain.py --quick      # pretrains a tiny agent itself: a smoke test, not a result
 """
 
@@ -54,6 +56,12 @@ def bench_tip(agent_dir: str, tip: str, args, k: int) -> dict:
     zero = _metrics(evaluate_policy(agent.policy(deterministic=True), env, args.episodes, args.seed, progress=False))
     env.close()
     row = {"tip": tip, "tuned": ref, "tuned_params": search["best"], "zero_shot": zero, "zero_shot_gap": _gap(zero, ref)}
+    if args.ablate_context:
+        env = make_context_env(tip, args.seed, k, blind=True)
+        blind = _metrics(evaluate_policy(agent.policy(deterministic=True), env, args.episodes, args.seed,
+                                         progress=False))
+        env.close()
+        row.update({"zero_shot_blind": blind, "zero_shot_blind_gap": _gap(blind, ref)})
     if args.finetune:
         with tempfile.TemporaryDirectory() as tmp:
             # few-shot online episodes on another stream of the same tip, then the same evaluation episodes
@@ -87,6 +95,8 @@ def main() -> None:
     ap.add_argument("--tune-episodes", type=int, default=150, help="episodes per candidate of the tuned search")
     ap.add_argument("--finetune", type=int, default=0, help="online fine-tuning episodes per tip (0: none)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--ablate-context", action="store_true",
+                    help="also evaluate zero-shot with the context kept empty (does the agent use it?)")
     ap.add_argument("--quick", action="store_true", help="pretrain a tiny agent here and bench two tips briefly")
     args = ap.parse_args()
     import torch
@@ -103,6 +113,7 @@ def main() -> None:
             pretrain(agent_dir, episodes=40, tip_every=10, context=2, progress=False, durable=False,
                      config=pretrain_config(hidden_sizes=(16, 16)))
             tips, args.episodes, args.tune_episodes, args.finetune = ["prior:1000", "tip1"], 20, 10, 3
+            args.ablate_context = True
         if agent_dir is None:
             sys.exit("give --agent RUN_DIR (a pretrain run) or --quick")
         run = pretrained_run(agent_dir, "--agent")
@@ -120,6 +131,9 @@ def main() -> None:
         "mean_zero_shot_gap_pts": round(sum(r["zero_shot_gap"]["success_pts"] for r in rows) / len(rows), 2),
         "bars": _bars(rows, args.finetune),
     }
+    if args.ablate_context:
+        out["mean_zero_shot_blind_gap_pts"] = round(
+            sum(r["zero_shot_blind_gap"]["success_pts"] for r in rows) / len(rows), 2)
     if args.finetune:
         wf = min(rows, key=lambda r: r["finetuned_gap"]["success_pts"])
         out["worst_finetuned"] = {"tip": wf["tip"], **wf["finetuned_gap"]}

@@ -96,11 +96,13 @@ class ContextWrapper(gym.Wrapper):
     env : an :class:`~atomlib.env.AtomManipulationEnv` (or one of its contract: ``tip_start_nm``,
         ``tip_end_nm`` and ``adatom_nm`` in the step info, ``start_range_nm``/``end_range_nm``).
     k : manipulations in the context.
+    blind : an ablation: the context slots stay empty (what the agent does without its recent experience).
     """
 
-    def __init__(self, env: gym.Env, k: int = 8) -> None:
+    def __init__(self, env: gym.Env, k: int = 8, *, blind: bool = False) -> None:
         super().__init__(env)
         self.k = check_context_length(k)
+        self.blind = bool(blind)
         base = env.unwrapped
         self.start_range_nm = float(base.start_range_nm)
         self.end_range_nm = float(base.end_range_nm)
@@ -145,8 +147,9 @@ class ContextWrapper(gym.Wrapper):
         obs, reward, terminated, truncated, info = self.env.step(action)
         item = context_item(info, action, self._before_nm, self.start_range_nm, self.end_range_nm)
         mem = self.memory
-        mem[1:] = mem[:-1].copy()
-        mem[0] = item
+        if not self.blind:
+            mem[1:] = mem[:-1].copy()
+            mem[0] = item
         self._before_nm = np.asarray(info["adatom_nm"], float).copy()
         return self._with_context(obs), reward, terminated, truncated, info
 

@@ -103,10 +103,11 @@ def pretrain_schedule(tip: str, episodes: int, tip_every: int) -> list[tuple[int
 
 
 def make_context_env(tip: str, seed: int, context: int, *, species: str = "ag", fast: bool = True,
-                     sim_seed: int | None = None) -> ContextWrapper:
-    """A simulated env on ``tip`` (``sim_seed``, default ``seed``) with a ``context``-manipulation context."""
+                     sim_seed: int | None = None, blind: bool = False) -> ContextWrapper:
+    """A simulated env on ``tip`` (``sim_seed``, default ``seed``) with a ``context``-manipulation context
+    (``blind``: kept empty, an ablation)."""
     env = AtomManipulationEnv(species=species, tip=tip, sim_seed=seed if sim_seed is None else sim_seed, fast=fast)
-    return ContextWrapper(env, context)
+    return ContextWrapper(env, context, blind=blind)
 
 
 def _trainer(env: ContextWrapper, config: SACConfig, seed: int, out_dir, resume: bool, schedule, run_info,
