@@ -369,7 +369,7 @@ def test_scan_policy_keeps_success_and_skips_scans(pretrained):
             assert isinstance(pol, FixedPolicy)
             a = _paired_run(pol, tip, n, 300, None)
             b = _paired_run(pol, tip, n, 300, ScanPolicy(pretrained, random_scan_prob=0.2, seed=1))
-        assert abs(a[0].mean() - b[0].mean()) <= 0.01, (name, a[0].mean(), b[0].mean())
+        assert abs(a[0].mean() - b[0].mean()) <= 0.01 + 1e-9, (name, a[0].mean(), b[0].mean())  # 5 of 500 is 1 pt
         assert a[1].all()
         scans_per_manip = b[1].mean()
         missed = np.mean(~b[1][b[2]])  # moves left unscanned
