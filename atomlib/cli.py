@@ -3,7 +3,8 @@ stdout, progress on stderr.
 
 Each subcommand imports what it runs inside its function, so ``--help`` and a usage error answer at once and
 ``evaluate`` of a fixed policy never loads torch; these imports only point down the layers (cli is the top layer,
-import-linter checks it).
+import-linter checks it). The argument types are in :mod:`atomlib.cli_args`, ``pretrain`` / ``train --init`` /
+``sweep`` / ``build`` in :mod:`atomlib.cli_runs`, ``classifier-train`` in :mod:`atomlib.cli_classifier`.
 """
 
 from __future__ import annotations
@@ -17,66 +18,32 @@ from collections.abc import Sequence
 from typing import Any
 
 from atomlib.backends import BACKENDS, DRY_RUNS, open_backend
+from atomlib.cli_args import (
+    TIP_HELP,
+    bounded_int,
+    fraction,
+    int_list,
+    is_checkpoint,
+    port_int,
+    positive_int,
+    seed_int,
+    tip_name,
+)
+from atomlib.cli_classifier import cmd_classifier_train
+from atomlib.cli_runs import (
+    add_build_parser,
+    add_pretrain_parser,
+    add_sweep_parser,
+    cmd_finetune,
+)
 from atomlib.data.store import strict_json, to_jsonable
-from atomlib.sim.presets import SPECIES_PRESETS, TIP_NAMES_HELP, TIP_PRESETS, TipCondition, check_tip_name
+from atomlib.sim.presets import SPECIES_PRESETS, TIP_PRESETS, TipCondition, check_tip_name
 
-TIP_CHOICES = sorted(TIP_PRESETS) + ["random"]
-"""The named tips of ``--tip`` (it also takes ``prior:K``, :func:`tip_name`)."""
-
-
-def tip_name(text: str) -> str:
-    """The argparse type of ``--tip``: a preset, ``random``, or ``prior:K`` (K ≥ 0), canonical."""
-    try:
-        return check_tip_name(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-TIP_HELP = f"simulated tip condition: {TIP_NAMES_HELP}"
-
-
-def _positive_int(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from None
-    if v < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {v}")
-    return v
-
-
-def _bounded_int(lo: int, hi: int, what: str):
-    """An argparse type: an integer in [lo, hi]; the message states the range."""
-    def parse(text: str) -> int:
-        try:
-            v = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected {what} (an integer in [{lo}, {hi}]), got {text[:40]!r}") from None
-        if not lo <= v <= hi:
-            raise argparse.ArgumentTypeError(f"expected {what} (an integer in [{lo}, {hi}]), got {v}")
-        return v
-    return parse
-
-
-_seed = _bounded_int(0, 2**63 - 1, "a seed")
-_port = _bounded_int(1, 65535, "a TCP port")
-MAX_HIDDEN = 8192
-"""Widest hidden layer the CLI accepts (a 64-wide layer is the recommended one, 256 the paper's)."""
 POLICY_NAMES = ("baseline", "tuned", "random")
 
 
-def _int_list(text: str) -> tuple[int, ...]:
-    try:
-        out = tuple(int(x) for x in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated positive integers, got {text[:40]!r}") from None
-    if not out or min(out) < 1 or max(out) > MAX_HIDDEN:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers in [1, {MAX_HIDDEN}], got {text[:40]!r}")
-    return out
-
-
 def _policy(text: str) -> str:
-    if text in POLICY_NAMES or _is_checkpoint(text):
+    if text in POLICY_NAMES or is_checkpoint(text):
         return text
     raise argparse.ArgumentTypeError(f"{text[:80]!r} is not one of {', '.join(POLICY_NAMES)}, "
                                      "or a training run folder / checkpoint file")
@@ -141,7 +108,7 @@ def cmd_evaluate(args: argparse.Namespace) -> dict[str, Any]:
         extra["geometry_fit"] = search["geometry_fit"]
     elif args.policy == "random":
         policy = RandomPolicy(args.seed)
-    elif _is_checkpoint(args.policy):
+    elif is_checkpoint(args.policy):
         from atomlib.agent.train import load_agent
 
         agent, run = load_agent(args.policy)
@@ -224,13 +191,6 @@ def _scan_policy(args: argparse.Namespace) -> tuple[Any, dict[str, Any] | None]:
     return ScanPolicy(clf, formula=None, random_scan_prob=0.0, seed=args.seed), note
 
 
-def _is_checkpoint(text: str) -> bool:
-    from pathlib import Path
-
-    p = Path(text)
-    return p.is_dir() or p.is_file()  # a FIFO or device is neither: refused, never opened
-
-
 def cmd_train(args: argparse.Namespace) -> dict[str, Any]:
     if args.init is not None:
         return cmd_finetune(args)
@@ -290,16 +250,16 @@ def build_parser() -> argparse.ArgumentParser:
                     help="baseline, tuned, random, or a training run folder / checkpoint file (deterministic action)")
     ev.add_argument("--tip", default="tip1", type=tip_name, metavar="TIP", help=TIP_HELP)
     ev.add_argument("--species", default="ag", choices=sorted(SPECIES_PRESETS), help="species/regime preset")
-    ev.add_argument("--episodes", type=_positive_int, default=1000)
-    ev.add_argument("--seed", type=_seed, default=0)
+    ev.add_argument("--episodes", type=positive_int, default=1000)
+    ev.add_argument("--seed", type=seed_int, default=0)
     ev.add_argument("--fast", action="store_true", help="skip scan rendering and vision (true position + noise)")
-    ev.add_argument("--tune-episodes", type=_positive_int, default=300, help="episodes per candidate of the tuned search")
+    ev.add_argument("--tune-episodes", type=positive_int, default=300, help="episodes per candidate of the tuned search")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     ev.add_argument("--backend", default="sim",
                     choices=sorted(BACKENDS),
                     help="microscope backend (default: the simulator)")
     ev.add_argument("--host", default=None, help="Nanonis TCP host")
-    ev.add_argument("--port", type=_port, default=None, help="Nanonis TCP port (the software's setting; often 6501)")
+    ev.add_argument("--port", type=port_int, default=None, help="Nanonis TCP port (the software's setting; often 6501)")
     ev.add_argument("--dry-run", action="store_true", help="hardware backends: log every command, send none")
     ev.add_argument("--record", default=None, metavar="PATH",
                     help="hardware backends: the commissioning record that arms the instrument (written by "
@@ -312,15 +272,15 @@ def build_parser() -> argparse.ArgumentParser:
                     help="the CNN of --scan-policy paper/classifier (from classifier-train); paper without it "
                          "pretrains one on --classifier-traces simulated traces; the context classifier of "
                          "--scan-policy context (from classifier-train --model context)")
-    ev.add_argument("--classifier-traces", type=_positive_int, default=10_000,
+    ev.add_argument("--classifier-traces", type=positive_int, default=10_000,
                     help="simulated traces the CNN is pretrained on when --classifier is not given")
     ev.set_defaults(func=cmd_evaluate)
 
     tr = sub.add_parser("train", help="train the SAC + HER + ERE agent on the simulated microscope; prints JSON")
     tr.add_argument("--tip", default="tip1", type=tip_name, metavar="TIP", help=TIP_HELP)
     tr.add_argument("--species", default="ag", choices=sorted(SPECIES_PRESETS), help="species/regime preset")
-    tr.add_argument("--episodes", type=_positive_int, required=True, help="episodes in total (a resume counts earlier ones)")
-    tr.add_argument("--seed", type=_seed, default=0)
+    tr.add_argument("--episodes", type=positive_int, required=True, help="episodes in total (a resume counts earlier ones)")
+    tr.add_argument("--seed", type=seed_int, default=0)
     tr.add_argument("--out", required=True, help="run folder: run.json, checkpoint.pt, log/")
     tr.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
     tr.add_argument("--tip-schedule", default=None, metavar="EP:TIP,...",
@@ -331,12 +291,12 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--config", choices=["recommended", "paper"], default="recommended",
                     help="hyper-parameters: atomlib's (default; see atomlib.agent.sac.RECOMMENDED) or the paper's")
     tr.add_argument("--paper", action="store_true", help="same as --config paper")
-    tr.add_argument("--updates-per-step", type=_positive_int, default=None, help="SAC updates per manipulation")
-    tr.add_argument("--hidden-sizes", type=_int_list, default=None, metavar="N,N",
+    tr.add_argument("--updates-per-step", type=positive_int, default=None, help="SAC updates per manipulation")
+    tr.add_argument("--hidden-sizes", type=int_list, default=None, metavar="N,N",
                     help="hidden layer widths of actor and critics (default: the config's, 64,64 recommended, 256,256 paper)")
     tr.add_argument("--set", action="append", metavar="FIELD=JSON",
                     help="any SACConfig field, e.g. --set reexplore_drop=0.3 --set ere=true (repeatable)")
-    tr.add_argument("--checkpoint-every", type=_positive_int, default=None, help="episodes between checkpoints")
+    tr.add_argument("--checkpoint-every", type=positive_int, default=None, help="episodes between checkpoints")
     tr.add_argument("--no-fsync", action="store_true", help="skip fsync of log files and checkpoints (faster, "
                     "still safe against a killed process, not against a power cut)")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -351,9 +311,9 @@ def build_parser() -> argparse.ArgumentParser:
     ing.add_argument("--published", default=None, metavar="PATH",
                      help="folder holding the paper's training_data/NNNNN.npy; without it (or when it holds none) "
                           "the simulator stands in")
-    ing.add_argument("--n-traces", type=_positive_int, default=10_000, help="simulated traces (simulator source)")
+    ing.add_argument("--n-traces", type=positive_int, default=10_000, help="simulated traces (simulator source)")
     ing.add_argument("--tips", default="tip1,tip2,tip3", help="comma-separated tip conditions (simulator source)")
-    ing.add_argument("--seed", type=_seed, default=0)
+    ing.add_argument("--seed", type=seed_int, default=0)
     ing.add_argument("--quiet", action="store_true", help="no progress bar")
     ing.set_defaults(func=cmd_ingest)
 
@@ -364,182 +324,22 @@ def build_parser() -> argparse.ArgumentParser:
                          "the tip path and the adatom position) on --n-traces simulated manipulations")
     ct.add_argument("--traces", default=None, metavar="NPZ", help="labelled traces, e.g. data/ingest/traces.npz "
                     "(--model paper)")
-    ct.add_argument("--n-traces", type=_positive_int, default=6000,
+    ct.add_argument("--n-traces", type=positive_int, default=6000,
                     help="simulated manipulations of --model context (a traces.npz holds no tip paths)")
     ct.add_argument("--tips", default="tip1,tip2,tip3", help="comma-separated tip presets of --model context")
-    ct.add_argument("--prior-tips", type=_bounded_int(0, 1000, "a tip count"), default=0,
+    ct.add_argument("--prior-tips", type=bounded_int(0, 1000, "a tip count"), default=0,
                     help="tips drawn from the simulator's prior added to --tips (--model context)")
     ct.add_argument("--out", required=True, metavar="FILE", help="classifier file to write (atomically)")
-    ct.add_argument("--seed", type=_seed, default=0, help="seed of the weights, the shuffling and the held-out split")
-    ct.add_argument("--epochs", type=_positive_int, default=None, help="passes over the training traces "
+    ct.add_argument("--seed", type=seed_int, default=0, help="seed of the weights, the shuffling and the held-out split")
+    ct.add_argument("--epochs", type=positive_int, default=None, help="passes over the training traces "
                     "(default: ClassifierConfig's, the paper's)")
-    ct.add_argument("--test-fraction", type=_fraction, default=0.1, help="share of the traces held out, in (0, 1)")
+    ct.add_argument("--test-fraction", type=fraction, default=0.1, help="share of the traces held out, in (0, 1)")
     ct.add_argument("--quiet", action="store_true", help="no progress line")
     ct.set_defaults(func=cmd_classifier_train)
 
     add_build_parser(sub)
     add_sweep_parser(sub)
     add_pretrain_parser(sub)
-    return p
-
-
-def _deterministic_torch() -> None:
-    import torch
-
-    # as ``train``: the same seed gives the same run, and a resumed run repeats the uninterrupted one
-    torch.set_num_threads(1)
-    torch.use_deterministic_algorithms(True)
-
-
-def cmd_finetune(args: argparse.Namespace) -> dict[str, Any]:
-    """``train --init DIR``: few-shot fine-tuning of a pretrained agent (:func:`atomlib.agent.pretrain.finetune`)."""
-    from atomlib.agent.pretrain import finetune
-    from atomlib.sim.presets import parse_tip_schedule
-
-    given = [name for name, on in (("--no-her", args.no_her), ("--no-ere", args.no_ere),
-                                   ("--updates-per-step", args.updates_per_step is not None),
-                                   ("--hidden-sizes", args.hidden_sizes is not None), ("--set", bool(args.set)),
-                                   ("--paper", args.paper), ("--config", args.config != "recommended")) if on]
-    if given:
-        raise ValueError(f"--init {args.init!r} fine-tunes the pretrained agent with its own configuration; "
-                         f"{', '.join(given)} cannot change it")
-    if not _is_checkpoint(args.init):
-        raise ValueError(f"--init {args.init!r}: no such run folder or checkpoint file (one written by "
-                         "`python -m atomlib pretrain`)")
-    _deterministic_torch()
-    schedule = [(ep, check_tip_name(t)) for ep, t in parse_tip_schedule(args.tip_schedule)]
-    tip = schedule[0][1] if schedule and schedule[0][0] == 0 else args.tip
-    return finetune(args.init, args.out, tip=tip, episodes=args.episodes, seed=args.seed, species=args.species,
-                    fast=args.fast, tip_schedule=schedule, resume=args.resume, progress=not args.quiet,
-                    durable=not args.no_fsync, checkpoint_every=args.checkpoint_every)
-
-
-def _pretrain_tip(text: str) -> str:
-    tip = tip_name(text)
-    if tip != "random" and not tip.startswith("prior:"):
-        raise argparse.ArgumentTypeError(f"--tip {text!r}: pretraining runs over a sequence of tips, so prior:K "
-                                         "(prior:K, prior:K+1, ...) or random (fresh draws from the seed)")
-    return tip
-
-
-def add_pretrain_parser(subparsers) -> Any:
-    """Register ``pretrain`` on the CLI's subparsers; the handler returns the trainer's summary."""
-    p = subparsers.add_parser("pretrain", help="pretrain one agent across tip conditions of the prior (fast "
-                              "simulator, hazards on, a context of recent manipulations); prints JSON")
-    p.add_argument("--out", required=True, help="run folder: run.json, checkpoint.pt, log/")
-    p.add_argument("--seed", type=_seed, default=0)
-    # defaults: atomlib.agent.pretrain.PRETRAIN (not imported here: it loads torch, and --help answers at once)
-    p.add_argument("--episodes", type=_positive_int, default=None,
-                   help="episodes in total (a resume counts earlier ones); default: the pretraining's budget")
-    p.add_argument("--tip", type=_pretrain_tip, default=None, metavar="prior:K|random",
-                   help="the tips: prior:K, prior:K+1, ... (default prior:0) or random draws from the seed")
-    p.add_argument("--tip-every", type=_positive_int, default=None, help="episodes per tip condition")
-    p.add_argument("--context", type=_bounded_int(1, 64, "a context length"), default=None,
-                   help="manipulations in the agent's context")
-    p.add_argument("--species", default="ag", choices=sorted(SPECIES_PRESETS), help="species/regime preset")
-    p.add_argument("--resume", action="store_true", help="continue the run in --out from its last checkpoint")
-    p.add_argument("--checkpoint-every", type=_positive_int, default=None, help="episodes between checkpoints")
-    p.add_argument("--no-fsync", action="store_true", help="skip fsync of log files and checkpoints")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-
-    def handler(args) -> dict[str, Any]:
-        from atomlib.agent.pretrain import pretrain
-
-        _deterministic_torch()
-        given = {k: getattr(args, k) for k in ("episodes", "tip", "tip_every", "context")
-                 if getattr(args, k) is not None}
-        return pretrain(args.out, seed=args.seed, species=args.species, resume=args.resume, progress=not args.quiet,
-                        durable=not args.no_fsync, checkpoint_every=args.checkpoint_every, **given)
-
-    p.set_defaults(func=handler)
-    return p
-
-
-def _json_list(text: str) -> tuple[str, list[Any]]:
-    """``FIELD=[v1, v2, ...]`` (JSON) of ``--grid``."""
-    key, sep, value = text.partition("=")
-    try:
-        values = json.loads(value) if sep else None
-    except json.JSONDecodeError:
-        values = None
-    if not key.strip() or not isinstance(values, list) or not values:
-        raise argparse.ArgumentTypeError(f"--grid {text[:80]!r}: expected FIELD=[JSON values], e.g. "
-                                         "learning_rate=[0.001,0.0003]")
-    return key.strip(), values
-
-
-def _names(parse):
-    """An argparse type: comma-separated items, each through ``parse``."""
-    def items(text: str) -> list:
-        out = [parse(x.strip()) for x in text.split(",") if x.strip()]
-        if not out:
-            raise argparse.ArgumentTypeError(f"expected a comma-separated list, got {text[:40]!r}")
-        return out
-    return items
-
-
-def add_sweep_parser(subparsers) -> Any:
-    """Register ``sweep`` on the CLI's subparsers; the handler returns the sweep's summary."""
-    p = subparsers.add_parser("sweep", help="train a grid of runs (tips × seeds × SACConfig values), each a run "
-                              "folder, one by one or in parallel on Ray; prints JSON")
-    p.add_argument("--out", required=True, help="sweep folder: sweep.json and one run folder per trial")
-    p.add_argument("--tips", type=_names(tip_name), default=["tip1"], metavar="TIP,...", help=TIP_HELP)
-    p.add_argument("--seeds", type=_names(_seed), default=[0], metavar="SEED,...")
-    p.add_argument("--episodes", type=_positive_int, required=True, help="episodes per trial")
-    p.add_argument("--config", choices=["recommended", "paper"], default="recommended")
-    p.add_argument("--grid", type=_json_list, action="append", metavar="FIELD=[JSON,...]",
-                   help="a SACConfig field and its values, e.g. --grid learning_rate=[0.001,0.0003] (repeatable)")
-    p.add_argument("--species", default="ag", choices=sorted(SPECIES_PRESETS), help="species/regime preset")
-    p.add_argument("--no-fast", action="store_true", help="train with rendered scans and vision (slow)")
-    p.add_argument("--backend", choices=["ray", "sequential"], default="ray")
-    p.add_argument("--workers", type=_positive_int, default=None, help="Ray: CPUs of the local instance")
-    p.add_argument("--address", default=None, help="Ray: join this cluster (e.g. 'auto') instead of a local one")
-    p.add_argument("--no-fsync", action="store_true", help="skip fsync of logs and checkpoints")
-
-    def handler(args) -> dict[str, Any]:
-        from atomlib.sweep import grid, run_sweep
-
-        axes: dict[str, list[Any]] = {"tip": args.tips, "seed": args.seeds}
-        for key, values in args.grid or []:
-            if key in axes:
-                raise ValueError(f"--grid {key}: given twice (tips and seeds have their own options)")
-            axes[key] = values
-        trials = grid({"episodes": args.episodes, "config": args.config, "species": args.species,
-                       "fast": not args.no_fast}, **axes)
-        return run_sweep(trials, args.out, backend=args.backend, workers=args.workers, address=args.address,
-                         durable=not args.no_fsync)
-
-    p.set_defaults(func=handler)
-    return p
-
-
-def add_build_parser(subparsers) -> Any:
-    """Register ``build`` on the CLI's subparsers; the handler returns the JSON summary."""
-    p = subparsers.add_parser("build", help="build a design from randomly deposited adatoms on the simulator; prints JSON")
-    p.add_argument("--design", default="kagome42", help="design name (kagome42, kagome_unit, line10, ring12, honeycomb, lieb)")
-    p.add_argument("--policy", default="baseline", help="baseline, tuned, or a trained agent's checkpoint folder")
-    p.add_argument("--tip", default="tip1", type=tip_name, metavar="TIP", help=TIP_HELP)
-    p.add_argument("--seed", type=_seed, default=0)
-    p.add_argument("--out", default=None, help="folder for the episode log and the plan (resumable)")
-    p.add_argument("--resume", action="store_true", help="continue the build in --out")
-    p.add_argument("--n-atoms", type=_positive_int, default=None, help="adatoms to deposit (default 1.5 × the design)")
-    p.add_argument("--registry", default="lattice", choices=["lattice", "snap", "none"])
-    p.add_argument("--planner", default="exact", choices=["exact", "rrt"])
-    p.add_argument("--cost", default="manipulations", choices=["manipulations", "distance"])
-    p.add_argument("--no-align", action="store_true", help="keep the nominal placement (the paper's)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-
-    def handler(args) -> dict[str, Any]:
-        from atomlib.planning.records import BuildConfig
-        from atomlib.planning.sim_build import run_build
-
-        if args.resume and args.out is None:
-            raise ValueError("--resume needs --out: the folder of the build to continue")
-        cfg = BuildConfig(registry=args.registry, planner=args.planner, cost=args.cost, align=not args.no_align)
-        return run_build(args.design, args.policy, args.tip, args.seed, out_dir=args.out, resume=args.resume,
-                         n_atoms=args.n_atoms, config=cfg, progress=not args.quiet)
-
-    p.set_defaults(func=handler)
     return p
 
 
@@ -557,106 +357,6 @@ def cmd_ingest(args: argparse.Namespace) -> dict[str, Any]:
             raise ValueError(f"--published {args.published!r} is not a folder")
     return ingest(args.out, published_path=args.published, n_traces=args.n_traces, tips=tips, seed=args.seed,
                   progress=not args.quiet)
-
-
-def _fraction(text: str) -> float:
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {text[:40]!r}") from None
-    if not 0.0 < v < 1.0:
-        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {v}")
-    return v
-
-
-def _read_labelled_traces(path: str):
-    """The traces file of ``classifier-train``, every record checked; ValueError naming the file and record."""
-    from pathlib import Path
-
-    from atomlib.pipeline.ingest import load_trace_dataset
-    from atomlib.traces import TraceError, validate_trace
-
-    p = Path(path)
-    if not p.is_file():
-        raise ValueError(f"--traces {path!r}: no such file (a traces.npz as `python -m atomlib ingest` writes)")
-    try:
-        ds = load_trace_dataset(p)
-    except ValueError as exc:  # a count mismatch is raised by TraceDataset, which does not know the file
-        raise ValueError(f"--traces {path!r}: {exc}" if str(p) not in str(exc) else f"--traces: {exc}") from None
-    for i, t in enumerate(ds.traces):
-        try:
-            validate_trace(t)
-        except TraceError as exc:
-            raise ValueError(f"--traces {path!r}: record {i}: {exc}") from None
-    if len(ds) < 2:
-        raise ValueError(f"--traces {path!r} holds {len(ds)} record(s); at least 2 are needed (training and held-out)")
-    return ds
-
-
-def _held_out_count(fraction: float, n: int, what: str, min_train: int) -> int:
-    """Entries ``--test-fraction`` holds out of ``n``; ValueError unless ≥ 1 is held out and ``min_train`` remain."""
-    n_test = round(fraction * n)
-    if not 1 <= n_test <= n - min_train:
-        raise ValueError(f"--test-fraction {fraction} of {n} {what} holds out {n_test}; at least one must be held out "
-                         f"and {'one' if min_train == 1 else min_train} trained on")
-    return n_test
-
-
-def _train_context(args: argparse.Namespace, t0: float) -> dict[str, Any]:
-    """``classifier-train --model context``: simulated manipulations, a seeded held-out split, the file."""
-    import numpy as np
-
-    from atomlib.classifier_context import ContextClassifier, ContextConfig
-    from atomlib.context_data import prior_tips, simulate_context_traces
-
-    if args.traces is not None:
-        raise ValueError(f"--traces {args.traces!r}: --model context trains on simulated manipulations (a traces.npz "
-                         "holds no tip paths or adatom positions); leave --traces out")
-    tips: list[Any] = [t.strip() for t in args.tips.split(",") if t.strip()]
-    bad = [t for t in tips if t not in TIP_PRESETS]
-    if not tips or bad:
-        raise ValueError(f"--tips {args.tips!r}: each must be one of {sorted(TIP_PRESETS)}")
-    tips += prior_tips(range(args.prior_tips), args.seed)
-    n_test = _held_out_count(args.test_fraction, args.n_traces, "manipulations", 2)
-    config = ContextConfig() if args.epochs is None else ContextConfig(epochs=args.epochs)
-    if not args.quiet:
-        print(f"simulating {args.n_traces} manipulations, training the context classifier ({config.epochs} epochs)",
-              file=sys.stderr)
-    data = simulate_context_traces(args.n_traces, tips=tips, seed=args.seed)
-    order = np.random.default_rng(args.seed).permutation(len(data))
-    test, train = data.subset(np.sort(order[:n_test])), data.subset(np.sort(order[n_test:]))
-    clf = ContextClassifier(config, seed=args.seed).fit(train)
-    clf.save(args.out)
-    return {**clf.evaluate(test), "model": "context", "n_traces": len(data), "n_train": len(train),
-            "n_test": len(test), "tips": [t if isinstance(t, str) else t.name for t in tips], "out": args.out,
-            "seed": args.seed, "epochs": config.epochs, "test_fraction": args.test_fraction,
-            "wall_s": round(time.perf_counter() - t0, 3)}
-
-
-def cmd_classifier_train(args: argparse.Namespace) -> dict[str, Any]:
-    from pathlib import Path
-
-    from atomlib.classifier import ClassifierConfig, pretrain_classifier
-
-    t0 = time.perf_counter()
-    if Path(args.out).is_dir():
-        raise ValueError(f"--out {args.out!r} is a folder; give the classifier file to write")
-    if args.model == "context":
-        return _train_context(args, t0)
-    if args.traces is None:
-        raise ValueError("--model paper needs --traces NPZ (labelled traces, e.g. data/ingest/traces.npz)")
-    ds = _read_labelled_traces(args.traces)
-    n_test = _held_out_count(args.test_fraction, len(ds), "records", 1)
-    config = ClassifierConfig() if args.epochs is None else ClassifierConfig(epochs=args.epochs)
-    if not args.quiet:
-        print(f"training the movement classifier on {len(ds) - n_test} of {len(ds)} traces ({config.epochs} epochs)",
-              file=sys.stderr)
-    clf, rep = pretrain_classifier(ds, config=config, seed=args.seed, test_fraction=args.test_fraction)
-    clf.save(args.out)
-    return {**rep["test"], "per_tip": rep["per_tip"], "n_traces": len(ds), "n_train": len(ds) - n_test,
-            "n_test": n_test, "source": rep["source"], "traces": args.traces, "out": args.out, "seed": args.seed,
-            "epochs": config.epochs, "test_fraction": args.test_fraction,
-            "loss_per_epoch": rep["train"]["loss_per_epoch"], "wall_s": round(time.perf_counter() - t0, 3)}
 
 
 def _one_line(exc: BaseException) -> str:

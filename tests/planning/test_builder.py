@@ -9,7 +9,7 @@ import matplotlib
 import numpy as np
 import pytest
 
-from atomlib.cli import add_build_parser
+from atomlib.cli_runs import add_build_parser
 from atomlib.data.store import EpisodeLog
 from atomlib.figures.build import fig3c_build, fig_s9_units
 from atomlib.instrument import SafetyError, SafetyLimits
