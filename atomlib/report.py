@@ -86,8 +86,14 @@ class Claim:
 
 
 REASONS: dict[str, str] = {
-    "clean_traces": "the simulated current traces are cleaner than the measured ones (a movement always leaves a "
-                    "step well above the noise), so the CNN separates moved from stayed almost perfectly",
+    "trace_kinds": "the CNN's accuracy is calibrated to the paper's 80 ± 5 % (docs/TRACES.md), but its errors fall "
+                   "differently: a one- or two-hop move of weak contrast barely shows in the simulated trace, so it "
+                   "misses more moves (TPR), and calls a still adatom moved less often (TNR), than on the paper's "
+                   "traces",
+    "scan_fraction": "with the CNN's few false alarms, a manipulation that left the adatom in place is scanned "
+                     "mostly by the rule's 20 % random scans and at the episode's end, so the fraction follows the "
+                     "share of manipulations that move the adatom, which is lower in this simulated training than "
+                     "at the paper's instrument (docs/TRACES.md)",
     "sim_learns_fast": "the simulated manipulation has fewer failure modes than the real tip (no drift between "
                        "scans, no tip crash), so the agent learns in fewer episodes than the paper's",
     "ci_budget": "a CI-budget run (base.budget: ci): every episode and trace count is scaled down and the build is "
@@ -136,12 +142,12 @@ CLAIMS: tuple[Claim, ...] = (
     Claim("kagome lattice: atoms placed", 42, "atoms", "kagome.atoms", 0, "fig3c_kagome"),
     Claim("kagome lattice: manipulations", 66, "manipulations", "kagome.manipulations", 20, "fig3c_kagome",
           seeds="kagome.per_seed.manipulations", reason="one_build"),
-    *(Claim(f"CNN {label}", 0.80, "%", f"classifier.held_out.{key}", 0.05, _FIGS3, reason="clean_traces",
+    *(Claim(f"CNN {label}", 0.80, "%", f"classifier.held_out.{key}", 0.05, _FIGS3, reason="trace_kinds",
             source="ingest")
       for label, key in (("accuracy (held-out traces)", "accuracy"), ("true positive rate", "tpr"),
                          ("true negative rate", "tnr"))),
     Claim("scans after a fraction of manipulations (the paper's scan rule)", 0.90, "%",
-          "train.scans_per_manipulation", 0.05, _FIG2AB),
+          "train.scans_per_manipulation", 0.05, _FIG2AB, reason="scan_fraction"),
     Claim("Co, close-proximity regime: success over the last 100 episodes", 1.00, "%",
           "supplement.co.co_close.rolling100_success", 0.05, "figS1_co_close", reason="short_budget",
           episodes="supplement.co.co_close.episodes", paper_episodes=2000),
@@ -206,14 +212,16 @@ def _seed_values(metrics: Mapping[str, Any], claim: Claim) -> list[float]:
     return [v for v in values if v is not None]
 
 
-def _interval(values: Sequence[float]) -> tuple[float, float] | None:
+def _interval(values: Sequence[float], unit: str = "") -> tuple[float, float] | None:
+    """The 95 % Student-t interval of the mean; a fraction's (unit ``%``) kept within [0, 1]."""
     if len(values) < 2:
         return None
     from scipy import stats
 
     a = np.asarray(values, float)
     half = float(stats.t.ppf(0.975, len(a) - 1) * a.std(ddof=1) / math.sqrt(len(a)))
-    return float(a.mean()) - half, float(a.mean()) + half
+    lo, hi = float(a.mean()) - half, float(a.mean()) + half
+    return (max(lo, 0.0), min(hi, 1.0)) if unit == "%" else (lo, hi)
 
 
 def _agrees(claim: Claim, value: float) -> bool:
@@ -263,7 +271,7 @@ def evaluate(metrics: Mapping[str, Any], claims: Sequence[Claim] = CLAIMS) -> li
             verdict = "agrees"
         else:
             verdict, why = "differs", _why(metrics, c)
-        rows.append(Row(c, value, _interval(seeds), len(seeds) if seeds else (0 if value is None else 1),
+        rows.append(Row(c, value, _interval(seeds, c.unit), len(seeds) if seeds else (0 if value is None else 1),
                         verdict, why, _data_source(metrics, c)))
     return rows
 

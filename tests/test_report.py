@@ -44,6 +44,8 @@ def test_several_seeds_give_their_mean_and_a_95_percent_interval():
     # t(0.975, 2) = 4.303; std 0.02; half width 4.303 * 0.02 / sqrt(3)
     assert hi - row.value == pytest.approx(4.303 * 0.02 / 3**0.5, rel=1e-3) and lo < row.value < hi
     assert "3 seeds" in report.render_markdown([row])
+    near_one = one({"baseline": {"per_seed": {"baseline_success": {"tip1": [0.90, 1.0]}}}})
+    assert near_one.interval[1] == 1.0 and near_one.interval[0] >= 0.0  # a success rate's interval stays in [0, 1]
     single = one({"baseline": {"baseline_success": {"tip1": 0.92}}})
     assert single.interval is None and single.n_seeds == 1 and "(1 seed)" in report.render_markdown([single])
 
