@@ -332,4 +332,4 @@ def _metrics_text(s: LiveState) -> str:
     err = s.rolling_error_nm[-1]
     err_text = "–" if math.isnan(err) else f"{err:.3f} nm"
     return (f"episodes {s.episodes}: success {s.rolling_success[-1]:.2f}, error {err_text}, "
-            f"scans/manipulation {s.rolling_scans_per_manipulation[-1]:.2f}")
+            f"scans/manipulation {s.rolling_scans_per_manipulation[-1]:.2f} (reset scans included)")
