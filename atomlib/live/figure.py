@@ -50,7 +50,7 @@ class LiveFigure:
         self.trace = self.ax_trace.plot([], [], lw=0.8)[0]
         self.metric_lines = []
         for ax, title, ylabel in zip(self.ax_metrics, ("rolling success", "rolling error (successes)",
-                                                       "scans per manipulation (resets too)"), ("rate", "error (nm)", "scans"),
+                                                       "scans / manipulation, resets too"), ("rate", "error (nm)", "scans"),
                                      strict=True):
             ax.set(title=title, xlabel="episode", ylabel=ylabel)
             self.metric_lines.append(ax.plot([], [], "-", lw=1.2)[0])
