@@ -112,12 +112,21 @@ def cmd_evaluate(args: argparse.Namespace) -> dict[str, Any]:
         from atomlib.agent.train import load_agent
 
         agent, run = load_agent(args.policy)
+        if isinstance(run.get("context"), dict):  # a pretrained agent: it reads its context of manipulations
+            from atomlib.agent.pretrain import load_pretrained
+
+            agent, run = load_pretrained(args.policy)
+            extra["context"] = run["context_k"]
         policy = agent.policy(deterministic=True)
         extra["checkpoint_episodes"] = run["episodes_done"]
     else:
         raise ValueError(f"--policy {args.policy!r} is not one of {', '.join(POLICY_NAMES)}, "
                          "or a training run folder / checkpoint file")
     env = _make_env_factory(args, scan_policy)()
+    if "context" in extra:
+        from atomlib.agent.context import ContextWrapper
+
+        env = ContextWrapper(env, extra["context"])
     res = evaluate_policy(policy, env, args.episodes, args.seed, progress=not args.quiet)
     if args.policy == "tuned":
         extra["overshoot_fit"] = fit_overshoot(policy, env)
@@ -126,8 +135,9 @@ def cmd_evaluate(args: argparse.Namespace) -> dict[str, Any]:
                 "fast": args.fast, "scan_policy": args.scan_policy, "wall_s": round(time.perf_counter() - t0, 3)})
     if scan_policy is not None:
         res["scan_counts"] = dict(scan_policy.counts)
-    if args.tip not in TIP_PRESETS and isinstance(getattr(env.backend, "tip", None), TipCondition):
-        res["tip_drawn"] = dataclasses.asdict(env.backend.tip)  # random or prior:K: the condition it stands for
+    backend = getattr(env.unwrapped, "backend", None)
+    if args.tip not in TIP_PRESETS and isinstance(getattr(backend, "tip", None), TipCondition):
+        res["tip_drawn"] = dataclasses.asdict(backend.tip)  # random or prior:K: the condition it stands for
     env.close()
     return res
 

@@ -139,6 +139,11 @@ def test_cli_pretrain_and_train_init(tmp_path, capsys):
                  "--episodes", "2", "--out", str(tmp_path / "ft")]) == 0
     s = json.loads(capsys.readouterr().out)
     assert s["episodes"] == 2 and s["init_episodes"] == 3
+    # evaluate meets the pretrained agent with its context (a plain env's observation is narrower than it reads)
+    assert main(["evaluate", "--policy", str(pre), "--tip", "prior:1001", "--fast", "--episodes", "2",
+                 "--quiet"]) == 0
+    s = json.loads(capsys.readouterr().out)
+    assert s["context"] == 2 and s["episodes"] == 2 and s["tip_drawn"]["name"] == "prior:1001"
     assert main(["train", "--init", str(pre), "--hidden-sizes", "8,8", "--tip", "tip1", "--episodes", "2",
                  "--out", str(tmp_path / "x")]) == 2
     assert "--hidden-sizes" in capsys.readouterr().err
