@@ -238,3 +238,16 @@ class Commissioned:
         )
         self.commissioning = rec
         return rec
+
+
+def check_can_arm(record: str | os.PathLike | None, commissioning: bool, instrument: str) -> None:
+    """The gate of a driver's ``connect()``, before the instrument is touched: a live ``instrument`` needs a
+    commissioning record (read and checked here, so a missing or malformed one is refused as such), unless
+    ``commissioning`` (the notebook that writes the record) connects without one."""
+    if record is None and not commissioning:
+        raise CommissioningError(
+            f"refusing to arm a {instrument} instrument without a commissioning record: run "
+            "notebooks/commissioning.ipynb at it, then connect with record=<its JSON file>"
+        )
+    if record is not None:
+        read_record(record)

@@ -63,8 +63,7 @@ import numpy as np
 from atomlib.drivers.commissioning_record import (
     DEFAULT_MAX_AGE_DAYS,
     Commissioned,
-    CommissioningError,
-    read_record,
+    check_can_arm,
 )
 from atomlib.drivers.createc_dat import (
     CH_BACKWARD_TOPO,
@@ -236,13 +235,7 @@ class CreatecMicroscope(Commissioned):
         ``getparam`` queries before anything else is sent); ``commissioning=True`` connects without one, for
         the commissioning notebook that writes it.
         """
-        if record is None and not commissioning:
-            raise CommissioningError(
-                "refusing to arm a Createc instrument without a commissioning record: run "
-                "notebooks/commissioning.ipynb at it, then connect with record=<its JSON file>"
-            )
-        if record is not None:
-            read_record(record)  # a missing or malformed record is refused before the instrument is touched
+        check_can_arm(record, commissioning, "Createc")
         return cls(dispatch_stmafm(prog_id), record=record, **kwargs)
 
     def instrument_settings(self) -> dict[str, Any]:

@@ -48,8 +48,7 @@ import numpy as np
 from atomlib.drivers.commissioning_record import (
     DEFAULT_MAX_AGE_DAYS,
     Commissioned,
-    CommissioningError,
-    read_record,
+    check_can_arm,
 )
 from atomlib.drivers.nanonis_client import NanonisClient, SocketTransport
 from atomlib.drivers.nanonis_wire import DEFAULT_PORT, NanonisProtocolError, NanonisTimeout
@@ -198,13 +197,7 @@ class NanonisMicroscope(Commissioned):
         """
         if not host:
             raise ValueError("NanonisMicroscope.connect needs host= (the PC running the Nanonis software)")
-        if record is None and not commissioning:
-            raise CommissioningError(
-                "refusing to arm a Nanonis instrument without a commissioning record: run "
-                "notebooks/commissioning.ipynb at it, then connect with record=<its JSON file>"
-            )
-        if record is not None:
-            read_record(record)  # a missing or malformed record is refused before the instrument is touched
+        check_can_arm(record, commissioning, "Nanonis")
         return cls(NanonisClient.connect(host, port, timeout_s=timeout_s), record=record, **kwargs)
 
     # -- commissioning -------------------------------------------------------------------------------------
