@@ -27,6 +27,31 @@ RENDER_UPSCALE = 3
 """Rendered frames have RENDER_UPSCALE × RENDER_UPSCALE screen pixels per scan pixel."""
 
 
+def set_episode_geometry(env: Any, *, max_steps, min_target_nm, max_target_nm, start_range_nm, end_range_nm,
+                         fast_noise_nm, directional_weight) -> None:
+    """Check the episode settings both envs (this one and :class:`~atomlib.vector_env.AtomManipulationVectorEnv`)
+    share and set them on ``env``: steps per episode, the target distance range (``min_target_nm`` None is one
+    lattice constant, ``env.a_nm``), the start/end ranges of actions, the fast mode's position noise and the
+    directional reward's weight. Raises ``ValueError`` naming the value and what is allowed."""
+    if isinstance(max_steps, bool) or int(max_steps) != max_steps or max_steps < 1:
+        raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
+    lo = env.a_nm if min_target_nm is None else float(min_target_nm)
+    hi = float(max_target_nm)
+    if not (0 < lo < hi):
+        raise ValueError(f"need 0 < min_target_nm < max_target_nm, got {lo}, {hi}")
+    for name, v in (("start_range_nm", start_range_nm), ("end_range_nm", end_range_nm)):
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be > 0, got {v!r}")
+    if not (math.isfinite(fast_noise_nm) and fast_noise_nm >= 0):
+        raise ValueError(f"fast_noise_nm must be >= 0, got {fast_noise_nm!r}")
+    w = directional_weight
+    if isinstance(w, bool) or not (isinstance(w, (int, float)) and math.isfinite(w) and w >= 0):
+        raise ValueError(f"directional_weight must be a finite number >= 0, got {directional_weight!r}")
+    env.max_steps, env.min_target_nm, env.max_target_nm = int(max_steps), lo, hi
+    env.start_range_nm, env.end_range_nm = float(start_range_nm), float(end_range_nm)
+    env.fast_noise_nm, env.directional_weight = float(fast_noise_nm), float(w)
+
+
 class AtomManipulationEnv(gym.Env):
     """Move one adatom to a target with lateral STM manipulation (Chen et al., the paper's Fig. 1a).
 
@@ -202,31 +227,19 @@ class AtomManipulationEnv(gym.Env):
             raise TypeError(f"backend must implement the Microscope protocol (scan, lateral_manipulation, close), got {type(backend).__name__}")
         self.backend = backend
         self.a_nm = self.species.a_nm
-        if int(max_steps) != max_steps or max_steps < 1:
-            raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
-        self.max_steps = int(max_steps)
-        self.min_target_nm = self.a_nm if min_target_nm is None else float(min_target_nm)
-        self.max_target_nm = float(max_target_nm)
-        if not (0 < self.min_target_nm < self.max_target_nm):
-            raise ValueError(f"need 0 < min_target_nm < max_target_nm, got {self.min_target_nm}, {self.max_target_nm}")
-        for name, v in (("start_range_nm", start_range_nm), ("end_range_nm", end_range_nm), ("scan_size_nm", scan_size_nm)):
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be > 0, got {v!r}")
-        self.start_range_nm = float(start_range_nm)
-        self.end_range_nm = float(end_range_nm)
+        set_episode_geometry(self, max_steps=max_steps, min_target_nm=min_target_nm, max_target_nm=max_target_nm,
+                             start_range_nm=start_range_nm, end_range_nm=end_range_nm,
+                             fast_noise_nm=fast_noise_nm, directional_weight=directional_weight)
+        if not (math.isfinite(scan_size_nm) and scan_size_nm > 0):
+            raise ValueError(f"scan_size_nm must be > 0, got {scan_size_nm!r}")
         self.scan_size_nm = float(scan_size_nm)
         self.scan_pixels = int(scan_pixels)
         self.scan_bias_mV = self.species.scan_bias_mV if scan_bias_mV is None else float(scan_bias_mV)
         self.initial_frame_nm = np.asarray(initial_frame_nm, dtype=float).reshape(2)
         self.fast = bool(fast)
-        self.fast_noise_nm = float(fast_noise_nm)
         if self.fast and not isinstance(backend, GroundTruth):
             raise ValueError("fast=True needs a backend that knows the truth (the simulator)")
         self.threshold_nm = success_threshold_nm(self.a_nm)
-        w = directional_weight
-        if isinstance(w, bool) or not (isinstance(w, (int, float)) and math.isfinite(w) and w >= 0):
-            raise ValueError(f"directional_weight must be a finite number >= 0, got {directional_weight!r}")
-        self.directional_weight = float(directional_weight)
         b = OBS_BOUND_NM
         box = spaces.Box(-b, b, shape=(2,), dtype=np.float64)
         self.observation_space = spaces.Dict({"observation": box, "achieved_goal": box, "desired_goal": box})

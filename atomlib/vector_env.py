@@ -12,7 +12,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from atomlib import rewards
-from atomlib.env import OBS_BOUND_NM
+from atomlib.env import OBS_BOUND_NM, set_episode_geometry
 from atomlib.lattice import success_threshold_nm
 from atomlib.sim.physics import DEFAULT_CONSTANTS, PhysicsConstants
 from atomlib.sim.presets import SpeciesPreset, TipCondition, get_species
@@ -113,24 +113,9 @@ class AtomManipulationVectorEnv(VectorEnv):
         self.sim = SimulatedMicroscopeBatch(num_envs, seed=sim_seed, **self._sim_args)
         self._sim_seed = sim_seed
         self.num_envs = self.sim.n
-        if isinstance(max_steps, bool) or int(max_steps) != max_steps or max_steps < 1:
-            raise ValueError(f"max_steps must be a positive integer, got {max_steps!r}")
-        self.max_steps = int(max_steps)
-        self.min_target_nm = self.a_nm if min_target_nm is None else float(min_target_nm)
-        self.max_target_nm = float(max_target_nm)
-        if not (0 < self.min_target_nm < self.max_target_nm):
-            raise ValueError(f"need 0 < min_target_nm < max_target_nm, got {self.min_target_nm}, {self.max_target_nm}")
-        for name, v in (("start_range_nm", start_range_nm), ("end_range_nm", end_range_nm)):
-            if not (math.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be > 0, got {v!r}")
-        if not (math.isfinite(fast_noise_nm) and fast_noise_nm >= 0):
-            raise ValueError(f"fast_noise_nm must be >= 0, got {fast_noise_nm!r}")
-        self.start_range_nm, self.end_range_nm = float(start_range_nm), float(end_range_nm)
-        self.fast_noise_nm = float(fast_noise_nm)
-        w = directional_weight
-        if isinstance(w, bool) or not (isinstance(w, (int, float)) and math.isfinite(w) and w >= 0):
-            raise ValueError(f"directional_weight must be a finite number >= 0, got {directional_weight!r}")
-        self.directional_weight = float(w)
+        set_episode_geometry(self, max_steps=max_steps, min_target_nm=min_target_nm, max_target_nm=max_target_nm,
+                             start_range_nm=start_range_nm, end_range_nm=end_range_nm,
+                             fast_noise_nm=fast_noise_nm, directional_weight=directional_weight)
         self.threshold_nm = success_threshold_nm(self.a_nm)
         self.autoreset_mode = _autoreset_mode(autoreset_mode)
         self.metadata = {"autoreset_mode": self.autoreset_mode}

@@ -2,6 +2,7 @@
 
 import math
 import pickle
+import re
 import warnings
 
 import gymnasium as gym
@@ -12,6 +13,7 @@ import atomlib  # noqa: F401  (registers the env)
 from atomlib.env import ENV_ID, AtomManipulationEnv
 from atomlib.lattice import A_AG111_NM, success_threshold_nm
 from atomlib.rewards import LOST_REWARD, directional_term
+from atomlib.vector_env import AtomManipulationVectorEnv
 
 A = A_AG111_NM
 THR = success_threshold_nm(A)
@@ -273,3 +275,18 @@ def test_a_drag_the_driver_skipped_is_not_judged_by_the_scan_policy():
     np.testing.assert_array_equal(obs["achieved_goal"], before)
     _, _, _, trunc, info = env.step(np.zeros(6, dtype=np.float32))
     assert trunc and info["scanned"] and Judge.calls == 0
+
+
+@pytest.mark.parametrize("bad, message", [
+    ({"max_steps": 0}, "max_steps must be a positive integer, got 0"),
+    ({"max_steps": True}, "max_steps must be a positive integer, got True"),
+    ({"min_target_nm": 2.0, "max_target_nm": 1.0}, "need 0 < min_target_nm < max_target_nm, got 2.0, 1.0"),
+    ({"start_range_nm": float("nan")}, "start_range_nm must be > 0, got nan"),
+    ({"fast_noise_nm": -0.1}, "fast_noise_nm must be >= 0, got -0.1"),
+    ({"directional_weight": -1.0}, "directional_weight must be a finite number >= 0, got -1.0"),
+])
+def test_single_and_vector_env_refuse_the_same_bad_episode_settings_with_the_same_words(bad, message):
+    for make in (lambda: AtomManipulationEnv(fast=True, **bad),
+                 lambda: AtomManipulationVectorEnv(num_envs=2, sim_seed=0, **bad)):
+        with pytest.raises(ValueError, match=re.escape(message)):
+            make()
