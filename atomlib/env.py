@@ -471,8 +471,9 @@ class AtomManipulationEnv(gym.Env):
             "is_success": bool((do_scan and self._error < self.threshold_nm and not lost) or declared),
             "adatom_lost": lost,
             "scans": n_scans,
-            # fast mode observes without rendering a frame: "scanned" is then the decision to observe
-            "scanned": n_scans > 0 if decision is None else do_scan,
+            # whether the adatom was looked at after this manipulation; fast mode looks without rendering a frame
+            # (so "scans" stays 0 there)
+            "scanned": do_scan,
             "tip_start_nm": start, "tip_end_nm": end,
             "bias_mV": phys["bias_mV"], "conductance_uA_per_V": phys["conductance_uA_per_V"],
             "target_nm": self._target.copy(), "adatom_nm": self._atom.copy(),

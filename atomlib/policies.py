@@ -139,8 +139,7 @@ def _evaluate(policy, env, episodes, seed, progress, record, observers, stop) ->
             a = act(env, obs)
             obs, r, term, trunc, info = env.step(a)
             scans += int(info.get("scans", 0))
-            # fast mode observes without a frame (info "scans" 0), and without a scan policy it looks every time
-            looked_now += bool(info["scanned"]) if env.scan_policy is not None or not env.fast else 1
+            looked_now += bool(info["scanned"])  # fast mode looks without a frame (its info "scans" is 0)
             if record:
                 records.append({"episode": ep, "step": t, "action": np.asarray(a, float),
                                 "target_rel_nm": obs["desired_goal"] - (info["prev_achieved_goal"]),

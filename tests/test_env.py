@@ -290,3 +290,12 @@ def test_single_and_vector_env_refuse_the_same_bad_episode_settings_with_the_sam
                  lambda: AtomManipulationVectorEnv(num_envs=2, sim_seed=0, **bad)):
         with pytest.raises(ValueError, match=re.escape(message)):
             make()
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_without_a_scan_policy_every_manipulation_is_looked_at_in_fast_mode_too(fast):
+    env = AtomManipulationEnv(fast=fast, scan_pixels=32)
+    env.reset(seed=3)
+    _, _, _, _, info = env.step(env.action_space.sample())
+    assert info["scanned"] is True
+    assert (info["scans"] == 0) == fast  # fast mode looks without rendering a frame
