@@ -201,6 +201,19 @@ def _cached(key: tuple, make):
     return v
 
 
+def _grid(n: int) -> tuple[np.ndarray, int, np.ndarray]:
+    """Per-length constants, read-only: each sample's fraction of the path, the size of the slow grid (every
+    8th sample) and its fractions."""
+    def make():
+        frac = np.arange(n) * (1.0 / (n - 1))
+        nc = max(16, n // 8 + 1)
+        fc = np.arange(nc) * (1.0 / (nc - 1))
+        frac.flags.writeable = fc.flags.writeable = False
+        return frac, nc, fc
+
+    return _cached(("grid", n), make)
+
+
 def _pink(n: int, rng: np.random.Generator) -> np.ndarray:
     """Unit-rms 1/f noise of ``n`` samples: a white Gaussian spectrum shaped by 1/√f."""
     m = n // 2 + 1
@@ -212,17 +225,19 @@ def _pink(n: int, rng: np.random.Generator) -> np.ndarray:
 
     weight, scale = _cached(("pink", n), make)
     spec = np.zeros(m, dtype=np.complex128)
-    spec[1:] = rng.standard_normal(2 * (m - 1)).view(np.complex128) * weight
-    return np.fft.irfft(spec, n) * scale
+    np.multiply(rng.standard_normal(2 * (m - 1)).view(np.complex128), weight, out=spec[1:])
+    out = np.fft.irfft(spec, n)
+    out *= scale
+    return out
 
 
-def _one_pole(x: np.ndarray, alpha: float) -> np.ndarray:
+def _one_pole(x: np.ndarray, alpha: float, *, overwrite: bool = False) -> np.ndarray:
     """The one-pole low-pass y[k] = y[k−1] + α(x[k] − y[k−1]), settled on x[0] before the start.
 
     A short memory ((1 − α)^k < 1e-9 within 64 samples, the preamplifier's) is applied as its truncated impulse
     response, a short convolution exact to ~1e-8; a long one (the feedback's) in blocks,
     y = r^k·(y₀ + Σ α x_j r^−j), each block short enough that r^−j stays below 1e6 (exact to ~1e-9). Both are far
-    cheaper than a general IIR filter call.
+    cheaper than a general IIR filter call. ``overwrite``: the long memory's result may be written into ``x``.
     """
     r = 1.0 - alpha
     if r <= 0.0:
@@ -234,7 +249,10 @@ def _one_pole(x: np.ndarray, alpha: float) -> np.ndarray:
             h[-1] /= alpha  # the tail's weight: Σ h = 1, so a constant passes unchanged
             return h
         h = _cached(("fir", alpha), fir)
-        return np.convolve(np.concatenate((np.full(taps - 1, x[0]), x)), h, mode="valid")
+        padded = np.empty(len(x) + taps - 1)
+        padded[:taps - 1] = x[0]
+        padded[taps - 1:] = x
+        return np.convolve(padded, h, mode="valid")
     n = len(x)
     block = max(1, min(n, int(math.log(1e6) / -math.log(r))))
 
@@ -243,18 +261,110 @@ def _one_pole(x: np.ndarray, alpha: float) -> np.ndarray:
         return alpha * r**-j, r**j
 
     up, down = _cached(("iir", alpha, block), powers)
-    if n <= block:
-        return (np.cumsum(x * up[:n]) + x[0]) * down[:n]
-    out = np.empty(n)
     y = float(x[0])
+    if n <= block:
+        out = np.add.accumulate(x * up[:n])
+        out += y
+        out *= down[:n]
+        return out
+    out = x if overwrite else np.empty(n)
     for s0 in range(0, n, block):
         m = min(block, n - s0)
-        seg = np.cumsum(x[s0:s0 + m] * up[:m])
+        seg = np.add.accumulate(x[s0:s0 + m] * up[:m])
         seg += y
         seg *= down[:m]
         out[s0:s0 + m] = seg
         y = float(seg[-1])
     return out
+
+
+def _adatom_r2(geom: TraceGeometry, tip: TipTraceParams, conductance_uA_per_V: float, n: int, frac: np.ndarray,
+               sx: float, sy: float, ux: float, uy: float, travel_nm: float, rng: np.random.Generator) -> list:
+    """Per adatom the tip comes near, in order: the squared tip–adatom distance at each sample (nm²), with the
+    captured one's hops, sliding and the hop-and-back draws (from ``rng``)."""
+    out = []
+    along_nm = None  # the tip's distance along the path at each sample (made when an adatom is near)
+    ads = np.asarray(geom.adatoms_nm, dtype=float).reshape(-1, 2).tolist()
+    for j, (ax, ay) in enumerate(ads):
+        # the adatom in path coordinates: along the path from the start, and across it
+        par, perp = (ax - sx) * ux + (ay - sy) * uy, -(ax - sx) * uy + (ay - sy) * ux
+        nearest = min(max(par, 0.0), travel_nm)
+        if j != geom.captured and math.hypot(par - nearest, perp) > 5 * tip.width_nm:
+            continue  # the tip never comes near it
+        if along_nm is None:
+            along_nm = frac * travel_nm
+        if j == geom.captured and len(geom.hop_fractions):
+            # the captured adatom sits on each site from its hop's sample on (np.repeat over the segments)
+            edges, last, top = [0], 0, n - 1
+            for f in np.asarray(geom.hop_fractions, dtype=float).tolist():
+                k = round(min(max(f, 0.0), 1.0) * top)
+                if k > last:  # a side jump can land a hop behind the one before
+                    last = k
+                edges.append(last)
+            edges.append(n)
+            pars, perps2 = [par], [perp * perp]
+            for hx, hy in np.asarray(geom.hop_sites_nm, dtype=float).reshape(-1, 2).tolist():
+                hx -= sx
+                hy -= sy
+                pars.append(hx * ux + hy * uy)
+                q = -hx * uy + hy * ux
+                perps2.append(q * q)
+            site = np.repeat(np.array((pars, perps2)), [b - a for a, b in itertools.pairwise(edges)], axis=1)
+            r2 = along_nm - site[0]
+            r2 *= r2
+            r2 += site[1]
+            if conductance_uA_per_V >= tip.slide_conductance_uA_per_V:
+                r2[edges[1]:last + 1] *= tip.slide_shrink**2
+        else:
+            r2 = along_nm - par
+            r2 *= r2
+            r2 += perp * perp
+            if rng.random() < tip.hop_back_prob:
+                # it hops to the next site along the path while the tip is just ahead, and back a little later
+                k0 = min(round((nearest + 0.08) / max(travel_nm, 1e-9) * (n - 1)), n - 1)
+                k1 = min(n, k0 + int(rng.integers(20, 120)))
+                seg = along_nm[k0:k1] - (par + 0.1667)
+                seg *= seg
+                seg += perp * perp
+                r2[k0:k1] = seg
+        out.append(r2)
+    return out
+
+
+def _add_instabilities(rel: np.ndarray, tip: TipTraceParams, travel_nm: float, rng: np.random.Generator) -> None:
+    """Add the tip instabilities to ``rel``: each a step of random sign and height from a random sample on,
+    lasting a geometric number of samples; the running sum of the steps, piece by piece between the samples
+    where one starts or ends (exactly the cumulative sum over every sample)."""
+    n_flips = int(rng.poisson(tip.instability_per_nm * travel_nm))
+    if not n_flips:
+        return
+    n = len(rel)
+    few = n_flips <= 4  # then one scalar draw at a time is cheaper; it takes from the stream what one array takes
+    at = [int(rng.integers(0, n)) for _ in range(n_flips)] if few else rng.integers(0, n, size=n_flips).tolist()
+    lo, hi = tip.instability_rel
+    u = rng.random(2 * n_flips).tolist()  # the heights (as uniform(lo, hi) draws them), then the signs
+    length = ([int(rng.geometric(1.0 / 400.0)) for _ in range(n_flips)] if few
+              else rng.geometric(1.0 / 400.0, size=n_flips).tolist())
+    step: dict[int, float] = {}
+    span = hi - lo
+    for k, a_k in enumerate(at):
+        h_k = (lo + span * u[k]) * (1.0 if u[n_flips + k] < 0.7 else -1.0)
+        s_k = min(n, a_k + length[k])
+        step[a_k] = step.get(a_k, 0.0) + h_k
+        step[s_k] = step.get(s_k, 0.0) - h_k
+    edges = sorted(step)
+    if len(edges) > 16:  # many pieces: one cumulative sum is cheaper
+        full = np.zeros(n + 1)
+        full[edges] = [step[e] for e in edges]
+        rel += np.cumsum(full[:n])
+        return
+    level = 0.0
+    for a, b in itertools.pairwise([*edges, n]):
+        if a >= n:
+            break
+        level += step[a]
+        if level != 0.0:
+            rel[a:b] += level
 
 
 def physical_current_trace(
@@ -289,75 +399,44 @@ def physical_current_trace(
     sx, sy = float(geom.start_nm[0]), float(geom.start_nm[1])
     dx, dy = float(geom.end_nm[0]) - sx, float(geom.end_nm[1]) - sy
     travel_nm = math.hypot(dx, dy)
-    frac = np.arange(n) * (1.0 / (n - 1))
-    inv2s2 = 0.5 / tip.width_nm**2
-    rel = np.ones(n)
-    ads = np.asarray(geom.adatoms_nm, dtype=float).reshape(-1, 2).tolist()
+    frac, nc, fc = _grid(n)
     ux, uy = (dx / travel_nm, dy / travel_nm) if travel_nm > 0 else (1.0, 0.0)
-    along_nm = None  # the tip's distance along the path at each sample (made when an adatom is near)
-    for j, (ax, ay) in enumerate(ads):
-        # the adatom in path coordinates: along the path from the start, and across it
-        par, perp = (ax - sx) * ux + (ay - sy) * uy, -(ax - sx) * uy + (ay - sy) * ux
-        nearest = min(max(par, 0.0), travel_nm)
-        if j != geom.captured and math.hypot(par - nearest, perp) > 5 * tip.width_nm:
-            continue  # the tip never comes near it
-        if along_nm is None:
-            along_nm = frac * travel_nm
-        if j == geom.captured and len(geom.hop_fractions):
-            # the captured adatom sits on each site from its hop's sample on (np.repeat over the segments)
-            hop_idx, last = [], 0
-            for f in np.asarray(geom.hop_fractions, dtype=float).tolist():
-                last = max(last, round(min(max(f, 0.0), 1.0) * (n - 1)))  # a side jump can land a hop behind
-                hop_idx.append(last)
-            counts = [b - a for a, b in itertools.pairwise([0, *hop_idx, n])]
-            pars, perps2 = [par], [perp * perp]
-            for hx, hy in np.asarray(geom.hop_sites_nm, dtype=float).reshape(-1, 2).tolist():
-                pars.append((hx - sx) * ux + (hy - sy) * uy)
-                q = -(hx - sx) * uy + (hy - sy) * ux
-                perps2.append(q * q)
-            r2 = np.square(along_nm - np.repeat(pars, counts))
-            r2 += np.repeat(perps2, counts)
-            if conductance_uA_per_V >= tip.slide_conductance_uA_per_V:
-                r2[hop_idx[0]:hop_idx[-1] + 1] *= tip.slide_shrink**2
-        else:
-            r2 = np.square(along_nm - par)
-            r2 += perp * perp
-            if rng.random() < tip.hop_back_prob:
-                # it hops to the next site along the path while the tip is just ahead, and back a little later
-                k0 = min(round((nearest + 0.08) / max(travel_nm, 1e-9) * (n - 1)), n - 1)
-                k1 = min(n, k0 + int(rng.integers(20, 120)))
-                r2[k0:k1] = np.square(along_nm[k0:k1] - (par + 0.1667)) + perp * perp
-        r2 *= -inv2s2
+    rel = None
+    for r2 in _adatom_r2(geom, tip, conductance_uA_per_V, n, frac, sx, sy, ux, uy, travel_nm, rng):
+        r2 *= -0.5 / tip.width_nm**2
         np.exp(r2, out=r2)
         r2 *= tip.contrast
-        rel += r2
+        if rel is None:
+            r2 += 1.0
+            rel = r2
+        else:
+            rel += r2
+    if rel is None:
+        rel = np.ones(n)
     # Slow parts on a grid of every 8th sample, interpolated: the lattice corrugation along the path (periods
     # ≥ 0.25 nm, 250 samples) and the 1/f noise (above ~60 Hz the white noise dominates it), which the
     # feedback does not remove (it is noise of the junction current itself).
-    nc = max(16, n // 8 + 1)
-    fc = np.arange(nc) * (1.0 / (nc - 1))
-    slow = tip.pink_rel * _pink(nc, rng) if tip.pink_rel > 0 else np.zeros(nc)
+    if tip.pink_rel > 0:
+        slow = _pink(nc, rng)
+        slow *= tip.pink_rel
+    else:
+        slow = np.zeros(nc)
     if geom.reciprocal_nm is not None and tip.corrugation_rel > 0:
         # what the feedback leaves of the corrugation (it follows the slow topography)
         ox, oy = float(geom.lattice_offset_nm[0]), float(geom.lattice_offset_nm[1])
+        amp = tip.corrugation_rel / 3.0
         for gx, gy in np.asarray(geom.reciprocal_nm, dtype=float).tolist():
-            slow += (tip.corrugation_rel / 3.0) * np.cos(gx * (sx - ox) + gy * (sy - oy) + (gx * dx + gy * dy) * fc)
+            wave = fc * (gx * dx + gy * dy)
+            wave += gx * (sx - ox) + gy * (sy - oy)
+            np.cos(wave, out=wave)
+            wave *= amp
+            slow += wave
     # Tip instabilities: the apex switches to another configuration and (mostly) back — a step in the current
     # of random sign and duration that the feedback then answers exactly as it answers a hop.
-    n_flips = int(rng.poisson(tip.instability_per_nm * travel_nm))
-    if n_flips:
-        at = rng.integers(0, n, size=n_flips)
-        h = rng.uniform(*tip.instability_rel, size=n_flips) * np.where(rng.random(n_flips) < 0.7, 1.0, -1.0)
-        stop = np.minimum(n, at + rng.geometric(1.0 / 400.0, size=n_flips))
-        step = np.zeros(n + 1)
-        for a_k, s_k, h_k in zip(at.tolist(), stop.tolist(), h.tolist()):
-            step[a_k] += h_k
-            step[s_k] -= h_k
-        rel += np.cumsum(step[:n])
+    _add_instabilities(rel, tip, travel_nm, rng)
     # the z feedback: the signal minus its low-passed self (a high-pass), settled at the start of the drag
     beta = 1.0 - math.exp(-1.0 / (tip.feedback_time_s * sample_rate_Hz))
-    sig = rel - 1.0
-    rel -= _one_pole(sig, beta)
+    rel -= _one_pole(rel - 1.0, beta, overwrite=True)
     rel += np.interp(frac, fc, slow)
     if tip.white_rel > 0:
         w = rng.standard_normal(n)
@@ -380,7 +459,8 @@ def advance_like_idealised(rng: np.random.Generator, n_samples: int, n_hops: int
     """
     # consecutive draws of one kind consume the stream as one longer draw does
     rng.random()
-    rng.integers(1, 4, size=3)
+    for _ in range(3):  # as integers(1, 4, size=3) draws, and cheaper
+        rng.integers(1, 4)
     rng.random(3)
     rng.standard_normal(3 + int(n_samples))
     k = 2 * int(n_hops) + bool(tip_change)
