@@ -5,8 +5,14 @@ Pinned to one CPU core with single-threaded numerical libraries (as ``OMP_NUM_TH
 ≥ 300 env steps/s, ≥ 5 000 manipulations/s, and ≥ 30 000 vector manipulations/s. Numbers taken on a machine
 other processes share are lower bounds.
 
+``trace_vs_idealised`` compares, in one process and interleaved, simulated-microscope manipulations with the
+physical current trace (what the microscope records) and with the idealised trace it recorded before (drawn from
+the physics generator, nothing drawn to keep that stream): per repetition a fresh microscope of each kind makes the
+same 1.2 nm drags; medians over the repetitions, per wall-clock and per CPU second, and their ratio (aim ≥ 0.9).
+
     python benchmarks/bench_sim.py [--steps 2000] [--manipulations 20000] [--vector-manipulations 100000]
     python benchmarks/bench_sim.py --only-vector
+    python benchmarks/bench_sim.py --only-trace [--repeats 7]
 """
 
 from __future__ import annotations
@@ -16,12 +22,12 @@ import os
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
-import argparse  # noqa: E402
-import json  # noqa: E402
-import platform  # noqa: E402
-import time  # noqa: E402
+import argparse
+import json
+import platform
+import time
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 
 def bench_trace(n_traces: int, tip: str) -> dict:
@@ -47,6 +53,46 @@ def bench_trace(n_traces: int, tip: str) -> dict:
     return {"physical_traces_per_s": round(n_traces / phys, 1), "idealised_traces_per_s": round(n_traces / ideal, 1)}
 
 
+def trace_vs_idealised(tip: str, manipulations: int, repeats: int) -> dict:
+    """Microscope manipulations/s with the physical trace and with the idealised one, interleaved (module doc)."""
+    from atomlib.sim import microscope
+    from atomlib.sim.trace import synth_current_trace
+
+    physical = (microscope.physical_current_trace, microscope.advance_like_idealised)
+    th = np.random.default_rng(0).uniform(0, 2 * np.pi, manipulations)
+
+    def run(idealised: bool) -> tuple[float, float]:
+        m = microscope.SimulatedMicroscope(tip=tip, seed=0)
+        if idealised:
+            def trace(n, geom, bias_mV, g, _tip, _rng, *, tip_change_at, **_):
+                return synth_current_trace(n, geom.hop_fractions, bias_mV, g, m.rng, tip_change_at=tip_change_at)
+
+            microscope.physical_current_trace, microscope.advance_like_idealised = trace, lambda *a: None
+        try:
+            w0, c0 = time.perf_counter(), time.process_time()
+            for k in range(manipulations):
+                a = m.true_adatom_positions_nm()[0]
+                m.lateral_manipulation(a, a + 1.2 * np.array([np.cos(th[k]), np.sin(th[k])]), 10.0, 6.0)
+            return manipulations / (time.perf_counter() - w0), manipulations / (time.process_time() - c0)
+        finally:
+            microscope.physical_current_trace, microscope.advance_like_idealised = physical
+
+    rates: dict[str, list] = {"idealised": [], "physical": []}
+    for _ in range(repeats):
+        for kind, got in rates.items():
+            got.append(run(kind == "idealised"))
+    med = {kind: np.median(np.array(v), axis=0) for kind, v in rates.items()}
+    return {
+        "manipulations_per_repeat": manipulations, "repeats": repeats,
+        "idealised_per_s": round(float(med["idealised"][0]), 1), "physical_per_s": round(float(med["physical"][0]), 1),
+        "idealised_per_cpu_s": round(float(med["idealised"][1]), 1),
+        "physical_per_cpu_s": round(float(med["physical"][1]), 1),
+        "ratio_wall": round(float(med["physical"][0] / med["idealised"][0]), 3),
+        "ratio_cpu": round(float(med["physical"][1] / med["idealised"][1]), 3),
+        "load_average_1min": os.getloadavg()[0] if hasattr(os, "getloadavg") else None,
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--steps", type=int, default=2000)
@@ -55,10 +101,17 @@ def main() -> None:
     ap.add_argument("--vector-manipulations", type=int, default=100_000, help="manipulations per batch size")
     ap.add_argument("--vector-sizes", default="64,256,1024", help="comma-separated numbers of sub-envs")
     ap.add_argument("--only-vector", action="store_true", help="skip the single-env sections")
+    ap.add_argument("--only-trace", action="store_true", help="only the physical-vs-idealised trace comparison")
+    ap.add_argument("--repeats", type=int, default=7, help="interleaved repetitions of that comparison")
+    ap.add_argument("--trace-manipulations", type=int, default=1000, help="manipulations per repetition")
     args = ap.parse_args()
     if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]})
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     sizes = tuple(int(x) for x in args.vector_sizes.split(","))
+    if args.only_trace:
+        print(json.dumps({"trace_vs_idealised": trace_vs_idealised(args.tip, args.trace_manipulations, args.repeats),
+                          "cores": 1, "python": platform.python_version(), "machine": platform.machine()}))
+        return
     if args.only_vector:
         print(json.dumps({"vector": vector_rates(args.tip, sizes, args.vector_manipulations), "cores": 1,
                           "python": platform.python_version(), "machine": platform.machine()}))
@@ -78,7 +131,7 @@ def main() -> None:
     steps = resets = 0
     t0 = time.perf_counter()
     while steps < args.steps:
-        obs, r, term, trunc, info = env.step(pol.action(env, obs))
+        obs, _, term, trunc, _ = env.step(pol.action(env, obs))
         steps += 1
         if term or trunc:
             obs, _ = env.reset()
@@ -115,6 +168,7 @@ def main() -> None:
         "physics_manipulations_per_s": round(args.manipulations / phys_s, 1),
         "microscope_manipulations_per_s_with_trace": round(n3 / micro_s, 1),
         "trace_1200_samples": traces,
+        "trace_vs_idealised": trace_vs_idealised(args.tip, args.trace_manipulations, args.repeats),
         "vector": vector_rates(args.tip, sizes, args.vector_manipulations),
         "cores": 1,
         "python": platform.python_version(),
