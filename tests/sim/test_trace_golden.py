@@ -3,7 +3,9 @@ fails here (the exact, sample-by-sample comparison to a reference version is ben
 
 Each case reduces its traces to a few numbers (sums over every sample, a few single samples), compared at a
 relative 1e-12: far below any change of the model, the draws or their order, far above the last-bit differences
-of exp/cos/FFT between CPUs.
+of exp/cos/FFT between CPUs. The trace parameters are written out here (the values of tip1–tip3 and prior:4 when
+the golden values were taken), so recalibrating the presets does not touch these cases; a deliberate change of
+the model needs new golden values (``_summary`` of each case).
 """
 
 from __future__ import annotations
@@ -16,9 +18,29 @@ import pytest
 
 from atomlib.sim.microscope import SimulatedMicroscope
 from atomlib.sim.presets import get_tip
-from atomlib.sim.trace import TraceGeometry, physical_current_trace
+from atomlib.sim.trace import TipTraceParams, TraceGeometry, physical_current_trace
 
 ADATOMS_NM = [[0.0, 0.0], [0.6, 0.1], [-0.3, 0.7]]
+TRACES = {
+    "tip1": TipTraceParams(contrast=0.36, width_nm=0.12, corrugation_rel=0.01, white_rel=0.075, pink_rel=0.035,
+                           bandwidth_Hz=600.0, instability_per_nm=1.0, instability_rel=(0.05, 0.4),
+                           slide_conductance_uA_per_V=7.0, slide_shrink=0.05, hop_back_prob=0.3,
+                           feedback_time_s=0.05),
+    "tip2": TipTraceParams(contrast=0.48, width_nm=0.1, corrugation_rel=0.01, white_rel=0.06, pink_rel=0.025,
+                           bandwidth_Hz=800.0, instability_per_nm=0.8, instability_rel=(0.05, 0.4),
+                           slide_conductance_uA_per_V=8.0, slide_shrink=0.05, hop_back_prob=0.25,
+                           feedback_time_s=0.08),
+    "tip3": TipTraceParams(contrast=0.25, width_nm=0.16, corrugation_rel=0.01, white_rel=0.09, pink_rel=0.05,
+                           bandwidth_Hz=500.0, instability_per_nm=1.4, instability_rel=(0.05, 0.4),
+                           slide_conductance_uA_per_V=6.5, slide_shrink=0.05, hop_back_prob=0.35,
+                           feedback_time_s=0.03),
+    "prior:4": TipTraceParams(contrast=0.4520482850646046, width_nm=0.0978492961349493,
+                              corrugation_rel=0.016324650291906072, white_rel=0.09407033019895662,
+                              pink_rel=0.020801203094019324, bandwidth_Hz=565.4735870265699,
+                              instability_per_nm=1.4898209096827868, instability_rel=(0.05, 0.44995280880956323),
+                              slide_conductance_uA_per_V=7.612564956297709, slide_shrink=0.05,
+                              hop_back_prob=0.3882753666205392, feedback_time_s=0.06967770783898333),
+}
 RECIPROCAL_NM = np.array([[25.1, 0.0], [12.6, 21.8], [12.6, -21.8]])
 
 
@@ -32,7 +54,7 @@ def _summary(traces: list[np.ndarray]) -> list[float]:
 def _microscope_traces(tip: str, seed: int, extra_draw: bool = False) -> list[np.ndarray]:
     """Twelve drags of 0.4–2.6 nm from the first of three adatoms, conductance 1–9 µA/V (pulling and sliding);
     ``extra_draw``: one draw from the trace generator first."""
-    m = SimulatedMicroscope(tip=tip, seed=seed, adatoms_nm=ADATOMS_NM)
+    m = SimulatedMicroscope(tip=replace(get_tip(tip), trace=TRACES[tip]), seed=seed, adatoms_nm=ADATOMS_NM)
     if extra_draw:
         m.trace_rng.random()
     out = []
@@ -47,7 +69,7 @@ def _microscope_traces(tip: str, seed: int, extra_draw: bool = False) -> list[np
 def _direct_traces(kind: str) -> list[np.ndarray]:
     """Six direct calls on a 1.2 nm drag past two adatoms, one captured with hops, tip1's trace parameters made
     to show one behaviour."""
-    tip = get_tip("tip1").trace
+    tip = TRACES["tip1"]
     call_kw: dict = {}
     if kind == "hop_and_back":
         tip = replace(tip, hop_back_prob=1.0)
