@@ -344,11 +344,19 @@ class SACAgent:
         parts = [o, g] if self.config.state_features == "paper" else [g - o]
         return np.concatenate(parts, axis=-1) / np.float32(self.config.obs_scale_nm)
 
+    def frame_at(self, observation: np.ndarray, desired_goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The aligned frame's map (offset, rotation) in states (observation, goal), (..., ·).
+
+        The frame needs the adatom position, the observation's first ``goal_dim`` components (the whole
+        observation on the bare env; with :class:`~atomlib.agent.context.ContextWrapper` a context of earlier
+        manipulations follows it, which is no position)."""
+        return self.frame.at(np.asarray(observation)[..., : self.goal_dim], desired_goal)
+
     def to_env_action(self, squashed: np.ndarray, observation: np.ndarray, desired_goal: np.ndarray) -> np.ndarray:
         """The env action for the actor's tanh output in state (observation, goal): float32 in [−1, 1]."""
         if self.frame is None:
             return np.asarray(squashed, np.float32)
-        off, rot = self.frame.at(observation, desired_goal)
+        off, rot = self.frame_at(observation, desired_goal)
         return self.frame.to_env(np.asarray(squashed, np.float32), off, rot)[0].astype(np.float32)
 
     def refresh_policy(self) -> None:
@@ -440,8 +448,8 @@ class SACAgent:
                 # The critic sees actions in the frame: the stored env actions mapped back, and the policy's as the
                 # env would execute them (clipped to the box), mapped back.
                 off, rot = (torch.from_numpy(np.concatenate(z)) for z in zip(
-                    self.frame.at(batch.observation, batch.desired_goal),
-                    self.frame.at(batch.next_observation, batch.desired_goal)))
+                    self.frame_at(batch.observation, batch.desired_goal),
+                    self.frame_at(batch.next_observation, batch.desired_goal)))
                 a = self.frame.to_frame(a, off[:B], rot[:B])
                 a_env, raw = self.frame.to_env(pol["action"], off, rot)
                 a_crit = self.frame.to_frame(a_env, off, rot)

@@ -49,7 +49,8 @@ def update(agent: Any, batch: Any) -> dict[str, float]:
     if agent.frame is not None:
         f = agent.frame
         off, rot = (torch.from_numpy(np.concatenate(z)) for z in zip(
-            f.at(batch.observation, batch.desired_goal), f.at(batch.next_observation, batch.desired_goal)))
+            agent.frame_at(batch.observation, batch.desired_goal),
+            agent.frame_at(batch.next_observation, batch.desired_goal)))
         a = f.to_frame(a, off[:B], rot[:B])
         a_pi = f.to_frame(f.to_env(pi, off, rot)[0], off, rot)
 

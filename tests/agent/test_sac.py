@@ -269,3 +269,30 @@ def test_aligned_frame_turns_start_and_end_offset_with_the_target_direction():
     np.testing.assert_allclose(ag.frame.to_frame(env, off, rot), tt, atol=1e-6)
     far = ag.act(obs, np.array([2.5, -2.5]), deterministic=True)  # a target beyond the box: clipped
     assert np.all(np.abs(far) <= 1) and far[2] == 1.0 and far[3] == -1.0
+
+
+def test_the_aligned_frame_reads_the_position_of_an_observation_with_a_context():
+    """With a context after the position (ContextWrapper), the frame turns with target − position, not with the
+    context; the update runs on such observations and still matches the autograd reference."""
+    from atomlib.agent import sac_reference
+
+    obs_dim = 2 + 9
+    fast, ref = (SACAgent(SACConfig(hidden_sizes=(16,), action_frame="aligned", frame_margin=0.1), obs_dim=obs_dim,
+                          seed=3, end_range_nm=2.0) for _ in range(2))
+    pos, goal = np.array([0.1, -0.2], np.float32), np.array([-0.9, 0.6], np.float32)
+    rng = np.random.default_rng(0)
+    obs = np.concatenate([pos, rng.uniform(-1, 1, 9).astype(np.float32)])
+    off, rot = fast.frame.at(pos, goal)
+    u = (goal - pos) / np.linalg.norm(goal - pos)
+    np.testing.assert_allclose(rot, u, atol=1e-6)  # the target direction from the position alone
+    with torch.no_grad():
+        m, _ = fast.actor(torch.from_numpy(fast.state(obs[None], goal[None])))
+    want = fast.frame.to_env(np.tanh(m.numpy()[0]), off, rot)[0]
+    np.testing.assert_allclose(fast.act(obs, goal, deterministic=True), want, atol=1e-6)
+    n = 32
+    f = lambda *s: rng.normal(size=s).astype(np.float32)
+    b = Batch(f(n, obs_dim), f(n, 2), rng.uniform(-1, 1, (n, 6)).astype(np.float32), f(n), f(n, obs_dim),
+              (rng.random(n) < 0.2).astype(np.float32), n)
+    out_fast, out_ref = fast.update(b), sac_reference.update(ref, b)
+    for k in out_fast:
+        assert out_fast[k] == pytest.approx(out_ref[k], rel=1e-4, abs=1e-6), k
