@@ -1,11 +1,14 @@
 """Data efficiency of the SAC + HER + ERE agent, printed as JSON: episodes until the rolling-100 training success
-is within ``--success-tol`` of the ``tuned`` fixed policy's and its mean error within ``--error-tol-nm``.
+is within ``--success-tol`` of the ``tuned`` fixed policy's and its mean error within ``--error-tol-nm``; and the
+precision of the deterministic policy against the tuned policy's on the same held-out episodes.
 
 One training run at a time, one thread (the machine is shared). Each finished run is also appended as one JSON
 line to ``--jsonl`` so that a long sweep can be watched and is not lost if interrupted. After training, the
 deterministic policy (tanh of the mean, no exploration noise) is evaluated for ``--eval-episodes`` episodes on a
 fresh simulator of the final tip (``deterministic_eval``): the training curve's error includes the exploration
-noise, the tuned policy's does not.
+noise, the tuned policy's does not. The tuned policy (tuned on seed 0's held-out stream, as the pipeline's) runs the
+same evaluation episodes; per tip the JSON gives both policies' success, mean error and nearest-site rate (the
+fraction of successes on the lattice site nearest the target), mean, min and max over the seeds.
 
     python benchmarks/bench_agent.py --tips tip1,tip3 --seeds 0,1,2,3,4 --episodes 1000 [--no-her] [--no-ere]
     python benchmarks/bench_agent.py --adapt --tips tip3 --pre-tip tip2 --pre-episodes 500 --episodes 300
@@ -40,6 +43,57 @@ def tuned_reference(tip: str, episodes: int = 1000, seed: int = 0) -> dict[str, 
     return {"success_rate": out["success_rate"], "mean_error_nm": out["mean_error_nm"], "params": out["tuned_params"]}
 
 
+def spread(evals: list[dict[str, Any] | None]) -> dict[str, Any] | None:
+    """Mean, min and max over seeds of each number of :func:`deterministic_eval` (None without evaluations)."""
+    evals = [e for e in evals if e is not None]
+    if not evals:
+        return None
+    out: dict[str, Any] = {}
+    for k in ("success_rate", "mean_error_nm", "nearest_site_rate", "mean_steps"):
+        v = [e[k] for e in evals if e[k] is not None]
+        out[k] = {"mean": float(np.mean(v)), "min": float(np.min(v)), "max": float(np.max(v))} if v else None
+    return out
+
+
+def deterministic_eval(policy, tip: str, seed: int, episodes: int) -> dict[str, Any]:
+    """A policy (``obs -> action``) on the held-out seed stream of ``seed`` (``atomlib.policies.held_out_env``):
+    success, mean error and nearest-site rate of the successes, as the tuned policy's are measured."""
+    from atomlib.policies import HELD_OUT_SEED_OFFSET, evaluate_policy, held_out_env
+
+    ev = evaluate_policy(policy, held_out_env(tip, seed), episodes, seed=seed + HELD_OUT_SEED_OFFSET, progress=False)
+    return {"episodes": episodes, **{k: ev[k] for k in ("success_rate", "mean_error_nm", "nearest_site_rate",
+                                                       "mean_steps")}}
+
+
+def tip_end_fit(tip_end_nm, n: int = 1000, seed: int = 0) -> dict[str, Any]:
+    """The tip end (``tip_end_nm(target) -> (2,)`` nm, adatom at the origin) for ``n`` targets drawn as the env
+    draws them: Fig. S5's fit x_end = slope·x_target + intercept (and y), and the radial one, the tip end along
+    the target direction against the target distance (the tuned policy's is scale·d + overshoot)."""
+    from atomlib.analysis import fit_linear
+    from atomlib.env import AtomManipulationEnv
+
+    env = AtomManipulationEnv(fast=True)
+    rng = np.random.default_rng(seed)
+    d = rng.uniform(env.min_target_nm, env.max_target_nm, n)
+    th = rng.uniform(0, 2 * np.pi, n)
+    t = np.stack([d * np.cos(th), d * np.sin(th)], 1)
+    e = np.array([tip_end_nm(x) for x in t])
+    along = np.einsum("ij,ij->i", e, t) / d
+    keep = d < env.end_range_nm - 0.2  # away from the action box's clipping
+    slope, intercept = np.polyfit(d[keep], along[keep], 1)
+    return {"x": fit_linear(t[:, 0], e[:, 0]), "y": fit_linear(t[:, 1], e[:, 1]),
+            "radial": {"slope": float(slope), "intercept_nm": float(intercept)}}
+
+
+def agent_tip_end(agent, averaged: bool = True):
+    """The agent's deterministic tip end for a target (nm, adatom at the origin)."""
+    from atomlib.env import AtomManipulationEnv
+
+    env = AtomManipulationEnv(fast=True)
+    origin = np.zeros(2)
+    return lambda t: env.action_to_physical(agent.act(origin, t, deterministic=True, averaged=averaged))["end_rel_nm"]
+
+
 def run_one(tip: str, seed: int, episodes: int, overrides: dict[str, Any], schedule: str | None = None,
             eval_episodes: int = 0) -> dict[str, Any]:
     import torch
@@ -62,12 +116,13 @@ def run_one(tip: str, seed: int, episodes: int, overrides: dict[str, Any], sched
     if eval_episodes:
         # The learnt policy without its exploration noise (tanh of the mean), on a fresh simulator of the final tip:
         # the training rolling error includes the stochastic policy's spread, the tuned policy's does not.
-        from atomlib.policies import HELD_OUT_SEED_OFFSET, evaluate_policy, held_out_env
-
-        ev = evaluate_policy(tr.agent.policy(deterministic=True), held_out_env(h["tip"][-1], seed), eval_episodes,
-                             seed=seed + HELD_OUT_SEED_OFFSET, progress=False)
-        out["deterministic_eval"] = {"episodes": eval_episodes, "success_rate": ev["success_rate"],
-                                     "mean_error_nm": ev["mean_error_nm"], "mean_steps": ev["mean_steps"]}
+        out["deterministic_eval"] = deterministic_eval(tr.agent.policy(deterministic=True), h["tip"][-1], seed,
+                                                       eval_episodes)
+        out["deterministic_eval"]["tip_end_fit"] = tip_end_fit(agent_tip_end(tr.agent))
+        if tr.agent.actor_avg is not None:  # the same run's actor itself: what the average changes
+            out["deterministic_eval_actor"] = deterministic_eval(tr.agent.policy(deterministic=True, averaged=False),
+                                                                 h["tip"][-1], seed, eval_episodes)
+            out["deterministic_eval_actor"]["tip_end_fit"] = tip_end_fit(agent_tip_end(tr.agent, averaged=False))
     return out
 
 
@@ -118,7 +173,15 @@ def main() -> None:
     for tip in tips:
         ref = refs[tip]
         per_seed = []
+        tuned_det = []
+        if args.eval_episodes:
+            from atomlib.policies import FixedPolicy
+
+            tuned = FixedPolicy(**ref["params"])  # the policy tuned_reference tuned and measured
+            ref["tip_end_fit"] = tip_end_fit(tuned.tip_end_rel_nm)
         for seed in seeds:
+            if args.eval_episodes:  # the tuned policy on the same held-out episodes as the agent's evaluation
+                tuned_det.append(deterministic_eval(tuned, tip, seed, args.eval_episodes))
             if args.adapt:
                 sched = f"0:{args.pre_tip},{args.pre_episodes}:{tip}"
                 r = run_one(args.pre_tip, seed, args.pre_episodes + args.episodes, dict(overrides), sched,
@@ -140,7 +203,8 @@ def main() -> None:
                    "mean_steps_first_100": float(np.mean(r["steps"][start:start + 100])),
                    "mean_steps_last_100": float(np.mean(r["steps"][-100:])),
                    "wall_s": round(r["wall_s"], 1), "updates": r["updates"], "alpha": r["alpha"],
-                   "reexplorations": r["reexplorations"], "deterministic_eval": r.get("deterministic_eval")}
+                   "reexplorations": r["reexplorations"], "deterministic_eval": r.get("deterministic_eval"),
+                   "deterministic_eval_actor": r.get("deterministic_eval_actor")}
             if args.adapt:
                 row["schedule"] = f"0:{args.pre_tip},{args.pre_episodes}:{tip}"
                 pre_rate, _ = rolling_metrics(r["success"][:start], r["error_nm"][:start])
@@ -151,6 +215,8 @@ def main() -> None:
             row["would_reexplore_at"] = next((e for e in range(1, len(r["success"]) + 1) if performance_dropped(
                 r["success"][:e], args.watch_window, args.watch_drop)), None)
             ev = row["deterministic_eval"]
+            if tuned_det:
+                row["tuned_deterministic_eval"] = tuned_det[-1]
             if ev is not None and ev["mean_error_nm"] is not None:
                 # the same bars as the training curve's, on the learnt policy without its exploration noise
                 ev["meets_threshold"] = bool(ev["success_rate"] >= ref["success_rate"] - args.success_tol - 1e-12
@@ -162,8 +228,24 @@ def main() -> None:
             print(json.dumps(row), file=sys.stderr, flush=True)
         hits = [r["episodes_to_threshold"] for r in per_seed]
         limit = 300 if args.adapt else 1000
+        agent_det = spread([r["deterministic_eval"] for r in per_seed])
+        tuned_sum = spread(tuned_det)
         results[tip] = {"tuned": ref, "per_seed": per_seed,
-                        "seeds_within_limit": int(sum(h is not None and h <= limit for h in hits)), "limit": limit}
+                        "seeds_within_limit": int(sum(h is not None and h <= limit for h in hits)), "limit": limit,
+                        # deterministic agent vs tuned policy on the same held-out episodes: mean, min, max over seeds
+                        "agent_deterministic": agent_det, "tuned_deterministic": tuned_sum,
+                        "agent_deterministic_actor": spread([r["deterministic_eval_actor"] for r in per_seed]),
+                        "agent_vs_tuned": None if not (agent_det and tuned_sum) else {
+                            "error_at_or_below_tuned": agent_det["mean_error_nm"]["mean"]
+                            <= tuned_sum["mean_error_nm"]["mean"],
+                            "nearest_site_at_or_above_tuned": agent_det["nearest_site_rate"]["mean"]
+                            >= tuned_sum["nearest_site_rate"]["mean"],
+                            "seeds_error_at_or_below_tuned": int(sum(
+                                a["deterministic_eval"]["mean_error_nm"] <= t["mean_error_nm"]
+                                for a, t in zip(per_seed, tuned_det, strict=True))),
+                            "seeds_nearest_site_at_or_above_tuned": int(sum(
+                                a["deterministic_eval"]["nearest_site_rate"] >= t["nearest_site_rate"]
+                                for a, t in zip(per_seed, tuned_det, strict=True)))}}
     print(json.dumps({"benchmark": "agent data efficiency", "adapt": args.adapt, "overrides": overrides,
                       "episodes": args.episodes, "success_tol": args.success_tol, "error_tol_nm": args.error_tol_nm,
                       "seeds": seeds, "python": platform.python_version(), "results": results}))

@@ -1,11 +1,15 @@
-"""atomlib's SAC + HER + ERE against Stable-Baselines3's SAC with its HerReplayBuffer, printed as JSON.
+"""atomlib's SAC + HER (+ ERE) against Stable-Baselines3's SAC with its HerReplayBuffer, printed as JSON.
 
-Same env (AtomManipulationEnv, fast mode), same episode budget, same seeds, same network sizes and SAC
-hyper-parameters (lr, batch 64, buffer, γ, τ, automatic entropy with the same initial α and target), the same
-number of gradient updates per manipulation, done at the end of each episode. Reported per agent: wall time per
-1000 episodes and episodes until the rolling-100 training success is within 2 points of the ``tuned`` policy's
-with mean error within 0.005 nm; then their ratios. Runs are interleaved (atomlib seed 0, SB3 seed 0, atomlib
-seed 1, ...) and pinned to one core with one thread, so both see the same machine load.
+Same env (AtomManipulationEnv, fast mode), same episode budget, same seeds (at least three), gradient updates
+done at the end of each episode. atomlib runs as a user gets it (``--preset``, default the recommended
+configuration); SB3 gets the paper's Table 1 (``SACConfig.paper()``: lr 3e-4, 2 × 256, batch 64, buffer 10⁶,
+γ 0.9, τ 0.005, automatic entropy from α = 1 with target −6, HER 'future' with three goals, one update per
+manipulation; ``--sb3-preset same`` gives it atomlib's hyper-parameters instead). SB3 has no ERE. Reported per
+agent: wall time per 1000 episodes, episodes until the rolling-100 training success is within 2 points of the
+``tuned`` policy's with mean error within 0.005 nm, and the precision of its deterministic policy after training
+(success, mean error, nearest-site rate on ``--eval-episodes`` held-out episodes; the tuned policy on the same
+episodes beside them), each with mean, min and max over the seeds. Runs are interleaved (atomlib seed 0, SB3
+seed 0, atomlib seed 1, ...) and pinned to one core with one thread, so both see the same machine load.
 
 SB3 needs the step infos to relabel rewards (``copy_info_dict=True``); a thin wrapper hands it only the two
 keys ``compute_reward`` and the success count read (``prev_achieved_goal``, ``is_success``, ``error_nm``), so
@@ -14,10 +18,9 @@ SB3 does not deep-copy the current traces of every sampled transition — in SB3
 SB3 is a benchmark dependency only; atomlib never imports it.
 
 What SB3's SAC does not have, and so does not get: atomlib's action frame (``action_frame``, the actor's tip end
-as an offset from the target along/across its direction), one α per action component (SB3 gets one α with the
-sum of the components' targets) and the re-exploration after a drop in success (never fires on a fixed tip).
-The comparison is therefore of the two agents as a user gets them, at the same budget, network sizes and SAC
-hyper-parameters.
+as an offset from the target along/across its direction), one α per action component (with ``--sb3-preset same``
+SB3 gets one α with the sum of the components' targets), the averaged actor of the deterministic policy and the
+re-exploration after a drop in success (never fires on a fixed tip).
 
     python benchmarks/bench_train.py [--episodes 1000] [--seeds 0,1,2] [--tip tip1] [--set FIELD=JSON ...]
 """
@@ -58,7 +61,7 @@ def _sb3_env(tip: str, seed: int):
     return SlimInfo(AtomManipulationEnv(tip=tip, sim_seed=seed, fast=True))
 
 
-def run_sb3(tip: str, seed: int, episodes: int, cfg) -> dict[str, Any]:
+def run_sb3(tip: str, seed: int, episodes: int, cfg, eval_episodes: int = 0) -> dict[str, Any]:
     import torch
     from stable_baselines3 import SAC, HerReplayBuffer
     from stable_baselines3.common.callbacks import BaseCallback
@@ -108,11 +111,18 @@ def run_sb3(tip: str, seed: int, episodes: int, cfg) -> dict[str, Any]:
     t0 = time.perf_counter()
     model.learn(total_timesteps=10**9, callback=cb)
     wall = time.perf_counter() - t0
-    return {"success": cb.success, "error_nm": cb.error_nm, "steps": cb.steps, "wall_s": wall,
-            "updates": int(model._n_updates)}
+    out = {"success": cb.success, "error_nm": cb.error_nm, "steps": cb.steps, "wall_s": wall,
+           "updates": int(model._n_updates)}
+    if eval_episodes:
+        from bench_agent import deterministic_eval
+
+        out["deterministic_eval"] = deterministic_eval(lambda o: model.predict(o, deterministic=True)[0], tip, seed,
+                                                       eval_episodes)
+    return out
 
 
-def run_atomlib(tip: str, seed: int, episodes: int, cfg, out_dir: str | None = None) -> dict[str, Any]:
+def run_atomlib(tip: str, seed: int, episodes: int, cfg, out_dir: str | None = None,
+                eval_episodes: int = 0) -> dict[str, Any]:
     import torch
 
     from atomlib.agent import Trainer
@@ -125,8 +135,13 @@ def run_atomlib(tip: str, seed: int, episodes: int, cfg, out_dir: str | None = N
     tr.run(episodes, progress=False)
     wall = time.perf_counter() - t0
     h = tr.history
-    return {"success": h["success"], "error_nm": h["error_nm"], "steps": h["steps"], "wall_s": wall,
-            "updates": tr.agent.n_updates}
+    out = {"success": h["success"], "error_nm": h["error_nm"], "steps": h["steps"], "wall_s": wall,
+           "updates": tr.agent.n_updates}
+    if eval_episodes:
+        from bench_agent import deterministic_eval
+
+        out["deterministic_eval"] = deterministic_eval(tr.agent.policy(deterministic=True), tip, seed, eval_episodes)
+    return out
 
 
 def main() -> None:
@@ -136,6 +151,10 @@ def main() -> None:
     ap.add_argument("--seeds", default="0,1,2")
     ap.add_argument("--preset", choices=["recommended", "paper"], default="recommended", help="base SACConfig")
     ap.add_argument("--set", action="append", default=[], metavar="FIELD=JSON", help="override a SACConfig field")
+    ap.add_argument("--sb3-preset", choices=["paper", "same"], default="paper",
+                    help="SB3's hyper-parameters: the paper's Table 1 (SACConfig.paper()) or atomlib's (--preset, --set)")
+    ap.add_argument("--eval-episodes", type=int, default=500,
+                    help="after training, evaluate each deterministic policy this many episodes (0: skip)")
     ap.add_argument("--with-log", action="store_true", help="also time atomlib with its episode log and checkpoints")
     ap.add_argument("--jsonl", default=None, help="append one JSON line per finished run")
     ap.add_argument("--cpu", type=int, default=None, help="pin to this core (default: the lowest allowed one)")
@@ -144,19 +163,31 @@ def main() -> None:
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0)) if args.cpu is None else args.cpu})
 
     sys.path.insert(0, os.path.dirname(__file__))
-    from bench_agent import tuned_reference
+    from bench_agent import spread, tuned_reference
 
     from atomlib.agent import SACConfig, episodes_to_threshold
     from atomlib.agent.train import rolling_metrics
 
     overrides = {k: json.loads(v) for k, _, v in (s.partition("=") for s in args.set)}
     cfg = SACConfig.paper(**overrides) if args.preset == "paper" else SACConfig.recommended(**overrides)
+    sb3_cfg = SACConfig.paper() if args.sb3_preset == "paper" else cfg
     ref = tuned_reference(args.tip)
+    tuned_det = {}
+    if args.eval_episodes:
+        from bench_agent import deterministic_eval
+
+        from atomlib.policies import FixedPolicy
+
+        tuned = FixedPolicy(**ref["params"])  # the policy tuned_reference tuned and measured
     seeds = [int(s) for s in args.seeds.split(",")]
+    if len(seeds) < 3:
+        print(f"warning: {len(seeds)} seed(s); the comparison is meant over at least 3", file=sys.stderr)
     rows: dict[str, list[dict[str, Any]]] = {"atomlib": [], "sb3": []}
     for seed in seeds:
-        for name, fn in (("atomlib", run_atomlib), ("sb3", run_sb3)):
-            r = fn(args.tip, seed, args.episodes, cfg)
+        if args.eval_episodes:
+            tuned_det[seed] = deterministic_eval(tuned, args.tip, seed, args.eval_episodes)
+        for name, fn, c in (("atomlib", run_atomlib, cfg), ("sb3", run_sb3, sb3_cfg)):
+            r = fn(args.tip, seed, args.episodes, c, eval_episodes=args.eval_episodes)
             n = len(r["success"])
             ett = episodes_to_threshold(r["success"], r["error_nm"], ref["success_rate"], ref["mean_error_nm"])
             rate, err = rolling_metrics(r["success"], r["error_nm"])
@@ -165,7 +196,8 @@ def main() -> None:
                    "ms_per_update": round(r["wall_s"] / max(r["updates"], 1) * 1000, 3),
                    "manipulations": int(np.sum(r["steps"])), "episodes_to_threshold": ett,
                    "final_rolling100_success": float(rate[-1]), "final_rolling100_mean_error_nm": float(err[-1]),
-                   "rolling100_success_every_100": [round(float(x), 3) for x in rate[99::100]]}
+                   "rolling100_success_every_100": [round(float(x), 3) for x in rate[99::100]],
+                   "deterministic_eval": r.get("deterministic_eval")}
             rows[name].append(row)
             print(json.dumps(row), file=sys.stderr, flush=True)
             if args.jsonl:
@@ -187,12 +219,16 @@ def main() -> None:
                 "ms_per_update_mean": round(float(np.mean([r["ms_per_update"] for r in rows[name]])), 3),
                 "episodes_to_threshold": e, "seeds_reached": len(reached),
                 # a seed that never reached the threshold counts as the whole budget (a lower bound on its cost)
-                "episodes_to_threshold_mean_censored": float(np.mean([x if x is not None else args.episodes for x in e]))}
+                "episodes_to_threshold_mean_censored": float(np.mean([x if x is not None else args.episodes for x in e])),
+                "deterministic_eval": spread([r["deterministic_eval"] for r in rows[name]])}
 
     a, s = agg("atomlib"), agg("sb3")
+    tuned_summary = spread(list(tuned_det.values()))
     print(json.dumps({
         "benchmark": "atomlib SAC+HER+ERE vs SB3 SAC+HerReplayBuffer", "tip": args.tip, "episodes": args.episodes,
-        "seeds": seeds, "preset": args.preset, "config": cfg.to_dict(), "tuned": ref, "atomlib": a, "sb3": s,
+        "seeds": seeds, "preset": args.preset, "config": cfg.to_dict(), "sb3_preset": args.sb3_preset,
+        "sb3_config": sb3_cfg.to_dict(), "tuned": ref, "tuned_deterministic_eval": tuned_summary,
+        "tuned_deterministic_eval_per_seed": tuned_det, "atomlib": a, "sb3": s,
         "speedup_wall_time": round(s["wall_s_per_1000_episodes_mean"] / a["wall_s_per_1000_episodes_mean"], 3),
         "speedup_per_update": round(s["ms_per_update_mean"] / a["ms_per_update_mean"], 3),
         "data_efficiency_ratio_sb3_over_atomlib": round(

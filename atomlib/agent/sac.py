@@ -114,6 +114,12 @@ class SACConfig:
     widened by this fraction and then clipped to the box, so that the policy can sit exactly on a limit (a tanh
     mean never reaches ±1; tip3 needs bias and conductance at their maxima)."""
 
+    deterministic_polyak: float = 0.0
+    """The deterministic policy (tanh of the mean: evaluation, the mean actions of Fig. S5) is that of an
+    exponential moving average of the actor's weights, moved by this fraction towards the actor after every
+    update (0: the actor itself, as SAC). Exploration always uses the actor. Against the jitter that stochastic
+    gradient steps on the landing's random outcomes leave in the actor's mean."""
+
     def __post_init__(self) -> None:
         def bad(name: str, allowed: str) -> ValueError:
             return ValueError(f"SACConfig.{name} must be {allowed}, got {getattr(self, name)!r}")
@@ -165,6 +171,8 @@ class SACConfig:
             raise ValueError(f"SACConfig.batch_size must be <= buffer_size ({self.buffer_size}), got {self.batch_size!r}")
         if not (finite(self.obs_scale_nm) and self.obs_scale_nm > 0):
             raise bad("obs_scale_nm", "a finite number > 0 (nm)")
+        if not (finite(self.deterministic_polyak) and 0.0 <= self.deterministic_polyak <= 1.0):
+            raise bad("deterministic_polyak", "in [0, 1] (0: the actor itself)")
         if not (finite(self.reexplore_drop) and 0.0 <= self.reexplore_drop <= 1.0):
             raise bad("reexplore_drop", "in [0, 1] (0 disables)")
         if self.action_frame not in ("env", "aligned"):
@@ -260,6 +268,12 @@ RECOMMENDED: dict[str, Any] = {
     # ERE sends most of the extra updates to the newest c_min transitions; with a stationary tip that costs
     # precision (measured: 2/5 seeds instead of 5/5 and 4/5 reach the tuned policy's success and error).
     "ere": False,
+    # The deterministic policy is an average of the actor over its last ~2000 updates (Polyak-Ruppert): the actor's
+    # mean tip end wanders by ~0.03-0.04 nm (RMS) from one 100 episodes to the next at lr 1e-3 (Adam's step does not
+    # shrink with the noisy gradients of the landing's random outcomes), as much as it is off the best one; on tip1,
+    # held-out seed 101, the deterministic error went 0.090 -> 0.082 nm and the nearest-site rate 61 -> 75 %
+    # (averaging rates 0.002 / 0.001 / 0.0002: 0.089 / 0.086 / 0.091 nm; the slowest averages in the early policy).
+    "deterministic_polyak": 0.0005,
     # 2 × 64 instead of Table 1's 2 × 256: the same data efficiency and precision (5 seeds each) in a quarter of
     # the wall time (15-20 s per 1000 episodes on one core).
     "hidden_sizes": (64, 64),
@@ -333,8 +347,10 @@ class SACAgent:
         for p in (*self.actor.parameters(), *self.critic.parameters()):
             p.requires_grad_(False)  # gradients are written by hand (see update)
         self._target_params = list(self.critic_target.parameters())
+        # the averaged actor of the deterministic policy (None: the actor itself)
+        self.actor_avg: Actor | None = copy.deepcopy(self.actor) if c.deterministic_polyak > 0 else None
         self.n_updates = 0
-        self._np_actor = _NumpyActor()
+        self._np_actor = self._np_actor_det = _NumpyActor()
         self._stale = True
 
     # -- acting ----------------------------------------------------------------------------------------
@@ -360,20 +376,26 @@ class SACAgent:
         return self.frame.to_env(np.asarray(squashed, np.float32), off, rot)[0].astype(np.float32)
 
     def refresh_policy(self) -> None:
-        """Copy the actor's weights into the numpy snapshot that :meth:`act` uses (done lazily after updates)."""
-        layers = self.actor.net.layers
-        self._np_actor = _NumpyActor(
-            [layer.weight.detach()[0].numpy().copy() for layer in layers],
-            [layer.bias.detach()[0, 0].numpy().copy() for layer in layers],
-        )
+        """Copy the actor's weights (and the averaged actor's) into the numpy snapshots that :meth:`act` uses
+        (done lazily after updates)."""
+
+        def snapshot(actor: Actor) -> _NumpyActor:
+            layers = actor.net.layers
+            return _NumpyActor([layer.weight.detach()[0].numpy().copy() for layer in layers],
+                               [layer.bias.detach()[0, 0].numpy().copy() for layer in layers])
+
+        self._np_actor = snapshot(self.actor)
+        self._np_actor_det = self._np_actor if self.actor_avg is None else snapshot(self.actor_avg)
         self._stale = False
 
-    def act(self, observation: np.ndarray, desired_goal: np.ndarray, deterministic: bool = False) -> np.ndarray:
-        """The normalised action for one state, float32 in [−1, 1]^action_dim (tanh of the mean if deterministic)."""
+    def act(self, observation: np.ndarray, desired_goal: np.ndarray, deterministic: bool = False, *,
+            averaged: bool = True) -> np.ndarray:
+        """The normalised action for one state, float32 in [−1, 1]^action_dim (tanh of the mean if deterministic:
+        of the averaged actor's with ``deterministic_polyak`` > 0, unless ``averaged`` is False)."""
         if self._stale:  # updated since the last snapshot (a round of updates refreshes it once)
             self.refresh_policy()
         x = self.state(observation, desired_goal)
-        net = self._np_actor
+        net = self._np_actor_det if deterministic and averaged else self._np_actor
         for i, (w, b) in enumerate(zip(net.weights, net.biases)):
             x = x @ w + b
             if i < len(net.weights) - 1:
@@ -386,19 +408,24 @@ class SACAgent:
         u = mean + std * self.rng.standard_normal(self.action_dim).astype(np.float32)
         return self.to_env_action(np.tanh(u), observation, desired_goal)
 
-    def policy(self, deterministic: bool = True):
-        """A callable ``obs dict -> action`` for :func:`atomlib.policies.evaluate_policy`."""
+    def policy(self, deterministic: bool = True, *, averaged: bool = True):
+        """A callable ``obs dict -> action`` for :func:`atomlib.policies.evaluate_policy` (``averaged``: see
+        :meth:`act`)."""
 
         def pi(obs: dict[str, np.ndarray]) -> np.ndarray:
-            return self.act(obs["observation"], obs["desired_goal"], deterministic=deterministic)
+            return self.act(obs["observation"], obs["desired_goal"], deterministic=deterministic, averaged=averaged)
 
         return pi
 
     def reexplore(self) -> None:
         """Start a re-exploration (:mod:`atomlib.agent.reexplore`): α becomes at least ``init_alpha``; its loss
-        tunes it down again as the policy's entropy exceeds the target."""
+        tunes it down again as the policy's entropy exceeds the target. The averaged actor of the deterministic
+        policy restarts at the actor: an average over the old conditions' policy is none for the new ones."""
         with torch.no_grad():
             self.log_alpha.clamp_(min=math.log(self.config.init_alpha))
+            if self.actor_avg is not None:
+                self.actor_avg.load_state_dict(self.actor.state_dict())
+        self._stale = True
 
     @property
     def alpha(self) -> float:
@@ -495,6 +522,9 @@ class SACAgent:
         self.optimizer.step()
         with torch.no_grad():
             torch._foreach_lerp_(self._target_params, self._critic_params, c.tau)
+            if self.actor_avg is not None:
+                torch._foreach_lerp_(list(self.actor_avg.parameters()), list(self.actor.parameters()),
+                                     c.deterministic_polyak)
         self.n_updates += 1
         self._stale = True
         return {"critic_loss": float(critic_loss), "actor_loss": float(actor_loss), "alpha": self.alpha,
@@ -529,6 +559,7 @@ class SACAgent:
             "actor": copy.deepcopy(self.actor.state_dict()),
             "critic": copy.deepcopy(self.critic.state_dict()),
             "critic_target": copy.deepcopy(self.critic_target.state_dict()),
+            **({} if self.actor_avg is None else {"actor_avg": copy.deepcopy(self.actor_avg.state_dict())}),
             "log_alpha": self.log_alpha.detach().clone(),
             # A deep copy: an optimiser's state_dict shares its moment tensors, and loading shares them again, so
             # without the copy two agents would update the same Adam state.
@@ -552,6 +583,8 @@ class SACAgent:
             self.actor.load_state_dict(state["actor"])
             self.critic.load_state_dict(state["critic"])
             self.critic_target.load_state_dict(state["critic_target"])
+            if self.actor_avg is not None:  # a checkpoint without one starts the average at the actor
+                self.actor_avg.load_state_dict(state.get("actor_avg", state["actor"]))
         except RuntimeError as exc:
             raise ValueError(f"checkpoint networks do not match this agent's configuration: {exc}") from None
         if tuple(state["log_alpha"].shape) != tuple(self.log_alpha.shape):

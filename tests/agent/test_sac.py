@@ -53,7 +53,8 @@ def test_every_field_has_a_docstring():
     ("log_std_bounds", (2.0, -20.0)), ("buffer_size", 0), ("her", "yes"),
     ("reexplore_drop", -0.1), ("reexplore_drop", 1.5), ("reexplore_window", 0), ("reexplore_episodes", 0),
     ("reexplore_forget", "no"), ("action_frame", "tip"), ("action_frame", "target"), ("end_residual_nm", 0.0),
-    ("frame_margin", -0.1), ("state_features", "both"),
+    ("frame_margin", -0.1), ("state_features", "both"), ("deterministic_polyak", -0.1),
+    ("deterministic_polyak", 1.5),
 ])
 def test_invalid_config_fails_at_construction_naming_the_field(field, value):
     with pytest.raises(ValueError, match=f"SACConfig.{field}"):
@@ -296,3 +297,37 @@ def test_the_aligned_frame_reads_the_position_of_an_observation_with_a_context()
     out_fast, out_ref = fast.update(b), sac_reference.update(ref, b)
     for k in out_fast:
         assert out_fast[k] == pytest.approx(out_ref[k], rel=1e-4, abs=1e-6), k
+
+
+def test_the_deterministic_policy_is_the_averaged_actors_and_exploration_the_actors():
+    rate = 0.25
+    ag, plain = _agent(seed=4, deterministic_polyak=rate), _agent(seed=4)
+    avg = [p.detach().clone() for p in ag.actor.parameters()]
+    for i in range(3):
+        ag.update(_batch(seed=i))
+        plain.update(_batch(seed=i))
+        avg = [(1 - rate) * q + rate * p.detach() for q, p in zip(avg, ag.actor.parameters())]
+    for q, p in zip(avg, ag.actor_avg.parameters()):  # the average moved by `rate` after every update
+        np.testing.assert_allclose(p.detach().numpy(), q.numpy(), rtol=1e-5, atol=1e-6)
+    obs, goal = np.array([0.1, -0.2]), np.array([1.0, 0.5])
+    with torch.no_grad():
+        m_avg, _ = ag.actor_avg(torch.from_numpy(ag.state(obs[None], goal[None])))
+        m, _ = ag.actor(torch.from_numpy(ag.state(obs[None], goal[None])))
+    det = ag.act(obs, goal, deterministic=True)
+    np.testing.assert_allclose(det, np.tanh(m_avg.numpy()[0]), atol=1e-6)
+    assert np.abs(det - np.tanh(m.numpy()[0])).max() > 1e-4  # ... not the actor's own mean, unless asked for
+    np.testing.assert_allclose(ag.act(obs, goal, deterministic=True, averaged=False), np.tanh(m.numpy()[0]),
+                               atol=1e-6)
+    # the average does not change the learning: same seed, same actor and same exploration as without it
+    for p, q in zip(ag.actor.parameters(), plain.actor.parameters()):
+        assert torch.equal(p, q)
+    assert np.array_equal(ag.act(obs, goal), plain.act(obs, goal))
+    # a checkpoint keeps the average; one without it (an agent saved without averaging) starts it at the actor
+    b = _agent(seed=9, deterministic_polyak=rate)
+    b.load_state_dict(ag.state_dict())
+    assert np.array_equal(b.act(obs, goal, deterministic=True), det)
+    ag.reexplore()  # a re-exploration restarts the average at the actor
+    np.testing.assert_allclose(ag.act(obs, goal, deterministic=True), np.tanh(m.numpy()[0]), atol=1e-6)
+    b.load_state_dict(plain.state_dict())
+    np.testing.assert_allclose(b.act(obs, goal, deterministic=True), plain.act(obs, goal, deterministic=True),
+                               atol=1e-6)
