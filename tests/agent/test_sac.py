@@ -53,7 +53,8 @@ def test_every_field_has_a_docstring():
     ("log_std_bounds", (2.0, -20.0)), ("buffer_size", 0), ("her", "yes"),
     ("reexplore_drop", -0.1), ("reexplore_drop", 1.5), ("reexplore_window", 0), ("reexplore_episodes", 0),
     ("reexplore_forget", "no"), ("action_frame", "tip"), ("action_frame", "target"), ("end_residual_nm", 0.0),
-    ("frame_margin", -0.1), ("state_features", "both"),
+    ("frame_margin", -0.1), ("state_features", "both"), ("deterministic_polyak", -0.1),
+    ("deterministic_polyak", 1.5),
 ])
 def test_invalid_config_fails_at_construction_naming_the_field(field, value):
     with pytest.raises(ValueError, match=f"SACConfig.{field}"):
@@ -269,3 +270,64 @@ def test_aligned_frame_turns_start_and_end_offset_with_the_target_direction():
     np.testing.assert_allclose(ag.frame.to_frame(env, off, rot), tt, atol=1e-6)
     far = ag.act(obs, np.array([2.5, -2.5]), deterministic=True)  # a target beyond the box: clipped
     assert np.all(np.abs(far) <= 1) and far[2] == 1.0 and far[3] == -1.0
+
+
+def test_the_aligned_frame_reads_the_position_of_an_observation_with_a_context():
+    """With a context after the position (ContextWrapper), the frame turns with target − position, not with the
+    context; the update runs on such observations and still matches the autograd reference."""
+    from atomlib.agent import sac_reference
+
+    obs_dim = 2 + 9
+    fast, ref = (SACAgent(SACConfig(hidden_sizes=(16,), action_frame="aligned", frame_margin=0.1), obs_dim=obs_dim,
+                          seed=3, end_range_nm=2.0) for _ in range(2))
+    pos, goal = np.array([0.1, -0.2], np.float32), np.array([-0.9, 0.6], np.float32)
+    rng = np.random.default_rng(0)
+    obs = np.concatenate([pos, rng.uniform(-1, 1, 9).astype(np.float32)])
+    off, rot = fast.frame.at(pos, goal)
+    u = (goal - pos) / np.linalg.norm(goal - pos)
+    np.testing.assert_allclose(rot, u, atol=1e-6)  # the target direction from the position alone
+    with torch.no_grad():
+        m, _ = fast.actor(torch.from_numpy(fast.state(obs[None], goal[None])))
+    want = fast.frame.to_env(np.tanh(m.numpy()[0]), off, rot)[0]
+    np.testing.assert_allclose(fast.act(obs, goal, deterministic=True), want, atol=1e-6)
+    n = 32
+    f = lambda *s: rng.normal(size=s).astype(np.float32)
+    b = Batch(f(n, obs_dim), f(n, 2), rng.uniform(-1, 1, (n, 6)).astype(np.float32), f(n), f(n, obs_dim),
+              (rng.random(n) < 0.2).astype(np.float32), n)
+    out_fast, out_ref = fast.update(b), sac_reference.update(ref, b)
+    for k in out_fast:
+        assert out_fast[k] == pytest.approx(out_ref[k], rel=1e-4, abs=1e-6), k
+
+
+def test_the_deterministic_policy_is_the_averaged_actors_and_exploration_the_actors():
+    rate = 0.25
+    ag, plain = _agent(seed=4, deterministic_polyak=rate), _agent(seed=4)
+    avg = [p.detach().clone() for p in ag.actor.parameters()]
+    for i in range(3):
+        ag.update(_batch(seed=i))
+        plain.update(_batch(seed=i))
+        avg = [(1 - rate) * q + rate * p.detach() for q, p in zip(avg, ag.actor.parameters())]
+    for q, p in zip(avg, ag.actor_avg.parameters()):  # the average moved by `rate` after every update
+        np.testing.assert_allclose(p.detach().numpy(), q.numpy(), rtol=1e-5, atol=1e-6)
+    obs, goal = np.array([0.1, -0.2]), np.array([1.0, 0.5])
+    with torch.no_grad():
+        m_avg, _ = ag.actor_avg(torch.from_numpy(ag.state(obs[None], goal[None])))
+        m, _ = ag.actor(torch.from_numpy(ag.state(obs[None], goal[None])))
+    det = ag.act(obs, goal, deterministic=True)
+    np.testing.assert_allclose(det, np.tanh(m_avg.numpy()[0]), atol=1e-6)
+    assert np.abs(det - np.tanh(m.numpy()[0])).max() > 1e-4  # ... not the actor's own mean, unless asked for
+    np.testing.assert_allclose(ag.act(obs, goal, deterministic=True, averaged=False), np.tanh(m.numpy()[0]),
+                               atol=1e-6)
+    # the average does not change the learning: same seed, same actor and same exploration as without it
+    for p, q in zip(ag.actor.parameters(), plain.actor.parameters()):
+        assert torch.equal(p, q)
+    assert np.array_equal(ag.act(obs, goal), plain.act(obs, goal))
+    # a checkpoint keeps the average; one without it (an agent saved without averaging) starts it at the actor
+    b = _agent(seed=9, deterministic_polyak=rate)
+    b.load_state_dict(ag.state_dict())
+    assert np.array_equal(b.act(obs, goal, deterministic=True), det)
+    ag.reexplore()  # a re-exploration restarts the average at the actor
+    np.testing.assert_allclose(ag.act(obs, goal, deterministic=True), np.tanh(m.numpy()[0]), atol=1e-6)
+    b.load_state_dict(plain.state_dict())
+    np.testing.assert_allclose(b.act(obs, goal, deterministic=True), plain.act(obs, goal, deterministic=True),
+                               atol=1e-6)
