@@ -90,10 +90,9 @@ REASONS: dict[str, str] = {
                    "differently: a one- or two-hop move of weak contrast barely shows in the simulated trace, so it "
                    "misses more moves (TPR), and calls a still adatom moved less often (TNR), than on the paper's "
                    "traces",
-    "scan_fraction": "with the CNN's few false alarms, a manipulation that left the adatom in place is scanned "
-                     "mostly by the rule's 20 % random scans and at the episode's end, so the fraction follows the "
-                     "share of manipulations that move the adatom, which is lower in this simulated training than "
-                     "at the paper's instrument (docs/TRACES.md)",
+    "scan_fraction": "the CNN misses most of tip3's moves (one or two hops of weak contrast under strong noise), "
+                     "so the rule scans after fewer of tip3's manipulations than of tip1's and tip2's, and the "
+                     "run's fraction sits at the low end of the paper's ~90 % (docs/TRACES.md)",
     "sim_learns_fast": "the simulated manipulation has fewer failure modes than the real tip (no drift between "
                        "scans, no tip crash), so the agent learns in fewer episodes than the paper's",
     "ci_budget": "a CI-budget run (base.budget: ci): every episode and trace count is scaled down and the build is "

@@ -34,7 +34,7 @@ from atomlib.traces import MOVED_THRESHOLD_NM, EmpiricalFormula, TraceError, val
 
 __all__ = ["ContextScanPolicy", "ScanDecision", "ScanPolicy", "ScanPolicyBase", "ScanPolicyProtocol"]
 
-_PAPER_FORMULA = EmpiricalFormula()  # c = 4; frozen, so one shared default instance is safe
+_PAPER_FORMULA = EmpiricalFormula()  # c = 2; frozen, so one shared default instance is safe
 
 
 @dataclass(frozen=True)

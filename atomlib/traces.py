@@ -150,13 +150,23 @@ class EmpiricalFormula:
 
     dI/dτ is the central difference per sample (``numpy.gradient``), σ(I) the standard deviation of the
     whole trace. A departure from the paper on purpose: the one-sided difference doubles the noise variance of
-    dI/dτ, and with 1–3 % white noise it then fires on most traces without any hop at c = 4. It catches many
-    traces with a few hops and few with long hop chains (their spikes raise σ(I) themselves); measured in
-    ``benchmarks/measure_classifier.py``.
+    dI/dτ, and then fires on nearly every trace of the microscope at any c ≤ 3.5.
+
+    What fires it on the microscope's traces (docs/TRACES.md, "Calibration"): the junction and amplifier
+    noise pass the preamplifier nearly unfiltered (its 500–800 Hz bandwidth is above the 500 Hz Nyquist
+    frequency of the 1 kHz sampling), so consecutive samples are independent and the largest sample-to-sample
+    rise of the noise alone is ≈ 2.3·σ(I) on a trace whose σ(I) is mostly that noise, while a hop's jump (at
+    most the tip's contrast, 0.25–0.5 I₀, halved by the central difference) stays below 3·σ(I) on a trace whose
+    σ(I) is the adatom's bump and sawtooth. So at c ≥ 3 the formula fires on ≤ 6 % of the train stage's
+    manipulations (c = 4: 1.2 %, effectively off), at c = 2 on about half of them, moved or not — the largest
+    spike of the noise and of the apex instabilities, the paper's "spikes" as a real trace shows them too.
+    Measured in ``benchmarks/bench_scan_fraction.py``.
     """
 
-    c: float = 4.0
-    """Threshold in units of the trace's standard deviation; the paper's range is 2–5."""
+    c: float = 2.0
+    """Threshold in units of the trace's standard deviation; the paper's range is 2–5. The default, the paper's
+    lower bound, is the one at which the formula fires at all on the microscope's traces (see above), as the
+    paper's rule needs it to for its ~90 % of manipulations scanned in training."""
 
     def __post_init__(self) -> None:
         if not (isinstance(self.c, (int, float)) and 2.0 <= self.c <= 5.0):

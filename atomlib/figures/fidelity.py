@@ -46,7 +46,7 @@ def _feature_panel(ax, res: FidelityResult, feature: str, xlabel: str, log: bool
 def fig_fidelity(res: FidelityResult) -> plt.Figure:
     """The published manipulations and their replay on the simulator, side by side.
 
-    Top row: trace length, spike height, the empirical formula's statistic (its threshold c = 4 dotted) for
+    Top row: trace length, spike height, the empirical formula's statistic (its default threshold c dotted) for
     moved (solid) and not-moved (dashed) manipulations, and the noise power spectra. Bottom row: the
     movement-distance distribution (0.1 nm moved threshold dotted), success and movement against bias and
     conductance (success solid, moved dashed), and the held-out accuracy of the CNN trained on each set and tested
