@@ -22,9 +22,10 @@ train:
   tip_schedule: "0:tip1,1000:tip2,1600:tip3"
   episodes: 2400
   scan_policy: classifier  # classifier: the paper's scan rule; always: scan after every manipulation
-  # The paper's 20-40 %: with the formula at c = 2 the rule scans after 0.83 of this stage's manipulations at 0.2,
-  # after 0.87 at 0.3 (the paper: ~90 %); the random scans catch the moves the CNN and the formula miss (most on tip3).
-  random_scan_prob: 0.3
+  # The paper's 20-40 %: with the formula at c = 2 the rule scans after 0.83 / 0.87 / 0.89 of this stage's
+  # manipulations at 0.2 / 0.3 / 0.4 (the paper: ~90 %; benchmarks/bench_scan_fraction.py). The random scans
+  # are what catches the moves the CNN and the formula miss (most of tip3's).
+  random_scan_prob: 0.4
 
 baseline:
   tips: tip1,tip2,tip3

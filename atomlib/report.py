@@ -92,7 +92,7 @@ REASONS: dict[str, str] = {
                    "traces",
     "scan_fraction": "the CNN misses most of tip3's moves (one or two hops of weak contrast under strong noise), "
                      "so the rule scans after fewer of tip3's manipulations than of tip1's and tip2's, and the "
-                     "run's fraction sits at the low end of the paper's ~90 % (docs/TRACES.md)",
+                     "run's fraction follows how much of the training is on tip3 (docs/TRACES.md)",
     "sim_learns_fast": "the simulated manipulation has fewer failure modes than the real tip (no drift between "
                        "scans, no tip crash), so the agent learns in fewer episodes than the paper's",
     "ci_budget": "a CI-budget run (base.budget: ci): every episode and trace count is scaled down and the build is "
