@@ -65,6 +65,20 @@ def test_lower_c_flags_more():
     assert rates == sorted(rates, reverse=True) and rates[0] > rates[-1]
 
 
+def test_on_the_microscopes_traces_the_default_c_fires_and_c4_does_not():
+    """The microscope's samples come through the preamplifier nearly independent, so max dI/dτ / σ(I) sits at
+    the noise's extreme, ≈ 2–2.6, moved or not (docs/TRACES.md): the default c = 2 fires on a good part of the
+    traces, c = 4 (the old default) on almost none, whatever the trace shows."""
+    from atomlib.classifier_data import simulate_labelled_traces
+
+    ds = simulate_labelled_traces(240, tips=("tip1", "tip2", "tip3"), seed=11)
+    scores = np.array([EmpiricalFormula().score(t) for t in ds.traces])
+    assert EmpiricalFormula().c == 2.0
+    assert 0.25 <= np.mean(scores >= 2.0) <= 0.8, np.mean(scores >= 2.0)
+    assert np.mean(scores >= 4.0) <= 0.03, np.mean(scores >= 4.0)
+    assert abs(np.median(scores[ds.labels]) - np.median(scores[~ds.labels])) < 0.3  # it does not tell moves
+
+
 def test_the_env_and_the_scan_policy_do_not_import_torch():
     """The formula and the trace checks are numpy-only so that the env (and the scan policy it types against)
     stay free of torch's import time."""
