@@ -150,16 +150,16 @@ class EmpiricalFormula:
 
     dI/dτ is the central difference per sample (``numpy.gradient``), σ(I) the standard deviation of the
     whole trace. A departure from the paper on purpose: the one-sided difference doubles the noise variance of
-    dI/dτ, and then fires on nearly every trace of the microscope at any c ≤ 3.5.
+    dI/dτ, and then fires on nearly every trace of the microscope at c ≤ 3, moved or not.
 
-    What fires it on the microscope's traces (docs/TRACES.md, "Calibration"): the junction and amplifier
-    noise pass the preamplifier nearly unfiltered (its 500–800 Hz bandwidth is above the 500 Hz Nyquist
-    frequency of the 1 kHz sampling), so consecutive samples are independent and the largest sample-to-sample
-    rise of the noise alone is ≈ 2.3·σ(I) on a trace whose σ(I) is mostly that noise, while a hop's jump (at
-    most the tip's contrast, 0.25–0.5 I₀, halved by the central difference) stays below 3·σ(I) on a trace whose
-    σ(I) is the adatom's bump and sawtooth. So at c ≥ 3 the formula fires on ≤ 6 % of the train stage's
-    manipulations (c = 4: 1.2 %, effectively off), at c = 2 on about half of them, moved or not — the largest
-    spike of the noise and of the apex instabilities, the paper's "spikes" as a real trace shows them too.
+    What fires it on the microscope's traces (docs/TRACES.md, "The scan rule in training"): the junction and
+    amplifier noise pass the preamplifier nearly unfiltered (tip1–3's 500–800 Hz bandwidth is at or above the
+    500 Hz Nyquist frequency of the 1 kHz sampling), so consecutive samples are independent and the largest
+    sample-to-sample rise of the noise alone is ≈ 2.3·σ(I) on a trace whose σ(I) is mostly that noise, while a
+    hop's jump (at most the tip's contrast, 0.25–0.5 I₀, halved by the central difference) stays below 3·σ(I)
+    on a trace whose σ(I) is the adatom's bump and sawtooth. So at c ≥ 3 the formula fires on ≤ 6 % of the
+    train stage's manipulations (c = 4: 1.2 %, effectively off), at c = 2 on about half of them, moved or not:
+    on the largest spike of the noise, of an apex instability or of a hop, wherever it stands out of σ(I).
     Measured in ``benchmarks/bench_scan_fraction.py``.
     """
 
