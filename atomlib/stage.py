@@ -28,7 +28,7 @@ from atomlib import params as params_mod
 from atomlib.data.store import atomic_write_bytes
 
 __all__ = ["OUTPUT_DIRS", "StageError", "atomlib_closure", "notebook_imports", "run_stage", "stage_deps",
-           "strip_progress_bars"]
+           "strip_progress_bars", "strip_run_metadata"]
 
 OUTPUT_DIRS = ("reports", "figures", "metrics", "plots", "data")
 """Folders the stages write into (a clean clone has none)."""
@@ -78,13 +78,15 @@ def run_stage(name: str, params_file: str | Path = "params.yaml", root: Path = P
     try:
         # the kernel's stderr (where the progress bars of training, evaluation and builds go) is echoed live to
         # this process's stderr, the terminal of `make repro`; the bars are then taken out of the report
+        # record_timing=False: nbclient writes no per-cell execution timestamps (the report of the same code and
+        # seeds is then the same file run to run, and so is its hash in dvc.lock)
         papermill.execute_notebook(str(nb), str(report), parameters=stage_parameters(params, name),
                                    kernel_name=kernel_name, progress_bar=progress_bar, stderr_file=sys.stderr,
-                                   extra_arguments=[f"--IPKernelApp.exec_lines={_TEXT_BARS}"])
+                                   extra_arguments=[f"--IPKernelApp.exec_lines={_TEXT_BARS}"], record_timing=False)
     finally:
         if report.exists():
             text = report.read_text(encoding="utf-8")
-            clean = strip_progress_bars(json.loads(text))
+            clean = strip_run_metadata(strip_progress_bars(json.loads(text)))
             out = json.dumps(clean, indent=1, ensure_ascii=False) + "\n"
             if out != text:
                 atomic_write_bytes(report, out.encode("utf-8"))
@@ -136,6 +138,28 @@ def strip_progress_bars(nb: dict) -> dict:
                for o in c.get("outputs", [])):
         meta.pop("widgets", None)  # the state of the widgets taken out with their views
     return {**nb, "cells": cells, **({"metadata": meta} if "metadata" in nb else {})}
+
+
+_PAPERMILL_TIMES = ("start_time", "end_time", "duration")
+"""Keys of papermill's metadata (the notebook's and each cell's) that hold when the run happened."""
+
+
+def strip_run_metadata(nb: dict) -> dict:
+    """A notebook (as JSON) without what says when it ran: papermill's start/end times and durations (of the
+    notebook and of each cell) and nbclient's per-cell ``execution`` timestamps. What a cell printed, its
+    status and any exception are kept, so the same code and seeds give the same file run to run."""
+    def without_times(meta: dict, cell: bool) -> dict:
+        meta = {k: v for k, v in meta.items() if not (cell and k == "execution")}
+        if isinstance(meta.get("papermill"), dict):
+            meta["papermill"] = {k: v for k, v in meta["papermill"].items() if k not in _PAPERMILL_TIMES}
+        return meta
+
+    cells = [{**c, "metadata": without_times(c["metadata"], True)} if isinstance(c.get("metadata"), dict) else c
+             for c in nb.get("cells", [])]
+    out = {**nb, "cells": cells}
+    if isinstance(nb.get("metadata"), dict):
+        out["metadata"] = without_times(nb["metadata"], False)
+    return out
 
 
 # ---------------------------------------------------------------------------------------------- dependencies

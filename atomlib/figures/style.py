@@ -99,15 +99,23 @@ def rolling_band(values, window: int, q=(0.16, 0.84)) -> tuple[np.ndarray, np.nd
     return r.quantile(lo_q).to_numpy(), r.quantile(hi_q).to_numpy()
 
 
+FILE_METADATA = {"png": {}, "pdf": {"CreationDate": None}, "svg": {"Date": None}}
+"""The ``metadata`` of ``savefig`` per format: no creation date (matplotlib's default is the time of saving), so
+the same figure is the same file run to run (and so is its hash in dvc.lock). What is left is the same every time:
+PNG's ``Software`` and PDF's ``Creator``/``Producer`` name matplotlib and its version."""
+
+
 def save_figure(fig: plt.Figure, stem: str) -> list[str]:
-    """Save ``fig`` as ``stem.png`` and ``stem.pdf`` (atomically: temp file, then rename); returns the paths."""
+    """Save ``fig`` as ``stem.png`` and ``stem.pdf`` (atomically: temp file, then rename; without a creation
+    date, :data:`FILE_METADATA`); returns the paths."""
     out = []
     for ext in ("png", "pdf"):
         path = Path(f"{stem}.{ext}")
         path.parent.mkdir(parents=True, exist_ok=True)
         # tight bounding box: titles, legends outside the axes and colourbars are never clipped
         atomic_write(path, lambda f, ext=ext: fig.savefig(f, format=ext, dpi=RC["savefig.dpi"], bbox_inches="tight",
-                                                          pad_inches=0.05), durable=False)
+                                                          pad_inches=0.05, metadata=FILE_METADATA[ext]),
+                     durable=False)
         out.append(str(path))
     plt.close(fig)
     return out
