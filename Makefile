@@ -37,9 +37,11 @@ repro: $(STAMP) kernel
 repro-ci: $(STAMP) kernel
 	PATH="$(CURDIR)/$(BIN):$$PATH" $(BIN)/dvc exp run --temp --set-param base.budget=ci
 
-# The committed metrics, one short table per file (dvc's one table over all files is as wide as all their keys).
+# The committed metrics as read by dvc, one short table (metric, value) per file: dvc's own `dvc metrics show`
+# prints one row per file with every key a column, as wide as all the keys. `dvc metrics diff` lists one row per
+# number that changed (e.g. `dvc metrics diff HEAD~1`).
 metrics: $(STAMP)
-	@for f in metrics/*.json; do $(BIN)/dvc metrics show "$$f"; echo; done
+	@$(BIN)/dvc metrics show --json | $(BIN)/python -m atomlib.report tables
 
 lock:
 	$(BIN)/python -m pip install --quiet pip-tools

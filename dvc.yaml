@@ -74,6 +74,7 @@ stages:
     - atomlib/pipeline/__init__.py
     - atomlib/pipeline/ingest.py
     - atomlib/pipeline/outputs.py
+    - atomlib/pipeline/seeds.py
     - atomlib/render.py
     - atomlib/rewards.py
     - atomlib/scan_policy.py
@@ -371,7 +372,10 @@ stages:
     - atomlib/landing.py
     - atomlib/lattice.py
     - atomlib/params.py
-    - atomlib/pipeline
+    - atomlib/pipeline/__init__.py
+    - atomlib/pipeline/ingest.py
+    - atomlib/pipeline/outputs.py
+    - atomlib/pipeline/training.py
     - atomlib/policies.py
     - atomlib/render.py
     - atomlib/rewards.py
@@ -420,6 +424,7 @@ stages:
     - metrics/fidelity.json
     - plots/train_curve.csv
     - atomlib/__init__.py
+    - atomlib/analysis.py
     - atomlib/data/__init__.py
     - atomlib/data/safeload.py
     - atomlib/data/schema.py

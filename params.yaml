@@ -16,6 +16,7 @@ classifier:
   epochs: 8
   test_fraction: 0.1
   channels: 8
+  seeds: 3                 # pretraining seeds (held-out split and initialisation): the report's spread
 
 train:
   # Continued training through the paper's tip changes (Fig. 2a,b): episode:tip at which each tip starts.
@@ -23,11 +24,12 @@ train:
   episodes: 2400
   scan_policy: classifier  # classifier: the paper's scan rule; always: scan after every manipulation
   random_scan_prob: 0.2
+  seeds: 3                 # seed, seed + 1, …: the first draws the figures, all feed the report's spreads
 
 baseline:
   tips: tip1,tip2,tip3
   episodes: 2000
-  seeds: 2
+  seeds: 3
   tune_episodes: 300
   rl_episodes: 1000        # evaluation episodes of each continued-RL agent (Fig. 2d,e)
 

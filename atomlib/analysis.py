@@ -14,6 +14,7 @@ import numpy as np
 import pandas as pd
 
 from atomlib.lattice import integrated_p_nearest
+from atomlib.sim.presets import parse_tip_schedule
 
 __all__ = [
     "ACTION_FIELDS",
@@ -21,6 +22,7 @@ __all__ = [
     "best_window",
     "episode_table",
     "fit_linear",
+    "learning_episodes",
     "nearest_site_probabilities",
     "overshoot_along_target",
     "require_columns",
@@ -208,3 +210,27 @@ def tip_end_overshoot(samples: pd.DataFrame, prefix: str = "mean_") -> np.ndarra
     require_columns(samples, ("target_x_nm", "target_y_nm", f"{prefix}end_x_nm", f"{prefix}end_y_nm"), "samples")
     return _projected_overshoot(samples[[f"{prefix}end_x_nm", f"{prefix}end_y_nm"]].to_numpy(float),
                                 samples[["target_x_nm", "target_y_nm"]].to_numpy(float))
+
+
+def learning_episodes(curve: Any, schedule: str, learn_success: float = 1.0, adapt_success: float = 0.95,
+                      window: int = 100) -> dict[str, Any]:
+    """Episodes to learn and to adapt, from the training curve (``plots/train_curve.csv``).
+
+    ``episodes_to_learn``: episodes until the trailing ``window``-episode success first reaches ``learn_success``
+    (with a full window); ``episodes_to_adapt[tip]``: episodes after the change to ``tip`` until the trailing
+    success, over a window wholly on the new tip, first reaches ``adapt_success``. None where never reached.
+    """
+    ep = np.asarray(curve["episode"], int)
+    rolling = np.asarray(curve["rolling_success"], float)
+    changes = parse_tip_schedule(schedule)
+
+    def first(start: int, end: int, level: float) -> int | None:
+        ok = np.nonzero((ep >= start + window - 1) & (ep < end) & (rolling >= level - 1e-12))[0]
+        return None if not len(ok) else int(ep[ok[0]] - start + 1)
+
+    ends = [c[0] for c in changes[1:]] + [int(ep.max()) + 1 if len(ep) else 0]
+    out: dict[str, Any] = {"episodes_to_learn": first(0, ends[0], learn_success) if len(ep) else None,
+                           "episodes_to_adapt": {}, "window": window}
+    for (start, tip), end in zip(changes[1:], ends[1:]):
+        out["episodes_to_adapt"][str(tip)] = first(int(start), end, adapt_success)
+    return out

@@ -38,12 +38,14 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "epochs": (int, 1, 1000),
         "test_fraction": (float, 0.01, 0.9),
         "channels": (int, 1, 256),
+        "seeds": (int, 1, 100),
     },
     "train": {
         "tip_schedule": (str, "schedule"),
         "episodes": (int, 1, 10**7),
         "scan_policy": (str, ("classifier", "always")),
         "random_scan_prob": (float, 0.0, 1.0),
+        "seeds": (int, 1, 100),
     },
     "baseline": {
         "tips": (str, "tips"),

@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from atomlib.analysis import learning_episodes
 from atomlib.data.store import atomic_write_bytes
-from atomlib.sim.presets import parse_tip_schedule
 
 __all__ = ["CLAIMS", "REASONS", "Claim", "Row", "committed_metrics", "compare_metrics", "derived_metrics", "evaluate",
            "learning_episodes", "load_metrics", "lookup", "render_html", "render_markdown", "summary_line", "verdict_counts",
@@ -103,7 +103,7 @@ REASONS: dict[str, str] = {
     "tip_presets": "the simulated tips' piezo scale and lag were chosen to reproduce the baseline's success rates, "
                    "not the paper's Fig. S5 fit, so the tip end the agent learns (fitted on the schedule's last "
                    "tip) follows the simulator's geometry rather than the paper's tip",
-    "one_build": "one simulated build; the number of manipulations depends on where the adatoms were deposited "
+    "one_build": "simulated builds; the number of manipulations depends on where the adatoms were deposited "
                  "and on the path planner, which differ from the paper's",
     "short_budget": "this run trained {episodes} episodes where the paper trained {paper_episodes} (params.yaml "
                     "supplement), so it is measured earlier in training",
@@ -123,31 +123,34 @@ CLAIMS: tuple[Claim, ...] = (
       for tip, (paper, tol) in _BASELINE_PAPER.items()),
     *(Claim(f"continued RL success after the tip change, {tip}", 0.95, "%", f"baseline.rl_success.{tip}", 0.0,
             _FIG2DE, kind="at_least", seeds=f"baseline.per_seed.rl_success.{tip}") for tip in ("tip2", "tip3")),
-    Claim("best 100 episodes: success", 1.00, "%", "train.best100_success", 0.02, _FIG2AB, source="ingest"),
+    Claim("best 100 episodes: success", 1.00, "%", "train.best100_success", 0.02, _FIG2AB, source="ingest",
+          seeds="train.per_seed.best100_success"),
     Claim("best 100 episodes: mean error", 0.089, "nm", "train.best100_mean_error_nm", 0.015, "fig2c_errors",
-          source="ingest"),
+          source="ingest", seeds="train.per_seed.best100_mean_error_nm"),
     *(Claim(f"nearest-site probability, {label}", paper, "%", f"train.nearest_site_probability.{key}", tol,
-            "fig2c_errors", reason="smaller_error", source="ingest")
+            "fig2c_errors", reason="smaller_error", source="ingest", seeds=f"train.per_seed.nearest_site_{key}")
       for label, key, paper, tol in (("fcc only", "fcc", 0.93, 0.03), ("fcc + hcp", "fcc_hcp", 0.61, 0.05))),
     *(c for axis, (slope, intercept) in _END_FIT_PAPER.items() for c in (
         Claim(f"tip-end fit {axis}_end = a·{axis} + b: slope a", slope, "", f"train.end_fit.{axis}.slope", 0.05,
-              _FIGS5, reason="tip_presets"),
+              _FIGS5, reason="tip_presets", seeds=f"train.per_seed.end_fit_{axis}_slope"),
         Claim(f"tip-end fit {axis}_end = a·{axis} + b: intercept b", intercept, "nm",
-              f"train.end_fit.{axis}.intercept", 0.04, _FIGS5, reason="tip_presets"))),
+              f"train.end_fit.{axis}.intercept", 0.04, _FIGS5, reason="tip_presets",
+              seeds=f"train.per_seed.end_fit_{axis}_intercept"))),
     Claim("episodes to learn (100 % success over 100 episodes)", 2000, "episodes", "report.episodes_to_learn", 500,
-          _FIG2AB, reason="sim_learns_fast", source="ingest"),
+          _FIG2AB, reason="sim_learns_fast", source="ingest", seeds="train.per_seed.episodes_to_learn"),
     *(Claim(f"episodes to adapt after the change to {tip} (≥ 95 % over 100 episodes on the new tip, so ≥ 100)",
             300, "episodes", f"report.episodes_to_adapt.{tip}", 200, _FIG2AB, kind="at_most", source="ingest",
-            paper_text="a few hundred") for tip in ("tip2", "tip3")),
+            paper_text="a few hundred", seeds=f"train.per_seed.episodes_to_adapt_{tip}") for tip in ("tip2", "tip3")),
     Claim("kagome lattice: atoms placed", 42, "atoms", "kagome.atoms", 0, "fig3c_kagome"),
     Claim("kagome lattice: manipulations", 66, "manipulations", "kagome.manipulations", 20, "fig3c_kagome",
           seeds="kagome.per_seed.manipulations", reason="one_build"),
     *(Claim(f"CNN {label}", 0.80, "%", f"classifier.held_out.{key}", 0.05, _FIGS3, reason="trace_kinds",
-            source="ingest")
+            source="ingest", seeds=f"classifier.per_seed.{key}")
       for label, key in (("accuracy (held-out traces)", "accuracy"), ("true positive rate", "tpr"),
                          ("true negative rate", "tnr"))),
     Claim("scans after a fraction of manipulations (the paper's scan rule)", 0.90, "%",
-          "train.scans_per_manipulation", 0.05, _FIG2AB, reason="scan_fraction"),
+          "train.scans_per_manipulation", 0.05, _FIG2AB, reason="scan_fraction",
+          seeds="train.per_seed.scans_per_manipulation"),
     Claim("Co, close-proximity regime: success over the last 100 episodes", 1.00, "%",
           "supplement.co.co_close.rolling100_success", 0.05, "figS1_co_close", reason="short_budget",
           episodes="supplement.co.co_close.episodes", paper_episodes=2000),
@@ -160,7 +163,7 @@ CLAIMS: tuple[Claim, ...] = (
     Claim("lattice orientation from the movements: error", 0.0, "deg", "sites.orientation_error_deg", 2.0,
           "fig3a_displacements", kind="at_most", paper_text="agrees with the point-contact scan"),
     Claim("scans saved by the scan rule (1 - scans per manipulation)", None, "%", "report.scans_saved", 0.0,
-          _FIG2AB, kind="no_paper_value", beyond_paper=True),
+          _FIG2AB, kind="no_paper_value", beyond_paper=True, seeds="report.per_seed.scans_saved"),
     Claim("builds: adatoms on their exact design site", None, "%", "kagome.on_design_site_fraction", 0.0,
           "figS9_units", kind="no_paper_value", beyond_paper=True),
     Claim("zero-shot agent: success on an unseen tip", None, "%", "zero_shot.success", 0.0, "",
@@ -205,6 +208,10 @@ class Row:
 
 
 def _seed_values(metrics: Mapping[str, Any], claim: Claim) -> list[float]:
+    """The claim's per-seed values; none where its value came from the published dataset (the seeds are
+    simulated runs, the published log is one)."""
+    if _data_source(metrics, claim) == "published dataset":
+        return []
     raw = lookup(metrics, claim.seeds)
     if not isinstance(raw, Sequence) or isinstance(raw, str):
         return []
@@ -408,30 +415,6 @@ def render_html(rows: Sequence[Row], moved: Sequence[str] | None = None, header:
     return "\n".join(out) + "\n"
 
 
-def learning_episodes(curve: Any, schedule: str, learn_success: float = 1.0, adapt_success: float = 0.95,
-                      window: int = 100) -> dict[str, Any]:
-    """Episodes to learn and to adapt, from the training curve (``plots/train_curve.csv``).
-
-    ``episodes_to_learn``: episodes until the trailing ``window``-episode success first reaches ``learn_success``
-    (with a full window); ``episodes_to_adapt[tip]``: episodes after the change to ``tip`` until the trailing
-    success, over a window wholly on the new tip, first reaches ``adapt_success``. None where never reached.
-    """
-    ep = np.asarray(curve["episode"], int)
-    rolling = np.asarray(curve["rolling_success"], float)
-    changes = parse_tip_schedule(schedule)
-
-    def first(start: int, end: int, level: float) -> int | None:
-        ok = np.nonzero((ep >= start + window - 1) & (ep < end) & (rolling >= level - 1e-12))[0]
-        return None if not len(ok) else int(ep[ok[0]] - start + 1)
-
-    ends = [c[0] for c in changes[1:]] + [int(ep.max()) + 1 if len(ep) else 0]
-    out: dict[str, Any] = {"episodes_to_learn": first(0, ends[0], learn_success) if len(ep) else None,
-                           "episodes_to_adapt": {}, "window": window}
-    for (start, tip), end in zip(changes[1:], ends[1:]):
-        out["episodes_to_adapt"][str(tip)] = first(int(start), end, adapt_success)
-    return out
-
-
 def derived_metrics(metrics: Mapping[str, Any], curve: Any | None, schedule: str | None) -> dict[str, Any]:
     """The values the report derives (``metrics/report.json``): episodes to learn / adapt, scans saved."""
     out: dict[str, Any] = {}
@@ -440,6 +423,9 @@ def derived_metrics(metrics: Mapping[str, Any], curve: Any | None, schedule: str
     scans = _number(lookup(metrics, "train.scans_per_manipulation"))
     if scans is not None:
         out["scans_saved"] = 1.0 - scans
+    per_seed = lookup(metrics, "train.per_seed.scans_per_manipulation")
+    if isinstance(per_seed, Sequence) and not isinstance(per_seed, str):
+        out["per_seed"] = {"scans_saved": [None if _number(v) is None else 1.0 - v for v in per_seed]}
     return out
 
 
@@ -510,3 +496,43 @@ def write_report(rows: Sequence[Row], moved: Sequence[str] | None, folder: str |
     atomic_write_bytes(md, render_markdown(rows, moved, header).encode())
     atomic_write_bytes(page, render_html(rows, moved, header).encode())
     return md, page
+
+
+def metrics_tables(shown: Mapping[str, Any], precision: int = 5) -> str:
+    """``dvc metrics show --json`` as one short two-column table per metrics file (metric, value), where dvc
+    prints one row per file with every key a column. Lists (the ``per_seed`` values) are left out, as dvc
+    leaves them out; numbers are rounded to ``precision`` decimals, as dvc rounds them."""
+    out = []
+    for rev, by_rev in shown.items():
+        for path, entry in (by_rev or {}).get("data", {}).items():
+            if "error" in (entry or {}):
+                out += [f"{path}{f' ({rev})' if rev else ''}: {entry['error']}", ""]
+                continue
+            flat = {k: v for k, v in _flatten(entry.get("data", {}), "", {}).items() if not isinstance(v, list)}
+            cells = [(k, f"{round(v, precision):g}" if isinstance(v, float) else str(v)) for k, v in flat.items()]
+            width = max([len("metric")] + [len(k) for k, _ in cells])
+            out += [f"{path}{f' ({rev})' if rev else ''}", f"  {'metric':<{width}}  value"]
+            out += [f"  {k:<{width}}  {v}" for k, v in cells] + [""]
+    return "\n".join(out)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``dvc metrics show --json | python -m atomlib.report tables``: :func:`metrics_tables` of the JSON on stdin."""
+    import argparse
+    import sys
+
+    ap = argparse.ArgumentParser(prog="python -m atomlib.report", description=main.__doc__)
+    ap.add_argument("command", choices=["tables"], help="tables: dvc metrics show --json on stdin as short tables")
+    ap.add_argument("--precision", type=int, default=5, help="decimals of a number (default 5, as dvc)")
+    args = ap.parse_args(argv)
+    try:
+        shown = json.loads(sys.stdin.read() or "{}")
+    except json.JSONDecodeError as exc:
+        print(f"stdin is not the JSON of dvc metrics show --json: {exc}", file=sys.stderr)
+        return 2
+    print(metrics_tables(shown, args.precision), end="")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -149,3 +149,37 @@ def test_a_ci_budget_run_names_its_budget_as_the_reason():
     assert row.verdict == "differs" and row.why == report.REASONS["ci_budget"]
     derived = Claim("learn", 2000, "episodes", "report.episodes_to_learn", 500, "", reason="sim_learns_fast")
     assert one({"train": {"budget": "ci"}, "report": {"episodes_to_learn": 30}}, derived).why.startswith("a CI-budget")
+
+
+def test_seeds_of_simulated_runs_stand_behind_a_value_only_where_the_simulator_does():
+    best = Claim("best", 1.0, "%", "train.best100_success", 0.02, "", source="ingest",
+                 seeds="train.per_seed.best100_success")
+    train = {"best100_success": 0.99, "per_seed": {"best100_success": [0.97, 0.98, None]}}
+    simulated = one({"ingest": {"source": "simulator"}, "train": train}, best)
+    assert simulated.value == pytest.approx(0.975) and simulated.n_seeds == 2  # a seed without a value is skipped
+    published = one({"ingest": {"source": "published"}, "train": train}, best)
+    assert published.value == 0.99 and published.n_seeds == 1 and published.interval is None
+
+
+def test_every_seeded_train_and_classifier_claim_reads_a_per_seed_list():
+    for c in CLAIMS:
+        stem = c.metric.split(".")[0]
+        if stem in ("train", "classifier", "baseline") or c.metric.startswith("report."):
+            assert c.seeds is not None and ".per_seed." in c.seeds, c.name
+
+
+def test_scans_saved_per_seed_derived_from_the_train_seeds():
+    out = report.derived_metrics({"train": {"scans_per_manipulation": 0.6,
+                                            "per_seed": {"scans_per_manipulation": [0.6, 0.7, None]}}}, None, None)
+    assert out["scans_saved"] == pytest.approx(0.4)
+    assert out["per_seed"]["scans_saved"] == pytest.approx([0.4, 0.3, None])
+
+
+def test_metrics_tables_print_one_short_table_per_file():
+    shown = {"": {"data": {"metrics/a.json": {"data": {"x": {"y": 0.123456789}, "n": 3, "per_seed": {"x": [1, 2]}}},
+                           "metrics/b.json": {"error": {"type": "FileNotFoundError"}}}}}
+    text = report.metrics_tables(shown)
+    lines = text.splitlines()
+    assert lines[0] == "metrics/a.json" and lines[1].split() == ["metric", "value"]
+    assert lines[2].split() == ["x.y", "0.12346"] and lines[3].split() == ["n", "3"]
+    assert "per_seed" not in text and "metrics/b.json: " in text
