@@ -144,10 +144,15 @@ _PAPERMILL_TIMES = ("start_time", "end_time", "duration")
 """Keys of papermill's metadata (the notebook's and each cell's) that hold when the run happened."""
 
 
+INJECTED_CELL_ID = "injected-parameters"
+"""The id of papermill's cell of the injected parameters in an executed notebook (papermill draws a random one)."""
+
+
 def strip_run_metadata(nb: dict) -> dict:
     """A notebook (as JSON) without what says when it ran: papermill's start/end times and durations (of the
-    notebook and of each cell) and nbclient's per-cell ``execution`` timestamps. What a cell printed, its
-    status and any exception are kept, so the same code and seeds give the same file run to run."""
+    notebook and of each cell), nbclient's per-cell ``execution`` timestamps, and the random id papermill gives
+    its cell of the injected parameters (:data:`INJECTED_CELL_ID` instead). What a cell printed, its status and
+    any exception are kept, so the same code and seeds give the same file run to run."""
     def without_times(meta: dict, cell: bool) -> dict:
         meta = {k: v for k, v in meta.items() if not (cell and k == "execution")}
         if isinstance(meta.get("papermill"), dict):
@@ -156,6 +161,9 @@ def strip_run_metadata(nb: dict) -> dict:
 
     cells = [{**c, "metadata": without_times(c["metadata"], True)} if isinstance(c.get("metadata"), dict) else c
              for c in nb.get("cells", [])]
+    # papermill's cell of the injected parameters gets a random id every run (nbformat's new_code_cell)
+    cells = [{**c, "id": INJECTED_CELL_ID} if "injected-parameters" in c.get("metadata", {}).get("tags", []) else c
+             for c in cells]
     out = {**nb, "cells": cells}
     if isinstance(nb.get("metadata"), dict):
         out["metadata"] = without_times(nb["metadata"], False)

@@ -32,7 +32,7 @@ def test_a_figure_saved_twice_is_the_same_file(tmp_path, monkeypatch):
     assert b"CreationDate" not in Path(first[1]).read_bytes()
 
 
-def _executed(start: str, end: str) -> dict:
+def _executed(start: str, end: str, injected_id: str) -> dict:
     times = {"start_time": start, "end_time": end, "duration": 1.5}
     return {"metadata": {"papermill": {"input_path": "notebooks/01_x.ipynb", "parameters": {"seed": 0}, **times},
                          "kernelspec": {"name": "atomlib"}},
@@ -41,13 +41,17 @@ def _executed(start: str, end: str) -> dict:
                        "metadata": {"tags": ["parameters"],
                                     "execution": {"iopub.status.busy": start, "shell.execute_reply": end},
                                     "papermill": {"status": "completed", "exception": False, **times}},
-                       "outputs": [{"output_type": "execute_result", "data": {"text/plain": "2"}}]}]}
+                       "outputs": [{"output_type": "execute_result", "data": {"text/plain": "2"}}], "id": "code-1"},
+                      # papermill's cell, with the random id it draws
+                      {"cell_type": "code", "source": "seed = 0", "id": injected_id, "outputs": [],
+                       "metadata": {"tags": ["injected-parameters"]}}]}
 
 
 def test_run_times_are_taken_out_of_an_executed_notebook():
-    a = stage.strip_run_metadata(_executed("2026-01-01T10:00:00", "2026-01-01T10:00:01"))
-    b = stage.strip_run_metadata(_executed("2026-06-30T23:59:58", "2026-07-01T00:00:02"))
+    a = stage.strip_run_metadata(_executed("2026-01-01T10:00:00", "2026-01-01T10:00:01", "1f0c2a9e"))
+    b = stage.strip_run_metadata(_executed("2026-06-30T23:59:58", "2026-07-01T00:00:02", "77b3d0c4"))
     assert json.dumps(a) == json.dumps(b)
+    assert a["cells"][2]["id"] == stage.INJECTED_CELL_ID and a["cells"][1]["id"] == "code-1"
     assert "2026" not in json.dumps(a)
     code = a["cells"][1]
     # what the cell did, its tags and the run's parameters stay
@@ -55,3 +59,10 @@ def test_run_times_are_taken_out_of_an_executed_notebook():
     assert code["outputs"] == [{"output_type": "execute_result", "data": {"text/plain": "2"}}]
     assert a["metadata"]["papermill"] == {"input_path": "notebooks/01_x.ipynb", "parameters": {"seed": 0}}
     assert a["metadata"]["kernelspec"] == {"name": "atomlib"}
+
+
+def test_every_cell_of_a_pipeline_notebook_has_an_id():
+    # nbformat gives a cell without an id a random one when the notebook is run, a new one every run
+    for path in sorted(Path(__file__).resolve().parents[1].glob("notebooks/[0-9][0-9]_*.ipynb")):
+        cells = json.loads(path.read_text())["cells"]
+        assert all(c.get("id") for c in cells), f"{path.name}: a cell without an id"
