@@ -205,18 +205,19 @@ class Row:
     why: str
     data: str
     """``published dataset`` or ``simulator``."""
+    seeds_without: int = 0
+    """Seeds that ran but gave no value (an agent that never reached the level of "episodes to learn"): the
+    mean is over the others, and the row says so."""
 
 
-def _seed_values(metrics: Mapping[str, Any], claim: Claim) -> list[float]:
-    """The claim's per-seed values; none where its value came from the published dataset (the seeds are
-    simulated runs, the published log is one)."""
-    if _data_source(metrics, claim) == "published dataset":
-        return []
+def _seed_values(metrics: Mapping[str, Any], claim: Claim) -> tuple[list[float], int]:
+    """The claim's per-seed values and how many seeds gave none; no values where the claim's value came from
+    the published dataset (the seeds are simulated runs, the published log is one)."""
     raw = lookup(metrics, claim.seeds)
-    if not isinstance(raw, Sequence) or isinstance(raw, str):
-        return []
-    values = [_number(v) for v in raw]
-    return [v for v in values if v is not None]
+    if _data_source(metrics, claim) == "published dataset" or not isinstance(raw, Sequence) or isinstance(raw, str):
+        return [], 0
+    values = [v for v in map(_number, raw) if v is not None]
+    return values, (len(raw) - len(values)) if values else 0
 
 
 def _interval(values: Sequence[float], unit: str = "") -> tuple[float, float] | None:
@@ -264,7 +265,7 @@ def evaluate(metrics: Mapping[str, Any], claims: Sequence[Claim] = CLAIMS) -> li
     for c in claims:
         if c.kind not in KINDS:
             raise ValueError(f"claim {c.name!r}: kind {c.kind!r} is not one of {KINDS}")
-        seeds = _seed_values(metrics, c)
+        seeds, without = _seed_values(metrics, c)
         value = float(np.mean(seeds)) if seeds else _number(lookup(metrics, c.metric))
         if value is not None and c.minus is not None:
             other = _number(lookup(metrics, c.minus))
@@ -279,7 +280,7 @@ def evaluate(metrics: Mapping[str, Any], claims: Sequence[Claim] = CLAIMS) -> li
         else:
             verdict, why = "differs", _why(metrics, c)
         rows.append(Row(c, value, _interval(seeds, c.unit), len(seeds) if seeds else (0 if value is None else 1),
-                        verdict, why, _data_source(metrics, c)))
+                        verdict, why, _data_source(metrics, c), without))
     return rows
 
 
@@ -334,10 +335,11 @@ def _reproduced(r: Row) -> str:
     text = _fmt(r.value, r.claim.unit)
     if r.value is None:
         return "not measured" if not r.claim.beyond_paper else "not yet measured"
+    of = f" of {r.n_seeds + r.seeds_without}" if r.seeds_without else ""
     if r.interval is not None:
         lo, hi = (_fmt(v, r.claim.unit) for v in r.interval)
-        return f"{text} (95 % CI {lo} – {hi}, {r.n_seeds} seeds)"
-    return f"{text} (1 seed)"
+        return f"{text} (95 % CI {lo} – {hi}, {r.n_seeds}{of} seeds)"
+    return f"{text} (1{of} seed{'s' if of else ''})"
 
 
 def _verdict(r: Row) -> str:

@@ -156,7 +156,14 @@ def test_seeds_of_simulated_runs_stand_behind_a_value_only_where_the_simulator_d
                  seeds="train.per_seed.best100_success")
     train = {"best100_success": 0.99, "per_seed": {"best100_success": [0.97, 0.98, None]}}
     simulated = one({"ingest": {"source": "simulator"}, "train": train}, best)
-    assert simulated.value == pytest.approx(0.975) and simulated.n_seeds == 2  # a seed without a value is skipped
+    # a seed without a value is left out of the mean, and the row says so
+    assert simulated.value == pytest.approx(0.975) and simulated.n_seeds == 2 and simulated.seeds_without == 1
+    assert "2 of 3 seeds)" in report.render_markdown([simulated])
+    learn = Claim("learn", 2000, "episodes", "report.episodes_to_learn", 500, "", seeds="train.per_seed.learn")
+    lone = one({"train": {"per_seed": {"learn": [None, 300, None]}}, "report": {"episodes_to_learn": None}}, learn)
+    assert lone.value == 300 and "300 (1 of 3 seeds)" in report.render_markdown([lone])
+    never = one({"train": {"per_seed": {"learn": [None, None]}}, "report": {"episodes_to_learn": None}}, learn)
+    assert never.verdict == "not measured" and never.seeds_without == 0
     published = one({"ingest": {"source": "published"}, "train": train}, best)
     assert published.value == 0.99 and published.n_seeds == 1 and published.interval is None
 
