@@ -16,6 +16,7 @@ classifier:
   epochs: 8
   test_fraction: 0.1
   channels: 8
+  seeds: 3                 # pretraining seeds (held-out split and initialisation): the report's spread
 
 train:
   # Continued training through the paper's tip changes (Fig. 2a,b): episode:tip at which each tip starts.
@@ -26,11 +27,12 @@ train:
   # manipulations at 0.2 / 0.3 / 0.4 (the paper: ~90 %; benchmarks/bench_scan_fraction.py). The random scans
   # are what catches the moves the CNN and the formula miss (most of tip3's).
   random_scan_prob: 0.4
+  seeds: 3                 # seed, seed + 1, …: the first draws the figures, all feed the report's spreads
 
 baseline:
   tips: tip1,tip2,tip3
   episodes: 2000
-  seeds: 2
+  seeds: 3
   tune_episodes: 300
   rl_episodes: 1000        # evaluation episodes of each continued-RL agent (Fig. 2d,e)
 
