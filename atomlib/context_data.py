@@ -60,10 +60,15 @@ class ContextDataset:
     """Action kind of each manipulation (:data:`ACTION_KINDS`), simulated data only."""
     distances_nm: np.ndarray | None = None
     """True displacement of the adatom, nm (simulated data only)."""
+    followed: np.ndarray | None = None
+    """True where the tip took the adatom along to the end of its path (captured, no broken hop chain, no
+    dimer, no pick-up: it settled near the aim point, the path's end less the lag), simulated data only."""
+    after_nm: np.ndarray | None = None
+    """True adatom position after the manipulation, (n, 2) nm (simulated data only)."""
     meta: dict[str, Any] = field(default_factory=dict)
 
     _ARRAYS = ("start_nm", "end_nm", "adatom_nm", "labels", "bias_mV", "conductance_uA_per_V", "tips", "kinds",
-               "distances_nm")
+               "distances_nm", "followed", "after_nm")
 
     def __post_init__(self) -> None:
         n = len(self.traces)
@@ -157,7 +162,7 @@ def simulate_context_traces(
     counts = np.full(len(tips), n // len(tips))
     counts[: n % len(tips)] += 1
     rows: dict[str, list] = {k: [] for k in ("traces", "start", "end", "adatom", "bias", "cond", "label", "tip",
-                                             "kind", "dist")}
+                                             "kind", "dist", "followed", "after")}
     for tip, k, child in zip(tips, counts, np.random.SeedSequence(seed).spawn(len(tips))):
         s_mic, s_act = child.spawn(2)
         mic = SimulatedMicroscope(species=sp, tip=tip, seed=int(s_mic.generate_state(1)[0]))
@@ -178,12 +183,16 @@ def simulate_context_traces(
             if len(after) != len(before):  # adatom gone: no label
                 continue
             dist = float(np.max(np.linalg.norm(after - before, axis=1)))
+            ev = m.metadata["events"]
+            followed = m.metadata["moved_index"] is not None and not any(
+                e_k in ev for e_k in ("chain_broken", "dimer", "picked_up"))
             for key, v in (("traces", m.current_A), ("start", start), ("end", end), ("adatom", seen),
                            ("bias", bias), ("cond", cond), ("tip", name), ("kind", kind), ("dist", dist),
-                           ("label", dist > moved_threshold_nm)):
+                           ("label", dist > moved_threshold_nm), ("followed", followed), ("after", after[0])):
                 rows[key].append(v)
     return ContextDataset(rows["traces"], np.array(rows["start"]), np.array(rows["end"]), np.array(rows["adatom"]),
                           np.array(rows["label"]), np.array(rows["bias"]), np.array(rows["cond"]),
                           np.array(rows["tip"]), np.array(rows["kind"]), np.array(rows["dist"]),
+                          np.array(rows["followed"]), np.array(rows["after"]).reshape(-1, 2),
                           {"source": "simulated", "seed": seed, "species": sp.key,
                            "tips": [t if isinstance(t, str) else t.name for t in tips]})

@@ -232,12 +232,15 @@ class LandingPredictor:
     max_step_rel : a baseline step larger than this (a tip change) makes the prediction untrusted.
     landing_sigma_nm : prior landing spread around the aim point, nm (refitted from the scanned landings).
     memory : scanned outcomes kept for the fits (the most recent).
+    outlier_nm : an outcome this far from the landing law (a chain that broke although the trace looked
+        followed to the end, a side jump) is left out of the fits of k, ℓ and the spread, nm.
     """
 
     def __init__(self, a_nm: float = A_AG111_NM, *, piezo_scale: float = 1.02, lag_nm: float = 0.08,
                  prior_weight: float = 4.0, end_zone_nm: float = 0.15, min_records: int = 20,
                  margin_nm: float = 0.01, chain_sigma_along_nm: float = 0.02, chain_sigma_perp_nm: float = 0.1,
-                 max_step_rel: float = 0.08, landing_sigma_nm: float = 0.06, memory: int = 300) -> None:
+                 max_step_rel: float = 0.08, landing_sigma_nm: float = 0.06, memory: int = 300,
+                 outlier_nm: float = 0.15) -> None:
         if not (0.5 < piezo_scale < 2.0 and 0.0 <= lag_nm < 1.0):
             raise ValueError(f"prior piezo_scale must be in (0.5, 2) and lag_nm in [0, 1), got {piezo_scale}, {lag_nm}")
         self.registry = LatticeRegistry(a_nm)
@@ -253,7 +256,8 @@ class LandingPredictor:
         self.sigma_nm = float(landing_sigma_nm)
         self._x: list[float] = []
         self._y: list[float] = []
-        self._landings: dict[str, list[tuple[np.ndarray, np.ndarray, np.ndarray]]] = {"end": [], "chain": []}
+        self.outlier_nm = float(outlier_nm)
+        self._landings: dict[str, list[tuple]] = {"end": [], "chain": []}
         self.n_records = 0
 
     @property
@@ -271,10 +275,12 @@ class LandingPredictor:
         self.registry.add(position_nm)
 
     def _aim(self, hops: HopTrace, start_nm: np.ndarray, end_nm: np.ndarray) -> tuple[np.ndarray, str, np.ndarray]:
+        return self._aim_at(hops.last_fraction, start_nm, end_nm)
+
+    def _aim_at(self, f: float, start_nm: np.ndarray, end_nm: np.ndarray) -> tuple[np.ndarray, str, np.ndarray]:
         v = end_nm - start_nm
         length = float(np.linalg.norm(v))
         u = v / length
-        f = hops.last_fraction
         aim = start_nm + f * v * self.inv_k - self.lag_nm * u
         # the last spike near the path's end: the adatom followed the tip and settled near the aim point (a
         # landing hop, or a chain that ended there); otherwise it sits on the site of the last chain hop, whose
@@ -333,25 +339,43 @@ class LandingPredictor:
         self._y.append(float((after - s) @ u))
         del self._x[:-self.memory], self._y[:-self.memory]
         self.n_records += 1
-        # y = x/k − ℓ, prior as pseudo-observations at x = 0.5 and 1.5 nm
+        self._fit_scale_and_lag()
+        kind = self._aim(hops, s, e)[1]
+        self._landings[kind].append((after, s, e, hops.last_fraction))
+        del self._landings[kind][:-self.memory]
+        self._fit_sigma(kind)
+
+    def _fit_scale_and_lag(self) -> None:
+        """y = x/k − ℓ by weighted least squares, the prior as pseudo-observations at x = 0.5 and 1.5 nm, then
+        refitted without the outcomes more than ``outlier_nm`` off (a chain that broke although the trace
+        looked followed, a side jump: they say nothing about the landing law and would pull the fit)."""
         px = np.array([0.5, 1.5])
         x = np.concatenate([np.asarray(self._x), px])
         y = np.concatenate([np.asarray(self._y), self.prior[0] * px - self.prior[1]])
-        wts = np.concatenate([np.ones(len(self._x)), np.full(2, self.prior_weight / 2)])
-        a = np.stack([x, -np.ones_like(x)], 1) * np.sqrt(wts)[:, None]
-        sol, *_ = np.linalg.lstsq(a, y * np.sqrt(wts), rcond=None)
+        w0 = np.concatenate([np.ones(len(self._x)), np.full(2, self.prior_weight / 2)])
+        sol = np.array([self.inv_k, self.lag_nm])  # the outliers are judged from the last fit first
+        for _ in range(3):
+            keep = np.abs(y - (sol[0] * x - sol[1])) <= self.outlier_nm
+            keep[-2:] = True
+            wts = np.where(keep, w0, 0.0)
+            a = np.stack([x, -np.ones_like(x)], 1) * np.sqrt(wts)[:, None]
+            sol, *_ = np.linalg.lstsq(a, y * np.sqrt(wts), rcond=None)
         if 0.8 < sol[0] < 1.25 and -0.1 < sol[1] < 0.4:
             self.inv_k, self.lag_nm = float(sol[0]), float(sol[1])
-        aim, kind, u = self._aim(hops, s, e)
-        self._landings[kind].append((aim, after, u))
-        del self._landings[kind][:-self.memory]
-        self._fit_sigma(kind)
 
     def _fit_sigma(self, kind: str) -> None:
         """Spread (landing, or across the path for a chain) by maximum likelihood of the observed sites among
         the candidates (needs a registry)."""
-        data = self._landings[kind][-100:]
-        if not self.registry.fitted or len(data) < 5:
+        if not self.registry.fitted or len(self._landings[kind]) < 5:
+            return
+        data = []
+        for obs, s, e, f in self._landings[kind][-100:]:
+            aim, _kind, u = self._aim_at(f, s, e)
+            # with the current k and ℓ; only gross outliers are left out (a landing one site beyond the spread
+            # stays in: better a spread too wide than too narrow)
+            if np.linalg.norm(obs - aim) <= self.outlier_nm + 0.1:
+                data.append((aim, obs, u))
+        if len(data) < 5:
             return
         grid = np.array([0.03, 0.04, 0.05, 0.06, 0.07, 0.08, 0.1, 0.12, 0.15])
         ll = np.zeros(len(grid))

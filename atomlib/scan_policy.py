@@ -24,7 +24,7 @@ and no capability checks.)
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -373,6 +373,16 @@ class ContextScanPolicy(ScanPolicy):
     noise through the preamplifier — the predictor then learns one landing spread around the end from the
     scanned outcomes, broken chains included, and is confident only when that spread is small).
 
+    ``landing="follow"`` needs a second classifier, ``follow`` (the same interface, trained on whether the tip
+    took the adatom along to the end of its path: :attr:`~atomlib.context_data.ContextDataset.followed`), and
+    reads the realistic traces, whose hops are teeth of a sawtooth rather than spikes: P(followed) ≥
+    ``follow_threshold`` (spread ≤ ``max_spread``) tells the predictor the adatom followed the tip to the end
+    (it settled near the end less the lag, on a hollow site), and the predictor's P(success) and site
+    probability are multiplied by P(followed) (a chain that broke early leaves the adatom elsewhere). Only
+    those outcomes teach the predictor (its landing spread is the followed adatoms' own). A move that did not
+    follow (P(moved) ≥ ``moved_threshold``, P(followed) below its threshold) is scanned (``uncertain``): the
+    chain stopped somewhere along the path.
+
     The episode-end scan, unreadable traces and the random verification scans (``random_scan_prob``, default
     0: the uncertain scans and episode ends already teach the predictor) work as in :class:`ScanPolicy`.
     Other keyword arguments (``predictor``, ``confidence``, ``confirm_success``, ``min_site_prob``, ``seed``,
@@ -381,7 +391,7 @@ class ContextScanPolicy(ScanPolicy):
 
     def __init__(self, classifier: Any, *, moved_threshold: float = 0.5, stayed_threshold: float = 0.1,
                  max_spread: float = 0.2, random_scan_prob: float = 0.0, landing: str = "hops",
-                 **kwargs: Any) -> None:
+                 follow: Any | None = None, follow_threshold: float = 0.9, **kwargs: Any) -> None:
         if not callable(getattr(classifier, "predict_uncertainty", None)):
             raise TypeError("classifier needs a predict_uncertainty(trace, start_nm, end_nm, adatom_nm) method "
                             f"(a ContextClassifier), got {type(classifier).__name__}")
@@ -390,8 +400,15 @@ class ContextScanPolicy(ScanPolicy):
                              f"{moved_threshold!r}")
         if not (isinstance(max_spread, (int, float)) and 0.0 < max_spread <= 0.5):
             raise ValueError(f"max_spread must be in (0, 0.5] (a spread of probabilities), got {max_spread!r}")
-        if landing not in ("hops", "end"):
-            raise ValueError(f"landing must be 'hops' or 'end', got {landing!r}")
+        if landing not in ("hops", "end", "follow"):
+            raise ValueError(f"landing must be 'hops', 'end' or 'follow', got {landing!r}")
+        if (landing == "follow") != (follow is not None):
+            raise ValueError("landing='follow' needs a follow classifier (follow=), and follow= needs landing='follow'")
+        if follow is not None and not callable(getattr(follow, "predict_uncertainty", None)):
+            raise TypeError(f"follow needs a predict_uncertainty(trace, start_nm, end_nm, adatom_nm) method, got "
+                            f"{type(follow).__name__}")
+        if not 0.5 <= follow_threshold < 1.0:
+            raise ValueError(f"follow_threshold must be in [0.5, 1), got {follow_threshold!r}")
         for bad in ("formula", "learn", "cnn_threshold"):
             if bad in kwargs:
                 raise TypeError(f"ContextScanPolicy takes no {bad!r} (the context classifier decides alone)")
@@ -401,6 +418,8 @@ class ContextScanPolicy(ScanPolicy):
         self.stayed_threshold = float(stayed_threshold)
         self.max_spread = float(max_spread)
         self.landing = landing
+        self.follow = follow
+        self.follow_threshold = float(follow_threshold)
         self.adatom_nm: np.ndarray | None = None
         """Where the env takes the adatom to be (last scan or this policy's prediction), nm; None before any."""
 
@@ -413,24 +432,36 @@ class ContextScanPolicy(ScanPolicy):
                target_nm: Any = None, threshold_nm: float | None = None) -> ScanDecision:
         """Scan or not after a manipulation that recorded ``current_A`` along ``start_nm`` → ``end_nm``."""
         random_scan = bool(self.rng.random() < self.random_scan_prob)
-        prob = spread = hops = None
+        prob = spread = hops = p_follow = None
         invalid = False
         known = self.adatom_nm is not None and start_nm is not None and end_nm is not None
         try:
             if known:
-                prob, spread = self.context.predict_uncertainty(np.asarray(current_A), start_nm, end_nm,
-                                                                self.adatom_nm)
+                trace = np.asarray(current_A)
+                prob, spread = self.context.predict_uncertainty(trace, start_nm, end_nm, self.adatom_nm)
+                if self.follow is not None:
+                    p_follow, f_spread = self.follow.predict_uncertainty(trace, start_nm, end_nm, self.adatom_nm)
+                    if f_spread > self.max_spread:
+                        p_follow = 0.0  # the members disagree: not sure it followed
             if self.predictor is not None:
-                hops = detect_hops(current_A) if self.landing == "hops" else _followed_to_end(current_A)
+                if self.landing == "hops":
+                    hops = detect_hops(current_A)
+                elif self.landing == "end" or (p_follow or 0.0) >= self.follow_threshold:
+                    hops = _followed_to_end(current_A)  # only then the predictor is asked and taught
         except (TraceError, ValueError):
-            invalid, prob, spread, hops = True, None, None, None
+            invalid, prob, spread, hops, p_follow = True, None, None, None, None
         sure = spread is not None and spread <= self.max_spread
         moved = bool(prob is not None and sure and prob >= self.moved_threshold)
         stayed = bool(prob is not None and sure and prob <= self.stayed_threshold)
+        followed = p_follow is not None and p_follow >= self.follow_threshold
         pred = None
-        if (moved and hops is not None and hops.indices.size and start_nm is not None
+        if ((moved or followed) and hops is not None and hops.indices.size and start_nm is not None
                 and getattr(self.predictor, "ready", True)):
             pred = self.predictor.predict(hops, start_nm, end_nm, target_nm, threshold_nm)
+            if pred is not None and p_follow is not None:
+                # the landing law holds only for an adatom that followed to the end
+                pred = replace(pred, p_success=None if pred.p_success is None else pred.p_success * p_follow,
+                               p_site=None if pred.p_site is None else pred.p_site * p_follow)
         p_succ, success, confident = self._confidence(pred)
         if episode_end and not (success and not self.confirm_success):
             reason = "episode_end"
@@ -438,8 +469,13 @@ class ContextScanPolicy(ScanPolicy):
             reason = "invalid_trace"
         elif random_scan:
             reason = "random"
+        elif followed and self.predictor is not None:
+            reason = self._landing_reason(confident, success)
         elif moved:
-            reason = "cnn" if self.predictor is None else self._landing_reason(confident, success)
+            if self.predictor is None:
+                reason = "cnn"
+            else:  # landing="follow": a move that did not follow to the end stopped somewhere unknown
+                reason = "uncertain" if self.follow is not None else self._landing_reason(confident, success)
         elif stayed:
             reason = "lost_track" if self.predictor is not None and self._on_prediction else "none"
         else:

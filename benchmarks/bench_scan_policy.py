@@ -47,6 +47,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse
+import dataclasses
 import json
 import math
 import time
@@ -57,6 +58,10 @@ PRIOR_SEED = 7
 """Seed of the prior tips (``prior_tips(indices, PRIOR_SEED)``); training uses indices 0…, testing 100…."""
 TEST_PRIOR_START = 100
 THR_NM = 0.288 / math.sqrt(3)
+ARMS = ("paper", "formula", "paper_predicted", "ours", "ours_no_predictor", "ours_end_landing", "ours_follow")
+"""The scan-policy arms (``always`` runs as the reference of every one)."""
+OURS_ARMS = ("ours", "ours_end_landing", "ours_follow")
+"""The arms measured against the goal (≤ 0.5 scans per manipulation, success within 1 point of ``always``)."""
 
 
 def _r(x, nd=4):
@@ -90,15 +95,36 @@ def compare_classifiers(cnn, ctx, formula, test_sets: dict) -> dict:
     return out
 
 
+def follow_metrics(follow, threshold: float, test_sets: dict) -> dict:
+    """The follow classifier (did the tip take the adatom along to the end of its path?) on each test set:
+    balanced accuracy at 0.5, and at ``threshold`` (where the landing predictor is told so) the share of the
+    followed manipulations it catches and its precision (a miss there is a landing predicted wrongly)."""
+    out = {}
+    for name, data in test_sets.items():
+        p = np.asarray(follow.predict_proba(data.traces, data.start_nm, data.end_nm, data.adatom_nm))
+        y = np.asarray(data.followed, dtype=bool)
+        block = _metrics_block(p >= 0.5, type(data)(data.traces, data.start_nm, data.end_nm, data.adatom_nm, y,
+                                                      tips=data.tips))
+        sel = p >= threshold
+        block["at_threshold"] = {"threshold": threshold, "recall": _r(sel[y].mean()) if y.any() else None,
+                                 "precision": _r(y[sel].mean()) if sel.any() else None,
+                                 "aimed_precision": _r(y[sel & (data.kinds == "aimed")].mean())
+                                 if (sel & (data.kinds == "aimed")).any() else None}
+        out[name] = block
+    return out
+
+
 def run_arm(act, tip, episodes: int, seed: int, scan_policy=None) -> dict:
     """Episodes with per-episode seeds (fast env): true successes per episode and the scan bookkeeping."""
     from atomlib.env import AtomManipulationEnv
 
     env = AtomManipulationEnv(tip=tip, sim_seed=seed, scan_policy=scan_policy, fast=True)
     ok, n_manip, n_scan, reasons, wrong = [], 0, 0, {}, 0
+    skipped = {"unscanned": 0, "false_predicted_success": 0, "unscanned_move": 0}
     for ep in range(episodes):
         obs, info = env.reset(seed=seed + ep)
         for _ in range(env.max_steps):
+            before = info["true_adatom_nm"]
             obs, _reward, term, trunc, info = env.step(act(env, obs))
             n_manip += 1
             n_scan += bool(info["scanned"]) if scan_policy is not None else 1  # fast: "scanned" is the decision
@@ -106,13 +132,20 @@ def run_arm(act, tip, episodes: int, seed: int, scan_policy=None) -> dict:
             reasons[rs] = reasons.get(rs, 0) + 1
             if info.get("predicted") and np.linalg.norm(info["predicted_nm"] - info["true_adatom_nm"]) > 0.1:
                 wrong += 1
+            if scan_policy is not None and not info["scanned"]:
+                # what a skipped scan costs: a declared success that is none, a move taken for none
+                skipped["unscanned"] += 1
+                skipped["false_predicted_success"] += bool(rs == "predicted_success"
+                                                           and info["true_error_nm"] >= THR_NM)
+                skipped["unscanned_move"] += bool(rs == "none"
+                                                  and np.linalg.norm(info["true_adatom_nm"] - before) > 0.1)
             if term or trunc:
                 break
         ok.append(info.get("true_error_nm") is not None and info["true_error_nm"] < THR_NM)
     env.close()
     return {"true_success": _r(np.mean(ok)), "scans_per_manipulation": _r(n_scan / n_manip),
             "manipulations_per_episode": _r(n_manip / episodes), "scans_per_episode": _r(n_scan / episodes),
-            "wrong_predictions": int(wrong),
+            "wrong_predictions": int(wrong), "skipped": skipped,
             "decisions": reasons, "_ok": np.asarray(ok, dtype=float)}
 
 
@@ -158,8 +191,14 @@ def main() -> None:
     ap.add_argument("--classifier-out", default=None, help="save the context classifier here")
     ap.add_argument("--part", default="all", choices=("all", "classifiers"),
                     help="classifiers: part 1 only (the scan policies take most of the time)")
+    ap.add_argument("--arms", default=",".join(ARMS), help=f"comma-separated scan-policy arms of {ARMS}")
+    ap.add_argument("--follow-threshold", type=float, default=0.9,
+                    help="P(followed) from which ours_follow tells the landing predictor the adatom followed")
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args()
+    arm_names = [a for a in args.arms.split(",") if a]
+    if not arm_names or set(arm_names) - set(ARMS):
+        ap.error(f"--arms must name some of {ARMS}, got {args.arms!r}")
     if args.quick:
         args.n_train, args.n_test, args.train_prior, args.test_prior = 300, 150, 1, 2
         args.policy_prior, args.episodes, args.tune_episodes, args.paper_epochs = 1, 12, 10, 1
@@ -194,11 +233,16 @@ def main() -> None:
     timings["ours_fit_s"] = round(time.perf_counter() - t1, 1)
     if args.classifier_out:
         ctx.save(args.classifier_out)
+    t1 = time.perf_counter()
+    follow = ContextClassifier(ContextConfig(epochs=3 if args.quick else ContextConfig().epochs), seed=args.seed)
+    follow.fit(dataclasses.replace(train, labels=train.followed))
+    timings["follow_fit_s"] = round(time.perf_counter() - t1, 1)
     formula = EmpiricalFormula()
     classifiers = compare_classifiers(cnn, ctx, formula, tests)
+    follow_block = follow_metrics(follow, args.follow_threshold, tests)
 
     def arms() -> dict:
-        return {
+        every = {
             "paper": ScanPolicy(cnn, formula=formula, random_scan_prob=0.2, seed=args.seed),
             "formula": ScanPolicy(None, formula=formula, random_scan_prob=0.2, seed=args.seed),
             "paper_predicted": ScanPolicy(cnn, formula=formula, random_scan_prob=0.2, seed=args.seed,
@@ -206,7 +250,10 @@ def main() -> None:
             "ours": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed),
             "ours_no_predictor": ContextScanPolicy(ctx, seed=args.seed),
             "ours_end_landing": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed, landing="end"),
+            "ours_follow": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed, landing="follow",
+                                             follow=follow, follow_threshold=args.follow_threshold),
         }
+        return {k: v for k, v in every.items() if k in arm_names}
 
     t1 = time.perf_counter()
     scan = {}
@@ -225,26 +272,28 @@ def main() -> None:
                 res.update(paired(base_ok, res.pop("_ok")))
                 res["scan_counts"] = dict(sp.counts)
                 row[arm_name] = res
-            met = {a: bool(row[a]["scans_per_manipulation"] <= 0.5 and row[a]["within_1_point"])
-                   for a in ("ours", "ours_end_landing")}
-            row["ours_goal_met"] = met["ours"]
-            row["ours_end_landing_goal_met"] = met["ours_end_landing"]
+            for a in OURS_ARMS:
+                if a in row:
+                    row[f"{a}_goal_met"] = bool(row[a]["scans_per_manipulation"] <= 0.5 and row[a]["within_1_point"])
             scan[f"{pname}/{name}"] = row
     timings["scan_policies_s"] = round(time.perf_counter() - t1, 1)
     summary = {
         "classifier_goal_met": classifiers["held_out_prior_tips"]["goal_8_points_met"],
         "ours_minus_paper_points_held_out": classifiers["held_out_prior_tips"]["ours_minus_paper_points"],
-        "scan_goal_met_every_tip": bool(scan) and all(r["ours_goal_met"] for r in scan.values()),
-        "scan_goal_met_every_tip_end_landing": bool(scan) and all(r["ours_end_landing_goal_met"] for r in scan.values()),
-        "ours_scans_per_manipulation": {k: r["ours"]["scans_per_manipulation"] for k, r in scan.items()},
-        "ours_success_diff_points": {k: r["ours"]["success_diff_points"] for k, r in scan.items()},
+        "scan_goal_met_every_tip": {a: bool(scan) and all(r[f"{a}_goal_met"] for r in scan.values())
+                                    for a in OURS_ARMS if a in arm_names},
+        "scans_per_manipulation": {a: {k: r[a]["scans_per_manipulation"] for k, r in scan.items()}
+                                   for a in OURS_ARMS if a in arm_names},
+        "success_diff_points": {a: {k: r[a]["success_diff_points"] for k, r in scan.items()}
+                                for a in OURS_ARMS if a in arm_names},
     }
     out = {"benchmark": "scan_policy_context", "quick": args.quick,
            "config": {k: v for k, v in vars(args).items() if k != "quick"},
            "train": {"n": len(train), "moved_fraction": _r(train.labels.mean()),
                      "tips": [t if isinstance(t, str) else t.name for t in train_tips]},
            "test_tips": [t.name for t in test_tips],
-           "summary": summary, "classifiers": classifiers, "scan_policies": scan,
+           "summary": summary, "classifiers": classifiers, "follow_classifier": follow_block,
+           "scan_policies": scan,
            "timings": {**timings, "total_s": round(time.perf_counter() - t0, 1)}}
     print(json.dumps(out, indent=1))
 

@@ -250,3 +250,39 @@ def test_end_landing_tells_the_predictor_the_adatom_followed_to_the_end():
     assert d.hops.last_fraction == 1.0 and d.hops.indices.tolist() == [799] and d.reason == "predicted_success"
     with pytest.raises(ValueError, match="landing"):
         ContextScanPolicy(StubContext(0.5), landing="spikes")
+
+
+def test_follow_landing_predicts_only_what_followed_to_the_end():
+    """landing='follow': the follow classifier says whether the adatom followed the tip to the end; only then is
+    the predictor asked (and taught), and its P(success) is discounted by P(followed)."""
+    hop = synth_current_trace(800, [0.3, 0.6], 10.0, 5.0, np.random.default_rng(2))
+    kw = {"start_nm": [0, 0], "end_nm": [1.1, 0], "target_nm": [1, 0], "threshold_nm": 0.166}
+
+    def policy(p_follow, p_success=0.99, p_moved=0.95):
+        sp = ContextScanPolicy(StubContext(p_moved), predictor=StubPredictor(p_success), landing="follow",
+                               follow=StubContext(p_follow))
+        sp.observe_position(np.zeros(2))
+        return sp
+
+    d = policy(0.995).decide(hop, **kw)
+    assert (d.reason, d.scan, d.predicted_success) == ("predicted_success", False, True)
+    assert d.hops.last_fraction == 1.0 and d.p_success == pytest.approx(0.99 * 0.995)
+    d = policy(0.95).decide(hop, **kw)  # 0.99 · 0.95 < 0.97: not sure enough of the success
+    assert (d.reason, d.scan) == ("uncertain", True) and d.p_success == pytest.approx(0.99 * 0.95)
+    d = policy(0.3).decide(hop, **kw)  # moved, but the chain stopped somewhere along the path
+    assert (d.reason, d.scan, d.hops, d.p_success) == ("uncertain", True, None, None)
+    d = policy(0.3, p_moved=0.02).decide(hop, **kw)
+    assert (d.reason, d.scan) == ("none", False)
+    d = policy(0.999, p_success=0.0).decide(hop, **kw)  # followed, far from the target: the site is observed
+    assert (d.reason, d.scan) == ("predicted", False)
+
+
+def test_follow_landing_arguments_are_checked():
+    with pytest.raises(ValueError, match="follow"):
+        ContextScanPolicy(StubContext(0.5), landing="follow")
+    with pytest.raises(ValueError, match="follow"):
+        ContextScanPolicy(StubContext(0.5), follow=StubContext(0.5))
+    with pytest.raises(TypeError, match="predict_uncertainty"):
+        ContextScanPolicy(StubContext(0.5), landing="follow", follow=object())
+    with pytest.raises(ValueError, match="follow_threshold"):
+        ContextScanPolicy(StubContext(0.5), landing="follow", follow=StubContext(0.5), follow_threshold=1.0)
