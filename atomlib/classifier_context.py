@@ -8,13 +8,17 @@ commanded, the adatom's position is the last scan's), so the trace can be read a
 * :func:`context_inputs` — per manipulation, ``CONTEXT_CHANNELS`` channels over ``bins`` equal stretches of
   the tip path (the trace relative to its median; the high-pass residual's max and min, which keep a
   one-sample spike; the largest rise and fall between samples in noise units, the pulling sawtooth's teeth;
-  the tip's signed distance along the path past the adatom; its proximity to the adatom) and ``N_GLOBALS``
+  the tip's signed distance along the path past the adatom; its proximity to the adatom; the step score —
+  the mean of the next samples minus that of the previous ones in noise units, which shows a hop's jump
+  through the white noise; the path left to the end) and ``N_GLOBALS``
   numbers (setpoint current G·V, path length, where the path starts/ends/passes relative to the adatom, the
   hop spikes :func:`~atomlib.landing.detect_hops` finds before and after the crossing, the baseline step, the
   noise, the empirical formula's score, and how the current past the crossing differs from before it: its
   level, its roughness, its share of stretches with a sharp fall — a pulled adatom stays under the tip, a
   still one is left behind — and where the bump near the crossing peaks, its centroid and width relative to
-  the adatom's position: a single hop cuts the bump and shifts it by one site).
+  the adatom's position: a single hop cuts the bump and shifts it by one site; the sawtooth's teeth — how far
+  before the end the last one is, how many in the last 0.35 nm, their number against the hops the path
+  allows: an adatom pulled to the end hops until about one hop before it, a chain that broke stops early).
 * :class:`ContextNet` — a small 1-D CNN over the channels (global max and mean pooling), an MLP over the
   numbers, a joint head; one logit.
 * :class:`ContextClassifier` — an ensemble of ``members`` such nets (different seeds): P(moved) is their mean,
@@ -52,14 +56,20 @@ from atomlib.traces import EmpiricalFormula, TraceError, validate_trace
 __all__ = ["CONTEXT_CHANNELS", "N_GLOBALS", "ContextClassifier", "ContextConfig", "ContextNet",
            "balanced_metrics", "context_inputs"]
 
-CONTEXT_CHANNELS = 7
-N_GLOBALS = 22
+CONTEXT_CHANNELS = 9
+N_GLOBALS = 27
 _FORMAT = "atomlib.classifier_context"
-_FORMAT_VERSION = 1
+_FORMAT_VERSION = 2
 _MAX_BYTES = 2**28
 _FORMULA = EmpiricalFormula()
 _PROXIMITY_NM = 0.2
 """Width of the proximity channel (about an adatom's apparent radius in the current), nm."""
+_STEP_SAMPLES = 10
+"""Half-window of the step score (mean of the next samples minus mean of the previous ones), samples."""
+_TOOTH_SIGMA = 5.0
+"""A step score this many robust noise units up is a tooth of the pulling sawtooth (a hop)."""
+_HOP_NM = 0.167
+"""The hop length on Ag(111) (fcc to hcp, a/√3): the sawtooth's period along the path, nm."""
 
 
 def balanced_metrics(predicted: Any, labels: Any) -> dict[str, Any]:
@@ -118,8 +128,11 @@ def context_inputs(current_A: Any, start_nm: Any, end_nm: Any, adatom_nm: Any, *
     along = (s - a) @ u + fb * length  # tip's distance past the adatom along the path, nm
     perp = float((s - a) @ nrm)
     dist = np.hypot(along, perp)
+    step = _step_score(r)
+    smax = np.maximum.reduceat(step, starts)
+    to_end = (1.0 - fb) * length  # path left to the end, nm: an adatom that followed hops until near the end
     channels = np.stack([mean, mx, mn, np.clip(jmax, -50, 50), np.clip(jmin, -50, 50), np.clip(along, -2.5, 2.5),
-                         np.exp(-dist**2 / (2 * _PROXIMITY_NM**2))])
+                         np.exp(-dist**2 / (2 * _PROXIMITY_NM**2)), np.clip(smax, -20, 20), np.clip(to_end, 0, 1)])
     # the crossing: where along the path the tip is nearest the adatom
     f_cross = float(np.clip(-((s - a) @ u) / length, 0.0, 1.0)) if length > 1e-9 else 0.0
     d_min = float(np.linalg.norm(s + f_cross * v - a))
@@ -142,9 +155,46 @@ def context_inputs(current_A: Any, start_nm: Any, end_nm: Any, adatom_nm: Any, *
         math.log1p(hops.indices.size), math.log1p(after), float(hops.last_fraction or 0.0),
         float(hops.indices.size > 0), float(mx.max()), float(mx[far].max()) if far.any() else 0.0,
         hops.step_rel, math.log10(max(hops.noise_rel, 1e-6)), _FORMULA.score(x), lift, rough, jumps,
-        peak, centroid, width,
+        peak, centroid, width, *_teeth(step, along_s, length),
     ])
     return channels.astype(np.float32), g.astype(np.float32)
+
+
+def _step_score(r: np.ndarray) -> np.ndarray:
+    """Mean of the next ``_STEP_SAMPLES`` samples minus that of the previous ones, in robust noise units: a hop
+    (the adatom jumps back under the tip: the current jumps up) stands out of white noise that a single
+    sample-to-sample jump does not."""
+    w = max(1, min(_STEP_SAMPLES, len(r) // 4))
+    c = np.concatenate(([0.0], np.cumsum(r)))
+    k = np.arange(len(r))
+    lo, hi = np.clip(k - w, 0, len(r)), np.clip(k + w, 0, len(r))
+    after = (c[hi] - c[k]) / np.maximum(hi - k, 1)
+    before = (c[k] - c[lo]) / np.maximum(k - lo, 1)
+    sc = np.where((k >= w) & (k + w <= len(r)), after - before, 0.0)
+    noise = max(float(1.4826 * np.median(np.abs(sc - np.median(sc)))), 1e-6)
+    return sc / noise
+
+
+def _teeth(step: np.ndarray, along_nm: np.ndarray, length_nm: float) -> tuple[float, ...]:
+    """The sawtooth's teeth (step-score peaks over ``_TOOTH_SIGMA``, one per 0.05 nm at most): how far before
+    the path's end the last one is (an adatom that followed to the end hops until about one hop before it; a
+    chain that broke stops earlier), how many fall in the last 0.35 nm, the largest score there, their number,
+    and that number against the hops the path past the adatom allows (length / hop length)."""
+    n = len(step)
+    pos = along_nm - along_nm[0]  # distance along the path from the start, nm
+    sep = max(1, int(0.05 / max(length_nm, 1e-9) * (n - 1)))
+    cand = np.flatnonzero(step > _TOOTH_SIGMA)
+    peaks: list[int] = []
+    for i in cand[np.argsort(-step[cand], kind="stable")].tolist():
+        if all(abs(i - j) >= sep for j in peaks):
+            peaks.append(i)
+    peaks.sort()
+    last = length_nm - pos[peaks[-1]] if peaks else 2.0
+    tail = pos >= length_nm - 0.35
+    in_tail = sum(1 for i in peaks if tail[i])
+    past = max(float(along_nm[-1]) - max(float(along_nm[0]), 0.0), 0.1)  # path beyond the adatom, nm
+    return (min(last, 2.0), float(in_tail), float(np.clip(step[tail].max(), -20, 20)) if tail.any() else 0.0,
+            math.log1p(len(peaks)), len(peaks) * _HOP_NM / past)
 
 
 def _bump_shape(r: np.ndarray, along_nm: np.ndarray, half_nm: float = 0.6) -> tuple[float, float, float]:

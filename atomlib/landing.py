@@ -371,9 +371,7 @@ class LandingPredictor:
         data = []
         for obs, s, e, f in self._landings[kind][-100:]:
             aim, _kind, u = self._aim_at(f, s, e)
-            # with the current k and ℓ; only gross outliers are left out (a landing one site beyond the spread
-            # stays in: better a spread too wide than too narrow)
-            if np.linalg.norm(obs - aim) <= self.outlier_nm + 0.1:
+            if np.linalg.norm(obs - aim) <= self.outlier_nm:  # with the current k and ℓ; outliers as above
                 data.append((aim, obs, u))
         if len(data) < 5:
             return

@@ -20,13 +20,19 @@ seeds (a seeded reset restarts the simulator, so every arm sees the same targets
   landing predictor skips confident landings;
 * ``ours_no_predictor`` — the same without the predictor (a scan after every detected move);
 * ``ours_end_landing`` — ``ours`` with the predictor told that a move followed the tip to the path's end (for
-  traces whose hops are no clean spikes).
+  traces whose hops are no clean spikes);
+* ``ours_follow`` — ``ours`` with ``landing="follow"``: a second context classifier, trained on the same
+  manipulations with the label "the tip took the adatom along to the end of its path", tells the predictor
+  when the landing law (end less the lag, on a hollow site) holds, and P(success) is discounted by it; a move
+  that did not follow is scanned. Its own numbers (``follow_classifier``: balanced accuracy, and recall and
+  precision at ``--follow-threshold``) come on the same test sets.
 
 Success is the TRUE one (the simulator's adatom within a/√3 of the target at the episode's end, whatever the env
 believed). Per arm: ``scans_per_manipulation`` (post-manipulation scans / manipulations), ``scans_per_episode``
 (the same per episode: a rule that misses moves needs more manipulations, which lowers scans per manipulation
 without saving any scan), ``manipulations_per_episode``, ``wrong_predictions`` (an unscanned predicted site
-> 0.1 nm from the truth), ``true_success``,
+> 0.1 nm from the truth), ``skipped`` (unscanned manipulations, and what they cost: ``false_predicted_success``,
+a success declared without a scan that is none; ``unscanned_move``, a move taken for none), ``true_success``,
 the paired difference to ``always`` in points with its standard error, and ``within_1_point``. The goal for
 ``ours``: ≤ 0.5 scans per manipulation and within 1 point of ``always`` on every tip.
 
@@ -36,7 +42,7 @@ run took about 25 min on a 2-core machine shared with other jobs (most of it the
 policies × 7 arms × 500 episodes); ``--part classifiers`` about 3 min; ``--quick`` under a minute.
 
     python benchmarks/bench_scan_policy.py [--quick] [--n-train 6000] [--n-test 3000] [--episodes 500]
-        [--agent-episodes 300] [--classifier-out FILE]
+        [--agent-episodes 300] [--arms ...] [--save-dir DIR | --load-dir DIR]
 """
 
 from __future__ import annotations
@@ -188,7 +194,9 @@ def main() -> None:
     ap.add_argument("--agent-episodes", type=int, default=300,
                     help="train an agent (recommended SAC config, fast env) on each tip for this many episodes and "
                          "run its deterministic policy too (0: tuned policy only)")
-    ap.add_argument("--classifier-out", default=None, help="save the context classifier here")
+    ap.add_argument("--save-dir", default=None, help="save the three trained classifiers in this folder")
+    ap.add_argument("--load-dir", default=None,
+                    help="load the classifiers a run with --save-dir (same sizes and seed) saved, instead of training")
     ap.add_argument("--part", default="all", choices=("all", "classifiers"),
                     help="classifiers: part 1 only (the scan policies take most of the time)")
     ap.add_argument("--arms", default=",".join(ARMS), help=f"comma-separated scan-policy arms of {ARMS}")
@@ -223,20 +231,31 @@ def main() -> None:
     tests = {"held_out_prior_tips": simulate_context_traces(args.n_test, tips=test_tips, seed=args.seed + 1),
              "tip1_3_fresh": simulate_context_traces(max(args.n_test // 2, 3), tips=presets, seed=args.seed + 2)}
     timings["simulate_s"] = round(time.perf_counter() - t0, 1)
-    t1 = time.perf_counter()
-    cnn = MovementClassifier(ClassifierConfig(epochs=args.paper_epochs), seed=args.seed)
-    cnn.fit(train.traces, train.labels)
-    timings["paper_cnn_fit_s"] = round(time.perf_counter() - t1, 1)
-    t1 = time.perf_counter()
-    ctx = ContextClassifier(ContextConfig(epochs=3 if args.quick else ContextConfig().epochs), seed=args.seed)
-    ctx.fit(train)
-    timings["ours_fit_s"] = round(time.perf_counter() - t1, 1)
-    if args.classifier_out:
-        ctx.save(args.classifier_out)
-    t1 = time.perf_counter()
-    follow = ContextClassifier(ContextConfig(epochs=3 if args.quick else ContextConfig().epochs), seed=args.seed)
-    follow.fit(dataclasses.replace(train, labels=train.followed))
-    timings["follow_fit_s"] = round(time.perf_counter() - t1, 1)
+    saved = {"paper_cnn": "paper_cnn.pt", "ours": "context.pt", "follow": "follow.pt"}
+    if args.load_dir:
+        # the same classifiers as a run with --save-dir and the same sizes and seed, without training them again
+        cnn = MovementClassifier.load(os.path.join(args.load_dir, saved["paper_cnn"]), seed=args.seed)
+        ctx = ContextClassifier.load(os.path.join(args.load_dir, saved["ours"]))
+        follow = ContextClassifier.load(os.path.join(args.load_dir, saved["follow"]))
+        timings["loaded_from"] = args.load_dir
+    else:
+        epochs = 3 if args.quick else ContextConfig().epochs
+        t1 = time.perf_counter()
+        cnn = MovementClassifier(ClassifierConfig(epochs=args.paper_epochs), seed=args.seed)
+        cnn.fit(train.traces, train.labels)
+        timings["paper_cnn_fit_s"] = round(time.perf_counter() - t1, 1)
+        t1 = time.perf_counter()
+        ctx = ContextClassifier(ContextConfig(epochs=epochs), seed=args.seed).fit(train)
+        timings["ours_fit_s"] = round(time.perf_counter() - t1, 1)
+        t1 = time.perf_counter()
+        follow = ContextClassifier(ContextConfig(epochs=epochs), seed=args.seed)
+        follow.fit(dataclasses.replace(train, labels=train.followed))
+        timings["follow_fit_s"] = round(time.perf_counter() - t1, 1)
+    if args.save_dir:
+        os.makedirs(args.save_dir, exist_ok=True)
+        cnn.save(os.path.join(args.save_dir, saved["paper_cnn"]))
+        ctx.save(os.path.join(args.save_dir, saved["ours"]))
+        follow.save(os.path.join(args.save_dir, saved["follow"]))
     formula = EmpiricalFormula()
     classifiers = compare_classifiers(cnn, ctx, formula, tests)
     follow_block = follow_metrics(follow, args.follow_threshold, tests)

@@ -65,10 +65,31 @@ def test_context_inputs_shapes_and_what_they_encode():
     assert abs(int(np.argmax(x[0])) - 32) <= 2
     # the bump's peak and centroid are read relative to the adatom: 0.17 nm past it when it sat 0.17 nm earlier
     _, g2 = context_inputs(_bump_trace(800, 0.5, rng), [0, 0], [1, 0], [0.33, 0.0], bins=64)
-    assert abs(g2[-3] - 0.17) < 0.02 and abs(g2[-2] - 0.17) < 0.05 and abs(g[-2]) < 0.05
+    assert abs(g2[19] - 0.17) < 0.02 and abs(g2[20] - 0.17) < 0.05 and abs(g[20]) < 0.05
     # a trace shorter than the bins still fills every bin
     x2, _ = context_inputs(_bump_trace(40, 0.5, rng), [0, 0], [1, 0], [0.5, 0], bins=128)
     assert np.all(np.isfinite(x2))
+
+
+def _sawtooth(n: int, length_nm: float, stop_nm: float, rng: np.random.Generator) -> np.ndarray:
+    """A pulling sawtooth: the current falls by 25 % over each hop length (0.167 nm) and jumps back at each hop,
+    hops until ``stop_nm`` along the path, flat after; 3 % white noise."""
+    pos = np.arange(n) / (n - 1) * length_nm
+    phase = np.minimum(pos, stop_nm) % 0.167 / 0.167
+    rel = 1 + 0.25 * (1 - phase) * (pos < stop_nm)
+    return 5e-8 * (rel + rng.normal(0, 0.03, n))
+
+
+def test_the_teeth_say_how_far_the_sawtooth_went():
+    """The last tooth of a sawtooth that went on to near the end is close to the end; of one that stopped
+    half-way far from it, with fewer teeth."""
+    rng = np.random.default_rng(4)
+    _, g_end = context_inputs(_sawtooth(1500, 1.5, 1.45, rng), [0, 0], [1.5, 0], [0, 0])
+    _, g_half = context_inputs(_sawtooth(1500, 1.5, 0.75, rng), [0, 0], [1.5, 0], [0, 0])
+    last, in_tail, count = 22, 23, 25
+    assert g_end[last] < 0.2 and g_half[last] > 0.7
+    assert g_end[in_tail] >= 1 and g_half[in_tail] == 0
+    assert g_end[count] > g_half[count]
 
 
 def test_context_inputs_refuse_bad_input():

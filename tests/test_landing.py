@@ -120,6 +120,22 @@ def test_predictor_learns_scale_and_lag_from_scanned_outcomes():
     assert pr.n_records >= 190 and not pr.ready  # moves under 0.1 nm teach nothing; no registry: not trusted
 
 
+def test_scale_and_lag_fit_ignores_chains_that_broke_though_they_looked_followed():
+    """Outcomes far off the landing law (a chain that stopped hops short of the end) are left out of the fit:
+    with 15 % of them the plain least squares puts k at 1.03 here."""
+    rng = np.random.default_rng(3)
+    pr = LandingPredictor(piezo_scale=1.02, lag_nm=0.08, min_records=5)
+    k_true, lag_true = 1.02, 0.08
+    for _ in range(300):
+        d = rng.uniform(0.5, 2.0)
+        u = np.array([1.0, 0.0])
+        short = rng.uniform(0.3, 0.8) if rng.random() < 0.15 else 0.0
+        after = (d / k_true - lag_true - short) * u + rng.normal(0, 0.03, 2)
+        pr.record(HopTrace(np.array([999]), 1000, 0.02, 0.0), np.zeros(2), d * u, np.zeros(2), after)
+    assert pr.piezo_scale == pytest.approx(k_true, abs=0.01)
+    assert pr.lag_nm == pytest.approx(lag_true, abs=0.015)
+
+
 def _fitted_predictor(lat, rng, **kw):
     pr = LandingPredictor(min_records=0, **kw)
     for p in _walk(lat, 15, rng):
