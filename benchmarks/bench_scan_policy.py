@@ -34,12 +34,13 @@ without saving any scan), ``manipulations_per_episode``, ``wrong_predictions`` (
 > 0.1 nm from the truth), ``skipped`` (unscanned manipulations, and what they cost: ``false_predicted_success``,
 a success declared without a scan that is none; ``unscanned_move``, a move taken for none), ``true_success``,
 the paired difference to ``always`` in points with its standard error, and ``within_1_point``. The goal for
-``ours``: ≤ 0.5 scans per manipulation and within 1 point of ``always`` on every tip.
+``ours`` arms: ≤ 0.5 scans per manipulation and within 1 point of ``always`` on every tip.
 
 The env runs in fast mode (true position + 10 pm noise instead of rendered scans and vision): what is measured
-is which manipulations get looked at, not vision. Timings under a shared CPU are indicative only: the default
-run took about 25 min on a 2-core machine shared with other jobs (most of it the scan policies: 5 tips × 2
-policies × 7 arms × 500 episodes); ``--part classifiers`` about 3 min; ``--quick`` under a minute.
+is which manipulations get looked at, not vision. Timings under a shared CPU are indicative only (a 2-core
+machine shared with five other jobs): ``--part classifiers --save-dir DIR`` about 12 min (the three
+trainings: 4.7, 3.0 and 3.5 min); ``--load-dir DIR --arms paper,ours,ours_follow --policy-prior 3 --episodes
+300 --agent-episodes 0`` 7.5 min; the default run (every arm, agents) over 30 min; ``--quick`` a few minutes.
 
     python benchmarks/bench_scan_policy.py [--quick] [--n-train 6000] [--n-test 3000] [--episodes 500]
         [--agent-episodes 300] [--arms ...] [--save-dir DIR | --load-dir DIR]
