@@ -65,10 +65,31 @@ def test_context_inputs_shapes_and_what_they_encode():
     assert abs(int(np.argmax(x[0])) - 32) <= 2
     # the bump's peak and centroid are read relative to the adatom: 0.17 nm past it when it sat 0.17 nm earlier
     _, g2 = context_inputs(_bump_trace(800, 0.5, rng), [0, 0], [1, 0], [0.33, 0.0], bins=64)
-    assert abs(g2[-3] - 0.17) < 0.02 and abs(g2[-2] - 0.17) < 0.05 and abs(g[-2]) < 0.05
+    assert abs(g2[19] - 0.17) < 0.02 and abs(g2[20] - 0.17) < 0.05 and abs(g[20]) < 0.05
     # a trace shorter than the bins still fills every bin
     x2, _ = context_inputs(_bump_trace(40, 0.5, rng), [0, 0], [1, 0], [0.5, 0], bins=128)
     assert np.all(np.isfinite(x2))
+
+
+def _sawtooth(n: int, length_nm: float, stop_nm: float, rng: np.random.Generator) -> np.ndarray:
+    """A pulling sawtooth: the current falls by 25 % over each hop length (0.167 nm) and jumps back at each hop,
+    hops until ``stop_nm`` along the path, flat after; 3 % white noise."""
+    pos = np.arange(n) / (n - 1) * length_nm
+    phase = np.minimum(pos, stop_nm) % 0.167 / 0.167
+    rel = 1 + 0.25 * (1 - phase) * (pos < stop_nm)
+    return 5e-8 * (rel + rng.normal(0, 0.03, n))
+
+
+def test_the_teeth_say_how_far_the_sawtooth_went():
+    """The last tooth of a sawtooth that went on to near the end is close to the end; of one that stopped
+    half-way far from it, with fewer teeth."""
+    rng = np.random.default_rng(4)
+    _, g_end = context_inputs(_sawtooth(1500, 1.5, 1.45, rng), [0, 0], [1.5, 0], [0, 0])
+    _, g_half = context_inputs(_sawtooth(1500, 1.5, 0.75, rng), [0, 0], [1.5, 0], [0, 0])
+    last, in_tail, count = 22, 23, 25
+    assert g_end[last] < 0.2 and g_half[last] > 0.7
+    assert g_end[in_tail] >= 1 and g_half[in_tail] == 0
+    assert g_end[count] > g_half[count]
 
 
 def test_context_inputs_refuse_bad_input():
@@ -250,3 +271,39 @@ def test_end_landing_tells_the_predictor_the_adatom_followed_to_the_end():
     assert d.hops.last_fraction == 1.0 and d.hops.indices.tolist() == [799] and d.reason == "predicted_success"
     with pytest.raises(ValueError, match="landing"):
         ContextScanPolicy(StubContext(0.5), landing="spikes")
+
+
+def test_follow_landing_predicts_only_what_followed_to_the_end():
+    """landing='follow': the follow classifier says whether the adatom followed the tip to the end; only then is
+    the predictor asked (and taught), and its P(success) is discounted by P(followed)."""
+    hop = synth_current_trace(800, [0.3, 0.6], 10.0, 5.0, np.random.default_rng(2))
+    kw = {"start_nm": [0, 0], "end_nm": [1.1, 0], "target_nm": [1, 0], "threshold_nm": 0.166}
+
+    def policy(p_follow, p_success=0.99, p_moved=0.95):
+        sp = ContextScanPolicy(StubContext(p_moved), predictor=StubPredictor(p_success), landing="follow",
+                               follow=StubContext(p_follow))
+        sp.observe_position(np.zeros(2))
+        return sp
+
+    d = policy(0.995).decide(hop, **kw)
+    assert (d.reason, d.scan, d.predicted_success) == ("predicted_success", False, True)
+    assert d.hops.last_fraction == 1.0 and d.p_success == pytest.approx(0.99 * 0.995)
+    d = policy(0.95).decide(hop, **kw)  # 0.99 · 0.95 < 0.97: not sure enough of the success
+    assert (d.reason, d.scan) == ("uncertain", True) and d.p_success == pytest.approx(0.99 * 0.95)
+    d = policy(0.3).decide(hop, **kw)  # moved, but the chain stopped somewhere along the path
+    assert (d.reason, d.scan, d.hops, d.p_success) == ("uncertain", True, None, None)
+    d = policy(0.3, p_moved=0.02).decide(hop, **kw)
+    assert (d.reason, d.scan) == ("none", False)
+    d = policy(0.999, p_success=0.0).decide(hop, **kw)  # followed, far from the target: the site is observed
+    assert (d.reason, d.scan) == ("predicted", False)
+
+
+def test_follow_landing_arguments_are_checked():
+    with pytest.raises(ValueError, match="follow"):
+        ContextScanPolicy(StubContext(0.5), landing="follow")
+    with pytest.raises(ValueError, match="follow"):
+        ContextScanPolicy(StubContext(0.5), follow=StubContext(0.5))
+    with pytest.raises(TypeError, match="predict_uncertainty"):
+        ContextScanPolicy(StubContext(0.5), landing="follow", follow=object())
+    with pytest.raises(ValueError, match="follow_threshold"):
+        ContextScanPolicy(StubContext(0.5), landing="follow", follow=StubContext(0.5), follow_threshold=1.0)
