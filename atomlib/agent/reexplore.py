@@ -12,6 +12,13 @@ episodes. When it falls more than ``reexplore_drop`` below the best such rate si
   state does not say which tip made them.
 
 No new re-exploration starts within ``reexplore_episodes`` episodes of the last one.
+
+The other side of it, with ``SACConfig.settled_lr_scale`` < 1: once the rolling success reaches
+``settled_success`` (outside a re-exploration), the run is settled and the updates take smaller steps
+(:attr:`Reexploration.lr_scale`) until the next re-exploration starts. A learnt policy is nearly deterministic and
+follows each step of its critic; at the learning rate that learnt it, those steps go on moving it away from what
+it learnt (measured on the Co high-bias regime: from the same agent after 900 episodes, 100 more episodes at the
+full rate reached 78-84 % success in three draws, at a third of it 97-99 %, without updates 97 %).
 """
 
 from __future__ import annotations
@@ -47,26 +54,50 @@ class Reexploration:
     Parameters
     ----------
     drop, window, episodes, forget : ``SACConfig.reexplore_drop``, ``_window``, ``_episodes``, ``_forget``.
+    settled_scale, settled_success : ``SACConfig.settled_lr_scale``, ``SACConfig.settled_success``.
     """
 
     drop: float
     window: int
     episodes: int
     forget: bool
+    settled_scale: float = 1.0
+    settled_success: float = 1.0
     starts: list[int] = field(default_factory=list)
     """Episodes at which a re-exploration started."""
     active: bool = False
     """Whether one is on (within ``episodes`` of the last start)."""
+    settles: list[int] = field(default_factory=list)
+    """Episodes at which the run settled (the learning rate scaled down)."""
+    settled: bool = False
+    """Whether the run is settled now."""
 
     @classmethod
     def from_config(cls, config: Any) -> Reexploration:
         """The (empty) state for a :class:`~atomlib.agent.sac.SACConfig`."""
         return cls(config.reexplore_drop, config.reexplore_window, config.reexplore_episodes,
-                   config.reexplore_forget)
+                   config.reexplore_forget, config.settled_lr_scale, config.settled_success)
+
+    @property
+    def lr_scale(self) -> float:
+        """The factor on the agent's learning rate now: ``settled_scale`` when settled, else 1."""
+        return self.settled_scale if self.settled else 1.0
 
     def after_episode(self, success: Sequence[bool], episodes_done: int) -> bool:
         """Update after ``episodes_done`` episodes with these successes; True when a re-exploration starts now
-        (the caller then raises the agent's α). Applies from the next episode's updates on."""
+        (the caller then raises the agent's α). Applies from the next episode's updates on, as does
+        :attr:`lr_scale` (a start unsettles the run; a success rate of ``settled_success`` over the last
+        ``window`` episodes outside a re-exploration settles it)."""
+        started = self._reexplore(success, episodes_done)
+        if started:
+            self.settled = False
+        elif (self.settled_scale < 1.0 and not (self.settled or self.active) and len(success) >= self.window
+              and float(np.mean(np.asarray(success[-self.window:], dtype=float))) >= self.settled_success - 1e-12):
+            self.settled = True
+            self.settles.append(episodes_done)
+        return started
+
+    def _reexplore(self, success: Sequence[bool], episodes_done: int) -> bool:
         if self.drop <= 0:
             return False
         if self.active:
@@ -90,9 +121,11 @@ class Reexploration:
         return min(n_stored, int(sum(steps[first:])) + episode_length)
 
     def state_dict(self) -> dict[str, Any]:
-        """The checkpointed part: the start episodes and whether one is on."""
-        return {"starts": list(self.starts), "active": self.active}
+        """The checkpointed part: the start episodes, whether one is on, and the same of the settled phase."""
+        return {"starts": list(self.starts), "active": self.active, "settles": list(self.settles),
+                "settled": self.settled}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore :meth:`state_dict`."""
+        """Restore :meth:`state_dict` (one written before the settled phase existed: never settled)."""
         self.starts, self.active = [int(e) for e in state["starts"]], bool(state["active"])
+        self.settles, self.settled = [int(e) for e in state.get("settles", [])], bool(state.get("settled", False))

@@ -101,6 +101,13 @@ class SACConfig:
     reexplore_forget: bool = False
     """From a re-exploration on, sample only the transitions stored since the watched window began (those of the
     old conditions contradict the new ones: the state does not say which tip made them)."""
+    settled_lr_scale: float = 1.0
+    """Once the success rate of the last ``reexplore_window`` episodes reaches ``settled_success``, the Adam
+    learning rate of actor, critics and α is multiplied by this, until the next re-exploration restores it (1
+    keeps it constant, the paper; :mod:`atomlib.agent.reexplore`). A learnt, near-deterministic policy follows
+    every step the critic takes: at the rate that learnt it fast, the updates keep moving it off what it learnt."""
+    settled_success: float = 0.9
+    """Success rate over the last ``reexplore_window`` episodes from which ``settled_lr_scale`` applies."""
     action_frame: str = "env"
     """Coordinates of the actor's tanh outputs (and of the critic's action input). ``env``: the env's normalised
     action itself (the paper). ``aligned``: the tip end is an offset from the target within ±``end_residual_nm``,
@@ -167,6 +174,10 @@ class SACConfig:
             raise bad("obs_scale_nm", "a finite number > 0 (nm)")
         if not (finite(self.reexplore_drop) and 0.0 <= self.reexplore_drop <= 1.0):
             raise bad("reexplore_drop", "in [0, 1] (0 disables)")
+        if not (finite(self.settled_lr_scale) and 0.0 < self.settled_lr_scale <= 1.0):
+            raise bad("settled_lr_scale", "in (0, 1] (1 keeps the learning rate constant)")
+        if not (finite(self.settled_success) and 0.0 < self.settled_success <= 1.0):
+            raise bad("settled_success", "a success rate in (0, 1]")
         if self.action_frame not in ("env", "aligned"):
             raise bad("action_frame", "'env' or 'aligned'")
         if not (finite(self.frame_margin) and 0.0 <= self.frame_margin <= 1.0):
@@ -248,6 +259,10 @@ RECOMMENDED: dict[str, Any] = {
     # contradict them: the state does not say which tip made them); α is raised for the re-exploration.
     "reexplore_drop": 0.3,
     "reexplore_forget": True,
+    # Once the success holds at 90 %, smaller steps (a third) until the next re-exploration: at the full rate the
+    # updates move a learnt, near-deterministic policy off what it learnt (Co high-bias regime, from the same
+    # agent after 900 episodes: 78-84 % over the next 100 episodes at the full rate, 97-99 % at a third).
+    "settled_lr_scale": 0.3,
     # One relabelled goal per transition instead of three: HER relabels a drag whose hop chain broke early as a
     # success for where the atom stopped, which hides the value of high bias and conductance.
     "her_goals": 1,
@@ -391,6 +406,12 @@ class SACAgent:
         tunes it down again as the policy's entropy exceeds the target."""
         with torch.no_grad():
             self.log_alpha.clamp_(min=math.log(self.config.init_alpha))
+
+    def scale_learning_rate(self, scale: float) -> None:
+        """Set the Adam learning rate of actor, critics and α to ``scale`` × ``config.learning_rate`` (the
+        trainer's settled phase, :attr:`SACConfig.settled_lr_scale`); Adam's moment estimates are kept."""
+        for group in self.optimizer.param_groups:
+            group["lr"] = self.config.learning_rate * float(scale)
 
     @property
     def alpha(self) -> float:

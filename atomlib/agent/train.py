@@ -9,7 +9,9 @@ One episode (the paper's Methods):
 4. store the episode in the replay buffer and run ``updates_per_step`` rounds of K = (episode length) SAC
    updates, the k-th of each round on a minibatch from the ERE window c_k, with HER relabellings added;
 5. with ``SACConfig.reexplore_drop`` > 0, watch the rolling success: when it drops, re-explore
-   (:mod:`atomlib.agent.reexplore`: α raised, optionally sampling only what came after the drop began);
+   (:mod:`atomlib.agent.reexplore`: α raised, optionally sampling only what came after the drop began); with
+   ``SACConfig.settled_lr_scale`` < 1, once the success holds at ``settled_success`` the updates take smaller
+   steps until the next re-exploration;
 6. every ``checkpoint_every`` episodes (and at the end), write the checkpoint atomically.
 
 ``Trainer(..., out_dir=D, resume=True)`` continues from ``D/checkpoint.pt``: the episodes logged after it are
@@ -50,6 +52,7 @@ from atomlib.agent.checkpoint import (
     save_checkpoint,
     tensors_to_arrays,
 )
+from atomlib.agent.curves import episodes_to_threshold, learnt_stability, rolling_metrics
 from atomlib.agent.reexplore import Reexploration
 from atomlib.agent.replay import ReplayBuffer, ere_window_sizes
 from atomlib.agent.sac import SACAgent, SACConfig
@@ -72,6 +75,7 @@ __all__ = [
     "RUN_FILE",
     "Trainer",
     "episodes_to_threshold",
+    "learnt_stability",
     "load_agent",
     "rolling_metrics",
     "train",
@@ -81,52 +85,6 @@ RUN_FILE = "run.json"
 RUN_FILE_MAX_BYTES = 2**20
 """Largest run.json read (bytes)."""
 LOG_DIR = "log"
-ROLLING_WINDOW = 100
-
-
-# -- pure helpers ---------------------------------------------------------------------------------------------
-def rolling_metrics(success: Sequence[bool], error_nm: Sequence[float], window: int = ROLLING_WINDOW) -> tuple[np.ndarray, np.ndarray]:
-    """Rolling success rate and rolling mean error of the successful episodes, over the last ``window`` episodes.
-
-    Entry i covers episodes max(0, i − window + 1) … i. The error is NaN where the window has no success.
-    """
-    s = np.asarray(success, dtype=float)
-    e = np.where(s > 0, np.asarray(error_nm, dtype=float), 0.0)
-    cs, ce = np.concatenate([[0.0], np.cumsum(s)]), np.concatenate([[0.0], np.cumsum(e)])
-    i = np.arange(1, len(s) + 1)
-    lo = np.maximum(i - window, 0)
-    n_ok = cs[i] - cs[lo]
-    rate = n_ok / (i - lo)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        err = np.where(n_ok > 0, (ce[i] - ce[lo]) / n_ok, np.nan)
-    return rate, err
-
-
-def episodes_to_threshold(
-    success: Sequence[bool],
-    error_nm: Sequence[float],
-    ref_success: float,
-    ref_error_nm: float,
-    *,
-    success_tol: float = 0.02,
-    error_tol_nm: float = 0.005,
-    window: int = ROLLING_WINDOW,
-    start: int = 0,
-) -> int | None:
-    """Episodes after ``start`` until the rolling-``window`` success is within ``success_tol`` of ``ref_success``
-    and its mean error within ``error_tol_nm`` of ``ref_error_nm`` (windows lie wholly after ``start``).
-
-    Returns n such that the window ending at episode ``start + n − 1`` first meets both, or None if none does.
-    """
-    s = np.asarray(success, dtype=bool)[start:]
-    e = np.asarray(error_nm, dtype=float)[start:]
-    if len(s) < window:
-        return None
-    rate, err = rolling_metrics(s, e, window)
-    ok = (rate >= ref_success - success_tol - 1e-12) & (err <= ref_error_nm + error_tol_nm)
-    ok[: window - 1] = False
-    hit = np.flatnonzero(ok)
-    return int(hit[0] + 1) if len(hit) else None
 
 
 # -- the trainer --------------------------------------------------------------------------------------------
@@ -356,8 +314,11 @@ class Trainer:
         self.history["return"].append(ret)
         self.history["tip"].append(tip)
         self.episode += 1
+        scale = self.reexploration.lr_scale
         if self.reexploration.after_episode(self.history["success"], self.episode):
             self.agent.reexplore()
+        if self.reexploration.lr_scale != scale:
+            self.agent.scale_learning_rate(self.reexploration.lr_scale)
         if self.out_dir is not None and self.episode % self.checkpoint_every == 0:
             self.save()
         emit(observers, EpisodeEnded(e, success, self.history["error_nm"][-1], steps, scans))
@@ -488,6 +449,7 @@ class Trainer:
             "transitions": len(self.buffer),
             "alpha": self.agent.alpha,
             "reexplorations": list(self.reexploration.starts),
+            "settled": list(self.reexploration.settles),
             "tip": h["tip"][-1] if h["tip"] else _tip_name(self.backend),
             "resumed_from": self.resumed_from,
             "out": str(self.out_dir) if self.out_dir is not None else None,
@@ -550,6 +512,7 @@ class Trainer:
         self.history = {k: list(v) for k, v in ck["history"].items()}
         self.episode = int(ck["episodes_done"])
         self.reexploration.load_state_dict(ck.get("reexplore", {"starts": [], "active": False}))
+        self.agent.scale_learning_rate(self.reexploration.lr_scale)
         self.resumed_from = self.episode
 
 

@@ -14,7 +14,7 @@ from atomlib.agent import (
     episodes_to_threshold,
     load_agent,
 )
-from atomlib.agent.reexplore import performance_dropped
+from atomlib.agent.reexplore import Reexploration, performance_dropped
 from atomlib.agent.toy import PointReachEnv
 from atomlib.agent.train import rolling_metrics
 from atomlib.data import read_episode_log
@@ -292,3 +292,45 @@ def test_same_seed_same_run_different_seed_different_run():
         runs.append((tr.history, [p.detach().clone() for p in tr.agent.actor.parameters()]))
     assert runs[0][0] == runs[1][0] and all((p == q).all() for p, q in zip(runs[0][1], runs[1][1]))
     assert runs[0][0] != runs[2][0]
+
+
+
+def test_a_run_settles_when_its_success_holds_and_unsettles_at_a_reexploration():
+    rx = Reexploration(0.3, 10, 5, False, settled_scale=0.25, settled_success=0.9)
+    assert not rx.after_episode([True] * 9, 9) and not rx.settled and rx.lr_scale == 1.0  # fewer than a window
+    s = [False] + [True] * 9
+    rx.after_episode(s, 10)
+    assert rx.settled and rx.settles == [10] and rx.lr_scale == 0.25  # 9 of 10 reach 0.9
+    s += [False] * 5  # rolling-10 = 0.5: more than 0.3 below the best window
+    assert rx.after_episode(s, 15)
+    assert not rx.settled and rx.lr_scale == 1.0
+    for e in range(16, 20):
+        s.append(True)
+        rx.after_episode(s, e)
+        assert not rx.settled  # not while the re-exploration lasts
+    s += [True] * 6
+    rx.after_episode(s, 20)  # 5 episodes on: the re-exploration ends, and the held success settles the run again
+    assert rx.settled and rx.settles == [10, 20]
+    assert Reexploration(0.3, 10, 5, False).after_episode([True] * 20, 20) is False
+    off = Reexploration(0.3, 10, 5, False)
+    off.after_episode([True] * 20, 20)
+    assert not off.settled  # settled_scale 1: never
+
+
+def test_a_settled_run_learns_at_the_scaled_rate_and_resumes_so(tmp_path):
+    cfg = SACConfig(hidden_sizes=(8,), learning_rate=1e-3, ere=False, reexplore_drop=0.3, reexplore_window=10,
+                    reexplore_episodes=5, settled_lr_scale=0.25, settled_success=0.9)
+    tr = Trainer(PointReachEnv(), cfg, seed=0, out_dir=tmp_path / "run", checkpoint_every=1000)
+    tr.run(2, progress=False)
+    rates = lambda t: [g["lr"] for g in t.agent.optimizer.param_groups]
+    assert rates(tr) == [1e-3] * 3
+    for k in tr.history:
+        tr.history[k] = tr.history[k][:1] * 20
+    tr.history["success"] = [True] * 20
+    tr.episode = 20
+    tr.run_episode()  # 9 or 10 of the last 10 succeeded, whatever this one did
+    assert tr.reexploration.settled and rates(tr) == [2.5e-4] * 3
+    assert tr.summary()["settled"] == [21]
+    tr.save()
+    tr2 = Trainer(PointReachEnv(), cfg, seed=0, out_dir=tmp_path / "run", resume=True, checkpoint_every=1000)
+    assert tr2.reexploration.settled and rates(tr2) == [2.5e-4] * 3
