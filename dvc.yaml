@@ -108,6 +108,7 @@ stages:
     - atomlib/__init__.py
     - atomlib/agent/__init__.py
     - atomlib/agent/checkpoint.py
+    - atomlib/agent/curves.py
     - atomlib/agent/frame.py
     - atomlib/agent/networks.py
     - atomlib/agent/reexplore.py
@@ -129,7 +130,10 @@ stages:
     - atomlib/landing.py
     - atomlib/lattice.py
     - atomlib/params.py
-    - atomlib/pipeline
+    - atomlib/pipeline/__init__.py
+    - atomlib/pipeline/ingest.py
+    - atomlib/pipeline/outputs.py
+    - atomlib/pipeline/training.py
     - atomlib/policies.py
     - atomlib/render.py
     - atomlib/rewards.py
@@ -182,6 +186,7 @@ stages:
     - atomlib/__init__.py
     - atomlib/agent/__init__.py
     - atomlib/agent/checkpoint.py
+    - atomlib/agent/curves.py
     - atomlib/agent/frame.py
     - atomlib/agent/networks.py
     - atomlib/agent/reexplore.py
@@ -291,6 +296,7 @@ stages:
     - atomlib/__init__.py
     - atomlib/agent/__init__.py
     - atomlib/agent/checkpoint.py
+    - atomlib/agent/curves.py
     - atomlib/agent/frame.py
     - atomlib/agent/networks.py
     - atomlib/agent/reexplore.py
@@ -348,6 +354,7 @@ stages:
     - atomlib/__init__.py
     - atomlib/agent/__init__.py
     - atomlib/agent/checkpoint.py
+    - atomlib/agent/curves.py
     - atomlib/agent/frame.py
     - atomlib/agent/networks.py
     - atomlib/agent/reexplore.py

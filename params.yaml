@@ -41,8 +41,9 @@ kagome:
   seeds: 1
 
 supplement:
-  co_episodes: 1000        # Co/Ag(111), each regime (Fig. S1, S2)
-  alt_episodes: 1000       # agent trained with the alternative reward (Fig. S10)
+  co_episodes: 2000        # Co/Ag(111), each regime (Fig. S1, S2; the paper: ~2000 close, 1000 high-bias)
+  alt_episodes: 2000       # agents trained with the alternative reward and with Eq. 1 (Fig. S10; the paper: 2000)
+  seeds: 3                 # seeds of each supplement run (mean and 95 % interval); 1 under the CI budget
   alt_weight: 1.0
   alt_tip: tip1
   # The simulator beside the published dataset (when the ingest stage found it; else metrics/fidelity.json says

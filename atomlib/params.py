@@ -64,6 +64,7 @@ SCHEMA: dict[str, dict[str, tuple]] = {
     "supplement": {
         "co_episodes": (int, 1, 10**7),
         "alt_episodes": (int, 1, 10**7),
+        "seeds": (int, 1, 100),
         "alt_weight": (float, 0.0, 100.0),
         "alt_tip": (str, "tip"),
         "fidelity_tips": (str, "tips"),

@@ -162,17 +162,34 @@ def fig2ab_training_curves(episodes: pd.DataFrame, window: int = 100, tip_change
 
 
 @style.paper_style
-def fig_s1s2_co_training(episodes: pd.DataFrame, regime: str, window: int = 100, tip_changes=None) -> plt.Figure:
+def fig_s1s2_co_training(episodes: pd.DataFrame, regime: str, window: int = 100, tip_changes=None,
+                         learnt: dict | None = None) -> plt.Figure:
     """Fig. S1/S2: Co/Ag(111) training curves (as Fig. 2a,b) for one regime preset (``co_close``,
-    ``co_highbias``), titled with the regime and its bias and conductance ranges; ``tip_changes`` as there."""
+    ``co_highbias``), titled with the regime and its bias and conductance ranges; ``tip_changes`` as there.
+
+    ``learnt`` (:func:`atomlib.agent.learnt_stability` of these episodes) marks, on the success panel, the worst
+    ``window`` episodes after the success first reached its ``reach`` and says their rate: a run that fell after
+    learning shows it, and one that did not says so."""
 
     sp = get_species(regime)
     (vlo, vhi), (glo, ghi) = sp.bias_mV, sp.conductance_uA_per_V
     # The high-bias regime reads better in V and nA/V (the paper's 1.5-3 V, 8-24 nA/V).
     bias = f"{vlo / 1000:g}–{vhi / 1000:g} V" if vlo >= 1000 else f"{vlo:g}–{vhi:g} mV"
     cond = f"{glo:g}–{ghi:g} µA/V" if glo >= 1 else f"{1000 * glo:g}–{1000 * ghi:g} nA/V"
-    return _rolling_panels(episodes, _TRAINING_PANELS, window, tip_changes,
-                           title=f"{sp.label}: bias {bias}, conductance {cond}")
+    fig = _rolling_panels(episodes, _TRAINING_PANELS, window, tip_changes,
+                          title=f"{sp.label}: bias {bias}, conductance {cond}")
+    if learnt is not None and learnt.get("worst_after") is not None:
+        ax = fig.axes[[c for c, _ in _TRAINING_PANELS].index("success")]
+        first = int(episodes["episode"].min())
+        end = first + int(learnt["worst_after_episode"])
+        rate = 100 * float(learnt["worst_after"])
+        ax.hlines(rate, end - int(learnt["window"]), end - 1, color=style.OKABE_ITO["vermillion"], lw=3, zorder=5,
+                  label=f"worst {learnt['window']} episodes after reaching {100 * learnt['reach']:.0f} %")
+        ax.text(0.01, 0.17, f"after reaching {100 * learnt['reach']:.0f} % (episode {first + learnt['reached_episode']}):"
+                f" worst {learnt['window']} {rate:.0f} % (episodes {end - learnt['window']}–{end - 1})",
+                transform=ax.transAxes, fontsize=6.5, va="bottom",
+                bbox={"facecolor": "w", "alpha": 0.85, "lw": 0, "pad": 1.5})
+    return fig
 
 
 @style.paper_style

@@ -141,3 +141,19 @@ def test_success_panel_names_the_best_and_the_last_window():
     eps = make_episodes(300).assign(success=lambda d: (d["episode"] >= 60) & (d["episode"] < 250))
     note = " ".join(t.get_text() for t in training.fig2ab_training_curves(eps, window=40).axes[1].texts)
     assert "best 40: 100 %" in note and "last 40: 0 %" in note and "fell" in note
+
+
+def test_fig_s1s2_marks_the_worst_window_after_learning():
+    from atomlib.agent import learnt_stability
+
+    eps = make_episodes().assign(tip="tip1")
+    eps.loc[230:249, "success"] = False  # a late fall
+    learnt = learnt_stability(eps["success"].tolist(), 10, 0.95)
+    fig = training.fig_s1s2_co_training(eps, "co_highbias", window=10, learnt=learnt)
+    ax = fig.axes[1]
+    notes = [t.get_text() for t in ax.texts]
+    assert any("worst 10 0 % (episodes 230–239)" in t and "episode 70" in t for t in notes), notes
+    worst = [c for c in ax.collections if c.get_label().startswith("worst 10 episodes")]
+    assert len(worst) == 1 and worst[0].get_segments()[0][0].tolist() == [230.0, 0.0]
+    plain = training.fig_s1s2_co_training(eps, "co_highbias", window=10)
+    assert not any("after reaching" in t.get_text() for t in plain.axes[1].texts)

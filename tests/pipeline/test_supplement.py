@@ -1,0 +1,47 @@
+"""The supplement's runs and metrics: seeds per budget, the specs, one run's metrics and their mean over seeds."""
+
+import pandas as pd
+import pytest
+
+from atomlib.pipeline.supplement import RUNS, over_seeds, run_metrics, run_seeds, supplement_specs
+
+
+def test_seeds_per_budget():
+    assert run_seeds(4, 3, "full") == [4, 5, 6]
+    assert run_seeds(4, 3, "ci") == [4]
+    with pytest.raises(ValueError, match="seeds"):
+        run_seeds(0, 0, "full")
+
+
+def test_every_run_gets_every_seed_in_its_own_folder():
+    specs = supplement_specs(2000, 1500, "tip2", 0.5, [0, 1])
+    assert list(specs) == list(RUNS)
+    assert specs["co_highbias"][1] == {"species": "co_highbias", "episodes": 2000, "seed": 1,
+                                       "out": "data/supplement/co_highbias/seed1"}
+    assert specs["alt"][0] == {"tip": "tip2", "episodes": 1500, "directional_weight": 0.5, "seed": 0,
+                               "out": "data/supplement/alt/seed0"}
+    assert len({s["out"] for runs in specs.values() for s in runs}) == 8
+    with pytest.raises(ValueError, match="distinct"):
+        supplement_specs(10, 10, "tip1", 1.0, [1, 1])
+
+
+def table(success, error_nm=0.1):
+    return pd.DataFrame({"episode": range(len(success)), "success": success,
+                         "error_nm": [error_nm if s else 0.5 for s in success]})
+
+
+def test_a_run_that_fell_after_learning_reports_both_numbers():
+    m = run_metrics(table([False] * 20 + [True] * 300 + [False] * 10 + [True] * 90))
+    assert m["episodes"] == 420 and m["rolling100_success"] == pytest.approx(0.90)
+    assert m["rolling100_mean_error_nm"] == pytest.approx(0.1)
+    assert m["learnt"]["worst_after"] == pytest.approx(0.90) and m["learnt"]["reached_episode"] == 115
+
+
+def test_over_seeds_means_and_lists():
+    a = run_metrics(table([True] * 200))
+    b = run_metrics(table([False] * 150 + [True] * 50))  # never learnt: no worst window after it
+    out = over_seeds([a, b], [0, 1])
+    assert out["seeds"] == [0, 1] and out["episodes"] == 200
+    assert out["rolling100_success"] == pytest.approx(0.75)
+    assert out["per_seed"]["worst100_after_learning"] == [1.0, None]
+    assert out["worst100_after_learning"] is None  # not a mean over the seeds that learnt only
