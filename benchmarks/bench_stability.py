@@ -4,7 +4,7 @@ One run per preset (fast mode, ``SACConfig.recommended()`` unless ``--config`` o
 supplement's setup, :func:`atomlib.pipeline.training.train_many`), ``--episodes`` episodes each. Printed as JSON
 per preset: the success over consecutive ``--window``-episode windows, where the rolling success first reached
 ``--reach``, the worst rolling window after that and its episode (:func:`atomlib.agent.learnt_stability`), the
-re-exploration starts, the final α per action component and the wall time. Runs go side by side, one core each
+re-exploration starts, the final α per action component, the wall time and the CPU time of the run. Runs go side by side, one core each
 (``--workers``).
 
     PYTHONPATH=$PWD python benchmarks/bench_stability.py [--episodes 3000] [--presets ag:tip1,co_highbias:tip1]
@@ -35,7 +35,7 @@ def one_run(species: str, tip: str, seed: int, episodes: int, window: int, reach
     from atomlib.agent import SACConfig, Trainer, learnt_stability
     from atomlib.env import AtomManipulationEnv
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     env = AtomManipulationEnv(species=species, tip=tip, sim_seed=seed, fast=True)
     tr = Trainer(env, SACConfig.recommended(**overrides), seed=seed, durable=False)
     tr.run(episodes, progress=False)
@@ -45,7 +45,7 @@ def one_run(species: str, tip: str, seed: int, episodes: int, window: int, reach
     return {"preset": f"{species}:{tip}", "seed": seed, "episodes": episodes,
             **learnt_stability(tr.history["success"], window, reach), "windows": blocks,
             "reexplorations": list(tr.reexploration.starts), "alphas": [float(f"{a:.3g}") for a in tr.agent.alphas],
-            "wall_s": round(time.perf_counter() - t0, 1)}
+            "wall_s": round(time.perf_counter() - t0, 1), "cpu_s": round(time.process_time() - c0, 1)}
 
 
 def main(argv=None) -> int:
