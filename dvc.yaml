@@ -109,6 +109,7 @@ stages:
     - atomlib/__init__.py
     - atomlib/agent/__init__.py
     - atomlib/agent/checkpoint.py
+    - atomlib/agent/curves.py
     - atomlib/agent/frame.py
     - atomlib/agent/networks.py
     - atomlib/agent/reexplore.py
@@ -130,7 +131,10 @@ stages:
     - atomlib/landing.py
     - atomlib/lattice.py
     - atomlib/params.py
-    - atomlib/pipeline
+    - atomlib/pipeline/__init__.py
+    - atomlib/pipeline/ingest.py
+    - atomlib/pipeline/outputs.py
+    - atomlib/pipeline/training.py
     - atomlib/policies.py
     - atomlib/render.py
     - atomlib/rewards.py
@@ -183,6 +187,7 @@ stages:
     - atomlib/__init__.py
     - atomlib/agent/__init__.py
     - atomlib/agent/checkpoint.py
+    - atomlib/agent/curves.py
     - atomlib/agent/frame.py
     - atomlib/agent/networks.py
     - atomlib/agent/reexplore.py
@@ -292,6 +297,7 @@ stages:
     - atomlib/__init__.py
     - atomlib/agent/__init__.py
     - atomlib/agent/checkpoint.py
+    - atomlib/agent/curves.py
     - atomlib/agent/frame.py
     - atomlib/agent/networks.py
     - atomlib/agent/reexplore.py
@@ -349,6 +355,7 @@ stages:
     - atomlib/__init__.py
     - atomlib/agent/__init__.py
     - atomlib/agent/checkpoint.py
+    - atomlib/agent/curves.py
     - atomlib/agent/frame.py
     - atomlib/agent/networks.py
     - atomlib/agent/reexplore.py
