@@ -134,7 +134,9 @@ stages:
     - atomlib/pipeline/__init__.py
     - atomlib/pipeline/ingest.py
     - atomlib/pipeline/outputs.py
+    - atomlib/pipeline/seeds.py
     - atomlib/pipeline/training.py
+    - atomlib/pipeline/training_seeds.py
     - atomlib/policies.py
     - atomlib/render.py
     - atomlib/rewards.py
@@ -382,6 +384,7 @@ stages:
     - atomlib/pipeline/__init__.py
     - atomlib/pipeline/ingest.py
     - atomlib/pipeline/outputs.py
+    - atomlib/pipeline/supplement.py
     - atomlib/pipeline/training.py
     - atomlib/policies.py
     - atomlib/render.py

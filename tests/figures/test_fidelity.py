@@ -5,6 +5,7 @@ import pandas as pd
 
 from atomlib import fidelity
 from atomlib.figures.fidelity import fig_fidelity, fig_fidelity_skipped
+from atomlib.traces import EmpiricalFormula
 
 
 def _set(name, rng, n=20, spike=0.3):
@@ -41,7 +42,7 @@ def test_fig_fidelity_panels(vlines_at):
     labels = [t.get_text() for t in axes[0].get_legend().get_texts()]
     assert labels == ["published, moved (n=10)", "published, stayed (n=10)", "simulator, moved (n=10)",
                       "simulator, stayed (n=10)"]
-    assert vlines_at(axes[2]) == [4.0]  # the empirical formula's threshold
+    assert vlines_at(axes[2]) == [EmpiricalFormula().c]  # the empirical formula's default threshold
     assert vlines_at(axes[4]) == [0.1]  # the moved threshold on the distance histogram
     assert len(axes[3].lines) == 3  # the simulator's stayed spectrum is missing, not drawn
     # success and movement against bias: published moved every other manipulation in every bias bin
