@@ -81,6 +81,8 @@ class Claim:
     """``stem.dotted.key`` of the run's episode count, for a claim the paper measured after ``paper_episodes``."""
     paper_episodes: int = 0
     """Episodes the paper trained before measuring this claim (with ``episodes``)."""
+    full_budget_reason: str = ""
+    """Key of :data:`REASONS` for a difference when the run was as long as the paper's (with ``episodes``)."""
     paper_text: str = ""
     """How the paper states it, where that reads better than the number (``"overshoots (> 0)"``)."""
 
@@ -106,6 +108,10 @@ REASONS: dict[str, str] = {
                  "and on the path planner, which differ from the paper's",
     "short_budget": "this run trained {episodes} episodes where the paper trained {paper_episodes} (params.yaml "
                     "supplement), so it is measured earlier in training",
+    "co_close_plateau": "at the paper's budget the simulated close-proximity regime plateaus at 91–98 % per 100 "
+                        "episodes with dips (the row of its worst 100 episodes after first reaching 95 %; "
+                        "benchmarks/bench_stability.py measures the same on 3000-episode runs), where the paper's "
+                        "agent held 100 %; the cause is not yet found",
     "smaller_error": "the reproduced placement errors are smaller than the paper's (see the mean error row) and "
                      "the probability of the nearest site grows as the error shrinks",
 }
@@ -153,10 +159,13 @@ CLAIMS: tuple[Claim, ...] = (
     Claim("Co, close-proximity regime: success over the last 100 episodes", 1.00, "%",
           "supplement.co.co_close.rolling100_success", 0.05, "figS1_co_close", reason="short_budget",
           seeds="supplement.co.co_close.per_seed.rolling100_success",
-          episodes="supplement.co.co_close.episodes", paper_episodes=2000),
+          episodes="supplement.co.co_close.episodes", paper_episodes=2000, full_budget_reason="co_close_plateau"),
     Claim("Co, high-bias regime: success over the last 100 episodes", None, "%",
           "supplement.co.co_highbias.rolling100_success", 0.0, "figS2_co_highbias", kind="no_paper_value",
           seeds="supplement.co.co_highbias.per_seed.rolling100_success"),
+    Claim("Co, close-proximity regime: worst 100 episodes after the success first reached 95 %", None, "%",
+          "supplement.co.co_close.worst100_after_learning", 0.0, "figS1_co_close", kind="no_paper_value",
+          seeds="supplement.co.co_close.per_seed.worst100_after_learning", beyond_paper=True),
     Claim("Co, high-bias regime: worst 100 episodes after the success first reached 95 %", None, "%",
           "supplement.co.co_highbias.worst100_after_learning", 0.0, "figS2_co_highbias", kind="no_paper_value",
           seeds="supplement.co.co_highbias.per_seed.worst100_after_learning", beyond_paper=True),
@@ -259,7 +268,7 @@ def _why(metrics: Mapping[str, Any], c: Claim) -> str:
         return REASONS.get(c.reason, unknown)
     episodes = _number(lookup(metrics, c.episodes))
     if episodes is None or episodes >= c.paper_episodes:  # the run was as long as the paper's
-        return unknown
+        return REASONS.get(c.full_budget_reason, unknown)
     return REASONS[c.reason].format(episodes=int(episodes), paper_episodes=c.paper_episodes)
 
 

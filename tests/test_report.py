@@ -3,6 +3,7 @@ what moved since the committed metrics, and the files it writes."""
 
 import json
 import subprocess
+from dataclasses import replace
 
 import pandas as pd
 import pytest
@@ -85,6 +86,7 @@ def test_the_summary_counts_the_paper_claims_apart_from_the_rows_beyond_it():
 def test_every_claim_names_a_known_kind_reason_and_source():
     for c in CLAIMS:
         assert c.kind in report.KINDS and (not c.reason or c.reason in report.REASONS), c.name
+        assert not c.full_budget_reason or c.full_budget_reason in report.REASONS, c.name
         assert c.source in ("ingest", "simulator") and (c.paper is None) == (c.kind == "no_paper_value"), c.name
     assert len({c.name for c in CLAIMS}) == len(CLAIMS)
 
@@ -142,6 +144,10 @@ def test_a_shorter_run_than_the_papers_is_named_as_the_reason_only_when_it_was_s
     assert short.verdict == "differs" and "trained 1000 episodes where the paper trained 2000" in short.why
     full = one({"s": {"co": {"success": 0.9, "episodes": 2000}}}, co)
     assert full.verdict == "differs" and full.why == "no known reason: worth a look"
+    known = replace(co, full_budget_reason="co_close_plateau")
+    full = one({"s": {"co": {"success": 0.9, "episodes": 2000}}}, known)
+    assert full.why == report.REASONS["co_close_plateau"]
+    assert "trained 1000 episodes" in one({"s": {"co": {"success": 0.9, "episodes": 1000}}}, known).why
 
 
 def test_a_ci_budget_run_names_its_budget_as_the_reason():
