@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import ast
 import json
+import os
 import re
 import sys
 from collections.abc import Iterable
@@ -30,7 +31,7 @@ from atomlib.data.store import atomic_write_bytes
 __all__ = ["OUTPUT_DIRS", "StageError", "atomlib_closure", "notebook_imports", "run_stage", "stage_deps",
            "strip_progress_bars", "strip_run_metadata"]
 
-OUTPUT_DIRS = ("reports", "figures", "metrics", "plots", "data")
+OUTPUT_DIRS = ("reports", "figures", "metrics", "plots", "data", "timings")
 """Folders the stages write into (a clean clone has none)."""
 
 KERNEL = "atomlib"
@@ -75,6 +76,11 @@ def run_stage(name: str, params_file: str | Path = "params.yaml", root: Path = P
     for d in OUTPUT_DIRS:
         (root / d).mkdir(parents=True, exist_ok=True)
     report = root / "reports" / nb.name
+    # The rows of the run folders a stage writes carry this as their time (atomlib.data.schema.wall_clock_s, the
+    # reproducible-builds convention): a stage's wall-clock is not one of its results, and with it fixed the same
+    # code and seeds write the same files, so dvc.lock's hashes of them stay put from run to run and machine to
+    # machine. Its kernel inherits this process's environment.
+    os.environ.setdefault("SOURCE_DATE_EPOCH", "0")
     try:
         # the kernel's stderr (where the progress bars of training, evaluation and builds go) is echoed live to
         # this process's stderr, the terminal of `make repro`; the bars are then taken out of the report

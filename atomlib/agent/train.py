@@ -57,7 +57,7 @@ from atomlib.agent.reexplore import Reexploration
 from atomlib.agent.replay import ReplayBuffer, ere_window_sizes
 from atomlib.agent.sac import SACAgent, SACConfig
 from atomlib.data.safeload import read_regular_file
-from atomlib.data.schema import row_from_step
+from atomlib.data.schema import row_from_step, wall_clock_s
 from atomlib.data.store import EpisodeLog, atomic_write_bytes
 from atomlib.events import (
     EpisodeEnded,
@@ -160,6 +160,9 @@ class Trainer:
         self.env = env
         self.base = env.unwrapped
         self.seed = int(seed)
+        # Nothing of the run draws from torch's global generator (the agent has its own), but the checkpoint keeps
+        # its state for an exact resume: seeded, that state (and so the checkpoint file) is the same for a seed.
+        torch.manual_seed(self.seed)
         self.tip_schedule = parse_tip_schedule(tip_schedule)
         self.backend = getattr(self.base, "backend", None)
         if self.tip_schedule and not callable(getattr(self.backend, "set_tip", None)):
@@ -336,7 +339,7 @@ class Trainer:
             true_error_nm=info.get("true_error_nm", math.nan), terminated=bool(term), truncated=bool(trunc),
             adatom_lost=bool(info.get("adatom_lost", False)), scanned=bool(info.get("scanned", True)),
             n_scans=int(info.get("scans", -1)), classifier_prob=info.get("classifier_prob", math.nan),
-            true_n_hops=int(meta.get("n_hops", -1)), timestamp_s=time.time())
+            true_n_hops=int(meta.get("n_hops", -1)), timestamp_s=wall_clock_s())
 
     def _learn(self, episode_length: int) -> int:
         """K = updates_per_step × episode length SAC updates after an episode, each from an ERE window.

@@ -14,6 +14,8 @@ The current trace of each manipulation is stored beside the rows (see :mod:`atom
 from __future__ import annotations
 
 import math
+import os
+import time
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -80,10 +82,28 @@ COLUMNS: tuple[Column, ...] = (
     _f("classifier_prob", "Atom-movement classifier's probability that the adatom moved (NaN: no classifier).", math.nan),
     Column("true_n_hops", pa.int64(), -1, "Hops the adatom made (simulator only; −1 elsewhere)."),
     Column("trace_samples", pa.int64(), 0, "Samples of the current trace stored beside the rows (0: none)."),
-    _f("timestamp_s", "Wall-clock time the row was recorded, Unix seconds.", math.nan),
+    _f("timestamp_s", "Wall-clock time the row was recorded, Unix seconds (SOURCE_DATE_EPOCH where set: "
+                     "see wall_clock_s).", math.nan),
 )
 
 _BY_NAME = {c.name: c for c in COLUMNS}
+
+
+def wall_clock_s() -> float:
+    """Now, in Unix seconds, for a log row's ``timestamp_s``; ``SOURCE_DATE_EPOCH`` instead where it is set.
+
+    That variable is the reproducible-builds convention for "the time these outputs are of" (matplotlib reads
+    it for PDF dates too). The pipeline's stages set it (:func:`atomlib.stage.run_stage`), so a stage's run
+    folders are the same files for the same code and seeds and their hashes in dvc.lock do not move from run
+    to run; at the microscope it is unset and each row carries the time it was recorded.
+    """
+    fixed = os.environ.get("SOURCE_DATE_EPOCH")
+    if fixed is None or fixed == "":
+        return time.time()
+    try:
+        return float(int(fixed))
+    except ValueError:
+        raise ValueError(f"SOURCE_DATE_EPOCH={fixed!r}: must be an integer (Unix seconds)") from None
 
 
 def column_names() -> list[str]:

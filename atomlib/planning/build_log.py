@@ -3,12 +3,11 @@
 from __future__ import annotations
 
 import math
-import time
 from typing import Any
 
 import numpy as np
 
-from atomlib.data.schema import row_from_step
+from atomlib.data.schema import row_from_step, wall_clock_s
 from atomlib.data.store import EpisodeLog
 from atomlib.instrument import Manipulation
 from atomlib.lattice import success_threshold_nm
@@ -39,7 +38,7 @@ def log_row(log: EpisodeLog, rec: dict[str, Any], action, manip: Manipulation, a
         true_atom_after_nm=true_after, tip_start_nm=rec["tip_start_nm"], tip_end_nm=rec["tip_end_nm"],
         bias_mV=rec["bias_mV"], conductance_uA_per_V=rec["conductance_uA_per_V"], action=action, reward=reward,
         success=success, error_nm=err, true_error_nm=true_err, terminated=success, truncated=not success,
-        adatom_lost=rec["lost"], scanned=True, n_scans=1, true_n_hops=md.get("n_hops"), timestamp_s=time.time())
+        adatom_lost=rec["lost"], scanned=True, n_scans=1, true_n_hops=md.get("n_hops"), timestamp_s=wall_clock_s())
     log.append_episode([row], [manip.current_A])
 
 

@@ -163,6 +163,28 @@ def test_log_has_one_row_per_manipulation(tmp_path):
     assert json.loads((tmp_path / "run" / "run.json").read_text())["seed"] == 0
 
 
+def test_a_run_folder_is_the_same_files_for_the_same_seed_under_a_fixed_source_date(tmp_path, monkeypatch):
+    # a pipeline stage fixes SOURCE_DATE_EPOCH: its run folders must then hash the same from run to run
+    # (dvc.lock); with the clock running, the rows carry the time they were written
+    import hashlib
+
+    def files(d):
+        return {p.relative_to(d).as_posix(): hashlib.md5(p.read_bytes()).hexdigest()
+                for p in sorted(d.rglob("*")) if p.is_file()}
+
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "0")
+    for name in ("a", "b"):
+        torch.manual_seed(len(name) * 1000 + ord(name))  # whatever the process's torch state was before
+        Trainer(_env(), SACConfig(**SMALL), checkpoint_every=CK, seed=3, out_dir=tmp_path / name,
+                durable=False).run(3, progress=False)
+    assert files(tmp_path / "a") == files(tmp_path / "b") and "checkpoint.pt" in files(tmp_path / "a")
+    assert (read_episode_log(tmp_path / "a" / "log")["timestamp_s"] == 0.0).all()
+    monkeypatch.delenv("SOURCE_DATE_EPOCH")
+    Trainer(_env(), SACConfig(**SMALL), checkpoint_every=CK, seed=3, out_dir=tmp_path / "c", durable=False).run(
+        1, progress=False)
+    assert (read_episode_log(tmp_path / "c" / "log")["timestamp_s"] > 1.7e9).all()
+
+
 def test_a_second_run_into_the_same_folder_is_refused(tmp_path):
     Trainer(_env(), SACConfig(**SMALL), checkpoint_every=CK, out_dir=tmp_path, durable=False).run(2, progress=False)
     with pytest.raises(ValueError, match="already holds"):

@@ -31,3 +31,15 @@ def test_an_unknown_position_is_nan_and_true_positions_come_as_a_pair():
 def test_a_required_column_cannot_be_left_out():
     with pytest.raises(ValueError, match="reward"):
         make_row(row_from_step("sim", 0, 0, **{**STEP, "reward": None}))
+
+
+def test_the_row_clock_reads_source_date_epoch_where_set_and_names_a_bad_value(monkeypatch):
+    from atomlib.data.schema import wall_clock_s
+
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1234")
+    assert wall_clock_s() == 1234.0
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "soon")
+    with pytest.raises(ValueError, match="SOURCE_DATE_EPOCH='soon'"):
+        wall_clock_s()
+    monkeypatch.delenv("SOURCE_DATE_EPOCH")
+    assert wall_clock_s() > 1.7e9

@@ -86,7 +86,7 @@ def test_pipeline_notebooks_run_in_order_with_tiny_parameters(tmp_path, monkeypa
     assert curve[0].startswith("episode,") and len(curve) == 31
     # timings and long lists live beside the metrics, not in them (metrics are the same on every run)
     assert "wall_s" not in train and all("wall_s" not in s for s in train["stretches"])
-    assert json.loads((tmp_path / "data" / "train" / "timings.json").read_text())["wall_s"] > 0
+    assert json.loads((tmp_path / "timings" / "train.json").read_text())["wall_s"] > 0
     assert "builds" not in json.loads((tmp_path / "metrics" / "kagome.json").read_text())
     assert base["per_seed"]["baseline_success"]["tip2"] == [base["baseline_success"]["tip2"]]
     # the report: every claim a row, the counts in metrics/report.json, no git repository here to compare with
