@@ -138,15 +138,23 @@ def _rolling_panels(episodes: pd.DataFrame, panels, window: int, tip_changes=Non
         axes[0].annotate(tip, xy=(k, 1.0), xycoords=("data", "axes fraction"), xytext=(0, 14),
                          textcoords="offset points", ha="center", fontsize=7, annotation_clip=False,
                          arrowprops={"arrowstyle": "->", "color": "k"})
-    handles = {}
-    for ax in axes:
-        for h, lab in zip(*ax.get_legend_handles_labels()):
-            handles.setdefault(lab, h)
-    fig.legend(list(handles.values()), list(handles), loc="outside lower center", ncol=3, frameon=False)
+    _figure_legend(fig)
     axes[-1].set_xlabel("episode")
     if title:
         fig.suptitle(title)
     return fig
+
+
+def _figure_legend(fig: plt.Figure) -> None:
+    """One legend below the panels for every labelled artist of every panel (each label once), replacing the
+    figure's legend where it has one: an artist added after the panels are drawn gets its entry too."""
+    for old in list(fig.legends):
+        old.remove()
+    handles = {}
+    for ax in fig.axes:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            handles.setdefault(lab, h)
+    fig.legend(list(handles.values()), list(handles), loc="outside lower center", ncol=3, frameon=False)
 
 
 @style.paper_style
@@ -189,6 +197,7 @@ def fig_s1s2_co_training(episodes: pd.DataFrame, regime: str, window: int = 100,
                 f" worst {learnt['window']} {rate:.0f} % (episodes {end - learnt['window']}–{end - 1})",
                 transform=ax.transAxes, fontsize=6.5, va="bottom",
                 bbox={"facecolor": "w", "alpha": 0.85, "lw": 0, "pad": 1.5})
+        _figure_legend(fig)
     return fig
 
 

@@ -155,5 +155,9 @@ def test_fig_s1s2_marks_the_worst_window_after_learning():
     assert any("worst 10 0 % (episodes 230–239)" in t and "episode 70" in t for t in notes), notes
     worst = [c for c in ax.collections if c.get_label().startswith("worst 10 episodes")]
     assert len(worst) == 1 and worst[0].get_segments()[0][0].tolist() == [230.0, 0.0]
+    # the figure's one legend names the worst-window bar beside the curves' entries
+    assert len(fig.legends) == 1
+    entries = [t.get_text() for t in fig.legends[0].get_texts()]
+    assert any(e.startswith("worst 10 episodes") for e in entries) and len(entries) > 1, entries
     plain = training.fig_s1s2_co_training(eps, "co_highbias", window=10)
     assert not any("after reaching" in t.get_text() for t in plain.axes[1].texts)
