@@ -265,6 +265,7 @@ stages:
     - atomlib/pipeline/__init__.py
     - atomlib/pipeline/ingest.py
     - atomlib/pipeline/outputs.py
+    - atomlib/pipeline/sites.py
     - atomlib/planning/__init__.py
     - atomlib/planning/registry.py
     - atomlib/render.py

@@ -70,6 +70,8 @@ class Claim:
     """``stem.dotted.key`` of the per-seed values (a list), when the stage ran several seeds."""
     minus: str | None = None
     """``stem.dotted.key`` of a value subtracted from ``metric`` (a claim about a difference)."""
+    minus_seeds: str | None = None
+    """``stem.dotted.key`` of the per-seed values subtracted seed by seed from ``seeds`` (with ``minus``)."""
     reason: str = ""
     """Key of :data:`REASONS`: why the reproduction is expected to differ, shown when it does."""
     source: str = "simulator"
@@ -171,10 +173,11 @@ CLAIMS: tuple[Claim, ...] = (
           seeds="supplement.co.co_highbias.per_seed.worst100_after_learning", beyond_paper=True),
     Claim("alternative reward overshoots: median overshoot minus Eq. 1's", 0.0, "nm",
           "supplement.overshoot_nm.alternative.median", 0.0, "figS10_alternative_reward", kind="at_least",
-          minus="supplement.overshoot_nm.eq1.median", reason="short_budget", paper_text="overshoots (> 0)",
+          minus="supplement.overshoot_nm.eq1.median", seeds="supplement.overshoot_nm.alternative.per_seed_median",
+          minus_seeds="supplement.overshoot_nm.eq1.per_seed_median", reason="short_budget", paper_text="overshoots (> 0)",
           episodes="supplement.alternative.episodes", paper_episodes=2000),
     Claim("lattice orientation from the movements: error", 0.0, "deg", "sites.orientation_error_deg", 2.0,
-          "fig3a_displacements", kind="at_most", paper_text="agrees with the point-contact scan"),
+          "fig3a_displacements", kind="at_most", seeds="sites.per_seed.orientation_error_deg", paper_text="agrees with the point-contact scan"),
     Claim("scans saved by the scan rule (1 - scans per manipulation)", None, "%", "report.scans_saved", 0.0,
           _FIG2AB, kind="no_paper_value", beyond_paper=True, seeds="report.per_seed.scans_saved"),
     Claim("builds: adatoms on their exact design site", None, "%", "kagome.on_design_site_fraction", 0.0,
@@ -229,6 +232,12 @@ def _seed_values(metrics: Mapping[str, Any], claim: Claim) -> tuple[list[float],
     raw = lookup(metrics, claim.seeds)
     if _data_source(metrics, claim) == "published dataset" or not isinstance(raw, Sequence) or isinstance(raw, str):
         return [], 0
+    if claim.minus_seeds is not None:  # a difference per seed: both lists, paired by seed
+        other = lookup(metrics, claim.minus_seeds)
+        if not isinstance(other, Sequence) or isinstance(other, str) or len(other) != len(raw):
+            return [], 0
+        raw = [None if _number(a) is None or _number(b) is None else _number(a) - _number(b)
+               for a, b in zip(raw, other)]
     values = [v for v in map(_number, raw) if v is not None]
     return values, (len(raw) - len(values)) if values else 0
 
@@ -280,7 +289,7 @@ def evaluate(metrics: Mapping[str, Any], claims: Sequence[Claim] = CLAIMS) -> li
             raise ValueError(f"claim {c.name!r}: kind {c.kind!r} is not one of {KINDS}")
         seeds, without = _seed_values(metrics, c)
         value = float(np.mean(seeds)) if seeds else _number(lookup(metrics, c.metric))
-        if value is not None and c.minus is not None:
+        if value is not None and c.minus is not None and not (seeds and c.minus_seeds):
             other = _number(lookup(metrics, c.minus))
             value = None if other is None else value - other
         why = ""

@@ -60,6 +60,14 @@ def test_bounds_differences_and_claims_without_a_paper_number():
     diff = Claim("overshoot", 0.0, "nm", "s.alt", 0.0, "", kind="at_least", minus="s.eq1")
     assert one({"s": {"alt": 0.01, "eq1": -0.02}}, diff).value == pytest.approx(0.03)
     assert one({"s": {"alt": 0.01}}, diff).verdict == "not measured"
+    # a difference per seed (paired), its mean and interval over the seeds
+    paired = Claim("overshoot", 0.0, "nm", "s.alt", 0.0, "", kind="at_least", minus="s.eq1", seeds="s.alt_seeds",
+                   minus_seeds="s.eq1_seeds")
+    row = one({"s": {"alt": 0.01, "eq1": -0.02, "alt_seeds": [0.01, 0.02, 0.0], "eq1_seeds": [-0.02, -0.01, 0.03]}},
+              paired)
+    assert row.value == pytest.approx(0.01) and row.n_seeds == 3 and row.interval[0] < 0.01 < row.interval[1]
+    assert one({"s": {"alt": 0.01, "eq1": -0.02, "alt_seeds": [0.01], "eq1_seeds": [0.0, 0.1]}}, paired).value \
+        == pytest.approx(0.03)  # lists of other lengths: not paired, the single values
     info = Claim("extra", None, "%", "k.x", 0.0, "", kind="no_paper_value", beyond_paper=True)
     assert one({"k": {"x": 0.5}}, info).verdict == "no paper value"
     with pytest.raises(ValueError, match="kind 'roughly'"):
