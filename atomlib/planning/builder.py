@@ -46,6 +46,7 @@ from atomlib.lattice import A_AG111_NM
 from atomlib.planning.assign import assign
 from atomlib.planning.build_log import log_row
 from atomlib.planning.designs import BuildError, Design, get_design
+from atomlib.planning.footprint import Footprint
 from atomlib.planning.paths import plan_path, segment_clearance_nm, split_path
 from atomlib.planning.placement import check_atoms, check_design, park_cost, place_design, site_tolerance_nm
 from atomlib.planning.policy_adapter import PolicyDriver, make_policy, policy_reach
@@ -59,7 +60,11 @@ from atomlib.planning.score import orientation_error_mrad, score_against_truth
 from atomlib.planning.surface import dedupe, enclosing_frame, merge_local_scan, survey_drift, tile_frames
 from atomlib.vision import BlobReference, VisionError, blob_reference, locate_adatoms, resolve_pairs
 
-__all__ = ["Builder"]
+__all__ = ["PARK_MARGIN_NM", "Builder"]
+
+PARK_MARGIN_NM = 0.3
+"""Spare adatoms are parked this far beyond the keep-clear zone: a move lands within ~a/√3 of its target, and a
+spare that lands back inside the zone is moved again, nm."""
 
 class Builder:
     """Build a design out of the adatoms on a microscope's sample.
@@ -208,7 +213,7 @@ class Builder:
 
     # -- placement ---------------------------------------------------------------------------------------
     def _park_cost(self, atoms: np.ndarray, sites: np.ndarray) -> np.ndarray:
-        return park_cost(atoms, sites, self.cfg.keep_clear_nm)
+        return park_cost(atoms, sites, self.cfg.keep_clear_nm, self.cfg.max_segment_nm)
 
     def _site_tolerance(self) -> float:
         return site_tolerance_nm(self.cfg.registry, self.a_nm)
@@ -259,17 +264,21 @@ class Builder:
         return plan_path(self.atoms[atom_idx], goal, c, r, self.cfg.planner, **kw)
 
     def _park_goal(self, atom_idx: int, call: int):
-        """A nearby spot outside the keep-clear zone and away from other adatoms, with its path (or None)."""
+        """A spot outside the keep-clear zone (``PARK_MARGIN_NM`` beyond it, for the landing error) and away from
+        other adatoms, as few straight segments away as can be planned, with its path (or None)."""
         x = self.atoms[atom_idx]
         others, _ = self._obstacles(atom_idx)
-        cands = []
-        for r in (0.6, 0.9, 1.2, 1.5, 1.9, 2.5, 3.2, 4.0):
-            t = np.arange(36) * 2 * math.pi / 36
-            cands.append(x + r * np.stack([np.cos(t), np.sin(t)], 1))
-        c = np.concatenate(cands)
-        ds = np.min(np.linalg.norm(c[:, None] - self.sites[None], axis=2), axis=1)
+        fp = Footprint(self.sites)
+        need = float(fp.exit_nm(x[None], self.cfg.keep_clear_nm)[0]) + PARK_MARGIN_NM
+        radii = np.unique(np.concatenate([[0.6, 0.9, 1.2, 1.5, 1.9, 2.5, 3.2, 4.0],
+                                          np.arange(need, need + 2.5, 0.3)]))
+        t = np.arange(36) * 2 * math.pi / 36
+        c = (x + radii[:, None, None] * np.stack([np.cos(t), np.sin(t)], 1)[None]).reshape(-1, 2)
+        ds = fp.signed_distance_nm(c)
         do = np.min(np.linalg.norm(c[:, None] - others[None], axis=2), axis=1) if len(others) else np.full(len(c), np.inf)
-        ok = (ds >= self.cfg.keep_clear_nm + 0.2) & (do >= self.cfg.safety_radius_nm + 0.3)
+        lo, hi = self._work_box()
+        inside_box = np.all((c >= lo + self.cfg.edge_margin_nm) & (c <= hi - self.cfg.edge_margin_nm), axis=1)
+        ok = (ds >= self.cfg.keep_clear_nm + PARK_MARGIN_NM) & (do >= self.cfg.safety_radius_nm + 0.3) & inside_box
         order = np.lexsort((-ds, np.linalg.norm(c - x, axis=1)))
         tried = 0
         for k in order:
@@ -577,6 +586,7 @@ class Builder:
         }
         out["adatom_count_drops"] = int(sum(1 for m in self.moves if m.get("count_drop")))
         out["moves_final"] = int(sum(1 for m in self.moves if m.get("final")))
+        out["park_manipulations"] = int(sum(1 for m in self.moves if m.get("kind") == "park"))
         if self.registry is not None:
             out["registry"] = {k: v for k, v in self.registry.to_dict().items()}
         truth = self.mic if isinstance(self.mic, GroundTruth) else None

@@ -13,8 +13,9 @@ import numpy as np
 
 from atomlib.instrument import SafetyLimits
 from atomlib.lattice import success_threshold_nm
-from atomlib.planning.assign import align_design, align_on_lattice, assign
+from atomlib.planning.assign import align_design, align_on_lattice, assign, straight_line_moves
 from atomlib.planning.designs import BuildError, Design, DesignError
+from atomlib.planning.footprint import Footprint
 from atomlib.planning.records import BuildConfig
 from atomlib.planning.registry import RegistryEstimate
 
@@ -23,15 +24,14 @@ __all__ = ["check_atoms", "check_design", "park_cost", "place_design", "site_tol
 _SQRT3 = math.sqrt(3.0)  # geometry: adjacent fcc and hcp hollow sites are a/√3 apart
 
 
-def park_cost(atoms: np.ndarray, sites: np.ndarray, keep_clear_nm: float) -> np.ndarray:
-    """The cost of moving each adatom out of the keep-clear zone (closer than ``keep_clear_nm`` to a site), in
-    manipulations; 0 for adatoms outside it."""
+def park_cost(atoms: np.ndarray, sites: np.ndarray, keep_clear_nm: float, max_segment_nm: float = 2.0) -> np.ndarray:
+    """The cost of moving each adatom out of the keep-clear zone (closer than ``keep_clear_nm`` to the sites'
+    footprint, :class:`~atomlib.planning.footprint.Footprint`), in manipulations: a straight move out of the zone
+    in steps of ``max_segment_nm`` (at least one), plus a tie-break by how far it has to go; 0 outside the zone."""
     if len(sites) == 0:
         return np.zeros(len(atoms))
-    d = np.min(np.linalg.norm(atoms[:, None] - sites[None], axis=2), axis=1)
-    inside = d < keep_clear_nm
-    # One manipulation to leave the zone, plus a tie-break by how far it has to go.
-    return np.where(inside, 1.0 + 1e-3 * (keep_clear_nm - d), 0.0)
+    exit_nm = Footprint(sites).exit_nm(atoms, keep_clear_nm)
+    return np.where(exit_nm > 0, straight_line_moves(exit_nm, max_segment_nm) + 1e-3 * exit_nm, 0.0)
 
 
 def site_tolerance_nm(registry: str, a_nm: float) -> float:
@@ -45,47 +45,54 @@ def site_tolerance_nm(registry: str, a_nm: float) -> float:
 def place_design(atoms: np.ndarray, clusters: np.ndarray, design: Design, registry: RegistryEstimate | None,
                  center_nm: np.ndarray, cfg: BuildConfig, a_nm: float) -> tuple[np.ndarray, np.ndarray, dict[str, Any]]:
     """Choose where the design goes among the adatoms seen (surface frame) and, with a registry, put its sites on
-    adsorption sites; no site within reach of a cluster (a dimer cannot be moved).
+    adsorption sites; no site within reach of a cluster (a dimer cannot be moved). The placement minimises the
+    manipulations of the site moves plus those that move spare adatoms out of the keep-clear zone.
 
-    Returns the sites, the ideal sites (before snapping to the lattice), nm, and the placement's record
-    (lower bounds on the manipulations, the paper's assignment for comparison, the alignment found).
+    Returns the sites, the ideal sites (before snapping to the lattice), nm, and the placement's record:
+    ``moves_lower_bound`` and ``parking_lower_bound`` (straight moves in steps of ``max_segment_nm`` to the sites
+    and out of the zone, at this placement), ``atoms_to_move`` (adatoms that must move at this placement) and
+    ``one_move_lower_bound`` (the fewest adatoms that must move, over every placement searched: one straight move
+    each, however long, is the least any build of this deposition can spend), and the paper's assignment for
+    comparison and the alignment found.
     """
     nominal = design.nominal_positions_nm(center_nm)
     tol = site_tolerance_nm(cfg.registry, a_nm)
-    # Clusters (dimers) cannot be moved: no site may lie within their obstacle radius.
-    kw = {"cost": cfg.cost, "max_segment_nm": cfg.max_segment_nm, "tolerance_nm": tol,
-          "park_cost_fn": partial(park_cost, keep_clear_nm=cfg.keep_clear_nm),
-          "forbidden_nm": clusters, "forbidden_radius_nm": cfg.safety_radius_nm + 0.4}
+
+    def search(cost: str, max_segment_nm: float) -> tuple[np.ndarray, np.ndarray, Any]:
+        # Clusters (dimers) cannot be moved: no site may lie within their obstacle radius.
+        kw = {"cost": cost, "max_segment_nm": max_segment_nm, "tolerance_nm": tol,
+              "park_cost_fn": partial(park_cost, keep_clear_nm=cfg.keep_clear_nm, max_segment_nm=max_segment_nm),
+              "forbidden_nm": clusters, "forbidden_radius_nm": cfg.safety_radius_nm + 0.4}
+        if cfg.registry == "lattice" and registry is not None:
+            pl = align_on_lattice(atoms, design, registry.lattice, center_nm=nominal.mean(axis=0),
+                                  search_nm=cfg.search_nm if cfg.align else 0.3, **kw)
+            return pl.sites_nm, pl.sites_nm.copy(), pl
+        pl = align_design(atoms, nominal, search_nm=cfg.search_nm, center_nm=nominal.mean(axis=0), **kw) \
+            if cfg.align else None
+        ideal = pl.sites_nm if pl is not None else nominal
+        sites = registry.lattice.nearest_site(ideal)[0] if cfg.registry == "snap" and registry is not None \
+            else ideal.copy()
+        return sites, ideal, pl
+
+    def to_move(sites: np.ndarray) -> int:
+        # Unlimited reach: every site without an adatom on it and every spare in the zone costs one move.
+        asg = assign(atoms, sites, max_segment_nm=math.inf, tolerance_nm=tol,
+                     park_cost=park_cost(atoms, sites, cfg.keep_clear_nm, math.inf))
+        return asg.moves_lower_bound + round(asg.park_cost)
+
     paper = assign(atoms, nominal, cost="distance", max_segment_nm=cfg.max_segment_nm, tolerance_nm=tol)
     info: dict[str, Any] = {"paper_assignment_moves_lower_bound": paper.moves_lower_bound}
-    if cfg.registry == "lattice" and registry is not None:
-        if cfg.align:
-            pl = align_on_lattice(atoms, design, registry.lattice, center_nm=nominal.mean(axis=0),
-                                  search_nm=cfg.search_nm, **kw)
-        else:
-            pl = align_on_lattice(atoms, design, registry.lattice, center_nm=nominal.mean(axis=0),
-                                  search_nm=0.3, **kw)
-        sites = pl.sites_nm
-        ideal = pl.sites_nm.copy()
-        info.update(pl.info)
-    else:
-        if cfg.align:
-            pl = align_design(atoms, nominal, search_nm=cfg.search_nm, center_nm=nominal.mean(axis=0), **kw)
-            ideal = pl.sites_nm
-        else:
-            ideal = nominal
-            pl = None
-        if cfg.registry == "snap" and registry is not None:
-            sites, _ = registry.lattice.nearest_site(ideal)
-        else:
-            sites = ideal.copy()
-        if pl is not None:
-            info.update({"rotation_rad": pl.rotation_rad, "translation_nm": pl.translation_nm.tolist()})
+    sites, ideal, pl = search(cfg.cost, cfg.max_segment_nm)
+    if pl is not None:
+        info.update(pl.info if cfg.registry == "lattice" and registry is not None else
+                    {"rotation_rad": pl.rotation_rad, "translation_nm": pl.translation_nm.tolist()})
     asg = assign(atoms, sites, cost=cfg.cost, max_segment_nm=cfg.max_segment_nm, tolerance_nm=tol,
-                 park_cost=park_cost(atoms, sites, cfg.keep_clear_nm))
+                 park_cost=park_cost(atoms, sites, cfg.keep_clear_nm, cfg.max_segment_nm))
     info["moves_lower_bound"] = asg.moves_lower_bound
     info["assignment_distance_nm"] = asg.distance_nm
     info["parking_lower_bound"] = round(asg.park_cost)
+    info["atoms_to_move"] = to_move(sites)
+    info["one_move_lower_bound"] = min(info["atoms_to_move"], to_move(search("manipulations", math.inf)[0]))
     return sites, ideal, info
 
 

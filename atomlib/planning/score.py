@@ -16,6 +16,7 @@ from scipy.optimize import linear_sum_assignment
 
 from atomlib.instrument import GroundTruth
 from atomlib.lattice import Lattice, success_threshold_nm
+from atomlib.planning.footprint import CLEAN_RADIUS_NM, Footprint
 from atomlib.planning.registry import RegistryEstimate, compare_lattices
 
 __all__ = ["orientation_error_mrad", "score_against_truth"]
@@ -40,7 +41,8 @@ def score_against_truth(truth: GroundTruth, sites_nm: np.ndarray, ideal_sites_nm
     -------
     ``placed_fraction`` (true adatoms within a/√3 of their sites), ``all_within_a_over_sqrt3``, mean and max site
     errors, the same against the unsnapped sites, ``on_design_site_fraction``, ``dimers_formed``,
-    ``true_pairs_closer_than_a``, ``drift_error_nm``; with a registry ``registry_vs_truth`` and
+    ``true_pairs_closer_than_a``, ``drift_error_nm``, ``stray_adatoms_near_footprint`` (true adatoms outside the
+    design within :data:`~atomlib.planning.footprint.CLEAN_RADIUS_NM` of its footprint) and ``nearest_stray_nm``; with a registry ``registry_vs_truth`` and
     ``true_orientation_rad``.
     """
     thr = success_threshold_nm(a_nm)
@@ -65,6 +67,7 @@ def score_against_truth(truth: GroundTruth, sites_nm: np.ndarray, ideal_sites_nm
         "dimers_formed": int(sum(1 for m in moves if m.get("dimer_true"))),
         "true_pairs_closer_than_a": int((pair < a_nm - 1e-6).sum() // 2),
         "drift_error_nm": float(np.linalg.norm(drift_nm - truth.drift_offset_nm)),
+        **_strays(true_pos, np.delete(np.arange(len(true_pos)), c), sites_instr),
     }
     if registry is not None:
         # The estimate lives in the surface frame (the instrument frame at the survey); the truth moved with the
@@ -76,6 +79,14 @@ def score_against_truth(truth: GroundTruth, sites_nm: np.ndarray, ideal_sites_nm
         out["registry_vs_truth"] = compare_lattices(est, t_lat, sites_nm + drift_nm - truth.drift_offset_nm)
         out["true_orientation_rad"] = float(lat.orientation_rad)
     return out
+
+
+def _strays(true_pos: np.ndarray, spare: np.ndarray, sites_instr: np.ndarray) -> dict[str, Any]:
+    """The adatoms outside the design (``spare``: indices into ``true_pos``) within :data:`CLEAN_RADIUS_NM` of
+    its footprint (the built structure is clean without any), and the nearest one's distance to it."""
+    d = Footprint(sites_instr).distance_nm(true_pos[spare]) if len(spare) else np.zeros(0)
+    return {"stray_adatoms_near_footprint": int((d <= CLEAN_RADIUS_NM).sum()), "clean_radius_nm": CLEAN_RADIUS_NM,
+            "nearest_stray_nm": float(d.min()) if len(d) else None}
 
 
 def orientation_error_mrad(orientation_rad: float, truth: Lattice) -> float:

@@ -292,3 +292,24 @@ def test_a_trained_agents_checkpoint_folder_plugs_in(tmp_path):
     assert res["manipulations"] == 3 and res["status"] == "partial"
     with pytest.raises(BuildError, match="neither"):
         run_build("kagome_unit", str(tmp_path / "missing"), "tip2", 0, progress=False)
+
+
+def test_spares_inside_the_footprint_are_parked_beyond_1_nm_and_their_moves_counted():
+    """A clean build (the paper's Fig. 3c): spare adatoms in the unit's middle and right beside it leave the area
+    within 1 nm of its footprint; the parking moves are manipulations like any other."""
+    d = get_design("kagome_unit")
+    sites = d.nominal_positions_nm()
+    rng = np.random.default_rng(3)
+    atoms = sites + rng.normal(0, 0.6, sites.shape)  # every site with an adatom near it
+    lo, hi = sites.min(axis=0), sites.max(axis=0)
+    spares = np.array([sites.mean(axis=0) + [0.1, 0.2], [lo[0] - 0.6, sites.mean(axis=0)[1]],
+                       [hi[0] + 4.0, hi[1] + 3.0]])  # the middle, 0.6 nm off the left edge, far away
+    m = SimulatedMicroscope(tip="tip2", seed=5)
+    m.place_adatoms(np.vstack([atoms, spares]))
+    s = Builder(m, d, "baseline", BuildConfig(), progress=False).run().summary
+    assert s["status"] == "complete" and s["placed_fraction"] == 1.0
+    assert s["stray_adatoms_near_footprint"] == 0 and s["nearest_stray_nm"] > 1.0
+    assert s["park_manipulations"] >= 2  # the middle one and the one beside the edge
+    assert s["parking_lower_bound"] >= 1 and s["atoms_to_move"] >= 2
+    assert s["manipulations"] >= s["park_manipulations"] + 1
+    assert s["one_move_lower_bound"] <= s["atoms_to_move"] <= s["moves_lower_bound"] + s["parking_lower_bound"]
