@@ -320,6 +320,9 @@ stages:
     - atomlib/landing.py
     - atomlib/lattice.py
     - atomlib/params.py
+    - atomlib/pipeline/__init__.py
+    - atomlib/pipeline/kagome.py
+    - atomlib/pipeline/seeds.py
     - atomlib/planning
     - atomlib/policies.py
     - atomlib/render.py

@@ -42,8 +42,14 @@ sites:
 
 kagome:
   design: kagome42
+  agent: train             # train: the train stage's agent of agent_tip; pretrain: the pretrained agent's run folder
   agent_tip: tip2          # the agent saved at the end of this tip's stretch builds, on this tip
-  seeds: 1
+  seeds: 3                 # builds from seed, seed + 1, … (each its own deposition); 1 under the CI budget
+  # Instrument time, minutes. The paper: "One manipulation together with the required STM scan takes roughly one
+  # minute" (no split given); the split is ours: the tip's path takes seconds, the scan most of the minute. A
+  # build's survey frames count as one scan each.
+  manipulation_min: 0.1
+  scan_min: 0.9
 
 supplement:
   co_episodes: 2000        # Co/Ag(111), each regime (Fig. S1, S2; the paper: ~2000 close, 1000 high-bias)

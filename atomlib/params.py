@@ -60,8 +60,11 @@ SCHEMA: dict[str, dict[str, tuple]] = {
     },
     "kagome": {
         "design": (str, ("kagome42", "kagome_unit", "honeycomb", "lieb", "line", "ring")),
+        "agent": (str, ("train", "pretrain")),
         "agent_tip": (str, "tip"),
         "seeds": (int, 1, 100),
+        "manipulation_min": (float, 0.0, 60.0),
+        "scan_min": (float, 0.0, 60.0),
     },
     "supplement": {
         "co_episodes": (int, 1, 10**7),

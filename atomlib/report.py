@@ -57,7 +57,8 @@ class Claim:
     paper: float | None
     """The paper's value (fractions for percentages); None where the paper gives no number."""
     unit: str
-    """``%`` (value is a fraction, printed x100), ``nm``, ``deg``, ``episodes``, ``manipulations`` or ``""``."""
+    """``%`` (value is a fraction, printed x100), ``nm``, ``deg``, ``min``, ``episodes``, ``manipulations``,
+    ``atoms`` or ``""``."""
     metric: str
     """``stem.dotted.key`` of the reproduced value in ``metrics/stem.json``."""
     tolerance: float
@@ -146,7 +147,8 @@ CLAIMS: tuple[Claim, ...] = (
     *(Claim(f"episodes to adapt after the change to {tip} (≥ 95 % over 100 episodes on the new tip, so ≥ 100)",
             300, "episodes", f"report.episodes_to_adapt.{tip}", 200, _FIG2AB, kind="at_most", source="ingest",
             paper_text="a few hundred", seeds=f"train.per_seed.episodes_to_adapt_{tip}") for tip in ("tip2", "tip3")),
-    Claim("kagome lattice: atoms placed", 42, "atoms", "kagome.atoms", 0, "fig3c_kagome"),
+    Claim("kagome lattice: atoms placed", 42, "atoms", "kagome.atoms", 0, "fig3c_kagome",
+          seeds="kagome.per_seed.atoms_placed"),
     Claim("kagome lattice: manipulations", 66, "manipulations", "kagome.manipulations", 20, "fig3c_kagome",
           seeds="kagome.per_seed.manipulations", reason="one_build"),
     *(Claim(f"CNN {label}", 0.80, "%", f"classifier.held_out.{key}", 0.05, _FIGS3, reason="trace_kinds",
@@ -178,7 +180,20 @@ CLAIMS: tuple[Claim, ...] = (
     Claim("scans saved by the scan rule (1 - scans per manipulation)", None, "%", "report.scans_saved", 0.0,
           _FIG2AB, kind="no_paper_value", beyond_paper=True, seeds="report.per_seed.scans_saved"),
     Claim("builds: adatoms on their exact design site", None, "%", "kagome.on_design_site_fraction", 0.0,
-          "figS9_units", kind="no_paper_value", beyond_paper=True),
+          "figS9_units", kind="no_paper_value", beyond_paper=True, seeds="kagome.per_seed.on_design_site_fraction"),
+    Claim("kagome build: manipulations over the lower bound (one straight move per adatom that must move; "
+          "goal ≤ 1.1)", None, "", "kagome.manipulations_over_lower_bound", 0.0, "fig3c_kagome",
+          kind="no_paper_value", beyond_paper=True, seeds="kagome.per_seed.manipulations_over_lower_bound"),
+    Claim("kagome build: manipulations over the straight-line count at the agent's reach (≤ 2 nm a move)", None,
+          "", "kagome.manipulations_over_straight_line", 0.0, "fig3c_kagome", kind="no_paper_value",
+          beyond_paper=True, seeds="kagome.per_seed.manipulations_over_straight_line"),
+    Claim("kagome build: instrument time per correctly placed atom (kagome.manipulation_min, scan_min)", None,
+          "min", "kagome.minutes_per_placed_atom", 0.0, "fig3c_kagome", kind="no_paper_value", beyond_paper=True,
+          seeds="kagome.per_seed.minutes_per_placed_atom",
+          paper_text="~1 h for 42 atoms (~1 min per manipulation with its scan)"),
+    Claim("kagome build: stray adatoms within 1 nm of the footprint after the build (clean: 0)", None, "",
+          "kagome.stray_adatoms_near_footprint", 0.0, "fig3c_kagome", kind="no_paper_value", beyond_paper=True,
+          seeds="kagome.per_seed.stray_adatoms_near_footprint"),
     Claim("zero-shot agent: success on an unseen tip", None, "%", "zero_shot.success", 0.0, "",
           kind="no_paper_value", beyond_paper=True),
 )

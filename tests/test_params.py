@@ -81,6 +81,9 @@ def test_dvc_yaml_is_valid_and_lists_the_design_stages():
     ("train", "scan_policy", "sometimes", "train.scan_policy='sometimes' is not one of"),
     ("ingest", "tips", "tip1,tipX", "ingest.tips='tip1,tipX' must list tips"),
     ("kagome", "agent_tip", "tip7", "kagome.agent_tip='tip7' is not one of"),
+    ("kagome", "agent", "scratch", "kagome.agent='scratch' is not one of"),
+    ("kagome", "scan_min", -0.5, r"kagome.scan_min=-0.5 is outside"),
+    ("kagome", "manipulation_min", "fast", "kagome.manipulation_min must be a number, got 'fast'"),
     ("classifier", "test_fraction", 0.95, r"classifier.test_fraction=0.95 is outside"),
 ])
 def test_stage_params_are_checked(section, key, value, match):

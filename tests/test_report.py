@@ -196,3 +196,30 @@ def test_metrics_tables_print_one_short_table_per_file():
     assert lines[0] == "metrics/a.json" and lines[1].split() == ["metric", "value"]
     assert lines[2].split() == ["x.y", "0.12346"] and lines[3].split() == ["n", "3"]
     assert "per_seed" not in text and "metrics/b.json: " in text
+
+
+def test_the_kagome_rows_read_the_builds_per_seed():
+    """The stage's metrics (atomlib.pipeline.kagome) feed the kagome rows: the paper's 66 manipulations and the
+    rows beyond the paper, each a mean with its interval over the seeds."""
+    from atomlib.pipeline.kagome import build_record, kagome_metrics
+
+    def summary(seed, manipulations, strays):
+        return {"seed": seed, "atoms": 42, "manipulations": manipulations, "scans": manipulations + 2,
+                "placed_fraction": 1.0, "on_design_site_fraction": 1.0, "moves_lower_bound": 44,
+                "parking_lower_bound": 1, "one_move_lower_bound": 40, "stray_adatoms_near_footprint": strays}
+
+    builds = [build_record(summary(s, m, k), 0.1, 0.9) for s, m, k in ((0, 46, 0), (1, 53, 0), (2, 48, 1))]
+    metrics = {"kagome": kagome_metrics(builds, budget="full", design="kagome42", agent="a", agent_choice="train",
+                                        manipulation_min=0.1, scan_min=0.9)}
+    rows = {r.claim.name: r for r in report.evaluate(metrics) if r.claim.metric.startswith("kagome.")}
+    assert rows["kagome lattice: manipulations"].value == pytest.approx(49.0)
+    assert rows["kagome lattice: manipulations"].verdict == "agrees" and rows["kagome lattice: manipulations"].n_seeds == 3
+    assert rows["kagome lattice: atoms placed"].verdict == "agrees"
+    ratio = next(r for n, r in rows.items() if "over the lower bound" in n)
+    assert ratio.value == pytest.approx((46 + 53 + 48) / 3 / 40) and ratio.interval is not None
+    minutes = next(r for n, r in rows.items() if "per correctly placed atom" in n)
+    assert minutes.value == pytest.approx(sum(0.1 * m + 0.9 * (m + 2) for m in (46, 53, 48)) / 3 / 42)
+    assert "min" in report.render_markdown([minutes])
+    strays = next(r for n, r in rows.items() if "stray adatoms" in n)
+    assert strays.value == pytest.approx(1 / 3) and strays.claim.beyond_paper
+    assert all(r.verdict != "not measured" for r in rows.values())

@@ -7,6 +7,7 @@ import numpy as np
 
 from atomlib.figures import style
 from atomlib.figures.scan_image import scan_image_pm
+from atomlib.planning.footprint import CLEAN_RADIUS_NM, Footprint
 from atomlib.vision import locate_adatoms
 
 
@@ -47,6 +48,14 @@ def _adatoms_found(scans, shift_nm=(0.0, 0.0)) -> np.ndarray:
     return np.array(keep).reshape(-1, 2)
 
 
+def _clean_zone_outline(sites: np.ndarray, radius_nm: float = CLEAN_RADIUS_NM) -> np.ndarray:
+    """The closed outline of the area within ``radius_nm`` of the sites' footprint (their convex hull), nm."""
+    t = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+    ring = Footprint(sites).vertices_nm[:, None] + radius_nm * np.stack([np.cos(t), np.sin(t)], 1)[None]
+    v = Footprint(ring.reshape(-1, 2)).vertices_nm
+    return np.vstack([v, v[:1]])
+
+
 def _build_move_paths(moves, sites=None):
     """Executed paths per site: {site: (k, 2) polyline of the adatom's observed positions}; parking under -1."""
     paths: dict[int, list] = {}
@@ -63,7 +72,8 @@ def _build_move_paths(moves, sites=None):
 def fig3c_build(before_scans, after_scans, sites_nm, moves=None, drift_nm=(0.0, 0.0), a_nm: float = 0.288,
                 title: str | None = None) -> plt.Figure:
     """Fig. 3c: the build area before (with every manipulation's path) and after (the design's lattice drawn over
-    the image, its sites circled and the spare adatoms, those vision finds away from every site, crossed out).
+    the image, its sites circled, the spare adatoms, those vision finds away from every site, crossed out, and the
+    outline of the area within 1 nm of the design's footprint that a clean build leaves free of them).
 
     Parameters
     ----------
@@ -98,6 +108,11 @@ def fig3c_build(before_scans, after_scans, sites_nm, moves=None, drift_nm=(0.0, 
     found = _adatoms_found(after_scans, drift_nm)
     spare = found[np.min(np.linalg.norm(found[:, None] - sites[None], axis=-1), axis=1) > 2 * a_nm] \
         if len(found) and len(sites) else found
+    near = int((Footprint(sites).distance_nm(spare) <= CLEAN_RADIUS_NM).sum()) if len(spare) and len(sites) else 0
+    if len(sites):
+        zone = _clean_zone_outline(sites)
+        axes[1].plot(zone[:, 0], zone[:, 1], "--", color=style.OKABE_ITO["orange"], lw=1.0,
+                     label=f"{CLEAN_RADIUS_NM:g} nm around the footprint: {near} spare inside")
     axes[1].scatter(spare[:, 0], spare[:, 1], marker="x", s=25, c="0.6", linewidths=1.0,
                     label=f"{len(spare)} spare adatoms (not in the design)")
     axes[0].set_ylabel("y (nm)")
