@@ -8,7 +8,8 @@ One iteration:
 
 1. the sites already filled (an adatom within the site tolerance) are done; every other adatom is free;
 2. the free adatoms are assigned to the open sites (:func:`~atomlib.planning.assign.assign`, cost in
-   manipulations), and spare adatoms inside the structure's keep-clear zone get a parking cost;
+   manipulations), and spare adatoms inside the structure's keep-clear zone (within ``keep_clear_nm`` of the
+   design's footprint, :mod:`atomlib.planning.footprint`) get a parking cost: the straight moves out of it;
 3. the first move that can be planned (spare adatoms in the way first, then sites from the structure's centre
    outwards) is planned with the exact any-angle planner around every other adatom (safety radius), and its
    first segment (≤ ``max_segment_nm``) is handed to the policy as a one-step goal;
@@ -60,11 +61,14 @@ from atomlib.planning.score import orientation_error_mrad, score_against_truth
 from atomlib.planning.surface import dedupe, enclosing_frame, merge_local_scan, survey_drift, tile_frames
 from atomlib.vision import BlobReference, VisionError, blob_reference, locate_adatoms, resolve_pairs
 
-__all__ = ["PARK_MARGIN_NM", "Builder"]
+__all__ = ["PARK_BEYOND_SURVEY_NM", "PARK_MARGIN_NM", "Builder"]
 
 PARK_MARGIN_NM = 0.3
 """Spare adatoms are parked this far beyond the keep-clear zone: a move lands within ~a/√3 of its target, and a
 spare that lands back inside the zone is moved again, nm."""
+PARK_BEYOND_SURVEY_NM = 1.0
+"""How far beyond the survey's area a spare adatom may be parked when the area holds no free spot outside the
+keep-clear zone, nm."""
 
 class Builder:
     """Build a design out of the adatoms on a microscope's sample.
@@ -277,8 +281,13 @@ class Builder:
         ds = fp.signed_distance_nm(c)
         do = np.min(np.linalg.norm(c[:, None] - others[None], axis=2), axis=1) if len(others) else np.full(len(c), np.inf)
         lo, hi = self._work_box()
-        inside_box = np.all((c >= lo + self.cfg.edge_margin_nm) & (c <= hi - self.cfg.edge_margin_nm), axis=1)
-        ok = (ds >= self.cfg.keep_clear_nm + PARK_MARGIN_NM) & (do >= self.cfg.safety_radius_nm + 0.3) & inside_box
+        free = (ds >= self.cfg.keep_clear_nm + PARK_MARGIN_NM) & (do >= self.cfg.safety_radius_nm + 0.3)
+        # Within what the surveys see; where the placement moved the design towards the survey's edge and left
+        # no room there, up to PARK_BEYOND_SURVEY_NM beyond it (the scan after the move still sees the adatom).
+        for grow in (-self.cfg.edge_margin_nm, PARK_BEYOND_SURVEY_NM):
+            ok = free & np.all((c >= lo - grow) & (c <= hi + grow), axis=1)
+            if ok.any():
+                break
         order = np.lexsort((-ds, np.linalg.norm(c - x, axis=1)))
         tried = 0
         for k in order:

@@ -50,7 +50,8 @@ class BuildConfig:
     search_nm: float = 2.5
     """Placement search range around the nominal centre, ± nm."""
     keep_clear_nm: float = 1.0
-    """Spare adatoms closer than this to a design site are moved out of the structure, nm."""
+    """Spare adatoms closer than this to the design's footprint (the convex hull of its sites,
+    :mod:`atomlib.planning.footprint`) are moved out of the way: 1 nm leaves the structure clean, nm."""
     max_manipulations: int | None = None
     """Budget; default 3 × the number of sites. The build stops (partial) when it is spent."""
     pixel_nm: float = 7.0 / 128

@@ -313,3 +313,21 @@ def test_spares_inside_the_footprint_are_parked_beyond_1_nm_and_their_moves_coun
     assert s["parking_lower_bound"] >= 1 and s["atoms_to_move"] >= 2
     assert s["manipulations"] >= s["park_manipulations"] + 1
     assert s["one_move_lower_bound"] <= s["atoms_to_move"] <= s["moves_lower_bound"] + s["parking_lower_bound"]
+
+
+def test_a_spare_by_the_survey_edge_is_parked_beyond_it_when_the_survey_holds_no_free_spot():
+    """The placement may move the design towards the survey's edge; a spare inside the structure there still
+    gets a spot outside the keep-clear zone (beyond the survey, where the scan after the move sees it)."""
+    from atomlib.planning.footprint import Footprint
+
+    m = SimulatedMicroscope(tip="tip2", seed=0)
+    b = Builder(m, "kagome42", "baseline", BuildConfig(), progress=False)
+    lo, hi = b._work_box()
+    nominal = b.design.nominal_positions_nm(b.center)
+    b.sites = nominal + [0.0, lo[1] + 0.9 - nominal[:, 1].min()]  # zone + margin 1.1 nm past the survey
+    row = b.sites[np.abs(b.sites[:, 1] - b.sites[:, 1].min()) < 0.01]
+    mid = row[np.argsort(np.abs(row[:, 0] - b.sites[:, 0].mean()))[:2]]  # the bottom row's middle pair
+    b.atoms = np.vstack([b.sites, mid.mean(axis=0) + [0.0, 0.4]])  # a spare just inside the bottom edge
+    goal, path = b._park_goal(len(b.atoms) - 1, 0)
+    assert goal is not None and path is not None
+    assert Footprint(b.sites).signed_distance_nm(goal[None])[0] >= BuildConfig().keep_clear_nm + 0.3 - 1e-9
