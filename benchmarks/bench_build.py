@@ -6,7 +6,8 @@ Sections:
 
 * ``builds`` — the kagome42 build from 63 randomly deposited adatoms (1.5 × the design, uniform over the design's
   box + 2 nm), per configuration and seed: manipulations, the straight-line lower bound Σ⌈d/2 nm⌉, dimers,
-  placement precision (simulator truth), planning time;
+  placement precision (simulator truth), planning time, the lower bound of one straight move per adatom that
+  must move, the parking moves and the stray adatoms left within 1 nm of the footprint;
 * ``registry`` — the lattice estimate of each default build against the simulator's lattice, and the orientation
   from the build's own displacement statistics (the paper's Fig. 3a method) alone;
 * ``lower_bounds`` — Σ⌈d/2 nm⌉ for the paper's assignment (Euclidean cost, nominal placement) and for ours;
@@ -57,6 +58,9 @@ def bench_builds(seeds, configs) -> dict:
                 "seed": seed, "status": s["status"], "manipulations": s["manipulations"], "scans": s["scans"],
                 "moves_lower_bound": s["moves_lower_bound"],
                 "paper_assignment_moves_lower_bound": s["paper_assignment_moves_lower_bound"],
+                "parking_lower_bound": s["parking_lower_bound"], "one_move_lower_bound": s["one_move_lower_bound"],
+                "park_manipulations": s["park_manipulations"],
+                "stray_adatoms_near_footprint": s["stray_adatoms_near_footprint"],
                 "dimers_formed": s["dimers_formed"], "all_within_a_over_sqrt3": s["all_within_a_over_sqrt3"],
                 "placed_fraction": s["placed_fraction"], "on_design_site_fraction": s["on_design_site_fraction"],
                 "mean_site_error_nm": round(s["mean_site_error_nm"], 4), "planning_s": s["planning_s"],
@@ -74,6 +78,8 @@ def bench_builds(seeds, configs) -> dict:
             "manipulations": _stats(r["manipulations"] for r in rows),
             "moves_lower_bound": _stats(r["moves_lower_bound"] for r in rows),
             "paper_assignment_moves_lower_bound": _stats(r["paper_assignment_moves_lower_bound"] for r in rows),
+            "one_move_lower_bound": _stats(r["one_move_lower_bound"] for r in rows),
+            "stray_adatoms_near_footprint": _stats(r["stray_adatoms_near_footprint"] for r in rows),
             "on_design_site_fraction": _stats(r["on_design_site_fraction"] for r in rows),
             "dimers_formed_total": int(sum(r["dimers_formed"] for r in rows)),
             "planning_s": _stats(r["planning_s"] for r in rows),

@@ -4,7 +4,14 @@ import math
 
 import pytest
 
-from atomlib.pipeline.kagome import AGENTS, PER_SEED, build_record, instrument_minutes, kagome_agent, kagome_metrics
+from atomlib.pipeline.kagome import (
+    AGENTS,
+    PER_SEED,
+    build_record,
+    instrument_minutes,
+    kagome_agent,
+    kagome_metrics,
+)
 
 
 def _summary(seed=0, manipulations=50, scans=52, placed=1.0, strays=0):
