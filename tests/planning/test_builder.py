@@ -322,7 +322,7 @@ def test_a_spare_by_the_survey_edge_is_parked_beyond_it_when_the_survey_holds_no
 
     m = SimulatedMicroscope(tip="tip2", seed=0)
     b = Builder(m, "kagome42", "baseline", BuildConfig(), progress=False)
-    lo, hi = b._work_box()
+    lo, _ = b._work_box()
     nominal = b.design.nominal_positions_nm(b.center)
     b.sites = nominal + [0.0, lo[1] + 0.9 - nominal[:, 1].min()]  # zone + margin 1.1 nm past the survey
     row = b.sites[np.abs(b.sites[:, 1] - b.sites[:, 1].min()) < 0.01]
