@@ -97,13 +97,19 @@ def wall_clock_s() -> float:
     folders are the same files for the same code and seeds and their hashes in dvc.lock do not move from run
     to run; at the microscope it is unset and each row carries the time it was recorded.
     """
-    fixed = os.environ.get("SOURCE_DATE_EPOCH")
-    if fixed is None or fixed == "":
+    if not clock_is_fixed():
         return time.time()
+    fixed = os.environ["SOURCE_DATE_EPOCH"]
     try:
         return float(int(fixed))
     except ValueError:
         raise ValueError(f"SOURCE_DATE_EPOCH={fixed!r}: must be an integer (Unix seconds)") from None
+
+
+def clock_is_fixed() -> bool:
+    """Whether ``SOURCE_DATE_EPOCH`` is set (as the pipeline's stages set it): outputs should then hold no
+    clock reading at all, neither times of day nor durations, so the same code and seeds write the same files."""
+    return bool(os.environ.get("SOURCE_DATE_EPOCH"))
 
 
 def column_names() -> list[str]:

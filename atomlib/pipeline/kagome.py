@@ -20,7 +20,8 @@ import numpy as np
 
 from atomlib.pipeline.seeds import per_seed
 
-__all__ = ["AGENTS", "PER_SEED", "build_record", "instrument_minutes", "kagome_agent", "kagome_metrics"]
+__all__ = ["AGENTS", "PER_SEED", "TIMES", "build_record", "instrument_minutes", "kagome_agent", "kagome_metrics",
+           "split_times"]
 
 AGENTS = {"train": "data/train/agent_{tip}.pt", "pretrain": "data/pretrain/agent"}
 """Where each choice of ``kagome.agent`` finds its agent: the train stage's agent saved at the end of a tip's
@@ -97,6 +98,17 @@ def build_record(summary: Mapping[str, Any], manipulation_min: float, scan_min: 
         "mean_site_error_nm": s.get("mean_site_error_nm"), "planning_s": s.get("planning_s"),
         "wall_s": s.get("wall_s"),
     }
+
+
+TIMES = ("planning_s", "wall_s")
+"""The clock readings of a :func:`build_record`: they go to ``timings/kagome.json``, not to the stage's outputs."""
+
+
+def split_times(records: Sequence[Mapping[str, Any]]) -> tuple[list[dict[str, Any]], list[dict[str, Any]]]:
+    """``(records without their times, the seed and times of each)``: the stage's outputs are then the same files
+    for the same builds, and the times (not results) are kept apart."""
+    return ([{k: v for k, v in r.items() if k not in TIMES} for r in records],
+            [{"seed": r.get("seed"), **{k: r.get(k) for k in TIMES}} for r in records])
 
 
 def _mean(values: Sequence[Any]) -> float | None:

@@ -41,6 +41,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from atomlib import events as run_events
+from atomlib.data.schema import clock_is_fixed
 from atomlib.data.store import EpisodeLog, write_json
 from atomlib.instrument import GroundTruth, Microscope, SafetyError, ScanRegion
 from atomlib.lattice import A_AG111_NM
@@ -442,11 +443,15 @@ class Builder:
 
     # -- state ---------------------------------------------------------------------------------------------
     def _state(self) -> BuildState:
+        # The planning times carried for a resume are clock readings: left out (0) where the clock is fixed (a
+        # pipeline stage), so the state file is the same for the same build; the summary still has them.
+        fixed = clock_is_fixed()
         return BuildState(
             design=self.design.name, center_nm=self.center.tolist(), config=asdict(self.cfg), sites_nm=self.sites,
             ideal_sites_nm=self.ideal_sites, atoms_nm=self.atoms, clusters_nm=self.clusters, drift_nm=self.drift,
             blob_reference=self.blob_ref, registry=self.registry, manipulations=self.n_manip, scans=self.n_scans,
-            planning_s=self.clock.cpu_s, planning_wall_s=self.clock.wall_s, placement=self.placement_info,
+            planning_s=0.0 if fixed else self.clock.cpu_s, planning_wall_s=0.0 if fixed else self.clock.wall_s,
+            placement=self.placement_info,
             moves=self.moves, events=self.events, status=self.status, site_attempts=self.site_attempts,
             error=self.error, error_traceback=self.error_traceback)
 
@@ -571,8 +576,10 @@ class Builder:
                 self.events.append(f"final survey failed: {exc}")
         self.save()
         summary = self.summary(time.perf_counter() - t_wall)
-        if self.out_dir is not None:
-            write_json(self.out_dir / "build_result.json", summary, indent=1)
+        if self.out_dir is not None:  # without its times where the clock is fixed (see _state)
+            times = ("planning_s", "planning_wall_s", "wall_s") if clock_is_fixed() else ()
+            write_json(self.out_dir / "build_result.json", {k: v for k, v in summary.items() if k not in times},
+                       indent=1)
         ended = "stopped" if self.status == "stopped" else "finished"
         run_events.emit(self.observers, run_events.RunEnded(ended, "build", summary))
         return BuildResult(summary, self.before_scans, self.after_scans, self.moves, self.sites.copy(), self.drift.copy(),

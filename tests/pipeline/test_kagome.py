@@ -11,6 +11,7 @@ from atomlib.pipeline.kagome import (
     instrument_minutes,
     kagome_agent,
     kagome_metrics,
+    split_times,
 )
 
 
@@ -68,3 +69,11 @@ def test_the_agent_is_a_choice_with_its_own_path(tmp_path):
         kagome_agent("scratch", "tip2", tmp_path)
     with pytest.raises(ValueError, match="kagome.agent_tip must be a tip name.*got ''"):
         kagome_agent("train", "", tmp_path)
+
+
+def test_the_times_of_a_build_go_apart_from_its_results():
+    rec = build_record(_summary(seed=4), manipulation_min=0.1, scan_min=0.9)
+    results, times = split_times([rec])
+    assert "planning_s" not in results[0] and "wall_s" not in results[0] and results[0]["seed"] == 4
+    assert times == [{"seed": 4, "planning_s": 1.0, "wall_s": 5.0}]
+    assert {k for k in rec} == set(results[0]) | {"planning_s", "wall_s"}

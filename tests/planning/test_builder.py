@@ -92,6 +92,22 @@ def test_same_seed_same_build():
     assert [m["atom_after_nm"] for m in a.moves] == [m["atom_after_nm"] for m in b.moves]
 
 
+def test_a_build_folder_is_the_same_files_for_the_same_seed_under_a_fixed_source_date(tmp_path, monkeypatch):
+    # a pipeline stage fixes SOURCE_DATE_EPOCH: the folder then holds no clock reading (rows' times, the state's
+    # planning times), so dvc.lock's hash of it stays put; the summary still reports the planning time
+    import hashlib
+
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "0")
+    outs = [run_build("kagome_unit", "baseline", "tip2", 4, out_dir=tmp_path / n, progress=False, return_result=True)
+            for n in ("a", "b")]
+    files = [{p.relative_to(tmp_path / n).as_posix(): hashlib.md5(p.read_bytes()).hexdigest()
+              for p in sorted((tmp_path / n).rglob("*")) if p.is_file()} for n in ("a", "b")]
+    assert files[0] == files[1] and len(files[0]) > 1
+    assert outs[0].summary["planning_s"] > 0
+    state = json.loads(next((tmp_path / "a").glob("*.json")).read_text())
+    assert state.get("planning_s", 0.0) == 0.0
+
+
 def test_sites_closer_than_a_are_refused_before_anything_is_scanned():
     m = _deposited("kagome_unit", 12, 0)
     tight = Design("dimer", np.array([[0, 0, 0], [0, 0, 1], [20, 0, 0]]))  # fcc + its hcp neighbour: a/√3 apart
