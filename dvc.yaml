@@ -181,6 +181,67 @@ stages:
         x: episode
         y: rolling_success
         title: 'training: rolling mean over 100 episodes'
+  pretrain:
+    cmd: python -m atomlib.stage pretrain
+    deps:
+    - notebooks/03_pretrain.ipynb
+    - atomlib/__init__.py
+    - atomlib/agent/__init__.py
+    - atomlib/agent/checkpoint.py
+    - atomlib/agent/context.py
+    - atomlib/agent/curves.py
+    - atomlib/agent/frame.py
+    - atomlib/agent/networks.py
+    - atomlib/agent/pretrain.py
+    - atomlib/agent/reexplore.py
+    - atomlib/agent/replay.py
+    - atomlib/agent/sac.py
+    - atomlib/agent/train.py
+    - atomlib/analysis.py
+    - atomlib/data/__init__.py
+    - atomlib/data/safeload.py
+    - atomlib/data/schema.py
+    - atomlib/data/store.py
+    - atomlib/env.py
+    - atomlib/events.py
+    - atomlib/figures/__init__.py
+    - atomlib/figures/pretrain.py
+    - atomlib/figures/style.py
+    - atomlib/instrument.py
+    - atomlib/landing.py
+    - atomlib/lattice.py
+    - atomlib/params.py
+    - atomlib/pipeline/__init__.py
+    - atomlib/pipeline/outputs.py
+    - atomlib/pipeline/pretraining.py
+    - atomlib/pipeline/sb3_peer.py
+    - atomlib/pipeline/seeds.py
+    - atomlib/policies.py
+    - atomlib/render.py
+    - atomlib/rewards.py
+    - atomlib/scan_policy.py
+    - atomlib/sim/__init__.py
+    - atomlib/sim/microscope.py
+    - atomlib/sim/physics.py
+    - atomlib/sim/presets.py
+    - atomlib/sim/scan.py
+    - atomlib/sim/trace.py
+    - atomlib/stage.py
+    - atomlib/subpixel.py
+    - atomlib/traces.py
+    - atomlib/vision.py
+    params:
+    - base
+    - pretrain
+    outs:
+    - reports/03_pretrain.ipynb:
+        cache: false
+    - data/pretrain
+    - figures/fig_pretrain_unseen_tips.png
+    - figures/fig_pretrain_unseen_tips.pdf
+    metrics:
+    - metrics/pretrain.json:
+        cache: false
   baseline:
     cmd: python -m atomlib.stage baseline
     deps:
@@ -427,6 +488,7 @@ stages:
     - metrics/ingest.json
     - metrics/classifier.json
     - metrics/train.json
+    - metrics/pretrain.json
     - metrics/baseline.json
     - metrics/sites.json
     - metrics/kagome.json

@@ -29,6 +29,25 @@ train:
   random_scan_prob: 0.4
   seeds: 3                 # seed, seed + 1, …: the first draws the figures, all feed the report's spreads
 
+pretrain:
+  # One agent pretrained across the tip prior (prior:0, prior:1, ... a new one every tip_every episodes, hazards on,
+  # a context of its last `context` manipulations), then met on tips it never saw.
+  # Budget (make repro stays under 45 min on 2 cores): measured as CPU seconds of one core (an idle core's wall
+  # time) on this machine, pretraining costs ~0.06 s per episode and each evaluation tip ~17 s (the tuned search,
+  # five policies x 4 evaluation points of 100 episodes, 3 x 50 online episodes, SB3 the largest part at ~9 s):
+  # 3000 episodes + 20 unseen tips + tip1-3 = ~180 s + ~390 s, ~10 min with the kernel. The issue's >= 20 unseen
+  # tips are kept; pretraining is shortened from the CLI's 6000 episodes to fit.
+  episodes: 3000
+  tip_every: 20
+  context: 8
+  unseen_from: 1000        # prior:1000, ... : pretraining meets prior:0 ... prior:(episodes / tip_every - 1) only
+  unseen_tips: 20
+  tips: tip1,tip2,tip3     # the presets, met as the unseen prior tips
+  finetune_episodes: 50    # online episodes of the fine-tuned, from-scratch and SB3 agents on each tip
+  eval_episodes: 100       # deterministic evaluation episodes per policy, tip and point of the curves
+  tune_episodes: 50        # episodes per candidate of the tuned policy's search
+  seeds: 1                 # pretraining seeds (seed, seed + 1, ...): each pretrains and meets every tip again
+
 baseline:
   tips: tip1,tip2,tip3
   episodes: 2000

@@ -54,6 +54,18 @@ SCHEMA: dict[str, dict[str, tuple]] = {
         "tune_episodes": (int, 10, 10**6),
         "rl_episodes": (int, 1, 10**7),
     },
+    "pretrain": {
+        "episodes": (int, 1, 20_000),
+        "tip_every": (int, 1, 10_000),
+        "context": (int, 1, 64),
+        "unseen_from": (int, 0, 10**9),
+        "unseen_tips": (int, 1, 1000),
+        "tips": (str, "tips"),
+        "finetune_episodes": (int, 1, 10_000),
+        "eval_episodes": (int, 1, 10**6),
+        "tune_episodes": (int, 10, 10**6),
+        "seeds": (int, 1, 100),
+    },
     "sites": {
         "window_nm": (float, 0.2, 5.0),
         "bandwidth_nm": (float, 0.001, 0.5),

@@ -85,6 +85,8 @@ class Claim:
     """Key of :data:`REASONS` for a difference when the run was as long as the paper's (with ``episodes``)."""
     paper_text: str = ""
     """How the paper states it, where that reads better than the number (``"overshoots (> 0)"``)."""
+    detail: str | None = None
+    """``stem.dotted.key`` of a text shown after the reproduced value (e.g. which tip was the worst)."""
 
 
 REASONS: dict[str, str] = {
@@ -120,6 +122,7 @@ REASONS: dict[str, str] = {
 # Tolerances of success rates: ~1.5x the binomial spread of the paper's 100 episodes (at least 2 points).
 _BASELINE_PAPER = {"tip1": (0.92, 0.06), "tip2": (1.00, 0.02), "tip3": (0.68, 0.07)}
 _FIG2DE, _FIG2AB, _FIGS5, _FIGS3 = "fig2de_baseline_vs_rl", "fig2ab_training", "figS5_agent_actions", "figS3_current_traces"
+_FIG_PRETRAIN = "fig_pretrain_unseen_tips"
 _END_FIT_PAPER = {"x": (1.02, 0.08), "y": (1.04, 0.03)}  # Fig. S5: x_end = 1.02 x + 0.08 nm, y_end = 1.04 y + 0.03 nm
 
 CLAIMS: tuple[Claim, ...] = (
@@ -179,8 +182,12 @@ CLAIMS: tuple[Claim, ...] = (
           _FIG2AB, kind="no_paper_value", beyond_paper=True, seeds="report.per_seed.scans_saved"),
     Claim("builds: adatoms on their exact design site", None, "%", "kagome.on_design_site_fraction", 0.0,
           "figS9_units", kind="no_paper_value", beyond_paper=True),
-    Claim("zero-shot agent: success on an unseen tip", None, "%", "zero_shot.success", 0.0, "",
-          kind="no_paper_value", beyond_paper=True),
+    Claim("pretrained agent zero-shot: success minus the tuned policy's, mean over unseen prior tips", None, "%",
+          "pretrain.summary.unseen.zero_shot_gap.success", 0.0, _FIG_PRETRAIN, kind="no_paper_value",
+          beyond_paper=True, seeds="pretrain.per_seed.zero_shot_gap", detail="pretrain.summary.worst_zero_shot_text"),
+    Claim("pretrained agent fine-tuned online: success minus the tuned policy's, mean over unseen prior tips", None, "%", "pretrain.summary.unseen.finetuned_gap.success", 0.0,
+          _FIG_PRETRAIN, kind="no_paper_value", beyond_paper=True, seeds="pretrain.per_seed.finetuned_gap",
+          detail="pretrain.summary.worst_finetuned_text"),
 )
 """The claims table (one row of the report each)."""
 
@@ -221,6 +228,8 @@ class Row:
     seeds_without: int = 0
     """Seeds that ran but gave no value (an agent that never reached the level of "episodes to learn"): the
     mean is over the others, and the row says so."""
+    detail: str = ""
+    """The claim's :attr:`Claim.detail` text from the metrics ("" where there is none)."""
 
 
 def _seed_values(metrics: Mapping[str, Any], claim: Claim) -> tuple[list[float], int]:
@@ -292,8 +301,10 @@ def evaluate(metrics: Mapping[str, Any], claims: Sequence[Claim] = CLAIMS) -> li
             verdict = "agrees"
         else:
             verdict, why = "differs", _why(metrics, c)
+        detail = lookup(metrics, c.detail) if value is not None else None
         rows.append(Row(c, value, _interval(seeds, c.unit), len(seeds) if seeds else (0 if value is None else 1),
-                        verdict, why, _data_source(metrics, c), without))
+                        verdict, why, _data_source(metrics, c), without,
+                        detail if isinstance(detail, str) else ""))
     return rows
 
 
@@ -349,10 +360,11 @@ def _reproduced(r: Row) -> str:
     if r.value is None:
         return "not measured" if not r.claim.beyond_paper else "not yet measured"
     of = f" of {r.n_seeds + r.seeds_without}" if r.seeds_without else ""
+    detail = f"; {r.detail[:300]}" if r.detail else ""
     if r.interval is not None:
         lo, hi = (_fmt(v, r.claim.unit) for v in r.interval)
-        return f"{text} (95 % CI {lo} – {hi}, {r.n_seeds}{of} seeds)"
-    return f"{text} (1{of} seed{'s' if of else ''})"
+        return f"{text} (95 % CI {lo} – {hi}, {r.n_seeds}{of} seeds){detail}"
+    return f"{text} (1{of} seed{'s' if of else ''}){detail}"
 
 
 def _verdict(r: Row) -> str:

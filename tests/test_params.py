@@ -71,8 +71,8 @@ def test_dvc_yaml_is_valid_and_lists_the_design_stages():
     assert dvc is not None, "dvc (in environment.lock) is not installed"
     out = subprocess.run([dvc, "stage", "list", "--names-only"], cwd=ROOT, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["ingest", "classifier", "train", "baseline", "sites", "kagome", "supplement",
-                                 "report"]
+    assert out.stdout.split() == ["ingest", "classifier", "train", "pretrain", "baseline", "sites", "kagome",
+                                 "supplement", "report"]
 
 
 @pytest.mark.parametrize("section,key,value,match", [
@@ -82,6 +82,12 @@ def test_dvc_yaml_is_valid_and_lists_the_design_stages():
     ("ingest", "tips", "tip1,tipX", "ingest.tips='tip1,tipX' must list tips"),
     ("kagome", "agent_tip", "tip7", "kagome.agent_tip='tip7' is not one of"),
     ("classifier", "test_fraction", 0.95, r"classifier.test_fraction=0.95 is outside"),
+    ("pretrain", "episodes", 0, r"pretrain.episodes=0 is outside"),
+    ("pretrain", "episodes", "lots", "pretrain.episodes must be an integer, got 'lots'"),
+    ("pretrain", "context", 65, r"pretrain.context=65 is outside \[1, 64\]"),
+    ("pretrain", "tips", "tip1,prior:3", "pretrain.tips='tip1,prior:3' must list tips"),
+    ("pretrain", "unseen_from", -1, r"pretrain.unseen_from=-1 is outside"),
+    ("pretrain", "finetune_episodes", 2.5, "pretrain.finetune_episodes must be an integer, got 2.5"),
 ])
 def test_stage_params_are_checked(section, key, value, match):
     p = yaml.safe_load((ROOT / "params.yaml").read_text())

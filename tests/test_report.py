@@ -196,3 +196,22 @@ def test_metrics_tables_print_one_short_table_per_file():
     assert lines[0] == "metrics/a.json" and lines[1].split() == ["metric", "value"]
     assert lines[2].split() == ["x.y", "0.12346"] and lines[3].split() == ["n", "3"]
     assert "per_seed" not in text and "metrics/b.json: " in text
+
+
+def test_the_pretrained_agents_rows_read_the_pretrain_metrics_and_name_the_worst_tip():
+    from atomlib.report import CLAIMS, evaluate, render_markdown
+
+    ours = [c for c in CLAIMS if c.metric.startswith("pretrain.")]
+    assert [c.name.split(":")[0] for c in ours] == ["pretrained agent zero-shot", "pretrained agent fine-tuned online"]
+    rows = {r.claim.name: r for r in evaluate({}, ours)}
+    assert all(r.verdict == "not measured" for r in rows.values())
+    summary = {"unseen": {"zero_shot_gap": {"success": -0.02}, "finetuned_gap": {"success": -0.005}},
+               "worst_zero_shot_text": "worst tip prior:1007: -6.0 pts",
+               "worst_finetuned_text": "after 50 online episodes; worst tip tip3: -2.0 pts"}
+    metrics = {"pretrain": {"summary": summary, "per_seed": {"zero_shot_gap": [-0.02], "finetuned_gap": [-0.005]}}}
+    rows = evaluate(metrics, ours)
+    assert [r.value for r in rows] == pytest.approx([-0.02, -0.005])
+    assert all(r.verdict == "no paper value" and r.claim.beyond_paper for r in rows)
+    md = render_markdown(rows)
+    assert "-2.0 % (1 seed); worst tip prior:1007: -6.0 pts" in md
+    assert "worst tip tip3: -2.0 pts" in md and "fig_pretrain_unseen_tips" in md

@@ -1,0 +1,111 @@
+"""The pretrain stage: its tips, the comparison on one tip at a tiny budget, and the metrics of the rows."""
+
+import pytest
+
+from atomlib.agent.pretrain import load_pretrained
+from atomlib.pipeline.pretraining import (
+    LEARNERS,
+    METHODS,
+    compare_on_tip,
+    curve_points,
+    run_seed,
+    stage_metrics,
+    stage_timings,
+    stage_tips,
+    summarise,
+    tables,
+)
+
+
+def test_stage_tips_are_unseen_prior_tips_then_presets_scaled_for_the_budget():
+    kw = {"pretrain_episodes": 3000, "tip_every": 20}
+    assert stage_tips(1000, 3, "tip1,tip3", **kw) == ["prior:1000", "prior:1001", "prior:1002", "tip1", "tip3"]
+    assert stage_tips(1000, 20, "tip1,tip2,tip3", budget="ci", ci_scale=0.05, **kw) == ["prior:1000", "tip1"]
+    assert stage_tips(150, 1, "tip2", **kw) == ["prior:150", "tip2"]  # 3000 / 20 = 150 tips seen: 0 ... 149
+
+
+def test_stage_tips_refuse_a_tip_pretraining_meets_naming_the_value():
+    with pytest.raises(ValueError, match=r"pretrain.unseen_from=149: prior:149 is among the tips pretraining meets"):
+        stage_tips(149, 1, "tip1", pretrain_episodes=3000, tip_every=20)
+    with pytest.raises(ValueError, match="pretrain.tips='tip1,prior:4' must name presets"):
+        stage_tips(1000, 1, "tip1,prior:4", pretrain_episodes=100, tip_every=20)
+    with pytest.raises(ValueError, match="unknown tip 'tipX'"):
+        stage_tips(1000, 1, "tipX", pretrain_episodes=100, tip_every=20)
+    with pytest.raises(ValueError, match="pretrain.unseen_tips must be a positive integer, got 0"):
+        stage_tips(1000, 0, "tip1", pretrain_episodes=100, tip_every=20)
+
+
+def test_curve_points():
+    assert curve_points(50) == [0, 10, 25, 50]
+    assert curve_points(2) == [0, 1, 2]
+    with pytest.raises(ValueError, match="finetune_episodes must be a positive integer, got 0"):
+        curve_points(0)
+
+
+def _final(tuned, zero, ft, err=0.08):
+    def m(s, e):
+        return {"success_rate": s, "mean_error_nm": e, "nearest_site_rate": 0.7}
+    return {"tuned": m(tuned, 0.08), "zero_shot": m(zero, err + 0.01), "finetuned": m(ft, err),
+            "scratch": m(0.5, 0.2), "sb3": m(0.0, None)}
+
+
+def _row(tip, *args):
+    return {"tip": tip, "final": _final(*args), "curve": [{"method": "finetuned", "episodes": 50}]}
+
+
+def test_summarise_gaps_worst_tip_and_bars():
+    rows = [_row("prior:1000", 1.0, 0.99, 1.0), _row("prior:1001", 0.95, 0.80, 0.95, 0.081), _row("tip1", 1.0, 0.98, 0.97)]
+    out = summarise(rows)
+    s = out["summary"]
+    assert s["unseen"]["tips"] == 2 and s["presets"]["tips"] == 1
+    assert s["unseen"]["zero_shot_gap"]["success"] == pytest.approx((-0.01 - 0.15) / 2)
+    assert s["unseen"]["finetuned_gap"]["error_nm"] == pytest.approx(0.0005)
+    assert s["unseen"]["sb3"]["error_nm"] is None  # SB3 never succeeded: no error to average
+    assert s["worst_zero_shot"]["tip"] == "prior:1001" and s["worst_finetuned"]["tip"] == "tip1"
+    assert s["worst_zero_shot_text"].startswith("worst tip prior:1001: -15.0 pts")
+    assert s["worst_finetuned_text"].startswith("after 50 online episodes; worst tip tip1: -3.0 pts")
+    assert s["bars"]["zero_shot_success"] == {"limit": -0.03, "met": False, "missed_on": ["prior:1001"]}
+    assert s["bars"]["finetuned_success"]["missed_on"] == ["tip1"]
+    assert s["bars"]["finetuned_error_nm"]["met"]
+    assert out["per_tip"]["tip1"]["finetuned_gap"]["success"] == pytest.approx(-0.03)
+    with pytest.raises(ValueError, match="no tips"):
+        summarise([])
+
+
+def test_compare_on_tip_and_one_seed_at_a_tiny_budget(tmp_path):
+    """The whole stage's work for one seed, tiny: a pretrained agent in a run folder load_pretrained reads, every
+    method measured on each tip, the curves' points, the metrics and the timings apart."""
+    res = run_seed(tmp_path / "agent", seed=3, tips=["prior:1000"], episodes=6, tip_every=3, context=2,
+                   eval_episodes=3, tune_episodes=10, finetune_episodes=2, progress=False)
+    _, run = load_pretrained(tmp_path / "agent")
+    assert run["context_k"] == 2 and run["episodes_done"] == 6
+    assert res["pretrain"]["tips_seen"] == ["prior:0", "prior:1"]
+    assert [r["tip"] for r in res["rows"]] == ["prior:1000"]
+    row = res["rows"][0]
+    assert set(row["final"]) == set(METHODS)
+    assert all(0.0 <= row["final"][m]["success_rate"] <= 1.0 for m in METHODS)
+    curve, final = tables(res["rows"])
+    assert sorted(set(curve["method"])) == sorted(LEARNERS)
+    assert curve.groupby("method")["episodes"].apply(list).to_dict() == {
+        "finetuned": [0, 1, 2], "scratch": [0, 1, 2], "sb3": [0, 1, 2]}
+    # the fine-tuned curve starts at the zero-shot evaluation; the final evaluation is the curve's last point
+    first = curve[(curve["method"] == "finetuned") & (curve["episodes"] == 0) & (curve["tip"] == "prior:1000")]
+    assert first["success_rate"].item() == row["final"]["zero_shot"]["success_rate"]
+    assert len(final) == len(METHODS)
+    metrics = stage_metrics([res], {"budget": "ci"})
+    assert metrics["seeds"] == [3] and set(metrics["per_tip"]) == {"prior:1000"}
+    assert len(metrics["per_seed"]["zero_shot_gap"]) == 1
+    assert "wall_s" not in str(metrics)  # timings go to their own file
+    times = stage_timings([res])["3"]
+    assert set(times["tips"]) == set(METHODS) and times["pretrain"]["cpu_s"] > 0
+
+
+def test_compare_on_tip_refuses_a_per_tip_agent(tmp_path):
+    from atomlib.agent import Trainer
+    from atomlib.agent.checkpoint import CheckpointError
+    from atomlib.env import AtomManipulationEnv
+
+    Trainer(AtomManipulationEnv(tip="tip1", fast=True), seed=0, out_dir=tmp_path / "per_tip", durable=False).run(
+        1, progress=False)
+    with pytest.raises(CheckpointError, match="without a context"):
+        compare_on_tip(tmp_path / "per_tip", "tip1", seed=0, eval_episodes=2, tune_episodes=10, finetune_episodes=1)
