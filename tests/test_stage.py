@@ -115,3 +115,9 @@ def test_progress_bars_are_taken_out_of_a_report():
     kept = out["cells"][1]["outputs"]
     assert [o.get("text", o.get("data", {}).get("text/plain")) for o in kept] == ["budget=full: 2400 episodes\n",
                                                                                   "{'n': 100}"]
+
+
+def test_two_stages_may_share_a_number_when_their_names_differ():
+    """notebooks/03_train.ipynb and notebooks/03_pretrain.ipynb: each name finds its own notebook."""
+    assert stage.notebook_path("train", ROOT).name == "03_train.ipynb"
+    assert stage.notebook_path("pretrain", ROOT).name == "03_pretrain.ipynb"
