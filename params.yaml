@@ -32,11 +32,11 @@ train:
 pretrain:
   # One agent pretrained across the tip prior (prior:0, prior:1, ... a new one every tip_every episodes, hazards on,
   # a context of its last `context` manipulations), then met on tips it never saw.
-  # Budget (make repro stays under 45 min on 2 cores): measured as CPU seconds of one core (an idle core's wall
-  # time) on this machine, pretraining costs ~0.06 s per episode and each evaluation tip ~17 s (the tuned search,
-  # five policies x 4 evaluation points of 100 episodes, 3 x 50 online episodes, SB3 the largest part at ~9 s):
-  # 3000 episodes + 20 unseen tips + tip1-3 = ~180 s + ~390 s, ~10 min with the kernel. The issue's >= 20 unseen
-  # tips are kept; pretraining is shortened from the CLI's 6000 episodes to fit.
+  # Budget (make repro stays under 45 min on 2 cores; this stage <= ~12 min): measured on this (loaded) machine as
+  # CPU seconds, an idle core's wall time: pretraining 3000 episodes 133 s (0.044 s each), each evaluation tip 18 s
+  # (SB3 9.0, fine-tuning and from scratch 3.6 each, the tuned search 1.7, zero-shot 0.3), the whole stage 566 s
+  # (9.4 min, kernel included) with 20 unseen tips + tip1-3. The issue's >= 20 unseen tips are kept; pretraining is
+  # shortened from the CLI's 6000 episodes to fit (each 1000 more: ~45 s).
   episodes: 3000
   tip_every: 20
   context: 8

@@ -16,18 +16,19 @@ _COLOR = {"finetuned": style.OKABE_ITO["blue"], "scratch": style.OKABE_ITO["oran
           "sb3": style.OKABE_ITO["green"], "tuned": style.OKABE_ITO["black"], "zero_shot": style.OKABE_ITO["blue"]}
 
 
-def _over_tips(curve: pd.DataFrame, column: str, scale: float) -> pd.DataFrame:
-    """Per method and episode count: the mean over tips of ``column`` and its 16th/84th percentiles across tips
-    (a spread inside the data's range, as :func:`style.rolling_band`)."""
+def _over_tips(curve: pd.DataFrame, column: str, scale: float, top: float | None) -> pd.DataFrame:
+    """Per method and episode count: the mean over tips of ``column`` (× ``scale``) and the mean ± its standard
+    error across tips, kept within [0, ``top``] (a rate never below 0 or above 100 %, an error never below 0)."""
     g = curve.groupby(["method", "episodes"])[column]
-    return pd.DataFrame({"mean": g.mean() * scale, "lo": g.quantile(0.16) * scale,
-                         "hi": g.quantile(0.84) * scale}).reset_index()
+    mean, sem = g.mean() * scale, (g.std(ddof=1) / np.sqrt(g.count())).fillna(0.0) * scale
+    return pd.DataFrame({"mean": mean, "lo": (mean - sem).clip(lower=0.0),
+                         "hi": (mean + sem).clip(upper=top)}).reset_index()
 
 
 @style.paper_style
 def fig_pretrain_unseen_tips(curve: pd.DataFrame, final: pd.DataFrame) -> plt.Figure:
     """(a) success and (b) mean error of the learners' deterministic policies against the online episodes on the
-    unseen prior tips (mean over tips, band: 16th–84th percentile across tips), the pretrained agent starting
+    unseen prior tips (mean over tips, band: ± its standard error across tips), the pretrained agent starting
     from its zero-shot value, with the tuned policy's mean as a line; (c) per tip (unseen prior tips and
     presets) the zero-shot and fine-tuned success minus the tuned policy's, with the issue's bars (−3 and −1
     points) and the worst tip named.
@@ -46,15 +47,15 @@ def fig_pretrain_unseen_tips(curve: pd.DataFrame, final: pd.DataFrame) -> plt.Fi
     fig, (axa, axb, axc) = plt.subplots(1, 3, figsize=(style.PAPER_WIDTH_IN, 2.8), constrained_layout=True,
                                         gridspec_kw={"width_ratios": [1, 1, 1.3]})
     n_tips = unseen["tip"].nunique()
-    for ax, col, scale, ylabel in ((axa, "success_rate", 100.0, "success rate (%)"),
-                                   (axb, "mean_error_nm", 1.0, "mean error (nm)")):
-        agg = _over_tips(unseen.dropna(subset=[col]), col, scale)
+    for ax, col, scale, top, ylabel in ((axa, "success_rate", 100.0, 100.0, "success rate (%)"),
+                                        (axb, "mean_error_nm", 1.0, None, "mean error (nm)")):
+        agg = _over_tips(unseen.dropna(subset=[col]), col, scale, top)
         for m in ("finetuned", "scratch", "sb3"):
             sub = agg[agg["method"] == m].sort_values("episodes")
             if not len(sub):
                 continue
             ax.plot(sub["episodes"], sub["mean"], "o-", ms=3, color=_COLOR[m], label=LABELS[m])
-            ax.fill_between(sub["episodes"], sub["lo"], sub["hi"], color=_COLOR[m], alpha=0.15, lw=0)
+            ax.fill_between(sub["episodes"], sub["lo"], sub["hi"], color=_COLOR[m], alpha=0.2, lw=0)
         ref = tuned[col].dropna()
         if len(ref):
             ax.axhline(scale * float(ref.mean()), color=_COLOR["tuned"], ls="--", lw=1, label=LABELS["tuned"])
@@ -62,7 +63,7 @@ def fig_pretrain_unseen_tips(curve: pd.DataFrame, final: pd.DataFrame) -> plt.Fi
         ax.set_ylabel(ylabel)
     axa.set_ylim(0, 105)
     axb.set_ylim(bottom=0)
-    style.panel_label(axa, "a", f"{n_tips} unseen tip{'s' if n_tips != 1 else ''}")
+    style.panel_label(axa, "a", f"{n_tips} unseen tip{'s' if n_tips != 1 else ''} (mean ± s.e.)")
     style.panel_label(axb, "b")
     _gap_panel(axc, final)
     fig.legend(*axa.get_legend_handles_labels(), loc="outside upper center", ncol=2, frameon=False)
