@@ -29,6 +29,25 @@ train:
   random_scan_prob: 0.4
   seeds: 3                 # seed, seed + 1, …: the first draws the figures, all feed the report's spreads
 
+pretrain:
+  # One agent pretrained across the tip prior (prior:0, prior:1, ... a new one every tip_every episodes, hazards on,
+  # a context of its last `context` manipulations), then met on tips it never saw.
+  # Budget (make repro stays under 45 min on 2 cores; this stage <= ~12 min): measured on this (loaded) machine as
+  # CPU seconds, an idle core's wall time: pretraining 3000 episodes 133 s (0.044 s each), each evaluation tip 18 s
+  # (SB3 9.0, fine-tuning and from scratch 3.6 each, the tuned search 1.7, zero-shot 0.3), the whole stage 566 s
+  # (9.4 min, kernel included) with 20 unseen tips + tip1-3. The issue's >= 20 unseen tips are kept; pretraining is
+  # shortened from the CLI's 6000 episodes to fit (each 1000 more: ~45 s).
+  episodes: 3000
+  tip_every: 20
+  context: 8
+  unseen_from: 1000        # prior:1000, ... : pretraining meets prior:0 ... prior:(episodes / tip_every - 1) only
+  unseen_tips: 20
+  tips: tip1,tip2,tip3     # the presets, met as the unseen prior tips
+  finetune_episodes: 50    # online episodes of the fine-tuned, from-scratch and SB3 agents on each tip
+  eval_episodes: 100       # deterministic evaluation episodes per policy, tip and point of the curves
+  tune_episodes: 50        # episodes per candidate of the tuned policy's search
+  seeds: 1                 # pretraining seeds (seed, seed + 1, ...): each pretrains and meets every tip again
+
 baseline:
   tips: tip1,tip2,tip3
   episodes: 2000
