@@ -18,7 +18,10 @@ commanded, the adatom's position is the last scan's), so the trace can be read a
   still one is left behind — and where the bump near the crossing peaks, its centroid and width relative to
   the adatom's position: a single hop cuts the bump and shifts it by one site; the sawtooth's teeth — how far
   before the end the last one is, how many in the last 0.35 nm, their number against the hops the path
-  allows: an adatom pulled to the end hops until about one hop before it, a chain that broke stops early).
+  allows: an adatom pulled to the end hops until about one hop before it, a chain that broke stops early; the
+  step score where the first hop must sit, one hop length plus the lag past the adatom, where a passed adatom's
+  hop-and-back would (just past it) and its way back, and the largest elsewhere — a one-hop move jumps at one
+  place, a hop and back at another, a tip instability anywhere).
 * :class:`ContextNet` — a small 1-D CNN over the channels (global max and mean pooling), an MLP over the
   numbers, a joint head; one logit.
 * :class:`ContextClassifier` — an ensemble of ``members`` such nets (different seeds): P(moved) is their mean,
@@ -53,13 +56,23 @@ from atomlib.data.store import atomic_write
 from atomlib.landing import detect_hops
 from atomlib.traces import EmpiricalFormula, TraceError, validate_trace
 
-__all__ = ["CONTEXT_CHANNELS", "N_GLOBALS", "ContextClassifier", "ContextConfig", "ContextNet",
-           "balanced_metrics", "context_inputs"]
+__all__ = ["CONTEXT_CHANNELS", "HISTORY_LENGTH", "N_ACTION_GLOBALS", "N_GLOBALS", "N_HISTORY_GLOBALS",
+           "N_TRACE_GLOBALS", "ContextClassifier", "ContextConfig", "ContextNet", "action_inputs", "balanced_metrics",
+           "context_inputs", "history_inputs", "tip_history"]
 
 CONTEXT_CHANNELS = 9
-N_GLOBALS = 27
+N_TRACE_GLOBALS = 32
+"""Numbers read from the trace against the tip path (see :func:`context_inputs`)."""
+N_ACTION_GLOBALS = 3
+"""The action's bias and conductance (log10 |V|/mV, log10 G/(µA/V)) and whether they are known (1/0)."""
+N_HISTORY_GLOBALS = 2
+"""The tip's recent history: the share of its last labelled manipulations that moved the adatom, and how many
+there were (log1p(n) / log1p(HISTORY_LENGTH)); zeros without history."""
+HISTORY_LENGTH = 50
+"""Labelled manipulations of the same tip the history looks back over."""
+N_GLOBALS = N_TRACE_GLOBALS + N_ACTION_GLOBALS + N_HISTORY_GLOBALS
 _FORMAT = "atomlib.classifier_context"
-_FORMAT_VERSION = 2
+_FORMAT_VERSION = 3
 _MAX_BYTES = 2**28
 _FORMULA = EmpiricalFormula()
 _PROXIMITY_NM = 0.2
@@ -80,7 +93,50 @@ def balanced_metrics(predicted: Any, labels: Any) -> dict[str, Any]:
     return m
 
 
-def context_inputs(current_A: Any, start_nm: Any, end_nm: Any, adatom_nm: Any, *, bins: int = 128
+def action_inputs(bias_mV: Any = None, conductance_uA_per_V: Any = None) -> np.ndarray:
+    """The action's part of the numbers, (N_ACTION_GLOBALS,): log10 |V| (mV), log10 G (µA/V), 1; zeros when
+    either is unknown (None or not a finite positive number)."""
+    try:
+        v, g = abs(float(bias_mV)), float(conductance_uA_per_V)
+    except (TypeError, ValueError):
+        return np.zeros(N_ACTION_GLOBALS, np.float32)
+    if not (math.isfinite(v) and math.isfinite(g) and v > 0 and g > 0):
+        return np.zeros(N_ACTION_GLOBALS, np.float32)
+    return np.array([math.log10(v), math.log10(g), 1.0], np.float32)
+
+
+def history_inputs(moved_share: Any = None, n_labelled: Any = 0) -> np.ndarray:
+    """The history's part of the numbers, (N_HISTORY_GLOBALS,): the moved share of the tip's last ``n_labelled``
+    labelled manipulations and log1p(n)/log1p(HISTORY_LENGTH); zeros without any."""
+    try:
+        n = min(int(n_labelled), HISTORY_LENGTH)
+        share = float(moved_share) if n > 0 else 0.0
+    except (TypeError, ValueError):
+        return np.zeros(N_HISTORY_GLOBALS, np.float32)
+    if n <= 0 or not 0.0 <= share <= 1.0:
+        return np.zeros(N_HISTORY_GLOBALS, np.float32)
+    return np.array([share, math.log1p(n) / math.log1p(HISTORY_LENGTH)], np.float32)
+
+
+def tip_history(labels: Any, tips: Any, length: int = HISTORY_LENGTH) -> np.ndarray:
+    """Per manipulation, (moved share, count) of the ``length`` manipulations of the same tip before it, in the
+    order given (a dataset's order is its manipulations' order per tip), (n, 2)."""
+    y = np.asarray(labels, dtype=float)
+    t = np.asarray(tips)
+    out = np.zeros((len(y), 2))
+    for name in np.unique(t):
+        idx = np.flatnonzero(t == name)
+        c = np.concatenate(([0.0], np.cumsum(y[idx])))
+        k = np.arange(len(idx))
+        lo = np.maximum(k - length, 0)
+        cnt = k - lo
+        out[idx, 0] = np.where(cnt > 0, (c[k] - c[lo]) / np.maximum(cnt, 1), 0.0)
+        out[idx, 1] = cnt
+    return out
+
+
+def context_inputs(current_A: Any, start_nm: Any, end_nm: Any, adatom_nm: Any, *, bins: int = 128,
+                   bias_mV: Any = None, conductance_uA_per_V: Any = None, history: Any = None
                    ) -> tuple[np.ndarray, np.ndarray]:
     """The classifier's input for one manipulation: ((CONTEXT_CHANNELS, bins), (N_GLOBALS,)) float32.
 
@@ -90,6 +146,13 @@ def context_inputs(current_A: Any, start_nm: Any, end_nm: Any, adatom_nm: Any, *
     start_nm, end_nm : the commanded tip path, nm.
     adatom_nm : where the adatom was believed to be before the manipulation (the last scan), nm.
     bins : stretches of the path the trace is pooled over.
+    bias_mV, conductance_uA_per_V : the action's bias and conductance (:func:`action_inputs`; None: unknown).
+        They set the chance of each hop (the drive of the hop model grows with log G and log |V|), so the
+        prior of a move: at low conductance the captured adatom mostly stays, and a lone spike is more
+        likely an instability.
+    history : (moved share, count) of the tip's last labelled manipulations (:func:`history_inputs`; None:
+        none). The hops' chance at a given action differs between tips (their G₅₀ spans 0.7–7.5 µA/V over the
+        prior); how often the tip's recent manipulations moved the adatom tells it.
 
     Raises
     ------
@@ -155,8 +218,10 @@ def context_inputs(current_A: Any, start_nm: Any, end_nm: Any, adatom_nm: Any, *
         math.log1p(hops.indices.size), math.log1p(after), float(hops.last_fraction or 0.0),
         float(hops.indices.size > 0), float(mx.max()), float(mx[far].max()) if far.any() else 0.0,
         hops.step_rel, math.log10(max(hops.noise_rel, 1e-6)), _FORMULA.score(x), lift, rough, jumps,
-        peak, centroid, width, *_teeth(step, along_s, length),
+        peak, centroid, width, *_teeth(step, along_s, length), *_first_hop(step, along_s),
     ])
+    hist = history_inputs(*history) if history is not None else np.zeros(N_HISTORY_GLOBALS, np.float32)
+    g = np.concatenate([g, action_inputs(bias_mV, conductance_uA_per_V), hist])
     return channels.astype(np.float32), g.astype(np.float32)
 
 
@@ -195,6 +260,30 @@ def _teeth(step: np.ndarray, along_nm: np.ndarray, length_nm: float) -> tuple[fl
     past = max(float(along_nm[-1]) - max(float(along_nm[0]), 0.0), 0.1)  # path beyond the adatom, nm
     return (min(last, 2.0), float(in_tail), float(np.clip(step[tail].max(), -20, 20)) if tail.any() else 0.0,
             math.log1p(len(peaks)), len(peaks) * _HOP_NM / past)
+
+
+_FIRST_HOP_NM = (0.16, 0.32)
+"""Where past the adatom's start the tip is when a pulled adatom makes its first hop: one hop length (0.14–0.17 nm
+along the path, by the direction's zig-zag) plus the tip's lag (0.05–0.11 nm over the prior), nm."""
+_HOP_BACK_NM = (0.03, 0.13)
+"""Where the tip is when an adatom it passes without taking hops ahead to the next site (and back soon after):
+just past it, about 0.08 nm (docs/TRACES.md, hop and back), nm."""
+
+
+def _first_hop(step: np.ndarray, along_nm: np.ndarray) -> tuple[float, float, float, float, float]:
+    """The step score where a pulled adatom's first hop must sit (``_FIRST_HOP_NM`` past its start), where a
+    passed adatom's hop-and-back would (``_HOP_BACK_NM``), the largest elsewhere, the lowest just after the
+    hop-and-back's window (its way back), and whether the first is the largest: a one-hop move — the move that
+    barely shows — makes its one jump at one place, a hop and back at another, a tip instability anywhere."""
+    def top(m: np.ndarray, sign: float = 1.0) -> float:
+        return float(np.clip(sign * (sign * step[m]).max(), -20, 20)) if m.any() else 0.0
+
+    first = (along_nm >= _FIRST_HOP_NM[0]) & (along_nm <= _FIRST_HOP_NM[1])
+    back = (along_nm >= _HOP_BACK_NM[0]) & (along_nm <= _HOP_BACK_NM[1])
+    other = (along_nm > _FIRST_HOP_NM[1] + 0.05) | ((along_nm > -0.3) & (along_nm < _HOP_BACK_NM[0] - 0.03))
+    a, b, c = top(first), top(back), top(other)
+    d = top((along_nm > 0.1) & (along_nm < 0.25), -1.0)
+    return a, b, c, d, float(a > max(b, c))
 
 
 def _bump_shape(r: np.ndarray, along_nm: np.ndarray, half_nm: float = 0.6) -> tuple[float, float, float]:
@@ -236,6 +325,13 @@ class ContextConfig:
     batch_size: int = 128
     threshold: float = 0.5
     """P(moved) at or above which :meth:`ContextClassifier.predict` says moved."""
+    use_action: bool = True
+    """Read the action's bias and conductance (:func:`action_inputs`) where they are given."""
+    use_history: bool = True
+    """Read the tip's recent history (:func:`history_inputs`) where it is given."""
+    action_dropout: float = 0.1
+    """Share of the training manipulations shown without their action, and (drawn apart) without their history
+    (the net learns to do without)."""
 
     def __post_init__(self) -> None:
         for name in ("bins", "channels", "hidden", "members", "epochs", "batch_size"):
@@ -248,6 +344,8 @@ class ContextConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"ContextConfig.{name} must be >= 0, got {v!r}")
+        if not 0.0 <= self.action_dropout < 1.0:
+            raise ValueError(f"ContextConfig.action_dropout must be in [0, 1), got {self.action_dropout!r}")
         if not 0.0 < self.threshold < 1.0:
             raise ValueError(f"ContextConfig.threshold must be in (0, 1), got {self.threshold!r}")
 
@@ -286,6 +384,9 @@ class ContextClassifier:
     >>> p, spread = clf.predict_uncertainty(trace, start_nm, end_nm, adatom_nm)          # doctest: +SKIP
     """
 
+    history_length = HISTORY_LENGTH
+    """Labelled manipulations of the tip the history input looks back over (a scan policy keeps as many)."""
+
     def __init__(self, config: ContextConfig | None = None, *, seed: int = 0) -> None:
         self.config = config if config is not None else ContextConfig()
         self.seed = int(seed)
@@ -300,8 +401,11 @@ class ContextClassifier:
         self.n_trained = 0
 
     # -- inputs -------------------------------------------------------------------------------------------
-    def prepare(self, traces: Any, start_nm: Any, end_nm: Any, adatom_nm: Any) -> tuple[np.ndarray, np.ndarray]:
-        """:func:`context_inputs` of a batch (lists/arrays of equal length), stacked; errors name the entry."""
+    def prepare(self, traces: Any, start_nm: Any, end_nm: Any, adatom_nm: Any, bias_mV: Any = None,
+                conductance_uA_per_V: Any = None, history: Any = None) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`context_inputs` of a batch (lists/arrays of equal length; bias and conductance arrays or None),
+        stacked; errors name the entry. ``history``: (n, 2) (moved share, count) or None. With ``use_action`` /
+        ``use_history`` off those numbers are left unknown."""
         if isinstance(traces, np.ndarray) and traces.ndim == 1:
             raise TraceError("prepare takes a batch of traces; use predict_proba for one manipulation")
         s, e, a = (np.asarray(v, dtype=float).reshape(-1, 2) for v in (start_nm, end_nm, adatom_nm))
@@ -309,10 +413,23 @@ class ContextClassifier:
         if not (len(s) == len(e) == len(a) == n):
             raise ValueError(f"{n} traces need as many tip starts, ends and adatom positions, got {len(s)}, "
                              f"{len(e)}, {len(a)}")
+        known = self.config.use_action and bias_mV is not None and conductance_uA_per_V is not None
+        if known:
+            v, g_ = (np.asarray(z, dtype=float).reshape(-1) for z in (bias_mV, conductance_uA_per_V))
+            if not len(v) == len(g_) == n:
+                raise ValueError(f"{n} traces need as many biases and conductances, got {len(v)}, {len(g_)}")
+        hist = None
+        if self.config.use_history and history is not None:
+            hist = np.asarray(history, dtype=float).reshape(-1, 2)
+            if len(hist) != n:
+                raise ValueError(f"{n} traces need as many history entries, got {len(hist)}")
         xs, gs = [], []
         for i in range(n):
             try:
-                x, g = context_inputs(traces[i], s[i], e[i], a[i], bins=self.config.bins)
+                x, g = context_inputs(traces[i], s[i], e[i], a[i], bins=self.config.bins,
+                                      bias_mV=v[i] if known else None,
+                                      conductance_uA_per_V=g_[i] if known else None,
+                                      history=None if hist is None else hist[i])
             except (TraceError, ValueError) as exc:
                 raise type(exc)(f"manipulation {i}: {exc}") from None
             xs.append(x)
@@ -331,26 +448,47 @@ class ContextClassifier:
             logits = np.stack([m(xt, gt).numpy() for m in self.members])
         return expit(logits.astype(np.float64))  # (members, n)
 
-    def predict_uncertainty(self, traces: Any, start_nm: Any, end_nm: Any, adatom_nm: Any
-                            ) -> tuple[Any, Any]:
+    def predict_uncertainty(self, traces: Any, start_nm: Any, end_nm: Any, adatom_nm: Any, *, bias_mV: Any = None,
+                            conductance_uA_per_V: Any = None, history: Any = None) -> tuple[Any, Any]:
         """(P(moved), spread): the ensemble's mean probability and the standard deviation of its members'.
 
-        One manipulation (a 1-D trace and three points) gives two floats; a batch gives two arrays.
+        One manipulation (a 1-D trace and three points; bias and conductance numbers) gives two floats; a batch
+        gives two arrays. Without bias and conductance the action is read as unknown; ``history``: (moved share,
+        count) of the tip's last labelled manipulations (one pair, or (n, 2)), or None.
         """
         single = isinstance(traces, np.ndarray) and traces.ndim == 1
         if single:
             traces, start_nm, end_nm, adatom_nm = [traces], [start_nm], [end_nm], [adatom_nm]
-        p = self._member_probs(*self.prepare(traces, start_nm, end_nm, adatom_nm))
+            if bias_mV is not None and conductance_uA_per_V is not None:
+                bias_mV, conductance_uA_per_V = [bias_mV], [conductance_uA_per_V]
+            if history is not None:
+                history = [history]
+        p = self._member_probs(*self.prepare(traces, start_nm, end_nm, adatom_nm, bias_mV, conductance_uA_per_V,
+                                             history))
         mean, spread = p.mean(axis=0), p.std(axis=0)
         return (float(mean[0]), float(spread[0])) if single else (mean, spread)
 
-    def predict_proba(self, traces: Any, start_nm: Any, end_nm: Any, adatom_nm: Any) -> Any:
+    def predict_proba(self, traces: Any, start_nm: Any, end_nm: Any, adatom_nm: Any, *, bias_mV: Any = None,
+                      conductance_uA_per_V: Any = None, history: Any = None) -> Any:
         """P(the adatom moved), one float or an array (see :meth:`predict_uncertainty`)."""
-        return self.predict_uncertainty(traces, start_nm, end_nm, adatom_nm)[0]
+        return self.predict_uncertainty(traces, start_nm, end_nm, adatom_nm, bias_mV=bias_mV,
+                                        conductance_uA_per_V=conductance_uA_per_V, history=history)[0]
 
-    def predict_dataset(self, data: ContextDataset) -> np.ndarray:
-        """P(moved) of every manipulation of ``data``."""
-        return np.asarray(self.predict_proba(data.traces, data.start_nm, data.end_nm, data.adatom_nm))
+    @staticmethod
+    def dataset_history(data: ContextDataset) -> np.ndarray | None:
+        """The tip history of each manipulation of ``data`` (:func:`tip_history`: its labels in order per tip);
+        None without tip names."""
+        return None if data.tips is None else tip_history(data.labels, data.tips)
+
+    def predict_dataset(self, data: ContextDataset, *, history: Any = "labels") -> np.ndarray:
+        """P(moved) of every manipulation of ``data`` (with its bias and conductance where it has them).
+
+        ``history``: ``"labels"`` (each manipulation's tip history from the labels of the same tip's earlier
+        ones, as an agent that scanned them knows it), None (no history) or an (n, 2) array."""
+        h = self.dataset_history(data) if isinstance(history, str) and history == "labels" else history
+        return np.asarray(self.predict_proba(data.traces, data.start_nm, data.end_nm, data.adatom_nm,
+                                             bias_mV=data.bias_mV, conductance_uA_per_V=data.conductance_uA_per_V,
+                                             history=h))
 
     def evaluate(self, data: ContextDataset) -> dict[str, Any]:
         """:func:`balanced_metrics` of P ≥ threshold against the labels of ``data``."""
@@ -364,7 +502,14 @@ class ContextClassifier:
         if len(data) < 2:
             raise ValueError(f"need at least 2 labelled manipulations to train on, got {len(data)}")
         c = self.config
-        x, g = self.prepare(data.traces, data.start_nm, data.end_nm, data.adatom_nm)
+        x, g = self.prepare(data.traces, data.start_nm, data.end_nm, data.adatom_nm, data.bias_mV,
+                            data.conductance_uA_per_V, self.dataset_history(data))
+        a0, h0 = N_TRACE_GLOBALS, N_TRACE_GLOBALS + N_ACTION_GLOBALS
+        if c.use_action and c.action_dropout > 0:
+            # some manipulations seen without their action, so that a caller who cannot tell it is still served
+            g[self._rng.random(len(g)) < c.action_dropout, a0:h0] = 0.0
+        if c.use_history and c.action_dropout > 0:
+            g[self._rng.random(len(g)) < c.action_dropout, h0:] = 0.0
         self._norm = {"x_mean": x.mean(axis=(0, 2))[:, None], "x_std": x.std(axis=(0, 2))[:, None] + 1e-6,
                       "g_mean": g.mean(axis=0), "g_std": g.std(axis=0) + 1e-6}
         xt, gt = self._normalise(x, g)

@@ -29,7 +29,7 @@ from atomlib.cli_args import (
     seed_int,
     tip_name,
 )
-from atomlib.cli_classifier import cmd_classifier_train
+from atomlib.cli_classifier import add_scan_policy_arguments, cmd_classifier_train, scan_policy_from_args
 from atomlib.cli_runs import (
     add_build_parser,
     add_pretrain_parser,
@@ -98,7 +98,7 @@ def cmd_evaluate(args: argparse.Namespace) -> dict[str, Any]:
 
     t0 = time.perf_counter()
     # first: a usage error or a bad classifier file answers before a tuned search or a checkpoint load runs
-    scan_policy, classifier_note = _scan_policy(args)
+    scan_policy, classifier_note = scan_policy_from_args(args)
     extra: dict[str, Any] = {} if classifier_note is None else {"classifier": classifier_note}
     if args.policy == "baseline":
         policy = baseline_policy()
@@ -140,65 +140,6 @@ def cmd_evaluate(args: argparse.Namespace) -> dict[str, Any]:
         res["tip_drawn"] = dataclasses.asdict(backend.tip)  # random or prior:K: the condition it stands for
     env.close()
     return res
-
-
-SCAN_POLICIES = ("always", "paper", "classifier", "context")
-"""``evaluate --scan-policy``: scan after every manipulation; the paper's rule (CNN, empirical formula, random
-scans, episode end); the CNN alone (no formula, no random scans; the episode end is still scanned); the context
-classifier with the landing predictor (:class:`~atomlib.scan_policy.ContextScanPolicy`: scans when unsure or
-when a detected move's landing is uncertain)."""
-
-
-def _check_scan_policy_args(args: argparse.Namespace) -> None:
-    """Usage errors of ``--scan-policy`` / ``--classifier``, before anything runs."""
-    if args.classifier is not None:
-        if args.scan_policy == "always":
-            raise ValueError(f"--classifier {args.classifier!r} is only used with --scan-policy paper, classifier or context "
-                             "(--scan-policy always scans after every manipulation)")
-        from pathlib import Path
-
-        if not Path(args.classifier).is_file():
-            raise ValueError(f"--classifier {args.classifier!r}: no such file (a classifier saved by "
-                             "`python -m atomlib classifier-train`)")
-    elif args.scan_policy == "context":
-        raise ValueError("--scan-policy context needs --classifier FILE (a context classifier saved by "
-                         "`python -m atomlib classifier-train --model context`)")
-    elif args.scan_policy == "classifier":
-        raise ValueError("--scan-policy classifier needs --classifier FILE (a classifier saved by "
-                         "`python -m atomlib classifier-train`); --scan-policy paper pretrains one when none is given")
-
-
-def _scan_policy(args: argparse.Namespace) -> tuple[Any, dict[str, Any] | None]:
-    """The env's scan policy for ``--scan-policy`` (None: scan always) and a note of where its CNN came from."""
-    _check_scan_policy_args(args)
-    if args.scan_policy == "always":
-        return None, None
-    if args.scan_policy == "context":
-        from atomlib.classifier_context import ContextClassifier
-        from atomlib.landing import LandingPredictor
-        from atomlib.scan_policy import ContextScanPolicy
-
-        try:
-            ctx = ContextClassifier.load(args.classifier)
-        except (ValueError, OSError) as exc:
-            raise ValueError(f"--classifier {args.classifier!r}: {exc}") from None
-        return ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed), {"loaded": args.classifier}
-    from atomlib.classifier import MovementClassifier, load_or_pretrain
-    from atomlib.scan_policy import ScanPolicy
-
-    if args.classifier is not None:
-        try:
-            clf, note = MovementClassifier.load(args.classifier), {"loaded": args.classifier}
-        except (ValueError, OSError) as exc:
-            raise ValueError(f"--classifier {args.classifier!r}: {exc}") from None
-    else:
-        if not args.quiet:
-            print(f"pretraining the movement classifier on {args.classifier_traces} simulated traces ...",
-                  file=sys.stderr)
-        clf, note = load_or_pretrain(None, n_traces=args.classifier_traces, seed=args.seed)
-    if args.scan_policy == "paper":
-        return ScanPolicy(clf, seed=args.seed), note
-    return ScanPolicy(clf, formula=None, random_scan_prob=0.0, seed=args.seed), note
 
 
 def cmd_train(args: argparse.Namespace) -> dict[str, Any]:
@@ -274,16 +215,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--record", default=None, metavar="PATH",
                     help="hardware backends: the commissioning record that arms the instrument (written by "
                          "notebooks/commissioning.ipynb; verified against the instrument before anything moves)")
-    ev.add_argument("--scan-policy", default="always", choices=SCAN_POLICIES,
-                    help="when to scan after a manipulation: always (default); paper (the paper's rule: CNN, "
-                         "empirical formula, 20%% random scans); classifier (the CNN alone); context (the context "
-                         "classifier and the landing predictor; needs --classifier)")
-    ev.add_argument("--classifier", default=None, metavar="FILE",
-                    help="the CNN of --scan-policy paper/classifier (from classifier-train); paper without it "
-                         "pretrains one on --classifier-traces simulated traces; the context classifier of "
-                         "--scan-policy context (from classifier-train --model context)")
-    ev.add_argument("--classifier-traces", type=positive_int, default=10_000,
-                    help="simulated traces the CNN is pretrained on when --classifier is not given")
+    add_scan_policy_arguments(ev)
     ev.set_defaults(func=cmd_evaluate)
 
     tr = sub.add_parser("train", help="train the SAC + HER + ERE agent on the simulated microscope; prints JSON")
@@ -329,9 +261,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     ct = sub.add_parser("classifier-train", help="train the paper's current-trace CNN on labelled traces (a traces.npz "
                         "as ingest writes it); prints held-out accuracy, TPR and TNR as JSON")
-    ct.add_argument("--model", default="paper", choices=("paper", "context"),
+    ct.add_argument("--model", default="paper", choices=("paper", "context", "follow"),
                     help="paper: the paper's CNN on --traces; context: the context classifier (trace read against "
-                         "the tip path and the adatom position) on --n-traces simulated manipulations")
+                         "the tip path and the adatom position) on --n-traces simulated manipulations; follow: the "
+                         "same, labelled by whether the tip took the adatom along to the end of its path (the "
+                         "--follow-classifier of evaluate --landing follow)")
     ct.add_argument("--traces", default=None, metavar="NPZ", help="labelled traces, e.g. data/ingest/traces.npz "
                     "(--model paper)")
     ct.add_argument("--n-traces", type=positive_int, default=6000,

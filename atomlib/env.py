@@ -438,10 +438,11 @@ class AtomManipulationEnv(gym.Env):
             do_scan = self._steps >= self.max_steps
         else:
             # The N-th step ends the episode whatever the trace says: scan, so the outcome is measured.
-            # The tip path and the target are for a landing predictor.
+            # The tip path and the target are for a landing predictor, the action for a context classifier.
             decision = self.scan_policy.decide(manip.current_A, episode_end=self._steps >= self.max_steps,
                                                start_nm=start, end_nm=end, target_nm=self._target,
-                                               threshold_nm=self.threshold_nm)
+                                               threshold_nm=self.threshold_nm, bias_mV=phys["bias_mV"],
+                                               conductance_uA_per_V=phys["conductance_uA_per_V"])
             do_scan = bool(decision.scan)
         before = self._atom.copy()
         predicted = False

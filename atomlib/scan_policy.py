@@ -24,6 +24,7 @@ and no capability checks.)
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, replace
 from typing import Any, Protocol, runtime_checkable
 
@@ -75,10 +76,11 @@ class ScanPolicyProtocol(Protocol):
     """An unseeded reset right after an episode that ended with a scan takes the adatom from that scan."""
 
     def decide(self, current_A: Any, *, episode_end: bool = False, start_nm: Any = None, end_nm: Any = None,
-               target_nm: Any = None, threshold_nm: float | None = None) -> ScanDecision:
+               target_nm: Any = None, threshold_nm: float | None = None, bias_mV: float | None = None,
+               conductance_uA_per_V: float | None = None) -> ScanDecision:
         """After every manipulation: scan or not. ``current_A``: its current trace, A; ``episode_end``: the
         episode's last step; the commanded tip path ``start_nm``/``end_nm``, the target and the success radius
-        ``threshold_nm``, nm."""
+        ``threshold_nm``, nm; the action's ``bias_mV`` and ``conductance_uA_per_V`` (None where unknown)."""
         ...
 
     def reseed(self, seed: np.random.SeedSequence) -> None:
@@ -102,7 +104,8 @@ class ScanPolicyBase:
     reuse_end_scan: bool = False
 
     def decide(self, current_A: Any, *, episode_end: bool = False, start_nm: Any = None, end_nm: Any = None,
-               target_nm: Any = None, threshold_nm: float | None = None) -> ScanDecision:
+               target_nm: Any = None, threshold_nm: float | None = None, bias_mV: float | None = None,
+               conductance_uA_per_V: float | None = None) -> ScanDecision:
         raise NotImplementedError(f"{type(self).__name__} must implement decide()")
 
     def reseed(self, seed: np.random.SeedSequence) -> None:
@@ -220,7 +223,8 @@ class ScanPolicy(ScanPolicyBase):
         self.rng = np.random.default_rng(seed)
 
     def decide(self, current_A: Any, *, episode_end: bool = False, start_nm: Any = None, end_nm: Any = None,
-               target_nm: Any = None, threshold_nm: float | None = None) -> ScanDecision:
+               target_nm: Any = None, threshold_nm: float | None = None, bias_mV: float | None = None,
+               conductance_uA_per_V: float | None = None) -> ScanDecision:
         """Decide whether to scan after a manipulation that recorded ``current_A`` (A).
 
         ``start_nm``/``end_nm`` (the commanded tip path), ``target_nm`` and ``threshold_nm`` (the success radius)
@@ -355,7 +359,8 @@ class ContextScanPolicy(ScanPolicy):
     """Scan when the context classifier says moved and the landing is uncertain, or when it is unsure.
 
     The classifier (:class:`~atomlib.classifier_context.ContextClassifier`, or anything with
-    ``predict_uncertainty(trace, start_nm, end_nm, adatom_nm) -> (P(moved), spread)``) reads the trace against
+    ``predict_uncertainty(trace, start_nm, end_nm, adatom_nm, *, bias_mV, conductance_uA_per_V) -> (P(moved),
+    spread)``) reads the trace, with the action's bias and conductance, against
     the commanded tip path and the adatom position the env works from, which this policy tracks: the last
     scanned position (:meth:`observe_position`) or the site it predicted itself. After each manipulation:
 
@@ -422,14 +427,24 @@ class ContextScanPolicy(ScanPolicy):
         self.follow_threshold = float(follow_threshold)
         self.adatom_nm: np.ndarray | None = None
         """Where the env takes the adatom to be (last scan or this policy's prediction), nm; None before any."""
+        self.history: deque[bool] = deque(maxlen=int(getattr(classifier, "history_length", 50)))
+        """Whether each of the tip's last scanned outcomes moved the adatom (the classifiers' tip history)."""
 
     def observe_position(self, position_nm: Any) -> None:
         """A scanned adatom position: the next manipulation's reference (and the predictor's registry)."""
         super().observe_position(position_nm)
         self.adatom_nm = np.asarray(position_nm, dtype=float).reshape(2).copy()
 
+    def record_outcome(self, decision: ScanDecision, current_A: Any, start_nm: Any, end_nm: Any,
+                       before_nm: Any, after_nm: Any) -> None:
+        """A scanned outcome: teaches the predictor (as :class:`ScanPolicy`) and joins the tip history."""
+        super().record_outcome(decision, current_A, start_nm, end_nm, before_nm, after_nm)
+        moved = np.linalg.norm(np.asarray(after_nm, dtype=float) - np.asarray(before_nm, dtype=float))
+        self.history.append(bool(moved > self.moved_threshold_nm))
+
     def decide(self, current_A: Any, *, episode_end: bool = False, start_nm: Any = None, end_nm: Any = None,
-               target_nm: Any = None, threshold_nm: float | None = None) -> ScanDecision:
+               target_nm: Any = None, threshold_nm: float | None = None, bias_mV: float | None = None,
+               conductance_uA_per_V: float | None = None) -> ScanDecision:
         """Scan or not after a manipulation that recorded ``current_A`` along ``start_nm`` → ``end_nm``."""
         random_scan = bool(self.rng.random() < self.random_scan_prob)
         prob = spread = hops = p_follow = None
@@ -438,9 +453,12 @@ class ContextScanPolicy(ScanPolicy):
         try:
             if known:
                 trace = np.asarray(current_A)
-                prob, spread = self.context.predict_uncertainty(trace, start_nm, end_nm, self.adatom_nm)
+                act = {"bias_mV": bias_mV, "conductance_uA_per_V": conductance_uA_per_V,
+                       "history": (float(np.mean(self.history)), len(self.history)) if self.history else None}
+                prob, spread = self.context.predict_uncertainty(trace, start_nm, end_nm, self.adatom_nm, **act)
                 if self.follow is not None:
-                    p_follow, f_spread = self.follow.predict_uncertainty(trace, start_nm, end_nm, self.adatom_nm)
+                    p_follow, f_spread = self.follow.predict_uncertainty(trace, start_nm, end_nm, self.adatom_nm,
+                                                                         **act)
                     if f_spread > self.max_spread:
                         p_follow = 0.0  # the members disagree: not sure it followed
             if self.predictor is not None:

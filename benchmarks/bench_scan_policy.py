@@ -2,11 +2,14 @@
 
 Part 1, ``classifiers``: the paper's CNN (:class:`~atomlib.classifier.MovementClassifier`, the Methods'
 architecture), ours (:class:`~atomlib.classifier_context.ContextClassifier`: the trace read against the tip path
-and the adatom position, an ensemble) and the empirical formula alone (c = 4). The CNN and ours train on the same
+and the adatom position, with the action's bias and conductance and the tip's recent history, an ensemble) and
+the empirical formula alone (its default c = 2). The CNN and ours train on the same
 simulated manipulations (:func:`~atomlib.context_data.simulate_context_traces`) of tip1–3 and ``--train-prior``
 tips drawn from the simulator's prior; all three are tested on manipulations of ``--test-prior`` other prior
 tips (never trained on), and on fresh tip1–3 manipulations. Reported: balanced accuracy (TPR + TNR)/2, TPR,
-TNR, overall and per tip, and ours − paper in points (the goal: ≥ 8).
+TNR, overall and per tip, and ours − paper in points (the goal: ≥ 8). ``ours`` reads each manipulation with
+the tip's history (the moved share of the same tip's 50 manipulations before it, from their labels, as an agent
+that scanned them knows it); ``ours_no_history`` is the same classifier without it.
 
 Part 2, ``scan_policies``: per tip (tip1–3 and ``--policy-prior`` of the held-out prior tips) and reference
 policy (the tuned fixed policy of that tip; an agent trained here on that tip for ``--agent-episodes``), the arms on the same per-episode
@@ -94,10 +97,15 @@ def compare_classifiers(cnn, ctx, formula, test_sets: dict) -> dict:
     for name, data in test_sets.items():
         blocks = {"paper_cnn": _metrics_block(cnn.predict(data.traces), data),
                   "ours": _metrics_block(ctx.predict_dataset(data) >= ctx.config.threshold, data),
+                  "ours_no_history": _metrics_block(ctx.predict_dataset(data, history=None) >= ctx.config.threshold,
+                                                    data),
                   "formula": _metrics_block([formula.predict(x) for x in data.traces], data)}
         ba = {k: v["balanced_accuracy"] for k, v in blocks.items()}
         gain = None if None in (ba["ours"], ba["paper_cnn"]) else _r(100 * (ba["ours"] - ba["paper_cnn"]), 2)
+        nh = ba["ours_no_history"]
         out[name] = {**blocks, "ours_minus_paper_points": gain,
+                     "ours_no_history_minus_paper_points": None if None in (nh, ba["paper_cnn"])
+                     else _r(100 * (nh - ba["paper_cnn"]), 2),
                      "goal_8_points_met": bool(gain is not None and gain >= 8.0)}
     return out
 
@@ -108,7 +116,8 @@ def follow_metrics(follow, threshold: float, test_sets: dict) -> dict:
     followed manipulations it catches and its precision (a miss there is a landing predicted wrongly)."""
     out = {}
     for name, data in test_sets.items():
-        p = np.asarray(follow.predict_proba(data.traces, data.start_nm, data.end_nm, data.adatom_nm))
+        p = np.asarray(follow.predict_proba(data.traces, data.start_nm, data.end_nm, data.adatom_nm,
+                                            bias_mV=data.bias_mV, conductance_uA_per_V=data.conductance_uA_per_V))
         y = np.asarray(data.followed, dtype=bool)
         block = _metrics_block(p >= 0.5, type(data)(data.traces, data.start_nm, data.end_nm, data.adatom_nm, y,
                                                       tips=data.tips))

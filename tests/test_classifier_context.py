@@ -10,11 +10,16 @@ import torch
 from atomlib.classifier import MovementClassifier
 from atomlib.classifier_context import (
     CONTEXT_CHANNELS,
+    N_ACTION_GLOBALS,
     N_GLOBALS,
+    N_HISTORY_GLOBALS,
     ContextClassifier,
     ContextConfig,
+    action_inputs,
     balanced_metrics,
     context_inputs,
+    history_inputs,
+    tip_history,
 )
 from atomlib.context_data import ContextDataset, prior_tips, simulate_context_traces
 from atomlib.env import AtomManipulationEnv
@@ -92,6 +97,36 @@ def test_the_teeth_say_how_far_the_sawtooth_went():
     assert g_end[count] > g_half[count]
 
 
+def test_the_action_enters_as_log_bias_log_conductance_and_a_known_flag():
+    np.testing.assert_allclose(action_inputs(-10.0, 5.0), [1.0, np.log10(5.0), 1.0], rtol=1e-6)
+    for unknown in ((None, 5.0), (10.0, None), (10.0, np.nan), (0.0, 5.0), ("x", 5.0)):
+        assert np.all(action_inputs(*unknown) == 0.0)
+    rng = np.random.default_rng(3)
+    trace = _bump_trace(400, 0.5, rng)
+    _, g = context_inputs(trace, [0, 0], [1, 0], [0.5, 0], bias_mV=10.0, conductance_uA_per_V=5.0)
+    _, g0 = context_inputs(trace, [0, 0], [1, 0], [0.5, 0])
+    a = slice(N_GLOBALS - N_HISTORY_GLOBALS - N_ACTION_GLOBALS, N_GLOBALS - N_HISTORY_GLOBALS)
+    np.testing.assert_array_equal(g[:a.start], g0[:a.start])
+    assert g[a][-1] == 1.0 and np.all(g0[a] == 0.0)
+
+
+def test_learns_a_rule_only_the_action_decides():
+    """The same traces; moved where the conductance is high: only the action tells them apart, and a classifier
+    with use_action off cannot."""
+    rng = np.random.default_rng(4)
+    n = 400
+    traces = [_bump_trace(300, rng.uniform(0.2, 0.8), rng) for _ in range(n)]
+    g = rng.uniform(3.0, 6.0, n)
+    data = ContextDataset(traces, np.zeros((n, 2)), np.tile([1.0, 0.0], (n, 1)), np.tile([0.5, 0.0], (n, 1)),
+                          g > 4.5, bias_mV=rng.uniform(5, 15, n), conductance_uA_per_V=g)
+    train, test = data.subset(np.arange(300)), data.subset(np.arange(300, n))
+    cfg = {"members": 1, "epochs": 40, "bins": 32, "learning_rate": 1e-2, "action_dropout": 0.0}
+    with_action = ContextClassifier(ContextConfig(**cfg), seed=0).fit(train).evaluate(test)
+    without = ContextClassifier(ContextConfig(**cfg, use_action=False), seed=0).fit(train).evaluate(test)
+    assert with_action["balanced_accuracy"] >= 0.85, with_action
+    assert without["balanced_accuracy"] <= 0.7, without
+
+
 def test_context_inputs_refuse_bad_input():
     rng = np.random.default_rng(1)
     with pytest.raises(TraceError, match="samples"):
@@ -103,7 +138,7 @@ def test_context_inputs_refuse_bad_input():
         clf.predict_proba([_bump_trace(100, 0.5, rng), np.zeros(3)], [[0, 0]] * 2, [[1, 0]] * 2, [[0, 0]] * 2)
     with pytest.raises(ValueError, match="as many"):
         clf.predict_proba([_bump_trace(100, 0.5, rng)] * 2, [[0, 0]], [[1, 0]] * 2, [[0, 0]] * 2)
-    for bad in ({"members": 0}, {"bins": 4}, {"threshold": 1.0}, {"learning_rate": -1.0}):
+    for bad in ({"members": 0}, {"bins": 4}, {"threshold": 1.0}, {"learning_rate": -1.0}, {"action_dropout": 1.0}):
         with pytest.raises(ValueError, match="ContextConfig"):
             ContextConfig(**bad)
 
@@ -169,11 +204,14 @@ class StubContext:
     """P(moved) and spread fixed; records the adatom position each call was given."""
 
     def __init__(self, p: float, spread: float = 0.0) -> None:
-        self.p, self.spread, self.adatoms = p, spread, []
+        self.p, self.spread, self.adatoms, self.actions, self.histories = p, spread, [], [], []
 
-    def predict_uncertainty(self, trace, start_nm, end_nm, adatom_nm):
+    def predict_uncertainty(self, trace, start_nm, end_nm, adatom_nm, *, bias_mV=None, conductance_uA_per_V=None,
+                            history=None):
         validate_trace(trace)
         self.adatoms.append(np.asarray(adatom_nm, float).copy())
+        self.actions.append((bias_mV, conductance_uA_per_V))
+        self.histories.append(history)
         return self.p, self.spread
 
 
@@ -197,6 +235,34 @@ def test_context_policy_decisions(p, spread, reason, scan):
     assert sp.counts["decisions"] == 4
 
 
+def test_the_policy_hands_the_classifier_its_tip_history():
+    """Each scanned outcome joins the history (moved: the scans differ by more than 0.1 nm), the last 50 kept."""
+    stub = StubContext(0.02)
+    sp = ContextScanPolicy(stub)
+    sp.observe_position(np.array([0.0, 0.0]))
+    sp.decide(_trace(), start_nm=[0, 0], end_nm=[1, 0])
+    assert stub.histories[-1] is None
+    d = sp.decide(_trace(), start_nm=[0, 0], end_nm=[1, 0])
+    for after in ([0.3, 0.0], [0.05, 0.0], [0.5, 0.0]):
+        sp.record_outcome(d, _trace(), np.zeros(2), np.ones(2), np.zeros(2), np.array(after))
+    sp.decide(_trace(), start_nm=[0, 0], end_nm=[1, 0])
+    assert stub.histories[-1] == (pytest.approx(2 / 3), 3)
+    for _ in range(60):
+        sp.record_outcome(d, _trace(), np.zeros(2), np.ones(2), np.zeros(2), np.zeros(2))
+    sp.decide(_trace(), start_nm=[0, 0], end_nm=[1, 0])
+    assert stub.histories[-1] == (0.0, 50)
+
+
+def test_a_tip_history_counts_only_the_same_tips_earlier_manipulations():
+    h = tip_history([1, 0, 1, 1, 0], ["a", "b", "a", "a", "b"], length=1)
+    np.testing.assert_allclose(h, [[0, 0], [0, 0], [1, 1], [1, 1], [0, 1]])
+    h = tip_history([1, 0, 1, 1, 0], ["a", "b", "a", "a", "b"])
+    np.testing.assert_allclose(h[:, 0], [0, 0, 1, 1, 0])
+    np.testing.assert_allclose(h[:, 1], [0, 0, 1, 2, 1])
+    np.testing.assert_array_equal(history_inputs(0.5, 0), np.zeros(2))
+    assert history_inputs(0.5, 50)[1] == pytest.approx(1.0)
+
+
 def test_context_policy_arguments_are_checked():
     with pytest.raises(TypeError, match="predict_uncertainty"):
         ContextScanPolicy(MovementClassifier())
@@ -216,8 +282,12 @@ def test_the_env_hands_the_policy_the_position_it_works_from():
     seen = info["adatom_nm"].copy()
     pol = baseline_policy()
     for _ in range(3):
-        obs, _r, _term, _trunc, info = env.step(pol.action(env, obs))
+        action = pol.action(env, obs)
+        phys = env.action_to_physical(action)
+        obs, _r, _term, _trunc, info = env.step(action)
         assert info["scan_reason"] == "none" and not info["scanned"]
+        # and the action's bias and conductance, which set the chance of each hop
+        assert stub.actions[-1] == (phys["bias_mV"], phys["conductance_uA_per_V"])
     assert all(np.allclose(a, seen) for a in stub.adatoms)
     obs, _r, _term, _trunc, info = env.step(pol.action(env, obs))
     obs, _r, _term, _trunc, info = env.step(pol.action(env, obs))
