@@ -349,6 +349,16 @@ class ScanPolicy(ScanPolicyBase):
                 f"random_scan_prob={self.random_scan_prob}, learn={self.learn})")
 
 
+_FOLLOWED_NM = 0.15
+"""A scanned landing this close to the path's end less the lag counts as followed in the tip history, nm (the
+landing predictor's outlier distance: farther, the chain broke or jumped aside)."""
+
+
+def _share(labels: deque) -> tuple[float, int] | None:
+    """(share of True, count) of a history, None when empty."""
+    return (float(np.mean(labels)), len(labels)) if labels else None
+
+
 def _followed_to_end(current_A: Any) -> HopTrace:
     """A :class:`~atomlib.landing.HopTrace` that says: one hop, at the path's end (no baseline step)."""
     n = len(validate_trace(current_A))
@@ -428,7 +438,12 @@ class ContextScanPolicy(ScanPolicy):
         self.adatom_nm: np.ndarray | None = None
         """Where the env takes the adatom to be (last scan or this policy's prediction), nm; None before any."""
         self.history: deque[bool] = deque(maxlen=int(getattr(classifier, "history_length", 50)))
-        """Whether each of the tip's last scanned outcomes moved the adatom (the classifiers' tip history)."""
+        """Whether each of the tip's last scanned outcomes moved the adatom (the context classifier's tip
+        history)."""
+        self.follow_history: deque[bool] = deque(maxlen=int(getattr(follow, "history_length", 50)))
+        """Whether each of them left the adatom near the path's end less the lag, where an adatom the tip took
+        along settles (the follow classifier's tip history, read with the predictor's k and lag)."""
+        self.counts.update({"not_followed": 0, "landing_unsure": 0})
 
     def observe_position(self, position_nm: Any) -> None:
         """A scanned adatom position: the next manipulation's reference (and the predictor's registry)."""
@@ -439,8 +454,15 @@ class ContextScanPolicy(ScanPolicy):
                        before_nm: Any, after_nm: Any) -> None:
         """A scanned outcome: teaches the predictor (as :class:`ScanPolicy`) and joins the tip history."""
         super().record_outcome(decision, current_A, start_nm, end_nm, before_nm, after_nm)
-        moved = np.linalg.norm(np.asarray(after_nm, dtype=float) - np.asarray(before_nm, dtype=float))
-        self.history.append(bool(moved > self.moved_threshold_nm))
+        after = np.asarray(after_nm, dtype=float).reshape(2)
+        moved = bool(np.linalg.norm(after - np.asarray(before_nm, dtype=float).reshape(2)) > self.moved_threshold_nm)
+        self.history.append(moved)
+        s, e = (np.asarray(v, dtype=float).reshape(2) for v in (start_nm, end_nm))
+        length = float(np.linalg.norm(e - s))
+        if length > 1e-3:
+            inv_k, lag = getattr(self.predictor, "inv_k", 1 / 1.02), getattr(self.predictor, "lag_nm", 0.08)
+            aim = s + (e - s) * inv_k - lag * (e - s) / length
+            self.follow_history.append(moved and float(np.linalg.norm(after - aim)) <= _FOLLOWED_NM)
 
     def decide(self, current_A: Any, *, episode_end: bool = False, start_nm: Any = None, end_nm: Any = None,
                target_nm: Any = None, threshold_nm: float | None = None, bias_mV: float | None = None,
@@ -453,12 +475,12 @@ class ContextScanPolicy(ScanPolicy):
         try:
             if known:
                 trace = np.asarray(current_A)
-                act = {"bias_mV": bias_mV, "conductance_uA_per_V": conductance_uA_per_V,
-                       "history": (float(np.mean(self.history)), len(self.history)) if self.history else None}
-                prob, spread = self.context.predict_uncertainty(trace, start_nm, end_nm, self.adatom_nm, **act)
+                act = {"bias_mV": bias_mV, "conductance_uA_per_V": conductance_uA_per_V}
+                prob, spread = self.context.predict_uncertainty(trace, start_nm, end_nm, self.adatom_nm,
+                                                                history=_share(self.history), **act)
                 if self.follow is not None:
                     p_follow, f_spread = self.follow.predict_uncertainty(trace, start_nm, end_nm, self.adatom_nm,
-                                                                         **act)
+                                                                         history=_share(self.follow_history), **act)
                     if f_spread > self.max_spread:
                         p_follow = 0.0  # the members disagree: not sure it followed
             if self.predictor is not None:
@@ -489,11 +511,13 @@ class ContextScanPolicy(ScanPolicy):
             reason = "random"
         elif followed and self.predictor is not None:
             reason = self._landing_reason(confident, success)
+            self.counts["landing_unsure"] += reason == "uncertain"
         elif moved:
             if self.predictor is None:
                 reason = "cnn"
             else:  # landing="follow": a move that did not follow to the end stopped somewhere unknown
                 reason = "uncertain" if self.follow is not None else self._landing_reason(confident, success)
+                self.counts["not_followed"] += self.follow is not None
         elif stayed:
             reason = "lost_track" if self.predictor is not None and self._on_prediction else "none"
         else:

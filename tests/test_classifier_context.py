@@ -247,6 +247,10 @@ def test_the_policy_hands_the_classifier_its_tip_history():
         sp.record_outcome(d, _trace(), np.zeros(2), np.ones(2), np.zeros(2), np.array(after))
     sp.decide(_trace(), start_nm=[0, 0], end_nm=[1, 0])
     assert stub.histories[-1] == (pytest.approx(2 / 3), 3)
+    # followed: it settled near the path's end less the lag (k = 1.02, lag 0.08 nm without a predictor)
+    assert list(sp.follow_history) == [False] * 3
+    sp.record_outcome(d, _trace(), np.zeros(2), np.ones(2), np.zeros(2), np.array([0.92, 0.92]))
+    assert sp.follow_history[-1] and sp.history[-1]
     for _ in range(60):
         sp.record_outcome(d, _trace(), np.zeros(2), np.ones(2), np.zeros(2), np.zeros(2))
     sp.decide(_trace(), start_nm=[0, 0], end_nm=[1, 0])
