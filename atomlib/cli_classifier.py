@@ -44,9 +44,9 @@ def add_scan_policy_arguments(ev: argparse.ArgumentParser) -> None:
     ev.add_argument("--landing", default="hops", choices=LANDING_MODES,
                     help="--scan-policy context: how a move's landing is predicted (a confident one is not "
                          "scanned): hops (default: the hop spikes of the trace), end (the adatom followed the tip "
-                         "to its end), follow (the realistic traces' mode, the best measured: --follow-classifier "
-                         "says whether the tip took the adatom along to the end of its path; only then the "
-                         "landing is predicted there, else a move is scanned)")
+                         "to its end), follow (for the realistic traces, whose hops are sawtooth teeth rather "
+                         "than spikes: --follow-classifier says whether the tip took the adatom along to the end "
+                         "of its path; only then the landing is predicted there, else a move is scanned)")
     ev.add_argument("--follow-classifier", default=None, metavar="FILE",
                     help="the follow classifier of --landing follow (from classifier-train --model follow)")
     ev.add_argument("--follow-threshold", type=fraction, default=0.9,
