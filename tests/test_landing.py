@@ -283,7 +283,7 @@ def test_env_observes_the_predicted_site_and_declares_predicted_success():
     origin = info["adatom_nm"]
     pol.script[0] = ("predicted", origin + [0.7, 0.7])  # far from the target: no success
     obs, r, term, _trunc, info = env.step(_act(env, obs))
-    assert set(pol.calls[0]) == {"start_nm", "end_nm", "target_nm", "threshold_nm"}
+    assert set(pol.calls[0]) == {"start_nm", "end_nm", "target_nm", "threshold_nm", "bias_mV", "conductance_uA_per_V"}
     assert info["predicted"] and not info["scanned"] and info["scans"] == 0
     np.testing.assert_allclose(obs["achieved_goal"], [0.7, 0.7])
     np.testing.assert_allclose(info["predicted_nm"], origin + [0.7, 0.7])
