@@ -398,6 +398,13 @@ class ContextScanPolicy(ScanPolicy):
     follow (P(moved) ≥ ``moved_threshold``, P(followed) below its threshold) is scanned (``uncertain``): the
     chain stopped somewhere along the path.
 
+    ``tip_history``: hand the classifiers the tip's history (the moved share of its last scanned outcomes, and
+    for ``follow`` the share that settled near the path's end less the lag). Off by default: the classifiers
+    learn it from simulated manipulations of every kind, where the shares are 0.2–0.6, while a tuned policy or a
+    trained agent moves (and takes along) the adatom nearly every time; so far out of what they were trained on,
+    the follow classifier grew sure of landings that were not (measured with ``benchmarks/bench_scan_policy.py``:
+    tip3 lost 16 points of success with it).
+
     The episode-end scan, unreadable traces and the random verification scans (``random_scan_prob``, default
     0: the uncertain scans and episode ends already teach the predictor) work as in :class:`ScanPolicy`.
     Other keyword arguments (``predictor``, ``confidence``, ``confirm_success``, ``min_site_prob``, ``seed``,
@@ -406,7 +413,8 @@ class ContextScanPolicy(ScanPolicy):
 
     def __init__(self, classifier: Any, *, moved_threshold: float = 0.5, stayed_threshold: float = 0.1,
                  max_spread: float = 0.2, random_scan_prob: float = 0.0, landing: str = "hops",
-                 follow: Any | None = None, follow_threshold: float = 0.9, **kwargs: Any) -> None:
+                 follow: Any | None = None, follow_threshold: float = 0.9, tip_history: bool = False,
+                 **kwargs: Any) -> None:
         if not callable(getattr(classifier, "predict_uncertainty", None)):
             raise TypeError("classifier needs a predict_uncertainty(trace, start_nm, end_nm, adatom_nm) method "
                             f"(a ContextClassifier), got {type(classifier).__name__}")
@@ -435,6 +443,7 @@ class ContextScanPolicy(ScanPolicy):
         self.landing = landing
         self.follow = follow
         self.follow_threshold = float(follow_threshold)
+        self.tip_history = bool(tip_history)
         self.adatom_nm: np.ndarray | None = None
         """Where the env takes the adatom to be (last scan or this policy's prediction), nm; None before any."""
         self.history: deque[bool] = deque(maxlen=int(getattr(classifier, "history_length", 50)))
@@ -449,6 +458,10 @@ class ContextScanPolicy(ScanPolicy):
         """A scanned adatom position: the next manipulation's reference (and the predictor's registry)."""
         super().observe_position(position_nm)
         self.adatom_nm = np.asarray(position_nm, dtype=float).reshape(2).copy()
+
+    def _history(self, labels: deque) -> tuple[float, int] | None:
+        """What the classifiers are told of the tip's history: with ``tip_history``, (share, count), else None."""
+        return _share(labels) if self.tip_history else None
 
     def record_outcome(self, decision: ScanDecision, current_A: Any, start_nm: Any, end_nm: Any,
                        before_nm: Any, after_nm: Any) -> None:
@@ -477,10 +490,11 @@ class ContextScanPolicy(ScanPolicy):
                 trace = np.asarray(current_A)
                 act = {"bias_mV": bias_mV, "conductance_uA_per_V": conductance_uA_per_V}
                 prob, spread = self.context.predict_uncertainty(trace, start_nm, end_nm, self.adatom_nm,
-                                                                history=_share(self.history), **act)
+                                                                history=self._history(self.history), **act)
                 if self.follow is not None:
                     p_follow, f_spread = self.follow.predict_uncertainty(trace, start_nm, end_nm, self.adatom_nm,
-                                                                         history=_share(self.follow_history), **act)
+                                                                         history=self._history(self.follow_history),
+                                                                         **act)
                     if f_spread > self.max_spread:
                         p_follow = 0.0  # the members disagree: not sure it followed
             if self.predictor is not None:

@@ -28,7 +28,10 @@ seeds (a seeded reset restarts the simulator, so every arm sees the same targets
   manipulations with the label "the tip took the adatom along to the end of its path", tells the predictor
   when the landing law (end less the lag, on a hollow site) holds, and P(success) is discounted by it; a move
   that did not follow is scanned. Its own numbers (``follow_classifier``: balanced accuracy, and recall and
-  precision at ``--follow-threshold``) come on the same test sets.
+  precision at ``--follow-threshold``) come on the same test sets. The classifiers are given the action's bias
+  and conductance, not the tip history;
+* ``ours_follow_history`` — ``ours_follow`` with the tip history too (``tip_history=True``);
+* ``ours_follow_strict`` — ``ours_follow`` that skips a scan only at P(success) ≥ 0.99 (instead of 0.97).
 
 Success is the TRUE one (the simulator's adatom within a/√3 of the target at the episode's end, whatever the env
 believed). Per arm: ``scans_per_manipulation`` (post-manipulation scans / manipulations), ``scans_per_episode``
@@ -68,9 +71,10 @@ PRIOR_SEED = 7
 """Seed of the prior tips (``prior_tips(indices, PRIOR_SEED)``); training uses indices 0…, testing 100…."""
 TEST_PRIOR_START = 100
 THR_NM = 0.288 / math.sqrt(3)
-ARMS = ("paper", "formula", "paper_predicted", "ours", "ours_no_predictor", "ours_end_landing", "ours_follow")
+ARMS = ("paper", "formula", "paper_predicted", "ours", "ours_no_predictor", "ours_end_landing", "ours_follow",
+        "ours_follow_history", "ours_follow_strict")
 """The scan-policy arms (``always`` runs as the reference of every one)."""
-OURS_ARMS = ("ours", "ours_end_landing", "ours_follow")
+OURS_ARMS = ("ours", "ours_end_landing", "ours_follow", "ours_follow_history", "ours_follow_strict")
 """The arms measured against the goal (≤ 0.5 scans per manipulation, success within 1 point of ``always``)."""
 
 
@@ -281,6 +285,12 @@ def main() -> None:
             "ours_end_landing": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed, landing="end"),
             "ours_follow": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed, landing="follow",
                                              follow=follow, follow_threshold=args.follow_threshold),
+            "ours_follow_history": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed,
+                                                     landing="follow", follow=follow,
+                                                     follow_threshold=args.follow_threshold, tip_history=True),
+            "ours_follow_strict": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed,
+                                                    landing="follow", follow=follow,
+                                                    follow_threshold=args.follow_threshold, confidence=0.99),
         }
         return {k: v for k, v in every.items() if k in arm_names}
 

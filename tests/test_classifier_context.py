@@ -238,7 +238,7 @@ def test_context_policy_decisions(p, spread, reason, scan):
 def test_the_policy_hands_the_classifier_its_tip_history():
     """Each scanned outcome joins the history (moved: the scans differ by more than 0.1 nm), the last 50 kept."""
     stub = StubContext(0.02)
-    sp = ContextScanPolicy(stub)
+    sp = ContextScanPolicy(stub, tip_history=True)
     sp.observe_position(np.array([0.0, 0.0]))
     sp.decide(_trace(), start_nm=[0, 0], end_nm=[1, 0])
     assert stub.histories[-1] is None
@@ -255,6 +255,13 @@ def test_the_policy_hands_the_classifier_its_tip_history():
         sp.record_outcome(d, _trace(), np.zeros(2), np.ones(2), np.zeros(2), np.zeros(2))
     sp.decide(_trace(), start_nm=[0, 0], end_nm=[1, 0])
     assert stub.histories[-1] == (0.0, 50)
+    # off by default: the history is kept, the classifiers are not told
+    off = StubContext(0.02)
+    sp = ContextScanPolicy(off)
+    sp.observe_position(np.array([0.0, 0.0]))
+    sp.record_outcome(d, _trace(), np.zeros(2), np.ones(2), np.zeros(2), np.array([0.3, 0.0]))
+    sp.decide(_trace(), start_nm=[0, 0], end_nm=[1, 0])
+    assert list(sp.history) == [True] and off.histories[-1] is None
 
 
 def test_a_tip_history_counts_only_the_same_tips_earlier_manipulations():
