@@ -24,6 +24,7 @@ and no capability checks.)
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass, replace
 from typing import Any, Protocol, runtime_checkable
 
@@ -75,10 +76,11 @@ class ScanPolicyProtocol(Protocol):
     """An unseeded reset right after an episode that ended with a scan takes the adatom from that scan."""
 
     def decide(self, current_A: Any, *, episode_end: bool = False, start_nm: Any = None, end_nm: Any = None,
-               target_nm: Any = None, threshold_nm: float | None = None) -> ScanDecision:
+               target_nm: Any = None, threshold_nm: float | None = None, bias_mV: float | None = None,
+               conductance_uA_per_V: float | None = None) -> ScanDecision:
         """After every manipulation: scan or not. ``current_A``: its current trace, A; ``episode_end``: the
         episode's last step; the commanded tip path ``start_nm``/``end_nm``, the target and the success radius
-        ``threshold_nm``, nm."""
+        ``threshold_nm``, nm; the action's ``bias_mV`` and ``conductance_uA_per_V`` (None where unknown)."""
         ...
 
     def reseed(self, seed: np.random.SeedSequence) -> None:
@@ -102,7 +104,8 @@ class ScanPolicyBase:
     reuse_end_scan: bool = False
 
     def decide(self, current_A: Any, *, episode_end: bool = False, start_nm: Any = None, end_nm: Any = None,
-               target_nm: Any = None, threshold_nm: float | None = None) -> ScanDecision:
+               target_nm: Any = None, threshold_nm: float | None = None, bias_mV: float | None = None,
+               conductance_uA_per_V: float | None = None) -> ScanDecision:
         raise NotImplementedError(f"{type(self).__name__} must implement decide()")
 
     def reseed(self, seed: np.random.SeedSequence) -> None:
@@ -220,7 +223,8 @@ class ScanPolicy(ScanPolicyBase):
         self.rng = np.random.default_rng(seed)
 
     def decide(self, current_A: Any, *, episode_end: bool = False, start_nm: Any = None, end_nm: Any = None,
-               target_nm: Any = None, threshold_nm: float | None = None) -> ScanDecision:
+               target_nm: Any = None, threshold_nm: float | None = None, bias_mV: float | None = None,
+               conductance_uA_per_V: float | None = None) -> ScanDecision:
         """Decide whether to scan after a manipulation that recorded ``current_A`` (A).
 
         ``start_nm``/``end_nm`` (the commanded tip path), ``target_nm`` and ``threshold_nm`` (the success radius)
@@ -345,6 +349,16 @@ class ScanPolicy(ScanPolicyBase):
                 f"random_scan_prob={self.random_scan_prob}, learn={self.learn})")
 
 
+_FOLLOWED_NM = 0.15
+"""A scanned landing this close to the path's end less the lag counts as followed in the tip history, nm (the
+landing predictor's outlier distance: farther, the chain broke or jumped aside)."""
+
+
+def _share(labels: deque) -> tuple[float, int] | None:
+    """(share of True, count) of a history, None when empty."""
+    return (float(np.mean(labels)), len(labels)) if labels else None
+
+
 def _followed_to_end(current_A: Any) -> HopTrace:
     """A :class:`~atomlib.landing.HopTrace` that says: one hop, at the path's end (no baseline step)."""
     n = len(validate_trace(current_A))
@@ -355,7 +369,8 @@ class ContextScanPolicy(ScanPolicy):
     """Scan when the context classifier says moved and the landing is uncertain, or when it is unsure.
 
     The classifier (:class:`~atomlib.classifier_context.ContextClassifier`, or anything with
-    ``predict_uncertainty(trace, start_nm, end_nm, adatom_nm) -> (P(moved), spread)``) reads the trace against
+    ``predict_uncertainty(trace, start_nm, end_nm, adatom_nm, *, bias_mV, conductance_uA_per_V) -> (P(moved),
+    spread)``) reads the trace, with the action's bias and conductance, against
     the commanded tip path and the adatom position the env works from, which this policy tracks: the last
     scanned position (:meth:`observe_position`) or the site it predicted itself. After each manipulation:
 
@@ -383,6 +398,13 @@ class ContextScanPolicy(ScanPolicy):
     follow (P(moved) ≥ ``moved_threshold``, P(followed) below its threshold) is scanned (``uncertain``): the
     chain stopped somewhere along the path.
 
+    ``tip_history``: hand the classifiers the tip's history (the moved share of its last scanned outcomes, and
+    for ``follow`` the share that settled near the path's end less the lag). Off by default: the classifiers
+    learn it from simulated manipulations of every kind, where the shares are 0.2–0.6, while a tuned policy or a
+    trained agent moves (and takes along) the adatom nearly every time; so far out of what they were trained on,
+    the follow classifier grew sure of landings that were not (measured with ``benchmarks/bench_scan_policy.py``:
+    tip3 lost 16 points of success with it).
+
     The episode-end scan, unreadable traces and the random verification scans (``random_scan_prob``, default
     0: the uncertain scans and episode ends already teach the predictor) work as in :class:`ScanPolicy`.
     Other keyword arguments (``predictor``, ``confidence``, ``confirm_success``, ``min_site_prob``, ``seed``,
@@ -391,7 +413,8 @@ class ContextScanPolicy(ScanPolicy):
 
     def __init__(self, classifier: Any, *, moved_threshold: float = 0.5, stayed_threshold: float = 0.1,
                  max_spread: float = 0.2, random_scan_prob: float = 0.0, landing: str = "hops",
-                 follow: Any | None = None, follow_threshold: float = 0.9, **kwargs: Any) -> None:
+                 follow: Any | None = None, follow_threshold: float = 0.9, tip_history: bool = False,
+                 **kwargs: Any) -> None:
         if not callable(getattr(classifier, "predict_uncertainty", None)):
             raise TypeError("classifier needs a predict_uncertainty(trace, start_nm, end_nm, adatom_nm) method "
                             f"(a ContextClassifier), got {type(classifier).__name__}")
@@ -420,16 +443,43 @@ class ContextScanPolicy(ScanPolicy):
         self.landing = landing
         self.follow = follow
         self.follow_threshold = float(follow_threshold)
+        self.tip_history = bool(tip_history)
         self.adatom_nm: np.ndarray | None = None
         """Where the env takes the adatom to be (last scan or this policy's prediction), nm; None before any."""
+        self.history: deque[bool] = deque(maxlen=int(getattr(classifier, "history_length", 50)))
+        """Whether each of the tip's last scanned outcomes moved the adatom (the context classifier's tip
+        history)."""
+        self.follow_history: deque[bool] = deque(maxlen=int(getattr(follow, "history_length", 50)))
+        """Whether each of them left the adatom near the path's end less the lag, where an adatom the tip took
+        along settles (the follow classifier's tip history, read with the predictor's k and lag)."""
+        self.counts.update({"not_followed": 0, "landing_unsure": 0})
 
     def observe_position(self, position_nm: Any) -> None:
         """A scanned adatom position: the next manipulation's reference (and the predictor's registry)."""
         super().observe_position(position_nm)
         self.adatom_nm = np.asarray(position_nm, dtype=float).reshape(2).copy()
 
+    def _history(self, labels: deque) -> tuple[float, int] | None:
+        """What the classifiers are told of the tip's history: with ``tip_history``, (share, count), else None."""
+        return _share(labels) if self.tip_history else None
+
+    def record_outcome(self, decision: ScanDecision, current_A: Any, start_nm: Any, end_nm: Any,
+                       before_nm: Any, after_nm: Any) -> None:
+        """A scanned outcome: teaches the predictor (as :class:`ScanPolicy`) and joins the tip history."""
+        super().record_outcome(decision, current_A, start_nm, end_nm, before_nm, after_nm)
+        after = np.asarray(after_nm, dtype=float).reshape(2)
+        moved = bool(np.linalg.norm(after - np.asarray(before_nm, dtype=float).reshape(2)) > self.moved_threshold_nm)
+        self.history.append(moved)
+        s, e = (np.asarray(v, dtype=float).reshape(2) for v in (start_nm, end_nm))
+        length = float(np.linalg.norm(e - s))
+        if length > 1e-3:
+            inv_k, lag = getattr(self.predictor, "inv_k", 1 / 1.02), getattr(self.predictor, "lag_nm", 0.08)
+            aim = s + (e - s) * inv_k - lag * (e - s) / length
+            self.follow_history.append(moved and float(np.linalg.norm(after - aim)) <= _FOLLOWED_NM)
+
     def decide(self, current_A: Any, *, episode_end: bool = False, start_nm: Any = None, end_nm: Any = None,
-               target_nm: Any = None, threshold_nm: float | None = None) -> ScanDecision:
+               target_nm: Any = None, threshold_nm: float | None = None, bias_mV: float | None = None,
+               conductance_uA_per_V: float | None = None) -> ScanDecision:
         """Scan or not after a manipulation that recorded ``current_A`` along ``start_nm`` → ``end_nm``."""
         random_scan = bool(self.rng.random() < self.random_scan_prob)
         prob = spread = hops = p_follow = None
@@ -438,9 +488,13 @@ class ContextScanPolicy(ScanPolicy):
         try:
             if known:
                 trace = np.asarray(current_A)
-                prob, spread = self.context.predict_uncertainty(trace, start_nm, end_nm, self.adatom_nm)
+                act = {"bias_mV": bias_mV, "conductance_uA_per_V": conductance_uA_per_V}
+                prob, spread = self.context.predict_uncertainty(trace, start_nm, end_nm, self.adatom_nm,
+                                                                history=self._history(self.history), **act)
                 if self.follow is not None:
-                    p_follow, f_spread = self.follow.predict_uncertainty(trace, start_nm, end_nm, self.adatom_nm)
+                    p_follow, f_spread = self.follow.predict_uncertainty(trace, start_nm, end_nm, self.adatom_nm,
+                                                                         history=self._history(self.follow_history),
+                                                                         **act)
                     if f_spread > self.max_spread:
                         p_follow = 0.0  # the members disagree: not sure it followed
             if self.predictor is not None:
@@ -471,11 +525,13 @@ class ContextScanPolicy(ScanPolicy):
             reason = "random"
         elif followed and self.predictor is not None:
             reason = self._landing_reason(confident, success)
+            self.counts["landing_unsure"] += reason == "uncertain"
         elif moved:
             if self.predictor is None:
                 reason = "cnn"
             else:  # landing="follow": a move that did not follow to the end stopped somewhere unknown
                 reason = "uncertain" if self.follow is not None else self._landing_reason(confident, success)
+                self.counts["not_followed"] += self.follow is not None
         elif stayed:
             reason = "lost_track" if self.predictor is not None and self._on_prediction else "none"
         else:

@@ -2,11 +2,14 @@
 
 Part 1, ``classifiers``: the paper's CNN (:class:`~atomlib.classifier.MovementClassifier`, the Methods'
 architecture), ours (:class:`~atomlib.classifier_context.ContextClassifier`: the trace read against the tip path
-and the adatom position, an ensemble) and the empirical formula alone (c = 4). The CNN and ours train on the same
+and the adatom position, with the action's bias and conductance and the tip's recent history, an ensemble) and
+the empirical formula alone (its default c = 2). The CNN and ours train on the same
 simulated manipulations (:func:`~atomlib.context_data.simulate_context_traces`) of tip1–3 and ``--train-prior``
 tips drawn from the simulator's prior; all three are tested on manipulations of ``--test-prior`` other prior
 tips (never trained on), and on fresh tip1–3 manipulations. Reported: balanced accuracy (TPR + TNR)/2, TPR,
-TNR, overall and per tip, and ours − paper in points (the goal: ≥ 8).
+TNR, overall and per tip, and ours − paper in points (the goal: ≥ 8). ``ours`` reads each manipulation with
+the tip's history (the moved share of the same tip's 50 manipulations before it, from their labels, as an agent
+that scanned them knows it); ``ours_no_history`` is the same classifier without it.
 
 Part 2, ``scan_policies``: per tip (tip1–3 and ``--policy-prior`` of the held-out prior tips) and reference
 policy (the tuned fixed policy of that tip; an agent trained here on that tip for ``--agent-episodes``), the arms on the same per-episode
@@ -25,7 +28,10 @@ seeds (a seeded reset restarts the simulator, so every arm sees the same targets
   manipulations with the label "the tip took the adatom along to the end of its path", tells the predictor
   when the landing law (end less the lag, on a hollow site) holds, and P(success) is discounted by it; a move
   that did not follow is scanned. Its own numbers (``follow_classifier``: balanced accuracy, and recall and
-  precision at ``--follow-threshold``) come on the same test sets.
+  precision at ``--follow-threshold``) come on the same test sets. The classifiers are given the action's bias
+  and conductance, not the tip history;
+* ``ours_follow_history`` — ``ours_follow`` with the tip history too (``tip_history=True``);
+* ``ours_follow_strict`` — ``ours_follow`` that skips a scan only at P(success) ≥ 0.99 (instead of 0.97).
 
 Success is the TRUE one (the simulator's adatom within a/√3 of the target at the episode's end, whatever the env
 believed). Per arm: ``scans_per_manipulation`` (post-manipulation scans / manipulations), ``scans_per_episode``
@@ -65,9 +71,10 @@ PRIOR_SEED = 7
 """Seed of the prior tips (``prior_tips(indices, PRIOR_SEED)``); training uses indices 0…, testing 100…."""
 TEST_PRIOR_START = 100
 THR_NM = 0.288 / math.sqrt(3)
-ARMS = ("paper", "formula", "paper_predicted", "ours", "ours_no_predictor", "ours_end_landing", "ours_follow")
+ARMS = ("paper", "formula", "paper_predicted", "ours", "ours_no_predictor", "ours_end_landing", "ours_follow",
+        "ours_follow_history", "ours_follow_strict")
 """The scan-policy arms (``always`` runs as the reference of every one)."""
-OURS_ARMS = ("ours", "ours_end_landing", "ours_follow")
+OURS_ARMS = ("ours", "ours_end_landing", "ours_follow", "ours_follow_history", "ours_follow_strict")
 """The arms measured against the goal (≤ 0.5 scans per manipulation, success within 1 point of ``always``)."""
 
 
@@ -94,10 +101,15 @@ def compare_classifiers(cnn, ctx, formula, test_sets: dict) -> dict:
     for name, data in test_sets.items():
         blocks = {"paper_cnn": _metrics_block(cnn.predict(data.traces), data),
                   "ours": _metrics_block(ctx.predict_dataset(data) >= ctx.config.threshold, data),
+                  "ours_no_history": _metrics_block(ctx.predict_dataset(data, history=None) >= ctx.config.threshold,
+                                                    data),
                   "formula": _metrics_block([formula.predict(x) for x in data.traces], data)}
         ba = {k: v["balanced_accuracy"] for k, v in blocks.items()}
         gain = None if None in (ba["ours"], ba["paper_cnn"]) else _r(100 * (ba["ours"] - ba["paper_cnn"]), 2)
+        nh = ba["ours_no_history"]
         out[name] = {**blocks, "ours_minus_paper_points": gain,
+                     "ours_no_history_minus_paper_points": None if None in (nh, ba["paper_cnn"])
+                     else _r(100 * (nh - ba["paper_cnn"]), 2),
                      "goal_8_points_met": bool(gain is not None and gain >= 8.0)}
     return out
 
@@ -108,7 +120,8 @@ def follow_metrics(follow, threshold: float, test_sets: dict) -> dict:
     followed manipulations it catches and its precision (a miss there is a landing predicted wrongly)."""
     out = {}
     for name, data in test_sets.items():
-        p = np.asarray(follow.predict_proba(data.traces, data.start_nm, data.end_nm, data.adatom_nm))
+        p = np.asarray(follow.predict_proba(data.traces, data.start_nm, data.end_nm, data.adatom_nm,
+                                            bias_mV=data.bias_mV, conductance_uA_per_V=data.conductance_uA_per_V))
         y = np.asarray(data.followed, dtype=bool)
         block = _metrics_block(p >= 0.5, type(data)(data.traces, data.start_nm, data.end_nm, data.adatom_nm, y,
                                                       tips=data.tips))
@@ -272,6 +285,12 @@ def main() -> None:
             "ours_end_landing": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed, landing="end"),
             "ours_follow": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed, landing="follow",
                                              follow=follow, follow_threshold=args.follow_threshold),
+            "ours_follow_history": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed,
+                                                     landing="follow", follow=follow,
+                                                     follow_threshold=args.follow_threshold, tip_history=True),
+            "ours_follow_strict": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed,
+                                                    landing="follow", follow=follow,
+                                                    follow_threshold=args.follow_threshold, confidence=0.99),
         }
         return {k: v for k, v in every.items() if k in arm_names}
 
