@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Batch", "ReplayBuffer", "disk_points", "ere_window_sizes", "her_future_offsets", "recent_indices"]
+__all__ = ["Batch", "ReplayBuffer", "ere_window_sizes", "her_future_offsets", "recent_indices"]
 
 RewardFn = Callable[[np.ndarray, np.ndarray, dict[str, Any]], np.ndarray]
 TerminalFn = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -102,13 +102,6 @@ def her_future_offsets(t: np.ndarray, ep_len: np.ndarray, k: int, rng: np.random
     take = np.arange(order.shape[1])[None, :] < np.minimum(n_future, k)[:, None]
     rows = np.broadcast_to(np.arange(len(t))[:, None], order.shape)[take]
     return rows.astype(np.int64), order[take].astype(np.int64)
-
-
-def disk_points(n: int, radius: float, rng: np.random.Generator) -> np.ndarray:
-    """``n`` points drawn uniformly from the disk of ``radius`` around the origin, (n, 2)."""
-    r = radius * np.sqrt(rng.random(n))
-    phi = rng.uniform(0.0, 2.0 * np.pi, n)
-    return np.stack([r * np.cos(phi), r * np.sin(phi)], 1)
 
 
 @dataclass
@@ -211,16 +204,13 @@ class ReplayBuffer:
         her_goals: int = 0,
         reward_fn: RewardFn | None = None,
         terminal_fn: TerminalFn | None = None,
-        goal_jitter_nm: float = 0.0,
     ) -> Batch:
         """Sample ``batch_size`` stored transitions (from the ``window`` most recent, all by default), plus HER.
 
         With ``her_goals`` > 0, each sampled transition is relabelled with up to ``her_goals`` future achieved
         goals (:func:`her_future_offsets`) and the relabelled transitions are appended. Their rewards come from
         one batched call ``reward_fn(next_achieved, goal, {"prev_achieved_goal": achieved})`` (the env's
-        ``compute_reward``), their termination from ``terminal_fn(next_achieved, goal)``. With ``goal_jitter_nm``
-        > 0 each relabelled goal is moved by a point drawn uniformly from the disk of that radius (any goal is a
-        valid relabelling; the reward is computed for the moved one).
+        ``compute_reward``), their termination from ``terminal_fn(next_achieved, goal)``.
         """
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
@@ -235,8 +225,6 @@ class ReplayBuffer:
             src = idx[rows]
             fut = (src + off) % self.capacity
             goal = self.next_achieved_goal[fut]
-            if goal_jitter_nm > 0:
-                goal = goal + disk_points(len(goal), goal_jitter_nm, rng).astype(goal.dtype)
             ach, nach = self.achieved_goal[src], self.next_achieved_goal[src]
             h_rew = np.asarray(reward_fn(nach.astype(np.float64), goal.astype(np.float64),
                                          {"prev_achieved_goal": ach.astype(np.float64)}), np.float32).reshape(-1)

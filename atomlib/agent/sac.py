@@ -73,12 +73,6 @@ class SACConfig:
     """Hindsight Experience Replay, 'future' strategy (Methods)."""
     her_goals: int = 3
     """Most relabelled goals per sampled transition, each added to the minibatch (Methods: up to three)."""
-    her_goal_jitter_nm: float = 0.0
-    """Radius of the disk, nm, within which each relabelled goal is moved from the achieved position, uniformly
-    (0: the achieved position itself, the paper). The achieved positions are lattice sites; a target there is met
-    exactly by every tip end whose landing snaps to that site, so relabelled transitions (half of each minibatch
-    with one goal each) tell the critic that the aim within a site's cell (±~0.08 nm) does not matter. Moved goals
-    lie between sites as the env's targets do, and their errors grow with the aim's distance from them."""
     ere: bool = True
     """Emphasizing Recent Experience sampling (Methods); False samples uniformly from the whole buffer."""
     ere_eta: float = 0.994
@@ -126,16 +120,6 @@ class SACConfig:
     """With ``action_frame="aligned"``: the actor's range for the tip start, bias and conductance is the env's
     widened by this fraction and then clipped to the box, so that the policy can sit exactly on a limit (a tanh
     mean never reaches ±1; tip3 needs bias and conductance at their maxima)."""
-
-    critic_baseline_nm: float = 0.0
-    """The critics' networks learn Q(s, a) − |desired goal − position| / this many nm (the position: the
-    observation's first goal-dimension components); 0: Q itself (the paper). Eq. 1's shaping term
-    (ε_t − ε_{t+1})/a puts ε_t/a, a function of the state alone, into Q: up to ~7 for a 2 nm target, against the
-    ~0.03 that 50 pm of aim is worth in expected reward. A network carrying the large state-only part resolves
-    the small action-dependent one no better than a fraction of a percent of the whole, and the actor follows the
-    bumps that leaves in ∂Q/∂a. With this = the lattice constant the known part is subtracted exactly; any value
-    is still the same SAC (a fixed function of the state added to both sides of the critics' regression leaves
-    the fixed point and ∂Q/∂a unchanged), only less helpful."""
 
     deterministic_polyak: float = 0.0
     """The deterministic policy (tanh of the mean: evaluation, the mean actions of Fig. S5) is that of an
@@ -194,10 +178,6 @@ class SACConfig:
             raise ValueError(f"SACConfig.batch_size must be <= buffer_size ({self.buffer_size}), got {self.batch_size!r}")
         if not (finite(self.obs_scale_nm) and self.obs_scale_nm > 0):
             raise bad("obs_scale_nm", "a finite number > 0 (nm)")
-        if not (finite(self.her_goal_jitter_nm) and self.her_goal_jitter_nm >= 0.0):
-            raise bad("her_goal_jitter_nm", "a finite number >= 0 (nm; 0: the achieved goal itself)")
-        if not (finite(self.critic_baseline_nm) and self.critic_baseline_nm >= 0.0):
-            raise bad("critic_baseline_nm", "a finite number >= 0 (nm; 0: no baseline)")
         if not (finite(self.deterministic_polyak) and 0.0 <= self.deterministic_polyak <= 1.0):
             raise bad("deterministic_polyak", "in [0, 1] (0: the actor itself)")
         if not (finite(self.reexplore_drop) and 0.0 <= self.reexplore_drop <= 1.0):
@@ -489,22 +469,12 @@ class SACAgent:
         done = torch.from_numpy(np.ascontiguousarray(batch.terminated, np.float32))
         return s, s2, a, r, done
 
-    def critic_baseline(self, observation: np.ndarray, desired_goal: np.ndarray) -> torch.Tensor:
-        """The state-only part b(s) = |goal − position| / ``critic_baseline_nm`` that the critics' networks leave
-        out (:attr:`SACConfig.critic_baseline_nm`; zeros when 0): Q(s, a) = network(s, a) + b(s), float32 (B,)."""
-        g = np.asarray(desired_goal, np.float32)
-        if not self.config.critic_baseline_nm:
-            return torch.zeros(g.shape[:-1])
-        d = g - np.asarray(observation, np.float32)[..., : self.goal_dim]
-        return torch.from_numpy(np.linalg.norm(d, axis=-1) / np.float32(self.config.critic_baseline_nm))
-
     def update(self, batch) -> dict[str, float]:
         """One SAC gradient step on a :class:`~atomlib.agent.replay.Batch`: critics, actor, α, then targets.
 
         The losses are SAC's (Haarnoja et al. 2018, v2 with automatic entropy):
 
-        * critics: Σ_h mean (Q_h(s, a) − y)², y = r + γ(1 − done)(min_h Q̄_h(s', a') − α log π(a'|s')), a' ~ π(s')
-          (with ``critic_baseline_nm``, Q = network + :meth:`critic_baseline`, the networks regress y − b(s));
+        * critics: Σ_h mean (Q_h(s, a) − y)², y = r + γ(1 − done)(min_h Q̄_h(s', a') − α log π(a'|s')), a' ~ π(s');
         * actor: mean(α log π(ã|s) − min_h Q_h(s, ã)), ã ~ π(s) reparameterised;
         * α: −mean(log α · (log π(ã|s) + H̄)).
 
@@ -539,9 +509,6 @@ class SACAgent:
             # 2. the target
             q_t, _ = mlp_forward(self.critic_target.net.layers, torch.cat([s2, a2], 1).expand(2, -1, -1))
             y = r + c.gamma * (1.0 - done) * (q_t.squeeze(-1).min(0).values - bonus2)
-            if c.critic_baseline_nm:  # Q = network + b(s): the networks learn y − b(s), their targets add b(s')
-                y = y + c.gamma * (1.0 - done) * self.critic_baseline(batch.next_observation, batch.desired_goal) \
-                    - self.critic_baseline(batch.observation, batch.desired_goal)
             # 3. both critics at (s, a) for the critic loss, and at (s, ã) for the actor loss
             q_sa, acts = mlp_forward(self.critic.net.layers, torch.cat([s, a], 1).expand(2, -1, -1))
             q_pi, acts_pi = mlp_forward(self.critic.net.layers, torch.cat([s, a_pi], 1).expand(2, -1, -1))

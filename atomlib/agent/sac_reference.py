@@ -56,9 +56,7 @@ def update(agent: Any, batch: Any) -> dict[str, float]:
 
     # Critic loss: Σ over both heads of mean (Q(s, a) − y)², y from the target critics and the policy at s'.
     with torch.no_grad():
-        # Q = network + b(s) (SACConfig.critic_baseline_nm; b = 0 without it): the networks regress y − b(s)
-        b, b2 = (agent.critic_baseline(o, batch.desired_goal) for o in (batch.observation, batch.next_observation))
-        y = r + c.gamma * (1.0 - done) * (target(s2, a_pi[B:]).min(0).values + b2 - bonus[B:]) - b
+        y = r + c.gamma * (1.0 - done) * (target(s2, a_pi[B:]).min(0).values - bonus[B:])
     critic_loss = (critic(s, a) - y).pow(2).mean(1).sum()
     # Actor loss: mean(α log π(ã|s) − min_h Q_h(s, ã)) (through the critics, but only the actor's gradient is kept).
     actor_loss = (bonus[:B] - critic(s, a_pi[:B]).min(0).values).mean()

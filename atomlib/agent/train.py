@@ -359,8 +359,7 @@ class Trainer:
         her_goals = c.her_goals if c.her else 0
         for w in windows:
             batch = self.buffer.sample(c.batch_size, self.agent.rng, window=int(w), her_goals=her_goals,
-                                       reward_fn=self.reward_fn, terminal_fn=self.terminal_fn,
-                                       goal_jitter_nm=c.her_goal_jitter_nm)
+                                       reward_fn=self.reward_fn, terminal_fn=self.terminal_fn)
             self.agent.update(batch)
         return len(windows)
 

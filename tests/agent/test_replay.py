@@ -5,7 +5,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from atomlib.agent.replay import ReplayBuffer, disk_points, ere_window_sizes, her_future_offsets, recent_indices
+from atomlib.agent.replay import ReplayBuffer, ere_window_sizes, her_future_offsets, recent_indices
 from atomlib.env import AtomManipulationEnv
 
 
@@ -107,37 +107,6 @@ def test_sample_adds_relabelled_transitions_with_env_rewards():
     np.testing.assert_allclose(b.reward[h], expected, rtol=1e-5)
     np.testing.assert_array_equal(b.terminated[h], term(b.next_observation[h], b.desired_goal[h]))
     assert b.terminated[h].any()  # the next achieved goal itself is a success
-
-
-def test_jittered_relabelled_goals_lie_within_the_disk_and_get_the_moved_goals_rewards():
-    env = AtomManipulationEnv(fast=True, sim_seed=0)
-    buf = ReplayBuffer(100)
-    for i in range(4):
-        buf.add_episode(**_episode(1, base=i))  # one-step episodes: each relabelled goal is that step's landing
-    thr = env.threshold_nm
-
-    def term(a, d):
-        return np.linalg.norm(a - d, axis=-1) < thr
-
-    kw = {"her_goals": 1, "reward_fn": env.compute_reward, "terminal_fn": term}
-    exact = buf.sample(200, np.random.default_rng(3), **kw)
-    moved = buf.sample(200, np.random.default_rng(3), goal_jitter_nm=0.1, **kw)
-    h = slice(200, None)
-    np.testing.assert_array_equal(exact.desired_goal[h], exact.next_observation[h])  # on the achieved position
-    shift = np.linalg.norm(moved.desired_goal[h] - moved.next_observation[h], axis=1)
-    assert shift.max() <= 0.1 + 1e-6 and shift.mean() > 0.05  # uniform in the disk: mean 2/3 of the radius
-    expected = env.compute_reward(moved.next_observation[h].astype(float), moved.desired_goal[h].astype(float),
-                                  {"prev_achieved_goal": moved.observation[h].astype(float)})
-    np.testing.assert_allclose(moved.reward[h], expected, rtol=1e-5)
-    assert np.all(moved.reward[h] < exact.reward[h])  # a goal off the landing is met less well than the landing
-    np.testing.assert_array_equal(moved.desired_goal[:200], exact.desired_goal[:200])  # the stored ones untouched
-
-
-def test_disk_points_are_uniform_in_the_disk():
-    p = disk_points(20000, 0.5, np.random.default_rng(0))
-    r = np.linalg.norm(p, axis=1)
-    assert r.max() <= 0.5 and np.mean(r < 0.25) == pytest.approx(0.25, abs=0.02)  # area fraction of half the radius
-    np.testing.assert_allclose(p.mean(0), 0.0, atol=0.01)
 
 
 def test_her_calls_compute_reward_once_per_minibatch():

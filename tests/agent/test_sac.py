@@ -186,16 +186,16 @@ def test_loading_a_mismatched_agent_fails_clearly():
         SACAgent({"learning_rate": 1e-3})
 
 
-@pytest.mark.parametrize("features, frame, per_dim, auto_entropy, baseline_nm", [
-    ("paper", "env", False, True, 0.0), ("relative", "env", False, False, 0.0), ("relative", "aligned", False, True, 0.0),
-    ("relative", "aligned", True, True, 0.0), ("relative", "aligned", True, True, 0.288), ("paper", "env", False, True, 0.5)])
-def test_hand_written_update_matches_the_autograd_reference(features, frame, per_dim, auto_entropy, baseline_nm):
+@pytest.mark.parametrize("features, frame, per_dim, auto_entropy", [
+    ("paper", "env", False, True), ("relative", "env", False, False), ("relative", "aligned", False, True),
+    ("relative", "aligned", True, True)])
+def test_hand_written_update_matches_the_autograd_reference(features, frame, per_dim, auto_entropy):
     from atomlib.agent import sac_reference
 
     te = (-3.0, -2.0, -4.0, -1.0, -0.5, -0.7) if per_dim else None
     fast, ref = (_agent(seed=7, hidden_sizes=(24, 16), state_features=features, action_frame=frame,
                         frame_margin=0.1 if frame == "aligned" else 0.0, target_entropy_per_dim=te,
-                        auto_entropy=auto_entropy, critic_baseline_nm=baseline_nm) for _ in range(2))
+                        auto_entropy=auto_entropy) for _ in range(2))
     for ag in (fast, ref):
         if per_dim:  # distinct coefficients per component, so that a mix-up would show
             ag.log_alpha.copy_(torch.log(torch.tensor([0.3, 0.1, 0.05, 0.2, 0.6, 0.02])))
@@ -331,20 +331,3 @@ def test_the_deterministic_policy_is_the_averaged_actors_and_exploration_the_act
     b.load_state_dict(plain.state_dict())
     np.testing.assert_allclose(b.act(obs, goal, deterministic=True), plain.act(obs, goal, deterministic=True),
                                atol=1e-6)
-
-
-def test_the_critic_baseline_is_the_goal_distance_over_its_scale_and_moves_only_the_critics_targets():
-    b = _batch(n=16, seed=3)
-    off = _agent(seed=4, hidden_sizes=(24, 16))
-    on = _agent(seed=4, hidden_sizes=(24, 16), critic_baseline_nm=0.25)
-    assert torch.equal(off.critic_baseline(b.observation, b.desired_goal), torch.zeros(16))
-    d = np.linalg.norm(b.desired_goal - b.observation[:, :2], axis=1) / 0.25
-    np.testing.assert_allclose(on.critic_baseline(b.observation, b.desired_goal).numpy(), d, rtol=1e-6)
-    # the same networks and noise: the networks' regression targets differ by γ(1 − done)·b(s') − b(s), so the
-    # critics' gradients differ and the actor's (∂Q/∂a, b depends on the state only) do not
-    off.update(b), on.update(b)
-    for p, q in zip(off.actor.parameters(), on.actor.parameters()):
-        np.testing.assert_allclose(p.detach().numpy(), q.detach().numpy(), rtol=1e-6, atol=1e-7)
-    assert any(not torch.allclose(p, q) for p, q in zip(off.critic.parameters(), on.critic.parameters()))
-    with pytest.raises(ValueError, match="critic_baseline_nm"):
-        SACConfig(critic_baseline_nm=-0.1)
