@@ -56,7 +56,7 @@ def aim_stats(act, tip_name: str, n: int = 1000, seed: int = 0) -> dict[str, Any
     off = np.array([aim_offset(env, tip, t, act(t)) for t in targets])
     fifth = np.minimum(((d - env.min_target_nm) / (env.max_target_nm - env.min_target_nm) * 5).astype(int), 4)
     resid = off[:, 0] - np.polyval(np.polyfit(d, off[:, 0], 1), d)
-    r = lambda x: round(float(x), 4)  # noqa: E731
+    r = lambda x: round(float(x), 4)
     return {"along_mean_nm": r(off[:, 0].mean()), "along_rms_nm": r(np.sqrt(np.mean(off[:, 0] ** 2))),
             "across_mean_nm": r(off[:, 1].mean()), "across_rms_nm": r(np.sqrt(np.mean(off[:, 1] ** 2))),
             "rms_nm": r(np.sqrt(np.mean(np.sum(off ** 2, 1)))),
