@@ -245,6 +245,16 @@ def simulate_manipulation(
     def frac_of(x: float, y: float) -> float:
         return min(1.0, max(0.0, ((x - sx) * ux + (y - sy) * uy + lag) / length))
 
+    def arrive(x: float, y: float, frac: float) -> bool:
+        """Record a hop to (x, y) at path fraction ``frac``; True when it makes a dimer."""
+        fracs.append(frac)
+        sites.append((x, y))
+        j = blocked(x, y)
+        if j is not None:
+            out.dimer_with = j
+            out.events.append("dimer")
+        return j is not None
+
     while len(fracs) < max_hops:
         sign = 1.0 if kind == FCC else -1.0
         cands = [(cx + sign * vx, cy + sign * vy) for vx, vy in geo.nbrs]
@@ -261,12 +271,7 @@ def simulate_manipulation(
             out.events.append("side_jump")
         cx, cy = cands[best]
         kind = HCP if kind == FCC else FCC
-        fracs.append(frac_of(cx, cy))
-        sites.append((cx, cy))
-        j = blocked(cx, cy)
-        if j is not None:
-            out.dimer_with = j
-            out.events.append("dimer")
+        if arrive(cx, cy, frac_of(cx, cy)):
             break
 
     if not out.chain_broken and out.dimer_with is None:
@@ -284,12 +289,23 @@ def simulate_manipulation(
                 nx, ny = cand[near][pick]
                 if math.hypot(nx - cx, ny - cy) > 1e-6:
                     cx, cy, kind = float(nx), float(ny), int(geo.site_kinds[near][pick])
-                    fracs.append(1.0)
-                    sites.append((cx, cy))
-                    j = blocked(cx, cy)
-                    if j is not None:
-                        out.dimer_with = j
-                        out.events.append("dimer")
+                    arrive(cx, cy, 1.0)
+
+        if out.dimer_with is None and species.drive == "pulling" and abs(bias_mV) > tip.excitation_bias_mV:
+            # The tip rests over the adatom at the end of the drag: above the apex's vibrational threshold,
+            # inelastic tunnelling electrons kick it into random hops to neighbouring sites (a Poisson number,
+            # ∝ current and the excess bias) before the tip retracts.
+            lam = tip.excitation_hops_per_mV * (abs(bias_mV) - tip.excitation_bias_mV) * g / 6.0
+            n_exc = int(rng.poisson(lam))
+            if n_exc:
+                out.events.append("excited_hops")
+            for _ in range(n_exc):
+                sign = 1.0 if kind == FCC else -1.0
+                vx, vy = geo.nbrs[int(rng.random() * 3)]
+                cx, cy = cx + sign * vx, cy + sign * vy
+                kind = HCP if kind == FCC else FCC
+                if arrive(cx, cy, 1.0):
+                    break
 
     out.chain_end_nm = np.array([cx, cy])
     # Pick-up: the adatom jumps to the tip and is released somewhere near the tip's end.

@@ -69,6 +69,12 @@ class TipCondition:
     """Relative landing weight of hcp sites (fcc = 1)."""
     side_jump: float = 0.01
     """Chance per hop of a jump to a side site (easy direction; 3× along the hard one)."""
+    excitation_bias_mV: float = math.inf
+    """Bias above which the tunnelling electrons excite the adatom held under the tip end into random hops, mV:
+    the vibrational quantum of the tip–adatom bond over e (inelastic excitation, Stroscio & Celotta 2004), a
+    property of the apex (docs/TIPS.md). ``inf``: no threshold within reach (tip1, tip3, the prior)."""
+    excitation_hops_per_mV: float = 0.6
+    """Mean number of those hops per mV above the threshold at G = 6 µA/V (∝ current: ∝ G at a given bias)."""
     imaging: ImagingParams = field(default_factory=ImagingParams)
     """How this tip images adatoms."""
     trace: TipTraceParams = DEFAULT_TIP_TRACE
@@ -84,6 +90,10 @@ class TipCondition:
         _positive(o, "landing_sigma_nm", self.landing_sigma_nm)
         _in_range(o, "w_hcp", self.w_hcp, 0.0, 10.0)
         _in_range(o, "side_jump", self.side_jump, 0.0, 0.3)
+        if not (isinstance(self.excitation_bias_mV, (int, float)) and self.excitation_bias_mV > 0
+                and not math.isnan(self.excitation_bias_mV)):
+            raise ValueError(f"{o}.excitation_bias_mV must be a number > 0 (inf: none), got {self.excitation_bias_mV!r}")
+        _in_range(o, "excitation_hops_per_mV", self.excitation_hops_per_mV, 0.0, 10.0)
         if not isinstance(self.trace, TipTraceParams):
             raise TypeError(f"{o}.trace must be a TipTraceParams, got {type(self.trace).__name__}")
 
@@ -100,8 +110,13 @@ TIP_PRESETS: dict[str, TipCondition] = {
                              instability_per_nm=1.0, slide_conductance_uA_per_V=7.0, hop_back_prob=0.3,
                              feedback_time_s=0.05),
     ),
+    # tip2 is the apex reshaped after a crash until the baseline (10 mV, 6 µA/V) worked again, as the paper's
+    # Methods say: it pulls easily, but its tip–adatom bond has a vibrational quantum of ~11 meV, so above
+    # 11 mV the adatom held under the tip end is excited into random hops (docs/TIPS.md). The baseline never
+    # sees it; an agent that learned on tip1 to drive with the highest bias fails until it learns a lower one.
     "tip2": TipCondition(
-        name="tip2", g50_uA_per_V=1.0, lag_nm=0.07, piezo_scale=1.01, a_dir=0.3,
+        name="tip2", g50_uA_per_V=1.0, lag_nm=0.07, piezo_scale=1.01, a_dir=0.3, excitation_bias_mV=11.0,
+        excitation_hops_per_mV=1.0,
         imaging=ImagingParams(fwhm_nm=0.7, bump_height_nm=0.11, noise_nm=0.0015),
         trace=TipTraceParams(contrast=0.48, width_nm=0.10, white_rel=0.06, pink_rel=0.025, bandwidth_Hz=800.0,
                              instability_per_nm=0.8, slide_conductance_uA_per_V=8.0, hop_back_prob=0.25,

@@ -50,6 +50,8 @@ class TipBatch:
     landing_sigma_nm: np.ndarray
     w_hcp: np.ndarray
     side_jump: np.ndarray
+    excitation_bias_mV: np.ndarray
+    excitation_hops_per_mV: np.ndarray
 
     @classmethod
     def of(cls, tips: Sequence[TipCondition]) -> TipBatch:
@@ -274,6 +276,25 @@ def simulate_manipulations(
         c[land[moved]] = new[moved]
         kind[land[moved]] = lattices.site_kinds[pick[moved]]
         n_hops[land[moved]] += 1
+
+    # Inelastic excitation at the tip end (the single simulator's model): above the apex's vibrational threshold
+    # the adatom under the tip makes a Poisson number of random hops to neighbouring sites. No draw when no
+    # sample is above its threshold, so tips without one keep their stream.
+    excited = (land[(np.abs(bias[idx[land]]) > tips_c.excitation_bias_mV[land])] if species.drive == "pulling"
+               else land[:0])
+    if excited.size:
+        lam = (tips_c.excitation_hops_per_mV[excited] * (np.abs(bias[idx[excited]])
+               - tips_c.excitation_bias_mV[excited]) * g[idx[excited]] / 6.0)
+        left = rng.poisson(lam)
+        nb = lattices.nbrs[idx[excited]]
+        while (left > 0).any():
+            go = np.flatnonzero(left > 0)
+            pick = (rng.random(go.size) * 3).astype(int)
+            sign = (1 - 2 * kind[excited[go]])[:, None]
+            c[excited[go]] += sign * nb[go, pick]
+            kind[excited[go]] ^= 1
+            n_hops[excited[go]] += 1
+            left[go] -= 1
 
     if hazards:
         # Pick-up: the adatom jumps to the tip and is released somewhere near the tip's end.

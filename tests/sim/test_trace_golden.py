@@ -54,7 +54,9 @@ def _summary(traces: list[np.ndarray]) -> list[float]:
 def _microscope_traces(tip: str, seed: int, extra_draw: bool = False) -> list[np.ndarray]:
     """Twelve drags of 0.4–2.6 nm from the first of three adatoms, conductance 1–9 µA/V (pulling and sliding);
     ``extra_draw``: one draw from the trace generator first."""
-    m = SimulatedMicroscope(tip=replace(get_tip(tip), trace=TRACES[tip]), seed=seed, adatoms_nm=ADATOMS_NM)
+    # without the excitation hops of tip2's apex (taken after the golden values): these cases check the trace model
+    m = SimulatedMicroscope(tip=replace(get_tip(tip), trace=TRACES[tip], excitation_bias_mV=math.inf), seed=seed,
+                            adatoms_nm=ADATOMS_NM)
     if extra_draw:
         m.trace_rng.random()
     out = []
