@@ -11,7 +11,11 @@ Each run is the command a user would type (``python -m atomlib train --paper --f
 ``--out``; the numbers are read back from its episode log.
 
     python benchmarks/bench_learning_pace.py [--seeds 720,721,722] [--episodes 4000] [--tip tip1]
-        [--schedule 0:tip1,3300:tip2,4000:tip3 --schedule-episodes 4600] [--out DIR]
+        [--schedule 0:tip1,3300:tip2,4000:tip3 --schedule-episodes 4600 [--schedule-only]] [--out DIR]
+
+A scheduled run whose folder under ``--out`` (``schedule_seedN``) already holds a checkpoint is resumed, so
+the episodes before the first change can be trained once (``train ... --tip-schedule S --episodes E`` with E
+the first change) and the changes measured from there.
 """
 
 from __future__ import annotations
@@ -36,11 +40,13 @@ def _train(out: str, seed: int, episodes: int, tip_args: list[str]) -> float:
     return time.perf_counter() - t0
 
 
-def _episodes(run: str):
+def _episodes(run: str, with_bias: bool = False):
     from atomlib.data.store import read_episode_log
 
-    df = read_episode_log(os.path.join(run, "log"), columns=["episode", "success"])
-    ep = df.groupby("episode").agg(success=("success", "max"), n=("episode", "size"))
+    df = read_episode_log(os.path.join(run, "log"), columns=["episode", "success", "bias_mV"])
+    ep = df.groupby("episode").agg(success=("success", "max"), n=("episode", "size"), bias=("bias_mV", "mean"))
+    if with_bias:
+        return ep["success"].to_numpy(float), ep["n"].to_numpy(int), ep["bias"].to_numpy(float)
     return ep["success"].to_numpy(float), ep["n"].to_numpy(int)
 
 
@@ -64,15 +70,29 @@ def pace(run: str) -> dict:
 def after_changes(run: str, schedule: str) -> list[dict]:
     from atomlib.sim.presets import parse_tip_schedule
 
-    s, _ = _episodes(run)
+    s, n, bias = _episodes(run, with_bias=True)
     changes = parse_tip_schedule(schedule)
     ends = [int(c[0]) for c in changes[1:]] + [len(s)]
     out = []
     for (start, tip), end in zip(changes[1:], ends[1:]):
-        seg = s[int(start):end]
-        low = float(np.min(np.convolve(seg, np.ones(50), "valid") / 50)) if len(seg) >= 50 else None
-        out.append({"episode": int(start), "tip": str(tip), "lowest_trailing50": low,
-                    "episodes_to_95": _first_full(seg, 0.95, 100)})
+        start = int(start)
+        seg = s[start:end]
+        trail = np.convolve(seg, np.ones(50), "valid") / 50 if len(seg) >= 50 else np.zeros(0)
+        out.append({"episode": start, "tip": str(tip),
+                    "before_trailing100": round(float(s[max(0, start - 100):start].mean()), 3) if start else None,
+                    "lowest_trailing50": float(trail.min()) if trail.size else None,
+                    "lowest_at": int(np.argmin(trail) + 50) if trail.size else None,
+                    "first100_success": round(float(seg[:100].mean()), 3),
+                    "episodes_to_95": _first_full(seg, 0.95, 100),
+                    # what the agent changed to recover (the paper's Fig. S8): the mean bias and the
+                    # manipulations per episode just before the change, over its first and its last 100 episodes
+                    "bias_mV_before_first_last100": [round(float(bias[max(0, start - 100):start].mean()), 2),
+                                                     round(float(bias[start:start + 100].mean()), 2),
+                                                     round(float(bias[max(start, end - 100):end].mean()), 2)],
+                    "manipulations_per_episode_before_first_last100": [
+                        round(float(n[max(0, start - 100):start].mean()), 2),
+                        round(float(n[start:start + 100].mean()), 2),
+                        round(float(n[max(start, end - 100):end].mean()), 2)]})
     return out
 
 
@@ -83,25 +103,38 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--tip", default="tip1")
     ap.add_argument("--schedule", default=None, help="also one scheduled run per seed, e.g. 0:tip1,3300:tip2")
     ap.add_argument("--schedule-episodes", type=int, default=4600)
+    ap.add_argument("--schedule-only", action="store_true", help="only the scheduled runs (no single-tip run)")
     ap.add_argument("--out", default=None, help="where the run folders go (default: a temporary folder)")
     args = ap.parse_args(argv)
     seeds = [int(x) for x in args.seeds.split(",")]
     root = args.out or tempfile.mkdtemp(prefix="bench_pace_")
     result = {"config": "paper", "fast": True, "tip": args.tip, "episodes": args.episodes, "seeds": seeds,
               "paper": {"episodes_to_100": "~2000", "manipulations_to_100": "~6000"}, "runs": {}}
+    if args.schedule_only and not args.schedule:
+        ap.error("--schedule-only needs --schedule")
     for seed in seeds:
-        run = os.path.join(root, f"{args.tip}_seed{seed}")
-        wall = _train(run, seed, args.episodes, ["--tip", args.tip])
-        result["runs"][str(seed)] = {**pace(run), "wall_s": round(wall, 1)}
+        result["runs"][str(seed)] = {}
+        if not args.schedule_only:
+            run = os.path.join(root, f"{args.tip}_seed{seed}")
+            wall = _train(run, seed, args.episodes, ["--tip", args.tip])
+            result["runs"][str(seed)] = {**pace(run), "wall_s": round(wall, 1)}
         if args.schedule:
-            run = os.path.join(root, f"schedule_seed{seed}")
-            _train(run, seed, args.schedule_episodes, ["--tip-schedule", args.schedule])
-            result["runs"][str(seed)]["schedule"] = {"tip_schedule": args.schedule,
-                                                     "after_changes": after_changes(run, args.schedule)}
-    hits = [r["episodes_to_100"] for r in result["runs"].values()]
-    result["episodes_to_100"] = hits
-    result["seeds_reaching_100"] = int(sum(h is not None for h in hits))
+            result["runs"][str(seed)]["schedule"] = scheduled(os.path.join(root, f"schedule_seed{seed}"), seed,
+                                                              args.schedule, args.schedule_episodes)
+    if not args.schedule_only:
+        hits = [r["episodes_to_100"] for r in result["runs"].values()]
+        result["episodes_to_100"] = hits
+        result["seeds_reaching_100"] = int(sum(h is not None for h in hits))
     print(json.dumps(result))
+
+
+def scheduled(run: str, seed: int, schedule: str, episodes: int) -> dict:
+    """One run through ``schedule`` (resumed where ``run`` already holds a checkpoint, e.g. one copied from a
+    run with the same options stopped before the first change: the same episodes as an uninterrupted run)."""
+    resume = ["--resume"] if os.path.exists(os.path.join(run, "checkpoint.pt")) else []
+    wall = _train(run, seed, episodes, ["--tip-schedule", schedule, *resume])
+    return {"tip_schedule": schedule, "resumed": bool(resume), "wall_s": round(wall, 1), **pace(run),
+            "after_changes": after_changes(run, schedule)}
 
 
 if __name__ == "__main__":
