@@ -77,6 +77,9 @@ def after_changes(run: str, schedule: str) -> list[dict]:
     for (start, tip), end in zip(changes[1:], ends[1:]):
         start = int(start)
         seg = s[start:end]
+        if len(seg) == 0:  # the run ended at (or before) this change
+            out.append({"episode": start, "tip": str(tip), "episodes_on_tip": 0})
+            continue
         trail = np.convolve(seg, np.ones(50), "valid") / 50 if len(seg) >= 50 else np.zeros(0)
         out.append({"episode": start, "tip": str(tip),
                     "before_trailing100": round(float(s[max(0, start - 100):start].mean()), 3) if start else None,

@@ -111,11 +111,11 @@ TIP_PRESETS: dict[str, TipCondition] = {
                              feedback_time_s=0.05),
     ),
     # tip2 is the apex reshaped after a crash until the baseline (10 mV, 6 µA/V) worked again, as the paper's
-    # Methods say: it pulls easily, but its tip–adatom bond has a vibrational quantum of ~10.5 meV, so above
-    # 10.5 mV the adatom held under the tip end is excited into random hops (docs/TIPS.md). The baseline never
+    # Methods say: it pulls easily, but its tip–adatom bond has a vibrational quantum of ~11 meV, so above
+    # 11 mV the adatom held under the tip end is excited into random hops (docs/TIPS.md). The baseline never
     # sees it; an agent that learned on tip1 to drive with the highest bias fails until it learns a lower one.
     "tip2": TipCondition(
-        name="tip2", g50_uA_per_V=1.0, lag_nm=0.07, piezo_scale=1.01, a_dir=0.3, excitation_bias_mV=10.5,
+        name="tip2", g50_uA_per_V=1.0, lag_nm=0.07, piezo_scale=1.01, a_dir=0.3, excitation_bias_mV=11.0,
         excitation_hops_per_mV=1.5,
         imaging=ImagingParams(fwhm_nm=0.7, bump_height_nm=0.11, noise_nm=0.0015),
         trace=TipTraceParams(contrast=0.48, width_nm=0.10, white_rel=0.06, pink_rel=0.025, bandwidth_Hz=800.0,

@@ -28,7 +28,7 @@ def test_high_bias_regime_moves_atoms_only_above_threshold():
 
 
 def test_co_close_proximity_runs_with_ag_ranges():
-    # 10 mV: tip2's apex excites the adatom under it into random hops above 10.5 mV (TipCondition.excitation_bias_mV)
+    # 10 mV: tip2's apex excites the adatom under it into random hops above 11 mV (TipCondition.excitation_bias_mV)
     env = AtomManipulationEnv(species="co_close", tip="tip2", sim_seed=0)
     res = evaluate_policy(FixedPolicy(10.0, 6.0, 1.02, 0.08), env, 20, 0, progress=False)
     assert res["success_rate"] > 0.8

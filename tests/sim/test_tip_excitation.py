@@ -2,7 +2,7 @@
 
 Above the threshold the adatom held under the tip end makes a Poisson number of random hops, mean
 ``excitation_hops_per_mV · (|V| − V_exc) · G / 6 µA/V``; below it nothing changes, draw for draw. tip2 (the apex
-reshaped after the paper's crash) has V_exc = 10.5 mV: the paper's baseline at 10 mV never meets it.
+reshaped after the paper's crash) has V_exc = 11 mV: the paper's baseline at 10 mV never meets it.
 """
 
 from __future__ import annotations
@@ -37,7 +37,7 @@ def _drags(tip, bias_mV, n, seed, g=6.0):
 
 
 def test_only_tip2_has_a_threshold_in_reach():
-    assert TIP_PRESETS["tip2"].excitation_bias_mV == pytest.approx(10.5)
+    assert TIP_PRESETS["tip2"].excitation_bias_mV == pytest.approx(11.0)
     assert TIP_PRESETS["tip1"].excitation_bias_mV == math.inf
     assert TIP_PRESETS["tip3"].excitation_bias_mV == math.inf
     assert all(prior_tip(k).excitation_bias_mV == math.inf for k in range(20))
