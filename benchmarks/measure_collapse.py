@@ -31,6 +31,7 @@ import pandas as pd
 from atomlib.agent import SACConfig, Trainer
 from atomlib.agent import sac as sac_module
 from atomlib.env import AtomManipulationEnv
+from atomlib.sim.physics import direction_hardness
 
 ACTION_NAMES = ("start_x", "start_y", "end_x", "end_y", "bias", "conductance")
 
@@ -67,7 +68,8 @@ class _Recorder:
         return {k: float(np.mean([r[k] for r in rows])) for k in rows[0]}
 
 
-def run(species: str, tip: str, episodes: int, seed: int, config: SACConfig) -> pd.DataFrame:
+def run(species, tip: str, episodes: int, seed: int, config: SACConfig, save_at: dict[int, str] | None = None,
+        out: str | None = None, flush_every: int = 100) -> pd.DataFrame:
     """One training run as the supplement's (``atomlib.pipeline.training.train_many``), with diagnostics."""
     env = AtomManipulationEnv(species=species, tip=tip, sim_seed=seed, fast=True)
     tr = Trainer(env, config, seed=seed, out_dir=None, durable=False)
@@ -83,6 +85,15 @@ def run(species: str, tip: str, episodes: int, seed: int, config: SACConfig) -> 
         return out
 
     env.step = step
+    orig_reset = env.reset
+    reset_adatom: list = [None]
+
+    def reset(*args, **kwargs):
+        obs, info = orig_reset(*args, **kwargs)
+        reset_adatom[0] = np.asarray(info["adatom_nm"], float)
+        return obs, info
+
+    env.reset = reset
     table = []
     for _ in range(episodes):
         infos.clear()
@@ -106,10 +117,46 @@ def run(species: str, tip: str, episodes: int, seed: int, config: SACConfig) -> 
             "tip": backend_tip.name, "tip_g50": backend_tip.g50_uA_per_V, "tip_a_dir": backend_tip.a_dir,
             **{f"ev_{k}": ev.get(k, 0) for k in ("tip_change", "tip_crash", "picked_up", "chain_broken", "dimer")},
             "lost": any(i.get("adatom_lost") for i in infos),
+            **_episode_physics(infos, reset_adatom[0], tr.backend),
         }
         table.append(row)
+        if save_at and tr.episode in save_at:
+            tr.save(save_at[tr.episode])
+        if out and len(table) % flush_every == 0:  # the table so far, so a long run can be read while it runs
+            pd.DataFrame(table).to_csv(out, index=False)
     env.close()
     return pd.DataFrame(table)
+
+
+def _episode_physics(infos: list[dict], start_adatom, backend) -> dict[str, float]:
+    """What the microscope did in one episode: hops per manipulation and how many manipulations did not move
+    the adatom, the error before the first and after the last manipulation, and where the policy put the tip's
+    end relative to the target (its distance, and along the adatom→target line the share of the way covered:
+    1 = on the target, > 1 past it)."""
+    if not infos:
+        return {}
+    hops = [int((i.get("manipulation_metadata") or {}).get("n_hops", 0)) for i in infos]
+    first = infos[0]
+    err0 = float(np.hypot(*(np.asarray(first["target_nm"]) - start_adatom)))
+    end_off, reach = [], []
+    before = [start_adatom] + [np.asarray(i["adatom_nm"], float) for i in infos[:-1]]
+    for i, a in zip(infos, before):
+        t, e = (np.asarray(i[k], float) for k in ("target_nm", "tip_end_nm"))
+        end_off.append(float(np.hypot(*(e - t))))
+        d = t - a
+        n = float(np.hypot(*d))
+        reach.append(float(np.dot(e - a, d) / n**2) if n > 1e-6 else np.nan)
+    v = np.asarray(first["target_nm"], float) - start_adatom
+    u = v / max(float(np.hypot(*v)), 1e-9)
+    e0 = np.asarray(first["tip_end_nm"], float) - start_adatom
+    theta = float(np.arctan2(v[1], v[0]))
+    return {"start_error_nm": err0, "target_theta_rad": theta,
+            "target_hardness": float(direction_hardness(theta, backend.lattice, backend.tip)),
+            "first_end_along_nm": float(np.dot(e0, u)), "first_end_across_nm": float(u[0] * e0[1] - u[1] * e0[0]), "final_error_nm": float(infos[-1]["error_nm"]), "hops": int(sum(hops)),
+            "no_hop_steps": int(sum(h == 0 for h in hops)), "first_hops": hops[0],
+            "end_to_target_nm": float(np.mean(end_off)), "end_reach": float(np.nanmean(reach)) if np.isfinite(reach).any() else np.nan,
+            "first_end_reach": reach[0], "first_bias_mV": float(first["bias_mV"]),
+            "first_conductance": float(first["conductance_uA_per_V"])}
 
 
 def tr_stats(s: dict[str, float]) -> dict[str, float]:
@@ -146,14 +193,26 @@ def main(argv=None) -> int:
     p.add_argument("--window", type=int, default=50)
     p.add_argument("--config", default="{}", help="SACConfig.recommended overrides, JSON")
     p.add_argument("--out", default=None, help="per-episode CSV")
+    p.add_argument("--g50-scale", type=float, default=None,
+                   help="train on the species preset with this G50 scale instead of its own (what-if of the regime)")
+    p.add_argument("--save-at", default="", help="checkpoints after these episodes: comma-separated N=PATH "
+                   "(for measure_collapse_branches.py)")
     a = p.parse_args(argv)
+    save_at = {int(k): v for k, _, v in (item.partition("=") for item in a.save_at.split(",") if item)}
     cfg = SACConfig.recommended(**json.loads(a.config))
     t0 = time.perf_counter()
-    df = run(a.species, a.tip, a.episodes, a.seed, cfg)
+    species = a.species
+    if a.g50_scale is not None:
+        from dataclasses import replace
+
+        from atomlib.sim.presets import get_species
+
+        species = replace(get_species(a.species), g50_scale=float(a.g50_scale))
+    df = run(species, a.tip, a.episodes, a.seed, cfg, save_at, a.out)
     if a.out:
         df.to_csv(a.out, index=False)
     rate = df["success"].rolling(100, min_periods=1).mean().to_numpy()
-    json.dump({"species": a.species, "tip": a.tip, "episodes": a.episodes, "seed": a.seed, "config": json.loads(a.config),
+    json.dump({"species": a.species, "g50_scale": a.g50_scale, "tip": a.tip, "episodes": a.episodes, "seed": a.seed, "config": json.loads(a.config),
                "final_rolling100_success": float(rate[-1]), "wall_s": round(time.perf_counter() - t0, 1),
                "windows": windows(df, a.window)}, sys.stdout, indent=1)
     print()

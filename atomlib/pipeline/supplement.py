@@ -18,7 +18,7 @@ from atomlib import analysis
 from atomlib.agent import learnt_stability
 from atomlib.lattice import success_threshold_nm
 
-__all__ = ["LEARNT_REACH", "RUNS", "moved_late", "over_seeds", "overshoot_metrics", "run_metrics", "run_seeds",
+__all__ = ["LEARNT_REACH", "RUNS", "chance_worst", "moved_late", "over_seeds", "overshoot_metrics", "run_metrics", "run_seeds",
            "supplement_specs"]
 
 RUNS = ("co_close", "co_highbias", "eq1", "alt")
@@ -62,6 +62,31 @@ def run_metrics(episodes: pd.DataFrame, window: int = 100) -> dict[str, Any]:
     return {"episodes": len(e), "rolling100_success": float(success[-window:].mean()),
             "rolling100_mean_error_nm": float(err.mean()) if len(err) else None,
             "learnt": learnt_stability(success, window, LEARNT_REACH)}
+
+
+def chance_worst(success: Sequence[bool], window: int = 100, reach: float = LEARNT_REACH, draws: int = 2000,
+                 seed: int = 0) -> dict[str, Any] | None:
+    """How low the worst ``window`` episodes after learning go by chance alone: the same statistic as
+    :func:`atomlib.agent.learnt_stability` for a policy that no longer changes, i.e. independent successes at the
+    run's own rate after it first reached ``reach`` (``rate``), over as many episodes (``draws`` such runs).
+
+    A run whose success holds at a rate below 1 shows dips of its worst window: at 94 % over 1500 episodes the
+    worst 100 are at 0.86-0.90 in four runs of five. Returns ``rate``, ``episodes`` (counted from the first window
+    at ``reach``), the chance worst window's ``median`` and ``p10`` / ``p90``, and ``p_value`` (the share of
+    chance runs whose worst window is as low as the run's or lower); None if the run never reached ``reach``.
+    """
+    s = np.asarray(success, dtype=bool)
+    learnt = learnt_stability(s, window, reach)
+    if learnt["reached_episode"] is None:
+        return None
+    after = s[learnt["reached_episode"] - window:]
+    rate = float(after.mean())
+    sims = np.random.default_rng(seed).random((int(draws), len(after))) < rate
+    c = np.concatenate([np.zeros((int(draws), 1)), np.cumsum(sims, axis=1)], axis=1)
+    worst = ((c[:, window:] - c[:, :-window]) / window).min(axis=1)
+    return {"rate": rate, "episodes": len(after), "median": float(np.median(worst)),
+            "p10": float(np.percentile(worst, 10)), "p90": float(np.percentile(worst, 90)),
+            "p_value": float(np.mean(worst <= learnt["worst_after"] + 1e-12))}
 
 
 def over_seeds(per_seed: Sequence[dict[str, Any]], seeds: Sequence[int]) -> dict[str, Any]:

@@ -1,9 +1,17 @@
 """The supplement's runs and metrics: seeds per budget, the specs, one run's metrics and their mean over seeds."""
 
+import numpy as np
 import pandas as pd
 import pytest
 
-from atomlib.pipeline.supplement import RUNS, over_seeds, run_metrics, run_seeds, supplement_specs
+from atomlib.pipeline.supplement import (
+    RUNS,
+    chance_worst,
+    over_seeds,
+    run_metrics,
+    run_seeds,
+    supplement_specs,
+)
 
 
 def test_seeds_per_budget():
@@ -45,3 +53,16 @@ def test_over_seeds_means_and_lists():
     assert out["rolling100_success"] == pytest.approx(0.75)
     assert out["per_seed"]["worst100_after_learning"] == [1.0, None]
     assert out["worst100_after_learning"] is None  # not a mean over the seeds that learnt only
+
+
+def test_chance_worst_tells_a_steady_rate_from_a_collapse():
+    rng = np.random.default_rng(5)
+    steady = np.concatenate([np.zeros(50, bool), np.ones(100, bool), rng.random(1500) < 0.94])
+    ref = chance_worst(steady, draws=500)
+    assert ref["rate"] == pytest.approx(0.94, abs=0.02) and ref["episodes"] == 1605  # from the first window at 95 %
+    assert ref["p10"] < ref["median"] < ref["p90"] < 0.94
+    assert ref["p_value"] > 0.05  # its own dips are what chance gives
+    fell = steady.copy()
+    fell[1000:1100] = rng.random(100) < 0.6  # a real drop: 100 episodes at 60 %
+    assert chance_worst(fell, draws=500)["p_value"] < 0.01
+    assert chance_worst(np.zeros(300, bool)) is None  # never learnt
