@@ -31,8 +31,10 @@ import pandas as pd
 from atomlib.agent import SACConfig, Trainer
 from atomlib.agent import sac as sac_module
 from atomlib.env import AtomManipulationEnv
-from atomlib.sim.physics import direction_hardness
+from atomlib.sim.physics import DEFAULT_CONSTANTS, direction_hardness
 
+CAPTURE_RADIUS_NM = DEFAULT_CONSTANTS.capture_radius_nm
+"""A manipulation whose tip path passes farther than this from the adatom does not capture it (P < 1/2)."""
 ACTION_NAMES = ("start_x", "start_y", "end_x", "end_y", "bias", "conductance")
 
 
@@ -69,10 +71,12 @@ class _Recorder:
 
 
 def run(species, tip: str, episodes: int, seed: int, config: SACConfig, save_at: dict[int, str] | None = None,
-        out: str | None = None, flush_every: int = 100) -> pd.DataFrame:
+        out: str | None = None, flush_every: int = 100, resume: str | None = None) -> pd.DataFrame:
     """One training run as the supplement's (``atomlib.pipeline.training.train_many``), with diagnostics."""
     env = AtomManipulationEnv(species=species, tip=tip, sim_seed=seed, fast=True)
     tr = Trainer(env, config, seed=seed, out_dir=None, durable=False)
+    if resume:  # the run from its checkpoint on (measured on co_close seed 0 from episode 1000: not the same
+        tr.load(resume)  # episodes as the uninterrupted run's, 16 % of 300 successes differ; the same statistics)
     rec = _Recorder(tr.agent)
     events: Counter = Counter()
     infos: list[dict] = []
@@ -95,7 +99,7 @@ def run(species, tip: str, episodes: int, seed: int, config: SACConfig, save_at:
 
     env.reset = reset
     table = []
-    for _ in range(episodes):
+    for _ in range(episodes - tr.episode):
         infos.clear()
         res = tr.run_episode()
         ev = Counter(e for i in infos for e in (i.get("manipulation_metadata") or {}).get("events", []))
@@ -138,10 +142,16 @@ def _episode_physics(infos: list[dict], start_adatom, backend) -> dict[str, floa
     hops = [int((i.get("manipulation_metadata") or {}).get("n_hops", 0)) for i in infos]
     first = infos[0]
     err0 = float(np.hypot(*(np.asarray(first["target_nm"]) - start_adatom)))
-    end_off, reach = [], []
+    end_off, reach, missed = [], [], 0
     before = [start_adatom] + [np.asarray(i["adatom_nm"], float) for i in infos[:-1]]
     for i, a in zip(infos, before):
         t, e = (np.asarray(i[k], float) for k in ("target_nm", "tip_end_nm"))
+        st = np.asarray(i["tip_start_nm"], float)
+        path = e - st
+        u_len = float(np.hypot(*path))
+        along_path = float(np.clip(np.dot(a - st, path) / u_len, 0.0, u_len)) if u_len > 1e-9 else 0.0
+        foot = st + (path / u_len if u_len > 1e-9 else 0.0) * along_path
+        missed += bool(np.hypot(*(a - foot)) > CAPTURE_RADIUS_NM)
         end_off.append(float(np.hypot(*(e - t))))
         d = t - a
         n = float(np.hypot(*d))
@@ -149,10 +159,13 @@ def _episode_physics(infos: list[dict], start_adatom, backend) -> dict[str, floa
     v = np.asarray(first["target_nm"], float) - start_adatom
     u = v / max(float(np.hypot(*v)), 1e-9)
     e0 = np.asarray(first["tip_end_nm"], float) - start_adatom
+    s0 = np.asarray(first["tip_start_nm"], float) - start_adatom
     theta = float(np.arctan2(v[1], v[0]))
     return {"start_error_nm": err0, "target_theta_rad": theta,
             "target_hardness": float(direction_hardness(theta, backend.lattice, backend.tip)),
-            "first_end_along_nm": float(np.dot(e0, u)), "first_end_across_nm": float(u[0] * e0[1] - u[1] * e0[0]), "final_error_nm": float(infos[-1]["error_nm"]), "hops": int(sum(hops)),
+            "first_end_along_nm": float(np.dot(e0, u)), "first_end_across_nm": float(u[0] * e0[1] - u[1] * e0[0]),
+            "first_start_along_nm": float(np.dot(s0, u)), "first_start_across_nm": float(u[0] * s0[1] - u[1] * s0[0]),
+            "missed_steps": int(missed), "final_error_nm": float(infos[-1]["error_nm"]), "hops": int(sum(hops)),
             "no_hop_steps": int(sum(h == 0 for h in hops)), "first_hops": hops[0],
             "end_to_target_nm": float(np.mean(end_off)), "end_reach": float(np.nanmean(reach)) if np.isfinite(reach).any() else np.nan,
             "first_end_reach": reach[0], "first_bias_mV": float(first["bias_mV"]),
@@ -195,6 +208,8 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="per-episode CSV")
     p.add_argument("--g50-scale", type=float, default=None,
                    help="train on the species preset with this G50 scale instead of its own (what-if of the regime)")
+    p.add_argument("--resume", default=None, help="continue from this checkpoint (--save-at's) to --episodes "
+                   "(a continuation, not a replay of the uninterrupted run's episodes)")
     p.add_argument("--save-at", default="", help="checkpoints after these episodes: comma-separated N=PATH "
                    "(for measure_collapse_branches.py)")
     a = p.parse_args(argv)
@@ -208,7 +223,7 @@ def main(argv=None) -> int:
         from atomlib.sim.presets import get_species
 
         species = replace(get_species(a.species), g50_scale=float(a.g50_scale))
-    df = run(species, a.tip, a.episodes, a.seed, cfg, save_at, a.out)
+    df = run(species, a.tip, a.episodes, a.seed, cfg, save_at, a.out, resume=a.resume)
     if a.out:
         df.to_csv(a.out, index=False)
     rate = df["success"].rolling(100, min_periods=1).mean().to_numpy()

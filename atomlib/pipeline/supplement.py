@@ -54,24 +54,28 @@ def supplement_specs(co_episodes: int, alt_episodes: int, alt_tip: str, alt_weig
 def run_metrics(episodes: pd.DataFrame, window: int = 100) -> dict[str, Any]:
     """One run's metrics from its episode table (:func:`atomlib.analysis.episode_table`): ``episodes``,
     ``rolling100_success`` and ``rolling100_mean_error_nm`` (over the last ``window`` episodes; the error of
-    the successful ones, None without any), and ``learnt`` (:func:`atomlib.agent.learnt_stability` at 95 %)."""
+    the successful ones, None without any), ``learnt`` (:func:`atomlib.agent.learnt_stability` at 95 %) and
+    ``chance`` (:func:`chance_worst`: how low that worst window goes for a policy that no longer changes, at the
+    run's own rate; None if the run never learnt)."""
     e = episodes.sort_values("episode", kind="stable")
     success = e["success"].to_numpy(bool)
     last = e.iloc[-window:]
     err = last.loc[last["success"].to_numpy(bool), "error_nm"].to_numpy(float)
     return {"episodes": len(e), "rolling100_success": float(success[-window:].mean()),
             "rolling100_mean_error_nm": float(err.mean()) if len(err) else None,
-            "learnt": learnt_stability(success, window, LEARNT_REACH)}
+            "learnt": learnt_stability(success, window, LEARNT_REACH),
+            "chance": chance_worst(success, window, LEARNT_REACH)}
 
 
 def chance_worst(success: Sequence[bool], window: int = 100, reach: float = LEARNT_REACH, draws: int = 2000,
                  seed: int = 0) -> dict[str, Any] | None:
     """How low the worst ``window`` episodes after learning go by chance alone: the same statistic as
     :func:`atomlib.agent.learnt_stability` for a policy that no longer changes, i.e. independent successes at the
-    run's own rate after it first reached ``reach`` (``rate``), over as many episodes (``draws`` such runs).
+    run's own rate after it first reached ``reach`` (``rate``, over the episodes after that window), over as many
+    episodes as the windows from there on cover (``draws`` such runs).
 
     A run whose success holds at a rate below 1 shows dips of its worst window: at 94 % over 1500 episodes the
-    worst 100 are at 0.86-0.90 in four runs of five. Returns ``rate``, ``episodes`` (counted from the first window
+    worst 100 are between 0.86 and 0.90 in eight runs of ten. Returns ``rate``, ``episodes`` (counted from the first window
     at ``reach``), the chance worst window's ``median`` and ``p10`` / ``p90``, and ``p_value`` (the share of
     chance runs whose worst window is as low as the run's or lower); None if the run never reached ``reach``.
     """
@@ -79,27 +83,32 @@ def chance_worst(success: Sequence[bool], window: int = 100, reach: float = LEAR
     learnt = learnt_stability(s, window, reach)
     if learnt["reached_episode"] is None:
         return None
-    after = s[learnt["reached_episode"] - window:]
-    rate = float(after.mean())
-    sims = np.random.default_rng(seed).random((int(draws), len(after))) < rate
+    # the rate of the episodes after learning; as many episodes as the windows that learnt_stability looks at
+    rate = float(s[learnt["reached_episode"]:].mean()) if learnt["reached_episode"] < len(s) else learnt["last"]
+    n = len(s) - learnt["reached_episode"] + window
+    sims = np.random.default_rng(seed).random((int(draws), n)) < rate
     c = np.concatenate([np.zeros((int(draws), 1)), np.cumsum(sims, axis=1)], axis=1)
-    worst = ((c[:, window:] - c[:, :-window]) / window).min(axis=1)
-    return {"rate": rate, "episodes": len(after), "median": float(np.median(worst)),
+    # the window that first reached ``reach`` is one of those learnt_stability looks at: kept as it was
+    first = float(s[learnt["reached_episode"] - window:learnt["reached_episode"]].mean())
+    worst = np.minimum(((c[:, window:] - c[:, :-window]) / window).min(axis=1), first)
+    return {"rate": rate, "episodes": n, "median": float(np.median(worst)),
             "p10": float(np.percentile(worst, 10)), "p90": float(np.percentile(worst, 90)),
             "p_value": float(np.mean(worst <= learnt["worst_after"] + 1e-12))}
 
 
 def over_seeds(per_seed: Sequence[dict[str, Any]], seeds: Sequence[int]) -> dict[str, Any]:
     """The metrics of one run over its seeds: each number of :func:`run_metrics` as the mean over the seeds
-    (None where a seed has none), and ``per_seed`` with every seed's value, listed in ``seeds`` order."""
+    (None where a seed has none; episodes and p-values are not averaged), and ``per_seed`` with every seed's value,
+    listed in ``seeds`` order (``worst100_chance_p_value``: :func:`chance_worst`'s, None if never learnt)."""
     keys = {"rolling100_success": lambda m: m["rolling100_success"],
             "rolling100_mean_error_nm": lambda m: m["rolling100_mean_error_nm"],
             "worst100_after_learning": lambda m: m["learnt"]["worst_after"],
             "worst100_after_learning_episode": lambda m: m["learnt"]["worst_after_episode"],
-            "learnt_episode": lambda m: m["learnt"]["reached_episode"]}
+            "learnt_episode": lambda m: m["learnt"]["reached_episode"],
+            "worst100_chance_p_value": lambda m: (m.get("chance") or {}).get("p_value")}
     lists = {k: [f(m) for m in per_seed] for k, f in keys.items()}
     mean = {k: (None if any(v is None for v in vals) else float(np.mean(vals)))
-            for k, vals in lists.items() if not k.endswith("_episode")}
+            for k, vals in lists.items() if not k.endswith(("_episode", "_p_value"))}
     episodes = sorted({m["episodes"] for m in per_seed})
     return {"episodes": episodes[0] if len(episodes) == 1 else episodes, "seeds": [int(s) for s in seeds],
             **mean, "learnt_reach": LEARNT_REACH, "per_seed": lists}

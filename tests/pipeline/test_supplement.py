@@ -59,10 +59,18 @@ def test_chance_worst_tells_a_steady_rate_from_a_collapse():
     rng = np.random.default_rng(5)
     steady = np.concatenate([np.zeros(50, bool), np.ones(100, bool), rng.random(1500) < 0.94])
     ref = chance_worst(steady, draws=500)
-    assert ref["rate"] == pytest.approx(0.94, abs=0.02) and ref["episodes"] == 1605  # from the first window at 95 %
+    assert ref["rate"] == pytest.approx(0.94, abs=0.02) and ref["episodes"] == 1605  # from the first window at 95 % on
     assert ref["p10"] < ref["median"] < ref["p90"] < 0.94
     assert ref["p_value"] > 0.05  # its own dips are what chance gives
     fell = steady.copy()
     fell[1000:1100] = rng.random(100) < 0.6  # a real drop: 100 episodes at 60 %
     assert chance_worst(fell, draws=500)["p_value"] < 0.01
     assert chance_worst(np.zeros(300, bool)) is None  # never learnt
+
+
+def test_run_metrics_put_the_worst_window_beside_chance():
+    steady = run_metrics(table([False] * 20 + [True] * 600))
+    assert steady["chance"]["rate"] == 1.0 and steady["chance"]["p_value"] == 1.0
+    out = over_seeds([steady, run_metrics(table([False] * 200))], [0, 1])
+    assert out["per_seed"]["worst100_chance_p_value"] == [1.0, None]
+    assert "worst100_chance_p_value" not in out  # a p-value per seed, not a mean
