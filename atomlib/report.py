@@ -113,10 +113,12 @@ REASONS: dict[str, str] = {
                  "and on the path planner, which differ from the paper's",
     "short_budget": "this run trained {episodes} episodes where the paper trained {paper_episodes} (params.yaml "
                     "supplement), so it is measured earlier in training",
-    "co_close_plateau": "at the paper's budget the simulated close-proximity regime plateaus at 91–98 % per 100 "
-                        "episodes with dips (the row of its worst 100 episodes after first reaching 95 %; "
-                        "benchmarks/bench_stability.py measures the same on 3000-episode runs), where the paper's "
-                        "agent held 100 %; the cause is not yet found",
+    "co_close_plateau": "the simulated close-proximity regime caps straight drags at ~94 % (benchmarks/"
+                        "measure_ceiling.py: 0.943 at the strongest drive; along <11-2> each hop succeeds 0.73 of "
+                        "the time) and the agent holds that cap (93-94 % after learning; its worst 100 episodes are "
+                        "what chance gives a policy that no longer changes, supplement chance p-values); a route in "
+                        "two legs along the close-packed rows reaches 100 % in the same physics, which the agent "
+                        "does not find, where the paper's agent held 100 %",
     "smaller_error": "the reproduced placement errors are smaller than the paper's (see the mean error row) and "
                      "the probability of the nearest site grows as the error shrinks",
 }
