@@ -35,18 +35,20 @@ pretrain:
   # Budget (make repro stays under 45 min on 2 cores; this stage <= ~12 min): measured on this (loaded) machine as
   # CPU seconds, an idle core's wall time: pretraining 3000 episodes 133 s (0.044 s each), each evaluation tip 18 s
   # (SB3 9.0, fine-tuning and from scratch 3.6 each, the tuned search 1.7, zero-shot 0.3), the whole stage 566 s
-  # (9.4 min, kernel included) with 20 unseen tips + tip1-3. The issue's >= 20 unseen tips are kept; pretraining is
-  # shortened from the CLI's 6000 episodes to fit (each 1000 more: ~45 s).
+  # (9.4 min, kernel included) with 20 unseen tips + tip1-3 and one seed. Three seeds, each meeting 10 unseen tips of
+  # its own + tip1-3 (30 unseen tips in all; the agents from scratch, atomlib's and SB3's, on the first seed's only,
+  # where they take 2/3 of a tip's time): ~6 + 2 x 3.6 min. Pretraining is shortened from the CLI's 6000 episodes
+  # to fit (each 1000 more: ~45 s a seed).
   episodes: 3000
   tip_every: 20
   context: 8
   unseen_from: 1000        # prior:1000, ... : pretraining meets prior:0 ... prior:(episodes / tip_every - 1) only
-  unseen_tips: 20
+  unseen_tips: 10          # per seed: seed k meets prior:(unseen_from + 10 k) ... (the spread holds the tips' draw)
   tips: tip1,tip2,tip3     # the presets, met as the unseen prior tips
   finetune_episodes: 50    # online episodes of the fine-tuned, from-scratch and SB3 agents on each tip
   eval_episodes: 100       # deterministic evaluation episodes per policy, tip and point of the curves
   tune_episodes: 50        # episodes per candidate of the tuned policy's search
-  seeds: 1                 # pretraining seeds (seed, seed + 1, ...): each pretrains and meets every tip again
+  seeds: 3                 # pretraining seeds (seed, seed + 1, ...): each pretrains and meets its tips; 1 under ci
 
 baseline:
   tips: tip1,tip2,tip3

@@ -204,10 +204,10 @@ CLAIMS: tuple[Claim, ...] = (
           seeds="kagome.per_seed.stray_adatoms_near_footprint"),
     Claim("pretrained agent zero-shot: success minus the tuned policy's, mean over unseen prior tips", None, "%",
           "pretrain.summary.unseen.zero_shot_gap.success", 0.0, _FIG_PRETRAIN, kind="no_paper_value",
-          beyond_paper=True, seeds="pretrain.per_seed.zero_shot_gap", detail="pretrain.summary.worst_zero_shot_text"),
+          beyond_paper=True, seeds="pretrain.per_seed.zero_shot_gap", detail="pretrain.over_seeds.zero_shot_text"),
     Claim("pretrained agent fine-tuned online: success minus the tuned policy's, mean over unseen prior tips", None, "%", "pretrain.summary.unseen.finetuned_gap.success", 0.0,
           _FIG_PRETRAIN, kind="no_paper_value", beyond_paper=True, seeds="pretrain.per_seed.finetuned_gap",
-          detail="pretrain.summary.worst_finetuned_text"),
+          detail="pretrain.over_seeds.finetuned_text"),
 )
 """The claims table (one row of the report each)."""
 

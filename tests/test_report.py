@@ -240,13 +240,15 @@ def test_the_pretrained_agents_rows_read_the_pretrain_metrics_and_name_the_worst
     assert [c.name.split(":")[0] for c in ours] == ["pretrained agent zero-shot", "pretrained agent fine-tuned online"]
     rows = {r.claim.name: r for r in evaluate({}, ours)}
     assert all(r.verdict == "not measured" for r in rows.values())
-    summary = {"unseen": {"zero_shot_gap": {"success": -0.02}, "finetuned_gap": {"success": -0.005}},
-               "worst_zero_shot_text": "worst tip prior:1007: -6.0 pts",
-               "worst_finetuned_text": "after 50 online episodes; worst tip tip3: -2.0 pts"}
-    metrics = {"pretrain": {"summary": summary, "per_seed": {"zero_shot_gap": [-0.02], "finetuned_gap": [-0.005]}}}
+    summary = {"unseen": {"zero_shot_gap": {"success": -0.02}, "finetuned_gap": {"success": -0.005}}}
+    pooled = {"zero_shot_text": "30 unseen tips over 3 seed(s): within 3 pts of tuned on 20; worst prior:1007 (seed 1)",
+              "finetuned_text": "after 50 online episodes, of 30 unseen tips: success within 1 pt on 12"}
+    metrics = {"pretrain": {"summary": summary, "over_seeds": pooled,
+                            "per_seed": {"zero_shot_gap": [-0.02, -0.01, -0.03], "finetuned_gap": [-0.005] * 3}}}
     rows = evaluate(metrics, ours)
     assert [r.value for r in rows] == pytest.approx([-0.02, -0.005])
+    assert rows[0].n_seeds == 3 and rows[0].interval is not None
     assert all(r.verdict == "no paper value" and r.claim.beyond_paper for r in rows)
     md = render_markdown(rows)
-    assert "-2.0 % (1 seed); worst tip prior:1007: -6.0 pts" in md
-    assert "worst tip tip3: -2.0 pts" in md and "fig_pretrain_unseen_tips" in md
+    assert "3 seeds); 30 unseen tips over 3 seed(s): within 3 pts of tuned on 20; worst prior:1007 (seed 1)" in md
+    assert "of 30 unseen tips: success within 1 pt on 12" in md and "fig_pretrain_unseen_tips" in md

@@ -50,6 +50,7 @@ __all__ = [
     "PER_SEED_KEYS",
     "compare_on_tip",
     "curve_points",
+    "over_seeds",
     "pretrain_stage_agent",
     "run_seed",
     "stage_metrics",
@@ -70,10 +71,16 @@ METRICS = ("success_rate", "mean_error_nm", "nearest_site_rate")
 
 
 def stage_tips(unseen_from: int, unseen_tips: int, tips: str, *, pretrain_episodes: int, tip_every: int,
-               budget: str = "full", ci_scale: float = 1.0) -> list[str]:
+               budget: str = "full", ci_scale: float = 1.0, block: int = 0) -> list[str]:
     """The stage's evaluation tips: ``unseen_tips`` prior tips from ``prior:unseen_from`` and the presets of
     ``tips`` (comma-separated), each count scaled for the budget (at least one of each). ``ValueError`` naming
-    the value when a prior tip is one the pretraining meets (``prior:0`` … ``prior:episodes / tip_every − 1``)."""
+    the value when a prior tip is one the pretraining meets (``prior:0`` … ``prior:episodes / tip_every − 1``).
+
+    ``block`` k takes the k-th run of as many prior tips after those (``prior:unseen_from + k·n`` …): each
+    pretraining seed meets unseen tips of its own, so the spread over seeds holds the draw of the tips too (as at
+    a microscope, where the next tip is whatever the prior gives) and the seeds together meet seeds × n tips."""
+    if isinstance(block, bool) or not isinstance(block, int) or block < 0:
+        raise ValueError(f"block must be a non-negative integer, got {block!r}")
     for name, v in (("unseen_from", unseen_from), ("unseen_tips", unseen_tips), ("pretrain_episodes",
                     pretrain_episodes), ("tip_every", tip_every)):
         if isinstance(v, bool) or not isinstance(v, int) or v < (0 if name == "unseen_from" else 1):
@@ -90,7 +97,8 @@ def stage_tips(unseen_from: int, unseen_tips: int, tips: str, *, pretrain_episod
                          "unseen_tips")
     n_prior = scaled(unseen_tips, budget, ci_scale, minimum=1)
     n_preset = scaled(len(presets), budget, ci_scale, minimum=1) if presets else 0
-    return [f"{PRIOR_PREFIX}{unseen_from + i}" for i in range(n_prior)] + presets[:n_preset]
+    first = unseen_from + block * n_prior
+    return [f"{PRIOR_PREFIX}{first + i}" for i in range(n_prior)] + presets[:n_preset]
 
 
 def curve_points(episodes: int) -> list[int]:
@@ -132,10 +140,12 @@ class _Clock:
 
 
 def compare_on_tip(agent_dir: str | Path, tip: str, *, seed: int, eval_episodes: int, tune_episodes: int,
-                   finetune_episodes: int, sb3_config: SACConfig | None = None) -> dict[str, Any]:
+                   finetune_episodes: int, sb3_config: SACConfig | None = None, peers: bool = True) -> dict[str, Any]:
     """Every policy of :data:`METHODS` on ``tip`` (see the module). Returns ``{"tip", "final": {method: metrics},
     "curve": [{"method", "episodes", metrics…}, …], "tuned_params", "timings"}``; the final metrics of a learner
-    are those after all ``finetune_episodes``."""
+    are those after all ``finetune_episodes``. With ``peers`` False the agents from scratch (atomlib's and SB3's,
+    the slowest part) are left out, their metrics None: the stage's further seeds measure the pretrained agent
+    only."""
     tip, seed = check_tip_name(tip), int(seed)
     points = curve_points(int(finetune_episodes))
     clock = _Clock()
@@ -166,6 +176,17 @@ def compare_on_tip(agent_dir: str | Path, tip: str, *, seed: int, eval_episodes:
             curve.append({"method": "finetuned", "episodes": n, **timed(
                 "finetuned", _measure, tuned_agent.policy(deterministic=True), make_context_env(tip, seed, k),
                 eval_episodes, seed)})
+    if peers:
+        _from_scratch(tip, seed, points, curve, timed, plain_env, eval_episodes, sb3_config)
+    for m in LEARNERS:
+        final[m] = {key: c[key] for c in curve if c["method"] == m and c["episodes"] == points[-1] for key in METRICS}
+        final[m] = final[m] or {key: None for key in METRICS}
+    return {"tip": tip, "final": final, "curve": curve, "tuned_params": search["best"], "timings": clock.times}
+
+
+def _from_scratch(tip, seed, points, curve, timed, plain_env, eval_episodes, sb3_config) -> None:
+    """atomlib SAC and SB3 SAC + HER from scratch on another stream of ``tip``, evaluated at ``points`` into
+    ``curve`` (see :func:`compare_on_tip`)."""
     scratch_env = AtomManipulationEnv(tip=tip, sim_seed=seed + 1, fast=True)
     scratch = Trainer(scratch_env, SACConfig.recommended(), seed=seed + 1, durable=False)
     peer = timed("sb3", lambda: _sb3_peer(tip, seed + 1, sb3_config))
@@ -181,9 +202,6 @@ def compare_on_tip(agent_dir: str | Path, tip: str, *, seed: int, eval_episodes:
     finally:
         scratch_env.close()
         peer.close()
-    for m in LEARNERS:
-        final[m] = {key: c[key] for c in curve if c["method"] == m and c["episodes"] == points[-1] for key in METRICS}
-    return {"tip": tip, "final": final, "curve": curve, "tuned_params": search["best"], "timings": clock.times}
 
 
 def _sb3_peer(tip: str, seed: int, config: SACConfig | None):
@@ -275,13 +293,15 @@ def summarise(rows: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 
 
 def run_seed(agent_dir: str | Path, *, seed: int, tips: Sequence[str], episodes: int, tip_every: int, context: int,
-             eval_episodes: int, tune_episodes: int, finetune_episodes: int, progress: bool = True) -> dict[str, Any]:
-    """One seed of the stage: pretrain into ``agent_dir``, then :func:`compare_on_tip` on each of ``tips``.
-    Returns ``{"seed", "pretrain" (its summary), "rows", "per_tip", "summary"}`` (:func:`summarise`)."""
+             eval_episodes: int, tune_episodes: int, finetune_episodes: int, progress: bool = True,
+             peers: bool = True) -> dict[str, Any]:
+    """One seed of the stage: pretrain into ``agent_dir``, then :func:`compare_on_tip` on each of ``tips`` (with
+    the agents from scratch where ``peers``). Returns ``{"seed", "pretrain" (its summary), "rows", "per_tip",
+    "summary"}`` (:func:`summarise`)."""
     pre = pretrain_stage_agent(agent_dir, episodes=episodes, seed=seed, tip_every=tip_every, context=context,
                                progress=progress)
     rows = [compare_on_tip(agent_dir, t, seed=seed, eval_episodes=eval_episodes, tune_episodes=tune_episodes,
-                           finetune_episodes=finetune_episodes)
+                           finetune_episodes=finetune_episodes, peers=peers)
             for t in tqdm(list(tips), desc="tips", file=sys.stderr, disable=not progress)]
     return {"seed": int(seed), "pretrain": pre, "rows": rows, **summarise(rows)}
 
@@ -315,11 +335,35 @@ def stage_metrics(results: Sequence[Mapping[str, Any]], settings: Mapping[str, A
         group = res["summary"]["unseen"] or res["summary"]["presets"]
         return group[gap][key]
 
-    return {**dict(settings), "seeds": [r["seed"] for r in results],
+    return {**dict(settings), "seeds": [r["seed"] for r in results], "over_seeds": over_seeds(results),
             "tips_seen_in_pretraining": len(first["pretrain"]["tips_seen"]),
             "pretrain_rolling100_success": first["pretrain"]["rolling100_success"],
             "per_tip": per_tip, "summary": first["summary"],
             "per_seed": {name: [unseen_gap(r, gap, key) for r in results] for name, (gap, key) in PER_SEED_KEYS.items()}}
+
+
+def over_seeds(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Every seed's unseen prior tips together (each seed meets tips of its own, :func:`stage_tips`'s ``block``):
+    how many, the mean zero-shot and fine-tuned success gaps, on how many each of :data:`BARS` holds, and the
+    worst tip of the zero-shot gap with its seed."""
+    rows = [(r["seed"], t, v) for r in results for t, v in r["per_tip"].items() if t.startswith(PRIOR_PREFIX)]
+    if not rows:
+        return {"unseen_tips": 0}
+    worst = min(rows, key=lambda x: x[2]["zero_shot_gap"]["success"])
+    met = {f"{m}_{what}": sum(not _misses_bar(v[f"{m}_gap"], what, limit) for _, _, v in rows)
+           for (m, what), limit in BARS.items()}
+    online = max(c["episodes"] for r in results for row in r["rows"] for c in row["curve"])
+    n, seeds, gap = len(rows), len(results), worst[2]["zero_shot_gap"]["success"]
+    return {"unseen_tips": n,
+            **{f"{m}_gap_success": _mean([v[f"{m}_gap"]["success"] for _, _, v in rows]) for m in ("zero_shot", "finetuned")},
+            "bars_met_on": met,
+            "worst_zero_shot": {"tip": worst[1], "seed": worst[0], "success_gap": gap},
+            "zero_shot_text": f"{n} unseen tips over {seeds} seed(s): within 3 pts of tuned on "
+                              f"{met['zero_shot_success']}; worst {worst[1]} (seed {worst[0]}): "
+                              f"{_fmt_gap(gap, 100, 'pts', 1)}",
+            "finetuned_text": f"after {online} online episodes, of {n} unseen tips: success within 1 pt on "
+                              f"{met['finetuned_success']}, error within 0.002 nm on {met['finetuned_error_nm']}, "
+                              f"nearest site within 2 pts on {met['finetuned_nearest']}"}
 
 
 def stage_timings(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:

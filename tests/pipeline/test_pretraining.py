@@ -24,6 +24,16 @@ def test_stage_tips_are_unseen_prior_tips_then_presets_scaled_for_the_budget():
     assert stage_tips(150, 1, "tip2", **kw) == ["prior:150", "tip2"]  # 3000 / 20 = 150 tips seen: 0 ... 149
 
 
+def test_each_seeds_block_of_unseen_tips_is_its_own():
+    kw = {"pretrain_episodes": 100, "tip_every": 20}
+    blocks = [stage_tips(1000, 3, "tip2", block=k, **kw) for k in range(3)]
+    assert blocks[1] == ["prior:1003", "prior:1004", "prior:1005", "tip2"]
+    unseen = [t for b in blocks for t in b if t.startswith("prior:")]
+    assert len(set(unseen)) == 9 and all(b[-1] == "tip2" for b in blocks)
+    with pytest.raises(ValueError, match="block must be a non-negative integer, got -1"):
+        stage_tips(1000, 3, "tip2", block=-1, **kw)
+
+
 def test_stage_tips_refuse_a_tip_pretraining_meets_naming_the_value():
     with pytest.raises(ValueError, match=r"pretrain.unseen_from=149: prior:149 is among the tips pretraining meets"):
         stage_tips(149, 1, "tip1", pretrain_episodes=3000, tip_every=20)
@@ -98,6 +108,27 @@ def test_compare_on_tip_and_one_seed_at_a_tiny_budget(tmp_path):
     assert "wall_s" not in str(metrics)  # timings go to their own file
     times = stage_timings([res])["3"]
     assert set(times["tips"]) == set(METHODS) and times["pretrain"]["cpu_s"] > 0
+
+
+def test_a_further_seed_measures_the_pretrained_agent_alone_and_the_seeds_pool_their_unseen_tips(tmp_path):
+    from atomlib.pipeline.pretraining import over_seeds
+
+    kw = {"episodes": 6, "tip_every": 3, "context": 2, "eval_episodes": 3, "tune_episodes": 10,
+          "finetune_episodes": 2, "progress": False}
+    first = run_seed(tmp_path / "a", seed=3, tips=["prior:1000", "tip1"], **kw)
+    more = run_seed(tmp_path / "b", seed=4, tips=["prior:1001", "tip1"], peers=False, **kw)
+    row = more["rows"][0]
+    assert {c["method"] for c in row["curve"]} == {"finetuned"}
+    assert row["final"]["sb3"] == {k: None for k in row["final"]["sb3"]} and set(row["final"]) == set(METHODS)
+    assert "sb3" not in row["timings"] and "scratch" not in row["timings"]
+    assert more["summary"]["unseen"]["sb3"]["success"] is None  # nothing to average, not a zero
+    pooled = over_seeds([first, more])
+    assert pooled["unseen_tips"] == 2 and pooled["worst_zero_shot"]["tip"] in ("prior:1000", "prior:1001")
+    gaps = [r["per_tip"][t]["zero_shot_gap"]["success"] for r, t in ((first, "prior:1000"), (more, "prior:1001"))]
+    assert pooled["zero_shot_gap_success"] == pytest.approx(sum(gaps) / 2)
+    assert 0 <= pooled["bars_met_on"]["zero_shot_success"] <= 2
+    metrics = stage_metrics([first, more], {"budget": "ci"})
+    assert metrics["over_seeds"] == pooled and len(metrics["per_seed"]["zero_shot_gap"]) == 2
 
 
 def test_compare_on_tip_refuses_a_per_tip_agent(tmp_path):
