@@ -330,7 +330,7 @@ def test_predictor_saves_scans_without_losing_true_success():
     from atomlib.landing import LandingPredictor
     from atomlib.policies import FixedPolicy
 
-    pol = FixedPolicy(15.0, 6.0, 1.01, 0.0707)
+    pol = FixedPolicy(10.0, 6.0, 1.01, 0.0707)  # the baseline bias: tip2 hops at random above 11 mV
 
     def run(sp):
         env = AtomManipulationEnv(tip="tip2", sim_seed=7, scan_policy=sp)
