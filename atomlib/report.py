@@ -57,7 +57,8 @@ class Claim:
     paper: float | None
     """The paper's value (fractions for percentages); None where the paper gives no number."""
     unit: str
-    """``%`` (value is a fraction, printed x100), ``nm``, ``deg``, ``min``, ``episodes``, ``manipulations``,
+    """``%`` (value is a fraction, printed x100, its interval kept in [0, 100 %]), ``pp`` (a difference of two
+    fractions, printed x100 in percentage points, signed), ``nm``, ``deg``, ``min``, ``episodes``, ``manipulations``,
     ``atoms`` or ``""``."""
     metric: str
     """``stem.dotted.key`` of the reproduced value in ``metrics/stem.json``."""
@@ -109,6 +110,10 @@ REASONS: dict[str, str] = {
     "tip_presets": "the simulated tips' piezo scale and lag were chosen to reproduce the baseline's success rates, "
                    "not the paper's Fig. S5 fit, so the tip end the agent learns (fitted on the schedule's last "
                    "tip) follows the simulator's geometry rather than the paper's tip",
+    "partial_build": "a build that ends partial places fewer atoms (each build's status and events: "
+                     "data/kagome/build_N/build_result.json); in the simulator adatoms that meet can merge into a "
+                     "dimer, which vision counts as one fewer adatom, and a build can then find no plannable move "
+                     "left for its last sites",
     "one_build": "simulated builds; the number of manipulations depends on where the adatoms were deposited "
                  "and on the path planner, which differ from the paper's",
     "short_budget": "this run trained {episodes} episodes where the paper trained {paper_episodes} (params.yaml "
@@ -155,7 +160,7 @@ CLAIMS: tuple[Claim, ...] = (
             300, "episodes", f"report.episodes_to_adapt.{tip}", 200, _FIG2AB, kind="at_most", source="ingest",
             paper_text="a few hundred", seeds=f"train.per_seed.episodes_to_adapt_{tip}") for tip in ("tip2", "tip3")),
     Claim("kagome lattice: atoms placed", 42, "atoms", "kagome.atoms", 0, "fig3c_kagome",
-          seeds="kagome.per_seed.atoms_placed"),
+          seeds="kagome.per_seed.atoms_placed", reason="partial_build"),
     Claim("kagome lattice: manipulations", 66, "manipulations", "kagome.manipulations", 20, "fig3c_kagome",
           seeds="kagome.per_seed.manipulations", reason="one_build"),
     *(Claim(f"CNN {label}", 0.80, "%", f"classifier.held_out.{key}", 0.05, _FIGS3, reason="trace_kinds",
@@ -202,10 +207,11 @@ CLAIMS: tuple[Claim, ...] = (
     Claim("kagome build: stray adatoms within 1 nm of the footprint after the build (clean: 0)", None, "",
           "kagome.stray_adatoms_near_footprint", 0.0, "fig3c_kagome", kind="no_paper_value", beyond_paper=True,
           seeds="kagome.per_seed.stray_adatoms_near_footprint"),
-    Claim("pretrained agent zero-shot: success minus the tuned policy's, mean over unseen prior tips", None, "%",
+    Claim("pretrained agent zero-shot: success minus the tuned policy's, mean over unseen prior tips", None, "pp",
           "pretrain.summary.unseen.zero_shot_gap.success", 0.0, _FIG_PRETRAIN, kind="no_paper_value",
           beyond_paper=True, seeds="pretrain.per_seed.zero_shot_gap", detail="pretrain.over_seeds.zero_shot_text"),
-    Claim("pretrained agent fine-tuned online: success minus the tuned policy's, mean over unseen prior tips", None, "%", "pretrain.summary.unseen.finetuned_gap.success", 0.0,
+    Claim("pretrained agent fine-tuned online: success minus the tuned policy's, mean over unseen prior tips", None,
+          "pp", "pretrain.summary.unseen.finetuned_gap.success", 0.0,
           _FIG_PRETRAIN, kind="no_paper_value", beyond_paper=True, seeds="pretrain.per_seed.finetuned_gap",
           detail="pretrain.over_seeds.finetuned_text"),
 )
@@ -355,6 +361,8 @@ def _fmt(value: float | None, unit: str) -> str:
         return "—"
     if unit == "%":
         return f"{100 * value:.1f} %"
+    if unit == "pp":  # a difference of two fractions, in percentage points (may be negative)
+        return f"{100 * value:+.1f} pp"
     if unit in ("episodes", "manipulations", "atoms"):
         return f"{value:.0f}"
     text = f"{value:.3f}"

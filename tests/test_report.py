@@ -244,11 +244,13 @@ def test_the_pretrained_agents_rows_read_the_pretrain_metrics_and_name_the_worst
     pooled = {"zero_shot_text": "30 unseen tips over 3 seed(s): within 3 pts of tuned on 20; worst prior:1007 (seed 1)",
               "finetuned_text": "after 50 online episodes, of 30 unseen tips: success within 1 pt on 12"}
     metrics = {"pretrain": {"summary": summary, "over_seeds": pooled,
-                            "per_seed": {"zero_shot_gap": [-0.02, -0.01, -0.03], "finetuned_gap": [-0.005] * 3}}}
+                            "per_seed": {"zero_shot_gap": [-0.02, -0.015, -0.025], "finetuned_gap": [-0.005] * 3}}}
     rows = evaluate(metrics, ours)
     assert [r.value for r in rows] == pytest.approx([-0.02, -0.005])
     assert rows[0].n_seeds == 3 and rows[0].interval is not None
+    assert rows[0].interval[1] < 0  # a difference in points: its interval is not clipped to [0, 100 %] as a rate's
     assert all(r.verdict == "no paper value" and r.claim.beyond_paper for r in rows)
     md = render_markdown(rows)
+    assert "| -2.0 pp (95 % CI -3.2 pp – -0.8 pp, 3 seeds)" in md  # signed points, the interval unclipped
     assert "3 seeds); 30 unseen tips over 3 seed(s): within 3 pts of tuned on 20; worst prior:1007 (seed 1)" in md
     assert "of 30 unseen tips: success within 1 pt on 12" in md and "fig_pretrain_unseen_tips" in md
