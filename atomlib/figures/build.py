@@ -87,6 +87,9 @@ def fig3c_build(before_scans, after_scans, sites_nm, moves=None, drift_nm=(0.0, 
     fig, axes = plt.subplots(1, 2, figsize=(10.5, 4.8), constrained_layout=True, sharex=True, sharey=True)
     _build_draw_scans(axes[0], before_scans)
     im = _build_draw_scans(axes[1], after_scans, drift_nm)
+    # the scanned area: the overlays (a zone that runs past the survey's edge) must not widen the axes into an
+    # empty strip beside the image
+    limits = axes[1].get_xlim(), axes[1].get_ylim()
     colors = style.CYCLE[:-1]  # black would vanish on the dark substrate
     for key, segs in sorted(_build_move_paths(moves).items()):
         color = "w" if key < 0 else colors[key % len(colors)]
@@ -116,6 +119,9 @@ def fig3c_build(before_scans, after_scans, sites_nm, moves=None, drift_nm=(0.0, 
     axes[1].scatter(spare[:, 0], spare[:, 1], marker="x", s=25, c="0.6", linewidths=1.0,
                     label=f"{len(spare)} spare adatoms (not in the design)")
     axes[0].set_ylabel("y (nm)")
+    if after_scans:
+        axes[1].set_xlim(*limits[0])
+        axes[1].set_ylim(*limits[1])
     n = len(moves or [])
     style.panel_label(axes[0], "c", f"before, with the paths of {n} manipulations")
     axes[1].set_title(f"after: the {len(sites)}-site design")

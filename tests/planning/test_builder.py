@@ -272,6 +272,12 @@ def test_figures_draw_the_build():
     f = fig3c_build(res.before_scans, res.after_scans, res.sites_nm, res.moves, res.drift_nm)
     g = fig_s9_units(res.before_scans, res.after_scans, res.sites_nm, res.design.units, res.moves, res.drift_nm)
     assert isinstance(f, matplotlib.figure.Figure) and len(f.axes) >= 2
+    # the after panel shows the scanned area, not an empty strip beside it (the 1 nm zone may run past its edge)
+    after = f.axes[1]
+    ext = np.array([im.get_extent() for im in after.images])
+    (x0, x1), (y0, y1) = after.get_xlim(), after.get_ylim()
+    assert x0 >= ext[:, 0].min() - 1e-9 and x1 <= ext[:, 1].max() + 1e-9
+    assert y0 >= ext[:, 2].min() - 1e-9 and y1 <= ext[:, 3].max() + 1e-9
     assert g.axes[0].get_title().startswith("unit 1")
     with pytest.raises(ValueError, match="at least one unit"):
         fig_s9_units(res.before_scans, res.after_scans, res.sites_nm, [], res.moves)
