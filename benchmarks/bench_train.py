@@ -15,7 +15,7 @@ SB3 needs the step infos to relabel rewards (``copy_info_dict=True``); a thin wr
 keys ``compute_reward`` and the success count read (``prev_achieved_goal``, ``is_success``, ``error_nm``), so
 SB3 does not deep-copy the current traces of every sampled transition — in SB3's favour.
 
-SB3 is a benchmark dependency only; atomlib never imports it.
+SB3 is in the lock; atomlib imports it only where a peer is built (atomlib.pipeline.sb3_peer, the pretrain stage).
 
 What SB3's SAC does not have, and so does not get: atomlib's action frame (``action_frame``, the actor's tip end
 as an offset from the target along/across its direction), one α per action component (with ``--sb3-preset same``
