@@ -86,6 +86,7 @@ stages:
     - atomlib/sim/trace.py
     - atomlib/stage.py
     - atomlib/subpixel.py
+    - atomlib/torch_state.py
     - atomlib/traces.py
     - atomlib/vision.py
     params:
@@ -118,7 +119,9 @@ stages:
     - atomlib/agent/train.py
     - atomlib/analysis.py
     - atomlib/classifier.py
+    - atomlib/classifier_context.py
     - atomlib/classifier_data.py
+    - atomlib/context_data.py
     - atomlib/data
     - atomlib/env.py
     - atomlib/events.py
@@ -149,6 +152,7 @@ stages:
     - atomlib/sim/trace.py
     - atomlib/stage.py
     - atomlib/subpixel.py
+    - atomlib/torch_state.py
     - atomlib/traces.py
     - atomlib/vision.py
     params:
@@ -198,6 +202,10 @@ stages:
     - atomlib/agent/sac.py
     - atomlib/agent/train.py
     - atomlib/analysis.py
+    - atomlib/classifier.py
+    - atomlib/classifier_context.py
+    - atomlib/classifier_data.py
+    - atomlib/context_data.py
     - atomlib/data/__init__.py
     - atomlib/data/safeload.py
     - atomlib/data/schema.py
@@ -228,6 +236,7 @@ stages:
     - atomlib/sim/trace.py
     - atomlib/stage.py
     - atomlib/subpixel.py
+    - atomlib/torch_state.py
     - atomlib/traces.py
     - atomlib/vision.py
     params:
@@ -259,7 +268,9 @@ stages:
     - atomlib/agent/train.py
     - atomlib/analysis.py
     - atomlib/classifier.py
+    - atomlib/classifier_context.py
     - atomlib/classifier_data.py
+    - atomlib/context_data.py
     - atomlib/data/__init__.py
     - atomlib/data/safeload.py
     - atomlib/data/schema.py
@@ -288,6 +299,7 @@ stages:
     - atomlib/sim/trace.py
     - atomlib/stage.py
     - atomlib/subpixel.py
+    - atomlib/torch_state.py
     - atomlib/traces.py
     - atomlib/vision.py
     params:
@@ -368,6 +380,10 @@ stages:
     - atomlib/agent/replay.py
     - atomlib/agent/sac.py
     - atomlib/agent/train.py
+    - atomlib/classifier.py
+    - atomlib/classifier_context.py
+    - atomlib/classifier_data.py
+    - atomlib/context_data.py
     - atomlib/data/__init__.py
     - atomlib/data/safeload.py
     - atomlib/data/schema.py
@@ -398,6 +414,7 @@ stages:
     - atomlib/sim/trace.py
     - atomlib/stage.py
     - atomlib/subpixel.py
+    - atomlib/torch_state.py
     - atomlib/traces.py
     - atomlib/vision.py
     params:
@@ -431,7 +448,9 @@ stages:
     - atomlib/agent/train.py
     - atomlib/analysis.py
     - atomlib/classifier.py
+    - atomlib/classifier_context.py
     - atomlib/classifier_data.py
+    - atomlib/context_data.py
     - atomlib/data
     - atomlib/env.py
     - atomlib/events.py
@@ -463,6 +482,7 @@ stages:
     - atomlib/sim/trace.py
     - atomlib/stage.py
     - atomlib/subpixel.py
+    - atomlib/torch_state.py
     - atomlib/traces.py
     - atomlib/vision.py
     params:

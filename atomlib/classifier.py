@@ -42,6 +42,7 @@ from torch import nn
 from atomlib.classifier_data import TraceDataset, check_labels, simulate_labelled_traces
 from atomlib.data.safeload import read_regular_file
 from atomlib.data.store import atomic_write
+from atomlib.torch_state import state_to_arrays, state_to_tensors
 from atomlib.traces import (
     INPUT_SAMPLES,
     TraceError,
@@ -459,6 +460,29 @@ class MovementClassifier:
             self._mem_x = [a.copy() for a in np.split(w, splits)]
             self._mem_y = [bool(v) for v in mem["labels"].numpy()]
             self._mem_seen = int(mem["seen"])
+
+    # -- pickling -----------------------------------------------------------------------------------------
+    def __getstate__(self) -> dict[str, Any]:
+        # Weights and Adam's moments as numpy arrays (:mod:`atomlib.torch_state`): a pickled classifier (inside
+        # a checkpoint's env, with the scan policy) is then the same bytes in two identical runs, and unpickles
+        # without any torch class.
+        state = dict(self.__dict__)
+        state["model"] = state_to_arrays(self.model.state_dict())
+        state["model_training"] = self.model.training
+        state["optimizer"] = state_to_arrays(self.optimizer.state_dict())
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        state = dict(state)
+        training = state.pop("model_training")
+        with torch.random.fork_rng(devices=[]):  # the fresh layers' initial draws must not move torch's generator
+            model = MovementCNN(state["config"])
+        model.load_state_dict(state_to_tensors(state["model"]))
+        model.train(training)
+        optimizer = torch.optim.Adam(model.parameters(), lr=state["config"].learning_rate)
+        optimizer.load_state_dict(state_to_tensors(state["optimizer"]))
+        state.update(model=model, optimizer=optimizer)  # same keys, same order: a re-pickle gives the same bytes
+        self.__dict__.update(state)
 
     def __repr__(self) -> str:
         return f"MovementClassifier(channels={self.config.channels}, trained on {self.n_trained} traces)"

@@ -54,6 +54,7 @@ from atomlib.context_data import ContextDataset
 from atomlib.data.safeload import read_regular_file
 from atomlib.data.store import atomic_write
 from atomlib.landing import detect_hops
+from atomlib.torch_state import state_to_arrays, state_to_tensors
 from atomlib.traces import EmpiricalFormula, TraceError, validate_trace
 
 __all__ = ["CONTEXT_CHANNELS", "HISTORY_LENGTH", "N_ACTION_GLOBALS", "N_GLOBALS", "N_HISTORY_GLOBALS",
@@ -577,6 +578,19 @@ class ContextClassifier:
         clf._norm = {k: v.numpy() for k, v in blob["norm"].items()}
         clf.n_trained = int(blob.get("n_trained", 0))
         return clf
+
+    # -- pickling -----------------------------------------------------------------------------------------
+    def __getstate__(self) -> dict[str, Any]:
+        # the members' weights as numpy arrays: the same bytes in two identical runs, no torch class to unpickle
+        return {**self.__dict__, "members": [state_to_arrays(m.state_dict()) for m in self.members]}
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        with torch.random.fork_rng(devices=[]):  # the fresh layers' initial draws must not move torch's generator
+            members = [ContextNet(state["config"]) for _ in state["members"]]
+        for m, w in zip(members, state["members"], strict=True):
+            m.load_state_dict(state_to_tensors(w))
+            m.eval()
+        self.__dict__.update({**state, "members": members})  # same keys, same order: a re-pickle gives the same bytes
 
     def __repr__(self) -> str:
         return f"ContextClassifier(members={self.config.members}, trained on {self.n_trained} manipulations)"

@@ -303,6 +303,42 @@ def test_save_load_round_trip(trained, tmp_path):
     assert sorted(p.name for p in path.parent.iterdir()) == ["clf.pt"]  # no temporary file left behind
 
 
+_PICKLE_BYTES = """
+import hashlib, pickle, sys
+from atomlib.classifier import MovementClassifier
+clf = MovementClassifier(seed=0)
+print(hashlib.md5(pickle.dumps(clf, protocol=pickle.HIGHEST_PROTOCOL)).hexdigest())
+"""
+
+
+def test_a_pickled_classifier_is_the_same_bytes_in_two_processes():
+    # a pickled torch tensor carries a per-process storage key; a checkpoint's env holds the classifier
+    import subprocess
+    import sys
+
+    runs = [subprocess.run([sys.executable, "-c", _PICKLE_BYTES], capture_output=True, text=True, check=True).stdout
+            for _ in range(2)]
+    assert runs[0] == runs[1] and len(runs[0].strip()) == 32
+
+
+def test_a_pickled_classifier_predicts_and_trains_on_as_the_original(trained):
+    import pickle
+
+    from atomlib.data.safeload import restricted_loads
+
+    _, test = trained
+    clf = MovementClassifier(SMALL, seed=5)
+    clf.fit(test.traces[:60], test.labels[:60], epochs=1)  # Adam has moments now
+    before = torch.get_rng_state()
+    back = restricted_loads(pickle.dumps(clf), "classifier", ("atomlib.classifier",))  # no torch class inside
+    assert torch.equal(torch.get_rng_state(), before)
+    np.testing.assert_array_equal(back.predict_proba(test.traces[:20]), clf.predict_proba(test.traces[:20]))
+    one, two = (c.update(test.traces[60:100], test.labels[60:100], epochs=2) for c in (clf, back))
+    assert one == two
+    for p, q in zip(clf.model.parameters(), back.model.parameters()):
+        assert torch.equal(p, q)
+
+
 def test_a_failed_save_keeps_the_previous_file(trained, tmp_path, monkeypatch):
     clf, _ = trained
     path = clf.save(tmp_path / "clf.pt")

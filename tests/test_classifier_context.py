@@ -388,3 +388,20 @@ def test_follow_landing_arguments_are_checked():
         ContextScanPolicy(StubContext(0.5), landing="follow", follow=object())
     with pytest.raises(ValueError, match="follow_threshold"):
         ContextScanPolicy(StubContext(0.5), landing="follow", follow=StubContext(0.5), follow_threshold=1.0)
+
+
+def test_a_pickled_context_classifier_predicts_as_the_original_and_holds_no_torch_class():
+    import pickle
+
+    from atomlib.data.safeload import restricted_loads
+
+    rng = np.random.default_rng(2)
+    clf = ContextClassifier(ContextConfig(members=2), seed=4)
+    traces = [_bump_trace(120, 0.5, rng) for _ in range(3)]
+    args = (traces, [[0, 0]] * 3, [[1, 0]] * 3, [[0.5, 0]] * 3)
+    before = torch.get_rng_state()
+    back = restricted_loads(pickle.dumps(clf), "context classifier", ("atomlib.classifier_context",))
+    assert torch.equal(torch.get_rng_state(), before)
+    np.testing.assert_array_equal(back.predict_proba(*args), clf.predict_proba(*args))
+    again = pickle.loads(pickle.dumps(back))
+    np.testing.assert_array_equal(again.predict_proba(*args), clf.predict_proba(*args))

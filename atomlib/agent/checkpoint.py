@@ -43,9 +43,12 @@ CHECKPOINT_VERSION = 1
 CHECKPOINT_NAME = "checkpoint.pt"
 CHECKPOINT_MAX_BYTES = 4 * 2**30
 """Largest checkpoint file read (bytes): a paper-size replay buffer is well below it."""
-ENV_STATE_MODULES = ("atomlib.sim.", "atomlib.env", "atomlib.instrument", "atomlib.lattice", "gymnasium.spaces.")
+ENV_STATE_MODULES = ("atomlib.sim.", "atomlib.env", "atomlib.instrument", "atomlib.lattice", "gymnasium.spaces.",
+                     "atomlib.scan_policy", "atomlib.classifier", "atomlib.classifier_context", "atomlib.landing",
+                     "atomlib.traces")
 """Where the classes of a checkpoint's pickled env live (a name ending in "." admits that package): the
-simulator, the env, their records and gymnasium's spaces (a run adds its own env's module)."""
+simulator, the env, their records, gymnasium's spaces and the scan policy with its classifier and landing model
+(which pickle their networks as numpy arrays, :mod:`atomlib.torch_state`); a run adds its own env's module."""
 
 
 class CheckpointError(ValueError):

@@ -70,7 +70,8 @@ def train_continued(out_dir: str | os.PathLike, *, tip_schedule: str, episodes: 
     as ``out_dir/agent_<tip>.pt`` (the "continued RL" agent of Fig. 2d–f for that tip). With
     ``classifier_path`` the env scans by the paper's rule (:class:`~atomlib.scan_policy.ScanPolicy` with the
     pretrained CNN, the empirical formula and random scans), otherwise after every manipulation.
-    Returns a summary with the rolling-100 success and error at the end of each stretch.
+    Returns a summary with the rolling-100 success and error at the end of each stretch and its wall time
+    (``wall_s``, left out of ``out_dir/train.json``).
     """
 
     out = fresh_dir(out_dir)
@@ -95,7 +96,9 @@ def train_continued(out_dir: str | os.PathLike, *, tip_schedule: str, episodes: 
     env.close()
     summary = {**trainer.summary(), "stretches": stretches, "agents": {s["tip"]: f"agent_{s['tip']}.pt" for s in stretches},
                "scan_policy": classifier_path is not None}
-    write_json(out / "train.json", summary, indent=2, durable=False)
+    # the file is a stage output and so holds no clock readings; the returned summary keeps each stretch's wall_s
+    write_json(out / "train.json", {**summary, "stretches": [{k: v for k, v in s.items() if k != "wall_s"}
+                                                             for s in stretches]}, indent=2, durable=False)
     return summary
 
 

@@ -218,6 +218,28 @@ def test_resume_repeats_the_uninterrupted_run_exactly(tmp_path):
         assert (p == q).all()
 
 
+def test_a_run_with_a_learning_scan_policy_resumes_exactly(tmp_path):
+    # the checkpoint's env holds the scan policy with its classifier (weights, Adam moments, memory)
+    from atomlib.classifier import ClassifierConfig, MovementClassifier
+    from atomlib.scan_policy import ScanPolicy
+
+    def env():
+        clf = MovementClassifier(ClassifierConfig(channels=4), seed=0)
+        return AtomManipulationEnv(tip="tip1", sim_seed=0, fast=True,
+                                   scan_policy=ScanPolicy(clf, random_scan_prob=0.2, seed=0, learn=True))
+
+    full = Trainer(env(), SACConfig(**SMALL), checkpoint_every=CK, seed=2, out_dir=tmp_path / "a", durable=False)
+    full.run(8, progress=False)
+    Trainer(env(), SACConfig(**SMALL), checkpoint_every=CK, seed=2, out_dir=tmp_path / "b", durable=False).run(5, progress=False)
+    resumed = Trainer(env(), SACConfig(**SMALL), checkpoint_every=CK, seed=2, out_dir=tmp_path / "b", resume=True,
+                      durable=False)
+    resumed.run(8, progress=False)
+    assert resumed.history == full.history
+    a, b = (e.unwrapped.scan_policy.classifier for e in (full.env, resumed.env))
+    for p, q in zip(a.model.parameters(), b.model.parameters()):
+        assert torch.equal(p, q)
+
+
 def test_tip_schedule_switches_the_tip_without_resetting_the_agent(tmp_path):
     tr = Trainer(_env(), SACConfig(**SMALL), checkpoint_every=CK, seed=0, tip_schedule="0:tip2,3:tip3", out_dir=tmp_path, durable=False)
     tr.run(3, progress=False)

@@ -49,3 +49,42 @@ def test_train_many_runs_side_by_side_with_the_same_results(tmp_path):
     from atomlib.data import read_episode_log
     ra, rb = (read_episode_log(tmp_path / x / "log")["reward"].to_numpy() for x in ("a", "b"))
     assert not np.array_equal(ra, rb)  # the directional term changed the rewards
+
+
+_TRAIN_STAGE = """
+import sys
+from atomlib.agent import SACConfig
+from atomlib.pipeline import training
+training.train_continued(sys.argv[1], tip_schedule="0:tip1,2:tip2", episodes=3, seed=0, classifier_path=sys.argv[2],
+                         fast=True, progress=False, config=SACConfig.recommended(hidden_sizes=(16,), updates_per_step=1))
+"""
+
+
+def test_two_processes_running_the_train_stage_write_the_same_bytes(tmp_path):
+    # what dvc.lock hashes: the run summary (no wall times), the agents, the run folder with its checkpoint,
+    # whose env holds the scan policy's classifier
+    import hashlib
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from atomlib.classifier import ClassifierConfig, MovementClassifier
+
+    clf = MovementClassifier(ClassifierConfig(channels=4), seed=0).save(tmp_path / "clf.pt")
+    env = {**os.environ, "SOURCE_DATE_EPOCH": "0"}  # as the pipeline's stages run: no clock in the episode log
+
+    def digests(where):
+        where.mkdir()
+        subprocess.run([sys.executable, "-c", _TRAIN_STAGE, "data/train", str(clf)], check=True, env=env,
+                       capture_output=True, cwd=where)
+        out = where / "data" / "train"
+        return {str(p.relative_to(out)): hashlib.md5(p.read_bytes()).hexdigest()
+                for p in sorted(out.rglob("*")) if p.is_file()}
+
+    first, second = digests(tmp_path / "one"), digests(tmp_path / "two")
+    assert "run/checkpoint.pt" in first and "agent_tip2.pt" in first
+    assert first == second
+    summary = json.loads((tmp_path / "one" / "data" / "train" / "train.json").read_text())
+    assert [s["tip"] for s in summary["stretches"]] == ["tip1", "tip2"]
+    assert "wall_s" not in json.dumps(summary)
