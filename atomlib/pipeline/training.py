@@ -71,7 +71,7 @@ def train_continued(out_dir: str | os.PathLike, *, tip_schedule: str, episodes: 
     ``classifier_path`` the env scans by the paper's rule (:class:`~atomlib.scan_policy.ScanPolicy` with the
     pretrained CNN, the empirical formula and random scans), otherwise after every manipulation.
     Returns a summary with the rolling-100 success and error at the end of each stretch and its wall time
-    (``wall_s``, left out of ``out_dir/train.json``).
+    (``wall_s``, left out of ``out_dir/train.json``, whose ``out`` names the run folder relative to it: ``run``).
     """
 
     out = fresh_dir(out_dir)
@@ -96,9 +96,11 @@ def train_continued(out_dir: str | os.PathLike, *, tip_schedule: str, episodes: 
     env.close()
     summary = {**trainer.summary(), "stretches": stretches, "agents": {s["tip"]: f"agent_{s['tip']}.pt" for s in stretches},
                "scan_policy": classifier_path is not None}
-    # the file is a stage output and so holds no clock readings; the returned summary keeps each stretch's wall_s
-    write_json(out / "train.json", {**summary, "stretches": [{k: v for k, v in s.items() if k != "wall_s"}
-                                                             for s in stretches]}, indent=2, durable=False)
+    # The file is a stage output, the same bytes wherever and whenever it runs: no clock readings (the returned
+    # summary keeps each stretch's wall_s) and the run folder relative to the file's own folder.
+    write_json(out / "train.json", {**summary, "out": "run",
+                                    "stretches": [{k: v for k, v in s.items() if k != "wall_s"} for s in stretches]},
+               indent=2, durable=False)
     return summary
 
 

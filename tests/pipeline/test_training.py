@@ -74,17 +74,16 @@ def test_two_processes_running_the_train_stage_write_the_same_bytes(tmp_path):
     clf = MovementClassifier(ClassifierConfig(channels=4), seed=0).save(tmp_path / "clf.pt")
     env = {**os.environ, "SOURCE_DATE_EPOCH": "0"}  # as the pipeline's stages run: no clock in the episode log
 
-    def digests(where):
-        where.mkdir()
-        subprocess.run([sys.executable, "-c", _TRAIN_STAGE, "data/train", str(clf)], check=True, env=env,
-                       capture_output=True, cwd=where)
-        out = where / "data" / "train"
+    def digests(out):  # two checkouts in different places: the stage's more seeds run with absolute paths
+        subprocess.run([sys.executable, "-c", _TRAIN_STAGE, str(out), str(clf)], check=True, env=env,
+                       capture_output=True)
         return {str(p.relative_to(out)): hashlib.md5(p.read_bytes()).hexdigest()
                 for p in sorted(out.rglob("*")) if p.is_file()}
 
-    first, second = digests(tmp_path / "one"), digests(tmp_path / "two")
+    first, second = digests(tmp_path / "one" / "train"), digests(tmp_path / "two" / "train")
     assert "run/checkpoint.pt" in first and "agent_tip2.pt" in first
     assert first == second
-    summary = json.loads((tmp_path / "one" / "data" / "train" / "train.json").read_text())
+    summary = json.loads((tmp_path / "one" / "train" / "train.json").read_text())
+    assert summary["out"] == "run"
     assert [s["tip"] for s in summary["stretches"]] == ["tip1", "tip2"]
     assert "wall_s" not in json.dumps(summary)
