@@ -12,7 +12,8 @@ be read (:class:`~atomlib.traces.TraceError`) is scanned (``reason="invalid_trac
 :class:`ContextScanPolicy` replaces the CNN and the formula by the context classifier
 (:mod:`atomlib.classifier_context`: the trace read against the commanded tip path and the adatom position the
 env works from, which the policy tracks) and scans whenever that classifier is unsure; with a landing predictor
-it skips the scans of confident landings like :class:`ScanPolicy`.
+it skips the scans of confident landings like :class:`ScanPolicy`. Its ``audit=`` (:class:`SkipAudit`) sets on each
+tip, from the scans the policy takes, the P(success) from which it declares a success without a scan.
 
 :class:`~atomlib.env.AtomManipulationEnv` takes any :class:`ScanPolicyProtocol` as ``scan_policy=`` and calls
 every member of it unconditionally; :class:`ScanPolicyBase` gives no-op defaults for all but
@@ -29,11 +30,12 @@ from dataclasses import dataclass, replace
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
+from scipy.special import betaincinv
 
 from atomlib.landing import HopTrace, detect_hops
 from atomlib.traces import MOVED_THRESHOLD_NM, EmpiricalFormula, TraceError, validate_trace
 
-__all__ = ["ContextScanPolicy", "ScanDecision", "ScanPolicy", "ScanPolicyBase", "ScanPolicyProtocol"]
+__all__ = ["ContextScanPolicy", "ScanDecision", "ScanPolicy", "ScanPolicyBase", "ScanPolicyProtocol", "SkipAudit"]
 
 _PAPER_FORMULA = EmpiricalFormula()  # c = 2; frozen, so one shared default instance is safe
 
@@ -46,7 +48,8 @@ class ScanDecision:
     """Take a scan (else the state is taken as unchanged)."""
     reason: str
     """First rule that asked for the scan: ``episode_end``, ``invalid_trace``, ``cnn``, ``formula``, ``random``,
-    and with a landing predictor ``uncertain``, ``confirm``, ``lost_track``; without a scan ``none`` (state
+    and with a landing predictor ``uncertain``, ``confirm``, ``lost_track`` (and under a :class:`SkipAudit`
+    ``audit``, ``calibrating``); without a scan ``none`` (state
     unchanged), ``predicted`` or ``predicted_success`` (the predicted site is observed)."""
     probability: float | None
     """The CNN's P(moved), or None (no CNN, or the trace could not be read)."""
@@ -271,12 +274,13 @@ class ScanPolicy(ScanPolicyBase):
             reason = "none"
         return self._conclude(reason, prob, cnn, form, random_scan, pred, p_succ, hops)
 
-    def _confidence(self, pred: Any) -> tuple[float | None, bool, bool]:
+    def _confidence(self, pred: Any, success_level: float | None = None) -> tuple[float | None, bool, bool]:
         """(P(success), a confident success, confident either way) of a landing prediction (None: no prediction).
 
-        A prediction that does not end the episode must also be sure of the site the next move starts from."""
+        A success needs P(success) ≥ ``success_level`` (default ``confidence``). A prediction that does not end
+        the episode must be as sure of a failure and of the site the next move starts from."""
         p_succ = None if pred is None else pred.p_success
-        success = p_succ is not None and p_succ >= self.confidence
+        success = p_succ is not None and p_succ >= (self.confidence if success_level is None else success_level)
         confident = success or (p_succ is not None and p_succ <= 1.0 - self.confidence
                                 and (pred.p_site or 0.0) >= self.min_site_prob)
         return p_succ, success, confident
@@ -365,6 +369,119 @@ def _followed_to_end(current_A: Any) -> HopTrace:
     return HopTrace(np.array([n - 1]), n, 0.0, 0.0)
 
 
+class SkipAudit:
+    """The skip threshold of declared successes, calibrated on the tip from the scans the policy takes.
+
+    A success declared without a scan is lost when the adatom did not in fact land within the success radius,
+    and how often that happens at a given P(success) differs from tip to tip (the classifiers are calibrated on
+    the pool of simulated tips, not on this one). Every scanned manipulation whose landing was predicted labels
+    its score: the predicted P(success), and whether the scan found the adatom outside the radius (a miss, had
+    the success been declared). Scores below the skip threshold are scanned anyway; above it, a share
+    ``audit_prob`` of the would-be declarations is scanned (reason ``audit``), so the region that is skipped
+    keeps being labelled.
+
+    :meth:`threshold` is the lowest of ``levels`` whose labelled scores at or above it have a miss rate whose
+    upper ``credibility`` bound (Jeffreys prior, Beta(k + ½, n − k + ½) for k misses in n) is at most
+    ``max_miss_rate``, with at least ``min_labels`` of them; None (declare nothing, scan) when none qualifies,
+    as at the start on every tip. Scores below a level count in its estimate, so while a higher score means a
+    likelier success the estimate errs towards scanning. ``window``: only the latest labels count (a tip
+    change makes older ones stale).
+
+    ``length_edges_nm``: the same calibration also runs apart in classes of the commanded path's length (edges
+    in nm; () for none), and a declaration is allowed where either the pooled labels or those of its class
+    allow it. A long drag is a long chain of hops, each a chance for the adatom to stay behind, and the
+    classifiers' P(success) does not grow wary enough with it: on tip1 (``benchmarks/bench_scan_policy.py``'s
+    classifiers) the landings scored ≥ 0.9 missed under 2 % of the time on paths under 1.2 nm and 12 % on
+    longer ones, so the pooled labels allowed no declaration while the short paths' alone did.
+
+    What a declared miss costs: the episode ends while the adatom is off target. With declarations on a share d
+    of the episodes, a miss rate m loses about m·d of success: at the default bound, 0.02, one point where half
+    the episodes end in a declaration, and the tip's true rate lies below the bound with probability 0.75.
+
+    Plain data only (lists and floats), so a checkpoint's env pickles and restores it with the policy.
+    """
+
+    def __init__(self, *, max_miss_rate: float = 0.02, credibility: float = 0.75, audit_prob: float = 0.05,
+                 levels: tuple[float, ...] = (0.9, 0.93, 0.95, 0.97, 0.98, 0.99, 0.995), min_labels: int = 20,
+                 window: int = 400, length_edges_nm: tuple[float, ...] = (1.2,)) -> None:
+        if not 0.0 < max_miss_rate < 0.5:
+            raise ValueError(f"max_miss_rate must be in (0, 0.5), got {max_miss_rate!r}")
+        if not 0.5 <= credibility < 1.0:
+            raise ValueError(f"credibility must be in [0.5, 1), got {credibility!r}")
+        if not 0.0 <= audit_prob <= 1.0:
+            raise ValueError(f"audit_prob must be in [0, 1], got {audit_prob!r}")
+        lv = sorted(float(x) for x in levels)
+        if not lv or not all(0.5 < x < 1.0 for x in lv):
+            raise ValueError(f"levels must be P(success) values in (0.5, 1), got {levels!r}")
+        if int(min_labels) != min_labels or min_labels < 1 or int(window) != window or window < min_labels:
+            raise ValueError(f"need integers 1 <= min_labels <= window, got {min_labels!r}, {window!r}")
+        edges = [float(x) for x in length_edges_nm]
+        if edges != sorted(set(edges)) or not all(math.isfinite(x) and x > 0 for x in edges):
+            raise ValueError(f"length_edges_nm must be increasing positive lengths, got {length_edges_nm!r}")
+        self.max_miss_rate = float(max_miss_rate)
+        self.credibility = float(credibility)
+        self.audit_prob = float(audit_prob)
+        self.levels = tuple(lv)
+        self.min_labels = int(min_labels)
+        self.window = int(window)
+        self.length_edges_nm = tuple(edges)
+        self.scores: list[float] = []
+        """P(success) of each labelled manipulation, oldest first."""
+        self.missed: list[bool] = []
+        """Whether its scan found the adatom outside the success radius."""
+        self.classes: list[int] = []
+        """Its path-length class (index into ``length_edges_nm``'s intervals)."""
+        self.pooled_threshold: float | None = None
+        """The lowest level the pooled labels allow, or None."""
+        self.class_thresholds: list[float | None] = [None] * (len(edges) + 1)
+        """The lowest level each path-length class's labels allow, or None."""
+
+    def length_class(self, length_nm: float | None) -> int | None:
+        """The class of a commanded path length (nm), None when unknown."""
+        return None if length_nm is None else int(np.searchsorted(self.length_edges_nm, float(length_nm)))
+
+    def add(self, score: float, missed: bool, length_nm: float | None = None) -> None:
+        """One scanned manipulation whose landing was predicted: its P(success), whether it missed, and the
+        commanded path's length, nm (None: it counts in the pooled labels only)."""
+        self.scores.append(float(score))
+        self.missed.append(bool(missed))
+        c = self.length_class(length_nm)
+        self.classes.append(-1 if c is None else c)
+        if len(self.scores) > self.window:
+            del self.scores[0], self.missed[0], self.classes[0]
+        self.pooled_threshold = self._fit(None)
+        self.class_thresholds = [self._fit(c) for c in range(len(self.length_edges_nm) + 1)]
+
+    def miss_bound(self, level: float, length_class: int | None = None) -> tuple[int, int, float]:
+        """(labels, misses, upper ``credibility`` bound of the miss rate) of the scores at or above ``level``,
+        of one path-length class or (None) pooled."""
+        s, m = np.asarray(self.scores, dtype=float), np.asarray(self.missed, dtype=bool)
+        sel = s >= level
+        if length_class is not None:
+            sel &= np.asarray(self.classes, dtype=int) == length_class
+        n, k = int(sel.sum()), int(m[sel].sum())
+        return n, k, float(betaincinv(k + 0.5, n - k + 0.5, self.credibility)) if n else 1.0
+
+    def _fit(self, length_class: int | None) -> float | None:
+        for level in self.levels:
+            n, _k, bound = self.miss_bound(level, length_class)
+            if n >= self.min_labels and bound <= self.max_miss_rate:
+                return level
+        return None
+
+    def threshold(self, length_nm: float | None = None) -> float | None:
+        """The P(success) from which a success on a path of ``length_nm`` (nm; None: unknown, the pooled labels
+        only) is declared without a scan now, or None (declare none)."""
+        c = self.length_class(length_nm)
+        allowed = [t for t in (self.pooled_threshold, None if c is None else self.class_thresholds[c]) if t is not None]
+        return min(allowed) if allowed else None
+
+    def __repr__(self) -> str:
+        return (f"SkipAudit(max_miss_rate={self.max_miss_rate}, credibility={self.credibility}, "
+                f"audit_prob={self.audit_prob}, labels={len(self.scores)}, pooled threshold={self.pooled_threshold}, "
+                f"by path length={self.class_thresholds})")
+
+
 class ContextScanPolicy(ScanPolicy):
     """Scan when the context classifier says moved and the landing is uncertain, or when it is unsure.
 
@@ -405,6 +522,14 @@ class ContextScanPolicy(ScanPolicy):
     the follow classifier grew sure of landings that were not (measured with ``benchmarks/bench_scan_policy.py``:
     tip3 lost 16 points of success with it).
 
+    ``audit``: a :class:`SkipAudit`, or None. With one, a success is declared without a scan only at the
+    P(success) its audit currently allows (:meth:`SkipAudit.threshold`; none at all until the tip's own scans
+    have shown that such declarations hold; reason ``calibrating`` for a scan that ``confidence`` alone would
+    have skipped), a share of those declarations is scanned instead (``audit``), and every scanned manipulation with
+    a predicted landing labels the audit (the scan says whether the adatom landed within the success radius of
+    the target). Without one, ``confidence`` is the fixed threshold. The audit uses only what the instrument
+    knows: the predictions, the target and the scans taken.
+
     The episode-end scan, unreadable traces and the random verification scans (``random_scan_prob``, default
     0: the uncertain scans and episode ends already teach the predictor) work as in :class:`ScanPolicy`.
     Other keyword arguments (``predictor``, ``confidence``, ``confirm_success``, ``min_site_prob``, ``seed``,
@@ -414,7 +539,7 @@ class ContextScanPolicy(ScanPolicy):
     def __init__(self, classifier: Any, *, moved_threshold: float = 0.5, stayed_threshold: float = 0.1,
                  max_spread: float = 0.2, random_scan_prob: float = 0.0, landing: str = "hops",
                  follow: Any | None = None, follow_threshold: float = 0.9, tip_history: bool = False,
-                 **kwargs: Any) -> None:
+                 audit: SkipAudit | None = None, **kwargs: Any) -> None:
         if not callable(getattr(classifier, "predict_uncertainty", None)):
             raise TypeError("classifier needs a predict_uncertainty(trace, start_nm, end_nm, adatom_nm) method "
                             f"(a ContextClassifier), got {type(classifier).__name__}")
@@ -432,6 +557,8 @@ class ContextScanPolicy(ScanPolicy):
                             f"{type(follow).__name__}")
         if not 0.5 <= follow_threshold < 1.0:
             raise ValueError(f"follow_threshold must be in [0.5, 1), got {follow_threshold!r}")
+        if audit is not None and not isinstance(audit, SkipAudit):
+            raise TypeError(f"audit must be a SkipAudit or None, got {type(audit).__name__}")
         for bad in ("formula", "learn", "cnn_threshold"):
             if bad in kwargs:
                 raise TypeError(f"ContextScanPolicy takes no {bad!r} (the context classifier decides alone)")
@@ -452,12 +579,25 @@ class ContextScanPolicy(ScanPolicy):
         self.follow_history: deque[bool] = deque(maxlen=int(getattr(follow, "history_length", 50)))
         """Whether each of them left the adatom near the path's end less the lag, where an adatom the tip took
         along settles (the follow classifier's tip history, read with the predictor's k and lag)."""
-        self.counts.update({"not_followed": 0, "landing_unsure": 0})
+        self.counts.update({"not_followed": 0, "landing_unsure": 0, "audit": 0, "calibrating": 0})
+        self.audit = audit
+        self._pending: tuple[float, np.ndarray, float, float] | None = None
+        """(P(success), target, radius, path length) of a scanned manipulation with a predicted landing: its scan
+        labels the audit."""
+
+    def reseed(self, seed: Any) -> None:
+        """Restart the random stream; a label still pending (its scan lost the adatom) is dropped."""
+        super().reseed(seed)
+        self._pending = None
 
     def observe_position(self, position_nm: Any) -> None:
         """A scanned adatom position: the next manipulation's reference (and the predictor's registry)."""
         super().observe_position(position_nm)
         self.adatom_nm = np.asarray(position_nm, dtype=float).reshape(2).copy()
+        if self._pending is not None and self.audit is not None:
+            score, target, radius, length = self._pending
+            self.audit.add(score, float(np.linalg.norm(self.adatom_nm - target)) >= radius, length)
+        self._pending = None
 
     def _history(self, labels: deque) -> tuple[float, int] | None:
         """What the classifiers are told of the tip's history: with ``tip_history``, (share, count), else None."""
@@ -482,6 +622,8 @@ class ContextScanPolicy(ScanPolicy):
                conductance_uA_per_V: float | None = None) -> ScanDecision:
         """Scan or not after a manipulation that recorded ``current_A`` along ``start_nm`` → ``end_nm``."""
         random_scan = bool(self.rng.random() < self.random_scan_prob)
+        audit_draw = self.audit is not None and bool(self.rng.random() < self.audit.audit_prob)
+        self._pending = None
         prob = spread = hops = p_follow = None
         invalid = False
         known = self.adatom_nm is not None and start_nm is not None and end_nm is not None
@@ -517,6 +659,12 @@ class ContextScanPolicy(ScanPolicy):
                 pred = replace(pred, p_success=None if pred.p_success is None else pred.p_success * p_follow,
                                p_site=None if pred.p_site is None else pred.p_site * p_follow)
         p_succ, success, confident = self._confidence(pred)
+        calibrating = False
+        if self.audit is not None and p_succ is not None:
+            length = float(np.linalg.norm(np.asarray(end_nm, dtype=float) - np.asarray(start_nm, dtype=float)))
+            level = self.audit.threshold(length)
+            _, audited, confident = self._confidence(pred, math.inf if level is None else level)
+            calibrating, success = success and not audited, audited  # calibrating: the fixed confidence declared it
         if episode_end and not (success and not self.confirm_success):
             reason = "episode_end"
         elif invalid:
@@ -524,14 +672,16 @@ class ContextScanPolicy(ScanPolicy):
         elif random_scan:
             reason = "random"
         elif followed and self.predictor is not None:
-            reason = self._landing_reason(confident, success)
+            reason = self._audited(self._landing_reason(confident, success), calibrating, audit_draw)
             self.counts["landing_unsure"] += reason == "uncertain"
         elif moved:
             if self.predictor is None:
                 reason = "cnn"
-            else:  # landing="follow": a move that did not follow to the end stopped somewhere unknown
-                reason = "uncertain" if self.follow is not None else self._landing_reason(confident, success)
-                self.counts["not_followed"] += self.follow is not None
+            elif self.follow is not None:  # landing="follow": a move that did not follow stopped somewhere unknown
+                reason = "uncertain"
+                self.counts["not_followed"] += 1
+            else:
+                reason = self._audited(self._landing_reason(confident, success), calibrating, audit_draw)
         elif stayed:
             reason = "lost_track" if self.predictor is not None and self._on_prediction else "none"
         else:
@@ -540,7 +690,22 @@ class ContextScanPolicy(ScanPolicy):
                                   random_scan, pred, p_succ, hops)
         if decision.predicted_nm is not None:
             self.adatom_nm = decision.predicted_nm.copy()  # the env now works from the predicted site
+        if (self.audit is not None and decision.scan and p_succ is not None and target_nm is not None
+                and threshold_nm is not None):
+            length = float(np.linalg.norm(np.asarray(end_nm, dtype=float) - np.asarray(start_nm, dtype=float)))
+            self._pending = (float(p_succ), np.asarray(target_nm, dtype=float).reshape(2).copy(), float(threshold_nm),
+                             length)
         return decision
+
+    @staticmethod
+    def _audited(reason: str, calibrating: bool, audit_draw: bool) -> str:
+        """A landing decision under the audit: a declaration drawn for audit is scanned (``audit``); a scan that
+        only the audit asked for, since it allows no declaration yet, is ``calibrating``."""
+        if reason == "predicted_success" and audit_draw:
+            return "audit"
+        if reason == "uncertain" and calibrating:
+            return "calibrating"
+        return reason
 
     def __repr__(self) -> str:
         return (f"ContextScanPolicy(classifier={self.context!r}, moved_threshold={self.moved_threshold}, "
