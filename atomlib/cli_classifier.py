@@ -51,6 +51,11 @@ def add_scan_policy_arguments(ev: argparse.ArgumentParser) -> None:
                     help="the follow classifier of --landing follow (from classifier-train --model follow)")
     ev.add_argument("--follow-threshold", type=fraction, default=0.9,
                     help="--landing follow: P(followed) from which a move's landing is predicted (default 0.9)")
+    ev.add_argument("--skip-audit", type=fraction, default=None, metavar="RATE",
+                    help="--scan-policy context: calibrate on the tip, from its own scans, the P(success) from which "
+                         "a success is declared without a scan: declared successes may miss the target at most "
+                         "RATE of the time (75%% credible bound; 5%% of the declarations are scanned as audits; "
+                         "none is declared until the scans show it, e.g. 0.02). Default: the fixed P(success) 0.97")
 
 
 def _check_scan_policy_args(args: argparse.Namespace) -> None:
@@ -77,6 +82,8 @@ def _check_scan_policy_args(args: argparse.Namespace) -> None:
     if landing == "follow" and follow is None:
         raise ValueError("--landing follow needs --follow-classifier FILE (a follow classifier saved by "
                          "`python -m atomlib classifier-train --model follow`)")
+    if getattr(args, "skip_audit", None) is not None and args.scan_policy != "context":
+        raise ValueError("--skip-audit is only used with --scan-policy context")
     if follow is not None:
         if landing != "follow":
             raise ValueError(f"--follow-classifier {follow!r} is only used with --landing follow")
@@ -115,6 +122,15 @@ def scan_policy_from_args(args: argparse.Namespace) -> tuple[Any, dict[str, Any]
                          "follow_threshold": args.follow_threshold})
         elif landing != "hops":
             note["landing"] = landing
+        rate = getattr(args, "skip_audit", None)
+        if rate is not None:
+            from atomlib.scan_policy import SkipAudit
+
+            try:
+                kw["audit"] = SkipAudit(max_miss_rate=rate)
+            except ValueError as exc:
+                raise ValueError(f"--skip-audit {rate!r}: {exc}") from None
+            note["skip_audit"] = rate
         return ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed, landing=landing, **kw), note
     from atomlib.classifier import MovementClassifier, load_or_pretrain
     from atomlib.scan_policy import ScanPolicy

@@ -165,3 +165,34 @@ def test_evaluate_scan_policy_usage_errors(tmp_path, classifier_file, capsys):
     with pytest.raises(SystemExit) as exc:
         main(base + ["--scan-policy", "sometimes"])
     assert exc.value.code == 2 and "sometimes" in capsys.readouterr().err
+
+
+class _StubContext:
+    """Stands in for a loaded context classifier."""
+
+    def predict_uncertainty(self, trace, start_nm, end_nm, adatom_nm, **_kw):
+        return 0.5, 0.0
+
+
+def test_skip_audit_makes_the_context_policy_calibrate_its_declared_successes(tmp_path, monkeypatch, capsys):
+    import argparse
+
+    from atomlib import cli_classifier
+
+    ctx = tmp_path / "ctx.pt"
+    ctx.write_bytes(b"stand-in")
+    monkeypatch.setattr(cli_classifier, "_load_context", lambda path, option: _StubContext())
+    args = argparse.Namespace(scan_policy="context", classifier=str(ctx), landing="hops", follow_classifier=None,
+                              follow_threshold=0.9, skip_audit=0.03, seed=0)
+    sp, note = cli_classifier.scan_policy_from_args(args)
+    assert sp.audit.max_miss_rate == 0.03 and sp.audit.threshold() is None and note["skip_audit"] == 0.03
+    sp, note = cli_classifier.scan_policy_from_args(argparse.Namespace(**{**vars(args), "skip_audit": None}))
+    assert sp.audit is None and "skip_audit" not in note
+    with pytest.raises(ValueError, match="max_miss_rate"):
+        cli_classifier.scan_policy_from_args(argparse.Namespace(**{**vars(args), "skip_audit": 0.7}))
+    base = ["evaluate", "--policy", "baseline", "--episodes", "2", "--quiet"]
+    assert main(base + ["--scan-policy", "paper", "--skip-audit", "0.02"]) == 2
+    assert "--skip-audit is only used with --scan-policy context" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exc:
+        main(base + ["--scan-policy", "context", "--classifier", str(ctx), "--skip-audit", "2"])
+    assert exc.value.code == 2 and "--skip-audit" in capsys.readouterr().err
