@@ -31,7 +31,12 @@ seeds (a seeded reset restarts the simulator, so every arm sees the same targets
   precision at ``--follow-threshold``) come on the same test sets. The classifiers are given the action's bias
   and conductance, not the tip history;
 * ``ours_follow_history`` — ``ours_follow`` with the tip history too (``tip_history=True``);
-* ``ours_follow_strict`` — ``ours_follow`` that skips a scan only at P(success) ≥ 0.99 (instead of 0.97).
+* ``ours_follow_strict`` — ``ours_follow`` that skips a scan only at P(success) ≥ 0.99 (instead of 0.97);
+* ``ours_follow_audit`` — ``ours_follow`` whose skip threshold is calibrated on each tip from its own scans
+  (:class:`~atomlib.scan_policy.SkipAudit`: a success is declared without a scan only at a P(success) whose
+  scanned manipulations missed the target at most 2 % of the time, 75 % credible bound, pooled or among
+  paths of the same length class, under or over 1.2 nm; 5 % of the declarations are scanned as audits). Its
+  ``audit`` block gives the thresholds at the end and the labels per level.
 
 Success is the TRUE one (the simulator's adatom within a/√3 of the target at the episode's end, whatever the env
 believed). Per arm: ``scans_per_manipulation`` (post-manipulation scans / manipulations), ``scans_per_episode``
@@ -72,9 +77,10 @@ PRIOR_SEED = 7
 TEST_PRIOR_START = 100
 THR_NM = 0.288 / math.sqrt(3)
 ARMS = ("paper", "formula", "paper_predicted", "ours", "ours_no_predictor", "ours_end_landing", "ours_follow",
-        "ours_follow_history", "ours_follow_strict")
+        "ours_follow_history", "ours_follow_strict", "ours_follow_audit")
 """The scan-policy arms (``always`` runs as the reference of every one)."""
-OURS_ARMS = ("ours", "ours_end_landing", "ours_follow", "ours_follow_history", "ours_follow_strict")
+OURS_ARMS = ("ours", "ours_end_landing", "ours_follow", "ours_follow_history", "ours_follow_strict",
+             "ours_follow_audit")
 """The arms measured against the goal (≤ 0.5 scans per manipulation, success within 1 point of ``always``)."""
 
 
@@ -194,6 +200,21 @@ def paired(base: np.ndarray, arm: np.ndarray) -> dict:
             "episodes_differing": int((d != 0).sum()), "within_1_point": bool(abs(d.mean()) <= 0.01 + 1e-12)}
 
 
+def audit_block(audit) -> dict:
+    """A :class:`~atomlib.scan_policy.SkipAudit` at the end of a run: its threshold, labels, and the labels,
+    misses and credible bound of the miss rate at each level."""
+    levels = {}
+    for lv in audit.levels:
+        levels[str(lv)] = {}
+        for c in (None, *range(len(audit.length_edges_nm) + 1)):
+            n, k, bound = audit.miss_bound(lv, c)
+            levels[str(lv)]["pooled" if c is None else f"length_class_{c}"] = {"labels": n, "misses": k,
+                                                                               "miss_bound": _r(bound)}
+    return {"pooled_threshold": audit.pooled_threshold, "length_edges_nm": list(audit.length_edges_nm),
+            "class_thresholds": list(audit.class_thresholds), "labels": len(audit.scores),
+            "misses": int(sum(audit.missed)), "levels": levels}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--quick", action="store_true", help="tiny sizes (a smoke test, numbers meaningless)")
@@ -202,6 +223,9 @@ def main() -> None:
     ap.add_argument("--train-prior", type=int, default=6, help="prior tips in the training set (besides tip1-3)")
     ap.add_argument("--test-prior", type=int, default=6, help="held-out prior tips of the classifier test")
     ap.add_argument("--policy-prior", type=int, default=2, help="held-out prior tips of the scan-policy part")
+    ap.add_argument("--policy-tips", default=None,
+                    help="comma-separated names of the scan-policy part's tips to run (of tip1-3 and the "
+                         "--policy-prior held-out tips, e.g. tip1,prior100); default all of them")
     ap.add_argument("--episodes", type=int, default=500, help="episodes per tip and arm")
     ap.add_argument("--tune-episodes", type=int, default=150, help="episodes per candidate of the tuned policy")
     ap.add_argument("--paper-epochs", type=int, default=8, help="epochs of the paper's CNN (its Methods: 8 here)")
@@ -233,7 +257,7 @@ def main() -> None:
     from atomlib.context_data import prior_tips, simulate_context_traces
     from atomlib.landing import LandingPredictor
     from atomlib.policies import tuned_policy
-    from atomlib.scan_policy import ContextScanPolicy, ScanPolicy
+    from atomlib.scan_policy import ContextScanPolicy, ScanPolicy, SkipAudit
     from atomlib.traces import EmpiricalFormula
 
     t0 = time.perf_counter()
@@ -291,6 +315,9 @@ def main() -> None:
             "ours_follow_strict": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed,
                                                     landing="follow", follow=follow,
                                                     follow_threshold=args.follow_threshold, confidence=0.99),
+            "ours_follow_audit": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed,
+                                                   landing="follow", follow=follow,
+                                                   follow_threshold=args.follow_threshold, audit=SkipAudit()),
         }
         return {k: v for k, v in every.items() if k in arm_names}
 
@@ -298,6 +325,8 @@ def main() -> None:
     scan = {}
     for tip in (presets + test_tips[: args.policy_prior]) if args.part == "all" else []:
         name = tip if isinstance(tip, str) else tip.name
+        if args.policy_tips and name not in args.policy_tips.split(","):
+            continue
         pol, search = tuned_policy(tip, args.seed, args.tune_episodes, progress=False)
         policies = {"tuned": (pol.action, {"params": search["best"]})}
         if args.agent_episodes > 0:
@@ -310,6 +339,8 @@ def main() -> None:
                 res = run_arm(act, tip, args.episodes, args.seed, sp)
                 res.update(paired(base_ok, res.pop("_ok")))
                 res["scan_counts"] = dict(sp.counts)
+                if getattr(sp, "audit", None) is not None:
+                    res["audit"] = audit_block(sp.audit)
                 row[arm_name] = res
             for a in OURS_ARMS:
                 if a in row:

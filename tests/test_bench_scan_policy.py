@@ -24,11 +24,14 @@ def test_quick_run_prints_classifiers_and_scan_policies_per_tip():
     for row in res["scan_policies"].values():
         assert row["always"]["scans_per_manipulation"] == 1.0
         for arm in ("paper", "formula", "paper_predicted", "ours", "ours_no_predictor", "ours_end_landing",
-                    "ours_follow"):
+                    "ours_follow", "ours_follow_audit"):
             assert 0.0 <= row[arm]["scans_per_manipulation"] <= 1.0
             assert {"true_success", "success_diff_points", "paired_stderr_points", "within_1_point"} <= set(row[arm])
             assert {"unscanned", "false_predicted_success", "unscanned_move"} <= set(row[arm]["skipped"])
-        assert "ours_follow_goal_met" in row
+        assert "ours_follow_goal_met" in row and "ours_follow_audit_goal_met" in row
+        audit = row["ours_follow_audit"]["audit"]
+        assert {"pooled_threshold", "class_thresholds", "labels", "misses", "levels"} <= set(audit)
+        assert audit["labels"] >= audit["misses"] >= 0
     for arm in ("ours", "ours_end_landing", "ours_follow"):
         assert set(res["summary"]["scans_per_manipulation"][arm]) == set(res["scan_policies"])
     follow = res["follow_classifier"]["held_out_prior_tips"]
