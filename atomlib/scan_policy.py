@@ -25,7 +25,6 @@ and no capability checks.)
 from __future__ import annotations
 
 import math
-from collections import deque
 from dataclasses import dataclass, replace
 from typing import Any, Protocol, runtime_checkable
 
@@ -358,7 +357,14 @@ _FOLLOWED_NM = 0.15
 landing predictor's outlier distance: farther, the chain broke or jumped aside)."""
 
 
-def _share(labels: deque) -> tuple[float, int] | None:
+def _push(labels: list[bool], value: bool, length: int) -> None:
+    """Append to a history kept as a plain list (a checkpoint's restricted unpickler refuses a deque), the last
+    ``length`` entries."""
+    labels.append(bool(value))
+    del labels[:-length]
+
+
+def _share(labels: list[bool]) -> tuple[float, int] | None:
     """(share of True, count) of a history, None when empty."""
     return (float(np.mean(labels)), len(labels)) if labels else None
 
@@ -573,10 +579,12 @@ class ContextScanPolicy(ScanPolicy):
         self.tip_history = bool(tip_history)
         self.adatom_nm: np.ndarray | None = None
         """Where the env takes the adatom to be (last scan or this policy's prediction), nm; None before any."""
-        self.history: deque[bool] = deque(maxlen=int(getattr(classifier, "history_length", 50)))
+        self.history_length = int(getattr(classifier, "history_length", 50))
+        self.follow_history_length = int(getattr(follow, "history_length", 50))
+        self.history: list[bool] = []
         """Whether each of the tip's last scanned outcomes moved the adatom (the context classifier's tip
         history)."""
-        self.follow_history: deque[bool] = deque(maxlen=int(getattr(follow, "history_length", 50)))
+        self.follow_history: list[bool] = []
         """Whether each of them left the adatom near the path's end less the lag, where an adatom the tip took
         along settles (the follow classifier's tip history, read with the predictor's k and lag)."""
         self.counts.update({"not_followed": 0, "landing_unsure": 0, "audit": 0, "calibrating": 0})
@@ -599,7 +607,7 @@ class ContextScanPolicy(ScanPolicy):
             self.audit.add(score, float(np.linalg.norm(self.adatom_nm - target)) >= radius, length)
         self._pending = None
 
-    def _history(self, labels: deque) -> tuple[float, int] | None:
+    def _history(self, labels: list[bool]) -> tuple[float, int] | None:
         """What the classifiers are told of the tip's history: with ``tip_history``, (share, count), else None."""
         return _share(labels) if self.tip_history else None
 
@@ -609,13 +617,14 @@ class ContextScanPolicy(ScanPolicy):
         super().record_outcome(decision, current_A, start_nm, end_nm, before_nm, after_nm)
         after = np.asarray(after_nm, dtype=float).reshape(2)
         moved = bool(np.linalg.norm(after - np.asarray(before_nm, dtype=float).reshape(2)) > self.moved_threshold_nm)
-        self.history.append(moved)
+        _push(self.history, moved, self.history_length)
         s, e = (np.asarray(v, dtype=float).reshape(2) for v in (start_nm, end_nm))
         length = float(np.linalg.norm(e - s))
         if length > 1e-3:
             inv_k, lag = getattr(self.predictor, "inv_k", 1 / 1.02), getattr(self.predictor, "lag_nm", 0.08)
             aim = s + (e - s) * inv_k - lag * (e - s) / length
-            self.follow_history.append(moved and float(np.linalg.norm(after - aim)) <= _FOLLOWED_NM)
+            _push(self.follow_history, moved and float(np.linalg.norm(after - aim)) <= _FOLLOWED_NM,
+                  self.follow_history_length)
 
     def decide(self, current_A: Any, *, episode_end: bool = False, start_nm: Any = None, end_nm: Any = None,
                target_nm: Any = None, threshold_nm: float | None = None, bias_mV: float | None = None,

@@ -167,3 +167,18 @@ def test_the_audit_survives_a_checkpoints_restricted_unpickler():
         a.add(0.95 + i / 1000, i == 3, 0.5 + i / 20)
     b = restricted_loads(pickle.dumps(a), "test", ENV_STATE_MODULES)
     assert (b.scores, b.missed, b.classes, b.threshold(1.0)) == (a.scores, a.missed, a.classes, a.threshold(1.0))
+
+
+def test_a_context_policy_with_its_histories_and_audit_survives_the_restricted_unpickler():
+    """A checkpoint's env holds the policy: its tip histories and audit are plain data the unpickler admits."""
+    sp = _policy(0.99)
+    d = sp.decide(_trace(), **PATH)
+    sp.observe_position(TARGET)
+    for after in ([0.3, 0.0], [1.1, 0.0], [0.0, 0.0]):
+        sp.record_outcome(d, _trace(), np.zeros(2), np.array([1.2, 0.0]), np.zeros(2), np.array(after))
+    back = restricted_loads(pickle.dumps(sp), "test", (*ENV_STATE_MODULES, Stub.__module__))
+    assert back.history == sp.history == [True, True, False] and back.follow_history == sp.follow_history
+    assert back.audit.scores == sp.audit.scores == [pytest.approx(0.99 * 0.99)]  # P(success) · P(followed)
+    for _ in range(60):
+        sp.record_outcome(d, _trace(), np.zeros(2), np.array([1.2, 0.0]), np.zeros(2), np.array([0.5, 0.0]))
+    assert len(sp.history) == sp.history_length == 50  # the last 50 kept, as before
