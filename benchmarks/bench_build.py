@@ -1,13 +1,18 @@
 """Measure the autonomous assembly of the 42-atom kagome lattice on the simulator; prints JSON on stdout.
 
-    python benchmarks/bench_build.py [--seeds 10] [--skip-slow]
+    python benchmarks/bench_build.py [--seeds 10] [--skip-slow] [--policy baseline|tuned|CHECKPOINT] [--builds-only]
 
 Sections:
 
 * ``builds`` — the kagome42 build from 63 randomly deposited adatoms (1.5 × the design, uniform over the design's
   box + 2 nm), per configuration and seed: manipulations, the straight-line lower bound Σ⌈d/2 nm⌉, dimers,
   placement precision (simulator truth), planning time, the lower bound of one straight move per adatom that
-  must move, the parking moves and the stray adatoms left within 1 nm of the footprint;
+  must move, the parking moves and the stray adatoms left within 1 nm of the footprint; the ratios of the
+  manipulations and of the straight-line count at the 2 nm reach to that bound; and where the manipulations go
+  (``breakdown``, :func:`atomlib.planning.accounting.manipulation_breakdown`: first moves, further legs,
+  corrections after a miss, goals met again; the misses by the simulator's cause, the manipulations driven above
+  the tip's excitation threshold). ``--builds-only`` runs only these, for ``--policy``, with and without the
+  builder's aim correction;
 * ``registry`` — the lattice estimate of each default build against the simulator's lattice, and the orientation
   from the build's own displacement statistics (the paper's Fig. 3a method) alone;
 * ``lower_bounds`` — Σ⌈d/2 nm⌉ for the paper's assignment (Euclidean cost, nominal placement) and for ours;
@@ -26,6 +31,7 @@ import time
 
 import numpy as np
 
+from atomlib.planning.accounting import manipulation_breakdown
 from atomlib.planning.assign import align_design, align_on_lattice, assign
 from atomlib.planning.builder import Builder
 from atomlib.planning.designs import BuildError, Design, get_design
@@ -34,6 +40,7 @@ from atomlib.planning.policy_adapter import make_policy
 from atomlib.planning.records import BuildConfig
 from atomlib.planning.sim_build import run_build
 from atomlib.sim.microscope import SimulatedMicroscope
+from atomlib.sim.presets import get_tip
 
 A_NM = 0.288
 THR_NM = A_NM / math.sqrt(3)
@@ -53,7 +60,9 @@ def bench_builds(seeds, configs) -> dict:
         rows = []
         for seed in seeds:
             t0 = time.perf_counter()
-            s = run_build("kagome42", policy, tip, seed, progress=False, config=cfg)
+            res = run_build("kagome42", policy, tip, seed, progress=False, config=cfg, return_result=True)
+            s = res.summary
+            straight = s["moves_lower_bound"] + s["parking_lower_bound"]
             rows.append({
                 "seed": seed, "status": s["status"], "manipulations": s["manipulations"], "scans": s["scans"],
                 "moves_lower_bound": s["moves_lower_bound"],
@@ -69,6 +78,12 @@ def bench_builds(seeds, configs) -> dict:
                 "registry_vs_truth": s.get("registry_vs_truth"),
                 "displacement_orientation_error_mrad": s.get("displacement_orientation_error_mrad"),
                 "displacement_orientation_n": s.get("displacement_orientation_n"),
+                "straight_line_manipulations": straight,
+                "manipulations_over_one_move_bound": round(s["manipulations"] / s["one_move_lower_bound"], 4),
+                "manipulations_over_straight_line": round(s["manipulations"] / straight, 4),
+                "straight_line_over_one_move_bound": round(straight / s["one_move_lower_bound"], 4),
+                "breakdown": manipulation_breakdown(res.moves, s["site_tolerance_nm"],
+                                                    excitation_bias_mV=_excitation_mV(tip)),
             })
             print(f"{name} seed {seed}: {s['status']} {s['manipulations']} manipulations", file=sys.stderr, flush=True)
         ok = [r["dimers_formed"] == 0 and r["all_within_a_over_sqrt3"] for r in rows]
@@ -79,6 +94,11 @@ def bench_builds(seeds, configs) -> dict:
             "moves_lower_bound": _stats(r["moves_lower_bound"] for r in rows),
             "paper_assignment_moves_lower_bound": _stats(r["paper_assignment_moves_lower_bound"] for r in rows),
             "one_move_lower_bound": _stats(r["one_move_lower_bound"] for r in rows),
+            "straight_line_manipulations": _stats(r["straight_line_manipulations"] for r in rows),
+            "manipulations_over_one_move_bound": _stats(r["manipulations_over_one_move_bound"] for r in rows),
+            "manipulations_over_straight_line": _stats(r["manipulations_over_straight_line"] for r in rows),
+            "straight_line_over_one_move_bound": _stats(r["straight_line_over_one_move_bound"] for r in rows),
+            "breakdown_total": _sum_breakdowns([r["breakdown"] for r in rows]),
             "stray_adatoms_near_footprint": _stats(r["stray_adatoms_near_footprint"] for r in rows),
             "on_design_site_fraction": _stats(r["on_design_site_fraction"] for r in rows),
             "dimers_formed_total": int(sum(r["dimers_formed"] for r in rows)),
@@ -86,6 +106,28 @@ def bench_builds(seeds, configs) -> dict:
             "planning_wall_s": _stats(r["planning_wall_s"] for r in rows),
             "runs": rows,
         }
+    return out
+
+
+def _excitation_mV(tip: str) -> float | None:
+    """The tip's excitation threshold (simulator truth, to count the manipulations driven above it), or None."""
+    v = float(get_tip(tip).excitation_bias_mV)
+    return v if math.isfinite(v) else None
+
+
+def _sum_breakdowns(rows) -> dict:
+    """The builds' breakdowns added up (counts, and counts by cause); the mean bias averaged."""
+    out: dict = {}
+    for b in rows:
+        for k, v in b.items():
+            if isinstance(v, dict):
+                acc = out.setdefault(k, {})
+                for c, n in v.items():
+                    acc[c] = acc.get(c, 0) + n
+            elif k != "mean_bias_mV" and v is not None:
+                out[k] = out.get(k, 0) + v
+    biases = [b["mean_bias_mV"] for b in rows if b.get("mean_bias_mV") is not None]
+    out["mean_bias_mV"] = float(np.mean(biases)) if biases else None
     return out
 
 
@@ -217,12 +259,20 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--skip-slow", action="store_true", help="only the default configuration (tip2, baseline)")
+    ap.add_argument("--policy", default="baseline",
+                    help="the default configuration's policy: baseline, tuned or an agent's checkpoint (tip2)")
+    ap.add_argument("--builds-only", action="store_true",
+                    help="only the builds (no registry, lower-bound, planner or bad-input sections)")
     args = ap.parse_args(argv)
     seeds = list(range(args.seeds))
-    configs = {
-        "atomlib_tip2_baseline": ("tip2", "baseline", BuildConfig()),
-    }
-    if not args.skip_slow:
+    label = "baseline" if args.policy == "baseline" else "policy"
+    first = f"atomlib_tip2_{label}"
+    configs = {first: ("tip2", args.policy, BuildConfig())}
+    if args.builds_only:
+        # the same builds without the aim correction: what it saves
+        configs[f"atomlib_tip2_{label}_without_aim_correction"] = ("tip2", args.policy,
+                                                                   BuildConfig(aim_correction=False))
+    if not args.skip_slow and not args.builds_only:
         configs.update({
             "atomlib_tip1_tuned": ("tip1", "tuned", BuildConfig()),
             "atomlib_tip1_baseline": ("tip1", "baseline", BuildConfig()),
@@ -232,10 +282,16 @@ def main(argv=None) -> int:
         })
     t0 = time.perf_counter()
     builds = bench_builds(seeds, configs)
+    if args.builds_only:
+        json.dump({"design": "kagome42", "adatoms_deposited": 63, "seeds": seeds, "builds": builds,
+                   "wall_s": round(time.perf_counter() - t0, 1)}, sys.stdout, indent=1,
+                  default=lambda o: o.item() if isinstance(o, np.generic) else str(o))
+        sys.stdout.write("\n")
+        return 0
     result = {
         "design": "kagome42", "adatoms_deposited": 63, "seeds": seeds,
         "builds": builds,
-        "registry": registry_table(builds["atomlib_tip2_baseline"]["runs"]),
+        "registry": registry_table(builds[first]["runs"]),
         "lower_bounds": bench_lower_bounds(seeds),
         "planners": bench_planners(seeds),
         "bad_input": bench_bad_input(),
