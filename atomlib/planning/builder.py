@@ -44,7 +44,9 @@ from atomlib import events as run_events
 from atomlib.data.schema import clock_is_fixed
 from atomlib.data.store import EpisodeLog, write_json
 from atomlib.instrument import GroundTruth, Microscope, SafetyError, ScanRegion
-from atomlib.lattice import A_AG111_NM
+from atomlib.lattice import A_AG111_NM, success_threshold_nm
+from atomlib.planning.accounting import manipulation_breakdown
+from atomlib.planning.aim import AimModel
 from atomlib.planning.assign import assign
 from atomlib.planning.build_log import log_row
 from atomlib.planning.designs import BuildError, Design, get_design
@@ -142,6 +144,7 @@ class Builder:
         self.error_traceback: str | None = None
         self._last_atom: np.ndarray | None = None
         self._last_site: int | None = None
+        self.aim = AimModel()
 
     # -- frames and scans -----------------------------------------------------------------------------
     def _tiles(self, lo: np.ndarray, hi: np.ndarray) -> list[ScanRegion]:
@@ -363,9 +366,11 @@ class Builder:
             way = split_path(move.path.points_nm, cfg.max_segment_nm, others, cfg.clearance_nm, reach_nm=self.reach)
         target = way[1]
         final = len(way) == 2
+        # The policy is handed the point that makes it land on the target, by its landing offset so far.
+        aim = self.aim.aim(x0, target) if cfg.aim_correction else target.copy()
         atom_instr = x0 + self.drift
         target_instr = target + self.drift
-        phys, action = self.driver.physical(target_instr - atom_instr)
+        phys, action = self.driver.physical(aim + self.drift - atom_instr)
         start = atom_instr + phys["start_rel_nm"]
         end = atom_instr + phys["end_rel_nm"]
         # The tip must meet our adatom before any other: a tip start off the adatom that passes another one
@@ -379,12 +384,13 @@ class Builder:
         run_events.emit(self.observers, run_events.ManipulationDone(manip, self.n_manip - 1))
         rec = {
             "n": self.n_manip - 1, "kind": move.kind, "site": int(move.site), "final": bool(final),
-            "atom_before_nm": x0.tolist(), "target_nm": target.tolist(),
+            "atom_before_nm": x0.tolist(), "target_nm": target.tolist(), "aim_nm": aim.tolist(),
             "path_nm": move.path.points_nm.tolist(), "segments_planned": len(way) - 1,
             "tip_start_nm": start.tolist(), "tip_end_nm": end.tolist(), "bias_mV": phys["bias_mV"],
             "conductance_uA_per_V": phys["conductance_uA_per_V"],
             # simulator truth, for evaluation only (the builder never acts on it)
             "dimer_true": (manip.metadata or {}).get("dimer_with") is not None,
+            "events_true": [str(e) for e in (manip.metadata or {}).get("events", [])],
         }
         mid = (atom_instr + target_instr) / 2
         size = float(min(max(cfg.local_scan_nm, np.linalg.norm(target - x0) + 5.0), self.mic.limits.max_scan_size_nm))
@@ -416,6 +422,11 @@ class Builder:
                     "count_drop": bool(len(self.atoms) < n_before)})
         self._log_row(rec, action, manip, atom_instr, target_instr, after + self.drift)
         self.moves.append(rec)
+        # what the manipulation did, for a policy that reads its recent manipulations (a resume starts it empty)
+        self.driver.record(action, atom_instr, start, end, after + self.drift,
+                           bool(np.linalg.norm(after - aim) < success_threshold_nm(self.a_nm)), lost)
+        if not lost:
+            self.aim.add(x0, aim, after)
         self._last_atom = after
         self._last_site = int(move.site) if move.kind == "site" else None
         if move.kind == "site" and final:
@@ -473,6 +484,7 @@ class Builder:
         self.clock = PlanningClock(st.planning_s, st.planning_wall_s)
         self.placement_info = st.placement
         self.moves = st.moves
+        self.aim = AimModel.from_moves(self.moves)
         self.site_attempts = st.site_attempts
         self.events = st.events
         # The log is the record of what the microscope did; the state may lag it by the manipulation in flight.
@@ -603,6 +615,7 @@ class Builder:
         out["adatom_count_drops"] = int(sum(1 for m in self.moves if m.get("count_drop")))
         out["moves_final"] = int(sum(1 for m in self.moves if m.get("final")))
         out["park_manipulations"] = int(sum(1 for m in self.moves if m.get("kind") == "park"))
+        out["breakdown"] = manipulation_breakdown(self.moves, tol)
         if self.registry is not None:
             out["registry"] = {k: v for k, v in self.registry.to_dict().items()}
         truth = self.mic if isinstance(self.mic, GroundTruth) else None

@@ -74,7 +74,14 @@ class BuildConfig:
     """Final moves onto one site before the builder leaves it as it is (e.g. a site that no adsorption site lies
     within the tolerance of, without a registry) instead of spending the budget on it."""
 
+    aim_correction: bool = True
+    """Hand the policy a target shifted against the landing offset it has shown in this build (the offset of its
+    moves of about the same length, along and across the move, :class:`~atomlib.planning.aim.AimModel`); False:
+    the target itself."""
+
     def __post_init__(self) -> None:
+        if not isinstance(self.aim_correction, bool):
+            raise TypeError(f"BuildConfig.aim_correction must be True or False, got {self.aim_correction!r}")
         for name in ("max_segment_nm", "safety_radius_nm", "clearance_nm", "search_nm", "keep_clear_nm", "pixel_nm",
                      "local_scan_nm", "survey_margin_nm"):
             v = getattr(self, name)
