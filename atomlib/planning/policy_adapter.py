@@ -4,6 +4,12 @@ A build hands each move's first segment to a policy as a one-step goal. The poli
 ``baseline``, the ``tuned`` fixed parameters (:func:`atomlib.policies.tuned_policy`), a trained agent's
 checkpoint, or any object with ``.action(env, obs)`` or a callable ``obs -> action`` (:func:`make_policy`);
 :class:`PolicyDriver` calls it as the env would and returns the physical manipulation parameters.
+
+A pretrained agent (:mod:`atomlib.agent.pretrain`) reads, beside the target, a context of its last
+manipulations (:mod:`atomlib.agent.context`): :func:`make_policy` wraps it in a :class:`ContextPolicy`, which
+appends the build's own last manipulations to the observation as the env's
+:class:`~atomlib.agent.context.ContextWrapper` does in training, and the builder tells the driver what each
+manipulation did (:meth:`PolicyDriver.record`).
 """
 
 from __future__ import annotations
@@ -20,7 +26,39 @@ from atomlib.instrument import Microscope
 from atomlib.planning.designs import BuildError
 from atomlib.policies import baseline_policy, tuned_policy
 
-__all__ = ["PolicyDriver", "make_policy", "policy_reach"]
+__all__ = ["ContextPolicy", "PolicyDriver", "make_policy", "policy_reach"]
+
+
+class ContextPolicy:
+    """A policy whose observation is (position, context of the last ``k`` manipulations), for a build.
+
+    ``action(env, obs)`` calls ``policy`` with the context appended to ``obs["observation"]`` (newest first,
+    :data:`~atomlib.agent.context.ITEM_FEATURES` numbers each, as :class:`~atomlib.agent.context.ContextWrapper`
+    makes it); :meth:`observe` adds a manipulation. The context starts empty, as a pretrained agent meets a new tip.
+    """
+
+    def __init__(self, policy: Callable[[dict[str, np.ndarray]], np.ndarray], k: int) -> None:
+        from atomlib.agent.context import ITEM_FEATURES, check_context_length
+
+        self.policy = policy
+        self.k = check_context_length(k)
+        self.memory = np.zeros((self.k, ITEM_FEATURES), np.float32)
+
+    def action(self, env: AtomManipulationEnv, obs: dict[str, np.ndarray]) -> np.ndarray:
+        o = np.concatenate([np.asarray(obs["observation"], np.float32).ravel(), self.memory.ravel()])
+        return self.policy({**obs, "observation": o})
+
+    def observe(self, env: AtomManipulationEnv, action: np.ndarray, atom_nm: np.ndarray, tip_start_nm: np.ndarray,
+                tip_end_nm: np.ndarray, atom_after_nm: np.ndarray, success: bool, lost: bool) -> None:
+        """Add one manipulation (positions in one frame, nm): the adatom before, the tip path, the adatom after
+        (NaN or ``lost``: not found), whether it reached its target."""
+        from atomlib.agent.context import context_item
+
+        info = {"tip_start_nm": tip_start_nm, "tip_end_nm": tip_end_nm, "adatom_nm": atom_after_nm,
+                "is_success": bool(success), "adatom_lost": bool(lost)}
+        item = context_item(info, action, np.asarray(atom_nm, float), env.start_range_nm, env.end_range_nm)
+        self.memory[1:] = self.memory[:-1].copy()
+        self.memory[0] = item
 
 
 def make_policy(spec: Any, tip: str | None = None, seed: int = 0) -> Any:
@@ -41,7 +79,21 @@ def make_policy(spec: Any, tip: str | None = None, seed: int = 0) -> Any:
         raise BuildError(f"policy {spec!r} is neither 'baseline', 'tuned' nor an existing checkpoint path")
     from atomlib.agent import load_agent  # torch is loaded only when a checkpoint is asked for
 
-    agent, _ = load_agent(path)
+    agent, run = load_agent(path)
+    ctx = run.get("context")
+    if isinstance(ctx, dict) and "k" in ctx or agent.obs_dim != agent.goal_dim:
+        # a pretrained agent: its observation holds a context of the last manipulations after the position
+        from atomlib.agent.context import adapt_agent, context_length_of
+
+        k = ctx.get("k") if isinstance(ctx, dict) else None
+        try:
+            width = context_length_of(agent.obs_dim, agent.goal_dim)
+        except ValueError as exc:
+            raise BuildError(f"policy {spec!r}: {exc}") from None
+        if k is not None and k != width:
+            raise BuildError(f"policy {spec!r}: its run holds a context of {k!r} manipulations but its agent's "
+                             f"observation has room for {width}")
+        return ContextPolicy(adapt_agent(agent).policy(deterministic=True), width)
     return agent.policy(deterministic=True)
 
 
@@ -81,3 +133,9 @@ class PolicyDriver:
             a = self.policy(obs)
         a = np.asarray(a, dtype=float)
         return self.env.action_to_physical(a), a
+
+    def record(self, action: np.ndarray, atom_nm: np.ndarray, tip_start_nm: np.ndarray, tip_end_nm: np.ndarray,
+               atom_after_nm: np.ndarray, success: bool, lost: bool) -> None:
+        """Tell a policy with a context (:class:`ContextPolicy`) what a manipulation did; others ignore it."""
+        if hasattr(self.policy, "observe"):
+            self.policy.observe(self.env, action, atom_nm, tip_start_nm, tip_end_nm, atom_after_nm, success, lost)
