@@ -36,7 +36,9 @@ PER_SEED = {"manipulations": "manipulations", "scans": "scans", "atoms_placed": 
             "park_manipulations": "park_manipulations", "instrument_minutes": "instrument_minutes",
             "minutes_per_placed_atom": "minutes_per_placed_atom",
             "stray_adatoms_near_footprint": "stray_adatoms_near_footprint", "nearest_stray_nm": "nearest_stray_nm",
-            "dimers_formed": "dimers_formed", "mean_site_error_nm": "mean_site_error_nm"}
+            "dimers_formed": "dimers_formed", "mean_site_error_nm": "mean_site_error_nm",
+            "misses": "misses", "corrections_after_miss": "corrections_after_miss",
+            "misses_excited": "misses_excited", "intermediate_legs": "intermediate_legs"}
 """The numbers of each build kept per seed in ``metrics/kagome.json`` (``per_seed``), by name: build record key."""
 
 
@@ -78,7 +80,8 @@ def build_record(summary: Mapping[str, Any], manipulation_min: float, scan_min: 
     """One build's numbers for the metrics, from its summary (:meth:`atomlib.planning.builder.Builder.summary`
     on the simulator): manipulations and scans, the lower bounds and the ratios to them, the parking moves, the
     instrument time and its minutes per correctly placed atom (within a/√3 of its site; None when none is), the
-    stray adatoms near the footprint, dimers and placement precision."""
+    stray adatoms near the footprint, dimers and placement precision, and the misses and corrections
+    (:func:`_breakdown`)."""
     s = dict(summary)
     placed = round(float(s["placed_fraction"]) * int(s["atoms"])) if s.get("placed_fraction") is not None else None
     minutes = instrument_minutes(int(s["manipulations"]), int(s["scans"]), manipulation_min, scan_min)
@@ -95,9 +98,21 @@ def build_record(summary: Mapping[str, Any], manipulation_min: float, scan_min: 
         "instrument_minutes": minutes, "minutes_per_placed_atom": _ratio(minutes, placed),
         "stray_adatoms_near_footprint": s.get("stray_adatoms_near_footprint"),
         "nearest_stray_nm": s.get("nearest_stray_nm"), "dimers_formed": s.get("dimers_formed"),
-        "mean_site_error_nm": s.get("mean_site_error_nm"), "planning_s": s.get("planning_s"),
+        "mean_site_error_nm": s.get("mean_site_error_nm"), **_breakdown(s.get("breakdown")),
+        "planning_s": s.get("planning_s"),
         "wall_s": s.get("wall_s"),
     }
+
+
+def _breakdown(b: Mapping[str, Any] | None) -> dict[str, Any]:
+    """Where a build's manipulations beyond its first moves went (:mod:`atomlib.planning.accounting`): the
+    manipulations that missed, the corrections after them, those of the misses that the tip's excitation made
+    (simulator truth), the intermediate legs of long or detoured moves; None each without a breakdown."""
+    if not b:
+        return dict.fromkeys(("misses", "corrections_after_miss", "misses_excited", "intermediate_legs"))
+    return {"misses": b.get("misses"), "corrections_after_miss": b.get("after_miss"),
+            "misses_excited": (b.get("misses_by_cause") or {}).get("excited_hops", 0),
+            "intermediate_legs": b.get("intermediate_legs")}
 
 
 TIMES = ("planning_s", "wall_s")

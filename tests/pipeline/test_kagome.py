@@ -77,3 +77,15 @@ def test_the_times_of_a_build_go_apart_from_its_results():
     assert "planning_s" not in results[0] and "wall_s" not in results[0] and results[0]["seed"] == 4
     assert times == [{"seed": 4, "planning_s": 1.0, "wall_s": 5.0}]
     assert {k for k in rec} == set(results[0]) | {"planning_s", "wall_s"}
+
+
+def test_a_builds_misses_and_corrections_come_from_its_breakdown():
+    b = {"misses": 7, "after_miss": 6, "misses_by_cause": {"excited_hops": 4, "landing": 3}, "intermediate_legs": 2}
+    r = build_record({**_summary(), "breakdown": b}, 0.1, 0.9)
+    assert (r["misses"], r["corrections_after_miss"], r["misses_excited"], r["intermediate_legs"]) == (7, 6, 4, 2)
+    bare = build_record(_summary(), 0.1, 0.9)
+    assert bare["misses"] is None and bare["corrections_after_miss"] is None
+    m = kagome_metrics([r, build_record({**_summary(seed=1), "breakdown": {**b, "misses": 9}}, 0.1, 0.9)],
+                       budget="full", design="kagome42", agent="a", agent_choice="train", manipulation_min=0.1,
+                       scan_min=0.9)
+    assert m["per_seed"]["misses"] == [7, 9] and m["misses"] == 8.0
