@@ -373,6 +373,7 @@ stages:
     - atomlib/__init__.py
     - atomlib/agent/__init__.py
     - atomlib/agent/checkpoint.py
+    - atomlib/agent/context.py
     - atomlib/agent/curves.py
     - atomlib/agent/frame.py
     - atomlib/agent/networks.py
