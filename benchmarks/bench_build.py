@@ -59,6 +59,9 @@ def bench_builds(seeds, configs) -> dict:
         policy = make_policy(policy_spec, tip=tip, seed=0)
         rows = []
         for seed in seeds:
+            if hasattr(policy, "observe"):
+                # a policy with a context of recent manipulations starts each build afresh (builds independent)
+                policy = make_policy(policy_spec, tip=tip, seed=0)
             t0 = time.perf_counter()
             res = run_build("kagome42", policy, tip, seed, progress=False, config=cfg, return_result=True)
             s = res.summary
