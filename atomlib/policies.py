@@ -26,6 +26,7 @@ __all__ = [
     "RandomPolicy",
     "baseline_policy",
     "evaluate_policy",
+    "fit_drag_geometry",
     "fit_overshoot",
     "fit_tip_geometry",
     "held_out_env",
@@ -223,8 +224,31 @@ def fit_tip_geometry(
             obs, _ = env.reset()
     if len(travel) < 20:
         raise RuntimeError(f"only {len(travel)} of {n} manipulations moved the adatom with the tip; cannot fit")
-    slope, intercept = np.polyfit(travel, disp, 1)
-    return {"piezo_scale": float(1 / slope), "lag_nm": float(-intercept), "n_used": len(travel)}
+    return fit_drag_geometry(np.asarray(travel), np.asarray(disp))
+
+
+def fit_drag_geometry(travel_nm: np.ndarray, moved_nm: np.ndarray, *, keep_nm: float | None = None,
+                      refine_nm: float | None = None, min_used: int = 20) -> dict[str, float] | None:
+    """Fit the piezo scale k and the adatom lag ℓ to drags: moved = travel/k − ℓ, by least squares.
+
+    ``travel_nm``: commanded tip travel of each drag; ``moved_nm``: the adatom's displacement along the path, from
+    the tip start. With ``keep_nm``, only the drags with |moved − travel| < keep_nm are used (the adatom followed
+    the tip to its end; a broken hop chain stops short); with ``refine_nm``, the fit is repeated on the drags
+    within ``refine_nm`` of that first fit (chains that broke shortly before the end lie inside the first window
+    and pull ℓ up; long drags of a tip with a large k or ℓ lie outside it). None when fewer than ``min_used``
+    drags are left or the slope is not positive.
+    """
+    x, y = np.asarray(travel_nm, float), np.asarray(moved_nm, float)
+    use = np.ones(len(x), bool) if keep_nm is None else np.abs(y - x) < keep_nm
+    for again in range(1 if refine_nm is None else 2):
+        if again:
+            use = np.abs(y - (slope * x + intercept)) < refine_nm
+        if int(use.sum()) < min_used:
+            return None
+        slope, intercept = np.polyfit(x[use], y[use], 1)
+    if not slope > 0:
+        return None
+    return {"piezo_scale": float(1 / slope), "lag_nm": float(-intercept), "n_used": int(use.sum())}
 
 
 def tune_fixed_policy(

@@ -121,6 +121,19 @@ class SACConfig:
     widened by this fraction and then clipped to the box, so that the policy can sit exactly on a limit (a tanh
     mean never reaches ±1; tip3 needs bias and conductance at their maxima)."""
 
+    landing_model: bool = False
+    """Online system identification, with ``action_frame="aligned"``: after each episode the trainer fits the tip's
+    piezo scale k and the adatom's lag ℓ (moved = travel/k − ℓ along the tip path) to the agent's own
+    manipulations in the replay window (those where the adatom followed the tip), as the tuned policy's
+    :func:`~atomlib.policies.fit_tip_geometry` does with its probe drags, and the actor's tip-end offset is from
+    the end that this model says lands the adatom on the target (:mod:`atomlib.agent.frame`). The critic's Q is
+    nearly flat over the last few tens of pm of the aim, so an aim learnt from the reward alone scatters by
+    ~0.025 nm from one target direction to the next; the regression reads the aim from every manipulation's
+    outcome. The actor's offset from the model's end still spans ±``end_residual_nm``; a learnt offset scatters
+    as the aim did (``benchmarks/bench_aim.py``, tip1: the aim's RMS error 0.027 nm with ±0.1 nm, 0.015 with
+    ±0.02, 0.010 with ±0.005, the tuned policy's 0.010), so pair it with a small one (0.005 nm: the tip end is
+    then the model's, and the actor learns the tip start, bias and conductance)."""
+
     deterministic_polyak: float = 0.0
     """The deterministic policy (tanh of the mean: evaluation, the mean actions of Fig. S5) is that of an
     exponential moving average of the actor's weights, moved by this fraction towards the actor after every
@@ -192,6 +205,11 @@ class SACConfig:
             raise bad("frame_margin", "in [0, 1]")
         if not (finite(self.end_residual_nm) and self.end_residual_nm > 0):
             raise bad("end_residual_nm", "a finite number > 0 (nm)")
+        if not isinstance(self.landing_model, (bool, np.bool_)):
+            raise bad("landing_model", "True or False")
+        if self.landing_model and self.action_frame != "aligned":
+            raise ValueError("SACConfig.landing_model needs action_frame='aligned' (the model sets the tip end's "
+                             f"offset in that frame), got action_frame={self.action_frame!r}")
         if self.state_features not in ("paper", "relative"):
             raise bad("state_features", "'paper' or 'relative'")
         for name in ("her", "ere", "auto_entropy", "reexplore_forget"):
@@ -315,10 +333,12 @@ class SACAgent:
     seed : seeds the network initialisation, the action noise and the replay sampling.
     end_range_nm : the env's tip-end range (``AtomManipulationEnv.end_range_nm``: action ±1 = ±this many nm);
         needed with ``action_frame="aligned"``.
+    start_range_nm : the env's tip-start range (``start_range_nm``); needed with ``landing_model``.
     """
 
     def __init__(self, config: SACConfig, obs_dim: int = 2, goal_dim: int = 2, action_dim: int = 6,
-                 seed: int | None = 0, *, end_range_nm: float | None = None) -> None:
+                 seed: int | None = 0, *, end_range_nm: float | None = None,
+                 start_range_nm: float | None = None) -> None:
         if not isinstance(config, SACConfig):
             raise TypeError(f"config must be a SACConfig, got {type(config).__name__}")
         self.config = c = config
@@ -333,6 +353,13 @@ class SACAgent:
             if end_range_nm is None:
                 raise ValueError("action_frame='aligned' needs the env's tip-end range: pass end_range_nm")
             self.frame = AlignedFrame(self.action_dim, c.frame_margin, c.end_residual_nm, end_range_nm)
+        if c.landing_model and not (start_range_nm is not None and math.isfinite(start_range_nm)
+                                    and start_range_nm > 0):
+            raise ValueError(f"landing_model needs the env's tip-start range: pass start_range_nm (nm > 0), got "
+                             f"{start_range_nm!r}")
+        self.start_range_nm = None if start_range_nm is None else float(start_range_nm)
+        self.geometry: dict[str, float] | None = None
+        """The landing model in use (``piezo_scale``, ``lag_nm``, ``n_used``; :meth:`set_geometry`), or None."""
         seq = np.random.SeedSequence(seed)
         torch_seed, np_seed = seq.generate_state(2, dtype=np.uint64)
         self.torch_gen = torch.Generator().manual_seed(int(torch_seed))
@@ -389,6 +416,16 @@ class SACAgent:
             return np.asarray(squashed, np.float32)
         off, rot = self.frame_at(observation, desired_goal)
         return self.frame.to_env(np.asarray(squashed, np.float32), off, rot)[0].astype(np.float32)
+
+    def set_geometry(self, geometry: dict[str, float] | None) -> None:
+        """Use a fitted landing model (``piezo_scale``, ``lag_nm``; ``landing_model``) for the tip end from now on;
+        None: the offset from the target again (before the first fit)."""
+        if geometry is not None and not self.config.landing_model:
+            raise ValueError("this agent has no landing model (SACConfig.landing_model is False)")
+        self.geometry = None if geometry is None else {k: float(v) for k, v in geometry.items()}
+        if self.frame is not None:
+            self.frame.set_geometry(None if geometry is None else geometry["piezo_scale"],
+                                    0.0 if geometry is None else geometry["lag_nm"], self.start_range_nm)
 
     def refresh_policy(self) -> None:
         """Copy the actor's weights (and the averaged actor's) into the numpy snapshots that :meth:`act` uses
@@ -577,6 +614,8 @@ class SACAgent:
         return {
             "dims": [self.obs_dim, self.goal_dim, self.action_dim],
             "end_range_nm": self.end_range_nm,
+            **({} if not self.config.landing_model else {"start_range_nm": self.start_range_nm,
+                                                         "geometry": copy.deepcopy(self.geometry)}),
             "actor": copy.deepcopy(self.actor.state_dict()),
             "critic": copy.deepcopy(self.critic.state_dict()),
             "critic_target": copy.deepcopy(self.critic_target.state_dict()),
@@ -617,6 +656,15 @@ class SACAgent:
             self.optimizer.load_state_dict(state["optimizer"])
         except (KeyError, ValueError) as exc:
             raise ValueError(f"checkpoint optimiser state does not match this agent: {exc}") from None
+        if self.config.landing_model:
+            if "geometry" not in state:
+                raise ValueError("checkpoint has no landing model, this agent's config has landing_model=True")
+            saved_start = state.get("start_range_nm")
+            if saved_start is not None and self.start_range_nm is not None and not math.isclose(
+                    saved_start, self.start_range_nm):
+                raise ValueError(f"checkpoint is for an env with tip-start range {saved_start} nm, this agent's env "
+                                 f"has {self.start_range_nm} nm (start_range_nm)")
+            self.set_geometry(state["geometry"])
         self.n_updates = int(state["n_updates"])
         self.torch_gen.set_state(state["torch_gen"])
         self.rng.bit_generator.state = state["np_rng"]

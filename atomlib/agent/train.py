@@ -175,8 +175,12 @@ class Trainer:
         if self.config.action_frame != "env" and end_range_nm is None:
             raise ValueError(f"action_frame={self.config.action_frame!r} needs an env with a tip-end range "
                              f"(end_range_nm); {type(self.base).__name__} has none")
+        start_range_nm = getattr(self.base, "start_range_nm", None)
+        if self.config.landing_model and start_range_nm is None:
+            raise ValueError(f"landing_model needs an env with a tip-start range (start_range_nm); "
+                             f"{type(self.base).__name__} has none")
         self.agent = SACAgent(self.config, self.obs_dim, self.goal_dim, self.action_dim, seed=self.seed,
-                              end_range_nm=end_range_nm)
+                              end_range_nm=end_range_nm, start_range_nm=start_range_nm)
         self.buffer = ReplayBuffer(self.config.buffer_size, self.obs_dim, self.goal_dim, self.action_dim)
         self.reward_fn = self.base.compute_reward
         self.terminal_fn = self._make_terminal_fn()
@@ -310,6 +314,8 @@ class Trainer:
         if self.log is not None:
             self.log.append_episode(rows, traces)
         self.buffer.add_episode(O, A, D, ACT, R, O2, A2, TERM)
+        if self.config.landing_model:
+            self._fit_landing_model(steps)
         n_upd = self._learn(steps)
         self.history["success"].append(success)
         self.history["error_nm"].append(float(info.get("error_nm", math.nan)))
@@ -340,6 +346,35 @@ class Trainer:
             adatom_lost=bool(info.get("adatom_lost", False)), scanned=bool(info.get("scanned", True)),
             n_scans=int(info.get("scans", -1)), classifier_prob=info.get("classifier_prob", math.nan),
             true_n_hops=int(meta.get("n_hops", -1)), timestamp_s=wall_clock_s())
+
+    def _fit_landing_model(self, episode_length: int) -> dict[str, float] | None:
+        """Refit the agent's landing model (``SACConfig.landing_model``) to the manipulations in the window the
+        updates sample (after a re-exploration that forgets, the new tip's only) and hand it to the agent.
+
+        Each stored transition is a drag: commanded start s and end e (relative to the observed adatom), the
+        adatom's observed displacement D. Along the path û = (e − s)/|e − s| the simulator's adatom ends at
+        s + (e − s)/k − ℓû when it follows the tip, so (D − s)·û = |e − s|/k − ℓ is fitted to the drags within
+        0.3 nm of moved = travel, then again to those within 0.15 nm of that first fit
+        (:func:`atomlib.policies.fit_drag_geometry`; measured on tip1: k, ℓ = 1.017–1.022, 0.080–0.083 nm after
+        200–400 episodes, true 1.02, 0.08; the 0.3 nm window alone gives 0.996–1.006, 0.12–0.14 nm). The agent keeps its last model when
+        fewer than 20 drags fit (at the start, the offset from the target). The model is a function of the buffer,
+        the window and nothing else; the checkpoint holds it with the agent."""
+        from atomlib.policies import fit_drag_geometry
+
+        b = self.buffer
+        n = self.reexploration.sample_window(len(b), self.history["steps"], episode_length)
+        idx = (b.ptr - 1 - np.arange(n)) % b.capacity
+        a = b.action[idx].astype(np.float64)
+        s = a[:, 0:2] * self.agent.start_range_nm
+        v = a[:, 2:4] * self.agent.end_range_nm - s
+        travel = np.linalg.norm(v, axis=1)
+        long = travel > 0.2  # a short drag's direction is noise-dominated
+        u = v[long] / travel[long, None]
+        moved = ((b.next_achieved_goal[idx][long] - b.achieved_goal[idx][long] - s[long]) * u).sum(1)
+        fit = fit_drag_geometry(travel[long], moved, keep_nm=0.3, refine_nm=0.15)
+        if fit is not None:
+            self.agent.set_geometry(fit)
+        return fit
 
     def _learn(self, episode_length: int) -> int:
         """K = updates_per_step × episode length SAC updates after an episode, each from an ERE window.
@@ -558,7 +593,8 @@ def load_agent(path: str | os.PathLike) -> tuple[SACAgent, dict[str, Any]]:
         dims = [int(d) for d in ck["agent"]["dims"]]
         # the env's tip-end range; checkpoints of earlier versions held it in the config (2 nm unless changed)
         end_range_nm = ck["agent"].get("end_range_nm", ck["config"].get("end_range_nm", 2.0))
-        agent = SACAgent(cfg, *dims, seed=0, end_range_nm=end_range_nm)
+        agent = SACAgent(cfg, *dims, seed=0, end_range_nm=end_range_nm,
+                         start_range_nm=ck["agent"].get("start_range_nm"))
         agent.load_state_dict(ck["agent"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise CheckpointError(f"checkpoint {where} does not hold a usable agent: {exc}") from None

@@ -85,7 +85,7 @@ def test_a_config_of_an_earlier_version_loads_without_its_removed_and_moved_fiel
 
 
 def _agent(seed=0, **kw):
-    return SACAgent(SACConfig(**{"hidden_sizes": (32, 32), **kw}), seed=seed, end_range_nm=2.0)
+    return SACAgent(SACConfig(**{"hidden_sizes": (32, 32), **kw}), seed=seed, end_range_nm=2.0, start_range_nm=0.4)
 
 
 def _batch(n=64, seed=0):
@@ -186,17 +186,20 @@ def test_loading_a_mismatched_agent_fails_clearly():
         SACAgent({"learning_rate": 1e-3})
 
 
-@pytest.mark.parametrize("features, frame, per_dim, auto_entropy", [
-    ("paper", "env", False, True), ("relative", "env", False, False), ("relative", "aligned", False, True),
-    ("relative", "aligned", True, True)])
-def test_hand_written_update_matches_the_autograd_reference(features, frame, per_dim, auto_entropy):
+@pytest.mark.parametrize("features, frame, per_dim, auto_entropy, landing", [
+    ("paper", "env", False, True, False), ("relative", "env", False, False, False),
+    ("relative", "aligned", False, True, False), ("relative", "aligned", True, True, False),
+    ("relative", "aligned", True, True, True)])
+def test_hand_written_update_matches_the_autograd_reference(features, frame, per_dim, auto_entropy, landing):
     from atomlib.agent import sac_reference
 
     te = (-3.0, -2.0, -4.0, -1.0, -0.5, -0.7) if per_dim else None
     fast, ref = (_agent(seed=7, hidden_sizes=(24, 16), state_features=features, action_frame=frame,
                         frame_margin=0.1 if frame == "aligned" else 0.0, target_entropy_per_dim=te,
-                        auto_entropy=auto_entropy) for _ in range(2))
+                        auto_entropy=auto_entropy, landing_model=landing) for _ in range(2))
     for ag in (fast, ref):
+        if landing:  # a model far from the identity, so that a missing or doubled shift would show
+            ag.set_geometry({"piezo_scale": 1.1, "lag_nm": 0.15})
         if per_dim:  # distinct coefficients per component, so that a mix-up would show
             ag.log_alpha.copy_(torch.log(torch.tensor([0.3, 0.1, 0.05, 0.2, 0.6, 0.02])))
         for _ in range(3):
@@ -331,3 +334,52 @@ def test_the_deterministic_policy_is_the_averaged_actors_and_exploration_the_act
     b.load_state_dict(plain.state_dict())
     np.testing.assert_allclose(b.act(obs, goal, deterministic=True), plain.act(obs, goal, deterministic=True),
                                atol=1e-6)
+
+
+def test_the_landing_model_puts_the_tip_end_where_the_adatom_lands_on_the_target():
+    """With a fitted piezo scale k and lag ℓ, the actor's tip-end offset is from s + k(|w| + ℓ)ŵ (w = target − s,
+    s the tip start): the end from which the simulator's adatom stops on the target; the critic's view inverts it."""
+    k, lag = 1.05, 0.09
+    ag = _agent(action_frame="aligned", end_residual_nm=0.5, landing_model=True)
+    plain = _agent(action_frame="aligned", end_residual_nm=0.5)
+    obs, goal = np.array([0.1, -0.2]), np.array([1.2, 0.4])
+    assert np.array_equal(ag.act(obs, goal, deterministic=True), plain.act(obs, goal, deterministic=True))
+    ag.set_geometry({"piezo_scale": k, "lag_nm": lag, "n_used": 50})
+    off, rot = ag.frame_at(obs[None], goal[None])
+    for t in (np.zeros(6, np.float32), np.array([0.3, -0.6, 0.2, -0.1, 0.4, -0.9], np.float32)):
+        a = ag.frame.to_env(t[None], off, rot)[0][0]
+        s, e = a[0:2] * 0.4, a[2:4] * 2.0
+        w = (goal - obs) - s
+        model_end = s + k * (np.linalg.norm(w) + lag) * w / np.linalg.norm(w)
+        c, sn = rot[0]
+        R = np.array([[c, -sn], [sn, c]])
+        np.testing.assert_allclose(e, model_end + 0.5 * R @ t[2:4], atol=2e-6)
+        if not t.any():  # the aim (the simulator's path end less the lag) is the target itself
+            v = (e - s) / k
+            np.testing.assert_allclose(s + v - lag * v / np.linalg.norm(v), goal - obs, atol=2e-6)
+        np.testing.assert_allclose(ag.frame.to_frame(a[None], off, rot)[0], t, atol=2e-6)
+        np.testing.assert_allclose(ag.frame.to_frame(torch.from_numpy(a[None]), torch.from_numpy(off),
+                                                     torch.from_numpy(rot)).numpy()[0], t, atol=2e-6)
+    # k = 1, ℓ = 0 is no model: the end offset is from the target again
+    ag.set_geometry({"piezo_scale": 1.0, "lag_nm": 0.0})
+    np.testing.assert_allclose(ag.act(obs, goal, deterministic=True), plain.act(obs, goal, deterministic=True),
+                               atol=1e-6)
+    # the model goes with the agent's state
+    ag.set_geometry({"piezo_scale": k, "lag_nm": lag, "n_used": 50})
+    other = _agent(seed=3, action_frame="aligned", end_residual_nm=0.5, landing_model=True)
+    other.load_state_dict(ag.state_dict())
+    assert other.geometry == ag.geometry
+    np.testing.assert_array_equal(other.act(obs, goal, deterministic=True), ag.act(obs, goal, deterministic=True))
+    with pytest.raises(ValueError, match="no landing model"):
+        other.load_state_dict({k_: v for k_, v in ag.state_dict().items() if k_ != "geometry"})
+    with pytest.raises(ValueError, match="no landing model"):
+        plain.set_geometry({"piezo_scale": k, "lag_nm": lag})
+
+
+def test_the_landing_model_needs_the_aligned_frame_and_the_tip_start_range():
+    with pytest.raises(ValueError, match="landing_model needs action_frame='aligned'"):
+        SACConfig(landing_model=True)
+    with pytest.raises(ValueError, match="start_range_nm"):
+        SACAgent(SACConfig(action_frame="aligned", landing_model=True), seed=0, end_range_nm=2.0)
+    with pytest.raises(ValueError, match="SACConfig.landing_model"):
+        SACConfig(action_frame="aligned", landing_model=1)

@@ -378,3 +378,45 @@ def test_a_settled_run_learns_at_the_scaled_rate_and_resumes_so(tmp_path):
     tr.save()
     tr2 = Trainer(PointReachEnv(), cfg, seed=0, out_dir=tmp_path / "run", resume=True, checkpoint_every=1000)
     assert tr2.reexploration.settled and rates(tr2) == [2.5e-4] * 3
+
+
+# -- the landing model (online system identification) ----------------------------------------------------
+def test_the_drag_fit_recovers_piezo_scale_and_lag_and_leaves_out_broken_chains():
+    from atomlib.policies import fit_drag_geometry
+
+    rng = np.random.default_rng(0)
+    travel = rng.uniform(0.3, 2.4, 400)
+    moved = travel / 1.08 - 0.12 + rng.normal(0, 0.05, 400)
+    moved[::4] = rng.uniform(0.0, 0.5, 100) * travel[::4]  # chains that broke early: stopped short
+    fit = fit_drag_geometry(travel, moved, keep_nm=0.3, refine_nm=0.15)
+    assert fit["piezo_scale"] == pytest.approx(1.08, abs=0.01) and fit["lag_nm"] == pytest.approx(0.12, abs=0.015)
+    assert fit["n_used"] <= 300
+    unfiltered = fit_drag_geometry(travel, moved)
+    assert abs(unfiltered["lag_nm"] - 0.12) > 0.05  # the broken chains would spoil it
+    assert fit_drag_geometry(travel[:10], moved[:10], keep_nm=0.3) is None  # too few drags
+
+
+def test_a_trainer_with_a_landing_model_fits_the_tips_geometry_and_resumes_exactly(tmp_path):
+    from atomlib.sim.presets import get_tip
+
+    cfg = SACConfig.recommended(hidden_sizes=(32, 32), landing_model=True)
+    full = Trainer(_env(), cfg, checkpoint_every=CK, seed=2, out_dir=tmp_path / "a", durable=False)
+    assert full.agent.geometry is None
+    full.run(40, progress=False)
+    tip = get_tip("tip1")
+    g = full.agent.geometry
+    assert g["piezo_scale"] == pytest.approx(tip.piezo_scale, abs=0.03)
+    assert g["lag_nm"] == pytest.approx(tip.lag_nm, abs=0.04)
+    assert full.agent.frame.geometry == (g["piezo_scale"], g["lag_nm"])
+    agent, _ = load_agent(tmp_path / "a")
+    assert agent.geometry == g
+    x = (np.array([0.1, 0.2]), np.array([1.0, -0.5]))
+    assert np.array_equal(agent.act(*x, deterministic=True), full.agent.act(*x, deterministic=True))
+    ck = Trainer(_env(), cfg, checkpoint_every=CK, seed=2, out_dir=tmp_path / "c", durable=False)
+    ck.run(20, progress=False)
+    resumed = Trainer(_env(), cfg, checkpoint_every=CK, seed=2, out_dir=tmp_path / "c", resume=True, durable=False)
+    assert resumed.agent.geometry == ck.agent.geometry is not None
+    resumed.run(40, progress=False)
+    assert resumed.history == full.history and resumed.agent.geometry == g
+    for p, q in zip(full.agent.actor.parameters(), resumed.agent.actor.parameters()):
+        assert (p == q).all()
