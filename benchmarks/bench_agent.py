@@ -94,6 +94,27 @@ def agent_tip_end(agent, averaged: bool = True):
     return lambda t: env.action_to_physical(agent.act(origin, t, deterministic=True, averaged=averaged))["end_rel_nm"]
 
 
+def agent_manipulation_parameters(agent, n: int = 200, seed: int = 0) -> dict[str, Any]:
+    """Mean and spread of the deterministic policy's bias (mV), conductance (µA/V) and tip start (along and across
+    the target direction, nm) over ``n`` targets drawn as the env draws them (adatom at the origin), and the agent's
+    fitted landing model where it has one: what besides the tip end sets the landing."""
+    from atomlib.env import AtomManipulationEnv
+
+    env = AtomManipulationEnv(fast=True)
+    rng = np.random.default_rng(seed)
+    rows = []
+    for _ in range(n):
+        d, th = rng.uniform(env.min_target_nm, env.max_target_nm), rng.uniform(0, 2 * np.pi)
+        u = np.array([np.cos(th), np.sin(th)])
+        p = env.action_to_physical(agent.act(np.zeros(2), d * u, deterministic=True))
+        s = p["start_rel_nm"]
+        rows.append([p["bias_mV"], p["conductance_uA_per_V"], s @ u, s @ np.array([-u[1], u[0]])])
+    rows = np.array(rows)
+    names = ("bias_mV", "conductance_uA_per_V", "start_along_nm", "start_across_nm")
+    return {**{k: {"mean": round(float(rows[:, i].mean()), 4), "std": round(float(rows[:, i].std()), 4)}
+               for i, k in enumerate(names)}, "landing_model": getattr(agent, "geometry", None)}
+
+
 def run_one(tip: str, seed: int, episodes: int, overrides: dict[str, Any], schedule: str | None = None,
             eval_episodes: int = 0) -> dict[str, Any]:
     import torch
@@ -119,6 +140,7 @@ def run_one(tip: str, seed: int, episodes: int, overrides: dict[str, Any], sched
         out["deterministic_eval"] = deterministic_eval(tr.agent.policy(deterministic=True), h["tip"][-1], seed,
                                                        eval_episodes)
         out["deterministic_eval"]["tip_end_fit"] = tip_end_fit(agent_tip_end(tr.agent))
+        out["deterministic_eval"]["parameters"] = agent_manipulation_parameters(tr.agent)
         if tr.agent.actor_avg is not None:  # the same run's actor itself: what the average changes
             out["deterministic_eval_actor"] = deterministic_eval(tr.agent.policy(deterministic=True, averaged=False),
                                                                  h["tip"][-1], seed, eval_episodes)

@@ -14,6 +14,9 @@ measured every ``--every`` episodes; ``--tuned`` adds the tuned fixed policy's a
 
     python benchmarks/bench_aim.py --tip tip1 --seed 0 --episodes 1000 --every 100 --tuned
     python benchmarks/bench_aim.py --tip tip1 --episodes 0 --oracle-episodes 400
+    python benchmarks/bench_aim.py --tip tip1 --episodes 600 --set landing_model=true --set end_residual_nm=0.005
+
+With ``landing_model`` each row also gives the agent's fitted piezo scale and lag (``landing_model``).
 """
 
 from __future__ import annotations
@@ -134,7 +137,8 @@ def main() -> None:
         rows = []
         for done in range(args.every, args.episodes + 1, args.every):
             tr.run(done, progress=False)
-            row = {"episodes": done, "success_last": float(np.mean(tr.history["success"][-args.every:]))}
+            row = {"episodes": done, "success_last": float(np.mean(tr.history["success"][-args.every:])),
+                   "landing_model": tr.agent.geometry}  # the fitted k, ℓ with landing_model (None without)
             for name, averaged in (("averaged", True), ("actor", False)):
                 row[name] = aim_stats(lambda t, a=averaged: tr.agent.act(origin, t, deterministic=True, averaged=a),
                                       args.tip, args.targets)
