@@ -390,9 +390,9 @@ def test_the_drag_fit_recovers_piezo_scale_and_lag_and_leaves_out_broken_chains(
     moved[::4] = rng.uniform(0.0, 0.5, 100) * travel[::4]  # chains that broke early: stopped short
     fit = fit_drag_geometry(travel, moved, keep_nm=0.3, refine_nm=0.15)
     assert fit["piezo_scale"] == pytest.approx(1.08, abs=0.01) and fit["lag_nm"] == pytest.approx(0.12, abs=0.015)
-    assert fit["n_used"] <= 300
+    assert 280 <= fit["n_used"] <= 320  # nearly all of the 100 broken chains left out
     unfiltered = fit_drag_geometry(travel, moved)
-    assert abs(unfiltered["lag_nm"] - 0.12) > 0.05  # the broken chains would spoil it
+    assert abs(unfiltered["piezo_scale"] - 1.08) > 0.1  # the broken chains would spoil it
     assert fit_drag_geometry(travel[:10], moved[:10], keep_nm=0.3) is None  # too few drags
 
 
