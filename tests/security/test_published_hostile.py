@@ -107,13 +107,23 @@ def test_crafted_pickles_never_crash_the_process(tmp_path):
     _save(d / "00022.npy", ep)
     code = textwrap.dedent(f"""
         import json, resource, time
+
+        def peak_MiB():
+            # This process's own high-water mark: Linux keeps ru_maxrss across execve, so in a child of a large
+            # pytest process it reports the parent's size (1.1 GB late in the suite); VmHWM is the new image's.
+            try:
+                with open("/proc/self/status") as f:
+                    return next(int(l.split()[1]) for l in f if l.startswith("VmHWM:")) / 1024
+            except (OSError, StopIteration):
+                return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
         t0 = time.perf_counter()
         from atomlib.data.published import convert_published
         from atomlib.data.store import EpisodeLog
         rep = convert_published({str(d)!r}, EpisodeLog({str(tmp_path / 'log')!r}, durable=False), progress=False)
         print(json.dumps({{"converted": rep.episodes_converted, "problems": rep.problems,
                           "wall_s": time.perf_counter() - t0,
-                          "peak_MiB": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}}))
+                          "peak_MiB": peak_MiB()}}))
     """)
     res = subprocess.run([sys.executable, "-c", code], check=False, capture_output=True, text=True, timeout=120,
                          cwd=os.path.dirname(os.path.dirname(os.path.dirname(__file__))))
