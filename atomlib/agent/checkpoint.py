@@ -19,11 +19,11 @@ import os
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
 from atomlib.data.safeload import UnsafeFileError, read_regular_file, restricted_loads
 from atomlib.data.store import atomic_write_bytes
+from atomlib.torch_state import state_to_arrays, state_to_tensors
 
 __all__ = [
     "CHECKPOINT_FORMAT",
@@ -62,13 +62,13 @@ def checkpoint_path(path: str | os.PathLike) -> Path:
 
 
 def arrays_to_tensors(d: dict[str, Any]) -> dict[str, Any]:
-    """numpy arrays → tensors (shallow), so that ``weights_only`` loading accepts them."""
-    return {k: torch.from_numpy(np.ascontiguousarray(v)) if isinstance(v, np.ndarray) else v for k, v in d.items()}
+    """numpy arrays → tensors sharing their memory, so that ``weights_only`` loading accepts them."""
+    return state_to_tensors(d, copy=False)
 
 
 def tensors_to_arrays(d: dict[str, Any]) -> dict[str, Any]:
-    """Inverse of :func:`arrays_to_tensors`."""
-    return {k: v.numpy() if isinstance(v, torch.Tensor) else v for k, v in d.items()}
+    """Inverse of :func:`arrays_to_tensors`, again without copying."""
+    return state_to_arrays(d, copy=False)
 
 
 def save_checkpoint(path: str | os.PathLike, payload: dict[str, Any], durable: bool = True) -> Path:
