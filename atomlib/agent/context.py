@@ -45,6 +45,8 @@ __all__ = [
     "check_context_length",
     "context_length_of",
     "context_width",
+    "push_item",
+    "with_context",
 ]
 
 ITEM_FEATURES = 9
@@ -83,6 +85,18 @@ def context_item(info: dict[str, Any], action: np.ndarray, before_nm: np.ndarray
     return np.array([1.0, dist / end_range_nm, start @ u / start_range_nm, start @ v / start_range_nm,
                      moved @ u / end_range_nm, moved @ v / end_range_nm, a[4], a[5],
                      float(bool(info.get("is_success", False)))], np.float32)
+
+
+def push_item(memory: np.ndarray, item: np.ndarray) -> None:
+    """Put ``item`` first in ``memory`` (k, ITEM_FEATURES), in place; the oldest item drops out."""
+    memory[1:] = memory[:-1].copy()
+    memory[0] = item
+
+
+def with_context(obs: dict[str, np.ndarray], memory: np.ndarray) -> dict[str, np.ndarray]:
+    """``obs`` with ``memory`` (newest first) appended to its ``observation``; the goals unchanged."""
+    o = np.concatenate([np.asarray(obs["observation"], np.float32).ravel(), memory.ravel()])
+    return {**obs, "observation": o}
 
 
 class ContextWrapper(gym.Wrapper):
@@ -132,26 +146,20 @@ class ContextWrapper(gym.Wrapper):
         """Forget the context (e.g. at a known tip change)."""
         self.memory[:] = 0.0
 
-    def _with_context(self, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        o = np.concatenate([np.asarray(obs["observation"], np.float32).ravel(), self.memory.ravel()])
-        return {**obs, "observation": o}
-
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
         self._before_nm = np.asarray(info["adatom_nm"], float).copy()
-        return self._with_context(obs), info
+        return with_context(obs, self.memory), info
 
     def step(self, action):
         if self._before_nm is None:
             raise RuntimeError("call reset() before step()")
         obs, reward, terminated, truncated, info = self.env.step(action)
         item = context_item(info, action, self._before_nm, self.start_range_nm, self.end_range_nm)
-        mem = self.memory
         if not self.blind:
-            mem[1:] = mem[:-1].copy()
-            mem[0] = item
+            push_item(self.memory, item)
         self._before_nm = np.asarray(info["adatom_nm"], float).copy()
-        return self._with_context(obs), reward, terminated, truncated, info
+        return with_context(obs, self.memory), reward, terminated, truncated, info
 
 
 class PositionFrame:

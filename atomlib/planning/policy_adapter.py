@@ -45,20 +45,20 @@ class ContextPolicy:
         self.memory = np.zeros((self.k, ITEM_FEATURES), np.float32)
 
     def action(self, env: AtomManipulationEnv, obs: dict[str, np.ndarray]) -> np.ndarray:
-        o = np.concatenate([np.asarray(obs["observation"], np.float32).ravel(), self.memory.ravel()])
-        return self.policy({**obs, "observation": o})
+        from atomlib.agent.context import with_context
+
+        return self.policy(with_context(obs, self.memory))
 
     def observe(self, env: AtomManipulationEnv, action: np.ndarray, atom_nm: np.ndarray, tip_start_nm: np.ndarray,
                 tip_end_nm: np.ndarray, atom_after_nm: np.ndarray, success: bool, lost: bool) -> None:
         """Add one manipulation (positions in one frame, nm): the adatom before, the tip path, the adatom after
         (NaN or ``lost``: not found), whether it reached its target."""
-        from atomlib.agent.context import context_item
+        from atomlib.agent.context import context_item, push_item
 
         info = {"tip_start_nm": tip_start_nm, "tip_end_nm": tip_end_nm, "adatom_nm": atom_after_nm,
                 "is_success": bool(success), "adatom_lost": bool(lost)}
         item = context_item(info, action, np.asarray(atom_nm, float), env.start_range_nm, env.end_range_nm)
-        self.memory[1:] = self.memory[:-1].copy()
-        self.memory[0] = item
+        push_item(self.memory, item)
 
 
 def make_policy(spec: Any, tip: str | None = None, seed: int = 0) -> Any:

@@ -7,7 +7,14 @@ import numpy as np
 import pytest
 
 from atomlib.agent import CheckpointError, SACConfig, Trainer
-from atomlib.agent.context import ITEM_FEATURES, adapt_agent, context_item, context_width
+from atomlib.agent.context import (
+    ITEM_FEATURES,
+    adapt_agent,
+    context_item,
+    context_width,
+    push_item,
+    with_context,
+)
 from atomlib.agent.pretrain import (
     SCHEDULE_TIPS,
     finetune,
@@ -154,3 +161,18 @@ def test_cli_pretrain_and_train_init(tmp_path, capsys):
         with pytest.raises(SystemExit):
             main(["pretrain", "--out", str(tmp_path / "z"), "--tip", bad])
         assert bad in capsys.readouterr().err
+
+
+def test_push_item_shifts_the_memory_and_with_context_appends_it():
+    mem = np.zeros((3, ITEM_FEATURES), np.float32)
+    for v in (1.0, 2.0, 3.0, 4.0):
+        push_item(mem, np.full(ITEM_FEATURES, v, np.float32))
+    assert mem[:, 0].tolist() == [4.0, 3.0, 2.0]  # newest first, the oldest dropped
+    one = np.zeros((1, ITEM_FEATURES), np.float32)
+    push_item(one, np.full(ITEM_FEATURES, 7.0, np.float32))
+    assert one[0, 0] == 7.0
+    obs = {"observation": np.array([0.5, -0.5]), "desired_goal": np.array([1.0, 2.0])}
+    out = with_context(obs, mem)
+    assert out["observation"].shape == (2 + 3 * ITEM_FEATURES,) and out["observation"].dtype == np.float32
+    assert out["observation"][:2].tolist() == [0.5, -0.5] and out["observation"][2] == 4.0
+    assert out["desired_goal"] is obs["desired_goal"] and obs["observation"].shape == (2,)
