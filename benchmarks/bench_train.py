@@ -11,11 +11,9 @@ agent: wall time per 1000 episodes, episodes until the rolling-100 training succ
 episodes beside them), each with mean, min and max over the seeds. Runs are interleaved (atomlib seed 0, SB3
 seed 0, atomlib seed 1, ...) and pinned to one core with one thread, so both see the same machine load.
 
-SB3 needs the step infos to relabel rewards (``copy_info_dict=True``); a thin wrapper hands it only the two
-keys ``compute_reward`` and the success count read (``prev_achieved_goal``, ``is_success``, ``error_nm``), so
-SB3 does not deep-copy the current traces of every sampled transition — in SB3's favour.
-
-SB3 is in the lock; atomlib imports it only where a peer is built (atomlib.pipeline.sb3_peer, the pretrain stage).
+SB3's agent is the pipeline's peer, :class:`atomlib.pipeline.sb3_peer.SB3Peer` (the pretrain stage's), so the
+benchmark and the figure measure the same thing; its step infos are cut to the keys SB3 reads, so SB3 does not
+deep-copy the current traces of every sampled transition — in SB3's favour.
 
 What SB3's SAC does not have, and so does not get: atomlib's action frame (``action_frame``, the actor's tip end
 as an offset from the target along/across its direction), one α per action component (with ``--sb3-preset same``
@@ -42,82 +40,21 @@ from typing import Any
 import numpy as np
 
 
-def _sb3_env(tip: str, seed: int):
-    import gymnasium as gym
-
-    from atomlib.env import AtomManipulationEnv
-
-    class SlimInfo(gym.Wrapper):
-        """Pass SB3 only the info keys it reads (see the module docstring)."""
-
-        def step(self, action):
-            obs, r, term, trunc, info = self.env.step(action)
-            keep = {k: info[k] for k in ("prev_achieved_goal", "is_success", "error_nm")}
-            return obs, r, term, trunc, keep
-
-        def compute_reward(self, achieved_goal, desired_goal, info):
-            return self.env.unwrapped.compute_reward(achieved_goal, desired_goal, info)
-
-    return SlimInfo(AtomManipulationEnv(tip=tip, sim_seed=seed, fast=True))
-
-
 def run_sb3(tip: str, seed: int, episodes: int, cfg, eval_episodes: int = 0) -> dict[str, Any]:
-    import torch
-    from stable_baselines3 import SAC, HerReplayBuffer
-    from stable_baselines3.common.callbacks import BaseCallback
+    """SB3's SAC + HER as the pipeline builds it (:class:`atomlib.pipeline.sb3_peer.SB3Peer`), trained for
+    ``episodes`` episodes."""
+    from atomlib.pipeline.sb3_peer import SB3Peer
 
-    torch.set_num_threads(1)
-    ups = cfg.updates_per_step
-
-    class SACPerStep(SAC):
-        """SB3 SAC doing ``ups`` gradient steps per collected env step (gradient_steps=-1 gives one)."""
-
-        def train(self, gradient_steps: int, batch_size: int = 64) -> None:
-            super().train(gradient_steps * ups, batch_size)
-
-    class Episodes(BaseCallback):
-        def __init__(self) -> None:
-            super().__init__()
-            self.success: list[bool] = []
-            self.error_nm: list[float] = []
-            self.steps: list[int] = []
-            self._t = 0
-
-        def _on_step(self) -> bool:
-            self._t += 1
-            for done, info in zip(self.locals["dones"], self.locals["infos"]):
-                if done:
-                    self.success.append(bool(info["is_success"]))
-                    self.error_nm.append(float(info["error_nm"]))
-                    self.steps.append(self._t)
-                    self._t = 0
-            return len(self.success) < episodes
-
-    env = _sb3_env(tip, seed)
-    env.reset(seed=seed)
-    model = SACPerStep(
-        "MultiInputPolicy", env, learning_rate=cfg.learning_rate, buffer_size=cfg.buffer_size,
-        batch_size=cfg.batch_size, gamma=cfg.gamma, tau=cfg.tau, ent_coef=f"auto_{cfg.init_alpha}",
-        # SB3 tunes one α for the total entropy: with per-component targets, it gets their sum
-        target_entropy=(sum(cfg.target_entropy_per_dim) if cfg.target_entropy_per_dim is not None
-                        else cfg.target_entropy if cfg.target_entropy is not None else "auto"),
-        train_freq=(1, "episode"), gradient_steps=-1, learning_starts=0,
-        replay_buffer_class=HerReplayBuffer,
-        replay_buffer_kwargs={"n_sampled_goal": cfg.her_goals, "goal_selection_strategy": "future",
-                              "copy_info_dict": True},
-        policy_kwargs={"net_arch": list(cfg.hidden_sizes)}, seed=seed, verbose=0, device="cpu",
-    )
-    cb = Episodes()
+    peer = SB3Peer(tip, seed, cfg)
     t0 = time.perf_counter()
-    model.learn(total_timesteps=10**9, callback=cb)
+    peer.train_to(episodes)
     wall = time.perf_counter() - t0
-    out = {"success": cb.success, "error_nm": cb.error_nm, "steps": cb.steps, "wall_s": wall,
-           "updates": int(model._n_updates)}
+    out = {**{k: list(v) for k, v in peer.history.items()}, "wall_s": wall, "updates": peer.updates}
     if eval_episodes:
         from bench_agent import deterministic_eval
 
-        out["deterministic_eval"] = deterministic_eval(lambda o: model.predict(o, deterministic=True)[0], tip, seed,
-                                                       eval_episodes)
+        out["deterministic_eval"] = deterministic_eval(peer.policy(), tip, seed, eval_episodes)
+    peer.close()
     return out
 
 

@@ -43,7 +43,7 @@ class SB3Peer:
 
     :meth:`train_to` trains until a number of episodes in total; :meth:`policy` is its deterministic policy
     (``obs -> action``) for :func:`atomlib.policies.evaluate_policy`; :attr:`history` holds each training
-    episode's success and error.
+    episode's success, error and manipulations (``steps``); :attr:`updates` counts SB3's gradient steps.
     """
 
     def __init__(self, tip: str, seed: int, config: SACConfig | None = None) -> None:
@@ -77,7 +77,12 @@ class SB3Peer:
         from stable_baselines3.common.logger import Logger
 
         self.model.set_logger(Logger(folder=None, output_formats=[]))
-        self.history: dict[str, list] = {"success": [], "error_nm": []}
+        self.history: dict[str, list] = {"success": [], "error_nm": [], "steps": []}
+
+    @property
+    def updates(self) -> int:
+        """Gradient steps done."""
+        return int(self.model._n_updates)
 
     @property
     def episodes(self) -> int:
@@ -91,15 +96,25 @@ class SB3Peer:
         history, goal = self.history, int(episodes)
 
         class Episodes(BaseCallback):
+            def _on_training_start(self) -> None:
+                self.n_steps = 0
+
             def _on_step(self) -> bool:
+                self.n_steps += 1
                 for done, info in zip(self.locals["dones"], self.locals["infos"]):
                     if done:
                         history["success"].append(bool(info["is_success"]))
                         history["error_nm"].append(float(info["error_nm"]))
+                        history["steps"].append(self.n_steps)
+                        self.n_steps = 0
                 return len(history["success"]) < goal
 
         if self.episodes < goal:
             self.model.learn(total_timesteps=10**9, callback=Episodes(), reset_num_timesteps=False)
+            # The callback's stop ends learn() before the update of the episode that reached the goal; run it
+            # here, one round per manipulation as at every other episode's end, so that the peer gets as many
+            # updates as atomlib's agent whatever the stretches it is trained in.
+            self.model.train(gradient_steps=history["steps"][-1], batch_size=self.model.batch_size)
 
     def policy(self):
         """The deterministic policy, ``obs -> action``."""

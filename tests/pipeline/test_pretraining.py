@@ -152,3 +152,18 @@ def test_the_sb3_peer_leaves_no_log_folders_in_the_temporary_directory(tmp_path,
     peer = SB3Peer("tip1", 0, SACConfig(hidden_sizes=(16, 16)))
     peer.train_to(2)
     assert peer.episodes >= 2 and not list(tmp_path.glob("SB3-*"))
+
+
+def test_the_sb3_peer_counts_each_episodes_manipulations_and_its_updates():
+    from atomlib.agent.sac import SACConfig
+    from atomlib.pipeline.sb3_peer import SB3Peer
+
+    peer = SB3Peer("tip2", 1, SACConfig(hidden_sizes=(16, 16), updates_per_step=2))
+    peer.train_to(3)
+    peer.train_to(6)  # a second call continues the count, episode by episode
+    h = peer.history
+    assert len(h["steps"]) == len(h["success"]) == peer.episodes >= 6
+    assert all(1 <= s <= peer.env.unwrapped.max_steps for s in h["steps"])
+    # two gradient steps per manipulation, run at each episode's end, the last one of each call included
+    assert peer.updates == 2 * sum(h["steps"])
+    peer.close()
