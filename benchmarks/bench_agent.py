@@ -43,6 +43,18 @@ def tuned_reference(tip: str, episodes: int = 1000, seed: int = 0) -> dict[str, 
     return {"success_rate": out["success_rate"], "mean_error_nm": out["mean_error_nm"], "params": out["tuned_params"]}
 
 
+def _no_worse(a: float | None, b: float | None, higher_is_better: bool = False) -> bool:
+    """``a`` at or below ``b`` (at or above with ``higher_is_better``); False where either is None (an
+    evaluation without a single success has no error and no nearest-site rate: it does not meet a bar)."""
+    if a is None or b is None:
+        return False
+    return a >= b if higher_is_better else a <= b
+
+
+def _mean(summary: dict[str, float] | None) -> float | None:
+    return None if summary is None else summary["mean"]
+
+
 def spread(evals: list[dict[str, Any] | None]) -> dict[str, Any] | None:
     """Mean, min and max over seeds of each number of :func:`deterministic_eval` (None without evaluations)."""
     evals = [e for e in evals if e is not None]
@@ -258,15 +270,19 @@ def main() -> None:
                         "agent_deterministic": agent_det, "tuned_deterministic": tuned_sum,
                         "agent_deterministic_actor": spread([r["deterministic_eval_actor"] for r in per_seed]),
                         "agent_vs_tuned": None if not (agent_det and tuned_sum) else {
-                            "error_at_or_below_tuned": agent_det["mean_error_nm"]["mean"]
-                            <= tuned_sum["mean_error_nm"]["mean"],
-                            "nearest_site_at_or_above_tuned": agent_det["nearest_site_rate"]["mean"]
-                            >= tuned_sum["nearest_site_rate"]["mean"],
+                            # the means over seeds leave out a seed without successes; such a seed is counted
+                            # here and meets neither per-seed bar
+                            "seeds_without_successes": int(sum(
+                                a["deterministic_eval"]["mean_error_nm"] is None for a in per_seed)),
+                            "error_at_or_below_tuned": _no_worse(
+                                _mean(agent_det["mean_error_nm"]), _mean(tuned_sum["mean_error_nm"])),
+                            "nearest_site_at_or_above_tuned": _no_worse(
+                                _mean(agent_det["nearest_site_rate"]), _mean(tuned_sum["nearest_site_rate"]), True),
                             "seeds_error_at_or_below_tuned": int(sum(
-                                a["deterministic_eval"]["mean_error_nm"] <= t["mean_error_nm"]
+                                _no_worse(a["deterministic_eval"]["mean_error_nm"], t["mean_error_nm"])
                                 for a, t in zip(per_seed, tuned_det, strict=True))),
                             "seeds_nearest_site_at_or_above_tuned": int(sum(
-                                a["deterministic_eval"]["nearest_site_rate"] >= t["nearest_site_rate"]
+                                _no_worse(a["deterministic_eval"]["nearest_site_rate"], t["nearest_site_rate"], True)
                                 for a, t in zip(per_seed, tuned_det, strict=True)))}}
     print(json.dumps({"benchmark": "agent data efficiency", "adapt": args.adapt, "overrides": overrides,
                       "episodes": args.episodes, "success_tol": args.success_tol, "error_tol_nm": args.error_tol_nm,
