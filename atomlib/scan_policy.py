@@ -48,7 +48,7 @@ class ScanDecision:
     reason: str
     """First rule that asked for the scan: ``episode_end``, ``invalid_trace``, ``cnn``, ``formula``, ``random``,
     and with a landing predictor ``uncertain``, ``confirm``, ``lost_track`` (and under a :class:`SkipAudit`
-    ``audit``, ``calibrating``); without a scan ``none`` (state
+    ``audit``, ``calibrating``, ``stay_audit``); without a scan ``none`` (state
     unchanged), ``predicted`` or ``predicted_success`` (the predicted site is observed)."""
     probability: float | None
     """The CNN's P(moved), or None (no CNN, or the trace could not be read)."""
@@ -533,7 +533,12 @@ class ContextScanPolicy(ScanPolicy):
     have shown that such declarations hold; reason ``calibrating`` for a scan that ``confidence`` alone would
     have skipped), a share of those declarations is scanned instead (``audit``), and every scanned manipulation with
     a predicted landing labels the audit (the scan says whether the adatom landed within the success radius of
-    the target). Without one, ``confidence`` is the fixed threshold. The audit uses only what the instrument
+    the target). Without one, ``confidence`` is the fixed threshold. ``stay_audit`` (a second
+    :class:`SkipAudit`, or None) does the same for "did not move": its scores are P(stayed) = 1 − P(moved),
+    labelled by every scan that follows a scanned state (a miss: the adatom had moved), and a manipulation the
+    classifier is not sure enough of for ``stayed_threshold`` (or whose members disagree) still passes as stayed
+    without a scan (reason ``none``, counted as ``stayed_calibrated``) at the P(stayed) the tip's labels allow;
+    its audit share is scanned (``stay_audit``). Off by default. The audit uses only what the instrument
     knows: the predictions, the target and the scans taken.
 
     The episode-end scan, unreadable traces and the random verification scans (``random_scan_prob``, default
@@ -545,7 +550,7 @@ class ContextScanPolicy(ScanPolicy):
     def __init__(self, classifier: Any, *, moved_threshold: float = 0.5, stayed_threshold: float = 0.1,
                  max_spread: float = 0.2, random_scan_prob: float = 0.0, landing: str = "hops",
                  follow: Any | None = None, follow_threshold: float = 0.9, tip_history: bool = False,
-                 audit: SkipAudit | None = None, **kwargs: Any) -> None:
+                 audit: SkipAudit | None = None, stay_audit: SkipAudit | None = None, **kwargs: Any) -> None:
         if not callable(getattr(classifier, "predict_uncertainty", None)):
             raise TypeError("classifier needs a predict_uncertainty(trace, start_nm, end_nm, adatom_nm) method "
                             f"(a ContextClassifier), got {type(classifier).__name__}")
@@ -565,6 +570,8 @@ class ContextScanPolicy(ScanPolicy):
             raise ValueError(f"follow_threshold must be in [0.5, 1), got {follow_threshold!r}")
         if audit is not None and not isinstance(audit, SkipAudit):
             raise TypeError(f"audit must be a SkipAudit or None, got {type(audit).__name__}")
+        if stay_audit is not None and (not isinstance(stay_audit, SkipAudit) or stay_audit is audit):
+            raise TypeError(f"stay_audit must be a SkipAudit of its own or None, got {type(stay_audit).__name__}")
         for bad in ("formula", "learn", "cnn_threshold"):
             if bad in kwargs:
                 raise TypeError(f"ContextScanPolicy takes no {bad!r} (the context classifier decides alone)")
@@ -587,8 +594,10 @@ class ContextScanPolicy(ScanPolicy):
         self.follow_history: list[bool] = []
         """Whether each of them left the adatom near the path's end less the lag, where an adatom the tip took
         along settles (the follow classifier's tip history, read with the predictor's k and lag)."""
-        self.counts.update({"not_followed": 0, "landing_unsure": 0, "audit": 0, "calibrating": 0})
+        self.counts.update({"not_followed": 0, "landing_unsure": 0, "audit": 0, "calibrating": 0,
+                            "stay_audit": 0, "stayed_calibrated": 0})
         self.audit = audit
+        self.stay_audit = stay_audit
         self._pending: tuple[float, np.ndarray, float, float] | None = None
         """(P(success), target, radius, path length) of a scanned manipulation with a predicted landing: its scan
         labels the audit."""
@@ -620,6 +629,9 @@ class ContextScanPolicy(ScanPolicy):
         _push(self.history, moved, self.history_length)
         s, e = (np.asarray(v, dtype=float).reshape(2) for v in (start_nm, end_nm))
         length = float(np.linalg.norm(e - s))
+        if self.stay_audit is not None and decision.probability is not None:
+            # P(stayed) against the scan's verdict: a miss is a move that a "stayed" call would have hidden
+            self.stay_audit.add(1.0 - float(decision.probability), moved, length)
         if length > 1e-3:
             inv_k, lag = getattr(self.predictor, "inv_k", 1 / 1.02), getattr(self.predictor, "lag_nm", 0.08)
             aim = s + (e - s) * inv_k - lag * (e - s) / length
@@ -632,6 +644,7 @@ class ContextScanPolicy(ScanPolicy):
         """Scan or not after a manipulation that recorded ``current_A`` along ``start_nm`` → ``end_nm``."""
         random_scan = bool(self.rng.random() < self.random_scan_prob)
         audit_draw = self.audit is not None and bool(self.rng.random() < self.audit.audit_prob)
+        stay_draw = self.stay_audit is not None and bool(self.rng.random() < self.stay_audit.audit_prob)
         self._pending = None
         prob = spread = hops = p_follow = None
         invalid = False
@@ -693,6 +706,15 @@ class ContextScanPolicy(ScanPolicy):
                 reason = self._audited(self._landing_reason(confident, success), calibrating, audit_draw)
         elif stayed:
             reason = "lost_track" if self.predictor is not None and self._on_prediction else "none"
+        elif self._stay_allowed(prob, start_nm, end_nm):
+            # the tip's own scans show that calls this sure of "stayed" hold: no scan, the adatom is where it was
+            if self.predictor is not None and self._on_prediction:
+                reason = "lost_track"
+            elif stay_draw:
+                reason = "stay_audit"
+            else:
+                reason = "none"
+                self.counts["stayed_calibrated"] += 1
         else:
             reason = "uncertain"
         decision = self._conclude(reason, prob, None if prob is None else prob >= self.moved_threshold, None,
@@ -705,6 +727,14 @@ class ContextScanPolicy(ScanPolicy):
             self._pending = (float(p_succ), np.asarray(target_nm, dtype=float).reshape(2).copy(), float(threshold_nm),
                              length)
         return decision
+
+    def _stay_allowed(self, prob: float | None, start_nm: Any, end_nm: Any) -> bool:
+        """Whether the stay audit lets a manipulation of P(moved) ``prob`` pass as "stayed" without a scan."""
+        if self.stay_audit is None or prob is None:
+            return False
+        length = float(np.linalg.norm(np.asarray(end_nm, dtype=float) - np.asarray(start_nm, dtype=float)))
+        level = self.stay_audit.threshold(length)
+        return level is not None and 1.0 - prob >= level
 
     @staticmethod
     def _audited(reason: str, calibrating: bool, audit_draw: bool) -> str:

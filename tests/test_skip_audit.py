@@ -182,3 +182,53 @@ def test_a_context_policy_with_its_histories_and_audit_survives_the_restricted_u
     for _ in range(60):
         sp.record_outcome(d, _trace(), np.zeros(2), np.array([1.2, 0.0]), np.zeros(2), np.array([0.5, 0.0]))
     assert len(sp.history) == sp.history_length == 50  # the last 50 kept, as before
+
+
+def _stay_policy(p_moved: float, **stay_kw) -> ContextScanPolicy:
+    sp = ContextScanPolicy(Stub(p_moved), predictor=StubPredictor(0.99), landing="follow", follow=Stub(0.01),
+                           seed=0, stay_audit=SkipAudit(**stay_kw))
+    sp.observe_position(np.zeros(2))
+    return sp
+
+
+def test_a_stay_audit_lets_unsure_stayed_calls_pass_once_the_tips_scans_show_they_hold():
+    sp = _stay_policy(0.3, levels=(0.6, 0.7, 0.8), min_labels=20, audit_prob=0.1)
+    d = sp.decide(_trace(), **PATH)
+    # P(moved) 0.3: above the fixed stayed threshold (0.1) and below moved: unsure, scanned
+    assert (d.scan, d.reason) == (True, "uncertain")
+    reasons = []
+    for _ in range(200):
+        if d.scan:  # the env reports an outcome only after a scan
+            sp.record_outcome(d, _trace(), np.zeros(2), np.array([1.2, 0.0]), np.zeros(2), np.zeros(2))  # stayed
+        d = sp.decide(_trace(), **PATH)
+        reasons.append(d.reason)
+    assert sp.stay_audit.scores[0] == pytest.approx(0.7)  # P(stayed) = 1 - P(moved)
+    assert sp.stay_audit.threshold(1.2) == 0.6  # the lowest level its clean labels allow
+    assert reasons[:32] == ["uncertain"] * 32 and "none" in reasons
+    late = reasons[50:]
+    assert late.count("none") / len(late) > 0.8 and 0.03 < late.count("stay_audit") / len(late) < 0.2
+    assert sp.counts["stayed_calibrated"] == reasons.count("none")
+    # the scans now show moves: "stayed" calls stop
+    for _ in range(100):
+        sp.record_outcome(d, _trace(), np.zeros(2), np.array([1.2, 0.0]), np.zeros(2), np.array([0.5, 0.0]))
+    assert sp.stay_audit.threshold(1.2) is None
+    assert sp.decide(_trace(), **PATH).reason == "uncertain"
+
+
+def test_a_stay_audit_never_passes_a_call_below_its_level_or_a_move():
+    sp = _stay_policy(0.45, levels=(0.6,), min_labels=20, audit_prob=0.0)
+    for _ in range(100):
+        sp.stay_audit.add(0.9, False)
+    assert sp.stay_audit.threshold() == 0.6
+    assert sp.decide(_trace(), **PATH).reason == "uncertain"  # P(stayed) 0.55 < 0.6
+    sp.context = Stub(0.35)
+    assert sp.decide(_trace(), **PATH).reason == "none"
+
+
+def test_stay_audit_must_be_a_skip_audit_of_its_own():
+    a = SkipAudit()
+    with pytest.raises(TypeError, match="stay_audit"):
+        ContextScanPolicy(Stub(0.5), stay_audit=0.02)
+    with pytest.raises(TypeError, match="stay_audit"):
+        ContextScanPolicy(Stub(0.5), audit=a, stay_audit=a)
+
