@@ -36,13 +36,24 @@ seeds (a seeded reset restarts the simulator, so every arm sees the same targets
   (:class:`~atomlib.scan_policy.SkipAudit`: a success is declared without a scan only at a P(success) whose
   scanned manipulations missed the target at most 2 % of the time, 75 % credible bound, pooled or among
   paths of the same length class, under or over 1.2 nm; 5 % of the declarations are scanned as audits). Its
-  ``audit`` block gives the thresholds at the end and the labels per level.
+  ``audit`` block gives the thresholds at the end and the labels per level;
+* ``ours_follow_audit_wide`` — ``ours_follow_audit`` whose audit may declare from P(success) 0.6 up
+  (``WIDE_LEVELS``; the default's lowest level is 0.9): on tips where the classifiers rank the landings well
+  the labels allow far lower levels than 0.9 at the same 2 % bound;
+* ``ours_follow_audit_wide_stay`` — the same with a stay audit (``ContextScanPolicy(stay_audit=...)``): a
+  manipulation the classifier is not sure enough of for its fixed "stayed" threshold passes as stayed without
+  a scan at the P(stayed) the tip's labels allow (``STAY_LEVELS``, the same 2 % bound);
+* ``oracle``, ``oracle_end`` — no policy an instrument can run, a lower bound (:class:`OracleScanPolicy`: reads
+  the simulator's truth): a scan only after a move that did not land on the target (the one case where knowing
+  whether the adatom moved and whether it reached the target does not say where it is); ``oracle_end`` also
+  scans a failed episode's last step, as every policy here does.
 
 Success is the TRUE one (the simulator's adatom within a/√3 of the target at the episode's end, whatever the env
 believed). Per arm: ``scans_per_manipulation`` (post-manipulation scans / manipulations), ``scans_per_episode``
 (the same per episode: a rule that misses moves needs more manipulations, which lowers scans per manipulation
 without saving any scan), ``manipulations_per_episode``, ``wrong_predictions`` (an unscanned predicted site
-> 0.1 nm from the truth), ``skipped`` (unscanned manipulations, and what they cost: ``false_predicted_success``,
+> 0.1 nm from the truth), ``by_truth`` (manipulations and scans by what they did in truth: stayed, landed
+on the target, off the target near the path's end or elsewhere: what an arm scans beyond the oracle), ``skipped`` (unscanned manipulations, and what they cost: ``false_predicted_success``,
 a success declared without a scan that is none; ``unscanned_move``, a move taken for none), ``true_success``,
 the paired difference to ``always`` in points with its standard error, and ``within_1_point``. The goal for
 ``ours`` arms: ≤ 0.5 scans per manipulation and within 1 point of ``always`` on every tip.
@@ -77,10 +88,14 @@ PRIOR_SEED = 7
 TEST_PRIOR_START = 100
 THR_NM = 0.288 / math.sqrt(3)
 ARMS = ("paper", "formula", "paper_predicted", "ours", "ours_no_predictor", "ours_end_landing", "ours_follow",
-        "ours_follow_history", "ours_follow_strict", "ours_follow_audit")
+        "ours_follow_history", "ours_follow_strict", "ours_follow_audit", "ours_follow_audit_wide", "ours_follow_audit_wide_stay", "oracle", "oracle_end")
 """The scan-policy arms (``always`` runs as the reference of every one)."""
 OURS_ARMS = ("ours", "ours_end_landing", "ours_follow", "ours_follow_history", "ours_follow_strict",
-             "ours_follow_audit")
+             "ours_follow_audit", "ours_follow_audit_wide", "ours_follow_audit_wide_stay")
+WIDE_LEVELS = (0.6, 0.7, 0.8, 0.85, 0.9, 0.93, 0.95, 0.97, 0.98, 0.99, 0.995)
+"""The skip audit's levels of ``ours_follow_audit_wide``: down to P(success) 0.6 (the default stops at 0.9)."""
+STAY_LEVELS = (0.6, 0.7, 0.8, 0.9, 0.95)
+"""The stay audit's levels (P(stayed) = 1 − P(moved)) of ``ours_follow_audit_wide_stay``."""
 """The arms measured against the goal (≤ 0.5 scans per manipulation, success within 1 point of ``always``)."""
 
 
@@ -140,12 +155,93 @@ def follow_metrics(follow, threshold: float, test_sets: dict) -> dict:
     return out
 
 
+class OracleScanPolicy:
+    """A lower bound on the scans, not a policy an instrument can run: it reads the simulator's truth after each
+    manipulation. It scans only where an instrument that knew whether the adatom moved and whether it landed
+    within the success radius would still not know where the adatom is: a move that did not land on the target.
+    A move onto the target is declared a success without a scan (the episode ends there, as a declared success
+    does), a manipulation that left the adatom in place needs none. ``end_scan``: scan too on an episode's last
+    step when it did not succeed (the env's episode structure: the outcome of a failed episode is measured); off,
+    the strict bound, which only counts the moves whose landing is unknown.
+
+    The env is handed over by :func:`run_arm` (:meth:`bind`) after it is made."""
+
+    reuse_end_scan = False
+
+    def __init__(self, *, end_scan: bool = False) -> None:
+        from atomlib.traces import MOVED_THRESHOLD_NM
+
+        self.end_scan = bool(end_scan)
+        self.moved_nm = MOVED_THRESHOLD_NM
+        self.env = None
+        self._true = None
+        self.counts = {"decisions": 0, "scans": 0, "moved_off_target": 0, "episode_end": 0, "landed_on_target": 0,
+                       "stayed": 0}
+
+    def bind(self, env) -> None:
+        self.env = env
+
+    def _truth_near(self, ref) -> np.ndarray:
+        truth = self.env.backend.true_adatom_positions_nm()
+        return truth[int(np.argmin(np.linalg.norm(truth - np.asarray(ref, dtype=float), axis=1)))].copy()
+
+    def reseed(self, seed) -> None:
+        """No random stream."""
+
+    def observe_position(self, position_nm) -> None:
+        self._true = self._truth_near(position_nm)
+
+    def record_outcome(self, *args, **kwargs) -> None:
+        """Nothing to learn."""
+
+    def decide(self, current_A, *, episode_end=False, start_nm=None, end_nm=None, target_nm=None,
+               threshold_nm=None, bias_mV=None, conductance_uA_per_V=None):
+        from atomlib.scan_policy import ScanDecision
+
+        after = self._truth_near(self._true)
+        moved = bool(np.linalg.norm(after - self._true) > self.moved_nm)
+        self._true = after
+        on_target = bool(np.linalg.norm(after - np.asarray(target_nm, dtype=float)) < threshold_nm)
+        self.counts["decisions"] += 1
+        if moved and on_target:
+            self.counts["landed_on_target"] += 1
+            return ScanDecision(False, "predicted_success", None, True, None, False, predicted_nm=after,
+                                p_success=1.0, predicted_success=True)
+        if moved:
+            reason = "moved_off_target"
+        elif episode_end and self.end_scan:
+            reason = "episode_end"
+        else:
+            self.counts["stayed"] += 1
+            return ScanDecision(False, "none", None, False, None, False)
+        self.counts["scans"] += 1
+        self.counts[reason] += 1
+        return ScanDecision(True, reason, None, moved, None, False)
+
+
+def truth_kind(before, after, target, end, thr: float, followed_nm: float = 0.3) -> str:
+    """What a manipulation did in truth: ``stayed``, ``landed_on_target``, or a move off the target that ended
+    near the commanded path's end (``off_target_at_end``, within ``followed_nm``: the adatom followed the tip
+    but the end was off) or elsewhere (``off_target_chain_broke``: it stopped along the way or stepped aside)."""
+    from atomlib.traces import MOVED_THRESHOLD_NM
+
+    if np.linalg.norm(after - before) <= MOVED_THRESHOLD_NM:
+        return "stayed"
+    if np.linalg.norm(after - target) < thr:
+        return "landed_on_target"
+    return "off_target_at_end" if np.linalg.norm(after - end) <= followed_nm else "off_target_chain_broke"
+
+
 def run_arm(act, tip, episodes: int, seed: int, scan_policy=None) -> dict:
     """Episodes with per-episode seeds (fast env): true successes per episode and the scan bookkeeping."""
     from atomlib.env import AtomManipulationEnv
 
     env = AtomManipulationEnv(tip=tip, sim_seed=seed, scan_policy=scan_policy, fast=True)
+    if callable(getattr(scan_policy, "bind", None)):
+        scan_policy.bind(env)  # the oracle reads the simulator's truth
     ok, n_manip, n_scan, reasons, wrong = [], 0, 0, {}, 0
+    kinds = {k: {"manipulations": 0, "scanned": 0} for k in ("stayed", "landed_on_target", "off_target_at_end",
+                                                             "off_target_chain_broke")}
     skipped = {"unscanned": 0, "false_predicted_success": 0, "unscanned_move": 0}
     for ep in range(episodes):
         obs, info = env.reset(seed=seed + ep)
@@ -153,7 +249,11 @@ def run_arm(act, tip, episodes: int, seed: int, scan_policy=None) -> dict:
             before = info["true_adatom_nm"]
             obs, _reward, term, trunc, info = env.step(act(env, obs))
             n_manip += 1
-            n_scan += bool(info["scanned"]) if scan_policy is not None else 1  # fast: "scanned" is the decision
+            scanned = bool(info["scanned"]) if scan_policy is not None else True  # fast: "scanned" is the decision
+            n_scan += scanned
+            kind = truth_kind(before, info["true_adatom_nm"], info["target_nm"], info["tip_end_nm"], THR_NM)
+            kinds[kind]["manipulations"] += 1
+            kinds[kind]["scanned"] += scanned
             rs = info.get("scan_reason", "always")
             reasons[rs] = reasons.get(rs, 0) + 1
             if info.get("predicted") and np.linalg.norm(info["predicted_nm"] - info["true_adatom_nm"]) > 0.1:
@@ -172,7 +272,7 @@ def run_arm(act, tip, episodes: int, seed: int, scan_policy=None) -> dict:
     return {"true_success": _r(np.mean(ok)), "scans_per_manipulation": _r(n_scan / n_manip),
             "manipulations_per_episode": _r(n_manip / episodes), "scans_per_episode": _r(n_scan / episodes),
             "wrong_predictions": int(wrong), "skipped": skipped,
-            "decisions": reasons, "_ok": np.asarray(ok, dtype=float)}
+            "decisions": reasons, "by_truth": kinds, "_ok": np.asarray(ok, dtype=float)}
 
 
 def train_agent(tip, episodes: int, seed: int):
@@ -318,6 +418,17 @@ def main() -> None:
             "ours_follow_audit": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed,
                                                    landing="follow", follow=follow,
                                                    follow_threshold=args.follow_threshold, audit=SkipAudit()),
+            "ours_follow_audit_wide": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed,
+                                                        landing="follow", follow=follow,
+                                                        follow_threshold=args.follow_threshold,
+                                                        audit=SkipAudit(levels=WIDE_LEVELS)),
+            "ours_follow_audit_wide_stay": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed,
+                                                             landing="follow", follow=follow,
+                                                             follow_threshold=args.follow_threshold,
+                                                             audit=SkipAudit(levels=WIDE_LEVELS),
+                                                             stay_audit=SkipAudit(levels=STAY_LEVELS)),
+            "oracle": OracleScanPolicy(),
+            "oracle_end": OracleScanPolicy(end_scan=True),
         }
         return {k: v for k, v in every.items() if k in arm_names}
 
@@ -341,6 +452,8 @@ def main() -> None:
                 res["scan_counts"] = dict(sp.counts)
                 if getattr(sp, "audit", None) is not None:
                     res["audit"] = audit_block(sp.audit)
+                if getattr(sp, "stay_audit", None) is not None:
+                    res["stay_audit"] = audit_block(sp.stay_audit)
                 row[arm_name] = res
             for a in OURS_ARMS:
                 if a in row:

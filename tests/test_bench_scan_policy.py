@@ -36,3 +36,25 @@ def test_quick_run_prints_classifiers_and_scan_policies_per_tip():
         assert set(res["summary"]["scans_per_manipulation"][arm]) == set(res["scan_policies"])
     follow = res["follow_classifier"]["held_out_prior_tips"]
     assert {"balanced_accuracy", "per_tip", "at_threshold"} <= set(follow)
+
+
+def test_oracle_scans_only_moves_off_target_and_end_scan_adds_failed_last_steps():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    import bench_scan_policy as b
+
+    from atomlib.policies import baseline_policy
+
+    act = baseline_policy().action
+    base = b.run_arm(act, "tip1", 15, 0)
+    strict, end = b.OracleScanPolicy(), b.OracleScanPolicy(end_scan=True)
+    rs = b.run_arm(act, "tip1", 15, 0, strict)
+    re_ = b.run_arm(act, "tip1", 15, 0, end)
+    kinds = rs["by_truth"]
+    assert kinds["stayed"]["scanned"] == 0 and kinds["landed_on_target"]["scanned"] == 0
+    off = kinds["off_target_at_end"]["manipulations"] + kinds["off_target_chain_broke"]["manipulations"]
+    assert off > 0 and kinds["off_target_at_end"]["scanned"] + kinds["off_target_chain_broke"]["scanned"] == off
+    assert strict.counts["scans"] == off and strict.counts["episode_end"] == 0
+    assert end.counts["scans"] >= strict.counts["scans"]
+    # knowing the truth loses no success against scanning always (declared successes are real ones)
+    assert rs["true_success"] == base["true_success"] == re_["true_success"]
+    assert rs["scans_per_manipulation"] < base["scans_per_manipulation"] == 1.0
