@@ -43,6 +43,10 @@ seeds (a seeded reset restarts the simulator, so every arm sees the same targets
 * ``ours_follow_audit_wide_stay`` — the same with a stay audit (``ContextScanPolicy(stay_audit=...)``): a
   manipulation the classifier is not sure enough of for its fixed "stayed" threshold passes as stayed without
   a scan at the P(stayed) the tip's labels allow (``STAY_LEVELS``, the same 2 % bound);
+* ``ours_follow_audit_wide_c60`` — ``ours_follow_audit_wide`` with the bound at credibility 0.6 instead of
+  0.75 (about 18 clean labels instead of 33 before the first declaration; a weaker guard);
+  ``ours_follow_audit_wide_c70`` at 0.7 (27 labels), ``ours_follow_audit_wide_c60_m15`` at 0.6 with a 1.5 % bound
+  (24 labels);
 * ``oracle``, ``oracle_end`` — no policy an instrument can run, a lower bound (:class:`OracleScanPolicy`: reads
   the simulator's truth): a scan only after a move that did not land on the target (the one case where knowing
   whether the adatom moved and whether it reached the target does not say where it is); ``oracle_end`` also
@@ -88,10 +92,12 @@ PRIOR_SEED = 7
 TEST_PRIOR_START = 100
 THR_NM = 0.288 / math.sqrt(3)
 ARMS = ("paper", "formula", "paper_predicted", "ours", "ours_no_predictor", "ours_end_landing", "ours_follow",
-        "ours_follow_history", "ours_follow_strict", "ours_follow_audit", "ours_follow_audit_wide", "ours_follow_audit_wide_stay", "oracle", "oracle_end")
+        "ours_follow_history", "ours_follow_strict", "ours_follow_audit", "ours_follow_audit_wide", "ours_follow_audit_wide_stay", "ours_follow_audit_wide_c60",
+        "ours_follow_audit_wide_c70", "ours_follow_audit_wide_c60_m15", "oracle", "oracle_end")
 """The scan-policy arms (``always`` runs as the reference of every one)."""
 OURS_ARMS = ("ours", "ours_end_landing", "ours_follow", "ours_follow_history", "ours_follow_strict",
-             "ours_follow_audit", "ours_follow_audit_wide", "ours_follow_audit_wide_stay")
+             "ours_follow_audit", "ours_follow_audit_wide", "ours_follow_audit_wide_stay", "ours_follow_audit_wide_c60",
+             "ours_follow_audit_wide_c70", "ours_follow_audit_wide_c60_m15")
 WIDE_LEVELS = (0.6, 0.7, 0.8, 0.85, 0.9, 0.93, 0.95, 0.97, 0.98, 0.99, 0.995)
 """The skip audit's levels of ``ours_follow_audit_wide``: down to P(success) 0.6 (the default stops at 0.9)."""
 STAY_LEVELS = (0.6, 0.7, 0.8, 0.9, 0.95)
@@ -398,6 +404,12 @@ def main() -> None:
     classifiers = compare_classifiers(cnn, ctx, formula, tests)
     follow_block = follow_metrics(follow, args.follow_threshold, tests)
 
+    def audited(audit, stay_audit=None):
+        """``ours_follow`` whose declared successes (and with ``stay_audit`` its "stayed" calls) are calibrated
+        on the tip."""
+        return ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed, landing="follow", follow=follow,
+                                 follow_threshold=args.follow_threshold, audit=audit, stay_audit=stay_audit)
+
     def arms() -> dict:
         every = {
             "paper": ScanPolicy(cnn, formula=formula, random_scan_prob=0.2, seed=args.seed),
@@ -415,18 +427,13 @@ def main() -> None:
             "ours_follow_strict": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed,
                                                     landing="follow", follow=follow,
                                                     follow_threshold=args.follow_threshold, confidence=0.99),
-            "ours_follow_audit": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed,
-                                                   landing="follow", follow=follow,
-                                                   follow_threshold=args.follow_threshold, audit=SkipAudit()),
-            "ours_follow_audit_wide": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed,
-                                                        landing="follow", follow=follow,
-                                                        follow_threshold=args.follow_threshold,
-                                                        audit=SkipAudit(levels=WIDE_LEVELS)),
-            "ours_follow_audit_wide_stay": ContextScanPolicy(ctx, predictor=LandingPredictor(), seed=args.seed,
-                                                             landing="follow", follow=follow,
-                                                             follow_threshold=args.follow_threshold,
-                                                             audit=SkipAudit(levels=WIDE_LEVELS),
-                                                             stay_audit=SkipAudit(levels=STAY_LEVELS)),
+            "ours_follow_audit": audited(SkipAudit()),
+            "ours_follow_audit_wide": audited(SkipAudit(levels=WIDE_LEVELS)),
+            "ours_follow_audit_wide_stay": audited(SkipAudit(levels=WIDE_LEVELS), SkipAudit(levels=STAY_LEVELS)),
+            "ours_follow_audit_wide_c60": audited(SkipAudit(levels=WIDE_LEVELS, credibility=0.6)),
+            "ours_follow_audit_wide_c70": audited(SkipAudit(levels=WIDE_LEVELS, credibility=0.7)),
+            "ours_follow_audit_wide_c60_m15": audited(SkipAudit(levels=WIDE_LEVELS, credibility=0.6,
+                                                                max_miss_rate=0.015)),
             "oracle": OracleScanPolicy(),
             "oracle_end": OracleScanPolicy(end_scan=True),
         }

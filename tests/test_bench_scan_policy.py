@@ -24,7 +24,8 @@ def test_quick_run_prints_classifiers_and_scan_policies_per_tip():
     for row in res["scan_policies"].values():
         assert row["always"]["scans_per_manipulation"] == 1.0
         for arm in ("paper", "formula", "paper_predicted", "ours", "ours_no_predictor", "ours_end_landing",
-                    "ours_follow", "ours_follow_audit"):
+                    "ours_follow", "ours_follow_audit", "ours_follow_audit_wide", "ours_follow_audit_wide_stay",
+                    "ours_follow_audit_wide_c60", "oracle", "oracle_end"):
             assert 0.0 <= row[arm]["scans_per_manipulation"] <= 1.0
             assert {"true_success", "success_diff_points", "paired_stderr_points", "within_1_point"} <= set(row[arm])
             assert {"unscanned", "false_predicted_success", "unscanned_move"} <= set(row[arm]["skipped"])
@@ -32,6 +33,13 @@ def test_quick_run_prints_classifiers_and_scan_policies_per_tip():
         audit = row["ours_follow_audit"]["audit"]
         assert {"pooled_threshold", "class_thresholds", "labels", "misses", "levels"} <= set(audit)
         assert audit["labels"] >= audit["misses"] >= 0
+        assert "stay_audit" in row["ours_follow_audit_wide_stay"] and "stay_audit" not in row["ours_follow_audit"]
+        for arm in ("always", "ours_follow_audit", "oracle"):  # scans by what each manipulation did in truth
+            kinds = row[arm]["by_truth"]
+            assert sum(v["manipulations"] for v in kinds.values()) == round(
+                row[arm]["manipulations_per_episode"] * res["config"]["episodes"])
+            assert all(0 <= v["scanned"] <= v["manipulations"] for v in kinds.values())
+        assert row["oracle"]["scans_per_manipulation"] <= row["oracle_end"]["scans_per_manipulation"]
     for arm in ("ours", "ours_end_landing", "ours_follow"):
         assert set(res["summary"]["scans_per_manipulation"][arm]) == set(res["scan_policies"])
     follow = res["follow_classifier"]["held_out_prior_tips"]
