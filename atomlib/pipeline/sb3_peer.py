@@ -90,10 +90,17 @@ class SB3Peer:
         return len(self.history["success"])
 
     def train_to(self, episodes: int) -> None:
-        """Train until ``episodes`` episodes in total (nothing when as many are done)."""
+        """Train until ``episodes`` episodes in total (nothing when as many are done).
+
+        One ``learn()`` call per episode: with updates at each episode's end, a call of one timestep collects one
+        whole episode, stores it and runs its updates. A callback that stops ``learn()`` in the middle instead
+        returns before SB3 stores the step it stopped on and before that episode's updates, and leaves SB3's
+        last observation behind the env's: each stretch would then cost the peer a transition and an episode of
+        updates and start from a stale observation. So training in stretches is the same as in one go.
+        """
         from stable_baselines3.common.callbacks import BaseCallback
 
-        history, goal = self.history, int(episodes)
+        history = self.history
 
         class Episodes(BaseCallback):
             def _on_training_start(self) -> None:
@@ -107,14 +114,10 @@ class SB3Peer:
                         history["error_nm"].append(float(info["error_nm"]))
                         history["steps"].append(self.n_steps)
                         self.n_steps = 0
-                return len(history["success"]) < goal
+                return True
 
-        if self.episodes < goal:
-            self.model.learn(total_timesteps=10**9, callback=Episodes(), reset_num_timesteps=False)
-            # The callback's stop ends learn() before the update of the episode that reached the goal; run it
-            # here, one round per manipulation as at every other episode's end, so that the peer gets as many
-            # updates as atomlib's agent whatever the stretches it is trained in.
-            self.model.train(gradient_steps=history["steps"][-1], batch_size=self.model.batch_size)
+        while self.episodes < int(episodes):
+            self.model.learn(total_timesteps=1, callback=Episodes(), reset_num_timesteps=False)
 
     def policy(self):
         """The deterministic policy, ``obs -> action``."""

@@ -154,16 +154,27 @@ def test_the_sb3_peer_leaves_no_log_folders_in_the_temporary_directory(tmp_path,
     assert peer.episodes >= 2 and not list(tmp_path.glob("SB3-*"))
 
 
-def test_the_sb3_peer_counts_each_episodes_manipulations_and_its_updates():
+def test_the_sb3_peer_trained_in_stretches_is_the_peer_trained_in_one_go():
+    import torch
+
     from atomlib.agent.sac import SACConfig
     from atomlib.pipeline.sb3_peer import SB3Peer
 
-    peer = SB3Peer("tip2", 1, SACConfig(hidden_sizes=(16, 16), updates_per_step=2))
-    peer.train_to(3)
-    peer.train_to(6)  # a second call continues the count, episode by episode
-    h = peer.history
-    assert len(h["steps"]) == len(h["success"]) == peer.episodes >= 6
-    assert all(1 <= s <= peer.env.unwrapped.max_steps for s in h["steps"])
-    # two gradient steps per manipulation, run at each episode's end, the last one of each call included
-    assert peer.updates == 2 * sum(h["steps"])
-    peer.close()
+    cfg = SACConfig(hidden_sizes=(16, 16), updates_per_step=2)
+    # one after the other: SB3 seeds torch's global generator when it builds a model, and samples from it
+    one = SB3Peer("tip2", 1, cfg)
+    one.train_to(5)
+    parts = SB3Peer("tip2", 1, cfg)
+    for n in (1, 3, 5):
+        parts.train_to(n)
+    parts.train_to(4)  # fewer than done: nothing
+    for peer in (one, parts):
+        h = peer.history
+        assert len(h["steps"]) == len(h["success"]) == peer.episodes == 5
+        assert all(1 <= s <= peer.env.unwrapped.max_steps for s in h["steps"])
+        # every manipulation stored, two gradient steps for each, run at its episode's end
+        assert peer.model.replay_buffer.size() == sum(h["steps"]) and peer.updates == 2 * sum(h["steps"])
+    assert one.history == parts.history
+    for a, b in zip(one.model.policy.parameters(), parts.model.policy.parameters(), strict=True):
+        assert torch.equal(a, b)
+    one.close(), parts.close()
