@@ -59,7 +59,7 @@ from atomlib.traces import EmpiricalFormula, TraceError, validate_trace
 
 __all__ = ["CONTEXT_CHANNELS", "HISTORY_LENGTH", "N_ACTION_GLOBALS", "N_GLOBALS", "N_HISTORY_GLOBALS",
            "N_TRACE_GLOBALS", "ContextClassifier", "ContextConfig", "ContextNet", "action_inputs", "balanced_metrics",
-           "balanced_offset", "class_weights", "context_inputs", "history_inputs", "tip_history"]
+           "class_weights", "context_inputs", "history_inputs", "tip_history"]
 
 CONTEXT_CHANNELS = 9
 N_TRACE_GLOBALS = 32
@@ -92,21 +92,6 @@ def balanced_metrics(predicted: Any, labels: Any) -> dict[str, Any]:
     m = classification_metrics(predicted, labels)
     m["balanced_accuracy"] = None if m["tpr"] is None or m["tnr"] is None else (m["tpr"] + m["tnr"]) / 2
     return m
-
-
-def balanced_offset(logits: Any, labels: Any) -> float:
-    """The logit cut with the best balanced accuracy of ``logits - cut >= 0`` against ``labels`` (candidates
-    between −4 and 4 in steps of 0.05; of equal ones, the nearest 0); 0 when a class is absent."""
-    z, y = np.asarray(logits, dtype=float).reshape(-1), np.asarray(labels, dtype=bool).reshape(-1)
-    if len(z) != len(y):
-        raise ValueError(f"{len(z)} logits need as many labels, got {len(y)}")
-    if y.all() or not y.any():
-        return 0.0
-    cuts = np.round(np.arange(-80, 81) * 0.05, 2)
-    called = z[None, :] >= cuts[:, None]
-    ba = (called[:, y].mean(axis=1) + (~called[:, ~y]).mean(axis=1)) / 2
-    best = np.flatnonzero(ba >= ba.max() - 1e-12)
-    return float(cuts[best[np.argmin(np.abs(cuts[best]))]])
 
 
 def class_weights(labels: Any, tips: Any = None) -> np.ndarray:
@@ -359,12 +344,6 @@ class ContextConfig:
     """Read the action's bias and conductance (:func:`action_inputs`) where they are given."""
     use_history: bool = True
     """Read the tip's recent history (:func:`history_inputs`) where it is given."""
-    tip_folds: bool = False
-    """Train member k without the k-th share of the training tips (dealt round-robin in a seeded order) and set
-    the logit offset (:func:`balanced_offset`) from each member's logits on the tips it did not see, so that
-    P(moved) = 0.5 is where tips never trained on balance their TPR and TNR (on such tips a net trained on
-    others calls fewer moves: the moves that barely show look like the confounders of a tip it knows). Needs
-    the data's tip names and at least as many tips as members; without them, trained as without the option."""
     balance_per_tip: bool = False
     """Balance the classes of the loss within each tip of the training data (where it names them) instead of
     over the whole set (:func:`class_weights`)."""
@@ -485,7 +464,7 @@ class ContextClassifier:
         xt, gt = self._normalise(x, g)
         with torch.inference_mode():
             logits = np.stack([m(xt, gt).numpy() for m in self.members])
-        return expit(logits.astype(np.float64) - self.logit_offset)  # (members, n)
+        return expit(logits.astype(np.float64))  # (members, n)
 
     def predict_uncertainty(self, traces: Any, start_nm: Any, end_nm: Any, adatom_nm: Any, *, bias_mV: Any = None,
                             conductance_uA_per_V: Any = None, history: Any = None) -> tuple[Any, Any]:
@@ -535,7 +514,8 @@ class ContextClassifier:
 
     # -- training -----------------------------------------------------------------------------------------
     def fit(self, data: ContextDataset, *, epochs: int | None = None) -> ContextClassifier:
-        """Train every member on ``data`` (class-balanced BCE, Adam); the normalisation comes from ``data``."""
+        """Train every member on ``data`` (class-balanced BCE, over the set or per tip: ``balance_per_tip``; Adam);
+        the normalisation comes from ``data``."""
         if not isinstance(data, ContextDataset):
             raise TypeError(f"fit takes a ContextDataset, got {type(data).__name__}")
         if len(data) < 2:
@@ -554,17 +534,14 @@ class ContextClassifier:
         xt, gt = self._normalise(x, g)
         y = torch.from_numpy(data.labels.astype(np.float32))
         weight = torch.from_numpy(class_weights(data.labels, data.tips if c.balance_per_tip else None))
-        folds = self._tip_folds(data)
-        self._norm["logit_offset"] = np.zeros(1, np.float32)
+        n = len(data)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(self._rng.integers(2**62)))
-            for k, m in enumerate(self.members):
-                pool = np.arange(len(data)) if folds is None else np.flatnonzero(folds != k)
-                n = len(pool)
+            for m in self.members:
                 opt = torch.optim.Adam(m.parameters(), lr=c.learning_rate, weight_decay=c.weight_decay)
                 m.train()
                 for _ in range(c.epochs if epochs is None else int(epochs)):
-                    order = torch.from_numpy(pool[self._rng.permutation(n)])
+                    order = torch.from_numpy(self._rng.permutation(n))
                     for b in range(0, n, c.batch_size):
                         idx = order[b:b + c.batch_size]
                         loss = nn.functional.binary_cross_entropy_with_logits(m(xt[idx], gt[idx]), y[idx],
@@ -574,31 +551,7 @@ class ContextClassifier:
                         opt.step()
                         self.n_trained += len(idx)
                 m.eval()
-        if folds is not None:
-            # each member's logits on the tips it did not see: where a tip never trained on puts its moves
-            oof = np.empty(len(data))
-            with torch.inference_mode():
-                for k, m in enumerate(self.members):
-                    sel = torch.from_numpy(np.flatnonzero(folds == k))
-                    oof[sel.numpy()] = m(xt[sel], gt[sel]).numpy()
-            self._norm["logit_offset"] = np.array([balanced_offset(oof, data.labels)], np.float32)
         return self
-
-    def _tip_folds(self, data: ContextDataset) -> np.ndarray | None:
-        """With ``tip_folds``: the fold (member) of each manipulation, its tips dealt round-robin in a seeded
-        order; None without the option, tip names, or as many tips as members."""
-        if not self.config.tip_folds or data.tips is None:
-            return None
-        names = np.unique(data.tips)
-        if len(names) < self.config.members or self.config.members < 2:
-            return None
-        fold = {names[j]: i % self.config.members for i, j in enumerate(self._rng.permutation(len(names)))}
-        return np.array([fold[t] for t in data.tips])
-
-    @property
-    def logit_offset(self) -> float:
-        """Subtracted from every member's logit (0 unless set by ``tip_folds`` training)."""
-        return float(np.asarray(self._norm.get("logit_offset", 0.0)).reshape(-1)[0])
 
     # -- checkpoints --------------------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> Path:

@@ -17,7 +17,6 @@ from atomlib.classifier_context import (
     ContextConfig,
     action_inputs,
     balanced_metrics,
-    balanced_offset,
     class_weights,
     context_inputs,
     history_inputs,
@@ -112,16 +111,6 @@ def test_the_action_enters_as_log_bias_log_conductance_and_a_known_flag():
     assert g[a][-1] == 1.0 and np.all(g0[a] == 0.0)
 
 
-def test_the_balanced_offset_is_the_cut_that_balances_tpr_and_tnr():
-    # every cut in (-1, -0.5] separates the classes; the one nearest 0 is taken
-    assert balanced_offset([-2, -1.5, -1, -0.5, 0.4, 1], [0, 0, 0, 1, 1, 1]) == -0.5
-    # a cut at 0 would call the positive at -0.3 stayed: the best cut moves below it
-    assert balanced_offset([-3, -2, -0.3, 2], [0, 0, 1, 1]) == -0.3
-    assert balanced_offset([-3, 2], [1, 1]) == 0.0 and balanced_offset([1.0], [0]) == 0.0
-    with pytest.raises(ValueError, match="labels"):
-        balanced_offset([0.0, 1.0], [1])
-
-
 def test_class_weights_balance_the_classes_over_the_set_or_within_each_tip():
     y = np.array([1, 0, 0, 0, 1, 1, 0, 1])
     tips = np.array(["a", "a", "a", "a", "b", "b", "b", "c"])
@@ -160,65 +149,6 @@ def test_per_tip_balancing_reaches_the_loss(monkeypatch):
         expect = class_weights(y, tips if per_tip else None)
         np.testing.assert_allclose(np.sort(w), np.sort(expect), rtol=1e-6)
     assert not np.allclose(class_weights(y, tips), class_weights(y, None))
-
-
-def _with_tips(data: ContextDataset, k: int) -> ContextDataset:
-    """``data`` with its manipulations dealt to ``k`` tips in turn."""
-    return ContextDataset(data.traces, data.start_nm, data.end_nm, data.adatom_nm, data.labels,
-                          tips=np.array([f"t{i % k}" for i in range(len(data))]))
-
-
-def test_tip_folds_train_each_member_without_its_tips_and_set_the_offset_from_them(monkeypatch):
-    import atomlib.classifier_context as cc
-
-    seen = {}
-    real_folds, real_offset = ContextClassifier._tip_folds, cc.balanced_offset
-
-    def folds(self, data):
-        seen["folds"] = real_folds(self, data)
-        return seen["folds"]
-
-    def offset(logits, labels):
-        seen["logits"] = np.array(logits)
-        return real_offset(logits, labels)
-
-    monkeypatch.setattr(ContextClassifier, "_tip_folds", folds)
-    monkeypatch.setattr(cc, "balanced_offset", offset)
-    data = _with_tips(_synthetic(90, 5), 3)
-    clf = ContextClassifier(ContextConfig(members=3, epochs=2, bins=16, tip_folds=True, action_dropout=0.0),
-                            seed=0).fit(data)
-    f = seen["folds"]
-    # one tip per member, and each member trained on the other two tips only
-    pairs = set(zip(data.tips.tolist(), f.tolist()))
-    assert len(pairs) == 3 and {k for _, k in pairs} == {0, 1, 2}
-    assert clf.n_trained == 2 * 3 * 60
-    xt, gt = clf._normalise(*clf.prepare(data.traces, data.start_nm, data.end_nm, data.adatom_nm,
-                                         history=clf.dataset_history(data)))
-    for k, m in enumerate(clf.members):
-        sel = torch.from_numpy(np.flatnonzero(f == k))
-        with torch.inference_mode():
-            np.testing.assert_allclose(seen["logits"][f == k], m(xt[sel], gt[sel]).numpy(), rtol=1e-5, atol=1e-6)
-    assert clf.logit_offset == pytest.approx(real_offset(seen["logits"], data.labels))
-    # the offset is subtracted from every member's logit
-    with torch.inference_mode():
-        z = np.stack([m(xt, gt).numpy() for m in clf.members]).astype(float)
-    p = clf.predict_dataset(data)
-    np.testing.assert_allclose(p, (1 / (1 + np.exp(-(z - clf.logit_offset)))).mean(axis=0), rtol=1e-6)
-
-
-def test_tip_folds_without_tip_names_or_with_too_few_tips_train_every_member_on_everything(tmp_path):
-    data = _synthetic(60, 6)
-    for d in (data, _with_tips(data, 2)):
-        clf = ContextClassifier(ContextConfig(members=3, epochs=1, bins=16, tip_folds=True), seed=0).fit(d)
-        assert clf.n_trained == 3 * 60 and clf.logit_offset == 0.0
-    clf = ContextClassifier(ContextConfig(members=2, epochs=1, bins=16, tip_folds=True), seed=0)
-    clf.fit(_with_tips(data, 2))
-    assert clf.n_trained == 2 * 30
-    clf._norm["logit_offset"] = np.array([0.7], np.float32)  # what a saved classifier must keep
-    back = ContextClassifier.load(clf.save(tmp_path / "c.pt"))
-    assert back.logit_offset == pytest.approx(0.7)
-    np.testing.assert_allclose(back.predict_proba(data.traces, data.start_nm, data.end_nm, data.adatom_nm),
-                               clf.predict_proba(data.traces, data.start_nm, data.end_nm, data.adatom_nm))
 
 
 def test_learns_a_rule_only_the_action_decides():
