@@ -59,7 +59,7 @@ from atomlib.traces import EmpiricalFormula, TraceError, validate_trace
 
 __all__ = ["CONTEXT_CHANNELS", "HISTORY_LENGTH", "N_ACTION_GLOBALS", "N_GLOBALS", "N_HISTORY_GLOBALS",
            "N_TRACE_GLOBALS", "ContextClassifier", "ContextConfig", "ContextNet", "action_inputs", "balanced_metrics",
-           "context_inputs", "history_inputs", "tip_history"]
+           "class_weights", "context_inputs", "history_inputs", "tip_history"]
 
 CONTEXT_CHANNELS = 9
 N_TRACE_GLOBALS = 32
@@ -92,6 +92,20 @@ def balanced_metrics(predicted: Any, labels: Any) -> dict[str, Any]:
     m = classification_metrics(predicted, labels)
     m["balanced_accuracy"] = None if m["tpr"] is None or m["tnr"] is None else (m["tpr"] + m["tnr"]) / 2
     return m
+
+
+def class_weights(labels: Any, tips: Any = None) -> np.ndarray:
+    """Loss weight of each manipulation, (n,) float32: each class weighs half of the total (a class's weight
+    capped at 10), over the whole set or, with ``tips``, within each tip (a tip with only one class: 1)."""
+    y = np.asarray(labels, dtype=bool).reshape(-1)
+    groups = np.zeros(len(y), dtype=int) if tips is None else np.unique(np.asarray(tips), return_inverse=True)[1]
+    w = np.ones(len(y), np.float32)
+    for k in np.unique(groups):
+        m = groups == k
+        frac = float(y[m].mean())
+        if 0 < frac < 1:
+            w[m & y], w[m & ~y] = min(0.5 / frac, 10.0), min(0.5 / (1 - frac), 10.0)
+    return w
 
 
 def action_inputs(bias_mV: Any = None, conductance_uA_per_V: Any = None) -> np.ndarray:
@@ -330,6 +344,9 @@ class ContextConfig:
     """Read the action's bias and conductance (:func:`action_inputs`) where they are given."""
     use_history: bool = True
     """Read the tip's recent history (:func:`history_inputs`) where it is given."""
+    balance_per_tip: bool = False
+    """Balance the classes of the loss within each tip of the training data (where it names them) instead of
+    over the whole set (:func:`class_weights`)."""
     action_dropout: float = 0.1
     """Share of the training manipulations shown without their action, and (drawn apart) without their history
     (the net learns to do without)."""
@@ -497,7 +514,8 @@ class ContextClassifier:
 
     # -- training -----------------------------------------------------------------------------------------
     def fit(self, data: ContextDataset, *, epochs: int | None = None) -> ContextClassifier:
-        """Train every member on ``data`` (class-balanced BCE, Adam); the normalisation comes from ``data``."""
+        """Train every member on ``data`` (class-balanced BCE, over the set or per tip: ``balance_per_tip``; Adam);
+        the normalisation comes from ``data``."""
         if not isinstance(data, ContextDataset):
             raise TypeError(f"fit takes a ContextDataset, got {type(data).__name__}")
         if len(data) < 2:
@@ -515,9 +533,7 @@ class ContextClassifier:
                       "g_mean": g.mean(axis=0), "g_std": g.std(axis=0) + 1e-6}
         xt, gt = self._normalise(x, g)
         y = torch.from_numpy(data.labels.astype(np.float32))
-        frac = float(data.labels.mean())
-        w_pos, w_neg = (min(0.5 / frac, 10.0), min(0.5 / (1 - frac), 10.0)) if 0 < frac < 1 else (1.0, 1.0)
-        weight = torch.where(y > 0.5, torch.tensor(w_pos), torch.tensor(w_neg))
+        weight = torch.from_numpy(class_weights(data.labels, data.tips if c.balance_per_tip else None))
         n = len(data)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(self._rng.integers(2**62)))

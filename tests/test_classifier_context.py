@@ -17,6 +17,7 @@ from atomlib.classifier_context import (
     ContextConfig,
     action_inputs,
     balanced_metrics,
+    class_weights,
     context_inputs,
     history_inputs,
     tip_history,
@@ -108,6 +109,46 @@ def test_the_action_enters_as_log_bias_log_conductance_and_a_known_flag():
     a = slice(N_GLOBALS - N_HISTORY_GLOBALS - N_ACTION_GLOBALS, N_GLOBALS - N_HISTORY_GLOBALS)
     np.testing.assert_array_equal(g[:a.start], g0[:a.start])
     assert g[a][-1] == 1.0 and np.all(g0[a] == 0.0)
+
+
+def test_class_weights_balance_the_classes_over_the_set_or_within_each_tip():
+    y = np.array([1, 0, 0, 0, 1, 1, 0, 1])
+    tips = np.array(["a", "a", "a", "a", "b", "b", "b", "c"])
+    w = class_weights(y, None)  # 4 of 8 moved: both classes weigh 1
+    np.testing.assert_allclose(w, 1.0)
+    w = class_weights(y, tips)
+    # a: 1 of 4 moved -> 2 for it, 2/3 for the others; b: 2 of 3 -> 0.75 and 1.5; c: one class -> 1
+    np.testing.assert_allclose(w, [2.0, 2 / 3, 2 / 3, 2 / 3, 0.75, 0.75, 1.5, 1.0], rtol=1e-6)
+    for t in "ab":
+        m = tips == t
+        assert w[m & (y == 1)].sum() == pytest.approx(w[m & (y == 0)].sum())
+    np.testing.assert_allclose(class_weights([1] + [0] * 99)[0], 10.0)  # capped
+
+
+def test_per_tip_balancing_reaches_the_loss(monkeypatch):
+    """The weights the loss gets are the per-tip ones exactly when balance_per_tip is set."""
+    import atomlib.classifier_context as cc
+
+    got = []
+    real = torch.nn.functional.binary_cross_entropy_with_logits
+
+    def spy(input, target, weight=None, **k):
+        got.append(weight.detach().clone())
+        return real(input, target, weight=weight, **k)
+
+    monkeypatch.setattr(cc.nn.functional, "binary_cross_entropy_with_logits", spy)
+    data = _synthetic(40, 7)
+    y = data.labels.copy()
+    tips = np.where(np.arange(40) < 10, "a", "b")
+    data = ContextDataset(data.traces, data.start_nm, data.end_nm, data.adatom_nm, y, tips=tips)
+    for per_tip in (False, True):
+        got.clear()
+        ContextClassifier(ContextConfig(members=1, epochs=1, bins=16, batch_size=40, balance_per_tip=per_tip),
+                          seed=0).fit(data)
+        w = got[0].numpy()
+        expect = class_weights(y, tips if per_tip else None)
+        np.testing.assert_allclose(np.sort(w), np.sort(expect), rtol=1e-6)
+    assert not np.allclose(class_weights(y, tips), class_weights(y, None))
 
 
 def test_learns_a_rule_only_the_action_decides():
