@@ -8,7 +8,7 @@ episode seed); optionally the agent again after ``--finetune`` online episodes o
 seed's stream, the pretraining's replay buffer kept); with ``--ablate-context`` the agent zero-shot with its
 context kept empty. Per tip: success, mean error (nm, observed) and the nearest-site rate (truth); the differences
 to the tuned policy; the worst tip named; the issue's bars as booleans (zero-shot success within 3 pts; after
-fine-tuning within 1 pt and mean error ≤ tuned + 0.002 nm).
+fine-tuning within 1 pt, mean error ≤ tuned + 0.002 nm and nearest-site rate ≥ tuned − 2 pts).
 
     python benchmarks/bench_pretrain.py --agent RUN_DIR [--episodes 300] [--tune-episodes 150] [--finetune 50]
         [--ablate-context]
@@ -41,21 +41,40 @@ def _gap(a: dict, ref: dict) -> dict:
             else round(100 * d("nearest_site_rate"), 2)}
 
 
-def bench_tip(agent_dir: str, tip: str, args, k: int) -> dict:
-    from atomlib.agent.pretrain import finetune, load_pretrained, make_context_env
+def quick_agent(tmp: str) -> str:
+    """A tiny agent pretrained in ``tmp`` (40 episodes, 4 tips, context 2): for the smoke tests of the scripts."""
+    from atomlib.agent.pretrain import pretrain, pretrain_config
+
+    agent_dir = os.path.join(tmp, "pre")
+    pretrain(agent_dir, episodes=40, tip_every=10, context=2, progress=False, durable=False,
+             config=pretrain_config(hidden_sizes=(16, 16)))
+    return agent_dir
+
+
+def tuned_reference(tip: str, seed: int, tune_episodes: int, episodes: int) -> tuple[dict, dict]:
+    """The tuned policy of ``tip`` (searched on the held-out stream) evaluated on the fast env of sim seed
+    ``seed``, ``episodes`` episodes: its metrics and its parameters."""
     from atomlib.env import AtomManipulationEnv
     from atomlib.policies import evaluate_policy, tuned_policy
 
-    t0 = time.perf_counter()
-    tuned, search = tuned_policy(tip, args.seed, args.tune_episodes, progress=False)
-    env = AtomManipulationEnv(tip=tip, sim_seed=args.seed, fast=True)
-    ref = _metrics(evaluate_policy(tuned, env, args.episodes, args.seed, progress=False))
+    tuned, search = tuned_policy(tip, seed, tune_episodes, progress=False)
+    env = AtomManipulationEnv(tip=tip, sim_seed=seed, fast=True)
+    ref = _metrics(evaluate_policy(tuned, env, episodes, seed, progress=False))
     env.close()
+    return ref, search["best"]
+
+
+def bench_tip(agent_dir: str, tip: str, args, k: int) -> dict:
+    from atomlib.agent.pretrain import finetune, load_pretrained, make_context_env
+    from atomlib.policies import evaluate_policy
+
+    t0 = time.perf_counter()
+    ref, best = tuned_reference(tip, args.seed, args.tune_episodes, args.episodes)
     agent, _ = load_pretrained(agent_dir)
     env = make_context_env(tip, args.seed, k)
     zero = _metrics(evaluate_policy(agent.policy(deterministic=True), env, args.episodes, args.seed, progress=False))
     env.close()
-    row = {"tip": tip, "tuned": ref, "tuned_params": search["best"], "zero_shot": zero, "zero_shot_gap": _gap(zero, ref)}
+    row = {"tip": tip, "tuned": ref, "tuned_params": best, "zero_shot": zero, "zero_shot_gap": _gap(zero, ref)}
     if args.ablate_context:
         env = make_context_env(tip, args.seed, k, blind=True)
         blind = _metrics(evaluate_policy(agent.policy(deterministic=True), env, args.episodes, args.seed,
@@ -83,6 +102,8 @@ def _bars(rows: list[dict], finetune: int) -> dict:
         out["finetuned_within_1pt"] = [r["tip"] for r in rows if r["finetuned_gap"]["success_pts"] < -1.0]
         out["finetuned_error_within_2pm"] = [r["tip"] for r in rows if r["finetuned_gap"]["error_nm"] is None
                                              or r["finetuned_gap"]["error_nm"] > 0.002]
+        out["finetuned_nearest_within_2pts"] = [r["tip"] for r in rows if r["finetuned_gap"]["nearest_pts"] is None
+                                                or r["finetuned_gap"]["nearest_pts"] < -2.0]
     # lists of the tips that miss each bar; the bar holds where the list is empty
     return {k: {"met": not v, "missed_on": v} for k, v in out.items()}
 
@@ -97,21 +118,20 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--ablate-context", action="store_true",
                     help="also evaluate zero-shot with the context kept empty (does the agent use it?)")
+    ap.add_argument("--rows-jsonl", default=None, help="also append each tip's row to this file as it is done")
     ap.add_argument("--quick", action="store_true", help="pretrain a tiny agent here and bench two tips briefly")
     args = ap.parse_args()
     import torch
 
     torch.set_num_threads(1)
-    from atomlib.agent.pretrain import pretrain, pretrain_config, pretrained_run, tips_seen
+    from atomlib.agent.pretrain import pretrained_run, tips_seen
 
     t0 = time.perf_counter()
     tips = [t.strip() for t in args.tips.split(",") if t.strip()]
     with tempfile.TemporaryDirectory() as tmp:
         agent_dir = args.agent
         if args.quick:
-            agent_dir = os.path.join(tmp, "pre")
-            pretrain(agent_dir, episodes=40, tip_every=10, context=2, progress=False, durable=False,
-                     config=pretrain_config(hidden_sizes=(16, 16)))
+            agent_dir = quick_agent(tmp)
             tips, args.episodes, args.tune_episodes, args.finetune = ["prior:1000", "tip1"], 20, 10, 3
             args.ablate_context = True
         if agent_dir is None:
@@ -119,7 +139,12 @@ def main() -> None:
         run = pretrained_run(agent_dir, "--agent")
         seen = set(tips_seen(run.get("tip_schedule", []), run["episodes_done"]))
         overlap = sorted(set(tips) & seen)
-        rows = [bench_tip(agent_dir, tip, args, run["context_k"]) for tip in tips]
+        rows = []
+        for tip in tips:
+            rows.append(bench_tip(agent_dir, tip, args, run["context_k"]))
+            if args.rows_jsonl:  # each tip's row as soon as it is done: progress, and a partial result if cut short
+                with open(args.rows_jsonl, "a") as f:
+                    f.write(json.dumps(rows[-1]) + "\n")
     worst = min(rows, key=lambda r: r["zero_shot_gap"]["success_pts"])
     out = {
         "agent": args.agent if not args.quick else "quick (tiny, pretrained here)",

@@ -37,4 +37,5 @@ def test_bench_pretrain_quick_prints_every_tip_and_the_bars():
         assert r["zero_shot_gap"]["success_pts"] == pytest.approx(
             100 * (r["zero_shot"]["success_rate"] - r["tuned"]["success_rate"]), abs=0.01)
     assert out["worst_zero_shot"]["tip"] in ("prior:1000", "tip1")
-    assert set(out["bars"]) == {"zero_shot_within_3pts", "finetuned_within_1pt", "finetuned_error_within_2pm"}
+    assert set(out["bars"]) == {"zero_shot_within_3pts", "finetuned_within_1pt", "finetuned_error_within_2pm",
+                                "finetuned_nearest_within_2pts"}
