@@ -1,6 +1,7 @@
 """benchmarks/bench_pretrain.py --quick: a tiny pretraining run and the per-tip comparison with the tuned policy,
 end to end, its JSON complete (a smoke test of the script, not a measurement)."""
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -13,6 +14,23 @@ import pytest
 from atomlib.agent.pretrain import make_context_env
 
 ROOT = Path(__file__).resolve().parents[2]
+_spec = importlib.util.spec_from_file_location("bench_pretrain", ROOT / "benchmarks" / "bench_pretrain.py")
+bench_pretrain = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(bench_pretrain)
+
+
+def test_the_bars_name_the_tips_that_miss_each_one():
+    def row(tip, zero, ft, err, near):
+        return {"tip": tip, "zero_shot_gap": {"success_pts": zero},
+                "finetuned_gap": {"success_pts": ft, "error_nm": err, "nearest_pts": near}}
+
+    rows = [row("a", -2.9, -0.5, 0.002, -2.0), row("b", -3.1, -1.1, 0.0021, -2.1), row("c", 0.0, 0.0, None, None)]
+    bars = bench_pretrain._bars(rows, 50)
+    assert bars["zero_shot_within_3pts"] == {"met": False, "missed_on": ["b"]}
+    assert bars["finetuned_within_1pt"]["missed_on"] == ["b"]
+    assert bars["finetuned_error_within_2pm"]["missed_on"] == ["b", "c"]  # no successes: no error to judge
+    assert bars["finetuned_nearest_within_2pts"]["missed_on"] == ["b", "c"]
+    assert set(bench_pretrain._bars(rows, 0)) == {"zero_shot_within_3pts"}
 
 
 def test_a_blind_context_stays_empty():
