@@ -18,6 +18,8 @@ after it (mean over the runs), their mean, and the first episode j after the cha
 ``--window`` success (mean over the runs and over post-change episodes max(1, j'−window+1) … j') stays within
 ``--tol`` pts of each level up to the end of the run (``null``: not back within the run). The bar "back within
 3 pts in ≤ 30 episodes" is met on a pair where that episode (against ``tuned``) is ≤ 30; the worst pair is named.
+The same criterion on the control (``control_back_at_settled_episode``) is its noise floor: a settled level far
+from 0 and 1 dips by chance.
 
 ``--clear`` adds the same runs with the context emptied at the change (what an agent told of the change could
 do); ``--online R`` adds R runs of online fine-tuning from the pretrained agent through the same change
@@ -160,6 +162,10 @@ def summarise_pair(change: np.ndarray, control: np.ndarray, before: int, tuned_l
         "after_change_success_first_5": round(float(curve[:5].mean()), 4),
         "settled_success": round(settled, 4),
         "back_at_settled_episode": recovery_episode(curve, settled, tol_pts, window),
+        # the criterion on the control itself (no change): where the settled level is far from 0 and 1 its
+        # trailing success dips more than tol below its own mean by chance, and a change's "back" episode up to
+        # this one says nothing
+        "control_back_at_settled_episode": recovery_episode(control[:, before:].mean(0), settled, tol_pts, window),
     }
     if tuned_level is not None:
         back = recovery_episode(curve, tuned_level, tol_pts, window)

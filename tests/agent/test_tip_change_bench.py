@@ -62,6 +62,10 @@ def test_a_pair_summary_from_known_runs():
     assert row["after_change_success_by_episode"][:6] == [0, 0, 0, 0, 0, 1]
     assert len(row["after_change_success_by_episode"]) == btc.CURVE_EPISODES
     assert row["back_at_tuned_episode"] == 6 and row["back_at_settled_episode"] == 6
+    assert row["control_back_at_settled_episode"] == 1  # the control never dips
+    noisy = control.copy()
+    noisy[:, before + 20] = 0.0  # one bad episode in the control: its own criterion is not met before it
+    assert btc.summarise_pair(change, noisy, before, 1.0, 3.0, 1)["control_back_at_settled_episode"] == 22
     assert row["back_within_3pts_in_30"]
     # the tuned policy 10 pts above what the agent settles at: never back against it
     row = btc.summarise_pair(change, control * 0.9, before, 1.0, 3.0, 1)
