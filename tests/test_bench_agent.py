@@ -6,7 +6,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 
-import bench_agent  # noqa: E402
+import bench_agent
 
 
 def test_no_worse_compares_and_fails_without_a_number():
