@@ -3,7 +3,9 @@
 Times what the env does after each manipulation — ``MovementClassifier.predict_proba`` on one trace
 (validation, standardisation, windowing, the CNN in eval mode) — and the full ``ScanPolicy.decide`` (CNN +
 empirical formula + random draw), for typical 1 000- and 2 000-sample traces and a 2 600-sample one (two
-windows); plus batched throughput and the time of one training epoch. Pinned to one core, torch single-threaded.
+windows); plus batched throughput and the time of one training epoch; and the context classifier of
+``ContextScanPolicy`` on one manipulation (its features and its networks apart). Pinned to one core, torch
+single-threaded.
 Untrained weights: the arithmetic is the same as a trained network's.
 
     python benchmarks/bench_classifier.py [--repeats 2000] [--channels 8]
@@ -36,10 +38,44 @@ def _per_call_ms(fn, repeats: int) -> dict[str, float]:
             "mean_ms": round(1e3 * float(t.mean()), 4)}
 
 
+def _context_speed(repeats: int) -> dict:
+    """The context classifier (:class:`atomlib.classifier_context.ContextClassifier`, its committed defaults) on
+    one manipulation — trace features along the tip path, the action, the tip history, the ensemble — after a
+    short training on simulated manipulations (its normalisation and weights are then real ones); and its
+    ``predict_uncertainty`` split into the features (``prepare``) and the networks."""
+    from atomlib.classifier_context import ContextClassifier, ContextConfig
+    from atomlib.context_data import simulate_context_traces
+
+    t0 = time.perf_counter()
+    data = simulate_context_traces(600, seed=0)
+    clf = ContextClassifier(ContextConfig(epochs=2), seed=0).fit(data)
+    setup_s = time.perf_counter() - t0
+    rows: dict = {}
+    lengths = np.array([len(t) for t in data.traces])
+    for q in (50, 95):
+        i = int(np.argmin(np.abs(lengths - np.percentile(lengths, q))))
+        args = (data.traces[i], data.start_nm[i], data.end_nm[i], data.adatom_nm[i])
+        kw = {"bias_mV": float(data.bias_mV[i]), "conductance_uA_per_V": float(data.conductance_uA_per_V[i]),
+              "history": (0.5, 20)}
+        x, g = clf.prepare([args[0]], [args[1]], [args[2]], [args[3]], [kw["bias_mV"]],
+                           [kw["conductance_uA_per_V"]], [kw["history"]])
+        rows[f"p{q}_length_{len(args[0])}_samples"] = {
+            "predict_uncertainty": _per_call_ms(lambda a=args, k=kw: clf.predict_uncertainty(*a, **k), repeats),
+            "features": _per_call_ms(lambda a=args, k=kw: clf.prepare(
+                [a[0]], [a[1]], [a[2]], [a[3]], [k["bias_mV"]], [k["conductance_uA_per_V"]], [k["history"]]),
+                repeats),
+            "networks": _per_call_ms(lambda x=x, g=g: clf._member_probs(x, g), repeats)}
+    worst = max(r["predict_uncertainty"]["median_ms"] for r in rows.values())
+    return {"members": len(clf.members), "setup_s": round(setup_s, 1), "one_manipulation": rows,
+            "meets_1ms_per_manipulation": bool(worst <= 1.0)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=2000)
     ap.add_argument("--channels", type=int, default=8)
+    ap.add_argument("--no-context", dest="context", action="store_false",
+                    help="skip the context classifier (ContextScanPolicy's, trained briefly here)")
     args = ap.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
@@ -72,6 +108,8 @@ def main() -> None:
     out["train_ms_per_trace"] = round(1e3 * (time.perf_counter() - t0) / len(batch), 4)
     worst = max(v["median_ms"] for v in out["predict_proba_one_trace"].values())
     out["meets_1ms_per_trace"] = bool(worst <= 1.0)
+    if args.context:
+        out["context_classifier"] = _context_speed(args.repeats)
     print(json.dumps(out, indent=1))
 
 
