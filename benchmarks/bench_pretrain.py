@@ -64,6 +64,20 @@ def tuned_reference(tip: str, seed: int, tune_episodes: int, episodes: int) -> t
     return ref, search["best"]
 
 
+def _overrides(items: list[str]) -> dict:
+    """``FIELD=JSON`` items as a dict; ValueError naming an item without ``=`` or with bad JSON."""
+    out = {}
+    for item in items:
+        field, eq, value = item.partition("=")
+        if not eq or not field:
+            raise ValueError(f"--finetune-set {item!r}: expected FIELD=JSON")
+        try:
+            out[field] = json.loads(value)
+        except json.JSONDecodeError:
+            raise ValueError(f"--finetune-set {item!r}: {value!r} is not JSON") from None
+    return out
+
+
 def bench_tip(agent_dir: str, tip: str, args, k: int) -> dict:
     from atomlib.agent.pretrain import finetune, load_pretrained, make_context_env
     from atomlib.policies import evaluate_policy
@@ -85,7 +99,7 @@ def bench_tip(agent_dir: str, tip: str, args, k: int) -> dict:
         with tempfile.TemporaryDirectory() as tmp:
             # few-shot online episodes on another stream of the same tip, then the same evaluation episodes
             finetune(agent_dir, os.path.join(tmp, "ft"), tip=tip, episodes=args.finetune, seed=args.seed + 1,
-                     progress=False, durable=False)
+                     progress=False, durable=False, config_overrides=_overrides(args.finetune_set) or None)
             tuned_agent, _ = load_pretrained(os.path.join(tmp, "ft"))
         env = make_context_env(tip, args.seed, k)
         ft = _metrics(evaluate_policy(tuned_agent.policy(deterministic=True), env, args.episodes, args.seed,
@@ -115,6 +129,8 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=300, help="evaluation episodes per policy and tip")
     ap.add_argument("--tune-episodes", type=int, default=150, help="episodes per candidate of the tuned search")
     ap.add_argument("--finetune", type=int, default=0, help="online fine-tuning episodes per tip (0: none)")
+    ap.add_argument("--finetune-set", action="append", default=[], metavar="FIELD=JSON",
+                    help="a SACConfig field for the fine-tuning (repeatable), e.g. updates_per_step=16")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--ablate-context", action="store_true",
                     help="also evaluate zero-shot with the context kept empty (does the agent use it?)")
@@ -151,6 +167,7 @@ def main() -> None:
         "agent_episodes": run["episodes_done"], "context": run["context_k"],
         "pretraining_tips": len(seen), "eval_tips_seen_in_pretraining": overlap,
         "episodes": args.episodes, "tune_episodes": args.tune_episodes, "finetune_episodes": args.finetune,
+        "finetune_overrides": _overrides(args.finetune_set),
         "seed": args.seed, "per_tip": rows,
         "worst_zero_shot": {"tip": worst["tip"], **worst["zero_shot_gap"]},
         "mean_zero_shot_gap_pts": round(sum(r["zero_shot_gap"]["success_pts"] for r in rows) / len(rows), 2),
