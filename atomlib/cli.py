@@ -21,6 +21,7 @@ from atomlib.backends import BACKENDS, DRY_RUNS, open_backend
 from atomlib.cli_args import (
     TIP_HELP,
     bounded_int,
+    field_values,
     fraction,
     int_list,
     is_checkpoint,
@@ -167,14 +168,7 @@ def cmd_train(args: argparse.Namespace) -> dict[str, Any]:
         overrides["updates_per_step"] = args.updates_per_step
     if args.hidden_sizes is not None:
         overrides["hidden_sizes"] = args.hidden_sizes
-    for item in args.set or []:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise ValueError(f"--set {item!r}: expected FIELD=VALUE (a SACConfig field, VALUE in JSON), e.g. reexplore_drop=0.3")
-        try:
-            overrides[key.strip()] = json.loads(value)
-        except json.JSONDecodeError:
-            raise ValueError(f"--set {item!r}: VALUE must be JSON (numbers, true/false, \"text\", [lists])") from None
+    overrides.update(field_values(args.set))
     names = {f.name for f in dataclasses.fields(SACConfig)}
     unknown = sorted(set(overrides) - names)
     if unknown:

@@ -82,6 +82,22 @@ def fraction(text: str) -> float:
     return v
 
 
+def field_values(items: Any, flag: str = "--set") -> dict[str, Any]:
+    """``FIELD=VALUE`` items (VALUE in JSON) as a dict, for ``--set`` and options like it; ValueError naming the
+    item and what is allowed otherwise. Which fields exist is the caller's check."""
+    out: dict[str, Any] = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"{flag} {item!r}: expected FIELD=VALUE (a SACConfig field, VALUE in JSON), "
+                             "e.g. reexplore_drop=0.3")
+        try:
+            out[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            raise ValueError(f"{flag} {item!r}: VALUE must be JSON (numbers, true/false, \"text\", [lists])") from None
+    return out
+
+
 def json_list(text: str) -> tuple[str, list[Any]]:
     """``FIELD=[v1, v2, ...]`` (JSON) of ``--grid``."""
     key, sep, value = text.partition("=")

@@ -65,17 +65,10 @@ def tuned_reference(tip: str, seed: int, tune_episodes: int, episodes: int) -> t
 
 
 def _overrides(items: list[str]) -> dict:
-    """``FIELD=JSON`` items as a dict; ValueError naming an item without ``=`` or with bad JSON."""
-    out = {}
-    for item in items:
-        field, eq, value = item.partition("=")
-        if not eq or not field:
-            raise ValueError(f"--finetune-set {item!r}: expected FIELD=JSON")
-        try:
-            out[field] = json.loads(value)
-        except json.JSONDecodeError:
-            raise ValueError(f"--finetune-set {item!r}: {value!r} is not JSON") from None
-    return out
+    """``--finetune-set`` items as SACConfig overrides (the CLI's ``--set`` parsing)."""
+    from atomlib.cli_args import field_values
+
+    return field_values(items, "--finetune-set")
 
 
 def bench_tip(agent_dir: str, tip: str, args, k: int) -> dict:

@@ -121,3 +121,15 @@ def test_train_set_overrides_any_config_field_and_names_bad_ones(tmp_path, capsy
     assert "reexplore_drop" in capsys.readouterr().err
     assert main(["train", "--episodes", "2", "--out", str(tmp_path / "d"), "--set", "ere"]) == 2
     assert "FIELD=VALUE" in capsys.readouterr().err
+
+
+def test_field_values_parses_json_and_names_the_flag_on_bad_items():
+    from atomlib.cli_args import field_values
+
+    assert field_values(["reexplore_drop=0.3", " ere =true", "hidden_sizes=[16,16]"]) == {
+        "reexplore_drop": 0.3, "ere": True, "hidden_sizes": [16, 16]}
+    assert field_values(None) == {}
+    with pytest.raises(ValueError, match="--finetune-set 'ere': expected FIELD=VALUE"):
+        field_values(["ere"], "--finetune-set")
+    with pytest.raises(ValueError, match="--set 'ere=yes': VALUE must be JSON"):
+        field_values(["ere=yes"])
