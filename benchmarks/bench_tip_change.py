@@ -88,13 +88,9 @@ def parse_pairs(text: str) -> list[tuple[str, str]]:
 def trailing_success(curve: Sequence[float], window: int) -> np.ndarray:
     """Trailing mean of ``curve`` (success per episode after the change) over at most ``window`` episodes, only
     episodes after the change: element j is the mean of curve[max(0, j − window + 1) … j]."""
-    c = np.asarray(curve, float)
-    if window < 1:
-        raise ValueError(f"window must be >= 1, got {window}")
-    s = np.concatenate([[0.0], np.cumsum(c)])
-    j = np.arange(len(c))
-    lo = np.maximum(0, j - window + 1)
-    return (s[j + 1] - s[lo]) / (j + 1 - lo)
+    from atomlib.analysis import rolling_stats
+
+    return rolling_stats(curve, window)[0]
 
 
 def recovery_episode(curve: Sequence[float], level: float, tol_pts: float = 3.0, window: int = 10) -> int | None:
