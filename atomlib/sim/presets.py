@@ -33,6 +33,7 @@ __all__ = [
     "get_tip",
     "prior_tip",
     "random_tip",
+    "random_tip_excitation",
     "random_tip_trace",
 ]
 
@@ -72,7 +73,7 @@ class TipCondition:
     excitation_bias_mV: float = math.inf
     """Bias above which the tunnelling electrons excite the adatom held under the tip end into random hops, mV:
     the vibrational quantum of the tip–adatom bond over e (inelastic excitation, Stroscio & Celotta 2004), a
-    property of the apex (docs/TIPS.md). ``inf``: no threshold within reach (tip1, tip3, the prior)."""
+    property of the apex (docs/TIPS.md). ``inf``: no threshold within reach (tip1, tip3, most of the prior)."""
     excitation_hops_per_mV: float = 0.6
     """Mean number of those hops per mV above the threshold at G = 6 µA/V (∝ current: ∝ G at a given bias)."""
     imaging: ImagingParams = field(default_factory=ImagingParams)
@@ -150,9 +151,10 @@ def random_tip(rng: np.random.Generator, name: str = "random") -> TipCondition:
     """Draw a tip condition from the prior of SIMULATOR.md.
 
     G₅₀ log-uniform in 0.7–8 µA/V, lag 0.05–0.11 nm, piezo scale 1.00–1.04, A_dir 0–0.8, imaging FWHM
-    0.65–1.1 nm, height 0.07–0.12 nm, noise 1–3 pm; and its current-trace parameters
-    (:func:`random_tip_trace`), drawn from a generator seeded by those values, so the draws from ``rng`` — and
-    every tip drawn before trace parameters existed — are what they were.
+    0.65–1.1 nm, height 0.07–0.12 nm, noise 1–3 pm; then its current-trace parameters
+    (:func:`random_tip_trace`) and its excitation threshold (:func:`random_tip_excitation`), each from a generator
+    of its own seeded by those values, so the draws from ``rng`` — and every other parameter of a tip drawn before
+    trace parameters or thresholds existed — are what they were.
     """
     tip = TipCondition(
         name=name,
@@ -170,11 +172,37 @@ def random_tip(rng: np.random.Generator, name: str = "random") -> TipCondition:
             noise_nm=float(rng.uniform(0.001, 0.003)),
         ),
     )
-    drawn = np.array([tip.g50_uA_per_V, tip.lag_nm, tip.piezo_scale, tip.a_dir, tip.dir_axis_offset_rad,
-                      tip.landing_sigma_nm, tip.w_hcp, tip.side_jump, tip.imaging.bump_height_nm,
-                      tip.imaging.fwhm_nm, tip.imaging.noise_nm])
-    trace_rng = np.random.default_rng(np.frombuffer(drawn.tobytes(), dtype=np.uint32))
-    return replace(tip, trace=random_tip_trace(trace_rng))
+    drawn = np.frombuffer(np.array([
+        tip.g50_uA_per_V, tip.lag_nm, tip.piezo_scale, tip.a_dir, tip.dir_axis_offset_rad, tip.landing_sigma_nm,
+        tip.w_hcp, tip.side_jump, tip.imaging.bump_height_nm, tip.imaging.fwhm_nm, tip.imaging.noise_nm,
+    ]).tobytes(), dtype=np.uint32)
+    trace_rng = np.random.default_rng(drawn)
+    exc_rng = np.random.default_rng(np.random.SeedSequence(drawn, spawn_key=(1,)))
+    v_exc, kappa = random_tip_excitation(exc_rng)
+    return replace(tip, trace=random_tip_trace(trace_rng), excitation_bias_mV=v_exc, excitation_hops_per_mV=kappa)
+
+
+EXCITATION_SHARE = 0.3
+"""Share of the prior's apexes whose tip–adatom bond has a vibrational threshold near the manipulation range."""
+EXCITATION_BIAS_RANGE_mV = (8.0, 20.0)
+"""Range of those thresholds, mV (uniform); above the species' highest bias (Ag: 15 mV) one is out of reach."""
+EXCITATION_HOPS_RANGE_PER_mV = (0.5, 2.0)
+"""Range of their excitation rate κ, hops per mV above the threshold at 6 µA/V (log-uniform; tip2: 1.5)."""
+
+
+def random_tip_excitation(rng: np.random.Generator) -> tuple[float, float]:
+    """Draw an apex's inelastic-excitation threshold V_exc (mV) and rate κ (hops/mV) from the prior of docs/TIPS.md.
+
+    With probability :data:`EXCITATION_SHARE` V_exc is uniform in :data:`EXCITATION_BIAS_RANGE_mV` and κ
+    log-uniform in :data:`EXCITATION_HOPS_RANGE_PER_mV`; otherwise V_exc = ∞ (no threshold in reach) and κ the
+    TipCondition default. Three draws either way, so the stream does not depend on the outcome.
+    """
+    u, v, k = rng.uniform(size=3)
+    if u >= EXCITATION_SHARE:
+        return math.inf, TipCondition.excitation_hops_per_mV
+    lo, hi = EXCITATION_BIAS_RANGE_mV
+    klo, khi = EXCITATION_HOPS_RANGE_PER_mV
+    return float(lo + v * (hi - lo)), float(math.exp(math.log(klo) + k * (math.log(khi) - math.log(klo))))
 
 
 def random_tip_trace(rng: np.random.Generator) -> TipTraceParams:

@@ -17,7 +17,16 @@ from atomlib.env import AtomManipulationEnv
 from atomlib.lattice import Lattice
 from atomlib.policies import FixedPolicy, evaluate_policy
 from atomlib.sim.physics import PhysicsConstants, simulate_manipulation
-from atomlib.sim.presets import TIP_PRESETS, TipCondition, get_species, prior_tip
+from atomlib.sim.presets import (
+    EXCITATION_SHARE,
+    TIP_PRESETS,
+    EXCITATION_BIAS_RANGE_mV,
+    EXCITATION_HOPS_RANGE_PER_mV,
+    TipCondition,
+    get_species,
+    prior_tip,
+    random_tip_excitation,
+)
 from atomlib.sim.vector import LatticeBatch, TipBatch, simulate_manipulations
 
 A = 0.288
@@ -36,11 +45,43 @@ def _drags(tip, bias_mV, n, seed, g=6.0):
             for _ in range(n)]
 
 
-def test_only_tip2_has_a_threshold_in_reach():
+def test_of_the_presets_only_tip2_has_a_threshold_in_reach():
     assert TIP_PRESETS["tip2"].excitation_bias_mV == pytest.approx(11.0)
     assert TIP_PRESETS["tip1"].excitation_bias_mV == math.inf
     assert TIP_PRESETS["tip3"].excitation_bias_mV == math.inf
-    assert all(prior_tip(k).excitation_bias_mV == math.inf for k in range(20))
+
+
+def test_the_prior_draws_a_threshold_for_its_share_of_apexes_in_the_documented_ranges():
+    tips = [prior_tip(k) for k in range(600)]
+    with_v = [t for t in tips if math.isfinite(t.excitation_bias_mV)]
+    share = len(with_v) / len(tips)
+    assert abs(share - EXCITATION_SHARE) < 4 * math.sqrt(EXCITATION_SHARE * (1 - EXCITATION_SHARE) / len(tips))
+    v = np.array([t.excitation_bias_mV for t in with_v])
+    kappa = np.array([t.excitation_hops_per_mV for t in with_v])
+    assert EXCITATION_BIAS_RANGE_mV[0] <= v.min() and v.max() <= EXCITATION_BIAS_RANGE_mV[1]
+    assert v.min() < 9.0 and v.max() > 19.0  # spread over the range, not a constant
+    assert EXCITATION_HOPS_RANGE_PER_mV[0] <= kappa.min() and kappa.max() <= EXCITATION_HOPS_RANGE_PER_mV[1]
+    assert np.median(kappa) == pytest.approx(1.0, abs=0.15)  # log-uniform in 0.5-2: median sqrt(0.5 * 2)
+    assert {t.excitation_hops_per_mV for t in tips if t not in with_v} == {TipCondition.excitation_hops_per_mV}
+
+
+def test_the_threshold_leaves_every_other_parameter_of_a_prior_tip_as_it_was():
+    """Thresholds come from a generator of their own: a prior tip's other parameters, trace included, are the
+    ones drawn before thresholds existed (values of prior:0 and prior:1001 from then)."""
+    before = {0: (1.433908133405934, 0.42333689598772034, 0.07394180140446811),
+              1001: (4.546968909689771, 0.46894870743118483, 0.04055329565639796)}
+    for k, (g50, contrast, feedback_s) in before.items():
+        t = prior_tip(k)
+        assert (t.g50_uA_per_V, t.trace.contrast, t.trace.feedback_time_s) == (g50, contrast, feedback_s)
+    assert math.isfinite(prior_tip(1001).excitation_bias_mV)  # one that did draw a threshold
+
+
+def test_random_tip_excitation_makes_three_draws_whatever_it_draws():
+    for seed in range(20):
+        rng, ref = np.random.default_rng(seed), np.random.default_rng(seed)
+        random_tip_excitation(rng)
+        ref.uniform(size=3)
+        assert rng.bit_generator.state == ref.bit_generator.state
 
 
 def test_below_the_threshold_nothing_changes_draw_for_draw():
