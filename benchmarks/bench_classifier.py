@@ -8,7 +8,7 @@ windows); plus batched throughput and the time of one training epoch; and the co
 single-threaded.
 Untrained weights: the arithmetic is the same as a trained network's.
 
-    python benchmarks/bench_classifier.py [--repeats 2000] [--channels 8]
+    python benchmarks/bench_classifier.py [--repeats 2000] [--channels 8] [--no-context | --context-only]
 """
 
 from __future__ import annotations
@@ -29,13 +29,15 @@ import numpy as np
 def _per_call_ms(fn, repeats: int) -> dict[str, float]:
     for _ in range(min(50, repeats)):  # warm-up: allocator and oneDNN primitive caches
         fn()
-    t = np.empty(repeats)
+    t, c = np.empty(repeats), np.empty(repeats)
     for i in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = time.process_time(), time.perf_counter()
         fn()
-        t[i] = time.perf_counter() - t0
+        t[i], c[i] = time.perf_counter() - t0, time.process_time() - c0
+    # wall time counts what other processes on a shared core take from it; process time only this one's
     return {"median_ms": round(1e3 * float(np.median(t)), 4), "p95_ms": round(1e3 * float(np.percentile(t, 95)), 4),
-            "mean_ms": round(1e3 * float(t.mean()), 4)}
+            "mean_ms": round(1e3 * float(t.mean()), 4), "cpu_median_ms": round(1e3 * float(np.median(c)), 4),
+            "cpu_mean_ms": round(1e3 * float(c.mean()), 4)}
 
 
 def _context_speed(repeats: int) -> dict:
@@ -76,12 +78,18 @@ def main() -> None:
     ap.add_argument("--channels", type=int, default=8)
     ap.add_argument("--no-context", dest="context", action="store_false",
                     help="skip the context classifier (ContextScanPolicy's, trained briefly here)")
+    ap.add_argument("--context-only", action="store_true", help="time only the context classifier")
     args = ap.parse_args()
     if hasattr(os, "sched_setaffinity"):
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     import torch
 
     torch.set_num_threads(1)
+    if args.context_only:
+        print(json.dumps({"benchmark": "classifier_speed", "torch": torch.__version__,
+                          "threads": torch.get_num_threads(), "machine": platform.processor() or platform.machine(),
+                          "context_classifier": _context_speed(args.repeats)}, indent=1))
+        return
     from atomlib.classifier import ClassifierConfig, MovementClassifier
     from atomlib.scan_policy import ScanPolicy
     from atomlib.sim.trace import synth_current_trace
