@@ -29,9 +29,9 @@ import numpy as np
 from scipy.ndimage import median_filter
 
 from atomlib.lattice import A_AG111_NM
-from atomlib.traces import validate_trace
+from atomlib.traces import median_1d, validate_trace
 
-__all__ = ["HopTrace", "LandingPrediction", "LandingPredictor", "LatticeRegistry", "detect_hops"]
+__all__ = ["HopTrace", "LandingPrediction", "LandingPredictor", "LatticeRegistry", "detect_hops", "hops_on_baseline"]
 
 
 @dataclass(frozen=True)
@@ -70,11 +70,20 @@ def detect_hops(current_A: Any, *, window: int = 101, k_sigma: float = 6.0, floo
     if x.mean() < 0:
         x = -x
     w = int(min(window, len(x) // 2 * 2 - 1))
-    base = median_filter(x, size=max(w, 3), mode="mirror")
-    base = np.where(np.abs(base) > 0, base, np.mean(np.abs(x)))
+    return hops_on_baseline(x, median_filter(x, size=max(w, 3), mode="mirror"), k_sigma=k_sigma,
+                            floor_rel=floor_rel, merge_samples=merge_samples)
+
+
+def hops_on_baseline(x: np.ndarray, running_median: np.ndarray, *, k_sigma: float = 6.0, floor_rel: float = 0.08,
+                     merge_samples: int = 15) -> HopTrace:
+    """:func:`detect_hops` of a validated trace ``x`` whose spikes point up, given its running median (for a
+    caller that computed both already)."""
+    base = running_median
+    if not np.all(np.abs(base) > 0):
+        base = np.where(np.abs(base) > 0, base, np.mean(np.abs(x)))
     r = x / base - 1.0
     d = np.diff(r)
-    noise = float(1.4826 * np.median(np.abs(d - np.median(d))) / math.sqrt(2))
+    noise = float(1.4826 * median_1d(np.abs(d - median_1d(d))) / math.sqrt(2))
     thr = max(floor_rel, k_sigma * noise)
     above = np.flatnonzero(r > thr)
     peaks: list[int] = []
@@ -82,7 +91,7 @@ def detect_hops(current_A: Any, *, window: int = 101, k_sigma: float = 6.0, floo
         for g in np.split(above, np.flatnonzero(np.diff(above) > merge_samples) + 1):
             peaks.append(int(g[np.argmax(r[g])]))
     tenth = max(len(x) // 10, 4)
-    step = float(np.median(x[-tenth:]) / np.median(x[:tenth]) - 1.0)
+    step = float(median_1d(x[-tenth:]) / median_1d(x[:tenth]) - 1.0)
     return HopTrace(np.asarray(peaks, dtype=int), len(x), noise, step)
 
 

@@ -26,8 +26,11 @@ __all__ = [
     "EmpiricalFormula",
     "TraceError",
     "as_trace_list",
+    "median_1d",
+    "slope_score",
     "standardise_trace",
     "trace_windows",
+    "trace_and_stats",
     "validate_trace",
 ]
 
@@ -68,6 +71,30 @@ def validate_trace(trace: Any, *, min_samples: int = MIN_TRACE_SAMPLES) -> np.nd
         Not a 1-D floating-point array, fewer than ``min_samples`` samples, any NaN or inf, or no variation at
         all (a flat trace carries no information and cannot be standardised).
     """
+    return trace_and_stats(trace, min_samples=min_samples)[0]
+
+
+def trace_and_stats(trace: Any, *, min_samples: int = MIN_TRACE_SAMPLES) -> tuple[np.ndarray, float, float]:
+    """:func:`validate_trace` and the mean and standard deviation (A) it computes on the way, for a caller that
+    needs them too (the numbers ``x.mean()`` and ``x.std()`` give)."""
+    arr = trace if isinstance(trace, np.ndarray) and trace.dtype.kind == "f" and trace.ndim == 1 else _float_1d(trace)
+    if arr.size < min_samples:
+        raise TraceError(f"current trace has {arr.size} samples; at least {min_samples} are needed")
+    x = arr.astype(np.float64, copy=False)
+    mean, std = float(np.mean(x)), float(np.std(x))
+    if not math.isfinite(mean + std):  # any NaN or inf sample makes the mean so: look for them only then
+        bad = ~np.isfinite(x)
+        if bad.any():
+            raise TraceError(f"current trace has {int(bad.sum())} non-finite samples (NaN or inf), first at index "
+                             f"{int(np.argmax(bad))}")
+    # relative test: a constant trace has a rounding-level std of ~1e-16 of its mean, never a real noise floor
+    if not std > 1e-9 * abs(mean):
+        raise TraceError(f"current trace is flat (every sample {x[0]!r} A): nothing to classify")
+    return x, mean, std
+
+
+def _float_1d(trace: Any) -> np.ndarray:
+    """Anything given as a trace → a 1-D floating-point array, or TraceError saying why it is not one."""
     trace = _from_torch(trace)
     try:
         arr = np.asarray(trace)
@@ -80,18 +107,19 @@ def validate_trace(trace: Any, *, min_samples: int = MIN_TRACE_SAMPLES) -> np.nd
         )
     if arr.ndim != 1:
         raise TraceError(f"current trace must be 1-D (samples,), got shape {arr.shape}")
-    if arr.size < min_samples:
-        raise TraceError(f"current trace has {arr.size} samples; at least {min_samples} are needed")
-    bad = ~np.isfinite(arr)
-    if bad.any():
-        raise TraceError(
-            f"current trace has {int(bad.sum())} non-finite samples (NaN or inf), first at index {int(np.argmax(bad))}"
-        )
-    x = arr.astype(np.float64, copy=False)
-    # relative test: a constant trace has a rounding-level std of ~1e-16 of its mean, never a real noise floor
-    if not float(np.std(x)) > 1e-9 * abs(float(np.mean(x))):
-        raise TraceError(f"current trace is flat (every sample {x[0]!r} A): nothing to classify")
-    return x
+    return arr
+
+
+def median_1d(values: np.ndarray) -> np.floating:
+    """``np.median`` of a finite 1-D float array — the same number (a numpy scalar, which divides by zero as
+    numpy does), by one ``np.partition`` without ``np.median``'s generality (axes, NaN checks), which costs
+    more than the partition on a trace."""
+    n = values.size
+    k = n // 2
+    if n % 2:
+        return np.partition(values, k)[k]
+    p = np.partition(values, (k - 1, k))
+    return (p[k - 1] + p[k]) / 2
 
 
 def standardise_trace(trace: Any, *, min_samples: int = MIN_TRACE_SAMPLES) -> np.ndarray:
@@ -174,13 +202,19 @@ class EmpiricalFormula:
 
     def score(self, trace: Any) -> float:
         """max dI/dτ / σ(I), dimensionless (sign-flipped for negative currents like the CNN's input)."""
-        x = validate_trace(trace)
-        if x.mean() < 0:
-            x = -x
-        return float(np.gradient(x).max() / x.std())
+        x, mean, std = trace_and_stats(trace)
+        return slope_score(-x if mean < 0 else x, std)
 
     def predict(self, trace: Any) -> bool:
         """Whether the formula says the adatom moved."""
         return self.score(trace) >= self.c
 
     __call__ = predict
+
+
+def slope_score(x: np.ndarray, std: float) -> float:
+    """max dI/dτ / σ(I) of a validated trace (:func:`trace_and_stats`) whose spikes point up, given its
+    standard deviation: :meth:`EmpiricalFormula.score` without the checks, for a caller that made them. dI/dτ
+    is ``np.gradient``'s (central differences inside, one-sided at the ends), the same numbers."""
+    inner = float(((x[2:] - x[:-2]) / 2.0).max())
+    return max(inner, float(x[1] - x[0]), float(x[-1] - x[-2])) / std
