@@ -36,6 +36,7 @@ the trace and the tip path, not the bias and conductance). Bad input raises
 
 from __future__ import annotations
 
+import functools
 import io
 import math
 import os
@@ -53,9 +54,9 @@ from atomlib.classifier import classification_metrics
 from atomlib.context_data import ContextDataset
 from atomlib.data.safeload import read_regular_file
 from atomlib.data.store import atomic_write
-from atomlib.landing import detect_hops
+from atomlib.landing import hops_on_baseline
 from atomlib.torch_state import state_to_arrays, state_to_tensors
-from atomlib.traces import EmpiricalFormula, TraceError, validate_trace
+from atomlib.traces import TraceError, median_1d, slope_score, trace_and_stats
 
 __all__ = ["CONTEXT_CHANNELS", "HISTORY_LENGTH", "N_ACTION_GLOBALS", "N_GLOBALS", "N_HISTORY_GLOBALS",
            "N_TRACE_GLOBALS", "ContextClassifier", "ContextConfig", "ContextNet", "action_inputs", "balanced_metrics",
@@ -75,7 +76,6 @@ N_GLOBALS = N_TRACE_GLOBALS + N_ACTION_GLOBALS + N_HISTORY_GLOBALS
 _FORMAT = "atomlib.classifier_context"
 _FORMAT_VERSION = 3
 _MAX_BYTES = 2**28
-_FORMULA = EmpiricalFormula()
 _PROXIMITY_NM = 0.2
 """Width of the proximity channel (about an adatom's apparent radius in the current), nm."""
 _STEP_SAMPLES = 10
@@ -174,84 +174,112 @@ def context_inputs(current_A: Any, start_nm: Any, end_nm: Any, adatom_nm: Any, *
     TraceError
         The trace cannot be read; ValueError for a position that is not two finite numbers.
     """
-    x = validate_trace(current_A)
-    if x.mean() < 0:
+    # Written for one manipulation's speed, the same numbers as the plain numpy of each step: one validation
+    # (its mean and std reused), one running median (shared with the hop detection), partitions for medians
+    # and quantiles, and index ranges for the masks along the path (the per-sample positions rise with the
+    # index, so every "position in [lo, hi]" mask is a slice found by searchsorted).
+    x, x_mean, x_std = trace_and_stats(current_A)
+    if x_mean < 0:
         x = -x
     s, e, a = (np.asarray(v, dtype=float).reshape(2) for v in (start_nm, end_nm, adatom_nm))
-    if not (np.all(np.isfinite(s)) and np.all(np.isfinite(e)) and np.all(np.isfinite(a))):
+    if not np.isfinite((s, e, a)).all():
         raise ValueError(f"tip path and adatom position must be finite, got {s}, {e}, {a}")
     n = len(x)
-    i0 = float(np.median(x))
+    i0 = float(median_1d(x))
     if not i0 > 0:
         i0 = float(np.mean(np.abs(x)))
     r = x / i0 - 1.0
     w = int(min(101, n // 2 * 2 - 1))
-    base = median_filter(x, size=max(w, 3), mode="mirror")
-    base = np.where(base > 0, base, i0)
+    running = median_filter(x, size=max(w, 3), mode="mirror")
+    base = running if np.all(running > 0) else np.where(running > 0, running, i0)
     hp = x / base - 1.0
-    starts = (np.arange(bins) * n) // bins
-    counts = np.maximum(np.diff(np.append(starts, n)), 1)
+    starts, counts, fb, frac = _layout(n, bins)
     mean = np.add.reduceat(r, starts) / counts
     mx, mn = np.maximum.reduceat(hp, starts), np.minimum.reduceat(hp, starts)
     # sample-to-sample jumps in units of the robust noise: the pulling sawtooth's drop and rise at each hop
-    d = np.diff(r, append=r[-1])
-    noise = max(float(1.4826 * np.median(np.abs(d - np.median(d)))), 1e-6)
+    d = np.empty(n)
+    np.subtract(r[1:], r[:-1], out=d[:-1])
+    d[-1] = 0.0
+    noise = max(float(1.4826 * median_1d(np.abs(d - median_1d(d)))), 1e-6)
     dz = d / noise
     jmax, jmin = np.maximum.reduceat(dz, starts), np.minimum.reduceat(dz, starts)
     v = e - s
     length = float(np.linalg.norm(v))
     u = v / length if length > 1e-9 else np.array([1.0, 0.0])
     nrm = np.array([-u[1], u[0]])
-    fb = (np.arange(bins) + 0.5) / bins
-    along = (s - a) @ u + fb * length  # tip's distance past the adatom along the path, nm
-    perp = float((s - a) @ nrm)
+    sa = s - a
+    start_along = sa @ u  # where the path starts, nm past the adatom
+    along = start_along + fb * length  # tip's distance past the adatom along the path, nm
+    perp = float(sa @ nrm)
     dist = np.hypot(along, perp)
     step = _step_score(r)
     smax = np.maximum.reduceat(step, starts)
     to_end = (1.0 - fb) * length  # path left to the end, nm: an adatom that followed hops until near the end
-    channels = np.stack([mean, mx, mn, np.clip(jmax, -50, 50), np.clip(jmin, -50, 50), np.clip(along, -2.5, 2.5),
-                         np.exp(-dist**2 / (2 * _PROXIMITY_NM**2)), np.clip(smax, -20, 20), np.clip(to_end, 0, 1)])
+    channels = np.empty((CONTEXT_CHANNELS, bins), np.float32)
+    channels[0], channels[1], channels[2] = mean, mx, mn
+    channels[3], channels[4] = np.minimum(np.maximum(jmax, -50), 50), np.minimum(np.maximum(jmin, -50), 50)
+    channels[5] = np.minimum(np.maximum(along, -2.5), 2.5)
+    channels[6] = np.exp(-dist**2 / (2 * _PROXIMITY_NM**2))
+    channels[7], channels[8] = np.minimum(np.maximum(smax, -20), 20), np.minimum(np.maximum(to_end, 0), 1)
     # the crossing: where along the path the tip is nearest the adatom
-    f_cross = float(np.clip(-((s - a) @ u) / length, 0.0, 1.0)) if length > 1e-9 else 0.0
+    f_cross = min(max(float(-start_along / length), 0.0), 1.0) if length > 1e-9 else 0.0
     d_min = float(np.linalg.norm(s + f_cross * v - a))
-    hops = detect_hops(x)
+    hops = hops_on_baseline(x, running)
     fr = hops.indices / max(n - 1, 1)
     past = (fr - f_cross) * length  # nm past the crossing of each spike
-    after = int(np.sum(past > 0.15))
+    after = int(np.count_nonzero(past > 0.15))
     far = np.abs(along) > 0.3
     before, beyond = along < -0.25, along > 0.3  # before the tip reaches the adatom; well past it
     # a pulled adatom stays under the tip after the crossing (raised current, a sawtooth); a still one is left
     # behind (the current falls back to the baseline)
     lift = float(mean[beyond].mean() - (mean[before].mean() if before.any() else 0.0)) if beyond.any() else 0.0
-    along_s = (s - a) @ u + np.arange(n) / max(n - 1, 1) * length  # per sample, nm
-    past_s = along_s > 0.3
+    along_s = start_along + frac * length  # per sample, nm (non-decreasing with the index)
+    past_from = int(np.searchsorted(along_s, 0.3, "right"))  # along_s > 0.3 from here on
     peak, centroid, width = _bump_shape(r, along_s)
-    rough = float(np.sqrt(np.mean(dz[past_s] ** 2))) if past_s.any() else 0.0
+    rough = float(np.sqrt(np.mean(dz[past_from:] ** 2))) if past_from < n else 0.0
     jumps = float(np.mean(np.abs(jmin[beyond]) > 5)) if beyond.any() else 0.0
-    g = np.array([
-        math.log10(i0 / 1e-9), length, float((s - a) @ u), abs(perp), float((e - a) @ u), d_min, f_cross,
+    out = np.empty(N_GLOBALS, np.float32)
+    out[:N_TRACE_GLOBALS] = (
+        math.log10(i0 / 1e-9), length, float(start_along), abs(perp), float((e - a) @ u), d_min, f_cross,
         math.log1p(hops.indices.size), math.log1p(after), float(hops.last_fraction or 0.0),
         float(hops.indices.size > 0), float(mx.max()), float(mx[far].max()) if far.any() else 0.0,
-        hops.step_rel, math.log10(max(hops.noise_rel, 1e-6)), _FORMULA.score(x), lift, rough, jumps,
+        hops.step_rel, math.log10(max(hops.noise_rel, 1e-6)), slope_score(x, x_std), lift, rough, jumps,
         peak, centroid, width, *_teeth(step, along_s, length), *_first_hop(step, along_s),
-    ])
-    hist = history_inputs(*history) if history is not None else np.zeros(N_HISTORY_GLOBALS, np.float32)
-    g = np.concatenate([g, action_inputs(bias_mV, conductance_uA_per_V), hist])
-    return channels.astype(np.float32), g.astype(np.float32)
+    )
+    out[N_TRACE_GLOBALS:N_TRACE_GLOBALS + N_ACTION_GLOBALS] = action_inputs(bias_mV, conductance_uA_per_V)
+    out[N_TRACE_GLOBALS + N_ACTION_GLOBALS:] = history_inputs(*history) if history is not None else 0.0
+    return channels, out
+
+
+@functools.lru_cache(maxsize=64)
+def _layout(n: int, bins: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """What depends only on the trace's length and the bins (read-only): each bin's first sample and its
+    sample count, its centre as a path fraction, and each sample's path fraction."""
+    starts = (np.arange(bins) * n) // bins
+    counts = np.maximum(np.diff(np.append(starts, n)), 1)
+    fb = (np.arange(bins) + 0.5) / bins
+    frac = np.arange(n) / max(n - 1, 1)
+    for arr in (starts, counts, fb, frac):
+        arr.flags.writeable = False
+    return starts, counts, fb, frac
+
+
+def _clip(value: float, lo: float, hi: float) -> float:
+    """``np.clip`` of one finite number, as a float."""
+    return float(min(max(value, lo), hi))
 
 
 def _step_score(r: np.ndarray) -> np.ndarray:
     """Mean of the next ``_STEP_SAMPLES`` samples minus that of the previous ones, in robust noise units: a hop
     (the adatom jumps back under the tip: the current jumps up) stands out of white noise that a single
-    sample-to-sample jump does not."""
-    w = max(1, min(_STEP_SAMPLES, len(r) // 4))
+    sample-to-sample jump does not. Zero within the half-window of either end."""
+    n = len(r)
+    w = max(1, min(_STEP_SAMPLES, n // 4))
     c = np.concatenate(([0.0], np.cumsum(r)))
-    k = np.arange(len(r))
-    lo, hi = np.clip(k - w, 0, len(r)), np.clip(k + w, 0, len(r))
-    after = (c[hi] - c[k]) / np.maximum(hi - k, 1)
-    before = (c[k] - c[lo]) / np.maximum(k - lo, 1)
-    sc = np.where((k >= w) & (k + w <= len(r)), after - before, 0.0)
-    noise = max(float(1.4826 * np.median(np.abs(sc - np.median(sc)))), 1e-6)
+    sc = np.zeros(n)
+    mid = c[w:n - w + 1]
+    sc[w:n - w + 1] = (c[2 * w:] - mid) / w - (mid - c[:n - 2 * w + 1]) / w
+    noise = max(float(1.4826 * median_1d(np.abs(sc - median_1d(sc)))), 1e-6)
     return sc / noise
 
 
@@ -261,19 +289,24 @@ def _teeth(step: np.ndarray, along_nm: np.ndarray, length_nm: float) -> tuple[fl
     chain that broke stops earlier), how many fall in the last 0.35 nm, the largest score there, their number,
     and that number against the hops the path past the adatom allows (length / hop length)."""
     n = len(step)
-    pos = along_nm - along_nm[0]  # distance along the path from the start, nm
+    start = float(along_nm[0])
     sep = max(1, int(0.05 / max(length_nm, 1e-9) * (n - 1)))
     cand = np.flatnonzero(step > _TOOTH_SIGMA)
+    # the highest first (ties: the earlier); each peak blocks the samples closer than ``sep`` to it
     peaks: list[int] = []
+    blocked = bytearray(n)
     for i in cand[np.argsort(-step[cand], kind="stable")].tolist():
-        if all(abs(i - j) >= sep for j in peaks):
+        if not blocked[i]:
             peaks.append(i)
+            lo, hi = max(i - sep + 1, 0), min(i + sep, n)
+            blocked[lo:hi] = b"\x01" * (hi - lo)
     peaks.sort()
+    pos = along_nm - start  # distance along the path from the start, nm (non-decreasing)
     last = length_nm - pos[peaks[-1]] if peaks else 2.0
-    tail = pos >= length_nm - 0.35
-    in_tail = sum(1 for i in peaks if tail[i])
-    past = max(float(along_nm[-1]) - max(float(along_nm[0]), 0.0), 0.1)  # path beyond the adatom, nm
-    return (min(last, 2.0), float(in_tail), float(np.clip(step[tail].max(), -20, 20)) if tail.any() else 0.0,
+    tail = int(np.searchsorted(pos, length_nm - 0.35, "left"))  # the last 0.35 nm from here on
+    in_tail = sum(1 for i in peaks if i >= tail)
+    past = max(float(along_nm[-1]) - max(start, 0.0), 0.1)  # path beyond the adatom, nm
+    return (min(last, 2.0), float(in_tail), _clip(step[tail:].max(), -20, 20) if tail < n else 0.0,
             math.log1p(len(peaks)), len(peaks) * _HOP_NM / past)
 
 
@@ -290,14 +323,19 @@ def _first_hop(step: np.ndarray, along_nm: np.ndarray) -> tuple[float, float, fl
     passed adatom's hop-and-back would (``_HOP_BACK_NM``), the largest elsewhere, the lowest just after the
     hop-and-back's window (its way back), and whether the first is the largest: a one-hop move — the move that
     barely shows — makes its one jump at one place, a hop and back at another, a tip instability anywhere."""
-    def top(m: np.ndarray, sign: float = 1.0) -> float:
-        return float(np.clip(sign * (sign * step[m]).max(), -20, 20)) if m.any() else 0.0
+    lo_l, hi_l = np.searchsorted(along_nm, (_FIRST_HOP_NM[0], _HOP_BACK_NM[0]), "left").tolist()
+    lo_r, hi_r, end_r, start_r, low_r = np.searchsorted(
+        along_nm, (_FIRST_HOP_NM[1], _HOP_BACK_NM[1], _FIRST_HOP_NM[1] + 0.05, -0.3, 0.1), "right").tolist()
+    other_end, low_end = np.searchsorted(along_nm, (_HOP_BACK_NM[0] - 0.03, 0.25), "left").tolist()
 
-    first = (along_nm >= _FIRST_HOP_NM[0]) & (along_nm <= _FIRST_HOP_NM[1])
-    back = (along_nm >= _HOP_BACK_NM[0]) & (along_nm <= _HOP_BACK_NM[1])
-    other = (along_nm > _FIRST_HOP_NM[1] + 0.05) | ((along_nm > -0.3) & (along_nm < _HOP_BACK_NM[0] - 0.03))
-    a, b, c = top(first), top(back), top(other)
-    d = top((along_nm > 0.1) & (along_nm < 0.25), -1.0)
+    def top(*ranges: tuple[int, int]) -> float:
+        parts = [float(step[i:j].max()) for i, j in ranges if j > i]
+        return _clip(max(parts), -20, 20) if parts else 0.0
+
+    a = top((lo_l, lo_r))  # first: along in [first hop's lo, hi]
+    b = top((hi_l, hi_r))  # back: along in [hop-and-back's lo, hi]
+    c = top((end_r, len(step)), (start_r, other_end))  # beyond the first hop's window, or before the back's
+    d = _clip(float(step[low_r:low_end].min()), -20, 20) if low_end > low_r else 0.0  # its way back
     return a, b, c, d, float(a > max(b, c))
 
 
@@ -308,18 +346,32 @@ def _bump_shape(r: np.ndarray, along_nm: np.ndarray, half_nm: float = 0.6) -> tu
     A still adatom gives a bump centred on it; one that hopped once (the moves that barely show) gives a bump
     cut at the hop and continued one site (~0.17 nm) further, so shifted and wider.
     """
-    near = np.abs(along_nm) < half_nm
-    if near.sum() < 5:
+    lo = int(np.searchsorted(along_nm, -half_nm, "right"))
+    hi = int(np.searchsorted(along_nm, half_nm, "left"))  # |along| < half_nm in [lo, hi)
+    if hi - lo < 5:
         return 0.0, 0.0, 0.0
-    k = max(3, int(near.sum()) // 40)
-    sm = np.convolve(r, np.ones(k) / k, mode="same")[near]
-    al = along_nm[near]
-    w = np.clip(sm - np.quantile(sm, 0.2), 0.0, None)
+    k = max(3, (hi - lo) // 40)
+    sm = np.convolve(r, np.ones(k) / k, mode="same")[lo:hi]
+    al = along_nm[lo:hi]
+    w = np.maximum(sm - _quantile(sm, 0.2), 0.0)
     tot = float(w.sum())
     if not tot > 0:
         return 0.0, 0.0, 0.0
     c = float((w * al).sum() / tot)
     return float(al[int(np.argmax(sm))]), c, float(np.sqrt((w * (al - c) ** 2).sum() / tot))
+
+
+def _quantile(values: np.ndarray, q: float) -> float:
+    """``np.quantile(values, q)`` (its default, linear interpolation) of a finite 1-D array, the same number:
+    the two order statistics by one partition, interpolated as numpy does."""
+    n = values.size
+    virtual = (n - 1) * q
+    i = math.floor(virtual)
+    j = min(i + 1, n - 1)
+    p = np.partition(values, (i, j))
+    lo, hi, t = p[i], p[j], virtual - i
+    diff = hi - lo
+    return float(hi - diff * (1 - t) if t >= 0.5 else lo + diff * t)
 
 
 @dataclass(frozen=True)
@@ -388,6 +440,63 @@ class ContextNet(nn.Module):
         return self.head(z).squeeze(1)
 
 
+_ROWS = 1024
+"""Manipulations per stacked forward (bounds the activations' memory on a large batch)."""
+
+
+class _StackedEnsemble:
+    """The members' forward as one: their layers stacked along the channels — the first convolution over the
+    shared input, the later ones block-diagonal (member i's channels read only member i's), the linear layers
+    of the head batched — the same arithmetic as each :class:`ContextNet` in turn (sums in another order, and
+    over exact zeros: equal to float32 round-off) at a third of the operator calls, which is what a forward of
+    one manipulation costs. A snapshot of the weights; :meth:`current` tells whether it still is theirs."""
+
+    def __init__(self, members: list[ContextNet]) -> None:
+        self.members = tuple(members)
+        self.params = [p for m in members for p in m.parameters()]
+        self.versions = self._versions()
+        convs = [[layer for layer in m.conv if isinstance(layer, nn.Conv1d)] for m in members]
+        k = convs[0][0].out_channels
+        with torch.no_grad():
+            self.conv = []
+            for i in range(len(convs[0])):
+                w = torch.cat([c[i].weight for c in convs]).clone()
+                if i > 0:  # (members·k, k, width) → block-diagonal (members·k, members·k, width)
+                    full = w.new_zeros(len(members) * k, len(members) * k, w.shape[2])
+                    for j in range(len(members)):
+                        full[j * k:(j + 1) * k, j * k:(j + 1) * k] = w[j * k:(j + 1) * k]
+                    w = full
+                self.conv.append((w, torch.cat([c[i].bias for c in convs]).clone()))
+            self.glob = (torch.cat([m.glob[0].weight for m in members]).clone(),
+                         torch.cat([m.glob[0].bias for m in members]).clone())
+            # (members, in, out) weights and (members, 1, out) biases of the head's two layers
+            self.head = [(torch.stack([m.head[i].weight.t() for m in members]).contiguous(),
+                          torch.stack([m.head[i].bias for m in members])[:, None, :].clone()) for i in (0, 2)]
+        self.k = k
+
+    def _versions(self) -> tuple[int, ...]:
+        return tuple(p._version for p in self.params)  # torch counts every in-place change of a tensor
+
+    def current(self, members: list[ContextNet]) -> bool:
+        """Whether these are still ``members``' weights: the same nets, no parameter changed in place since
+        (a training step, a ``load_state_dict``)."""
+        return (len(members) == len(self.members) and all(a is b for a, b in zip(members, self.members))
+                and self._versions() == self.versions)
+
+    def __call__(self, x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
+        """(members, batch) logits."""
+        f = nn.functional
+        (w1, b1), (w2, b2), (w3, b3) = self.conv
+        m, k, n = len(self.members), self.k, len(x)
+        h = f.max_pool1d(f.relu(f.conv1d(x, w1, b1, padding=2)), 2)
+        h = f.max_pool1d(f.relu(f.conv1d(h, w2, b2, padding=2)), 2)
+        h = f.relu(f.conv1d(h, w3, b3, padding=2))
+        glob = f.relu(f.linear(g, *self.glob)).view(n, m, -1)
+        z = torch.cat([h.amax(dim=2).view(n, m, k), h.mean(dim=2).view(n, m, k), glob], dim=2).transpose(0, 1)
+        (wa, ba), (wb, bb) = self.head
+        return torch.baddbmm(bb, f.relu(torch.baddbmm(ba, z, wa)), wb).squeeze(2)
+
+
 class ContextClassifier:
     """An ensemble of :class:`ContextNet` with its input normalisation, training and checkpoints.
 
@@ -452,7 +561,7 @@ class ContextClassifier:
                 raise type(exc)(f"manipulation {i}: {exc}") from None
             xs.append(x)
             gs.append(g)
-        return np.stack(xs), np.stack(gs)
+        return (xs[0][None], gs[0][None]) if n == 1 else (np.stack(xs), np.stack(gs))
 
     def _normalise(self, x: np.ndarray, g: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         nm = self._norm
@@ -463,8 +572,18 @@ class ContextClassifier:
     def _member_probs(self, x: np.ndarray, g: np.ndarray) -> np.ndarray:
         xt, gt = self._normalise(x, g)
         with torch.inference_mode():
-            logits = np.stack([m(xt, gt).numpy() for m in self.members])
-        return expit(logits.astype(np.float64))  # (members, n)
+            ens = self._ensemble()
+            chunks = [ens(xt[b:b + _ROWS], gt[b:b + _ROWS]) for b in range(0, len(xt), _ROWS)]
+            logits = chunks[0] if len(chunks) == 1 else torch.cat(chunks, dim=1)
+        return expit(logits.numpy().astype(np.float64))  # (members, n)
+
+    def _ensemble(self) -> _StackedEnsemble:
+        """The members as one :class:`_StackedEnsemble`, rebuilt when the members or any of their weights
+        changed since it was built."""
+        ens = self.__dict__.get("_stacked")
+        if ens is None or not ens.current(self.members):
+            ens = self.__dict__["_stacked"] = _StackedEnsemble(self.members)
+        return ens
 
     def predict_uncertainty(self, traces: Any, start_nm: Any, end_nm: Any, adatom_nm: Any, *, bias_mV: Any = None,
                             conductance_uA_per_V: Any = None, history: Any = None) -> tuple[Any, Any]:
@@ -521,6 +640,7 @@ class ContextClassifier:
         if len(data) < 2:
             raise ValueError(f"need at least 2 labelled manipulations to train on, got {len(data)}")
         c = self.config
+        self.__dict__.pop("_stacked", None)
         x, g = self.prepare(data.traces, data.start_nm, data.end_nm, data.adatom_nm, data.bias_mV,
                             data.conductance_uA_per_V, self.dataset_history(data))
         a0, h0 = N_TRACE_GLOBALS, N_TRACE_GLOBALS + N_ACTION_GLOBALS
@@ -598,7 +718,8 @@ class ContextClassifier:
     # -- pickling -----------------------------------------------------------------------------------------
     def __getstate__(self) -> dict[str, Any]:
         # the members' weights as numpy arrays: the same bytes in two identical runs, no torch class to unpickle
-        return {**self.__dict__, "members": [state_to_arrays(m.state_dict()) for m in self.members]}
+        state = {k: v for k, v in self.__dict__.items() if k != "_stacked"}  # a cache of the members, rebuilt
+        return {**state, "members": [state_to_arrays(m.state_dict()) for m in self.members]}
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         with torch.random.fork_rng(devices=[]):  # the fresh layers' initial draws must not move torch's generator
