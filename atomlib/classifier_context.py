@@ -275,7 +275,9 @@ def _step_score(r: np.ndarray) -> np.ndarray:
     sample-to-sample jump does not. Zero within the half-window of either end."""
     n = len(r)
     w = max(1, min(_STEP_SAMPLES, n // 4))
-    c = np.concatenate(([0.0], np.cumsum(r)))
+    c = np.empty(n + 1)
+    c[0] = 0.0
+    np.cumsum(r, out=c[1:])
     sc = np.zeros(n)
     mid = c[w:n - w + 1]
     sc[w:n - w + 1] = (c[2 * w:] - mid) / w - (mid - c[:n - 2 * w + 1]) / w
@@ -351,14 +353,22 @@ def _bump_shape(r: np.ndarray, along_nm: np.ndarray, half_nm: float = 0.6) -> tu
     if hi - lo < 5:
         return 0.0, 0.0, 0.0
     k = max(3, (hi - lo) // 40)
-    sm = np.convolve(r, np.ones(k) / k, mode="same")[lo:hi]
+    sm = np.convolve(r, _box(k), mode="same")[lo:hi]
     al = along_nm[lo:hi]
     w = np.maximum(sm - _quantile(sm, 0.2), 0.0)
-    tot = float(w.sum())
+    tot = float(np.add.reduce(w))  # = w.sum()
     if not tot > 0:
         return 0.0, 0.0, 0.0
-    c = float((w * al).sum() / tot)
-    return float(al[int(np.argmax(sm))]), c, float(np.sqrt((w * (al - c) ** 2).sum() / tot))
+    c = float(np.add.reduce(w * al) / tot)
+    return float(al[int(np.argmax(sm))]), c, math.sqrt(np.add.reduce(w * (al - c) ** 2) / tot)
+
+
+@functools.lru_cache(maxsize=64)
+def _box(k: int) -> np.ndarray:
+    """The running mean's kernel, ``np.ones(k) / k`` (read-only)."""
+    box = np.ones(k) / k
+    box.flags.writeable = False
+    return box
 
 
 def _quantile(values: np.ndarray, q: float) -> float:
@@ -444,12 +454,20 @@ _ROWS = 1024
 """Manipulations per stacked forward (bounds the activations' memory on a large batch)."""
 
 
+_NUMPY_ROWS = 1
+"""Batches up to this many manipulations go through :meth:`_StackedEnsemble.numpy_forward`, larger ones
+through torch (faster from two manipulations on, measured)."""
+
+
 class _StackedEnsemble:
     """The members' forward as one: their layers stacked along the channels — the first convolution over the
     shared input, the later ones block-diagonal (member i's channels read only member i's), the linear layers
     of the head batched — the same arithmetic as each :class:`ContextNet` in turn (sums in another order, and
     over exact zeros: equal to float32 round-off) at a third of the operator calls, which is what a forward of
-    one manipulation costs. A snapshot of the weights; :meth:`current` tells whether it still is theirs."""
+    one manipulation costs. In torch (:meth:`__call__`, for batches) or in numpy (:meth:`numpy_forward`, for
+    one manipulation: after the numpy of its features, torch's operator calls cost more than the arithmetic,
+    and slow the next features down too). A snapshot of the weights; :meth:`current` tells whether it still
+    is theirs."""
 
     def __init__(self, members: list[ContextNet]) -> None:
         self.members = tuple(members)
@@ -473,6 +491,16 @@ class _StackedEnsemble:
             self.head = [(torch.stack([m.head[i].weight.t() for m in members]).contiguous(),
                           torch.stack([m.head[i].bias for m in members])[:, None, :].clone()) for i in (0, 2)]
         self.k = k
+        # numpy copies, per member (a leading axis): each convolution as an (in channels · width, out channels)
+        # matrix over the input's windows, each linear layer as (in, out); biases (1, out)
+        def arr(t: torch.Tensor) -> np.ndarray:
+            return t.detach().numpy()
+
+        self.np_conv = [(np.stack([arr(c[i].weight).reshape(k, -1).T for c in convs]),
+                         np.stack([arr(c[i].bias)[None] for c in convs])) for i in range(len(convs[0]))]
+        self.np_glob = (np.stack([arr(m.glob[0].weight).T for m in members]),
+                        np.stack([arr(m.glob[0].bias)[None] for m in members]))
+        self.np_head = [(arr(w), arr(b)) for w, b in self.head]
 
     def _versions(self) -> tuple[int, ...]:
         return tuple(p._version for p in self.params)  # torch counts every in-place change of a tensor
@@ -495,6 +523,35 @@ class _StackedEnsemble:
         z = torch.cat([h.amax(dim=2).view(n, m, k), h.mean(dim=2).view(n, m, k), glob], dim=2).transpose(0, 1)
         (wa, ba), (wb, bb) = self.head
         return torch.baddbmm(bb, f.relu(torch.baddbmm(ba, z, wa)), wb).squeeze(2)
+
+    def numpy_forward(self, x: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """:meth:`__call__` in numpy (float32 arrays in and out): (members, batch) logits. Each member's
+        activations channels last, its convolutions one matrix product over the windows (small products, which
+        BLAS runs on one thread)."""
+        n = len(x)
+        h = x.transpose(0, 2, 1)[None]  # (1, batch, samples, channels): the members share the input
+        for i, (w, b) in enumerate(self.np_conv):
+            if i > 0:  # max-pool by 2 (an odd last sample dropped, as MaxPool1d does)
+                half = h.shape[2] // 2
+                h = h[:, :, :2 * half].reshape(h.shape[0], n, half, 2, h.shape[3]).max(axis=3)
+            h = np.maximum(_conv_same(h, w, b), 0.0)  # (members, batch, samples, k)
+        glob = np.maximum(g @ self.np_glob[0] + self.np_glob[1], 0.0)  # (members, batch, hidden)
+        z = np.concatenate([h.max(axis=2), h.mean(axis=2), glob], axis=2)
+        (wa, ba), (wb, bb) = self.np_head
+        return (np.maximum(z @ wa + ba, 0.0) @ wb + bb)[:, :, 0]
+
+
+def _conv_same(h: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``conv1d(padding=width // 2)`` of channels-last ``h`` (members or 1, batch, samples, channels) with
+    each member's ``w`` (members, channels · width, out) — the matrix of the windows — and bias ``b`` (members,
+    1, out): (members, batch, samples, out)."""
+    m, n, length, c = h.shape
+    width = w.shape[1] // c
+    padded = np.zeros((m, n, length + width - 1, c), h.dtype)
+    padded[:, :, width // 2:width // 2 + length] = h
+    windows = np.lib.stride_tricks.sliding_window_view(padded, width, axis=2)  # (m, batch, samples, c, width)
+    out = windows.reshape(m, n * length, c * width) @ w + b
+    return out.reshape(len(w), n, length, -1)
 
 
 class ContextClassifier:
@@ -563,19 +620,25 @@ class ContextClassifier:
             gs.append(g)
         return (xs[0][None], gs[0][None]) if n == 1 else (np.stack(xs), np.stack(gs))
 
-    def _normalise(self, x: np.ndarray, g: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    def _normalised(self, x: np.ndarray, g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         nm = self._norm
-        return (torch.from_numpy(((x - nm["x_mean"]) / nm["x_std"]).astype(np.float32)),
-                torch.from_numpy(((g - nm["g_mean"]) / nm["g_std"]).astype(np.float32)))
+        return ((x - nm["x_mean"]) / nm["x_std"]).astype(np.float32), ((g - nm["g_mean"]) / nm["g_std"]).astype(np.float32)
+
+    def _normalise(self, x: np.ndarray, g: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        xn, gn = self._normalised(x, g)
+        return torch.from_numpy(xn), torch.from_numpy(gn)
 
     # -- inference ----------------------------------------------------------------------------------------
     def _member_probs(self, x: np.ndarray, g: np.ndarray) -> np.ndarray:
-        xt, gt = self._normalise(x, g)
-        with torch.inference_mode():
-            ens = self._ensemble()
-            chunks = [ens(xt[b:b + _ROWS], gt[b:b + _ROWS]) for b in range(0, len(xt), _ROWS)]
-            logits = chunks[0] if len(chunks) == 1 else torch.cat(chunks, dim=1)
-        return expit(logits.numpy().astype(np.float64))  # (members, n)
+        ens = self._ensemble()
+        if len(x) <= _NUMPY_ROWS:
+            logits = ens.numpy_forward(*self._normalised(x, g))
+        else:
+            xt, gt = self._normalise(x, g)
+            with torch.inference_mode():
+                logits = torch.cat([ens(xt[b:b + _ROWS], gt[b:b + _ROWS]) for b in range(0, len(xt), _ROWS)],
+                                   dim=1).numpy()
+        return expit(logits.astype(np.float64))  # (members, n)
 
     def _ensemble(self) -> _StackedEnsemble:
         """The members as one :class:`_StackedEnsemble`, rebuilt when the members or any of their weights

@@ -77,16 +77,16 @@ def validate_trace(trace: Any, *, min_samples: int = MIN_TRACE_SAMPLES) -> np.nd
 def trace_and_stats(trace: Any, *, min_samples: int = MIN_TRACE_SAMPLES) -> tuple[np.ndarray, float, float]:
     """:func:`validate_trace` and the mean and standard deviation (A) it computes on the way, for a caller that
     needs them too (the numbers ``x.mean()`` and ``x.std()`` give)."""
-    arr = trace if isinstance(trace, np.ndarray) and trace.dtype.kind == "f" and trace.ndim == 1 else _float_1d(trace)
+    # a plain float vector as it is (a subclass — masked, memmap — goes through np.asarray, as it always did)
+    arr = trace if type(trace) is np.ndarray and trace.dtype.kind == "f" and trace.ndim == 1 else _float_1d(trace)
     if arr.size < min_samples:
         raise TraceError(f"current trace has {arr.size} samples; at least {min_samples} are needed")
+    if not np.isfinite(arr).all():
+        bad = ~np.isfinite(arr)
+        raise TraceError(f"current trace has {int(bad.sum())} non-finite samples (NaN or inf), first at index "
+                         f"{int(np.argmax(bad))}")
     x = arr.astype(np.float64, copy=False)
     mean, std = float(np.mean(x)), float(np.std(x))
-    if not math.isfinite(mean + std):  # any NaN or inf sample makes the mean so: look for them only then
-        bad = ~np.isfinite(x)
-        if bad.any():
-            raise TraceError(f"current trace has {int(bad.sum())} non-finite samples (NaN or inf), first at index "
-                             f"{int(np.argmax(bad))}")
     # relative test: a constant trace has a rounding-level std of ~1e-16 of its mean, never a real noise floor
     if not std > 1e-9 * abs(mean):
         raise TraceError(f"current trace is flat (every sample {x[0]!r} A): nothing to classify")

@@ -2,7 +2,8 @@
 
 ``context_inputs`` and the ensemble's forward are written for one manipulation's speed (one validation, one
 running median shared with the hop detection, partitions for medians and quantiles, index ranges for the
-masks along the monotonic tip path, the members' layers stacked into one forward). The reference below is the
+masks along the monotonic tip path; the members' layers stacked into one forward, in numpy for a few
+manipulations). The reference below is the
 computation as first written — every statement spelled out with numpy's general functions — kept here only
 to check against: a feature that changes makes these tests fail.
 """
@@ -309,7 +310,23 @@ def _per_member(clf: ContextClassifier, x: np.ndarray, g: np.ndarray) -> np.ndar
         return 1 / (1 + np.exp(-np.stack([m(xt, gt).numpy() for m in clf.members]).astype(np.float64)))
 
 
-def test_the_stacked_ensemble_is_each_member_in_turn_and_follows_their_weights(tmp_path):
+@pytest.mark.parametrize("bins", [128, 37])
+def test_the_stacked_ensemble_is_each_member_in_turn_in_torch_and_in_numpy(bins):
+    """A batch goes through the stacked torch forward, one manipulation through its numpy twin; both are the
+    members' own forward to float32 round-off (an odd bin count: the pooling drops a sample)."""
+    d = simulate_context_traces(40, seed=8)
+    clf = ContextClassifier(ContextConfig(epochs=1, bins=bins, members=4), seed=3).fit(d)
+    x, g = clf.prepare(d.traces, d.start_nm, d.end_nm, d.adatom_nm, d.bias_mV, d.conductance_uA_per_V)
+    ens = clf._ensemble()
+    for rows in (slice(None), slice(0, 1), slice(3, 11), slice(5, 6)):
+        p = clf._member_probs(x[rows], g[rows])
+        assert p.shape == (4, len(x[rows]))
+        np.testing.assert_allclose(p, _per_member(clf, x[rows], g[rows]), rtol=0, atol=1e-6)
+        numpy_logits = ens.numpy_forward(*clf._normalised(x[rows], g[rows]))  # whatever the batch
+        np.testing.assert_allclose(1 / (1 + np.exp(-numpy_logits.astype(np.float64))), p, rtol=0, atol=1e-6)
+
+
+def test_the_stacked_ensemble_follows_the_members_weights(tmp_path):
     d = simulate_context_traces(80, seed=6)
     clf = ContextClassifier(ContextConfig(epochs=1), seed=1).fit(d)
     hist = np.tile([0.4, 10.0], (len(d), 1))
@@ -320,10 +337,12 @@ def test_the_stacked_ensemble_is_each_member_in_turn_and_follows_their_weights(t
     clf.fit(d, epochs=1)  # trained further: the stacked weights follow
     assert np.abs(clf._member_probs(x, g) - before).max() > 1e-4
     np.testing.assert_allclose(clf._member_probs(x, g), _per_member(clf, x, g), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(clf._member_probs(x[:1], g[:1]), _per_member(clf, x[:1], g[:1]), rtol=0, atol=1e-6)
     other = ContextClassifier(ContextConfig(epochs=1), seed=2)
     for m, o in zip(clf.members, other.members, strict=True):  # weights loaded in place
         m.load_state_dict(o.state_dict())
     np.testing.assert_allclose(clf._member_probs(x, g), _per_member(clf, x, g), rtol=0, atol=1e-6)
+    np.testing.assert_allclose(clf._member_probs(x[:2], g[:2]), _per_member(clf, x[:2], g[:2]), rtol=0, atol=1e-6)
     fresh = ContextClassifier(ContextConfig(epochs=1), seed=1).fit(d)
     unused = pickle.dumps(fresh)
     p = fresh.predict_proba(d.traces, d.start_nm, d.end_nm, d.adatom_nm)
