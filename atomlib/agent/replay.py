@@ -201,6 +201,7 @@ class ReplayBuffer:
         rng: np.random.Generator,
         *,
         window: int | None = None,
+        recent: tuple[int, int] | None = None,
         her_goals: int = 0,
         reward_fn: RewardFn | None = None,
         terminal_fn: TerminalFn | None = None,
@@ -210,12 +211,17 @@ class ReplayBuffer:
         With ``her_goals`` > 0, each sampled transition is relabelled with up to ``her_goals`` future achieved
         goals (:func:`her_future_offsets`) and the relabelled transitions are appended. Their rewards come from
         one batched call ``reward_fn(next_achieved, goal, {"prev_achieved_goal": achieved})`` (the env's
-        ``compute_reward``), their termination from ``terminal_fn(next_achieved, goal)``.
+        ``compute_reward``), their termination from ``terminal_fn(next_achieved, goal)``. ``recent`` = (count,
+        window): that many of the ``batch_size`` from the ``window`` most recent transitions instead.
         """
         if self.size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
         w = self.size if window is None else int(min(max(window, 1), self.size))
-        idx = recent_indices(self.ptr, self.capacity, w, int(batch_size), rng)
+        n_recent = 0 if recent is None else int(min(max(recent[0], 0), batch_size))
+        idx = recent_indices(self.ptr, self.capacity, w, int(batch_size) - n_recent, rng)
+        if n_recent:
+            w_recent = int(min(max(recent[1], 1), w))
+            idx = np.concatenate([idx, recent_indices(self.ptr, self.capacity, w_recent, n_recent, rng)])
         obs, des, act = self.observation[idx], self.desired_goal[idx], self.action[idx]
         rew, nobs, term = self.reward[idx], self.next_observation[idx], self.terminated[idx]
         if her_goals > 0:

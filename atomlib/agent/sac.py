@@ -134,6 +134,16 @@ class SACConfig:
     ±0.02, 0.010 with ±0.005, the tuned policy's 0.010), so pair it with a small one (0.005 nm: the tip end is
     then the model's, and the actor learns the tip start, bias and conductance)."""
 
+    landing_window: str = "replay"
+    """Which manipulations the landing model is fitted to. ``replay``: those of the window the updates sample.
+    ``tip``: those of this run's trailing episodes on the tip in use (by the simulator's tip name): in pretraining
+    the episodes since the schedule switched to it, in fine-tuning those since fine-tuning began (the pretrained
+    buffer holds every tip of the prior: a model fitted to all of them is their mean, not this tip's)."""
+    recent_share: float = 0.0
+    """Share of each batch's stored transitions drawn from this run's trailing episodes on the tip in use (the
+    ``tip`` window of ``landing_window``), the rest from the whole window as before (0: off). In fine-tuning, 50
+    episodes are ~1 % of a pretrained buffer: without it they are ~1 % of every batch too."""
+
     deterministic_polyak: float = 0.0
     """The deterministic policy (tanh of the mean: evaluation, the mean actions of Fig. S5) is that of an
     exponential moving average of the actor's weights, moved by this fraction towards the actor after every
@@ -210,6 +220,10 @@ class SACConfig:
         if self.landing_model and self.action_frame != "aligned":
             raise ValueError("SACConfig.landing_model needs action_frame='aligned' (the model sets the tip end's "
                              f"offset in that frame), got action_frame={self.action_frame!r}")
+        if self.landing_window not in ("replay", "tip"):
+            raise bad("landing_window", "'replay' or 'tip'")
+        if not (finite(self.recent_share) and 0.0 <= self.recent_share < 1.0):
+            raise bad("recent_share", "in [0, 1) (0: off)")
         if self.state_features not in ("paper", "relative"):
             raise bad("state_features", "'paper' or 'relative'")
         for name in ("her", "ere", "auto_entropy", "reexplore_forget"):

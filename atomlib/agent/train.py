@@ -363,6 +363,8 @@ class Trainer:
 
         b = self.buffer
         n = self.reexploration.sample_window(len(b), self.history["steps"], episode_length)
+        if self.config.landing_window == "tip":
+            n = min(n, self._tip_window(episode_length))
         idx = (b.ptr - 1 - np.arange(n)) % b.capacity
         a = b.action[idx].astype(np.float64)
         s = a[:, 0:2] * self.agent.start_range_nm
@@ -375,6 +377,16 @@ class Trainer:
         if fit is not None:
             self.agent.set_geometry(fit)
         return fit
+
+    def _tip_window(self, episode_length: int) -> int:
+        """How many of the most recent transitions this run stored on the tip in use: the current episode's and
+        those of the trailing episodes of the history on a tip of the same name (a fine-tuning's history starts
+        empty: its own episodes only, whatever the loaded buffer holds)."""
+        tip, tips = _tip_name(self.backend), self.history["tip"]
+        first = len(tips)
+        while first > 0 and tips[first - 1] == tip:
+            first -= 1
+        return min(len(self.buffer), int(sum(self.history["steps"][first:])) + episode_length)
 
     def _learn(self, episode_length: int) -> int:
         """K = updates_per_step × episode length SAC updates after an episode, each from an ERE window.
@@ -395,9 +407,12 @@ class Trainer:
         else:
             windows = np.full(m * episode_length, n)
         her_goals = c.her_goals if c.her else 0
+        recent = None
+        if c.recent_share > 0:
+            recent = (int(round(c.recent_share * c.batch_size)), min(n, self._tip_window(episode_length)))
         for w in windows:
-            batch = self.buffer.sample(c.batch_size, self.agent.rng, window=int(w), her_goals=her_goals,
-                                       reward_fn=self.reward_fn, terminal_fn=self.terminal_fn)
+            batch = self.buffer.sample(c.batch_size, self.agent.rng, window=int(w), recent=recent,
+                                       her_goals=her_goals, reward_fn=self.reward_fn, terminal_fn=self.terminal_fn)
             self.agent.update(batch)
         return len(windows)
 
