@@ -64,6 +64,52 @@ def tuned_reference(tip: str, seed: int, tune_episodes: int, episodes: int) -> t
     return ref, search["best"]
 
 
+def cached_tuned_reference(tip: str, args) -> tuple[dict, dict]:
+    """:func:`tuned_reference` of ``tip``, read from ``--tuned-cache`` where it holds this tip, seed and episode
+    counts (written there otherwise): the tuned policy does not depend on the agent, so benches of several agents
+    need it once."""
+    if not args.tuned_cache:
+        return tuned_reference(tip, args.seed, args.tune_episodes, args.episodes)
+    key = f"{tip}|seed={args.seed}|tune={args.tune_episodes}|episodes={args.episodes}"
+    cache = json.load(open(args.tuned_cache)) if os.path.exists(args.tuned_cache) else {}
+    if key not in cache:
+        ref, best = tuned_reference(tip, args.seed, args.tune_episodes, args.episodes)
+        cache[key] = {"tuned": ref, "tuned_params": best}
+        with open(args.tuned_cache, "w") as f:
+            json.dump(cache, f, indent=1)
+    return cache[key]["tuned"], cache[key]["tuned_params"]
+
+
+def aim_stats(policy, env, episodes: int, seed: int) -> dict:
+    """Where the policy aims, against the target: per manipulation of at least 0.3 nm of tip path, the point the
+    simulator's adatom heads for (the path end s + (e − s)/k, short of it by the lag ℓ along the path: the tip's
+    true k and ℓ) minus the target, along and across the adatom → target direction, nm. A mean off zero is a bias
+    of the aim, the standard deviation its scatter."""
+    import numpy as np
+
+    act = policy.action if hasattr(policy, "action") else (lambda _env, o: policy(o))
+    rows = []
+    for ep in range(int(episodes)):
+        obs, info = env.reset(seed=seed if ep == 0 else None)
+        for _ in range(env.unwrapped.max_steps):
+            # the direction from the observation (info's positions are the surface's, the observation's are shifted)
+            tip, w = env.unwrapped.backend.tip, np.asarray(obs["desired_goal"], float) - obs["achieved_goal"]
+            obs, _r, term, trunc, info = env.step(act(env, obs))
+            s, e, g = (np.asarray(info[k], float) for k in ("tip_start_nm", "tip_end_nm", "target_nm"))
+            path = (e - s) / tip.piezo_scale
+            n = np.linalg.norm(path)
+            if n > 0.3 and np.linalg.norm(w) > 1e-6:
+                miss, w = s + path * (1 - tip.lag_nm / n) - g, w / np.linalg.norm(w)
+                rows.append((miss @ w, w[0] * miss[1] - w[1] * miss[0]))
+            if term or trunc:
+                break
+    x = np.array(rows).reshape(-1, 2)
+    r = lambda v: round(float(v), 4)  # noqa: E731
+    return {"manipulations": len(x), "along_mean_nm": r(x[:, 0].mean()), "along_sd_nm": r(x[:, 0].std()),
+            "across_mean_nm": r(x[:, 1].mean()), "across_sd_nm": r(x[:, 1].std()),
+            "rms_nm": r(np.sqrt((x ** 2).sum(1).mean()))}
+
+
 def _overrides(items: list[str]) -> dict:
     """``--finetune-set`` items as SACConfig overrides (the CLI's ``--set`` parsing)."""
     from atomlib.cli_args import field_values
@@ -76,7 +122,7 @@ def bench_tip(agent_dir: str, tip: str, args, k: int) -> dict:
     from atomlib.policies import evaluate_policy
 
     t0 = time.perf_counter()
-    ref, best = tuned_reference(tip, args.seed, args.tune_episodes, args.episodes)
+    ref, best = cached_tuned_reference(tip, args)
     agent, _ = load_pretrained(agent_dir)
     env = make_context_env(tip, args.seed, k)
     zero = _metrics(evaluate_policy(agent.policy(deterministic=True), env, args.episodes, args.seed, progress=False))
@@ -99,6 +145,22 @@ def bench_tip(agent_dir: str, tip: str, args, k: int) -> dict:
                                       progress=False))
         env.close()
         row.update({"finetuned": ft, "finetuned_gap": _gap(ft, ref)})
+        if args.aim:
+            env = make_context_env(tip, args.seed, k)
+            row["aim_finetuned"] = aim_stats(tuned_agent.policy(deterministic=True), env, args.aim, args.seed)
+            row["finetuned_geometry"] = tuned_agent.geometry
+            env.close()
+    if args.aim:
+        from atomlib.env import AtomManipulationEnv
+        from atomlib.policies import tuned_policy
+
+        env = AtomManipulationEnv(tip=tip, sim_seed=args.seed, fast=True)
+        tuned, _ = tuned_policy(tip, args.seed, args.tune_episodes, progress=False)
+        row["aim_tuned"] = aim_stats(tuned, env, args.aim, args.seed)
+        env.close()
+        env = make_context_env(tip, args.seed, k)
+        row["aim_zero_shot"] = aim_stats(agent.policy(deterministic=True), env, args.aim, args.seed)
+        env.close()
     row["wall_s"] = round(time.perf_counter() - t0, 2)
     return row
 
@@ -127,6 +189,12 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--ablate-context", action="store_true",
                     help="also evaluate zero-shot with the context kept empty (does the agent use it?)")
+    ap.add_argument("--aim", type=int, default=0, metavar="EPISODES",
+                    help="also measure where the tuned policy and the agent aim (bias and scatter of the aim point "
+                         "against the target, by the tip's true piezo scale and lag) over this many episodes")
+    ap.add_argument("--tuned-cache", default=None, metavar="JSON",
+                    help="read the tuned policy's results from this file (keyed by tip, seed, episode counts), "
+                         "adding the missing ones: the same reference for every agent benched")
     ap.add_argument("--rows-jsonl", default=None, help="also append each tip's row to this file as it is done")
     ap.add_argument("--quick", action="store_true", help="pretrain a tiny agent here and bench two tips briefly")
     args = ap.parse_args()
@@ -142,7 +210,7 @@ def main() -> None:
         if args.quick:
             agent_dir = quick_agent(tmp)
             tips, args.episodes, args.tune_episodes, args.finetune = ["prior:1000", "tip1"], 20, 10, 3
-            args.ablate_context = True
+            args.ablate_context, args.aim = True, 3
         if agent_dir is None:
             sys.exit("give --agent RUN_DIR (a pretrain run) or --quick")
         run = pretrained_run(agent_dir, "--agent")

@@ -33,6 +33,27 @@ def test_the_bars_name_the_tips_that_miss_each_one():
     assert set(bench_pretrain._bars(rows, 0)) == {"zero_shot_within_3pts"}
 
 
+def test_the_aim_is_measured_against_the_tips_true_landing():
+    from atomlib.env import AtomManipulationEnv
+
+    env = AtomManipulationEnv(tip="tip1", sim_seed=0, fast=True)
+    tip = env.backend.tip
+
+    def aiming(beyond_nm):  # tip start on the adatom, tip end where the true model lands it beyond_nm past the target
+        def act(o):
+            w = np.asarray(o["desired_goal"], float) - np.asarray(o["achieved_goal"], float)
+            d = np.linalg.norm(w)
+            end = tip.piezo_scale * (d + tip.lag_nm + beyond_nm) * w / d
+            return np.array([0, 0, *(end / env.end_range_nm), 0.5, 0.5], np.float32)
+        return act
+
+    exact = bench_pretrain.aim_stats(aiming(0.0), env, 5, 0)
+    assert exact["manipulations"] > 0 and exact["rms_nm"] < 1e-6
+    far = bench_pretrain.aim_stats(aiming(0.05), env, 5, 0)
+    assert far["along_mean_nm"] == pytest.approx(0.05, abs=1e-4) and abs(far["across_mean_nm"]) < 1e-4
+    assert far["along_sd_nm"] < 1e-4
+
+
 def test_a_blind_context_stays_empty():
     env = make_context_env("tip1", 0, 2, blind=True)
     obs, _ = env.reset(seed=0)
@@ -52,6 +73,8 @@ def test_bench_pretrain_quick_prints_every_tip_and_the_bars():
     for r in out["per_tip"]:
         for key in ("tuned", "zero_shot", "zero_shot_blind", "finetuned"):
             assert 0.0 <= r[key]["success_rate"] <= 1.0
+        for key in ("aim_tuned", "aim_zero_shot", "aim_finetuned"):
+            assert r[key]["manipulations"] > 0 and r[key]["rms_nm"] >= 0
         assert r["zero_shot_gap"]["success_pts"] == pytest.approx(
             100 * (r["zero_shot"]["success_rate"] - r["tuned"]["success_rate"]), abs=0.01)
     assert out["worst_zero_shot"]["tip"] in ("prior:1000", "tip1")
