@@ -32,6 +32,7 @@ from atomlib.sim.presets import PRIOR_PREFIX, check_tip_name, prior_index
 __all__ = [
     "FINETUNE",
     "PRETRAIN",
+    "PRETRAIN_LANDING",
     "finetune",
     "load_pretrained",
     "make_context_env",
@@ -60,11 +61,26 @@ PRETRAIN_CONFIG: dict[str, Any] = {
 """What pretraining changes in :meth:`SACConfig.recommended`, and why."""
 
 
+PRETRAIN_LANDING: dict[str, Any] = {
+    # the tip end from a landing model (piezo scale and lag) fitted to the agent's own drags on the tip in use,
+    # not learnt from the reward and the context: the aim of an agent without it scatters by ~0.1 nm RMS around
+    # the target on unseen tips (the tuned policy's: ~0.01), and 50 episodes of fine-tuning do not narrow it
+    "landing_model": True,
+    # the fit to the episodes since the schedule switched to the tip in use: the whole buffer mixes every tip
+    "landing_window": "tip",
+    # the actor's offset from the model's end: ±5 pm, the tip end is the model's
+    "end_residual_nm": 0.005,
+}
+"""What :func:`pretrain_config` takes for a pretrained agent that places its tip end by a fitted landing model
+(``pretrain_config(**PRETRAIN_LANDING)``; docs/investigations/finetune_precision.md)."""
+
+
 FINETUNE: dict[str, Any] = {
     # the pretraining's transitions stay in the buffer (updates on a few new ones alone overfit them: measured,
     # fine-tuning from an empty buffer lost up to 70 pts of success within 50 episodes)
     "keep_replay": True,
-    "config": {},
+    # a landing model (if the agent has one) is fitted to the new tip's drags only, not to the pretraining's
+    "config": {"landing_window": "tip"},
 }
 """Defaults of :func:`finetune`: keep the pretrained replay buffer, and what changes in the pretrained config."""
 

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from atomlib.agent import SACConfig, Trainer
-from atomlib.agent.pretrain import finetune, load_pretrained, pretrain, pretrain_config
+from atomlib.agent.pretrain import PRETRAIN_LANDING, finetune, load_pretrained, pretrain, pretrain_config
 from atomlib.agent.replay import ReplayBuffer
 from atomlib.env import AtomManipulationEnv
 
@@ -87,8 +87,18 @@ def test_the_landing_model_fits_the_tip_in_use_not_the_whole_buffer():
     assert abs(fits["replay"]["lag_nm"] - 0.11) > 0.03  # the old tip's drags dominate the whole buffer
 
 
+def test_finetuning_fits_the_landing_model_to_the_new_tip_only(tmp_path):
+    cfg = pretrain_config(landing_model=True, **SMALL)  # pretrained on the whole buffer's window
+    assert cfg.landing_window == "replay"
+    pretrain(tmp_path / "pre", episodes=2, tip_every=1, context=2, config=cfg, progress=False, durable=False)
+    finetune(tmp_path / "pre", tmp_path / "ft", tip="tip1", episodes=1, progress=False, durable=False)
+    ft, _ = load_pretrained(tmp_path / "ft")
+    assert ft.config.landing_window == "tip" and ft.config.landing_model
+
+
 def test_finetuning_with_the_tip_window_resumes_exactly(tmp_path):
-    cfg = pretrain_config(landing_model=True, landing_window="tip", end_residual_nm=0.005, **SMALL)
+    cfg = pretrain_config(**PRETRAIN_LANDING, **SMALL)
+    assert cfg.landing_model and cfg.landing_window == "tip" and cfg.end_residual_nm == 0.005
     pretrain(tmp_path / "pre", episodes=6, tip_every=3, context=2, config=cfg, progress=False, durable=False)
     kw = {"tip": "tip1", "seed": 1, "progress": False, "durable": False, "checkpoint_every": 2,
           "config_overrides": {"recent_share": 0.5}}
