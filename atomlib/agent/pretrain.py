@@ -8,7 +8,10 @@ direction dependence and its axis, landing spread, hcp weight, side jumps), with
 through :class:`~atomlib.agent.context.ContextWrapper`: the last ``context`` manipulations are part of its
 observation. The tips are ``prior:K``, ``prior:K+1``, … (``tip="prior:K"``, default ``prior:0``: a fixed
 sequence, so the evaluation's ``prior:1000`` on are never seen by a default run) or fresh draws from the run's
-seed (``tip="random"``).
+seed (``tip="random"``). ``config=pretrain_config(**PRETRAIN_LANDING)`` gives the agent a landing model fitted to
+its own drags on the tip in use (the tip end is the model's, not learnt from the context): measured, it is what
+makes the pretrained agent precise on unseen tips, zero-shot and fine-tuned (docs/investigations/
+finetune_precision.md). Zero-shot (no trainer) it aims by the model of the last tip the pretraining fitted.
 
 :func:`finetune` continues such an agent on one tip (few-shot, online), with its context and its
 configuration; :func:`load_pretrained` loads one for evaluation. Both refuse a per-tip agent of ``train`` (its
