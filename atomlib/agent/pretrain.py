@@ -8,10 +8,11 @@ direction dependence and its axis, landing spread, hcp weight, side jumps), with
 through :class:`~atomlib.agent.context.ContextWrapper`: the last ``context`` manipulations are part of its
 observation. The tips are ``prior:K``, ``prior:K+1``, … (``tip="prior:K"``, default ``prior:0``: a fixed
 sequence, so the evaluation's ``prior:1000`` on are never seen by a default run) or fresh draws from the run's
-seed (``tip="random"``). ``config=pretrain_config(**PRETRAIN_LANDING)`` gives the agent a landing model fitted to
-its own drags on the tip in use (the tip end is the model's, not learnt from the context): measured, it is what
+seed (``tip="random"``). The agent places its tip end by a landing model fitted to its own drags on the tip in
+use (:data:`PRETRAIN_LANDING`; the tip end is the model's, not learnt from the context): measured, it is what
 makes the pretrained agent precise on unseen tips, zero-shot and fine-tuned (docs/investigations/
-finetune_precision.md). Zero-shot (no trainer) it aims by the model of the last tip the pretraining fitted.
+finetune_precision.md). Zero-shot (no trainer) it aims by the model of the last tip the pretraining fitted;
+fine-tuning refits it to the new tip.
 
 :func:`finetune` continues such an agent on one tip (few-shot, online), with its context and its
 configuration; :func:`load_pretrained` loads one for evaluation. Both refuse a per-tip agent of ``train`` (its
@@ -36,6 +37,7 @@ __all__ = [
     "FINETUNE",
     "PRETRAIN",
     "PRETRAIN_LANDING",
+    "PRETRAIN_LEARNT_END",
     "finetune",
     "load_pretrained",
     "make_context_env",
@@ -54,16 +56,6 @@ PRETRAIN: dict[str, Any] = {
 """Defaults of :func:`pretrain` (and of ``python -m atomlib pretrain``): episodes in total, episodes per tip
 condition, manipulations in the context, the first tip of the sequence."""
 
-PRETRAIN_CONFIG: dict[str, Any] = {
-    # the network input is (position, context, goal): ``relative`` (goal − position) has no room for a context
-    "state_features": "paper",
-    # a tip switch every few episodes is the point here, not a drop to react to: no re-exploration, no forgetting
-    "reexplore_drop": 0.0,
-    "reexplore_forget": False,
-}
-"""What pretraining changes in :meth:`SACConfig.recommended`, and why."""
-
-
 PRETRAIN_LANDING: dict[str, Any] = {
     # the tip end from a landing model (piezo scale and lag) fitted to the agent's own drags on the tip in use,
     # not learnt from the reward and the context: the aim of an agent without it scatters by ~0.1 nm RMS around
@@ -74,8 +66,24 @@ PRETRAIN_LANDING: dict[str, Any] = {
     # the actor's offset from the model's end: ±5 pm, the tip end is the model's
     "end_residual_nm": 0.005,
 }
-"""What :func:`pretrain_config` takes for a pretrained agent that places its tip end by a fitted landing model
-(``pretrain_config(**PRETRAIN_LANDING)``; docs/investigations/finetune_precision.md)."""
+"""The part of :data:`PRETRAIN_CONFIG` that makes the pretrained agent place its tip end by a fitted landing model
+(docs/investigations/finetune_precision.md: on 23 unseen tips, one seed, zero-shot within 3 pts of the tuned
+policy on 21 instead of 10). ``pretrain_config(**PRETRAIN_LEARNT_END)`` is the agent without it, for
+comparison."""
+
+PRETRAIN_LEARNT_END: dict[str, Any] = {"landing_model": False, "landing_window": "replay", "end_residual_nm": 0.5}
+"""The pretraining configuration before the landing model: the actor learns the tip end from the reward and the
+context within ±0.5 nm of the target (the per-tip default)."""
+
+PRETRAIN_CONFIG: dict[str, Any] = {
+    # the network input is (position, context, goal): ``relative`` (goal − position) has no room for a context
+    "state_features": "paper",
+    # a tip switch every few episodes is the point here, not a drop to react to: no re-exploration, no forgetting
+    "reexplore_drop": 0.0,
+    "reexplore_forget": False,
+    **PRETRAIN_LANDING,
+}
+"""What pretraining changes in :meth:`SACConfig.recommended`, and why."""
 
 
 FINETUNE: dict[str, Any] = {

@@ -5,7 +5,14 @@ import numpy as np
 import pytest
 
 from atomlib.agent import SACConfig, Trainer
-from atomlib.agent.pretrain import PRETRAIN_LANDING, finetune, load_pretrained, pretrain, pretrain_config
+from atomlib.agent.pretrain import (
+    PRETRAIN_LANDING,
+    PRETRAIN_LEARNT_END,
+    finetune,
+    load_pretrained,
+    pretrain,
+    pretrain_config,
+)
 from atomlib.agent.replay import ReplayBuffer
 from atomlib.env import AtomManipulationEnv
 
@@ -88,7 +95,7 @@ def test_the_landing_model_fits_the_tip_in_use_not_the_whole_buffer():
 
 
 def test_finetuning_fits_the_landing_model_to_the_new_tip_only(tmp_path):
-    cfg = pretrain_config(landing_model=True, **SMALL)  # pretrained on the whole buffer's window
+    cfg = pretrain_config(landing_model=True, landing_window="replay", **SMALL)  # fitted to the whole buffer
     assert cfg.landing_window == "replay"
     pretrain(tmp_path / "pre", episodes=2, tip_every=1, context=2, config=cfg, progress=False, durable=False)
     finetune(tmp_path / "pre", tmp_path / "ft", tip="tip1", episodes=1, progress=False, durable=False)
@@ -97,7 +104,7 @@ def test_finetuning_fits_the_landing_model_to_the_new_tip_only(tmp_path):
 
 
 def test_finetuning_with_the_tip_window_resumes_exactly(tmp_path):
-    cfg = pretrain_config(**PRETRAIN_LANDING, **SMALL)
+    cfg = pretrain_config(**SMALL)  # the default pretraining: PRETRAIN_LANDING
     assert cfg.landing_model and cfg.landing_window == "tip" and cfg.end_residual_nm == 0.005
     pretrain(tmp_path / "pre", episodes=6, tip_every=3, context=2, config=cfg, progress=False, durable=False)
     kw = {"tip": "tip1", "seed": 1, "progress": False, "durable": False, "checkpoint_every": 2,
@@ -112,3 +119,13 @@ def test_finetuning_with_the_tip_window_resumes_exactly(tmp_path):
     assert a.config.recent_share == 0.5 and a.geometry == b.geometry
     for p, q in zip(a.actor.parameters(), b.actor.parameters()):
         assert (p == q).all()
+
+
+def test_the_default_pretraining_aims_by_the_landing_model_and_the_learnt_end_is_one_override_away():
+    default = pretrain_config()
+    for field, value in PRETRAIN_LANDING.items():
+        assert getattr(default, field) == value, field
+    learnt = pretrain_config(**PRETRAIN_LEARNT_END)
+    assert not learnt.landing_model and learnt.landing_window == "replay" and learnt.end_residual_nm == 0.5
+    # everything else is the per-tip recommendation's, as for the default
+    assert learnt.end_residual_nm == SACConfig.recommended().end_residual_nm
