@@ -194,6 +194,7 @@ stages:
     - atomlib/agent/checkpoint.py
     - atomlib/agent/context.py
     - atomlib/agent/curves.py
+    - atomlib/agent/excitation.py
     - atomlib/agent/frame.py
     - atomlib/agent/networks.py
     - atomlib/agent/pretrain.py
@@ -375,8 +376,10 @@ stages:
     - atomlib/agent/checkpoint.py
     - atomlib/agent/context.py
     - atomlib/agent/curves.py
+    - atomlib/agent/excitation.py
     - atomlib/agent/frame.py
     - atomlib/agent/networks.py
+    - atomlib/agent/pretrain.py
     - atomlib/agent/reexplore.py
     - atomlib/agent/replay.py
     - atomlib/agent/sac.py

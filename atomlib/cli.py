@@ -114,11 +114,13 @@ def cmd_evaluate(args: argparse.Namespace) -> dict[str, Any]:
 
         agent, run = load_agent(args.policy)
         if isinstance(run.get("context"), dict):  # a pretrained agent: it reads its context of manipulations
-            from atomlib.agent.pretrain import load_pretrained
+            from atomlib.agent.pretrain import load_pretrained, pretrained_policy
 
             agent, run = load_pretrained(args.policy)
             extra["context"] = run["context_k"]
-        policy = agent.policy(deterministic=True)
+            policy = pretrained_policy(agent)  # its bias capped below a threshold the tip's misses show
+        else:
+            policy = agent.policy(deterministic=True)
         extra["checkpoint_episodes"] = run["episodes_done"]
     else:
         raise ValueError(f"--policy {args.policy!r} is not one of {', '.join(POLICY_NAMES)}, "

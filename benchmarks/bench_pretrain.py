@@ -118,19 +118,21 @@ def _overrides(items: list[str]) -> dict:
 
 
 def bench_tip(agent_dir: str, tip: str, args, k: int) -> dict:
-    from atomlib.agent.pretrain import finetune, load_pretrained, make_context_env
+    from atomlib.agent.pretrain import finetune, load_pretrained, make_context_env, pretrained_policy
     from atomlib.policies import evaluate_policy
 
     t0 = time.perf_counter()
     ref, best = cached_tuned_reference(tip, args)
     agent, _ = load_pretrained(agent_dir)
     env = make_context_env(tip, args.seed, k)
-    zero = _metrics(evaluate_policy(agent.policy(deterministic=True), env, args.episodes, args.seed, progress=False))
+    guard = not args.no_guard
+    zero = _metrics(evaluate_policy(pretrained_policy(agent, guard=guard), env, args.episodes, args.seed,
+                                    progress=False))
     env.close()
     row = {"tip": tip, "tuned": ref, "tuned_params": best, "zero_shot": zero, "zero_shot_gap": _gap(zero, ref)}
     if args.ablate_context:
         env = make_context_env(tip, args.seed, k, blind=True)
-        blind = _metrics(evaluate_policy(agent.policy(deterministic=True), env, args.episodes, args.seed,
+        blind = _metrics(evaluate_policy(pretrained_policy(agent, guard=guard), env, args.episodes, args.seed,
                                          progress=False))
         env.close()
         row.update({"zero_shot_blind": blind, "zero_shot_blind_gap": _gap(blind, ref)})
@@ -141,13 +143,13 @@ def bench_tip(agent_dir: str, tip: str, args, k: int) -> dict:
                      progress=False, durable=False, config_overrides=_overrides(args.finetune_set) or None)
             tuned_agent, _ = load_pretrained(os.path.join(tmp, "ft"))
         env = make_context_env(tip, args.seed, k)
-        ft = _metrics(evaluate_policy(tuned_agent.policy(deterministic=True), env, args.episodes, args.seed,
+        ft = _metrics(evaluate_policy(pretrained_policy(tuned_agent, guard=guard), env, args.episodes, args.seed,
                                       progress=False))
         env.close()
         row.update({"finetuned": ft, "finetuned_gap": _gap(ft, ref)})
         if args.aim:
             env = make_context_env(tip, args.seed, k)
-            row["aim_finetuned"] = aim_stats(tuned_agent.policy(deterministic=True), env, args.aim, args.seed)
+            row["aim_finetuned"] = aim_stats(pretrained_policy(tuned_agent, guard=guard), env, args.aim, args.seed)
             row["finetuned_geometry"] = tuned_agent.geometry
             env.close()
     if args.aim:
@@ -159,7 +161,7 @@ def bench_tip(agent_dir: str, tip: str, args, k: int) -> dict:
         row["aim_tuned"] = aim_stats(tuned, env, args.aim, args.seed)
         env.close()
         env = make_context_env(tip, args.seed, k)
-        row["aim_zero_shot"] = aim_stats(agent.policy(deterministic=True), env, args.aim, args.seed)
+        row["aim_zero_shot"] = aim_stats(pretrained_policy(agent, guard=guard), env, args.aim, args.seed)
         env.close()
     row["wall_s"] = round(time.perf_counter() - t0, 2)
     return row
@@ -187,6 +189,8 @@ def main() -> None:
     ap.add_argument("--finetune-set", action="append", default=[], metavar="FIELD=JSON",
                     help="a SACConfig field for the fine-tuning (repeatable), e.g. updates_per_step=16")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--no-guard", action="store_true",
+                    help="the agent's own bias, without the excitation guard's ceiling (the ablation)")
     ap.add_argument("--ablate-context", action="store_true",
                     help="also evaluate zero-shot with the context kept empty (does the agent use it?)")
     ap.add_argument("--aim", type=int, default=0, metavar="EPISODES",

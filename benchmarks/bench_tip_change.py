@@ -109,17 +109,19 @@ def change_run(agent, k: int, tip_a: str, tip_b: str, before: int, after: int, s
     """Success (0/1) of each of ``before + after`` episodes of one run: ``before`` on ``tip_a``, then the tip set
     to ``tip_b`` (``clear``: and the context emptied), the agent's deterministic policy throughout. ``make_env``:
     ``(tip, sim_seed, k) -> env``, default :func:`~atomlib.agent.pretrain.make_context_env`."""
+    from atomlib.agent.excitation import GuardedPolicy
     from atomlib.agent.pretrain import make_context_env
 
     env = (make_env or make_context_env)(tip_a, sim_seed, k)
-    act = agent.policy(deterministic=True)
+    act = GuardedPolicy(agent.policy(deterministic=True), k)  # as atomlib.agent.pretrain.pretrained_policy
     out = np.zeros(before + after)
     try:
         for ep in range(before + after):
             if ep == before:
                 env.unwrapped.backend.set_tip(tip_b)
-                if clear:
+                if clear:  # a known change: the context and the guard's evidence forgotten
                     env.clear()
+                    act.reset()
             obs, info = env.reset(seed=sim_seed if ep == 0 else None)
             for _ in range(env.max_steps):
                 obs, _, term, trunc, info = env.step(act(obs))

@@ -27,7 +27,13 @@ from pathlib import Path
 from typing import Any
 
 from atomlib.agent.checkpoint import CheckpointError, load_checkpoint, tensors_to_arrays
-from atomlib.agent.context import ContextWrapper, adapt_agent, check_context_length, context_width
+from atomlib.agent.context import (
+    ContextWrapper,
+    adapt_agent,
+    check_context_length,
+    context_length_of,
+    context_width,
+)
 from atomlib.agent.sac import SACAgent, SACConfig
 from atomlib.agent.train import Trainer, load_agent
 from atomlib.env import AtomManipulationEnv
@@ -44,6 +50,7 @@ __all__ = [
     "pretrain",
     "pretrain_config",
     "pretrain_schedule",
+    "pretrained_policy",
     "tips_seen",
 ]
 
@@ -212,6 +219,20 @@ def load_pretrained(path: str | os.PathLike) -> tuple[SACAgent, dict[str, Any]]:
     run = pretrained_run(path, "pretrained agent")
     agent, _ = load_agent(path)
     return adapt_agent(agent), run
+
+
+def pretrained_policy(agent: SACAgent, *, guard: bool = True) -> Any:
+    """The pretrained (or fine-tuned) ``agent``'s deterministic policy as evaluations and builds use it: with
+    ``guard``, its bias capped below an excitation threshold identified from the tip's own manipulations
+    (:class:`~atomlib.agent.excitation.GuardedPolicy`; measured, it is what keeps a context agent below a
+    threshold tip's V_exc, which the agent alone reacts to for one manipulation only). Each call makes a fresh
+    guard: one per tip met."""
+    from atomlib.agent.excitation import GuardedPolicy
+
+    pi = agent.policy(deterministic=True)
+    if not guard:
+        return pi
+    return GuardedPolicy(pi, context_length_of(agent.obs_dim, agent.goal_dim), position_dim=agent.goal_dim)
 
 
 def finetune(

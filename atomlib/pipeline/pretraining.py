@@ -33,6 +33,7 @@ from atomlib.agent.pretrain import (
     load_pretrained,
     make_context_env,
     pretrain,
+    pretrained_policy,
 )
 from atomlib.agent.sac import SACConfig
 from atomlib.agent.train import Trainer
@@ -164,7 +165,7 @@ def compare_on_tip(agent_dir: str | Path, tip: str, *, seed: int, eval_episodes:
     k = run["context_k"]
     tuned, search = timed("tuned", lambda: tuned_policy(tip, seed, int(tune_episodes), progress=False))
     final = {"tuned": timed("tuned", _measure, tuned, plain_env(), eval_episodes, seed)}
-    final["zero_shot"] = timed("zero_shot", _measure, agent.policy(deterministic=True), make_context_env(tip, seed, k),
+    final["zero_shot"] = timed("zero_shot", _measure, pretrained_policy(agent), make_context_env(tip, seed, k),
                                eval_episodes, seed)
     curve = [{"method": "finetuned", "episodes": 0, **final["zero_shot"]}]
     with tempfile.TemporaryDirectory(prefix="atomlib-finetune-") as tmp:
@@ -174,7 +175,7 @@ def compare_on_tip(agent_dir: str | Path, tip: str, *, seed: int, eval_episodes:
                                                     resume=ft_dir.exists(), progress=False, durable=False))
             tuned_agent, _ = load_pretrained(ft_dir)
             curve.append({"method": "finetuned", "episodes": n, **timed(
-                "finetuned", _measure, tuned_agent.policy(deterministic=True), make_context_env(tip, seed, k),
+                "finetuned", _measure, pretrained_policy(tuned_agent), make_context_env(tip, seed, k),
                 eval_episodes, seed)})
     if peers:
         _from_scratch(tip, seed, points, curve, timed, plain_env, eval_episodes, sb3_config)

@@ -84,6 +84,7 @@ def make_policy(spec: Any, tip: str | None = None, seed: int = 0) -> Any:
     if isinstance(ctx, dict) and "k" in ctx or agent.obs_dim != agent.goal_dim:
         # a pretrained agent: its observation holds a context of the last manipulations after the position
         from atomlib.agent.context import adapt_agent, context_length_of
+        from atomlib.agent.pretrain import pretrained_policy
 
         k = ctx.get("k") if isinstance(ctx, dict) else None
         try:
@@ -93,7 +94,7 @@ def make_policy(spec: Any, tip: str | None = None, seed: int = 0) -> Any:
         if k is not None and k != width:
             raise BuildError(f"policy {spec!r}: its run holds a context of {k!r} manipulations but its agent's "
                              f"observation has room for {width}")
-        return ContextPolicy(adapt_agent(agent).policy(deterministic=True), width)
+        return ContextPolicy(pretrained_policy(adapt_agent(agent)), width)
     return agent.policy(deterministic=True)
 
 

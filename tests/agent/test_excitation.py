@@ -1,0 +1,150 @@
+"""The excitation guard: a bias ceiling identified from the tip's own misses, applied to a context policy."""
+
+import math
+import pickle
+
+import numpy as np
+import pytest
+
+from atomlib.agent.context import ITEM_FEATURES, context_item, push_item, with_context
+from atomlib.agent.excitation import BIAS_INDEX, ExcitationGuard, GuardedPolicy
+
+
+def feed(guard, pairs):
+    for bias, missed in pairs:
+        guard.record(bias, missed)
+
+
+def test_no_evidence_no_ceiling():
+    g = ExcitationGuard()
+    assert g.ceiling() is None
+    feed(g, [(1.0, False)] * 10)  # only one side of every ceiling
+    assert g.ceiling() is None
+
+
+def test_misses_above_a_bias_set_the_ceiling_below_them():
+    g = ExcitationGuard()
+    # a threshold tip: 15 mV (1.0) misses, 7 mV (-0.6) succeeds
+    feed(g, [(1.0, True), (-0.6, False)] * 4)
+    cap = g.ceiling()
+    assert cap is not None and -0.6 <= cap < 1.0
+    # the strongest evidence is the ceiling just under the missing bias... any in [-0.6, 1) separates the two
+    # groups equally; the first of equal z wins, so the lowest such ceiling
+    assert math.isclose(cap, -0.5, abs_tol=1e-9)
+
+
+def test_equal_miss_rates_set_no_ceiling():
+    g = ExcitationGuard()
+    feed(g, [(1.0, True), (1.0, False), (-0.6, True), (-0.6, False)] * 6)
+    assert g.ceiling() is None
+
+
+def test_lower_bias_missing_more_sets_no_ceiling():
+    g = ExcitationGuard()  # a tip whose chain needs the drive
+    feed(g, [(1.0, False), (-0.6, True)] * 6)
+    assert g.ceiling() is None
+
+
+def test_too_few_on_either_side_sets_no_ceiling():
+    g = ExcitationGuard(min_each=4)
+    feed(g, [(1.0, True), (-0.6, False)] * 3)
+    assert g.ceiling() is None
+    g.record(1.0, True)
+    g.record(-0.6, False)
+    assert g.ceiling() is not None
+
+
+def test_the_window_ages_old_evidence_out():
+    g = ExcitationGuard(window=12)
+    feed(g, [(1.0, True), (-0.6, False)] * 4)
+    assert g.ceiling() is not None
+    feed(g, [(1.0, False), (-0.6, False)] * 6)  # a new tip without a threshold fills the window
+    assert g.ceiling() is None
+    g.clear()
+    assert g.history == type(g.history)(maxlen=12) and g.ceiling() is None
+
+
+def test_evidence_counts_add_up():
+    g = ExcitationGuard(ceilings=[0.0])
+    feed(g, [(0.5, True), (0.5, False), (-0.5, False)])
+    (row,) = g.evidence()
+    assert (row["n_above"], row["misses_above"], row["n_below"], row["misses_below"]) == (2, 1, 1, 0)
+    assert row["jump"] == pytest.approx((1.5 / 3) - (0.5 / 2))
+
+
+@pytest.mark.parametrize("kwargs", [{"window": 1}, {"window": 2.5}, {"min_each": 0}, {"min_jump": 1.0},
+                                    {"min_jump": -0.1}, {"z_min": float("nan")}, {"ceilings": []},
+                                    {"ceilings": [0.0, 1.5]}, {"ceilings": [float("inf")]}])
+def test_bad_settings_are_refused_by_name(kwargs):
+    name = next(iter(kwargs))
+    with pytest.raises(ValueError, match=name):
+        ExcitationGuard(**kwargs)
+
+
+def test_the_guard_pickles_to_plain_types():
+    g = ExcitationGuard(window=8)
+    feed(g, [(1.0, True), (-0.6, False)] * 4)
+    state = g.__getstate__()
+    assert isinstance(state["history"], list) and isinstance(state["ceilings"], list)
+    h = pickle.loads(pickle.dumps(g))
+    assert h.ceiling() == g.ceiling() and h.history.maxlen == 8
+
+
+class ThresholdTip:
+    """A stand-in env loop: the policy always proposes full bias; a manipulation above 0 misses."""
+
+    def __init__(self, k):
+        self.k = k
+        self.memory = np.zeros((k, ITEM_FEATURES), np.float32)
+
+    def obs(self):
+        return with_context({"observation": np.zeros(2, np.float32), "achieved_goal": np.zeros(2),
+                             "desired_goal": np.ones(2)}, self.memory)
+
+    def step(self, action):
+        success = action[BIAS_INDEX] <= 0.0
+        info = {"tip_start_nm": np.zeros(2), "tip_end_nm": np.ones(2), "adatom_nm": np.ones(2) * success,
+                "is_success": bool(success)}
+        push_item(self.memory, context_item(info, action, np.zeros(2), 0.5, 2.0))
+        return success
+
+
+def stubborn(obs):
+    """Reacts to the newest context item only, as the pretrained agent does on a threshold tip: a lower bias
+    after a miss, full bias after anything else."""
+    newest = np.asarray(obs["observation"])[2:2 + ITEM_FEATURES]
+    bias = -0.6 if newest[0] > 0 and newest[8] < 0.5 else 1.0
+    return np.array([0, 0, 0, 0, bias, 0.5], np.float32)
+
+
+def test_guarded_policy_caps_a_policy_that_forgets_its_misses():
+    k = 4
+    tip = ThresholdTip(k)
+    calls = []
+
+    def counted(obs):
+        calls.append(1)
+        return stubborn(obs)
+
+    pi = GuardedPolicy(counted, k)
+    outcomes = [tip.step(pi(tip.obs())) for _ in range(40)]
+    # without the guard: every second manipulation misses; with it, after the evidence, none does
+    assert not all(outcomes[:8])
+    assert all(outcomes[-20:])
+    assert pi.capped >= 20 and pi.guard.ceiling() is not None and pi.guard.ceiling() <= 0.0
+    assert len(calls) == 40
+    pi.reset()
+    assert pi.guard.ceiling() is None
+
+
+def test_unguarded_stubborn_policy_keeps_missing():
+    """The stand-in's control: the same loop without the guard misses on every second manipulation."""
+    tip = ThresholdTip(4)
+    outcomes = [tip.step(stubborn(tip.obs())) for _ in range(40)]
+    assert sum(outcomes[-20:]) == 10
+
+
+def test_guarded_policy_refuses_another_context_length():
+    pi = GuardedPolicy(lambda o: np.zeros(6, np.float32), 4)
+    with pytest.raises(ValueError, match="context of 2 manipulations"):
+        pi({"observation": np.zeros(2 + 2 * ITEM_FEATURES, np.float32)})
