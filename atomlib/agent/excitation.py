@@ -10,15 +10,18 @@ below the tuned policy, which drives 5 mV). A longer context (24 manipulations) 
 reacted less.
 
 :class:`ExcitationGuard` is the memory: it keeps the bias and the outcome (target reached or not) of the tip's
-last ``window`` manipulations and, for each candidate ceiling t, compares the miss rate of the manipulations
-driven above t with that of those at or below t. Where the ones above miss clearly more often — by at least
-``min_jump`` in the Jeffreys posterior means and by ``z_min`` of their spread, with ``min_each`` manipulations on
-each side — the bias is capped at the t with the strongest evidence. What it needs is what an instrument knows
-(the bias sent, whether the scan found the adatom at its target); the tip's V_exc is never read. The cap
-releases itself: once the manipulations below t miss as often as those above (a tip whose chain needs the
-drive; or the old evidence ages out of the window after a tip change), the test fails and the agent drives as
-it proposes again. Misses of any cause count, so a tip on which a lower bias breaks more chains than a higher
-one excites is not capped: the trade-off is measured, not assumed.
+last ``window`` manipulations and fits them a step: one miss rate at or below a ceiling t, another above it,
+t the maximum-likelihood change point over the candidate ceilings (ties: the lowest, just above the highest
+bias that worked: between it and the lowest bias that missed there is no evidence, and a miss costs more than
+a weaker drive that still pulls). Where the step is real — the rate above at least ``min_jump`` higher (Jeffreys posterior means), a
+log-likelihood ratio against one rate for all of at least ``llr_min``, ``min_each`` manipulations on each side —
+the bias is capped at t. What it needs is what an instrument knows (the bias sent, whether the scan found the
+adatom at its target); the tip's V_exc is never read. Misses of any cause count, so a tip on which a lower bias
+breaks more chains than a higher one excites is not capped: the trade-off is measured, not assumed. The cap
+lifts itself when the manipulations below it miss as often as those above (a tip change to a tip whose chain
+needs the drive), or when the misses above it age out of the window (then a few manipulations above find the
+threshold again). Choosing the ceiling of the largest z of the two rates' difference instead (tried first) was
+unstable in a build: each side's evidence moved the best ceiling up and down by several mV.
 
 :class:`GuardedPolicy` puts the guard between a context agent's deterministic policy and the env: it reads each
 manipulation's bias and outcome from the newest item of the context the observation carries
@@ -34,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from atomlib.agent.context import ITEM_FEATURES, context_length_of
+from atomlib.agent.context import context_length_of
 
 __all__ = ["BIAS_INDEX", "ExcitationGuard", "GuardedPolicy"]
 
@@ -44,7 +47,7 @@ _ITEM_FILLED, _ITEM_BIAS, _ITEM_SUCCESS = 0, 6, 8  # context item fields (atomli
 
 
 class ExcitationGuard:
-    """A bias ceiling from the miss rate above and below it over the tip's last manipulations.
+    """A bias ceiling at the change point of the miss rate over the tip's last manipulations (see the module).
 
     Parameters
     ----------
@@ -53,24 +56,33 @@ class ExcitationGuard:
         range, 5.5 … 14.5 mV).
     min_each : manipulations needed above and at-or-below a ceiling before it can be set.
     min_jump : how much more often (posterior means) the manipulations above must miss.
-    z_min : the same difference in units of its posterior standard deviation.
+    llr_min : log-likelihood ratio of the step against one miss rate for all.
+    probe : the ceiling tried while there is no evidence below the agent's bias and it misses often (see
+        :meth:`ceiling`); None: never.
+    probe_miss_rate : how often (posterior mean) the manipulations above the probe must miss for it.
     """
 
-    def __init__(self, *, window: int = 60, ceilings: Any = None, min_each: int = 4, min_jump: float = 0.25,
-                 z_min: float = 2.0) -> None:
+    def __init__(self, *, window: int = 120, ceilings: Any = None, min_each: int = 4, min_jump: float = 0.25,
+                 llr_min: float = 3.0, probe: float | None = 0.0, probe_miss_rate: float = 0.5) -> None:
         if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 2:
             raise ValueError(f"window must be an integer >= 2 (manipulations), got {window!r}")
         if isinstance(min_each, bool) or not isinstance(min_each, (int, np.integer)) or min_each < 1:
             raise ValueError(f"min_each must be an integer >= 1 (manipulations), got {min_each!r}")
         if not (isinstance(min_jump, (int, float)) and 0.0 <= min_jump < 1.0):
             raise ValueError(f"min_jump must be a number in [0, 1), got {min_jump!r}")
-        if not (isinstance(z_min, (int, float)) and math.isfinite(z_min) and z_min >= 0):
-            raise ValueError(f"z_min must be a finite number >= 0, got {z_min!r}")
+        if not (isinstance(llr_min, (int, float)) and math.isfinite(llr_min) and llr_min >= 0):
+            raise ValueError(f"llr_min must be a finite number >= 0, got {llr_min!r}")
+        if probe is not None and not (isinstance(probe, (int, float)) and -1.0 <= probe <= 1.0):
+            raise ValueError(f"probe must be a normalised bias in [-1, 1] or None, got {probe!r}")
+        if not (isinstance(probe_miss_rate, (int, float)) and 0.0 < probe_miss_rate <= 1.0):
+            raise ValueError(f"probe_miss_rate must be a number in (0, 1], got {probe_miss_rate!r}")
         grid = np.linspace(-0.9, 0.9, 10) if ceilings is None else np.asarray(ceilings, float).ravel()
         if grid.size == 0 or not np.all(np.isfinite(grid)) or np.any(np.abs(grid) > 1.0):
             raise ValueError(f"ceilings must be normalised biases in [-1, 1], got {ceilings!r}")
         self.window, self.min_each = int(window), int(min_each)
-        self.min_jump, self.z_min = float(min_jump), float(z_min)
+        self.min_jump, self.llr_min = float(min_jump), float(llr_min)
+        self.probe = None if probe is None else float(probe)
+        self.probe_miss_rate = float(probe_miss_rate)
         self.ceilings = np.sort(grid)
         self.history: deque = deque(maxlen=self.window)
 
@@ -82,33 +94,61 @@ class ExcitationGuard:
         """Forget the tip (a known tip change)."""
         self.history.clear()
 
-    def evidence(self) -> list[dict[str, float]]:
+    def evidence(self, below: float | None = None) -> list[dict[str, float]]:
         """Per candidate ceiling: manipulations and misses above and at-or-below it, the difference of the two
-        miss rates' Jeffreys posterior means and its z (posterior sd units)."""
-        if not self.history:
+        miss rates' Jeffreys posterior means (``jump``) and the step's log-likelihood ratio against one rate
+        (``llr``); with ``below``, of the manipulations at or below that bias only."""
+        b = np.array([h[0] for h in self.history], float)
+        m = np.array([h[1] for h in self.history], bool)
+        if below is not None:
+            keep = b <= below + 1e-6
+            b, m = b[keep], m[keep]
+        if not len(b):
             return []
-        b = np.array([h[0] for h in self.history])
-        m = np.array([h[1] for h in self.history])
+        one = _loglik(int(m.sum()), len(m))
         rows = []
         for t in self.ceilings:
+            if below is not None and t >= below - 1e-6:
+                continue
             hi = b > t + 1e-6
             n_hi, n_lo = int(hi.sum()), int((~hi).sum())
             k_hi, k_lo = int(m[hi].sum()), int(m[~hi].sum())
-            mean_hi, var_hi = _jeffreys(k_hi, n_hi)
-            mean_lo, var_lo = _jeffreys(k_lo, n_lo)
-            jump = mean_hi - mean_lo
+            jump = _jeffreys(k_hi, n_hi) - _jeffreys(k_lo, n_lo)
             rows.append({"ceiling": float(t), "n_above": n_hi, "misses_above": k_hi, "n_below": n_lo,
-                         "misses_below": k_lo, "jump": jump, "z": jump / math.sqrt(var_hi + var_lo)})
+                         "misses_below": k_lo, "jump": jump, "llr": _loglik(k_hi, n_hi) + _loglik(k_lo, n_lo) - one})
         return rows
 
+    def _step(self, below: float | None) -> float | None:
+        rows = [r for r in self.evidence(below) if r["n_above"] >= self.min_each and r["n_below"] >= self.min_each
+                and r["jump"] >= self.min_jump]
+        if not rows:
+            return None
+        best = max(r["llr"] for r in rows)
+        if best < self.llr_min:
+            return None
+        return min(r["ceiling"] for r in rows if r["llr"] >= best - 1e-9)
+
     def ceiling(self) -> float | None:
-        """The bias ceiling (normalised), or None where the tip's manipulations show no threshold."""
-        best, best_z = None, -math.inf
-        for r in self.evidence():
-            if (r["n_above"] >= self.min_each and r["n_below"] >= self.min_each and r["jump"] >= self.min_jump
-                    and r["z"] >= self.z_min and r["z"] > best_z):
-                best, best_z = r["ceiling"], r["z"]
-        return best
+        """The bias ceiling (normalised), or None where the tip's manipulations show no threshold.
+
+        Binary segmentation: the step of the miss rate over all manipulations, then again among those at or
+        below it, as long as one is found (a bias just above the threshold misses less often than one far above
+        it; a single step puts the ceiling above it). Before there is evidence below the agent's bias, a tip on
+        which the manipulations above the probe bias miss at least ``probe_miss_rate`` of the time is capped at
+        the probe (default the paper's baseline, 10 mV, at which every tip the paper's experimenters kept could
+        move adatoms) until ``min_each`` manipulations at or below it say more.
+        """
+        cap, t = None, self._step(None)
+        while t is not None:
+            cap, t = t, self._step(t)
+        if cap is None and self.probe is not None and len(self.history) >= self.min_each:
+            b = np.array([h[0] for h in self.history], float)
+            m = np.array([h[1] for h in self.history], bool)
+            above = b > self.probe + 1e-6
+            if (int((~above).sum()) < self.min_each and int(above.sum()) >= self.min_each
+                    and _jeffreys(int(m[above].sum()), int(above.sum())) >= self.probe_miss_rate):
+                cap = self.probe
+        return cap
 
     def __getstate__(self) -> dict[str, Any]:
         # plain types only: a checkpointed env or builder pickles through a restricted unpickler
@@ -120,19 +160,28 @@ class ExcitationGuard:
         self.history = deque(state["history"], maxlen=self.window)
 
 
-def _jeffreys(k: int, n: int) -> tuple[float, float]:
-    """Mean and variance of the Beta(k + ½, n − k + ½) posterior of a rate."""
-    a, b = k + 0.5, n - k + 0.5
-    return a / (a + b), a * b / ((a + b) ** 2 * (a + b + 1))
+def _loglik(k: int, n: int) -> float:
+    """Bernoulli log-likelihood of k misses in n at the maximum-likelihood rate (0 for n = 0)."""
+    if n == 0 or k in (0, n):
+        return 0.0
+    p = k / n
+    return k * math.log(p) + (n - k) * math.log(1.0 - p)
+
+
+def _jeffreys(k: int, n: int) -> float:
+    """Mean of the Beta(k + ½, n − k + ½) posterior of a rate."""
+    return (k + 0.5) / (n + 1.0)
 
 
 class GuardedPolicy:
     """``policy`` (a context agent's ``obs -> action``) with its bias capped by an :class:`ExcitationGuard`.
 
-    Each call first reads the outcome of the manipulation its previous action made — the newest item of the
-    context in ``obs["observation"]`` (position, then ``k`` items) — then asks ``policy`` and caps the bias.
-    So every action it returns must be sent (as every evaluation loop and the builder do); the first call
-    reads nothing. ``guard.ceiling()`` is what it applies.
+    Each call reads the outcome of a manipulation made since the previous call from the context that
+    ``obs["observation"]`` carries (position, then ``k`` items, newest first): when the context differs from the
+    one the previous call saw, a manipulation was pushed and its bias and outcome are the newest item's. So a
+    caller may ask several times without acting (a builder probing the policy's reach, an episode's reset: the
+    context is unchanged and nothing is recorded); the first call only remembers the context. Then it asks
+    ``policy`` and caps the bias at ``guard.ceiling()``.
     """
 
     def __init__(self, policy: Callable[[dict[str, np.ndarray]], np.ndarray], k: int, *, position_dim: int = 2,
@@ -140,26 +189,26 @@ class GuardedPolicy:
         self.policy = policy
         self.k, self.position_dim = int(k), int(position_dim)
         self.guard = ExcitationGuard() if guard is None else guard
-        self._sent = False
+        self._seen: np.ndarray | None = None
         self.capped = 0  # actions whose bias the ceiling lowered
 
     def reset(self) -> None:
         """Forget the tip (a known tip change)."""
         self.guard.clear()
-        self._sent = False
+        self._seen = None
 
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         o = np.asarray(obs["observation"], np.float32).ravel()
         if context_length_of(o.size, self.position_dim) != self.k:
             raise ValueError(f"the observation holds a context of {context_length_of(o.size, self.position_dim)} "
                              f"manipulations, the guard was made for {self.k}")
-        newest = o[self.position_dim: self.position_dim + ITEM_FEATURES]
-        if self._sent and newest[_ITEM_FILLED] > 0:
-            self.guard.record(newest[_ITEM_BIAS], newest[_ITEM_SUCCESS] < 0.5)
+        ctx = o[self.position_dim:]
+        if self._seen is not None and not np.array_equal(ctx, self._seen) and ctx[_ITEM_FILLED] > 0:
+            self.guard.record(ctx[_ITEM_BIAS], ctx[_ITEM_SUCCESS] < 0.5)
+        self._seen = ctx.copy()
         a = np.array(self.policy(obs), np.float32)
         cap = self.guard.ceiling()
         if cap is not None and a[BIAS_INDEX] > cap:
             a[BIAS_INDEX] = cap
             self.capped += 1
-        self._sent = True
         return a

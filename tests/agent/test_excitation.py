@@ -22,15 +22,21 @@ def test_no_evidence_no_ceiling():
     assert g.ceiling() is None
 
 
-def test_misses_above_a_bias_set_the_ceiling_below_them():
+def test_misses_above_a_bias_set_the_ceiling_just_above_the_bias_that_worked():
     g = ExcitationGuard()
-    # a threshold tip: 15 mV (1.0) misses, 7 mV (-0.6) succeeds
+    # a threshold tip: 15 mV (1.0) misses, 7 mV (-0.6) succeeds; every ceiling in [-0.5, 0.9] splits them alike
     feed(g, [(1.0, True), (-0.6, False)] * 4)
-    cap = g.ceiling()
-    assert cap is not None and -0.6 <= cap < 1.0
-    # the strongest evidence is the ceiling just under the missing bias... any in [-0.6, 1) separates the two
-    # groups equally; the first of equal z wins, so the lowest such ceiling
-    assert math.isclose(cap, -0.5, abs_tol=1e-9)
+    assert math.isclose(g.ceiling(), -0.5, abs_tol=1e-9)
+
+
+def test_the_ceiling_is_the_change_point_of_the_miss_rate():
+    g = ExcitationGuard()
+    # 5.5 and 9.5 mV work, 11.5 mV misses, 13.5 mV misses: the step lies between 9.5 and 11.5 mV
+    feed(g, [(-0.9, False), (-0.1, False), (0.3, True), (0.7, True)] * 5)
+    assert math.isclose(g.ceiling(), -0.1, abs_tol=1e-9)
+    # 9.5 mV now misses as often as it works: the step moves below it
+    feed(g, [(-0.1, True)] * 10)
+    assert math.isclose(g.ceiling(), -0.9, abs_tol=1e-9)
 
 
 def test_equal_miss_rates_set_no_ceiling():
@@ -54,14 +60,25 @@ def test_too_few_on_either_side_sets_no_ceiling():
     assert g.ceiling() is not None
 
 
-def test_the_window_ages_old_evidence_out():
-    g = ExcitationGuard(window=12)
+def test_weak_evidence_sets_no_ceiling():
+    g = ExcitationGuard(min_each=2, llr_min=3.0)
+    feed(g, [(1.0, True), (1.0, False), (1.0, True), (-0.6, False), (-0.6, False)])
+    (row,) = [r for r in g.evidence() if math.isclose(r["ceiling"], -0.5)]
+    assert 0 < row["llr"] < 3.0 and g.ceiling() is None
+
+
+def test_the_window_ages_old_evidence_out_and_a_drive_needing_tip_lifts_the_cap():
+    g = ExcitationGuard(window=16)
     feed(g, [(1.0, True), (-0.6, False)] * 4)
     assert g.ceiling() is not None
-    feed(g, [(1.0, False), (-0.6, False)] * 6)  # a new tip without a threshold fills the window
+    feed(g, [(-0.6, True)] * 6)  # a tip change: now the low bias misses
     assert g.ceiling() is None
+    g2 = ExcitationGuard(window=16)
+    feed(g2, [(1.0, True), (-0.6, False)] * 4)
+    feed(g2, [(1.0, False), (-0.6, False)] * 8)  # a new tip without a threshold fills the window
+    assert g2.ceiling() is None
     g.clear()
-    assert g.history == type(g.history)(maxlen=12) and g.ceiling() is None
+    assert len(g.history) == 0 and g.ceiling() is None
 
 
 def test_evidence_counts_add_up():
@@ -70,11 +87,13 @@ def test_evidence_counts_add_up():
     (row,) = g.evidence()
     assert (row["n_above"], row["misses_above"], row["n_below"], row["misses_below"]) == (2, 1, 1, 0)
     assert row["jump"] == pytest.approx((1.5 / 3) - (0.5 / 2))
+    assert row["llr"] == pytest.approx(2 * math.log(0.5) - (math.log(1 / 3) + 2 * math.log(2 / 3)))
 
 
 @pytest.mark.parametrize("kwargs", [{"window": 1}, {"window": 2.5}, {"min_each": 0}, {"min_jump": 1.0},
-                                    {"min_jump": -0.1}, {"z_min": float("nan")}, {"ceilings": []},
-                                    {"ceilings": [0.0, 1.5]}, {"ceilings": [float("inf")]}])
+                                    {"min_jump": -0.1}, {"llr_min": float("nan")}, {"llr_min": -1},
+                                    {"ceilings": []}, {"ceilings": [0.0, 1.5]}, {"ceilings": [float("inf")]},
+                                    {"probe": 2.0}, {"probe_miss_rate": 0.0}])
 def test_bad_settings_are_refused_by_name(kwargs):
     name = next(iter(kwargs))
     with pytest.raises(ValueError, match=name):
@@ -82,12 +101,12 @@ def test_bad_settings_are_refused_by_name(kwargs):
 
 
 def test_the_guard_pickles_to_plain_types():
-    g = ExcitationGuard(window=8)
+    g = ExcitationGuard(window=40)
     feed(g, [(1.0, True), (-0.6, False)] * 4)
     state = g.__getstate__()
     assert isinstance(state["history"], list) and isinstance(state["ceilings"], list)
     h = pickle.loads(pickle.dumps(g))
-    assert h.ceiling() == g.ceiling() and h.history.maxlen == 8
+    assert h.ceiling() == g.ceiling() and h.history.maxlen == 40
 
 
 class ThresholdTip:
@@ -148,3 +167,36 @@ def test_guarded_policy_refuses_another_context_length():
     pi = GuardedPolicy(lambda o: np.zeros(6, np.float32), 4)
     with pytest.raises(ValueError, match="context of 2 manipulations"):
         pi({"observation": np.zeros(2 + 2 * ITEM_FEATURES, np.float32)})
+
+
+def test_asking_again_without_acting_records_nothing():
+    """A builder probes the policy's reach between manipulations: the same context must not count twice."""
+    tip = ThresholdTip(4)
+    pi = GuardedPolicy(stubborn, 4)
+    for _ in range(6):
+        a = pi(tip.obs())
+        for _ in range(5):  # probes, not sent
+            pi(tip.obs())
+        tip.step(a)
+    pi(tip.obs())
+    assert len(pi.guard.history) == 6
+
+
+def test_a_bias_just_above_the_threshold_is_found_by_a_second_step():
+    g = ExcitationGuard(probe=None)
+    # 15 mV misses always, 11.5 mV a third of the time, 9.5 mV and below never: one step alone would cap at
+    # 11.5 mV (the big contrast is 11.5 against 13.5 and up); the step within the rest brings it below 11.5
+    feed(g, [(1.0, True), (0.3, False), (0.3, True), (0.3, False), (-0.1, False), (-0.9, False)] * 8)
+    assert g.ceiling() < 0.3
+
+
+def test_the_probe_caps_at_the_baseline_bias_until_there_is_evidence_below():
+    g = ExcitationGuard()
+    feed(g, [(1.0, True)] * 3 + [(1.0, False)])
+    assert g.ceiling() == 0.0  # misses 3 of 4 at 15 mV, nothing known below: try 10 mV
+    feed(g, [(0.0, True)] * 4)  # 10 mV misses as well: no threshold to see; the agent drives as it wants
+    assert g.ceiling() is None
+    h = ExcitationGuard()
+    feed(h, [(1.0, True), (1.0, False), (1.0, False), (1.0, False)])  # a quarter: not worth a probe
+    assert h.ceiling() is None
+    assert ExcitationGuard(probe=None).ceiling() is None
