@@ -370,7 +370,7 @@ stages:
     cmd: python -m atomlib.stage kagome
     deps:
     - notebooks/06_kagome.ipynb
-    - data/train
+    - data/pretrain
     - atomlib/__init__.py
     - atomlib/agent/__init__.py
     - atomlib/agent/checkpoint.py

@@ -63,8 +63,11 @@ sites:
 
 kagome:
   design: kagome42
-  agent: train             # train: the train stage's agent of agent_tip; pretrain: the pretrained agent's run folder
-  agent_tip: tip2          # the agent saved at the end of this tip's stretch builds, on this tip
+  # pretrain: the pretrained agent's run folder (zero-shot on agent_tip, its bias capped by the excitation guard:
+  # tip2's 11 mV threshold cost the train stage's agent 16 of its 21 misses a build); train: the train stage's
+  # agent saved at the end of agent_tip's stretch
+  agent: pretrain
+  agent_tip: tip2          # the tip the builds run on (and, for agent: train, whose stretch's agent builds)
   seeds: 3                 # builds from seed, seed + 1, … (each its own deposition); 1 under the CI budget
   # Instrument time, minutes. The paper: "One manipulation together with the required STM scan takes roughly one
   # minute" (no split given); the split is ours: the tip's path takes seconds, the scan most of the minute. A

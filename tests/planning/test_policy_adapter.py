@@ -64,6 +64,7 @@ def test_a_context_policy_sees_the_builds_last_manipulations_newest_first():
 
 def test_a_pretrained_agents_run_folder_builds_with_its_context(tmp_path):
     from atomlib.agent.pretrain import pretrain, pretrain_config
+    from atomlib.agent.excitation import GuardedPolicy
     from atomlib.planning.policy_adapter import ContextPolicy
     from atomlib.planning.sim_build import run_build
 
@@ -71,7 +72,10 @@ def test_a_pretrained_agents_run_folder_builds_with_its_context(tmp_path):
              config=pretrain_config(hidden_sizes=(16, 16)), progress=False, durable=False)
     pol = make_policy(str(tmp_path / "pre"))
     assert isinstance(pol, ContextPolicy) and pol.k == 3
+    assert isinstance(pol.policy, GuardedPolicy)  # its bias capped below a threshold the build's misses show
     cfg = BuildConfig(max_manipulations=4)
     s = run_build("kagome_unit", pol, "tip2", 0, progress=False, config=cfg)
     assert s["manipulations"] == 4
     assert (pol.memory[:, 0] == 1.0).all()  # the build's manipulations filled its context
+    # the guard saw each manipulation once, however often the builder asked the policy in between
+    assert len(pol.policy.guard.history) in (3, 4)
