@@ -60,10 +60,12 @@ class ExcitationGuard:
     probe : the ceiling tried while there is no evidence below the agent's bias and it misses often (see
         :meth:`ceiling`); None: never.
     probe_miss_rate : how often (posterior mean) the manipulations above the probe must miss for it.
+    probe_within : the probe is tried only among a tip's first this many manipulations (after :meth:`clear`).
     """
 
     def __init__(self, *, window: int = 120, ceilings: Any = None, min_each: int = 4, min_jump: float = 0.25,
-                 llr_min: float = 3.0, probe: float | None = 0.0, probe_miss_rate: float = 0.5) -> None:
+                 llr_min: float = 3.0, probe: float | None = 0.0, probe_miss_rate: float = 0.5,
+                 probe_within: int = 30) -> None:
         if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 2:
             raise ValueError(f"window must be an integer >= 2 (manipulations), got {window!r}")
         if isinstance(min_each, bool) or not isinstance(min_each, (int, np.integer)) or min_each < 1:
@@ -74,6 +76,8 @@ class ExcitationGuard:
             raise ValueError(f"llr_min must be a finite number >= 0, got {llr_min!r}")
         if probe is not None and not (isinstance(probe, (int, float)) and -1.0 <= probe <= 1.0):
             raise ValueError(f"probe must be a normalised bias in [-1, 1] or None, got {probe!r}")
+        if isinstance(probe_within, bool) or not isinstance(probe_within, (int, np.integer)) or probe_within < 0:
+            raise ValueError(f"probe_within must be an integer >= 0 (manipulations), got {probe_within!r}")
         if not (isinstance(probe_miss_rate, (int, float)) and 0.0 < probe_miss_rate <= 1.0):
             raise ValueError(f"probe_miss_rate must be a number in (0, 1], got {probe_miss_rate!r}")
         grid = np.linspace(-0.9, 0.9, 10) if ceilings is None else np.asarray(ceilings, float).ravel()
@@ -82,7 +86,7 @@ class ExcitationGuard:
         self.window, self.min_each = int(window), int(min_each)
         self.min_jump, self.llr_min = float(min_jump), float(llr_min)
         self.probe = None if probe is None else float(probe)
-        self.probe_miss_rate = float(probe_miss_rate)
+        self.probe_miss_rate, self.probe_within = float(probe_miss_rate), int(probe_within)
         self.ceilings = np.sort(grid)
         self.history: deque = deque(maxlen=self.window)
 
@@ -136,12 +140,14 @@ class ExcitationGuard:
         it; a single step puts the ceiling above it). Before there is evidence below the agent's bias, a tip on
         which the manipulations above the probe bias miss at least ``probe_miss_rate`` of the time is capped at
         the probe (default the paper's baseline, 10 mV, at which every tip the paper's experimenters kept could
-        move adatoms) until ``min_each`` manipulations at or below it say more.
+        move adatoms) until ``min_each`` manipulations at or below it say more — among the tip's first
+        ``probe_within`` manipulations only: on a hard tip that misses at every bias, a probe repeated each time
+        the window forgot the last one cost 9 points of success (prior:1005, 300 episodes), one probe nothing.
         """
         cap, t = None, self._step(None)
         while t is not None:
             cap, t = t, self._step(t)
-        if cap is None and self.probe is not None and len(self.history) >= self.min_each:
+        if cap is None and self.probe is not None and self.min_each <= len(self.history) <= self.probe_within:
             b = np.array([h[0] for h in self.history], float)
             m = np.array([h[1] for h in self.history], bool)
             above = b > self.probe + 1e-6

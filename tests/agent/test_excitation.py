@@ -93,7 +93,7 @@ def test_evidence_counts_add_up():
 @pytest.mark.parametrize("kwargs", [{"window": 1}, {"window": 2.5}, {"min_each": 0}, {"min_jump": 1.0},
                                     {"min_jump": -0.1}, {"llr_min": float("nan")}, {"llr_min": -1},
                                     {"ceilings": []}, {"ceilings": [0.0, 1.5]}, {"ceilings": [float("inf")]},
-                                    {"probe": 2.0}, {"probe_miss_rate": 0.0}])
+                                    {"probe": 2.0}, {"probe_miss_rate": 0.0}, {"probe_within": -1}])
 def test_bad_settings_are_refused_by_name(kwargs):
     name = next(iter(kwargs))
     with pytest.raises(ValueError, match=name):
@@ -200,3 +200,13 @@ def test_the_probe_caps_at_the_baseline_bias_until_there_is_evidence_below():
     feed(h, [(1.0, True), (1.0, False), (1.0, False), (1.0, False)])  # a quarter: not worth a probe
     assert h.ceiling() is None
     assert ExcitationGuard(probe=None).ceiling() is None
+
+
+def test_the_probe_is_tried_among_a_tips_first_manipulations_only():
+    g = ExcitationGuard(probe_within=10)
+    feed(g, [(1.0, False)] * 8)
+    feed(g, [(1.0, True)] * 4)  # 12 manipulations: too late for a probe
+    assert g.ceiling() is None
+    g.clear()
+    feed(g, [(1.0, True)] * 4)
+    assert g.ceiling() == 0.0
