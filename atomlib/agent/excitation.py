@@ -61,11 +61,13 @@ class ExcitationGuard:
         :meth:`ceiling`); None: never.
     probe_miss_rate : how often (posterior mean) the manipulations above the probe must miss for it.
     probe_within : the probe is tried only among a tip's first this many manipulations (after :meth:`clear`).
+    recent : when the last this many manipulations miss clearly more often than those before them (the same
+        ``min_jump`` and ``llr_min``), the earlier ones are forgotten: the tip changed (see :meth:`record`).
     """
 
     def __init__(self, *, window: int = 120, ceilings: Any = None, min_each: int = 4, min_jump: float = 0.25,
                  llr_min: float = 3.0, probe: float | None = 0.0, probe_miss_rate: float = 0.5,
-                 probe_within: int = 30) -> None:
+                 probe_within: int = 30, recent: int = 10) -> None:
         if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 2:
             raise ValueError(f"window must be an integer >= 2 (manipulations), got {window!r}")
         if isinstance(min_each, bool) or not isinstance(min_each, (int, np.integer)) or min_each < 1:
@@ -78,6 +80,8 @@ class ExcitationGuard:
             raise ValueError(f"probe must be a normalised bias in [-1, 1] or None, got {probe!r}")
         if isinstance(probe_within, bool) or not isinstance(probe_within, (int, np.integer)) or probe_within < 0:
             raise ValueError(f"probe_within must be an integer >= 0 (manipulations), got {probe_within!r}")
+        if isinstance(recent, bool) or not isinstance(recent, (int, np.integer)) or not 2 <= recent < window:
+            raise ValueError(f"recent must be an integer in [2, window) (manipulations), got {recent!r}")
         if not (isinstance(probe_miss_rate, (int, float)) and 0.0 < probe_miss_rate <= 1.0):
             raise ValueError(f"probe_miss_rate must be a number in (0, 1], got {probe_miss_rate!r}")
         grid = np.linspace(-0.9, 0.9, 10) if ceilings is None else np.asarray(ceilings, float).ravel()
@@ -87,12 +91,30 @@ class ExcitationGuard:
         self.min_jump, self.llr_min = float(min_jump), float(llr_min)
         self.probe = None if probe is None else float(probe)
         self.probe_miss_rate, self.probe_within = float(probe_miss_rate), int(probe_within)
+        self.recent = int(recent)
         self.ceilings = np.sort(grid)
         self.history: deque = deque(maxlen=self.window)
 
     def record(self, bias: float, missed: bool) -> None:
-        """Add one manipulation: its normalised bias and whether it missed its target."""
+        """Add one manipulation: its normalised bias and whether it missed its target.
+
+        A change in time is looked for here: if the last ``recent`` manipulations miss clearly more often than
+        the ones before them, what came before is forgotten. Measured why: after tip2 → tip3 the cap tip2's
+        evidence set stayed for ~30 episodes on tip3, whose chains need the drive (the first 30 episodes 10 pts
+        below the tuned policy), because tip2's many successes at low bias outweighed tip3's misses there.
+        """
         self.history.append((float(bias), bool(missed)))
+        n = len(self.history)
+        if n <= self.recent + self.min_each:
+            return
+        m = np.array([h[1] for h in self.history], bool)
+        new, old = m[-self.recent:], m[:-self.recent]
+        k_new, k_old = int(new.sum()), int(old.sum())
+        jump = _jeffreys(k_new, len(new)) - _jeffreys(k_old, len(old))
+        llr = _loglik(k_new, len(new)) + _loglik(k_old, len(old)) - _loglik(k_new + k_old, n)
+        if jump >= self.min_jump and llr >= self.llr_min:
+            for _ in range(n - self.recent):
+                self.history.popleft()
 
     def clear(self) -> None:
         """Forget the tip (a known tip change)."""

@@ -34,8 +34,8 @@ def test_the_ceiling_is_the_change_point_of_the_miss_rate():
     # 5.5 and 9.5 mV work, 11.5 mV misses, 13.5 mV misses: the step lies between 9.5 and 11.5 mV
     feed(g, [(-0.9, False), (-0.1, False), (0.3, True), (0.7, True)] * 5)
     assert math.isclose(g.ceiling(), -0.1, abs_tol=1e-9)
-    # 9.5 mV now misses as often as it works: the step moves below it
-    feed(g, [(-0.1, True)] * 10)
+    # 9.5 mV now misses more often than it works: the step moves below it
+    feed(g, [(-0.1, True), (-0.9, False)] * 10)
     assert math.isclose(g.ceiling(), -0.9, abs_tol=1e-9)
 
 
@@ -93,7 +93,7 @@ def test_evidence_counts_add_up():
 @pytest.mark.parametrize("kwargs", [{"window": 1}, {"window": 2.5}, {"min_each": 0}, {"min_jump": 1.0},
                                     {"min_jump": -0.1}, {"llr_min": float("nan")}, {"llr_min": -1},
                                     {"ceilings": []}, {"ceilings": [0.0, 1.5]}, {"ceilings": [float("inf")]},
-                                    {"probe": 2.0}, {"probe_miss_rate": 0.0}, {"probe_within": -1}])
+                                    {"probe": 2.0}, {"probe_miss_rate": 0.0}, {"probe_within": -1}, {"recent": 1}, {"recent": 500}])
 def test_bad_settings_are_refused_by_name(kwargs):
     name = next(iter(kwargs))
     with pytest.raises(ValueError, match=name):
@@ -210,3 +210,20 @@ def test_the_probe_is_tried_among_a_tips_first_manipulations_only():
     g.clear()
     feed(g, [(1.0, True)] * 4)
     assert g.ceiling() == 0.0
+
+
+def test_a_run_of_misses_after_a_good_stretch_forgets_the_stretch():
+    """A tip change from a threshold tip to one that needs the drive: the capped low bias starts missing."""
+    g = ExcitationGuard(recent=10)
+    feed(g, [(1.0, True), (-0.6, False)] * 4 + [(-0.6, False)] * 40)
+    assert g.ceiling() is not None and len(g.history) == 48
+    feed(g, [(-0.6, True)] * 9 + [(-0.6, False)])  # the new tip: 9 of 10 miss at the low bias
+    assert len(g.history) == 10 and g.ceiling() is None
+
+
+def test_ordinary_scatter_of_misses_forgets_nothing():
+    g = ExcitationGuard(recent=10)
+    rng = np.random.default_rng(0)
+    for _ in range(300):
+        g.record(float(rng.choice([-0.6, 1.0])), bool(rng.random() < 0.5))
+    assert len(g.history) >= 60  # a window of 120: nothing was dropped in the last stretch at least
