@@ -60,7 +60,8 @@ class ExcitationGuard:
     probe : the ceiling tried while there is no evidence below the agent's bias and it misses often (see
         :meth:`ceiling`); None: never.
     probe_miss_rate : how often (posterior mean) the manipulations above the probe must miss for it.
-    probe_within : the probe is tried only among a tip's first this many manipulations (after :meth:`clear`).
+    probe_within : the probe is tried only among the first this many manipulations the guard records (after
+        :meth:`clear`: of the tip).
     recent : when the last this many manipulations miss clearly more often than those before them (the same
         ``min_jump`` and ``llr_min``), the earlier ones are forgotten: the tip changed (see :meth:`record`).
     """
@@ -94,6 +95,7 @@ class ExcitationGuard:
         self.recent = int(recent)
         self.ceilings = np.sort(grid)
         self.history: deque = deque(maxlen=self.window)
+        self.recorded = 0  # manipulations recorded since the guard was made or cleared (the probe's clock)
 
     def record(self, bias: float, missed: bool) -> None:
         """Add one manipulation: its normalised bias and whether it missed its target.
@@ -104,6 +106,7 @@ class ExcitationGuard:
         below the tuned policy), because tip2's many successes at low bias outweighed tip3's misses there.
         """
         self.history.append((float(bias), bool(missed)))
+        self.recorded += 1
         n = len(self.history)
         if n <= self.recent + self.min_each:
             return
@@ -119,6 +122,7 @@ class ExcitationGuard:
     def clear(self) -> None:
         """Forget the tip (a known tip change)."""
         self.history.clear()
+        self.recorded = 0
 
     def evidence(self, below: float | None = None) -> list[dict[str, float]]:
         """Per candidate ceiling: manipulations and misses above and at-or-below it, the difference of the two
@@ -163,13 +167,15 @@ class ExcitationGuard:
         which the manipulations above the probe bias miss at least ``probe_miss_rate`` of the time is capped at
         the probe (default the paper's baseline, 10 mV, at which every tip the paper's experimenters kept could
         move adatoms) until ``min_each`` manipulations at or below it say more — among the tip's first
-        ``probe_within`` manipulations only: on a hard tip that misses at every bias, a probe repeated each time
-        the window forgot the last one cost 9 points of success (prior:1005, 300 episodes), one probe nothing.
+        ``probe_within`` manipulations only (since the guard was made or cleared; forgetting after a change in
+        time does not restart it): on hard tips that miss at every bias, probes repeated each time the evidence
+        below was forgotten cost 2–9 points of success (prior:1005, 1007, 1008, 1014, 1017; 300 episodes).
         """
         cap, t = None, self._step(None)
         while t is not None:
             cap, t = t, self._step(t)
-        if cap is None and self.probe is not None and self.min_each <= len(self.history) <= self.probe_within:
+        if cap is None and self.probe is not None and len(self.history) >= self.min_each \
+                and self.recorded <= self.probe_within:
             b = np.array([h[0] for h in self.history], float)
             m = np.array([h[1] for h in self.history], bool)
             above = b > self.probe + 1e-6

@@ -227,3 +227,11 @@ def test_ordinary_scatter_of_misses_forgets_nothing():
     for _ in range(300):
         g.record(float(rng.choice([-0.6, 1.0])), bool(rng.random() < 0.5))
     assert len(g.history) >= 60  # a window of 120: nothing was dropped in the last stretch at least
+
+
+def test_forgetting_after_a_change_does_not_restart_the_probe():
+    g = ExcitationGuard(probe_within=30, recent=10)
+    feed(g, [(1.0, False)] * 25)
+    feed(g, [(1.0, True)] * 10)  # a run of misses: the good stretch is forgotten, 10 left
+    assert len(g.history) < 25 and g.recorded == 35
+    assert g.ceiling() is None  # 35 manipulations in: no probe, whatever the window holds
