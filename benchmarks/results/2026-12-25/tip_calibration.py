@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from tip_diversity import arguments, block, build_sets, paper_cnn
+from tip_diversity import arguments, build_sets, fit_and_score, paper_cnn
 
 COLS = (21, 14, 13, 11, 17)
 """Trace globals of :func:`~atomlib.classifier_context.context_inputs` calibrated: bump width, log noise, hop
@@ -70,17 +70,10 @@ def main() -> None:
         return x, np.concatenate([g, calibration(x, g, tips[id(traces)], args.window)], axis=1)
 
     cc.ContextClassifier.prepare = prepare
-    t = time.perf_counter()
     cc.N_GLOBALS += N_CAL  # the nets' input width (ContextNet reads it when built); the features' own restored
     clf = cc.ContextClassifier(cc.ContextConfig(**json.loads(args.config)), seed=args.seed)
     cc.N_GLOBALS -= N_CAL
-    clf.fit(train)
-    fit_s = round(time.perf_counter() - t, 1)
-    out["ours_calibrated"] = {**block(clf.predict_dataset(test) >= clf.config.threshold, test), "fit_s": fit_s}
-    if "paper_cnn" in out:
-        out["ours_minus_paper_points"] = round(100 * (out["ours_calibrated"]["ba"] - out["paper_cnn"]["ba"]), 2)
-    out["total_s"] = round(time.perf_counter() - t0, 1)
-    print(json.dumps(out))
+    fit_and_score(clf, train, test, out, "ours_calibrated", t0)
 
 
 if __name__ == "__main__":

@@ -32,6 +32,19 @@ def build_sets(seed: int, train_prior: int, n_train: int = 6000, n_test: int = 3
     return train, test
 
 
+def fit_and_score(clf, train, test, out: dict, key: str, t0: float) -> None:
+    """Fit ``clf`` on ``train``, put its metrics on ``test`` under ``out[key]`` (with the fit time), its margin
+    over the paper's CNN when ``out`` has one, the total time; print ``out`` as JSON."""
+    t = time.perf_counter()
+    clf.fit(train)
+    fit_s = round(time.perf_counter() - t, 1)
+    out[key] = {**block(clf.predict_dataset(test) >= clf.config.threshold, test), "fit_s": fit_s}
+    if "paper_cnn" in out:
+        out["ours_minus_paper_points"] = round(100 * (out[key]["ba"] - out["paper_cnn"]["ba"]), 2)
+    out["total_s"] = round(time.perf_counter() - t0, 1)
+    print(json.dumps(out))
+
+
 def block(pred, test) -> dict:
     """Pooled balanced accuracy, TPR, TNR and per-tip balanced accuracy of ``pred`` on ``test``."""
     from benchmarks.bench_scan_policy import _metrics_block
@@ -76,14 +89,8 @@ def main() -> None:
     if not args.no_cnn:
         out["paper_cnn"] = paper_cnn(train, test, args.seed)
         print(json.dumps({"paper_cnn": out["paper_cnn"]}), flush=True)
-    t = time.perf_counter()
-    clf = ContextClassifier(ContextConfig(**json.loads(args.config)), seed=args.seed).fit(train)
-    fit_s = round(time.perf_counter() - t, 1)
-    out["ours"] = {**block(clf.predict_dataset(test) >= clf.config.threshold, test), "fit_s": fit_s}
-    if "paper_cnn" in out:
-        out["ours_minus_paper_points"] = round(100 * (out["ours"]["ba"] - out["paper_cnn"]["ba"]), 2)
-    out["total_s"] = round(time.perf_counter() - t0, 1)
-    print(json.dumps(out))
+    fit_and_score(ContextClassifier(ContextConfig(**json.loads(args.config)), seed=args.seed), train, test, out,
+                  "ours", t0)
 
 
 if __name__ == "__main__":
