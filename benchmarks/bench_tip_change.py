@@ -14,12 +14,20 @@ Two levels to be back at, both on B:
   ``bench_pretrain.py``).
 
 Per pair: the success before the change (last 20 episodes on A), the success of each of the first 30 episodes
-after it (mean over the runs), their mean, and the first episode j after the change from which the trailing
-``--window`` success (mean over the runs and over post-change episodes max(1, j'−window+1) … j') stays within
-``--tol`` pts of each level up to the end of the run (``null``: not back within the run). The bar "back within
-3 pts in ≤ 30 episodes" is met on a pair where that episode (against ``tuned``) is ≤ 30; the worst pair is named.
-The same criterion on the control (``control_back_at_settled_episode``) is its noise floor: a settled level far
-from 0 and 1 dips by chance.
+after it (mean over the runs), their mean, and the level it is back at: ``success_after_30``, the success over
+post-change episodes 31 … ``--after`` pooled over the runs (a run with fewer than 30 + ``--window`` post-change
+episodes: its last ``--window``), with its standard error across the runs. The bar "back within 3 pts in ≤ 30
+episodes" is met on a pair where that level is at or above the tuned level − ``--tol`` pts; the worst pair is
+named. The control's own level over the same episodes (``control_success_after_30``, and whether it meets the
+bar) tells a miss caused by the change from one caused by the tip (the zero-shot gap).
+
+As a diagnostic only, the first episode j after the change from which the trailing ``--window`` success (mean
+over the runs and over post-change episodes max(1, j'−window+1) … j') stays within ``--tol`` pts of each level
+up to the end of the run (``back_at_tuned_episode``, ``back_at_settled_episode``; ``null``: not back within the
+run). It is not the bar: with 30 runs a 10-episode window holds 300 episodes, a standard error of ~2.9 pts at a
+success of 0.45, so "stays within 3 pts for 50 windows" fails by chance where nothing changed — the same
+criterion on the control (``control_back_at_settled_episode``) is later than 30 on three of the eight default
+pairs (prior:1001, 1005, 1007; 30 runs, the pretrained agent of 3000 episodes).
 
 ``--clear`` adds the same runs with the context emptied at the change (what an agent told of the change could
 do); ``--online R`` adds R runs of online fine-tuning from the pretrained agent through the same change
@@ -104,6 +112,18 @@ def recovery_episode(curve: Sequence[float], level: float, tol_pts: float = 3.0,
     return 1 if len(bad) == 0 else int(bad[-1]) + 2
 
 
+def level_after(runs: np.ndarray, before: int, window: int) -> tuple[float, float, int]:
+    """Success over the post-change episodes from 31 on (``runs``: runs × episodes, the change at ``before``),
+    pooled over the runs, its standard error across the runs' own means (0 with one run), and the first
+    post-change episode counted (1-based). A run with fewer than ``CURVE_EPISODES + window`` post-change
+    episodes: its last ``window``."""
+    post = np.asarray(runs, float)[:, before:]
+    start = max(0, min(CURVE_EPISODES, post.shape[1] - window))
+    per_run = post[:, start:].mean(1)
+    se = float(per_run.std(ddof=1) / np.sqrt(len(per_run))) if len(per_run) > 1 else 0.0
+    return float(per_run.mean()), se, start + 1
+
+
 def change_run(agent, k: int, tip_a: str, tip_b: str, before: int, after: int, sim_seed: int, *,
                clear: bool = False, make_env=None) -> np.ndarray:
     """Success (0/1) of each of ``before + after`` episodes of one run: ``before`` on ``tip_a``, then the tip set
@@ -165,12 +185,19 @@ def summarise_pair(change: np.ndarray, control: np.ndarray, before: int, tuned_l
         # this one says nothing
         "control_back_at_settled_episode": recovery_episode(control[:, before:].mean(0), settled, tol_pts, window),
     }
+    level, level_se, first = level_after(change, before, window)
+    ctl_level, ctl_se, _ = level_after(control, before, window)
+    out.update({"level_from_episode": first, "success_after_30": round(level, 4),
+                "success_after_30_se": round(level_se, 4), "control_success_after_30": round(ctl_level, 4),
+                "control_success_after_30_se": round(ctl_se, 4)})
     if tuned_level is not None:
-        back = recovery_episode(curve, tuned_level, tol_pts, window)
+        floor = tuned_level - tol_pts / 100.0 - 1e-12
         out.update({"tuned_success": round(tuned_level, 4),
                     "settled_gap_to_tuned_pts": round(100 * (settled - tuned_level), 2),
-                    "back_at_tuned_episode": back,
-                    "back_within_3pts_in_30": back is not None and back <= CURVE_EPISODES})
+                    "after_30_gap_to_tuned_pts": round(100 * (level - tuned_level), 2),
+                    "back_at_tuned_episode": recovery_episode(curve, tuned_level, tol_pts, window),
+                    "back_within_3pts_in_30": bool(level >= floor),
+                    "control_within_3pts": bool(ctl_level >= floor)})
     return out
 
 
@@ -190,7 +217,9 @@ def bench(agent_dir: str, pairs: list[tuple[str, str]], args) -> dict:
         if b not in control:
             control[b] = np.stack([change_run(agent, k, b, b, args.before, args.after, s) for s in seeds])
         change = np.stack([change_run(agent, k, a, b, args.before, args.after, s) for s in seeds])
+        p_t = tuned[b]["success_rate"]
         row = {"from": a, "to": b, "tuned_params_on_to": tuned[b]["params"],
+               "tuned_success_se": round(float(np.sqrt(p_t * (1 - p_t) / args.episodes)), 4),
                **summarise_pair(change, control[b], args.before, tuned[b]["success_rate"], args.tol, args.window)}
         if args.clear:
             cleared = np.stack([change_run(agent, k, a, b, args.before, args.after, s, clear=True) for s in seeds])
@@ -220,10 +249,12 @@ def bars(rows: list[dict]) -> dict:
         if not sub:
             continue
         missed = [f"{r['from']}->{r['to']}" for r, s in sub if not s["back_within_3pts_in_30"]]
-        worst_r, worst_s = min(sub, key=lambda rs: (rs[1]["after_change_success_first_30"]
-                                                    - rs[1]["tuned_success"]))
+        worst_r, worst_s = min(sub, key=lambda rs: rs[1]["after_30_gap_to_tuned_pts"])
         out[variant] = {"met": not missed, "missed_on": missed,
+                        "control_missed_on": [f"{r['from']}->{r['to']}" for r, s in sub
+                                              if not s["control_within_3pts"]],
                         "worst_pair": {"pair": f"{worst_r['from']}->{worst_r['to']}",
+                                       "after_30_gap_to_tuned_pts": worst_s["after_30_gap_to_tuned_pts"],
                                        "first_30_minus_tuned_pts": round(100 * (
                                            worst_s["after_change_success_first_30"] - worst_s["tuned_success"]), 2),
                                        "back_at_tuned_episode": worst_s["back_at_tuned_episode"]}}
@@ -271,6 +302,8 @@ def main() -> None:
            "seed": args.seed, "per_pair": res["rows"], "bars": bars(res["rows"]),
            "mean_first_30_minus_tuned_pts": round(100 * float(np.mean(
                [r["after_change_success_first_30"] - r["tuned_success"] for r in res["rows"]])), 2),
+           "mean_after_30_minus_tuned_pts": round(float(np.mean(
+               [r["after_30_gap_to_tuned_pts"] for r in res["rows"]])), 2),
            "wall_s": round(time.perf_counter() - t0, 2), "cpus": os.cpu_count(),
            "load_average_1min": os.getloadavg()[0], "python": platform.python_version()}
     print(json.dumps(out))

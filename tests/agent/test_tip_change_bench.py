@@ -66,28 +66,63 @@ def test_a_pair_summary_from_known_runs():
     noisy = control.copy()
     noisy[:, before + 20] = 0.0  # one bad episode in the control: its own criterion is not met before it
     assert btc.summarise_pair(change, noisy, before, 1.0, 3.0, 1)["control_back_at_settled_episode"] == 22
-    assert row["back_within_3pts_in_30"]
-    # the tuned policy 10 pts above what the agent settles at: never back against it
+    assert row["back_within_3pts_in_30"] and row["control_within_3pts"]
+    assert row["success_after_30"] == 1.0 and row["level_from_episode"] == 31
+    # the tuned policy 10 pts above what the agent settles at: the change curve itself is back at 1.0
     row = btc.summarise_pair(change, control * 0.9, before, 1.0, 3.0, 1)
-    assert row["back_at_tuned_episode"] == 6  # the change curve itself is back at 1.0
+    assert row["back_at_tuned_episode"] == 6 and row["back_within_3pts_in_30"] and not row["control_within_3pts"]
     slow = change.copy()
     slow[:, before:] = 0.9
     row = btc.summarise_pair(slow, control, before, 1.0, 3.0, 1)
     assert row["back_at_tuned_episode"] is None and not row["back_within_3pts_in_30"]
-    assert row["settled_gap_to_tuned_pts"] == 0.0
+    assert row["settled_gap_to_tuned_pts"] == 0.0 and row["after_30_gap_to_tuned_pts"] == -10.0
+
+
+def test_the_bar_is_the_level_from_episode_31_not_a_window_that_must_never_dip():
+    before, after = 2, 100
+    change = np.ones((4, before + after))
+    change[:, before + 31] = 0.0  # every run fails once after episode 30: level 69/70, within 3 pts of 1.0
+    control = np.ones_like(change)
+    row = btc.summarise_pair(change, control, before, 1.0, 3.0, 1)
+    # one-episode window: it dips to 0 at episode 32, so the diagnostic puts "back" at 33, past 30
+    assert row["back_at_tuned_episode"] == 33
+    assert row["back_within_3pts_in_30"] and row["success_after_30"] == pytest.approx(69 / 70, abs=1e-4)
+    # failures only within the first 30 episodes after the change do not count against it
+    early = np.ones_like(change)
+    early[:, before:before + 30] = 0.0
+    assert btc.summarise_pair(early, control, before, 1.0, 3.0, 1)["back_within_3pts_in_30"]
+    # a level 4 pts below the tuned one from episode 31 on is not back
+    late = np.ones_like(change)
+    late[:, before + 30:before + 33] = 0.0  # 3 of 70 fail: 0.957
+    assert not btc.summarise_pair(late, control, before, 1.0, 3.0, 1)["back_within_3pts_in_30"]
+
+
+def test_the_level_after_30_and_its_standard_error_across_runs():
+    runs = np.zeros((2, 5 + 40))
+    runs[0, 5 + 30:] = 1.0  # run 0 succeeds from episode 31 on, run 1 never
+    level, se, first = btc.level_after(runs, 5, 10)
+    assert first == 31 and level == 0.5 and se == pytest.approx(0.5)
+    # a short run (8 episodes after the change, window 3): its last 3 episodes
+    short = np.zeros((1, 2 + 8))
+    short[0, -3:] = 1.0
+    assert btc.level_after(short, 2, 3) == (1.0, 0.0, 6)
 
 
 def test_bars_name_the_missed_pairs_and_the_worst():
-    def row(a, b, first30, back):
+    def row(a, b, first30, after30, control_ok=True):
         return {"from": a, "to": b, "after_change_success_first_30": first30, "tuned_success": 1.0,
-                "back_at_tuned_episode": back, "back_within_3pts_in_30": back is not None and back <= 30}
+                "after_30_gap_to_tuned_pts": round(100 * (after30 - 1.0), 2), "back_at_tuned_episode": None,
+                "back_within_3pts_in_30": after30 >= 0.97, "control_within_3pts": control_ok}
 
-    out = btc.bars([row("tip1", "tip2", 0.8, None), row("tip2", "tip3", 0.99, 3), row("tip3", "tip1", 0.9, 40)])
+    out = btc.bars([row("tip1", "tip2", 0.8, 0.85, False), row("tip2", "tip3", 0.99, 1.0),
+                    row("tip3", "tip1", 0.7, 0.9)])
     z = out["zero_shot"]
-    assert not z["met"] and z["missed_on"] == ["tip1->tip2", "tip3->tip1"]
-    assert z["worst_pair"]["pair"] == "tip1->tip2" and z["worst_pair"]["first_30_minus_tuned_pts"] == -20.0
+    assert not z["met"] and z["missed_on"] == ["tip1->tip2", "tip3->tip1"] and z["control_missed_on"] == ["tip1->tip2"]
+    # the worst pair by the bar's own number (the level after 30), not by the first 30 episodes
+    assert z["worst_pair"]["pair"] == "tip1->tip2" and z["worst_pair"]["after_30_gap_to_tuned_pts"] == -15.0
+    assert z["worst_pair"]["first_30_minus_tuned_pts"] == -20.0
     assert set(out) == {"zero_shot"}
-    assert btc.bars([row("tip2", "tip3", 0.99, 3)])["zero_shot"]["met"]
+    assert btc.bars([row("tip2", "tip3", 0.99, 1.0)])["zero_shot"]["met"]
 
 
 class _Recorder:
