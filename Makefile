@@ -19,11 +19,15 @@ $(STAMP): environment.lock pyproject.toml
 kernel: $(STAMP)
 	@$(BIN)/python -m ipykernel install --sys-prefix --name $(KERNEL) --display-name "atomlib (.venv)" >/dev/null
 
+# The suite runs on TEST_WORKERS processes (pytest-xdist), whole test files to one worker so a file's
+# module-level fixtures are built once; 2 is this project's machine (2 cores), `TEST_WORKERS=auto` uses every
+# core, `TEST_WORKERS=0` runs in this one process.
+TEST_WORKERS ?= 2
 test: $(STAMP) kernel
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile
 
 test-fast: $(STAMP) kernel
-	$(BIN)/python -m pytest -q -m "not slow"
+	$(BIN)/python -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m "not slow"
 
 # Ends with where the reproduction report is and its summary line (how many claims agree / differ).
 repro: $(STAMP) kernel
