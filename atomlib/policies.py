@@ -25,6 +25,7 @@ __all__ = [
     "FixedPolicy",
     "RandomPolicy",
     "baseline_policy",
+    "check_landing_prior",
     "evaluate_policy",
     "fit_drag_geometry",
     "fit_overshoot",
@@ -227,8 +228,17 @@ def fit_tip_geometry(
     return fit_drag_geometry(np.asarray(travel), np.asarray(disp))
 
 
+LANDING_NOISE_NM = 0.08
+"""Spread of a followed drag's landing along the tip path about the landing model, nm: the adatom settles on a
+lattice site near the aim point, not on the aim point (measured about the true model on the drags of 40
+fine-tunings: 0.06 nm standard deviation within ±0.12 nm, with wider tails from side jumps and hops after the
+landing; 0.08 counts those). The weight of a drag against a prior in :func:`fit_drag_geometry`."""
+
+
 def fit_drag_geometry(travel_nm: np.ndarray, moved_nm: np.ndarray, *, keep_nm: float | None = None,
-                      refine_nm: float | None = None, min_used: int = 20) -> dict[str, float] | None:
+                      refine_nm: float | None = None, min_used: int = 20,
+                      prior: dict[str, tuple[float, float]] | None = None,
+                      noise_nm: float = LANDING_NOISE_NM) -> dict[str, float] | None:
     """Fit the piezo scale k and the adatom lag ℓ to drags: moved = travel/k − ℓ, by least squares.
 
     ``travel_nm``: commanded tip travel of each drag; ``moved_nm``: the adatom's displacement along the path, from
@@ -237,8 +247,21 @@ def fit_drag_geometry(travel_nm: np.ndarray, moved_nm: np.ndarray, *, keep_nm: f
     within ``refine_nm`` of that first fit (chains that broke shortly before the end lie inside the first window
     and pull ℓ up; long drags of a tip with a large k or ℓ lie outside it). None when fewer than ``min_used``
     drags are left or the slope is not positive.
+
+    ``prior``: ``{"piezo_scale": (mean, sd), "lag_nm": (mean, sd)}``, what is known of k and ℓ before any drag
+    (the range of the tips met so far, :func:`atomlib.sim.presets.landing_prior` for the simulator's). The fit is
+    then the posterior mean (a Gaussian prior on 1/k and −ℓ, each drag weighted by ``noise_nm``), the first
+    window centred on the prior's prediction instead of moved = travel, and no minimum count: with a few drags
+    it is the prior's guess moved by them. On the 50 episodes of a fine-tuning the data alone leave k and ℓ
+    traded off against each other (their drags span ~0.8–2.4 nm), and chains one hop short (~0.17 nm) sit
+    inside a window centred on moved = travel: measured over 46 fine-tunings of the pretrained agent (23 tips,
+    two seeds; ``benchmarks/measure_landing_fit.py``) the fitted model's landing at 0.6–1.8 nm was 41.7 pm RMS off
+    the truth (median 22) from the drags alone, 19.1 (median 10.5) with the prior, 24.1 from the prior alone
+    (docs/investigations/finetune_precision.md).
     """
     x, y = np.asarray(travel_nm, float), np.asarray(moved_nm, float)
+    if prior is not None:
+        return _fit_drag_geometry_map(x, y, keep_nm, refine_nm, prior, noise_nm)
     use = np.ones(len(x), bool) if keep_nm is None else np.abs(y - x) < keep_nm
     for again in range(1 if refine_nm is None else 2):
         if again:
@@ -246,6 +269,45 @@ def fit_drag_geometry(travel_nm: np.ndarray, moved_nm: np.ndarray, *, keep_nm: f
         if int(use.sum()) < min_used:
             return None
         slope, intercept = np.polyfit(x[use], y[use], 1)
+    if not slope > 0:
+        return None
+    return {"piezo_scale": float(1 / slope), "lag_nm": float(-intercept), "n_used": int(use.sum())}
+
+
+def check_landing_prior(prior: Any, name: str = "prior") -> dict[str, tuple[float, float]]:
+    """``prior`` as ``{"piezo_scale": (mean, sd), "lag_nm": (mean, sd)}`` of floats (mean k > 0, sd > 0), or
+    ValueError naming ``name``, the value and what is allowed."""
+    allowed = '{"piezo_scale": [mean, sd], "lag_nm": [mean, sd]} with piezo_scale mean > 0 and both sd > 0'
+    try:
+        out = {key: (float(prior[key][0]), float(prior[key][1])) for key in ("piezo_scale", "lag_nm")}
+        ok = (isinstance(prior, dict) and set(prior) == {"piezo_scale", "lag_nm"}
+              and all(len(prior[key]) == 2 for key in prior) and all(math.isfinite(v) for m in out.values() for v in m)
+              and out["piezo_scale"][0] > 0 and out["piezo_scale"][1] > 0 and out["lag_nm"][1] > 0)
+    except (TypeError, KeyError, IndexError, ValueError):
+        ok = False
+    if not ok:
+        raise ValueError(f"{name} must be {allowed}, got {prior!r}")
+    return out
+
+
+def _fit_drag_geometry_map(x: np.ndarray, y: np.ndarray, keep_nm: float | None, refine_nm: float | None,
+                           prior: dict[str, tuple[float, float]], noise_nm: float) -> dict[str, float] | None:
+    """:func:`fit_drag_geometry` with a prior: the posterior mean of (1/k, −ℓ) on the windowed drags."""
+    prior = check_landing_prior(prior)
+    (k0, k_sd), (l0, l_sd) = prior["piezo_scale"], prior["lag_nm"]
+    mean = np.array([1.0 / k0, -l0])
+    precision = np.diag([(k0**2 / k_sd) ** 2, 1.0 / l_sd**2])  # sd of 1/k: sd(k)/k²
+    slope, intercept = mean
+    use = np.ones(len(x), bool)
+    # one refining window, not windows until the fit settles: on a hard tip the chains one hop short are nearly
+    # as many as the followed ones, and refining again and again walks the fit onto them (measured on 46
+    # fine-tunings: 24.7 pm RMS iterated, 17.8 with one refinement)
+    for width in (keep_nm, refine_nm):
+        if width is not None:
+            use = np.abs(y - (slope * x + intercept)) < width
+        X = np.stack([x[use], np.ones(int(use.sum()))], 1)
+        h = X.T @ X / noise_nm**2 + precision
+        slope, intercept = np.linalg.solve(h, X.T @ y[use] / noise_nm**2 + precision @ mean)
     if not slope > 0:
         return None
     return {"piezo_scale": float(1 / slope), "lag_nm": float(-intercept), "n_used": int(use.sum())}

@@ -37,7 +37,7 @@ from atomlib.agent.context import (
 from atomlib.agent.sac import SACAgent, SACConfig
 from atomlib.agent.train import Trainer, load_agent
 from atomlib.env import AtomManipulationEnv
-from atomlib.sim.presets import PRIOR_PREFIX, check_tip_name, prior_index
+from atomlib.sim.presets import PRIOR_PREFIX, check_tip_name, landing_prior, prior_index
 
 __all__ = [
     "FINETUNE",
@@ -97,8 +97,11 @@ FINETUNE: dict[str, Any] = {
     # the pretraining's transitions stay in the buffer (updates on a few new ones alone overfit them: measured,
     # fine-tuning from an empty buffer lost up to 70 pts of success within 50 episodes)
     "keep_replay": True,
-    # a landing model (if the agent has one) is fitted to the new tip's drags only, not to the pretraining's
-    "config": {"landing_window": "tip"},
+    # a landing model (if the agent has one) is fitted to the new tip's drags only, not to the pretraining's, and
+    # starts from what the prior the agent was pretrained on says of k and ℓ: 50 episodes' drags alone leave the
+    # two traded off against each other, and chains one hop short pull ℓ up (measured over 46 fine-tunings on
+    # 23 unseen tips: the model's landing 41.7 -> 19.1 pm RMS off the truth; docs/investigations/finetune_precision.md)
+    "config": {"landing_window": "tip", "landing_prior": landing_prior()},
 }
 """Defaults of :func:`finetune`: keep the pretrained replay buffer, and what changes in the pretrained config."""
 

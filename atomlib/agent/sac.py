@@ -139,6 +139,13 @@ class SACConfig:
     ``tip``: those of this run's trailing episodes on the tip in use (by the simulator's tip name): in pretraining
     the episodes since the schedule switched to it, in fine-tuning those since fine-tuning began (the pretrained
     buffer holds every tip of the prior: a model fitted to all of them is their mean, not this tip's)."""
+    landing_prior: dict[str, tuple[float, float]] | None = None
+    """With ``landing_model``: what is known of k and ℓ before the tip's first drag,
+    ``{"piezo_scale": [mean, sd], "lag_nm": [mean, sd]}`` (the range of tips the agent is meant for; the
+    simulator's prior: :func:`atomlib.sim.presets.landing_prior`). The model is then the posterior mean given the
+    prior and the drags (:func:`atomlib.policies.fit_drag_geometry`), from the first drag on; None: the drags
+    alone, from 20 followed ones on. Fine-tuning's ~50 episodes leave k and ℓ traded off against each other
+    without it."""
     recent_share: float = 0.0
     """Share of each batch's stored transitions drawn from this run's trailing episodes on the tip in use (the
     ``tip`` window of ``landing_window``), the rest from the whole window as before (0: off). In fine-tuning, 50
@@ -222,6 +229,11 @@ class SACConfig:
                              f"offset in that frame), got action_frame={self.action_frame!r}")
         if self.landing_window not in ("replay", "tip"):
             raise bad("landing_window", "'replay' or 'tip'")
+        if self.landing_prior is not None:
+            from atomlib.policies import check_landing_prior
+
+            object.__setattr__(self, "landing_prior", {
+                key: list(v) for key, v in check_landing_prior(self.landing_prior, "SACConfig.landing_prior").items()})
         if not (finite(self.recent_share) and 0.0 <= self.recent_share < 1.0):
             raise bad("recent_share", "in [0, 1) (0: off)")
         if self.state_features not in ("paper", "relative"):

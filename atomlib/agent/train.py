@@ -357,7 +357,9 @@ class Trainer:
         0.3 nm of moved = travel, then again to those within 0.15 nm of that first fit
         (:func:`atomlib.policies.fit_drag_geometry`; measured on tip1: k, ℓ = 1.017–1.022, 0.080–0.083 nm after
         200–400 episodes, true 1.02, 0.08; the 0.3 nm window alone gives 0.996–1.006, 0.12–0.14 nm). The agent keeps its last model when
-        fewer than 20 drags fit (at the start, the offset from the target). The model is a function of the buffer,
+        fewer than 20 drags fit (at the start, the offset from the target). With ``SACConfig.landing_prior`` the
+        model is the posterior mean from the first drag on, its windows ±0.15 then ±0.12 nm about the prior's
+        prediction and then the first fit's. The model is a function of the buffer,
         the window and nothing else; the checkpoint holds it with the agent."""
         from atomlib.policies import fit_drag_geometry
 
@@ -373,7 +375,11 @@ class Trainer:
         long = travel > 0.2  # a short drag's direction is noise-dominated
         u = v[long] / travel[long, None]
         moved = ((b.next_achieved_goal[idx][long] - b.achieved_goal[idx][long] - s[long]) * u).sum(1)
-        fit = fit_drag_geometry(travel[long], moved, keep_nm=0.3, refine_nm=0.15)
+        prior = self.config.landing_prior
+        # with a prior the first window is centred on its prediction, so it can be as narrow as the refined one
+        # without cutting a tip with a large k or ℓ: ±0.15 nm keeps chains one hop (~0.17 nm) short mostly out
+        fit = fit_drag_geometry(travel[long], moved, keep_nm=0.15 if prior else 0.3,
+                                refine_nm=0.12 if prior else 0.15, prior=prior)
         if fit is not None:
             self.agent.set_geometry(fit)
         return fit

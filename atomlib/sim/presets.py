@@ -31,6 +31,7 @@ __all__ = [
     "check_tip_name",
     "get_species",
     "get_tip",
+    "landing_prior",
     "prior_tip",
     "random_tip",
     "random_tip_excitation",
@@ -147,6 +148,21 @@ def get_tip(name: str | TipCondition) -> TipCondition:
                          "or 'random' where a draw is meant") from None
 
 
+PRIOR_LAG_NM = (0.05, 0.11)
+"""Range of the prior's adatom lag ℓ behind the tip end, nm (uniform)."""
+PRIOR_PIEZO_SCALE = (1.00, 1.04)
+"""Range of the prior's piezo scale k, commanded over real tip travel (uniform)."""
+
+
+def landing_prior() -> dict[str, tuple[float, float]]:
+    """Mean and standard deviation of the prior's piezo scale k and lag ℓ (nm): what a landing model knows of a
+    tip drawn from it before its first drag (:func:`atomlib.policies.fit_drag_geometry`'s ``prior``)."""
+    def uniform(lo: float, hi: float) -> tuple[float, float]:
+        return (lo + hi) / 2, (hi - lo) / math.sqrt(12)
+
+    return {"piezo_scale": uniform(*PRIOR_PIEZO_SCALE), "lag_nm": uniform(*PRIOR_LAG_NM)}
+
+
 def random_tip(rng: np.random.Generator, name: str = "random") -> TipCondition:
     """Draw a tip condition from the prior of SIMULATOR.md.
 
@@ -159,8 +175,8 @@ def random_tip(rng: np.random.Generator, name: str = "random") -> TipCondition:
     tip = TipCondition(
         name=name,
         g50_uA_per_V=float(math.exp(rng.uniform(math.log(0.7), math.log(8.0)))),
-        lag_nm=float(rng.uniform(0.05, 0.11)),
-        piezo_scale=float(rng.uniform(1.00, 1.04)),
+        lag_nm=float(rng.uniform(*PRIOR_LAG_NM)),
+        piezo_scale=float(rng.uniform(*PRIOR_PIEZO_SCALE)),
         a_dir=float(rng.uniform(0.0, 0.8)),
         dir_axis_offset_rad=float(rng.normal(0.0, 0.05)),
         landing_sigma_nm=float(rng.uniform(0.04, 0.07)),

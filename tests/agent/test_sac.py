@@ -54,11 +54,20 @@ def test_every_field_has_a_docstring():
     ("reexplore_drop", -0.1), ("reexplore_drop", 1.5), ("reexplore_window", 0), ("reexplore_episodes", 0),
     ("reexplore_forget", "no"), ("action_frame", "tip"), ("action_frame", "target"), ("end_residual_nm", 0.0),
     ("frame_margin", -0.1), ("state_features", "both"), ("deterministic_polyak", -0.1),
-    ("deterministic_polyak", 1.5),
+    ("deterministic_polyak", 1.5), ("landing_prior", {"piezo_scale": (1.02, 0.0)}),
+    ("landing_prior", {"piezo_scale": (1.02, 0.01), "lag_nm": (0.08, -0.01)}), ("landing_prior", [1.02, 0.01]),
 ])
 def test_invalid_config_fails_at_construction_naming_the_field(field, value):
     with pytest.raises(ValueError, match=f"SACConfig.{field}"):
         SACConfig(**{field: value})
+
+
+def test_a_landing_prior_survives_the_config_round_trip_as_the_json_a_run_folder_holds():
+    import json
+
+    c = SACConfig(landing_prior={"piezo_scale": (1.02, 0.0115), "lag_nm": (0.08, 0.0173)})
+    back = SACConfig.from_dict(json.loads(json.dumps(c.to_dict())))
+    assert back == c and back.landing_prior == {"piezo_scale": [1.02, 0.0115], "lag_nm": [0.08, 0.0173]}
 
 
 def test_c_min_larger_than_buffer_is_refused():

@@ -396,6 +396,19 @@ def test_the_drag_fit_recovers_piezo_scale_and_lag_and_leaves_out_broken_chains(
     assert fit_drag_geometry(travel[:10], moved[:10], keep_nm=0.3) is None  # too few drags
 
 
+def test_a_trainer_with_a_landing_prior_has_a_model_after_its_first_episode(tmp_path):
+    from atomlib.sim.presets import landing_prior
+
+    cfg = SACConfig.recommended(hidden_sizes=(32, 32), landing_model=True, landing_prior=landing_prior())
+    tr = Trainer(_env(), cfg, seed=2, durable=False)
+    tr.run(1, progress=False)
+    g = tr.agent.geometry
+    assert g is not None and 0.9 < g["piezo_scale"] < 1.15 and 0.0 < g["lag_nm"] < 0.2
+    plain = Trainer(_env(), SACConfig.recommended(hidden_sizes=(32, 32), landing_model=True), seed=2, durable=False)
+    plain.run(1, progress=False)
+    assert plain.agent.geometry is None  # the drags alone: not before 20 followed ones
+
+
 def test_a_trainer_with_a_landing_model_fits_the_tips_geometry_and_resumes_exactly(tmp_path):
     from atomlib.sim.presets import get_tip
 

@@ -43,3 +43,15 @@ def test_high_bias_with_high_conductance_is_refused_by_safety():
     with pytest.raises(SafetyError, match="damages tip and sample|exceeds max_current"):
         m.lateral_manipulation([0, 0], [1, 0], 2500.0, 6.0)
     np.testing.assert_array_equal(before, m.true_adatom_positions_nm())
+
+
+def test_the_landing_prior_is_the_mean_and_spread_of_the_prior_tips_k_and_lag():
+    from atomlib.sim.presets import landing_prior, prior_tip
+
+    p = landing_prior()
+    ks = np.array([prior_tip(i).piezo_scale for i in range(400)])
+    lags = np.array([prior_tip(i).lag_nm for i in range(400)])
+    assert p["piezo_scale"][0] == pytest.approx(ks.mean(), abs=0.002)
+    assert p["piezo_scale"][1] == pytest.approx(ks.std(), rel=0.1)
+    assert p["lag_nm"][0] == pytest.approx(lags.mean(), abs=0.003)
+    assert p["lag_nm"][1] == pytest.approx(lags.std(), rel=0.1)
