@@ -26,8 +26,10 @@ __all__ = [
     "RandomPolicy",
     "baseline_policy",
     "check_landing_prior",
+    "drags_along_path",
     "evaluate_policy",
     "fit_drag_geometry",
+    "fit_landing_model",
     "fit_overshoot",
     "fit_tip_geometry",
     "held_out_env",
@@ -274,6 +276,42 @@ def fit_drag_geometry(travel_nm: np.ndarray, moved_nm: np.ndarray, *, keep_nm: f
     return {"piezo_scale": float(1 / slope), "lag_nm": float(-intercept), "n_used": int(use.sum())}
 
 
+DRAG_WINDOWS_NM = (0.3, 0.15)
+"""The windows of a landing model fitted to drags alone (:func:`fit_landing_model`), nm: first ±0.3 about moved =
+travel, then ±0.15 about that fit (measured on tip1 after 200–400 episodes: k, ℓ = 1.017–1.022, 0.080–0.083 nm,
+true 1.02, 0.08; the first window alone gives 0.996–1.006, 0.12–0.14 nm)."""
+
+DRAG_WINDOWS_PRIOR_NM = (0.15, 0.12)
+"""The windows with a prior, nm: the first is centred on the prior's prediction, so it can be as narrow as the
+refined one without cutting a tip with a large k or ℓ; ±0.15 keeps chains one hop (~0.17 nm) short mostly out
+(chosen on 40 guarded fine-tunings; docs/investigations/finetune_precision.md)."""
+
+MIN_DRAG_NM = 0.2
+"""Drags shorter than this are left out of a landing fit: their direction is noise-dominated."""
+
+
+def drags_along_path(start_nm: np.ndarray, end_nm: np.ndarray,
+                     displacement_nm: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(travel, moved) of the drags whose tip path is longer than :data:`MIN_DRAG_NM` and whose displacement is
+    known: ``start_nm``/``end_nm`` the commanded tip path relative to the adatom before it (n × 2),
+    ``displacement_nm`` the adatom's observed displacement (n × 2, NaN where unknown); travel = |end − start|,
+    moved = (displacement − start)·û along the path û, the data :func:`fit_landing_model` fits."""
+    s, e, d = (np.asarray(v, float).reshape(-1, 2) for v in (start_nm, end_nm, displacement_nm))
+    v = e - s
+    travel = np.linalg.norm(v, axis=1)
+    ok = np.isfinite(travel) & np.isfinite(d).all(1) & (travel > MIN_DRAG_NM)
+    u = v[ok] / travel[ok, None]
+    return travel[ok], ((d[ok] - s[ok]) * u).sum(1)
+
+
+def fit_landing_model(travel_nm: np.ndarray, moved_nm: np.ndarray,
+                      prior: dict[str, tuple[float, float]] | None = None) -> dict[str, float] | None:
+    """:func:`fit_drag_geometry` with the windows an agent's landing model uses: :data:`DRAG_WINDOWS_NM`
+    without ``prior``, :data:`DRAG_WINDOWS_PRIOR_NM` with one."""
+    keep, refine = DRAG_WINDOWS_NM if prior is None else DRAG_WINDOWS_PRIOR_NM
+    return fit_drag_geometry(travel_nm, moved_nm, keep_nm=keep, refine_nm=refine, prior=prior)
+
+
 def check_landing_prior(prior: Any, name: str = "prior") -> dict[str, tuple[float, float]]:
     """``prior`` as ``{"piezo_scale": (mean, sd), "lag_nm": (mean, sd)}`` of floats (mean k > 0, sd > 0), or
     ValueError naming ``name``, the value and what is allowed."""
@@ -281,7 +319,8 @@ def check_landing_prior(prior: Any, name: str = "prior") -> dict[str, tuple[floa
     try:
         out = {key: (float(prior[key][0]), float(prior[key][1])) for key in ("piezo_scale", "lag_nm")}
         ok = (isinstance(prior, dict) and set(prior) == {"piezo_scale", "lag_nm"}
-              and all(len(prior[key]) == 2 for key in prior) and all(math.isfinite(v) for m in out.values() for v in m)
+              and all(isinstance(prior[key], (list, tuple)) and len(prior[key]) == 2 for key in prior)
+              and all(math.isfinite(v) for m in out.values() for v in m)
               and out["piezo_scale"][0] > 0 and out["piezo_scale"][1] > 0 and out["lag_nm"][1] > 0)
     except (TypeError, KeyError, IndexError, ValueError):
         ok = False

@@ -129,11 +129,10 @@ def change_run(agent, k: int, tip_a: str, tip_b: str, before: int, after: int, s
     """Success (0/1) of each of ``before + after`` episodes of one run: ``before`` on ``tip_a``, then the tip set
     to ``tip_b`` (``clear``: and the context emptied), the agent's deterministic policy throughout. ``make_env``:
     ``(tip, sim_seed, k) -> env``, default :func:`~atomlib.agent.pretrain.make_context_env`."""
-    from atomlib.agent.excitation import GuardedPolicy
-    from atomlib.agent.pretrain import make_context_env
+    from atomlib.agent.pretrain import make_context_env, pretrained_policy
 
     env = (make_env or make_context_env)(tip_a, sim_seed, k)
-    act = GuardedPolicy(agent.policy(deterministic=True), k)  # as atomlib.agent.pretrain.pretrained_policy
+    act = pretrained_policy(agent)
     out = np.zeros(before + after)
     try:
         for ep in range(before + after):

@@ -4,9 +4,10 @@ For each tip and fine-tuning seed: :func:`atomlib.agent.pretrain.finetune` of th
 ``--episodes`` episodes (its defaults, the landing prior included or, with ``--no-prior``, left out), then its
 drags read back from the run's episode log (tip start and end relative to the observed adatom before, the
 observed displacement along the tip path: what the trainer's landing model is fitted to) and fitted three ways
-with :func:`atomlib.policies.fit_drag_geometry`: the drags alone (0.3 nm window about moved = travel, then 0.15
-nm about that fit), the drags with the simulator's prior (:func:`atomlib.sim.presets.landing_prior`; 0.15 nm
-about the prior's prediction, then 0.12 nm about each fit until it settles) and the prior alone. Each model's
+with :func:`atomlib.policies.fit_landing_model` (the trainer's windows): the drags alone (0.3 nm window about
+moved = travel, then 0.15 nm about that fit), the drags with the simulator's prior
+(:func:`atomlib.sim.presets.landing_prior`; 0.15 nm about the prior's prediction, then 0.12 nm about that fit)
+and the prior alone. Each model's
 landing (moved = travel/k − ℓ) at travels 0.6, 1.0, 1.4 and 1.8 nm against the true tip's, in pm; printed per
 run and as the RMS over runs, also over the runs on tips whose truth is not the prior's mean (tip1 and prior:1000
 sit on it) and where the drags alone give no fit (fewer than 20 followed drags).
@@ -33,15 +34,12 @@ TRAVELS_NM = np.array([0.6, 1.0, 1.4, 1.8])
 def drags_from_log(log) -> tuple[np.ndarray, np.ndarray]:
     """(travel, moved along the path) of every manipulation of an episode log whose tip path is > 0.2 nm, from
     observed positions and the commanded tip start and end, as the trainer's landing model reads them."""
+    from atomlib.policies import drags_along_path
+
     before = log[["atom_before_x_nm", "atom_before_y_nm"]].to_numpy(float)
     after = log[["atom_after_x_nm", "atom_after_y_nm"]].to_numpy(float)
-    s = log[["tip_start_x_nm", "tip_start_y_nm"]].to_numpy(float) - before
-    e = log[["tip_end_x_nm", "tip_end_y_nm"]].to_numpy(float) - before
-    v = e - s
-    travel = np.linalg.norm(v, axis=1)
-    ok = np.isfinite(travel) & np.isfinite(after).all(1) & (travel > 0.2)
-    u = v[ok] / travel[ok, None]
-    return travel[ok], ((after[ok] - before[ok] - s[ok]) * u).sum(1)
+    return drags_along_path(log[["tip_start_x_nm", "tip_start_y_nm"]].to_numpy(float) - before,
+                            log[["tip_end_x_nm", "tip_end_y_nm"]].to_numpy(float) - before, after - before)
 
 
 def landing_error_pm(fit: dict | None, k: float, lag: float) -> float | None:
@@ -53,14 +51,13 @@ def landing_error_pm(fit: dict | None, k: float, lag: float) -> float | None:
 
 
 def score_drags(travel: np.ndarray, moved: np.ndarray, k: float, lag: float) -> dict:
-    from atomlib.policies import fit_drag_geometry
+    from atomlib.policies import fit_landing_model
     from atomlib.sim.presets import landing_prior
 
     out = {}
-    for name, fit in (("drags_alone", fit_drag_geometry(travel, moved, keep_nm=0.3, refine_nm=0.15)),
-                      ("with_prior", fit_drag_geometry(travel, moved, keep_nm=0.15, refine_nm=0.12,
-                                                       prior=landing_prior())),
-                      ("prior_only", fit_drag_geometry(travel[:0], moved[:0], prior=landing_prior()))):
+    for name, fit in (("drags_alone", fit_landing_model(travel, moved)),
+                      ("with_prior", fit_landing_model(travel, moved, prior=landing_prior())),
+                      ("prior_only", fit_landing_model(travel[:0], moved[:0], prior=landing_prior()))):
         out[name] = {"k": None if fit is None else round(fit["piezo_scale"], 4),
                      "lag_nm": None if fit is None else round(fit["lag_nm"], 4),
                      "landing_rms_pm": landing_error_pm(fit, k, lag)}

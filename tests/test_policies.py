@@ -72,7 +72,7 @@ def _drags(rng, n, k, lag, broken=0.4):
 
 
 def test_a_prior_on_the_drag_fit_predicts_the_landing_better_from_a_fine_tunings_few_drags():
-    from atomlib.policies import fit_drag_geometry
+    from atomlib.policies import fit_landing_model
     from atomlib.sim.presets import PRIOR_LAG_NM, PRIOR_PIEZO_SCALE, landing_prior
 
     rng = np.random.default_rng(5)
@@ -81,9 +81,8 @@ def test_a_prior_on_the_drag_fit_predicts_the_landing_better_from_a_fine_tunings
     for _ in range(200):
         k, lag = rng.uniform(*PRIOR_PIEZO_SCALE), rng.uniform(*PRIOR_LAG_NM)
         travel, moved = _drags(rng, 60, k, lag)
-        for name, fit in (("drags alone", fit_drag_geometry(travel, moved, keep_nm=0.3, refine_nm=0.15)),
-                          ("with the prior", fit_drag_geometry(travel, moved, keep_nm=0.15, refine_nm=0.12,
-                                                               prior=landing_prior()))):
+        for name, fit in (("drags alone", fit_landing_model(travel, moved)),
+                          ("with the prior", fit_landing_model(travel, moved, prior=landing_prior()))):
             if fit is not None:
                 err[name].append((grid / fit["piezo_scale"] - fit["lag_nm"]) - (grid / k - lag))
     rms = {name: float(np.sqrt(np.mean(np.square(e)))) for name, e in err.items()}
@@ -92,11 +91,11 @@ def test_a_prior_on_the_drag_fit_predicts_the_landing_better_from_a_fine_tunings
 
 
 def test_the_drag_fit_with_a_prior_is_the_prior_without_drags_and_the_data_with_many():
-    from atomlib.policies import fit_drag_geometry
+    from atomlib.policies import fit_landing_model
     from atomlib.sim.presets import landing_prior
 
     prior = landing_prior()
-    none = fit_drag_geometry(np.zeros(0), np.zeros(0), keep_nm=0.15, refine_nm=0.12, prior=prior)
+    none = fit_landing_model(np.zeros(0), np.zeros(0), prior=prior)
     assert none["piezo_scale"] == pytest.approx(1.02) and none["lag_nm"] == pytest.approx(0.08)
     assert none["n_used"] == 0
     grid = np.linspace(0.8, 2.4, 9)
@@ -106,29 +105,42 @@ def test_the_drag_fit_with_a_prior_is_the_prior_without_drags_and_the_data_with_
 
     # a tip at the prior's edge (k 1.04, lag 0.05 nm, 1.7 sd from its mean): 3000 followed drags outweigh the prior
     travel, moved = _drags(np.random.default_rng(1), 3000, 1.04, 0.05, broken=0.0)
-    fit = fit_drag_geometry(travel, moved, keep_nm=0.15, refine_nm=0.12, prior=prior)
+    fit = fit_landing_model(travel, moved, prior=prior)
     assert off_pm(fit, 1.04, 0.05) < 8 and off_pm(fit, 1.04, 0.05) < 0.5 * off_pm(none, 1.04, 0.05)
     # one far outside it (k 1.08, lag 0.02): most of the way from the prior to the data
     travel, moved = _drags(np.random.default_rng(1), 3000, 1.08, 0.02, broken=0.0)
-    fit = fit_drag_geometry(travel, moved, keep_nm=0.15, refine_nm=0.12, prior=prior)
+    fit = fit_landing_model(travel, moved, prior=prior)
     assert off_pm(fit, 1.08, 0.02) < 0.25 * off_pm(none, 1.08, 0.02)
 
 
 def test_with_a_prior_chains_that_broke_near_the_end_no_longer_pull_the_lag_up():
-    from atomlib.policies import fit_drag_geometry
+    from atomlib.policies import fit_landing_model
     from atomlib.sim.presets import landing_prior
 
     # tip1's geometry (the prior's mean) and 40 % broken chains, as the fine-tuning drags on tip1 hold them
     travel, moved = _drags(np.random.default_rng(1), 3000, 1.02, 0.08)
-    alone = fit_drag_geometry(travel, moved, keep_nm=0.3, refine_nm=0.15)
-    fit = fit_drag_geometry(travel, moved, keep_nm=0.15, refine_nm=0.12, prior=landing_prior())
+    alone = fit_landing_model(travel, moved)
+    fit = fit_landing_model(travel, moved, prior=landing_prior())
     assert alone["lag_nm"] > 0.1  # the one-hop-short chains inside the 0.3 nm window about moved = travel
     assert fit["lag_nm"] == pytest.approx(0.08, abs=0.01) and fit["piezo_scale"] == pytest.approx(1.02, abs=0.005)
 
 
+def test_drags_along_path_reads_travel_and_the_move_along_it_and_leaves_out_short_or_unknown_drags():
+    from atomlib.policies import drags_along_path
+
+    start = np.array([[-0.1, 0.0], [0.0, 0.0], [0.0, -0.2], [0.0, 0.0]])
+    end = np.array([[1.1, 0.0], [0.1, 0.1], [0.0, 1.0], [1.0, 0.0]])
+    disp = np.array([[0.9, 0.3], [0.05, 0.05], [0.02, 1.0], [np.nan, np.nan]])
+    travel, moved = drags_along_path(start, end, disp)
+    # the second drag is 0.14 nm (too short for its direction), the fourth's landing is unknown
+    np.testing.assert_allclose(travel, [1.2, 1.2])
+    np.testing.assert_allclose(moved, [1.0, 1.2])  # from the tip start, along the path; the side step ignored
+
+
 @pytest.mark.parametrize("bad", [None, {}, {"piezo_scale": (1.02, 0.01)}, {"piezo_scale": (0.0, 0.01), "lag_nm": (0.08, 0.01)},
                                  {"piezo_scale": (1.02, 0.01), "lag_nm": (0.08, float("nan"))},
-                                 {"piezo_scale": (1.02, 0.01), "lag_nm": "0.08"}])
+                                 {"piezo_scale": (1.02, 0.01), "lag_nm": "0.08"},
+                                 {"piezo_scale": "12", "lag_nm": (0.08, 0.01)}])
 def test_a_bad_landing_prior_is_refused_naming_it(bad):
     from atomlib.policies import check_landing_prior
 

@@ -353,15 +353,13 @@ class Trainer:
 
         Each stored transition is a drag: commanded start s and end e (relative to the observed adatom), the
         adatom's observed displacement D. Along the path û = (e − s)/|e − s| the simulator's adatom ends at
-        s + (e − s)/k − ℓû when it follows the tip, so (D − s)·û = |e − s|/k − ℓ is fitted to the drags within
-        0.3 nm of moved = travel, then again to those within 0.15 nm of that first fit
-        (:func:`atomlib.policies.fit_drag_geometry`; measured on tip1: k, ℓ = 1.017–1.022, 0.080–0.083 nm after
-        200–400 episodes, true 1.02, 0.08; the 0.3 nm window alone gives 0.996–1.006, 0.12–0.14 nm). The agent keeps its last model when
-        fewer than 20 drags fit (at the start, the offset from the target). With ``SACConfig.landing_prior`` the
-        model is the posterior mean from the first drag on, its windows ±0.15 then ±0.12 nm about the prior's
-        prediction and then the first fit's. The model is a function of the buffer,
-        the window and nothing else; the checkpoint holds it with the agent."""
-        from atomlib.policies import fit_drag_geometry
+        s + (e − s)/k − ℓû when it follows the tip, so (D − s)·û = |e − s|/k − ℓ is fitted to the drags that
+        followed (:func:`atomlib.policies.fit_landing_model`: windows about moved = travel, or with
+        ``SACConfig.landing_prior`` the posterior mean from the first drag on, its windows about the prior's
+        prediction). The agent keeps its last model when fewer than 20 drags fit without a prior (at the start,
+        the offset from the target). The model is a function of the buffer, the window and nothing else; the
+        checkpoint holds it with the agent."""
+        from atomlib.policies import drags_along_path, fit_landing_model
 
         b = self.buffer
         n = self.reexploration.sample_window(len(b), self.history["steps"], episode_length)
@@ -369,17 +367,9 @@ class Trainer:
             n = min(n, self._tip_window(episode_length))
         idx = (b.ptr - 1 - np.arange(n)) % b.capacity
         a = b.action[idx].astype(np.float64)
-        s = a[:, 0:2] * self.agent.start_range_nm
-        v = a[:, 2:4] * self.agent.end_range_nm - s
-        travel = np.linalg.norm(v, axis=1)
-        long = travel > 0.2  # a short drag's direction is noise-dominated
-        u = v[long] / travel[long, None]
-        moved = ((b.next_achieved_goal[idx][long] - b.achieved_goal[idx][long] - s[long]) * u).sum(1)
-        prior = self.config.landing_prior
-        # with a prior the first window is centred on its prediction, so it can be as narrow as the refined one
-        # without cutting a tip with a large k or ℓ: ±0.15 nm keeps chains one hop (~0.17 nm) short mostly out
-        fit = fit_drag_geometry(travel[long], moved, keep_nm=0.15 if prior else 0.3,
-                                refine_nm=0.12 if prior else 0.15, prior=prior)
+        travel, moved = drags_along_path(a[:, 0:2] * self.agent.start_range_nm, a[:, 2:4] * self.agent.end_range_nm,
+                                         b.next_achieved_goal[idx] - b.achieved_goal[idx])
+        fit = fit_landing_model(travel, moved, prior=self.config.landing_prior)
         if fit is not None:
             self.agent.set_geometry(fit)
         return fit

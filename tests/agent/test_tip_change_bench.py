@@ -126,10 +126,14 @@ def test_bars_name_the_missed_pairs_and_the_worst():
 
 
 class _Recorder:
-    """A stand-in agent: the baseline action always, and the context it saw at each step."""
+    """A stand-in agent with a context of 2 manipulations: the baseline action always, and the context it saw at
+    each step."""
 
     def __init__(self):
+        from atomlib.agent.context import context_width
+
         self.contexts = []
+        self.goal_dim, self.obs_dim = 2, context_width(2)
 
     def policy(self, deterministic=True):
         def pi(obs):
