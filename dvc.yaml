@@ -197,6 +197,7 @@ stages:
     - atomlib/agent/excitation.py
     - atomlib/agent/frame.py
     - atomlib/agent/networks.py
+    - atomlib/agent/online_landing.py
     - atomlib/agent/pretrain.py
     - atomlib/agent/reexplore.py
     - atomlib/agent/replay.py
@@ -379,6 +380,7 @@ stages:
     - atomlib/agent/excitation.py
     - atomlib/agent/frame.py
     - atomlib/agent/networks.py
+    - atomlib/agent/online_landing.py
     - atomlib/agent/pretrain.py
     - atomlib/agent/reexplore.py
     - atomlib/agent/replay.py

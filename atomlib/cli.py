@@ -118,7 +118,8 @@ def cmd_evaluate(args: argparse.Namespace) -> dict[str, Any]:
 
             agent, run = load_pretrained(args.policy)
             extra["context"] = run["context_k"]
-            policy = pretrained_policy(agent)  # its bias capped below a threshold the tip's misses show
+            # its bias capped below a threshold the tip's misses show, its landing model refitted to the tip's drags
+            policy = pretrained_policy(agent)
         else:
             policy = agent.policy(deterministic=True)
         extra["checkpoint_episodes"] = run["episodes_done"]

@@ -125,14 +125,14 @@ def bench_tip(agent_dir: str, tip: str, args, k: int) -> dict:
     ref, best = cached_tuned_reference(tip, args)
     agent, _ = load_pretrained(agent_dir)
     env = make_context_env(tip, args.seed, k)
-    guard = not args.no_guard
-    zero = _metrics(evaluate_policy(pretrained_policy(agent, guard=guard), env, args.episodes, args.seed,
+    guard, online = not args.no_guard, not args.fixed_landing
+    zero = _metrics(evaluate_policy(pretrained_policy(agent, guard=guard, online_landing=online), env, args.episodes, args.seed,
                                     progress=False))
     env.close()
     row = {"tip": tip, "tuned": ref, "tuned_params": best, "zero_shot": zero, "zero_shot_gap": _gap(zero, ref)}
     if args.ablate_context:
         env = make_context_env(tip, args.seed, k, blind=True)
-        blind = _metrics(evaluate_policy(pretrained_policy(agent, guard=guard), env, args.episodes, args.seed,
+        blind = _metrics(evaluate_policy(pretrained_policy(agent, guard=guard, online_landing=online), env, args.episodes, args.seed,
                                          progress=False))
         env.close()
         row.update({"zero_shot_blind": blind, "zero_shot_blind_gap": _gap(blind, ref)})
@@ -143,13 +143,13 @@ def bench_tip(agent_dir: str, tip: str, args, k: int) -> dict:
                      progress=False, durable=False, config_overrides=_overrides(args.finetune_set) or None)
             tuned_agent, _ = load_pretrained(os.path.join(tmp, "ft"))
         env = make_context_env(tip, args.seed, k)
-        ft = _metrics(evaluate_policy(pretrained_policy(tuned_agent, guard=guard), env, args.episodes, args.seed,
+        ft = _metrics(evaluate_policy(pretrained_policy(tuned_agent, guard=guard, online_landing=online), env, args.episodes, args.seed,
                                       progress=False))
         env.close()
         row.update({"finetuned": ft, "finetuned_gap": _gap(ft, ref)})
         if args.aim:
             env = make_context_env(tip, args.seed, k)
-            row["aim_finetuned"] = aim_stats(pretrained_policy(tuned_agent, guard=guard), env, args.aim, args.seed)
+            row["aim_finetuned"] = aim_stats(pretrained_policy(tuned_agent, guard=guard, online_landing=online), env, args.aim, args.seed)
             row["finetuned_geometry"] = tuned_agent.geometry
             env.close()
     if args.aim:
@@ -161,7 +161,7 @@ def bench_tip(agent_dir: str, tip: str, args, k: int) -> dict:
         row["aim_tuned"] = aim_stats(tuned, env, args.aim, args.seed)
         env.close()
         env = make_context_env(tip, args.seed, k)
-        row["aim_zero_shot"] = aim_stats(pretrained_policy(agent, guard=guard), env, args.aim, args.seed)
+        row["aim_zero_shot"] = aim_stats(pretrained_policy(agent, guard=guard, online_landing=online), env, args.aim, args.seed)
         env.close()
     row["wall_s"] = round(time.perf_counter() - t0, 2)
     return row
@@ -191,6 +191,9 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-guard", action="store_true",
                     help="the agent's own bias, without the excitation guard's ceiling (the ablation)")
+    ap.add_argument("--fixed-landing", action="store_true",
+                    help="aim with the agent's landing model as loaded (the last pretraining tip's, or the "
+                         "fine-tuning's), not refitted online to the tip's drags (the ablation)")
     ap.add_argument("--ablate-context", action="store_true",
                     help="also evaluate zero-shot with the context kept empty (does the agent use it?)")
     ap.add_argument("--aim", type=int, default=0, metavar="EPISODES",
@@ -233,6 +236,7 @@ def main() -> None:
         "pretraining_tips": len(seen), "eval_tips_seen_in_pretraining": overlap,
         "episodes": args.episodes, "tune_episodes": args.tune_episodes, "finetune_episodes": args.finetune,
         "finetune_overrides": _overrides(args.finetune_set),
+        "guard": not args.no_guard, "online_landing": not args.fixed_landing,
         "seed": args.seed, "per_tip": rows,
         "worst_zero_shot": {"tip": worst["tip"], **worst["zero_shot_gap"]},
         "mean_zero_shot_gap_pts": round(sum(r["zero_shot_gap"]["success_pts"] for r in rows) / len(rows), 2),

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from atomlib.agent.context import context_length_of
+from atomlib.agent.context import ITEM_FEATURES, context_length_of
 
 __all__ = ["BIAS_INDEX", "ExcitationGuard", "GuardedPolicy"]
 
@@ -215,20 +215,27 @@ class GuardedPolicy:
     one the previous call saw, a manipulation was pushed and its bias and outcome are the newest item's. So a
     caller may ask several times without acting (a builder probing the policy's reach, an episode's reset: the
     context is unchanged and nothing is recorded); the first call only remembers the context. Then it asks
-    ``policy`` and caps the bias at ``guard.ceiling()``.
+    ``policy`` and caps the bias at ``guard.ceiling()``. With ``landing`` (an
+    :class:`~atomlib.agent.online_landing.OnlineLandingModel` of the agent behind ``policy``), each new item also
+    goes to it, so the agent aims with a landing model refitted to the tip's drags; ``cap=False`` leaves the
+    bias uncapped (the guard still records: the ablation, or the landing model alone).
     """
 
     def __init__(self, policy: Callable[[dict[str, np.ndarray]], np.ndarray], k: int, *, position_dim: int = 2,
-                 guard: ExcitationGuard | None = None) -> None:
+                 guard: ExcitationGuard | None = None, landing: Any = None, cap: bool = True) -> None:
         self.policy = policy
         self.k, self.position_dim = int(k), int(position_dim)
         self.guard = ExcitationGuard() if guard is None else guard
+        self.landing = landing
+        self.cap = bool(cap)
         self._seen: np.ndarray | None = None
         self.capped = 0  # actions whose bias the ceiling lowered
 
     def reset(self) -> None:
         """Forget the tip (a known tip change)."""
         self.guard.clear()
+        if self.landing is not None:
+            self.landing.clear()
         self._seen = None
 
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
@@ -239,9 +246,11 @@ class GuardedPolicy:
         ctx = o[self.position_dim:]
         if self._seen is not None and not np.array_equal(ctx, self._seen) and ctx[_ITEM_FILLED] > 0:
             self.guard.record(ctx[_ITEM_BIAS], ctx[_ITEM_SUCCESS] < 0.5)
+            if self.landing is not None:
+                self.landing.record(ctx[:ITEM_FEATURES])
         self._seen = ctx.copy()
         a = np.array(self.policy(obs), np.float32)
-        cap = self.guard.ceiling()
+        cap = self.guard.ceiling() if self.cap else None
         if cap is not None and a[BIAS_INDEX] > cap:
             a[BIAS_INDEX] = cap
             self.capped += 1

@@ -224,18 +224,32 @@ def load_pretrained(path: str | os.PathLike) -> tuple[SACAgent, dict[str, Any]]:
     return adapt_agent(agent), run
 
 
-def pretrained_policy(agent: SACAgent, *, guard: bool = True) -> Any:
+def pretrained_policy(agent: SACAgent, *, guard: bool = True, online_landing: bool = True) -> Any:
     """The pretrained (or fine-tuned) ``agent``'s deterministic policy as evaluations and builds use it: with
     ``guard``, its bias capped below an excitation threshold identified from the tip's own manipulations
     (:class:`~atomlib.agent.excitation.GuardedPolicy`; measured, it is what keeps a context agent below a
-    threshold tip's V_exc, which the agent alone reacts to for one manipulation only). Each call makes a fresh
-    guard: one per tip met."""
+    threshold tip's V_exc, which the agent alone reacts to for one manipulation only); with ``online_landing``
+    (an agent with a landing model), its landing model refitted after every manipulation to the tip's drags,
+    starting from the prior's mean (:class:`~atomlib.agent.online_landing.OnlineLandingModel`, the prior the
+    agent's config names or fine-tuning's; measured zero-shot on 23 unseen tips, 1000 episodes each: the mean
+    error within 2 pm of the tuned policy's on 21 tips against 13 with the last pretraining tip's model, the
+    nearest-site rate within 2 pts on 20 against 10). It changes the agent's landing model in place. Each call
+    makes a fresh guard and model: one per tip met."""
     from atomlib.agent.excitation import GuardedPolicy
+    from atomlib.agent.online_landing import OnlineLandingModel
 
     pi = agent.policy(deterministic=True)
-    if not guard:
+    landing = None
+    if online_landing and agent.config.landing_model:
+        # an agent fine-tuned with a prior holds the posterior for its tip: the online fit goes on from it;
+        # a pretrained one holds the last pretraining tip's model, no better than any other tip's: the prior's mean
+        own = agent.config.landing_prior is not None and agent.geometry is not None
+        landing = OnlineLandingModel(agent, agent.config.landing_prior or FINETUNE["config"]["landing_prior"],
+                                     centre=agent.geometry if own else None)
+    if not guard and landing is None:
         return pi
-    return GuardedPolicy(pi, context_length_of(agent.obs_dim, agent.goal_dim), position_dim=agent.goal_dim)
+    k = context_length_of(agent.obs_dim, agent.goal_dim)
+    return GuardedPolicy(pi, k, position_dim=agent.goal_dim, landing=landing, cap=guard)
 
 
 def finetune(

@@ -5,7 +5,8 @@ across ``prior:0``, ``prior:1``, … with hazards on and a context of its last m
 folder that :func:`atomlib.agent.pretrain.load_pretrained` reads. :func:`compare_on_tip` meets one tip with every
 policy of :data:`METHODS`, each evaluated deterministically on the same episodes (sim seed and episode seed
 ``seed``): the tuned four-parameter policy (:func:`atomlib.policies.tuned_policy`, tuned on the held-out stream),
-the pretrained agent zero-shot (its context fills from its own manipulations, no weight update), the pretrained
+the pretrained agent zero-shot (its context fills from its own manipulations and its landing model is refitted to
+their drags, :mod:`atomlib.agent.online_landing`; no weight update), the pretrained
 agent fine-tuned online (:func:`atomlib.agent.pretrain.finetune`, the pretraining's replay kept), atomlib's agent
 from scratch (:meth:`SACConfig.recommended`, the per-tip configuration) and SB3's SAC + HER (the paper's Table 1,
 :class:`~atomlib.pipeline.sb3_peer.SB3Peer`). The three that learn online do so on another stream of the same tip

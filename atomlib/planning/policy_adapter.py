@@ -94,7 +94,11 @@ def make_policy(spec: Any, tip: str | None = None, seed: int = 0) -> Any:
         if k is not None and k != width:
             raise BuildError(f"policy {spec!r}: its run holds a context of {k!r} manipulations but its agent's "
                              f"observation has room for {width}")
-        return ContextPolicy(pretrained_policy(adapt_agent(agent)), width)
+        # the landing model as pretraining left it, not refitted online: with the online refit the same agent
+        # built 1 of 3 kagome seeds complete on tip2 (one stuck moving an edge atom onto its site and parking it
+        # again until the budget ran out), against 3 of 3 with the fixed model; the builder's own AimModel
+        # corrects the aim from the build's landings instead
+        return ContextPolicy(pretrained_policy(adapt_agent(agent), online_landing=False), width)
     return agent.policy(deterministic=True)
 
 

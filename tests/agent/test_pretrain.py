@@ -123,6 +123,12 @@ def test_finetune_starts_from_the_pretrained_agent_and_refuses_a_per_tip_one(tmp
     assert fresh["transitions"] < before["transitions"]
     ft, _ = load_pretrained(tmp_path / "ft")
     assert ft.n_updates > pre.n_updates  # it went on from the pretrained agent's updates
+    # its landing model is the fine-tuning's posterior for tip2: evaluation's online fit starts from it
+    from atomlib.agent.pretrain import pretrained_policy
+
+    fitted = dict(ft.geometry)
+    assert pretrained_policy(ft).landing.prior["piezo_scale"][0] == pytest.approx(fitted["piezo_scale"])
+    assert ft.geometry["piezo_scale"] == pytest.approx(fitted["piezo_scale"])
     # a per-tip agent of `train`: other observation shapes, a clear error naming the path (exit 2)
     per_tip = tmp_path / "per_tip"
     assert main(["train", "--tip", "tip1", "--fast", "--quiet", "--no-fsync", "--hidden-sizes", "16,16",
@@ -134,6 +140,24 @@ def test_finetune_starts_from_the_pretrained_agent_and_refuses_a_per_tip_one(tmp
     assert str(per_tip) in err and "[2, 2, 6]" in err and "pretrain" in err
     with pytest.raises(CheckpointError, match="without a context"):
         finetune(per_tip, None, tip="tip1", episodes=1)
+
+
+def test_the_pretrained_policy_refits_its_landing_model_on_the_tip_it_meets(tmp_path):
+    from atomlib.agent.pretrain import make_context_env, pretrained_policy
+    from atomlib.policies import evaluate_policy
+
+    _pretrain(tmp_path / "pre", 4)
+    agent, info = load_pretrained(tmp_path / "pre")
+    fitted = agent.geometry  # None after so few drags: the offset from the target
+    env = make_context_env("tip3", 0, info["context_k"])
+    fixed = pretrained_policy(agent, online_landing=False)
+    evaluate_policy(fixed, env, 2, 0, progress=False)
+    assert agent.geometry == fitted  # the pretraining's model, untouched
+    online = pretrained_policy(agent)
+    assert agent.geometry["n_used"] == 0 and agent.geometry["piezo_scale"] == pytest.approx(1.02)  # the prior
+    evaluate_policy(online, env, 3, 0, progress=False)
+    assert online.landing.fits > 1 and len(online.landing.drags) >= 3
+    assert agent.geometry["piezo_scale"] != pytest.approx(1.02, abs=1e-4)
 
 
 def test_cli_pretrain_and_train_init(tmp_path, capsys):

@@ -8,6 +8,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -134,6 +135,7 @@ class _Recorder:
 
         self.contexts = []
         self.goal_dim, self.obs_dim = 2, context_width(2)
+        self.config = SimpleNamespace(landing_model=False)  # it aims where the baseline does: no landing model
 
     def policy(self, deterministic=True):
         def pi(obs):
