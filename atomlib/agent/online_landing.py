@@ -59,7 +59,8 @@ class OnlineLandingModel:
         self.clear()
 
     def clear(self) -> None:
-        """Forget the tip's drags (a known tip change); the agent aims with the prior's mean again."""
+        """Forget the tip's drags (a known tip change); the agent aims with the prior's mean (or ``centre``)
+        again."""
         self.drags = []
         self._refit()
 

@@ -229,12 +229,13 @@ def pretrained_policy(agent: SACAgent, *, guard: bool = True, online_landing: bo
     ``guard``, its bias capped below an excitation threshold identified from the tip's own manipulations
     (:class:`~atomlib.agent.excitation.GuardedPolicy`; measured, it is what keeps a context agent below a
     threshold tip's V_exc, which the agent alone reacts to for one manipulation only); with ``online_landing``
-    (an agent with a landing model), its landing model refitted after every manipulation to the tip's drags,
-    starting from the prior's mean (:class:`~atomlib.agent.online_landing.OnlineLandingModel`, the prior the
-    agent's config names or fine-tuning's; measured zero-shot on 23 unseen tips, 1000 episodes each: the mean
-    error within 2 pm of the tuned policy's on 21 tips against 13 with the last pretraining tip's model, the
-    nearest-site rate within 2 pts on 20 against 10). It changes the agent's landing model in place. Each call
-    makes a fresh guard and model: one per tip met."""
+    (an agent with a landing model), its landing model refitted after every manipulation to the tip's drags
+    (:class:`~atomlib.agent.online_landing.OnlineLandingModel`, the prior the agent's config names or
+    fine-tuning's), starting from the prior's mean for a pretrained agent and from its own model for one
+    fine-tuned with a prior (its fine-tuning's posterior for the tip). Measured zero-shot on 23 unseen tips, 1000
+    episodes each: the mean error within 2 pm of the tuned policy's on 21 tips against 13 with the last
+    pretraining tip's model, the nearest-site rate within 2 pts on 20 against 10. It changes the agent's landing
+    model in place. Each call makes a fresh guard and model: one per tip met."""
     from atomlib.agent.excitation import GuardedPolicy
     from atomlib.agent.online_landing import OnlineLandingModel
 
