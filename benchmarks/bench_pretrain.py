@@ -125,14 +125,16 @@ def bench_tip(agent_dir: str, tip: str, args, k: int) -> dict:
     ref, best = cached_tuned_reference(tip, args)
     agent, _ = load_pretrained(agent_dir)
     env = make_context_env(tip, args.seed, k)
-    guard, online = not args.no_guard, not args.fixed_landing
-    zero = _metrics(evaluate_policy(pretrained_policy(agent, guard=guard, online_landing=online), env, args.episodes, args.seed,
+    def policy(a):  # the agent as evaluations use it, with this run's ablations
+        return pretrained_policy(a, guard=not args.no_guard, online_landing=not args.fixed_landing)
+
+    zero = _metrics(evaluate_policy(policy(agent), env, args.episodes, args.seed,
                                     progress=False))
     env.close()
     row = {"tip": tip, "tuned": ref, "tuned_params": best, "zero_shot": zero, "zero_shot_gap": _gap(zero, ref)}
     if args.ablate_context:
         env = make_context_env(tip, args.seed, k, blind=True)
-        blind = _metrics(evaluate_policy(pretrained_policy(agent, guard=guard, online_landing=online), env, args.episodes, args.seed,
+        blind = _metrics(evaluate_policy(policy(agent), env, args.episodes, args.seed,
                                          progress=False))
         env.close()
         row.update({"zero_shot_blind": blind, "zero_shot_blind_gap": _gap(blind, ref)})
@@ -143,13 +145,13 @@ def bench_tip(agent_dir: str, tip: str, args, k: int) -> dict:
                      progress=False, durable=False, config_overrides=_overrides(args.finetune_set) or None)
             tuned_agent, _ = load_pretrained(os.path.join(tmp, "ft"))
         env = make_context_env(tip, args.seed, k)
-        ft = _metrics(evaluate_policy(pretrained_policy(tuned_agent, guard=guard, online_landing=online), env, args.episodes, args.seed,
+        ft = _metrics(evaluate_policy(policy(tuned_agent), env, args.episodes, args.seed,
                                       progress=False))
         env.close()
         row.update({"finetuned": ft, "finetuned_gap": _gap(ft, ref)})
         if args.aim:
             env = make_context_env(tip, args.seed, k)
-            row["aim_finetuned"] = aim_stats(pretrained_policy(tuned_agent, guard=guard, online_landing=online), env, args.aim, args.seed)
+            row["aim_finetuned"] = aim_stats(policy(tuned_agent), env, args.aim, args.seed)
             row["finetuned_geometry"] = tuned_agent.geometry
             env.close()
     if args.aim:
@@ -161,7 +163,7 @@ def bench_tip(agent_dir: str, tip: str, args, k: int) -> dict:
         row["aim_tuned"] = aim_stats(tuned, env, args.aim, args.seed)
         env.close()
         env = make_context_env(tip, args.seed, k)
-        row["aim_zero_shot"] = aim_stats(pretrained_policy(agent, guard=guard, online_landing=online), env, args.aim, args.seed)
+        row["aim_zero_shot"] = aim_stats(policy(agent), env, args.aim, args.seed)
         env.close()
     row["wall_s"] = round(time.perf_counter() - t0, 2)
     return row
